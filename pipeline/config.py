@@ -1,0 +1,207 @@
+"""Frozen parameter records and their TOML loading.
+
+Every option of every stage lives in one of these records. They are built
+from a parsed TOML mapping by :func:`config_from_mapping`, which rejects
+unknown keys and wrong types with a message naming the key, so a typo in a
+``whip.toml`` never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args, get_origin
+
+DampingModel = Literal["eq12", "consistent", "off"]
+"""Hysteresis damping variants (NOTES.md 5).
+
+``eq12``
+    The paper's Eq. 12 as printed: c_eq = eta * sqrt(K * m_i), in SI units.
+``consistent``
+    The dimensionally consistent variant c_eq = eta * sqrt(K * I_C).
+``off``
+    No damping.
+"""
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or of the wrong type."""
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name}: expected a finite positive number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class WhipSpec:
+    """Geometry and material of the whip (paper Tab. 1).
+
+    Attributes
+    ----------
+    length_m : float
+        Length L of the whip from the pivot O to the tip, metres.
+    radius_m : float
+        Radius r of the circular cross-section, metres.
+    mass_kg : float
+        Total mass m, kilograms.
+    youngs_modulus_pa : float
+        Elastic modulus E, pascals (Tab. 1: 0.0229 GPa).
+    gravity_m_s2 : float
+        Gravitational acceleration g, m/s^2.
+    """
+
+    length_m: float = 1.0
+    radius_m: float = 0.005
+    mass_kg: float = 0.15
+    youngs_modulus_pa: float = 0.0229e9
+    gravity_m_s2: float = 9.81
+
+    def __post_init__(self) -> None:
+        for item in dataclasses.fields(self):
+            _check_positive(f"whip.{item.name}", getattr(self, item.name))
+
+    @property
+    def second_moment_m4(self) -> float:
+        """Second moment of area I = pi r^4 / 4 of the solid circular section, m^4."""
+        return math.pi * self.radius_m**4 / 4.0
+
+    @property
+    def bending_stiffness_n_m2(self) -> float:
+        """Flexural rigidity E I, N m^2 (0.01124 for Tab. 1)."""
+        return self.youngs_modulus_pa * self.second_moment_m4
+
+    @property
+    def loss_coefficient(self) -> float:
+        """Ashby's loss coefficient eta = 4e-2 / E with E in GPa (paper, before Eq. 12)."""
+        return 4e-2 / (self.youngs_modulus_pa / 1e9)
+
+
+@dataclass(frozen=True)
+class SimulationParams:
+    """Options of the PRBM simulator.
+
+    Attributes
+    ----------
+    damping : {"eq12", "consistent", "off"}
+        Which hysteresis damping law to use (see :data:`DampingModel`).
+    rtol, atol : float
+        Relative and absolute tolerances of CVODES (BDF). The state is link
+        angles (rad) and rates (rad/s); ``atol`` applies to both.
+    max_num_steps : int
+        CVODES step budget between two output times.
+    """
+
+    damping: DampingModel = "eq12"
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_num_steps: int = 100_000
+
+    def __post_init__(self) -> None:
+        if self.damping not in get_args(DampingModel):
+            raise ConfigError(
+                f"simulation.damping: expected one of {get_args(DampingModel)}, got {self.damping!r}"
+            )
+        _check_positive("simulation.rtol", self.rtol)
+        _check_positive("simulation.atol", self.atol)
+        if self.max_num_steps < 1:
+            raise ConfigError(
+                f"simulation.max_num_steps: expected a positive integer, got {self.max_num_steps!r}"
+            )
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole resolved configuration, one section per record."""
+
+    whip: WhipSpec = field(default_factory=WhipSpec)
+    simulation: SimulationParams = field(default_factory=SimulationParams)
+
+
+def _type_matches(value: Any, annotation: Any) -> bool:
+    origin = get_origin(annotation)
+    if origin is Literal:
+        return value in get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_matches(value, arg) for arg in get_args(annotation))
+    if annotation is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is type(None):
+        return value is None
+    if isinstance(annotation, type):
+        return isinstance(value, annotation)
+    raise TypeError(f"unsupported annotation {annotation!r}")  # a programming error
+
+
+def _record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
+    if not isinstance(mapping, dict):
+        raise ConfigError(f"{section}: expected a table, got {type(mapping).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {item.name for item in dataclasses.fields(cls)}
+    unknown = sorted(set(mapping) - known)
+    if unknown:
+        raise ConfigError(
+            f"{section}.{unknown[0]}: unknown key; valid keys are {', '.join(sorted(known))}"
+        )
+    values = {}
+    for name, value in mapping.items():
+        annotation = hints[name]
+        if dataclasses.is_dataclass(annotation):
+            values[name] = _record_from_mapping(annotation, value, f"{section}.{name}" if section else name)
+            continue
+        if not _type_matches(value, annotation):
+            expected = getattr(annotation, "__name__", str(annotation))
+            raise ConfigError(
+                f"{section}.{name}: expected {expected}, got {value!r} ({type(value).__name__})"
+            )
+        values[name] = float(value) if annotation is float else value
+    return cls(**values)
+
+
+def config_from_mapping(mapping: dict[str, Any]) -> Config:
+    """Build a :class:`Config` from a parsed TOML mapping.
+
+    Parameters
+    ----------
+    mapping : dict
+        The parsed document; missing sections and keys take their defaults.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown section or key, a value of the wrong type, or a value
+        out of range; the message names the key.
+    """
+    if not isinstance(mapping, dict):
+        raise ConfigError(f"expected a TOML table at the top level, got {type(mapping).__name__}")
+    known = {item.name for item in dataclasses.fields(Config)}
+    unknown = sorted(set(mapping) - known)
+    if unknown:
+        raise ConfigError(
+            f"{unknown[0]}: unknown section; valid sections are {', '.join(sorted(known))}"
+        )
+    hints = typing.get_type_hints(Config)
+    sections = {
+        name: _record_from_mapping(hints[name], value, name) for name, value in mapping.items()
+    }
+    return Config(**sections)
+
+
+def config_from_toml(text: str) -> Config:
+    """Parse TOML text into a :class:`Config` (see :func:`config_from_mapping`)."""
+    try:
+        mapping = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"not valid TOML: {error}") from error
+    return config_from_mapping(mapping)
+
+
+def config_to_mapping(config: Config) -> dict[str, Any]:
+    """The configuration as plain data, for manifests and round trips."""
+    return dataclasses.asdict(config)

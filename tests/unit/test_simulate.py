@@ -1,0 +1,217 @@
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+
+from pipeline.config import SimulationParams, WhipSpec
+from pipeline.prbm import build_model, state_from_absolute
+from pipeline.records import InitialState
+from pipeline.simulate import SimulationError, make_simulator, parameter_vector, run, simulate
+from tests.numpy_prbm import NumpyPrbm
+
+TIGHT = SimulationParams(rtol=1e-11, atol=1e-11)  # for comparisons at 1e-6 m and 1e-6 relative energy
+FREQUENCY_REL_TOL = 0.005  # issue 2: simulated frequencies within 0.5 % of the linearised eigenvalues
+ENERGY_REL_TOL = 1e-6  # issue 2: energy conserved to 1e-6 relative with damping off
+AGREEMENT_M = 1e-6  # issue 2: CasADi model vs the independent numpy model
+CONVERGENCE_OF_L = 0.005  # issue 2: 19R and 99R within 0.5 % of L at K_theta = 1
+
+
+def numpy_stations(ref: NumpyPrbm, states: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    return np.array([ref.stations(q, s_m) for q in states[:, : ref.n]])
+
+
+def numpy_total_energy(ref: NumpyPrbm, angles: np.ndarray, rates: np.ndarray) -> np.ndarray:
+    return np.array([sum(ref.energy(q, w)) for q, w in zip(angles, rates, strict=True)])
+
+
+def linearised_modes(ref: NumpyPrbm) -> tuple[np.ndarray, np.ndarray]:
+    """Angular frequencies (rad/s) and mode shapes about hanging straight down."""
+    q_eq = np.full(ref.n, -math.pi / 2)
+    mass = ref.mass_matrix(q_eq)
+    # Hessian of V at q_eq: gravity -g sin(q) lever on the diagonal, springs K L.
+    hessian = np.diag(-ref.g * np.sin(q_eq) * ref.gravity_lever) + ref.stiffness * ref.laplacian
+    eigenvalues, shapes = scipy.linalg.eigh(hessian, mass)
+    return np.sqrt(eigenvalues), shapes
+
+
+def measured_frequency(t_s: np.ndarray, signal: np.ndarray) -> float:
+    """Angular frequency from the mean spacing of upward zero crossings (linear interpolation)."""
+    up = np.flatnonzero((signal[:-1] < 0) & (signal[1:] >= 0))
+    crossings = t_s[up] - signal[up] * (t_s[up + 1] - t_s[up]) / (signal[up + 1] - signal[up])
+    assert crossings.size >= 5, "too few periods to measure a frequency"
+    return 2 * math.pi * (crossings.size - 1) / (crossings[-1] - crossings[0])
+
+
+@pytest.mark.parametrize("k_theta", [1e-3, 1.0])
+def test_1r_small_oscillations_match_linearised_eigenvalues(spec, k_theta):
+    ref = NumpyPrbm(1, k_theta, **_spec_kwargs(spec))
+    omegas, shapes = linearised_modes(ref)
+    model = build_model(spec, 1, damping="off")
+    for omega, shape in zip(omegas, shapes.T, strict=True):
+        periods = 12
+        t_s = np.linspace(0, periods * 2 * math.pi / omega, 60 * periods)
+        amplitude = 1e-4 * shape / np.abs(shape).max()
+        initial = InitialState(np.full(2, -math.pi / 2) + amplitude, np.zeros(2))
+        result = simulate(model, k_theta, t_s, initial=initial, params=TIGHT)
+        # Project onto the mode (mass-orthonormal shapes) so the other mode cannot leak in.
+        modal = (result.angles_rad + math.pi / 2) @ ref.mass_matrix(np.full(2, -math.pi / 2)) @ shape
+        velocity_sign = np.gradient(modal, t_s)  # a cosine: zero crossings of its derivative
+        assert measured_frequency(t_s, velocity_sign) == pytest.approx(omega, rel=FREQUENCY_REL_TOL)
+
+
+def _spec_kwargs(spec: WhipSpec) -> dict:
+    return {
+        "length_m": spec.length_m, "radius_m": spec.radius_m, "mass_kg": spec.mass_kg,
+        "youngs_modulus_pa": spec.youngs_modulus_pa, "gravity_m_s2": spec.gravity_m_s2,
+    }
+
+
+@pytest.mark.parametrize(("order", "k_theta"), [(1, 1e-3), (4, 1e-2), (19, 1e-4)])
+def test_energy_is_conserved_without_damping(spec, order, k_theta):
+    model = build_model(spec, order, damping="off")
+    result = simulate(model, k_theta, np.linspace(0, 1, 201), params=TIGHT)
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    total = numpy_total_energy(ref, result.angles_rad, result.rates_rad_s)
+    scale = spec.mass_kg * spec.gravity_m_s2 * spec.length_m  # energies are of order m g L
+    assert np.abs(total - total[0]).max() / scale < ENERGY_REL_TOL
+    # The fall must actually happen, or conservation would be trivial.
+    assert result.stations_m[:, -1, 1].min() < -0.5 * spec.length_m
+
+
+@pytest.mark.parametrize("damping", ["eq12", "consistent"])
+def test_energy_never_rises_with_damping(spec, damping):
+    model = build_model(spec, 4, damping=damping)
+    result = simulate(model, 1e-2, np.linspace(0, 2, 801), damping_scale=5.0, params=TIGHT)
+    ref = NumpyPrbm(4, 1e-2, **_spec_kwargs(spec))
+    total = numpy_total_energy(ref, result.angles_rad, result.rates_rad_s)
+    assert np.diff(total).max() < 1e-9  # integration noise only
+    assert total[-1] < total[0] - 1e-4  # and something was dissipated
+
+
+def test_damped_whip_settles_at_the_potential_minimum(spec):
+    # With a frictionless pivot, joint damping cannot remove the rigid swing
+    # mode, so the whip starts bent about the hanging state with no content
+    # in its first (pendulum) mode; damping must remove all the rest.
+    order, k_theta = 2, 1e-2
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    minimum = scipy.optimize.minimize(ref.potential, np.full(order + 1, -1.0), jac=ref.potential_gradient,
+                                      method="BFGS", options={"gtol": 1e-10})
+    assert np.abs(ref.potential_gradient(minimum.x)).max() < 1e-8
+    _, shapes = linearised_modes(ref)
+    bend = 0.01 * (shapes[:, 1] / np.abs(shapes[:, 1]).max() + shapes[:, 2] / np.abs(shapes[:, 2]).max())
+    initial = InitialState(minimum.x + bend, np.zeros(order + 1))
+    model = build_model(spec, order)
+    result = simulate(model, k_theta, np.linspace(0, 20, 41), initial=initial, damping_scale=20.0, params=TIGHT)
+    final = result.angles_rad[-1]
+    np.testing.assert_allclose(final, minimum.x, atol=1e-4)
+    gradient = ref.potential_gradient(final)
+    assert np.abs(gradient).max() < 1e-4 * spec.mass_kg * spec.gravity_m_s2 * spec.length_m
+
+
+@pytest.mark.parametrize("order", [1, 2, 4])
+@pytest.mark.parametrize(("k_theta", "damping_scale"), [(1e-3, 0.0), (1.0, 1.0), (1e-4, 3.0)])
+def test_agrees_with_independent_numpy_model(spec, order, k_theta, damping_scale):
+    t_s = np.linspace(0, 1, 41)
+    model = build_model(spec, order)
+    result = simulate(model, k_theta, t_s, damping_scale=damping_scale, params=TIGHT)
+    ref = NumpyPrbm(order, k_theta, damping_scale=damping_scale, **_spec_kwargs(spec))
+    expected = numpy_stations(ref, ref.simulate(t_s), model.station_s_m)
+    assert result.stations_m.shape == (41, 11, 2)
+    assert np.linalg.norm(result.stations_m - expected, axis=-1).max() < AGREEMENT_M
+
+
+def test_any_initial_angles_and_rates_agree_with_numpy_model(spec, rng):
+    order, k_theta = 4, 1e-2
+    q0, w0 = rng.uniform(-1, 1, order + 1), rng.uniform(-2, 2, order + 1)
+    t_s = np.linspace(0, 1, 21)
+    model = build_model(spec, order, damping="off")
+    result = simulate(model, k_theta, t_s, initial=InitialState(q0, w0), params=TIGHT)
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    states = ref.simulate(t_s, q0, w0)
+    np.testing.assert_allclose(result.angles_rad, states[:, : order + 1], atol=1e-6)
+    np.testing.assert_allclose(result.rates_rad_s, states[:, order + 1 :], atol=1e-5)
+
+
+@pytest.mark.slow
+def test_high_orders_converge_to_the_elastica(spec):
+    t_s = np.linspace(0, 1, 21)
+    low = simulate(build_model(spec, 19, damping="off"), 1.0, t_s).stations_m
+    high = simulate(build_model(spec, 99, damping="off"), 1.0, t_s).stations_m
+    assert np.linalg.norm(low - high, axis=-1).max() < CONVERGENCE_OF_L * spec.length_m
+
+
+def test_default_tolerances_are_close_to_tight_ones(spec):
+    model = build_model(spec, 9)
+    t_s = np.linspace(0, 1, 11)
+    loose = simulate(model, 1e-1, t_s).stations_m
+    tight = simulate(model, 1e-1, t_s, params=TIGHT).stations_m
+    assert np.abs(loose - tight).max() < 1e-5  # 10 um: far below a camera's resolution
+
+
+def test_sensitivities_match_finite_differences(spec):
+    model = build_model(spec, 4)
+    simulator = make_simulator(model, np.linspace(0, 0.5, 11), TIGHT)
+    x0 = np.zeros(2 * model.n_links)
+    p = parameter_vector(1e-2, 1.0)
+    p_sym = ca.MX.sym("p", 2)
+    jacobian_fn = ca.Function("station_jacobian", [p_sym], [ca.jacobian(simulator.trajectory(x0, p_sym), p_sym)])
+    analytic = np.asarray(jacobian_fn(p))
+    step = 1e-5
+    for column in range(2):
+        dp = np.zeros(2)
+        dp[column] = step
+        plus = np.asarray(simulator.trajectory(x0, p + dp)).ravel(order="F")
+        minus = np.asarray(simulator.trajectory(x0, p - dp)).ravel(order="F")
+        numeric = (plus - minus) / (2 * step)
+        assert np.abs(numeric).max() > 1e-3  # the parameter does move the stations
+        np.testing.assert_allclose(analytic[:, column], numeric, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_simulator_reruns_with_new_parameters(spec):
+    model = build_model(spec, 2)
+    simulator = make_simulator(model, np.linspace(0, 1, 5))
+    soft, stiff = run(simulator, 1e-4), run(simulator, 1.0)
+    assert soft.k_theta == 1e-4 and stiff.k_theta == 1.0
+    assert np.abs(soft.stations_m - stiff.stations_m).max() > 0.05
+
+
+def test_initial_state_is_the_first_sample(spec):
+    model = build_model(spec, 3)
+    result = simulate(model, 1e-2, np.array([0.0, 0.1]))
+    np.testing.assert_allclose(result.stations_m[0], np.c_[model.station_s_m, np.zeros(11)], atol=1e-14)
+    assert result.angles_rad[1, 0] < 0 and result.stations_m[1, :, 1].mean() < 0  # the whip falls
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"k_theta": 0.0}, "k_theta"),
+        ({"k_theta": float("nan")}, "k_theta"),
+        ({"damping_scale": -1.0}, "damping_scale"),
+        ({"t_s": np.array([0.2, 0.1])}, "t_s"),
+        ({"t_s": np.array([-0.1, 0.1])}, "t_s"),
+        ({"t_s": np.array([])}, "t_s"),
+        ({"initial": InitialState(np.zeros(5), np.zeros(5))}, "initial"),
+    ],
+)
+def test_bad_inputs_raise_simulation_error(spec, kwargs, message):
+    model = build_model(spec, 2)
+    arguments = {"k_theta": 1e-2, "t_s": np.linspace(0, 1, 3)} | kwargs
+    k_theta, t_s = arguments.pop("k_theta"), arguments.pop("t_s")
+    with pytest.raises(SimulationError, match=message):
+        simulate(model, k_theta, t_s, **arguments)
+
+
+def test_step_budget_exhaustion_is_a_simulation_error(spec):
+    model = build_model(spec, 9, damping="off")
+    with pytest.raises(SimulationError, match="max_num_steps"):
+        simulate(model, 1.0, np.array([0.0, 1.0]), params=SimulationParams(max_num_steps=5))
+
+
+def test_state_vector_conversion_used_by_simulate(spec):
+    q = np.array([0.1, -0.2, 0.3])
+    state = state_from_absolute(q, np.zeros(3))
+    np.testing.assert_allclose(state[:3], [0.1, -0.3, 0.5])
