@@ -16,6 +16,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin
 
+from pipeline.errors import PipelineError
+
 DampingModel = Literal["eq12", "consistent", "off"]
 """Hysteresis damping variants (NOTES.md 5).
 
@@ -28,7 +30,7 @@ DampingModel = Literal["eq12", "consistent", "off"]
 """
 
 
-class ConfigError(ValueError):
+class ConfigError(PipelineError, ValueError):
     """A configuration value is missing, unknown or of the wrong type."""
 
 
@@ -146,9 +148,7 @@ def _record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
     known = {item.name for item in dataclasses.fields(cls)}
     unknown = sorted(set(mapping) - known)
     if unknown:
-        raise ConfigError(
-            f"{section}.{unknown[0]}: unknown key; valid keys are {', '.join(sorted(known))}"
-        )
+        raise ConfigError(f"{section}.{unknown[0]}: unknown key; valid keys are {', '.join(sorted(known))}")
     values = {}
     for name, value in mapping.items():
         annotation = hints[name]
@@ -183,13 +183,9 @@ def config_from_mapping(mapping: dict[str, Any]) -> Config:
     known = {item.name for item in dataclasses.fields(Config)}
     unknown = sorted(set(mapping) - known)
     if unknown:
-        raise ConfigError(
-            f"{unknown[0]}: unknown section; valid sections are {', '.join(sorted(known))}"
-        )
+        raise ConfigError(f"{unknown[0]}: unknown section; valid sections are {', '.join(sorted(known))}")
     hints = typing.get_type_hints(Config)
-    sections = {
-        name: _record_from_mapping(hints[name], value, name) for name, value in mapping.items()
-    }
+    sections = {name: _record_from_mapping(hints[name], value, name) for name, value in mapping.items()}
     return Config(**sections)
 
 

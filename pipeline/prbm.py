@@ -45,13 +45,14 @@ import casadi as ca
 import numpy as np
 
 from pipeline.config import DampingModel, WhipSpec
+from pipeline.errors import PipelineError
 from pipeline.records import default_station_s_m
 
 MAX_ORDER = 199
 """Largest PRBM order accepted (orders are 1..MAX_ORDER)."""
 
 
-class ModelError(ValueError):
+class ModelError(PipelineError, ValueError):
     """The PRBM cannot be built with the requested settings."""
 
 
@@ -179,8 +180,15 @@ def _damping_coefficient(
 
 
 def _forward_dynamics(
-    theta: list, theta_dot: list, stiffness: ca.SX, damping_c: ca.SX, *, length_m: float,
-    mass_kg: float, inertia_kg_m2: float, gravity_m_s2: float,
+    theta: list,
+    theta_dot: list,
+    stiffness: ca.SX,
+    damping_c: ca.SX,
+    *,
+    length_m: float,
+    mass_kg: float,
+    inertia_kg_m2: float,
+    gravity_m_s2: float,
 ) -> list:
     """Articulated-body algorithm for a planar chain pinned at the origin.
 
@@ -210,7 +218,11 @@ def _forward_dynamics(
         d_x, d_y = half * cos_q[j], half * sin_q[j]
         w2 = omega[j] ** 2
         inertia = [inertia_about_joint, -mass_kg * d_y, mass_kg * d_x, mass_kg, 0.0, mass_kg]
-        bias = [mass_kg * gravity_m_s2 * d_x, -mass_kg * w2 * d_x, -mass_kg * w2 * d_y + mass_kg * gravity_m_s2]
+        bias = [
+            mass_kg * gravity_m_s2 * d_x,
+            -mass_kg * w2 * d_x,
+            -mass_kg * w2 * d_y + mass_kg * gravity_m_s2,
+        ]
         return inertia, bias
 
     # Pass 2, inward. IA entries: [00, 01, 02, 11, 12, 22].
@@ -297,8 +309,15 @@ def _station_expressions(angles: list, station_s_m: np.ndarray, length_m: float)
 
 
 def _energy_expressions(
-    angles: list, rates: list, theta: list, stiffness: ca.SX, *, length_m: float, mass_kg: float,
-    inertia_kg_m2: float, gravity_m_s2: float,
+    angles: list,
+    rates: list,
+    theta: list,
+    stiffness: ca.SX,
+    *,
+    length_m: float,
+    mass_kg: float,
+    inertia_kg_m2: float,
+    gravity_m_s2: float,
 ) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Kinetic, gravitational and spring energy of the chain, joules."""
     kinetic, gravity = ca.SX(0.0), ca.SX(0.0)
@@ -352,7 +371,12 @@ def build_model(
     if damping not in ("eq12", "consistent", "off"):
         raise ModelError(f"damping: expected 'eq12', 'consistent' or 'off', got {damping!r}")
     stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
-    if stations.ndim != 1 or stations.size == 0 or stations.min() < 0 or stations.max() > spec.length_m * (1 + 1e-12):
+    if (
+        stations.ndim != 1
+        or stations.size == 0
+        or stations.min() < 0
+        or stations.max() > spec.length_m * (1 + 1e-12)
+    ):
         raise ModelError(f"station_s_m: expected arc lengths in [0, {spec.length_m}] m, got {stations!r}")
     stations = stations.copy()
     stations.flags.writeable = False
@@ -384,6 +408,11 @@ def build_model(
     energy_terms = _energy_expressions(angles, rates, theta, stiffness, **geometry)
     energy = ca.Function("prbm_energy", [x, p], [ca.vertcat(*energy_terms)], ["x", "p"], ["energy"])
     return PrbmModel(
-        spec=spec, order=order, damping=damping, station_s_m=stations,
-        ode=ode, stations=stations_fn, energy=energy,
+        spec=spec,
+        order=order,
+        damping=damping,
+        station_s_m=stations,
+        ode=ode,
+        stations=stations_fn,
+        energy=energy,
     )

@@ -18,12 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.errors import PipelineError
 
-class RecordError(ValueError):
+
+class RecordError(PipelineError, ValueError):
     """A record was built from arrays of the wrong shape, dtype or value."""
 
 
-def frozen_array(name: str, value: object, shape: tuple[int | None, ...], *, allow_nan: bool = False) -> np.ndarray:
+def frozen_array(
+    name: str, value: object, shape: tuple[int | None, ...], *, allow_nan: bool = False
+) -> np.ndarray:
     """Return ``value`` as a read-only float64 array of the given shape.
 
     Parameters

@@ -25,11 +25,12 @@ import casadi as ca
 import numpy as np
 
 from pipeline.config import SimulationParams
+from pipeline.errors import PipelineError
 from pipeline.prbm import PrbmModel, absolute_from_state, state_from_absolute
 from pipeline.records import InitialState, RecordError, SimResult, frozen_array
 
 
-class SimulationError(RuntimeError):
+class SimulationError(PipelineError, RuntimeError):
     """The integrator failed or was given unusable inputs."""
 
 
@@ -150,13 +151,21 @@ def run(
             "try looser tolerances or a larger simulation.max_num_steps"
         ) from error
     if not np.all(np.isfinite(states)):
-        raise SimulationError(f"CVODES returned non-finite states for order {model.order}, K_theta={k_theta:g}")
+        raise SimulationError(
+            f"CVODES returned non-finite states for order {model.order}, K_theta={k_theta:g}"
+        )
     angles, rates = absolute_from_state(states)
     positions = np.asarray(model.stations.map(states.shape[0])(states.T))
     stations = positions.T.reshape(states.shape[0], -1, 2)
     return SimResult(
-        t_s=simulator.t_s, angles_rad=angles, rates_rad_s=rates, station_s_m=model.station_s_m,
-        stations_m=stations, order=model.order, k_theta=float(k_theta), damping_scale=float(damping_scale),
+        t_s=simulator.t_s,
+        angles_rad=angles,
+        rates_rad_s=rates,
+        station_s_m=model.station_s_m,
+        stations_m=stations,
+        order=model.order,
+        k_theta=float(k_theta),
+        damping_scale=float(damping_scale),
     )
 
 

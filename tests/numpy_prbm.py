@@ -25,8 +25,15 @@ class NumpyPrbm:
     """The PRBM of the paper with Tab. 1 defaults, in absolute angles."""
 
     def __init__(
-        self, order: int, k_theta: float, *, damping_scale: float = 0.0, length_m: float = 1.0,
-        radius_m: float = 0.005, mass_kg: float = 0.15, youngs_modulus_pa: float = 0.0229e9,
+        self,
+        order: int,
+        k_theta: float,
+        *,
+        damping_scale: float = 0.0,
+        length_m: float = 1.0,
+        radius_m: float = 0.005,
+        mass_kg: float = 0.15,
+        youngs_modulus_pa: float = 0.0229e9,
         gravity_m_s2: float = 9.81,
     ) -> None:
         n = order + 1
@@ -75,7 +82,9 @@ class NumpyPrbm:
         return self.g * np.cos(q) * self.gravity_lever + self.stiffness * self.laplacian @ q
 
     def potential(self, q: np.ndarray) -> float:
-        return self.g * float(np.sin(q) @ self.gravity_lever) + 0.5 * self.stiffness * float(q @ self.laplacian @ q)
+        return self.g * float(np.sin(q) @ self.gravity_lever) + 0.5 * self.stiffness * float(
+            q @ self.laplacian @ q
+        )
 
     def stations(self, q: np.ndarray, s_m: np.ndarray) -> np.ndarray:
         """(S, 2) positions of arc-length stations for absolute angles q."""
@@ -84,13 +93,28 @@ class NumpyPrbm:
         along = np.asarray(s_m) - link * self.link_m
         return joints[link] + along[:, None] * np.c_[np.cos(q[link]), np.sin(q[link])]
 
-    def simulate(self, t_s: np.ndarray, q0: np.ndarray | None = None, w0: np.ndarray | None = None,
-                 *, rtol: float = 1e-10, atol: float = 1e-10, method: str = "DOP853") -> np.ndarray:
+    def simulate(
+        self,
+        t_s: np.ndarray,
+        q0: np.ndarray | None = None,
+        w0: np.ndarray | None = None,
+        *,
+        rtol: float = 1e-10,
+        atol: float = 1e-10,
+        method: str = "DOP853",
+    ) -> np.ndarray:
         """Absolute states (T, 2n) at ``t_s`` from (q0, w0), default horizontal at rest."""
         q0 = np.zeros(self.n) if q0 is None else q0
         w0 = np.zeros(self.n) if w0 is None else w0
-        solution = solve_ivp(self.rhs, (0.0, float(t_s[-1])), np.concatenate([q0, w0]), method=method,
-                             t_eval=t_s, rtol=rtol, atol=atol)
+        solution = solve_ivp(
+            self.rhs,
+            (0.0, float(t_s[-1])),
+            np.concatenate([q0, w0]),
+            method=method,
+            t_eval=t_s,
+            rtol=rtol,
+            atol=atol,
+        )
         if not solution.success:
             raise RuntimeError(solution.message)
         return solution.y.T

@@ -64,8 +64,11 @@ def test_1r_small_oscillations_match_linearised_eigenvalues(spec, k_theta):
 
 def _spec_kwargs(spec: WhipSpec) -> dict:
     return {
-        "length_m": spec.length_m, "radius_m": spec.radius_m, "mass_kg": spec.mass_kg,
-        "youngs_modulus_pa": spec.youngs_modulus_pa, "gravity_m_s2": spec.gravity_m_s2,
+        "length_m": spec.length_m,
+        "radius_m": spec.radius_m,
+        "mass_kg": spec.mass_kg,
+        "youngs_modulus_pa": spec.youngs_modulus_pa,
+        "gravity_m_s2": spec.gravity_m_s2,
     }
 
 
@@ -97,14 +100,21 @@ def test_damped_whip_settles_at_the_potential_minimum(spec):
     # in its first (pendulum) mode; damping must remove all the rest.
     order, k_theta = 2, 1e-2
     ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
-    minimum = scipy.optimize.minimize(ref.potential, np.full(order + 1, -1.0), jac=ref.potential_gradient,
-                                      method="BFGS", options={"gtol": 1e-10})
+    minimum = scipy.optimize.minimize(
+        ref.potential,
+        np.full(order + 1, -1.0),
+        jac=ref.potential_gradient,
+        method="BFGS",
+        options={"gtol": 1e-10},
+    )
     assert np.abs(ref.potential_gradient(minimum.x)).max() < 1e-8
     _, shapes = linearised_modes(ref)
     bend = 0.01 * (shapes[:, 1] / np.abs(shapes[:, 1]).max() + shapes[:, 2] / np.abs(shapes[:, 2]).max())
     initial = InitialState(minimum.x + bend, np.zeros(order + 1))
     model = build_model(spec, order)
-    result = simulate(model, k_theta, np.linspace(0, 20, 41), initial=initial, damping_scale=20.0, params=TIGHT)
+    result = simulate(
+        model, k_theta, np.linspace(0, 20, 41), initial=initial, damping_scale=20.0, params=TIGHT
+    )
     final = result.angles_rad[-1]
     np.testing.assert_allclose(final, minimum.x, atol=1e-4)
     gradient = ref.potential_gradient(final)
@@ -157,7 +167,9 @@ def test_sensitivities_match_finite_differences(spec):
     x0 = np.zeros(2 * model.n_links)
     p = parameter_vector(1e-2, 1.0)
     p_sym = ca.MX.sym("p", 2)
-    jacobian_fn = ca.Function("station_jacobian", [p_sym], [ca.jacobian(simulator.trajectory(x0, p_sym), p_sym)])
+    jacobian_fn = ca.Function(
+        "station_jacobian", [p_sym], [ca.jacobian(simulator.trajectory(x0, p_sym), p_sym)]
+    )
     analytic = np.asarray(jacobian_fn(p))
     step = 1e-5
     for column in range(2):

@@ -1,0 +1,132 @@
+"""The ``whip`` command line: argument parsing, logging, exit codes; nothing else."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+from pipeline import __version__
+from pipeline.errors import PipelineError
+
+EXIT_OK = 0
+EXIT_ERROR = 1  # an input or setting the user can fix
+EXIT_USAGE = 2  # argparse's own code for bad arguments
+EXIT_BUG = 3  # anything unexpected
+EXIT_INTERRUPTED = 130
+
+log = logging.getLogger("whip")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from error
+    return value
+
+
+def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "simulate",
+        help="simulate the N-R PRBM released from horizontal",
+        description="Simulate the N-R PRBM released from horizontal at rest and write the 11 stations "
+        "(s = 0, 0.1 L, ..., L) at every sample as a tidy table.",
+    )
+    parser.add_argument("--order", type=_positive_int, default=4, help="PRBM order N, 1..199 (default 4)")
+    parser.add_argument(
+        "--k-theta", type=float, default=1e-4, help="stiffness coefficient K_theta (default 1e-4)"
+    )
+    parser.add_argument("--duration", type=float, default=1.0, help="simulated time, s (default 1)")
+    parser.add_argument("--fps", type=float, default=100.0, help="samples per second (default 100)")
+    parser.add_argument(
+        "--damping",
+        choices=["eq12", "consistent", "off"],
+        default=None,
+        help="damping law (default from the config: eq12)",
+    )
+    parser.add_argument("--damping-scale", type=float, default=1.0, help="damping multiplier (default 1)")
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml with [whip] and [simulation]")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/simulate/stations.csv"),
+        help="station table, .csv or .parquet (default results/simulate/stations.csv)",
+    )
+    parser.add_argument("--plot", type=Path, default=None, help="also write a Fig. 3-style PNG here")
+    parser.set_defaults(handler=_simulate)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from pipeline.runner import SimulateJob, run_simulate
+
+    outcome = run_simulate(
+        SimulateJob(
+            order=args.order,
+            k_theta=args.k_theta,
+            duration_s=args.duration,
+            fps=args.fps,
+            out=args.out,
+            damping_scale=args.damping_scale,
+            damping=args.damping,
+            plot=args.plot,
+            config_path=args.config,
+        )
+    )
+    print(
+        f"simulated {args.order}R PRBM, K_theta = {args.k_theta:g}: {outcome.n_samples} samples "
+        f"in {outcome.wall_s:.2f} s; tip at t = {args.duration:g} s: "
+        f"({outcome.tip_final_m[0]:+.3f}, {outcome.tip_final_m[1]:+.3f}) m"
+    )
+    print(f"stations: {outcome.table}")
+    if outcome.plot is not None:
+        print(f"figure:   {outcome.plot}")
+    print(f"manifest: {outcome.manifest}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``whip`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="whip",
+        description="Turn a video of a falling flexible whip into a validated N-R PRBM.",
+    )
+    parser.add_argument("--version", action="version", version=f"whip-pipeline {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    subparsers = parser.add_subparsers(title="commands", dest="command", required=True)
+    _add_simulate(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``whip`` command; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        return args.handler(args)
+    except PipelineError as error:
+        if args.debug:
+            traceback.print_exc()
+        print(f"whip: error: {error}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("whip: interrupted; finished results are kept, nothing half-written was left", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as error:  # a bug: say so, briefly, unless debugging
+        if args.debug:
+            traceback.print_exc()
+        print(
+            f"whip: internal error: {type(error).__name__}: {error} (rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_BUG
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""The runner: the only layer that reads and writes files.
+
+Each public function here is one user-facing job. It loads inputs, maps the
+pure stages over them, writes results atomically through
+:mod:`pipeline.storage` and the sinks, and records a manifest.
+"""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__, report, storage
+from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
+from pipeline.prbm import build_model
+from pipeline.simulate import simulate
+
+
+def load_config(path: Path | None) -> Config:
+    """Read a ``whip.toml``; defaults when ``path`` is None."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError as error:
+        raise ConfigError(f"{path}: config file not found; pass an existing whip.toml") from error
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read the config file ({error})") from error
+    try:
+        return config_from_toml(text)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from error
+
+
+def git_revision() -> str | None:
+    """The git commit of the package's source tree, if it is a checkout."""
+    try:
+        completed = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return completed.stdout.strip() or None if completed.returncode == 0 else None
+
+
+def manifest(config: Config, *, inputs: dict[str, str], timings_s: dict[str, float], extra: dict) -> dict:
+    """The reproducibility record written beside every result."""
+    return {
+        "package": "whip-pipeline",
+        "version": __version__,
+        "git_revision": git_revision(),
+        "python": platform.python_version(),
+        "config": config_to_mapping(config),
+        "inputs_sha256": inputs,
+        "timings_s": timings_s,
+        **extra,
+    }
+
+
+@dataclass(frozen=True)
+class SimulateJob:
+    """What ``whip simulate`` was asked to do."""
+
+    order: int
+    k_theta: float
+    duration_s: float
+    fps: float
+    out: Path
+    damping_scale: float = 1.0
+    damping: str | None = None
+    plot: Path | None = None
+    config_path: Path | None = None
+
+
+@dataclass(frozen=True)
+class SimulateOutcome:
+    """What ``whip simulate`` wrote."""
+
+    table: Path
+    manifest: Path
+    plot: Path | None
+    n_samples: int
+    tip_final_m: tuple[float, float]
+    wall_s: float
+
+
+def run_simulate(job: SimulateJob) -> SimulateOutcome:
+    """Simulate one PRBM and write its station table (and Fig. 3 plot)."""
+    if not (job.duration_s > 0 and np.isfinite(job.duration_s)):
+        raise ConfigError(f"--duration: expected a positive number of seconds, got {job.duration_s!r}")
+    if not (job.fps > 0 and np.isfinite(job.fps)):
+        raise ConfigError(f"--fps: expected a positive frame rate, got {job.fps!r}")
+    if Path(job.out).suffix.lower() not in storage.TABLE_SUFFIXES:
+        raise storage.StorageError(f"--out {job.out}: expected a .csv or .parquet file name")
+    config = load_config(job.config_path)
+    if job.damping is not None:
+        config = replace(config, simulation=replace(config.simulation, damping=job.damping))
+    n_samples = int(np.floor(job.duration_s * job.fps + 1e-9)) + 1
+    t_s = np.arange(n_samples) / job.fps
+
+    started = time.perf_counter()
+    model = build_model(config.whip, job.order, damping=config.simulation.damping)
+    built = time.perf_counter()
+    result = simulate(model, job.k_theta, t_s, damping_scale=job.damping_scale, params=config.simulation)
+    simulated = time.perf_counter()
+
+    storage.write_table(job.out, storage.sim_result_table(result))
+    plot_path = None
+    if job.plot is not None:
+        plot_path = Path(job.plot)
+        storage.write_bytes(plot_path, report.model_positions_png(result))
+    timings = {
+        "build_s": built - started,
+        "simulate_s": simulated - built,
+        "write_s": time.perf_counter() - simulated,
+    }
+    inputs = {} if job.config_path is None else {str(job.config_path): storage.file_sha256(job.config_path)}
+    manifest_path = Path(job.out).with_name(Path(job.out).name + ".manifest.json")
+    extra = {
+        "job": "simulate",
+        "order": job.order,
+        "k_theta": job.k_theta,
+        "damping_scale": job.damping_scale,
+        "duration_s": job.duration_s,
+        "fps": job.fps,
+    }
+    storage.write_json(manifest_path, manifest(config, inputs=inputs, timings_s=timings, extra=extra))
+    tip = result.stations_m[-1, -1]
+    return SimulateOutcome(
+        table=Path(job.out),
+        manifest=manifest_path,
+        plot=plot_path,
+        n_samples=n_samples,
+        tip_final_m=(float(tip[0]), float(tip[1])),
+        wall_s=simulated - started,
+    )

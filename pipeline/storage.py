@@ -1,0 +1,126 @@
+"""Result files: atomic writes, tidy tables and manifests.
+
+Every file is written to a temporary name in its destination folder and
+renamed into place, so an interrupted run never leaves a half-written
+result and an earlier result stays intact until the new one is complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.errors import PipelineError
+from pipeline.records import SimResult
+
+TABLE_SUFFIXES = (".csv", ".parquet")
+
+
+class StorageError(PipelineError):
+    """A result cannot be read or written."""
+
+
+@contextlib.contextmanager
+def atomic_open(path: Path, mode: str = "wb") -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path``; rename it to ``path`` on success.
+
+    On any exception the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as error:
+        raise StorageError(
+            f"cannot write to {path.parent}: {error.strerror}; choose a writable output folder"
+        ) from error
+    try:
+        with os.fdopen(handle, mode) as stream:
+            yield stream
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(temporary)
+        raise
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_open(path, "wb") as stream:
+        stream.write(data)
+
+
+def write_json(path: Path, payload: Any) -> None:
+    """Write ``payload`` as indented JSON, atomically."""
+    write_bytes(path, (json.dumps(payload, indent=2, sort_keys=True, default=_json_default) + "\n").encode())
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot store {type(value).__name__} as JSON")
+
+
+def write_table(path: Path, table: pd.DataFrame) -> None:
+    """Write a table as CSV or Parquet, chosen by the suffix of ``path``, atomically."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in TABLE_SUFFIXES:
+        raise StorageError(f"{path}: expected a .csv or .parquet file name, got {suffix or 'no suffix'!r}")
+    with atomic_open(path, "wb") as stream:
+        if suffix == ".csv":
+            table.to_csv(stream, index=False, float_format="%.9g")
+        else:
+            table.to_parquet(stream, index=False)
+
+
+def read_table(path: Path) -> pd.DataFrame:
+    """Read a table written by :func:`write_table`."""
+    path = Path(path)
+    if not path.is_file():
+        raise StorageError(f"{path}: file not found")
+    try:
+        return pd.read_csv(path) if path.suffix.lower() == ".csv" else pd.read_parquet(path)
+    except (ValueError, OSError) as error:
+        raise StorageError(f"{path}: cannot read the table ({error})") from error
+
+
+def sim_result_table(result: SimResult) -> pd.DataFrame:
+    """A simulated motion as a tidy table: one row per time and station.
+
+    Columns: ``t_s``, ``station``, ``s_m``, ``x_m``, ``y_m``.
+    """
+    n_t, n_stations, _ = result.stations_m.shape
+    return pd.DataFrame(
+        {
+            "t_s": np.repeat(result.t_s, n_stations),
+            "station": np.tile(np.arange(n_stations), n_t),
+            "s_m": np.tile(result.station_s_m, n_t),
+            "x_m": result.stations_m[:, :, 0].ravel(),
+            "y_m": result.stations_m[:, :, 1].ravel(),
+        }
+    )
+
+
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
