@@ -88,6 +88,47 @@ def _simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="calibrate the camera and the swing plane from board photos",
+        description="Calibrate from a folder with board.toml, views/ (8+ photos of the board in varied "
+        "poses) and optionally plane.png (the board flat in the swing plane, rows horizontal). "
+        "Writes camera.json into the folder.",
+    )
+    parser.add_argument("folder", type=Path, help="calibration folder, e.g. calibration/sample")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="where to write camera.json (default: in the folder)"
+    )
+    parser.set_defaults(handler=_calibrate)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from pipeline.runner import run_calibrate
+
+    outcome = run_calibrate(args.folder, out=args.out)
+    camera = outcome.camera
+    k = camera.camera_matrix
+    print(f"views used      {len(camera.views_used)}")
+    print(
+        f"views rejected  {len(camera.views_rejected)}"
+        + "".join(f"\n  {name}: {reason}" for name, reason in camera.views_rejected)
+    )
+    print(f"RMS             {camera.rms_px:.3f} px")
+    print(f"fx, fy          {k[0, 0]:.2f}, {k[1, 1]:.2f} px")
+    print(f"cx, cy          {k[0, 2]:.2f}, {k[1, 2]:.2f} px")
+    if camera.plane is None:
+        print("plane           none: intrinsics only (add plane.png to map pixels to the swing plane)")
+    elif outcome.pixel_size_at_pivot_m is None:
+        print("pixel at pivot  unknown until tracking locates the pivot (no pivot_mm in board.toml)")
+    else:
+        print(f"pixel at pivot  {outcome.pixel_size_at_pivot_m * 1000:.3f} mm")
+    for warning in outcome.warnings:
+        log.warning(warning)
+    print(f"camera model    {outcome.camera_path}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -98,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     subparsers = parser.add_subparsers(title="commands", dest="command", required=True)
     _add_simulate(subparsers)
+    _add_calibrate(subparsers)
     return parser
 
 

@@ -7,15 +7,20 @@ pure stages over them, writes results atomically through
 
 from __future__ import annotations
 
+import json
 import platform
 import subprocess
 import time
+import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline import __version__, report, storage
+from pipeline.calibrate import CalibrationError, CalibrationParams, calibrate_camera
+from pipeline.camera import BoardSpec, CameraError, CameraModel, camera_from_json, camera_to_json
 from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
 from pipeline.prbm import build_model
 from pipeline.simulate import simulate
@@ -145,3 +150,118 @@ def run_simulate(job: SimulateJob) -> SimulateOutcome:
         tip_final_m=(float(tip[0]), float(tip[1])),
         wall_s=simulated - started,
     )
+
+
+# ---------------------------------------------------------------- calibrate
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+BOARD_KEYS = {"pattern", "columns", "rows", "square_mm", "spacing_mm", "pivot_mm"}
+
+
+def load_board(path: Path) -> BoardSpec:
+    """Read ``board.toml`` (pattern, columns, rows, square_mm or spacing_mm, optional pivot_mm)."""
+    if not path.is_file():
+        raise CalibrationError(
+            f"{path}: board.toml not found; describe the board (pattern, columns, rows, "
+            "square_mm) in the calibration folder"
+        )
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise CalibrationError(f"{path}: not valid TOML ({error})") from error
+    unknown = sorted(set(document) - BOARD_KEYS)
+    if unknown:
+        raise CalibrationError(
+            f"{path}: unknown key {unknown[0]!r}; valid keys are {', '.join(sorted(BOARD_KEYS))}"
+        )
+    for key in ("pattern", "columns", "rows"):
+        if key not in document:
+            raise CalibrationError(f"{path}: missing key {key!r}")
+    size_key = "square_mm" if document["pattern"] == "chessboard" else "spacing_mm"
+    size_mm = document.get(size_key, document.get("square_mm"))
+    if not isinstance(size_mm, int | float) or isinstance(size_mm, bool):
+        raise CalibrationError(f"{path}: {size_key}: expected a number of millimetres, got {size_mm!r}")
+    pivot = document.get("pivot_mm")
+    if pivot is not None and (
+        not isinstance(pivot, list) or len(pivot) != 2 or not all(isinstance(v, int | float) for v in pivot)
+    ):
+        raise CalibrationError(f"{path}: pivot_mm: expected [x, y] in millimetres, got {pivot!r}")
+    try:
+        return BoardSpec(
+            pattern=document["pattern"],
+            columns=document["columns"],
+            rows=document["rows"],
+            square_m=float(size_mm) / 1000.0,
+            pivot_board_m=None if pivot is None else (pivot[0] / 1000.0, pivot[1] / 1000.0),
+        )
+    except CameraError as error:
+        raise CalibrationError(f"{path}: {error}") from error
+
+
+def read_gray(path: Path) -> np.ndarray:
+    """Read an image as 8-bit grey, or say clearly that it cannot be read."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise CalibrationError(f"{path}: cannot read this image; replace or remove the file")
+    return image
+
+
+@dataclass(frozen=True)
+class CalibrateOutcome:
+    """What ``whip calibrate`` wrote and found."""
+
+    camera_path: Path
+    camera: CameraModel
+    warnings: tuple[str, ...]
+    pixel_size_at_pivot_m: float | None
+
+
+def run_calibrate(
+    folder: Path, *, out: Path | None = None, params: CalibrationParams | None = None
+) -> CalibrateOutcome:
+    """Calibrate from ``folder`` (board.toml, views/, optional plane.png); write camera.json."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CalibrationError(f"{folder}: calibration folder not found")
+    board = load_board(folder / "board.toml")
+    views_dir = folder / "views"
+    files = (
+        sorted(p for p in views_dir.glob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+        if views_dir.is_dir()
+        else []
+    )
+    if not files:
+        raise CalibrationError(
+            f"{views_dir}: no board photos found; add 8 or more photos of the board "
+            "in varied poses (png or jpg)"
+        )
+    views = {p.name: read_gray(p) for p in files}
+    plane_path = folder / "plane.png"
+    plane = read_gray(plane_path) if plane_path.is_file() else None
+    calibration = calibrate_camera(views, board, plane_view=plane, params=params)
+    camera_path = Path(out) if out is not None else folder / "camera.json"
+    storage.write_json(camera_path, camera_to_json(calibration.camera))
+    document = camera_to_json(calibration.camera)
+    pixel_size = None if document["plane"] is None else document["plane"]["pixel_size_at_pivot_m"]
+    return CalibrateOutcome(
+        camera_path=camera_path,
+        camera=calibration.camera,
+        warnings=calibration.warnings,
+        pixel_size_at_pivot_m=pixel_size,
+    )
+
+
+def load_camera(path: Path) -> CameraModel:
+    """Read ``camera.json`` (or the one inside a calibration folder)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "camera.json"
+    if not path.is_file():
+        raise CameraError(
+            f"{path}: camera model not found; run whip calibrate on the calibration folder first"
+        )
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise CameraError(f"{path}: not valid JSON ({error}); recalibrate to rewrite it") from error
+    return camera_from_json(document)

@@ -1,0 +1,99 @@
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cli import EXIT_ERROR, EXIT_OK, main
+from pipeline.runner import load_camera
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
+BOARD_TOML = 'pattern = "chessboard"\ncolumns = 9\nrows = 6\nsquare_mm = 25.0\n'
+
+
+def make_folder(
+    tmp_path: Path, *, views: int = 13, board: str = BOARD_TOML, plane: str | None = None
+) -> Path:
+    folder = tmp_path / "setup"
+    (folder / "views").mkdir(parents=True)
+    (folder / "board.toml").write_text(board)
+    for path in sorted(DATA.glob("left*.jpg"))[:views]:
+        shutil.copy(path, folder / "views" / path.name)
+    if plane is not None:
+        image = cv2.imread(str(DATA / plane), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(folder / "plane.png"), image)
+    return folder
+
+
+def test_calibrate_writes_camera_json_and_prints_table(tmp_path, capsys):
+    folder = make_folder(tmp_path, plane="left12.jpg", board=BOARD_TOML + "pivot_mm = [100.0, 50.0]\n")
+    assert main(["calibrate", str(folder)]) == EXIT_OK
+    out = capsys.readouterr().out
+    for label in ("views used", "views rejected", "RMS", "fx, fy", "cx, cy", "pixel at pivot"):
+        assert label in out
+    document = json.loads((folder / "camera.json").read_text())
+    assert document["schema"] == "whip-pipeline/camera" and document["version"] == 1
+    assert document["plane"]["pivot_source"] == "board"
+    assert document["plane"]["pixel_size_at_pivot_m"] > 0
+    camera = load_camera(folder)
+    assert camera.rms_px < 0.25 and len(camera.views_used) == 13
+
+
+def test_intrinsics_only_without_plane_view(tmp_path, capsys):
+    folder = make_folder(tmp_path)
+    assert main(["calibrate", str(folder)]) == EXIT_OK
+    assert "intrinsics only" in capsys.readouterr().out
+    document = json.loads((folder / "camera.json").read_text())
+    assert document["plane"] is None and "plane.png" in document["plane_note"]
+
+
+def _corrupt(folder: Path) -> None:
+    (folder / "views" / "broken.png").write_bytes(b"not an image at all")
+
+
+def _different_size(folder: Path) -> None:
+    image = cv2.imread(str(DATA / "left01.jpg"))
+    cv2.imwrite(str(folder / "views" / "small.png"), cv2.resize(image, (320, 240)))
+
+
+def _blank_plane(folder: Path) -> None:
+    cv2.imwrite(str(folder / "plane.png"), np.full((480, 640), 127, np.uint8))
+
+
+def _no_views(folder: Path) -> None:
+    shutil.rmtree(folder / "views")
+
+
+def _no_board(folder: Path) -> None:
+    (folder / "board.toml").unlink()
+
+
+@pytest.mark.parametrize(
+    ("views", "board", "mutate", "fragment"),
+    [
+        (13, BOARD_TOML, _no_views, "no board photos"),
+        (13, BOARD_TOML, _no_board, "board.toml not found"),
+        (4, BOARD_TOML, None, "only 4 of 4 views"),
+        (13, BOARD_TOML, _corrupt, "cannot read this image"),
+        (13, BOARD_TOML, _different_size, "different image sizes"),
+        (13, BOARD_TOML.replace("columns = 9", "columns = 10"), None, "columns=9, rows=6"),
+        (13, BOARD_TOML, _blank_plane, "plane.png does not show"),
+        (13, BOARD_TOML + "colour = 'red'\n", None, "unknown key 'colour'"),
+    ],
+)
+def test_bad_calibration_folders(tmp_path, capsys, views, board, mutate, fragment):
+    folder = make_folder(tmp_path, views=views, board=board)
+    if mutate is not None:
+        mutate(folder)
+    assert main(["calibrate", str(folder)]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.startswith("whip: error:") and err.count("\n") == 1 and fragment in err
+    assert "Traceback" not in err
+    assert not (folder / "camera.json").exists()
+
+
+def test_missing_folder(tmp_path, capsys):
+    assert main(["calibrate", str(tmp_path / "nowhere")]) == EXIT_ERROR
+    assert "calibration folder not found" in capsys.readouterr().err
