@@ -161,3 +161,23 @@ def test_synthetic_pixel_to_plane_over_the_whip_region(synthetic_setup):
     assert inside.all(), "the whip region must be in view for this test to mean anything"
     error = np.linalg.norm(pixel_to_world(camera, pixels) - world, axis=1)
     assert error.max() < PLANE_ERROR_M
+
+
+def test_asymmetric_circle_grid_recovers_the_camera():
+    rng = np.random.default_rng(11)
+    matrix = np.array([[620.0, 0.0, 322.0], [0.0, 615.0, 236.0], [0.0, 0.0, 1.0]])
+    board = BoardSpec("circles-asymmetric", 4, 11, 0.02)
+    truth = CameraModel(
+        image_size=(640, 480),
+        camera_matrix=matrix,
+        distortion=np.array([-0.15, 0.06, 0, 0, 0]),
+        rms_px=0.0,
+        board=board,
+    )
+    images = render_boards(
+        truth, board, list(board_view_poses(truth, board, 10, rng=rng)), supersample=2, rng=rng
+    )
+    camera = calibrate_camera({f"c{i}.png": im for i, im in enumerate(images)}, board).camera
+    assert len(camera.views_used) == 10
+    assert camera.camera_matrix[0, 0] == pytest.approx(620.0, rel=FOCAL_REL_TOL)
+    assert camera.camera_matrix[1, 1] == pytest.approx(615.0, rel=FOCAL_REL_TOL)
