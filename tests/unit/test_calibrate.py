@@ -1,3 +1,4 @@
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -134,15 +135,7 @@ def synthetic_setup():
         pivot_source="board",
         plane_rms_px=0.0,
     )
-    truth = CameraModel(
-        image_size=(1280, 720),
-        camera_matrix=TRUTH_MATRIX,
-        distortion=TRUTH_DISTORTION,
-        rms_px=0.0,
-        board=SYNTH_BOARD,
-        plane=truth_plane,
-    )
-    return truth, calibration.camera
+    return replace(truth, plane=truth_plane), calibration.camera
 
 
 def test_synthetic_views_recover_the_focal_lengths(synthetic_setup):
