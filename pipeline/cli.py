@@ -21,7 +21,7 @@ EXIT_INTERRUPTED = 130
 log = logging.getLogger("whip")
 
 
-def _positive_int(text: str) -> int:
+def _integer(text: str) -> int:
     try:
         value = int(text)
     except ValueError as error:
@@ -36,7 +36,7 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
         description="Simulate the N-R PRBM released from horizontal at rest and write the 11 stations "
         "(s = 0, 0.1 L, ..., L) at every sample as a tidy table.",
     )
-    parser.add_argument("--order", type=_positive_int, default=4, help="PRBM order N, 1..199 (default 4)")
+    parser.add_argument("--order", type=_integer, default=4, help="PRBM order N, 1..199 (default 4)")
     parser.add_argument(
         "--k-theta", type=float, default=1e-4, help="stiffness coefficient K_theta (default 1e-4)"
     )

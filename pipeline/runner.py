@@ -240,8 +240,8 @@ def run_calibrate(
     plane = read_gray(plane_path) if plane_path.is_file() else None
     calibration = calibrate_camera(views, board, plane_view=plane, params=params)
     camera_path = Path(out) if out is not None else folder / "camera.json"
-    storage.write_json(camera_path, camera_to_json(calibration.camera))
     document = camera_to_json(calibration.camera)
+    storage.write_json(camera_path, document)
     pixel_size = None if document["plane"] is None else document["plane"]["pixel_size_at_pivot_m"]
     return CalibrateOutcome(
         camera_path=camera_path,
