@@ -456,6 +456,4 @@ def camera_from_json(document: Any) -> CameraModel:
             plane=plane,
         )
     except (ValueError, TypeError, KeyError) as error:
-        if isinstance(error, CameraError):
-            raise
         raise CameraError(f"camera.json: malformed value ({error})") from error

@@ -179,6 +179,17 @@ def _damping_coefficient(
     return scale * spec.loss_coefficient * ca.sqrt(stiffness * link_inertia_kg_m2(spec, order))
 
 
+def _absolute_angles(theta: list, theta_dot: list) -> tuple[list, list]:
+    """Absolute link angles and rates from relative joint angles and rates (running sums)."""
+    angles, rates = [], []
+    angle, rate = ca.SX(0.0), ca.SX(0.0)
+    for bend, bend_rate in zip(theta, theta_dot, strict=True):
+        angle, rate = angle + bend, rate + bend_rate
+        angles.append(angle)
+        rates.append(rate)
+    return angles, rates
+
+
 def _forward_dynamics(
     theta: list,
     theta_dot: list,
@@ -203,14 +214,9 @@ def _forward_dynamics(
     inertia_about_joint = inertia_kg_m2 + mass_kg * half**2
 
     # Pass 1, outward: absolute angles and rates, link axes.
-    angle, rate = ca.SX(0.0), ca.SX(0.0)
-    cos_q, sin_q, omega = [], [], []
-    for j in range(n_links):
-        angle = angle + theta[j]
-        rate = rate + theta_dot[j]
-        cos_q.append(ca.cos(angle))
-        sin_q.append(ca.sin(angle))
-        omega.append(rate)
+    angles, omega = _absolute_angles(theta, theta_dot)
+    cos_q = [ca.cos(a) for a in angles]
+    sin_q = [ca.sin(a) for a in angles]
     torque = [ca.SX(0.0)] + [-stiffness * theta[j] - damping_c * theta_dot[j] for j in range(1, n_links)]
 
     # Rigid-body inertia (6 unique entries of a symmetric 3x3) and bias per link.
@@ -397,12 +403,7 @@ def build_model(
     theta_ddot = _forward_dynamics(theta, theta_dot, stiffness, damping_c, **geometry)
     ode = ca.Function("prbm_ode", [x, p], [ca.vertcat(*theta_dot, *theta_ddot)], ["x", "p"], ["xdot"])
 
-    angles, rates = [], []
-    angle, rate = ca.SX(0.0), ca.SX(0.0)
-    for j in range(n_links):
-        angle, rate = angle + theta[j], rate + theta_dot[j]
-        angles.append(angle)
-        rates.append(rate)
+    angles, rates = _absolute_angles(theta, theta_dot)
     station_xy = _station_expressions(angles, stations, geometry["length_m"])
     stations_fn = ca.Function("prbm_stations", [x], [ca.vertcat(*station_xy)], ["x"], ["xy"])
     energy_terms = _energy_expressions(angles, rates, theta, stiffness, **geometry)
