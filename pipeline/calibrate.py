@@ -260,7 +260,7 @@ def plane_pose(
     rotation, _ = cv2.Rodrigues(rvec)
     pivot = None if board.pivot_board_m is None else np.asarray(board.pivot_board_m, float)
     reference = pivot if pivot is not None else obj[:, :2].mean(axis=0)
-    axes = world_axes_from_pose(rotation, camera.camera_matrix, reference)
+    axes = world_axes_from_pose(rotation, tvec, camera.camera_matrix, reference)
     return PlanePose(
         rotation=rotation,
         translation_m=tvec.ravel(),

@@ -318,14 +318,15 @@ def pixel_size_m(camera: CameraModel, pixel: np.ndarray) -> float:
 
 
 def world_axes_from_pose(
-    rotation: np.ndarray, camera_matrix: np.ndarray, origin_board_m: np.ndarray
+    rotation: np.ndarray, translation_m: np.ndarray, camera_matrix: np.ndarray, origin_board_m: np.ndarray
 ) -> np.ndarray:
     """World x (board rows, to the image's right) and y (up the image) in board coordinates.
 
     The board's rows are horizontal; the sign of each axis is chosen from how
     it looks in the image at ``origin_board_m``, so "up" is up the image.
+    (Which side the whip starts on is settled later: ``with_mirrored_x``.)
     """
-    origin_cam = rotation @ np.r_[origin_board_m, 0.0]
+    origin_cam = rotation @ np.r_[origin_board_m, 0.0] + np.asarray(translation_m, float).ravel()
     axes = np.eye(2)
     for index in range(2):
         direction_cam = rotation @ np.r_[axes[index], 0.0]

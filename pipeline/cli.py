@@ -129,6 +129,134 @@ def _calibrate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_synth(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "synth",
+        help="render a synthetic whip video with ground truth (regenerates the bundled sample)",
+        description="Render a whip video through a known camera from a reference motion (a Cosserat rod "
+        "with PyElastica, else a 99R PRBM), with <video>.truth.parquet/.truth.json beside it and "
+        "optionally a calibration folder. With no options it regenerates the bundled sample.",
+    )
+    parser.add_argument("--video", type=Path, default=Path("videos/sample.mp4"), help="output .mp4")
+    parser.add_argument(
+        "--calibration", type=Path, default=Path("calibration/sample"), help="calibration folder to write"
+    )
+    parser.add_argument("--no-calibration", action="store_true", help="do not write a calibration folder")
+    parser.add_argument("--duration", type=float, default=1.0, help="seconds after release (default 1)")
+    parser.add_argument("--fps", type=float, default=240.0, help="frame rate (default 240)")
+    parser.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT (default 1280x720)")
+    parser.add_argument("--seed", type=_integer, default=0, help="random seed (default 0)")
+    parser.add_argument("--occluder", action="store_true", help="a pole crosses the whip 0.25-0.4 s")
+    parser.add_argument("--tip-out", action="store_true", help="frame the camera so the tip leaves the view")
+    parser.add_argument(
+        "--reference", choices=["auto", "pyelastica", "prbm"], default="auto", help="reference motion model"
+    )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml with the [whip] spec")
+    parser.set_defaults(handler=_synth)
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--size: expected WIDTHxHEIGHT such as 1280x720, got {text!r}"
+        ) from None
+    return width, height
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from pipeline.reference import ReferenceParams
+    from pipeline.runner import SynthJob, run_synth
+    from pipeline.synthetic import SceneParams
+
+    try:
+        size = _size(args.size)
+    except argparse.ArgumentTypeError as error:
+        print(f"whip: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+    outcome = run_synth(
+        SynthJob(
+            video=args.video,
+            calibration=None if args.no_calibration else args.calibration,
+            duration_s=args.duration,
+            scene=SceneParams(
+                fps=args.fps, seed=args.seed, occluder_s=(0.25, 0.4) if args.occluder else None
+            ),
+            reference=ReferenceParams(backend=args.reference),
+            image_size=size,
+            distance_m=1.5 if args.tip_out else 2.1,
+            config_path=args.config,
+        )
+    )
+    cached = " (cached)" if outcome.reference_cached else ""
+    print(f"reference  {outcome.reference_source}{cached}")
+    print(f"video      {outcome.video}: {outcome.frames} frames, release at frame {outcome.release_frame}")
+    print(f"truth      {outcome.truth}")
+    if outcome.calibration is not None:
+        print(f"calibration {outcome.calibration}")
+    print(f"wall time  {outcome.wall_s:.1f} s")
+    return EXIT_OK
+
+
+def _add_track(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "track",
+        help="track the whip's 11 stations in every frame of a video",
+        description="Segment and skeletonise the whip in every frame, place the 11 arc-length stations "
+        "(base, 9 interior, tip) in pixels and metres, find the release instant, and write "
+        "results/<video-stem>/tracks.parquet and .csv.",
+    )
+    parser.add_argument("video", type=Path, help="video file (mp4, avi, mov, ...)")
+    parser.add_argument(
+        "--calibration",
+        type=Path,
+        required=True,
+        help="calibration folder (with camera.json or board.toml + views/) or a camera.json",
+    )
+    parser.add_argument("--out", type=Path, default=None, help="results folder (default results/<stem>)")
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml ([whip], [track.*])")
+    parser.set_defaults(handler=_track)
+
+
+def _progress(label: str):
+    """A one-line progress display on stderr (only on a terminal)."""
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int | None) -> None:
+        if total:
+            width = 30
+            filled = int(width * done / total)
+            sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+        else:
+            sys.stderr.write(f"\r{label} {done}")
+        if total and done >= total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _track(args: argparse.Namespace) -> int:
+    from pipeline.runner import run_track
+
+    outcome = run_track(
+        args.video, args.calibration, out_dir=args.out, config_path=args.config, progress=_progress("track")
+    )
+    for warning in outcome.warnings:
+        log.warning(warning)
+    numbers = outcome.summary
+    print(f"frames          {numbers['frames']} at {numbers['fps']:g} fps")
+    print(
+        f"release         frame {numbers['release_frame']} (t = {numbers['release_time_s']:.4f} s in the video)"
+    )
+    print(f"frames ok       {100 * numbers['share_ok']:.1f} %")
+    print(f"median length   {100 * numbers['median_length_ratio']:.2f} % of L")
+    print(f"tracks          {outcome.tracks_path}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -140,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(title="commands", dest="command", required=True)
     _add_simulate(subparsers)
     _add_calibrate(subparsers)
+    _add_synth(subparsers)
+    _add_track(subparsers)
     return parser
 
 

@@ -116,12 +116,109 @@ class SimulationParams:
             )
 
 
+# ---------------------------------------------------------------- tracking
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Segmentation settings; thresholds are relative to each frame's noise.
+
+    Attributes
+    ----------
+    background_frames : int
+        Frames sampled evenly through the video for the temporal median.
+    low_factor, high_factor : float
+        Hysteresis thresholds as multiples of the frame's noise level (the
+        median background difference): pixels above low join the whip if
+        their component holds a pixel above high.
+    min_contrast : float
+        Floor of the low threshold, grey levels (0..255).
+    wide_factor : float
+        Foreground regions wider than this many whip widths are not whip.
+    pivot_radius_px : float
+        The whip's component must come this close to the pivot.
+    relative_low : float
+        Second pass: pixels below this fraction of the whip's own core
+        contrast are dropped (faint halos, compression ringing at edges).
+    """
+
+    background_frames: int = 31
+    low_factor: float = 5.0
+    high_factor: float = 12.0
+    min_contrast: float = 10.0
+    wide_factor: float = 2.5
+    pivot_radius_px: float = 15.0
+    relative_low: float = 0.3
+
+    def __post_init__(self) -> None:
+        if not (self.background_frames >= 3 and 0 < self.low_factor <= self.high_factor):
+            raise ConfigError(
+                "track.segment: expected background_frames >= 3 and 0 < low_factor <= high_factor"
+            )
+        if not (self.wide_factor > 1.0 and self.pivot_radius_px > 0 and self.min_contrast >= 0):
+            raise ConfigError(
+                "track.segment: expected wide_factor > 1, pivot_radius_px > 0, min_contrast >= 0"
+            )
+
+
+@dataclass(frozen=True)
+class SkeletonParams:
+    """Centreline settings (lengths in whip widths, so they scale with the image).
+
+    Attributes
+    ----------
+    trim_widths : float
+        Skeleton length trimmed at the tip before extending (forked ends).
+    tangent_widths : float
+        Length of skeleton used to estimate the end tangent.
+    max_extension_widths : float
+        Furthest the end is extended along the tangent.
+    ridge_half_widths : float
+        Half-length of the cross profiles used to find the ridge.
+    sample_step_px : float
+        Spacing of the cross profiles along the whip.
+    smoothing_px : float
+        Expected scatter of centreline points; sets the spline's smoothing.
+    """
+
+    trim_widths: float = 1.5
+    tangent_widths: float = 4.0
+    max_extension_widths: float = 5.0
+    ridge_half_widths: float = 1.2
+    sample_step_px: float = 2.0
+    smoothing_px: float = 0.3
+
+
+@dataclass(frozen=True)
+class StationParams:
+    """How stations are placed and frames judged.
+
+    Attributes
+    ----------
+    length_tolerance : (low, high)
+        Measured length as a fraction of nominal L that counts as the whole
+        whip (issue 5: 97-102 %).
+    """
+
+    length_tolerance: tuple[float, float] = (0.97, 1.02)
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Every tracking setting, by stage."""
+
+    segment: SegmentParams = field(default_factory=SegmentParams)
+    skeleton: SkeletonParams = field(default_factory=SkeletonParams)
+    stations: StationParams = field(default_factory=StationParams)
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole resolved configuration, one section per record."""
 
     whip: WhipSpec = field(default_factory=WhipSpec)
     simulation: SimulationParams = field(default_factory=SimulationParams)
+    track: TrackParams = field(default_factory=TrackParams)
 
 
 def _type_matches(value: Any, annotation: Any) -> bool:
@@ -130,6 +227,13 @@ def _type_matches(value: Any, annotation: Any) -> bool:
         return value in get_args(annotation)
     if origin in (typing.Union, types.UnionType):
         return any(_type_matches(value, arg) for arg in get_args(annotation))
+    if origin is tuple:
+        items = get_args(annotation)
+        return (
+            isinstance(value, list | tuple)
+            and len(value) == len(items)
+            and all(_type_matches(v, a) for v, a in zip(value, items, strict=True))
+        )
     if annotation is float:
         return isinstance(value, int | float) and not isinstance(value, bool)
     if annotation is int:
@@ -160,8 +264,17 @@ def _record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
             raise ConfigError(
                 f"{section}.{name}: expected {expected}, got {value!r} ({type(value).__name__})"
             )
-        values[name] = float(value) if annotation is float else value
+        values[name] = _coerce(value, annotation)
     return cls(**values)
+
+
+def _coerce(value: Any, annotation: Any) -> Any:
+    """TOML integers where floats are meant become floats; TOML arrays become tuples."""
+    if annotation is float:
+        return float(value)
+    if get_origin(annotation) is tuple:
+        return tuple(_coerce(v, a) for v, a in zip(value, get_args(annotation), strict=True))
+    return value
 
 
 def config_from_mapping(mapping: dict[str, Any]) -> Config:

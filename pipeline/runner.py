@@ -12,18 +12,31 @@ import platform
 import subprocess
 import time
 import tomllib
-from dataclasses import dataclass, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from pipeline import __version__, report, storage
+from pipeline import __version__, report, storage, synthetic
 from pipeline.calibrate import CalibrationError, CalibrationParams, calibrate_camera
 from pipeline.camera import BoardSpec, CameraError, CameraModel, camera_from_json, camera_to_json
 from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
 from pipeline.prbm import build_model
+from pipeline.reference import (
+    ReferenceMotion,
+    ReferenceParams,
+    compute_reference,
+    motion_from_arrays,
+    motion_to_arrays,
+    reference_key,
+    resolve_backend,
+)
 from pipeline.simulate import simulate
+from pipeline.synthetic import SceneParams
+from pipeline.track import Tracks, finish, prepare, summary, track_frame
+from pipeline.video import FrameReader, probe_video, write_video
 
 
 def load_config(path: Path | None) -> Config:
@@ -265,3 +278,218 @@ def load_camera(path: Path) -> CameraModel:
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CameraError(f"{path}: not valid JSON ({error}); recalibrate to rewrite it") from error
     return camera_from_json(document)
+
+
+# ---------------------------------------------------------------- synth
+
+CACHE_DIR_NAME = ".cache"
+
+
+def reference_motion(spec, params: ReferenceParams, cache_dir: Path) -> tuple[ReferenceMotion, bool]:
+    """The reference motion for ``spec``, from the cache when it was computed before.
+
+    Returns the motion and whether it came from the cache.
+    """
+    key = reference_key(spec, params, resolve_backend(params))
+    path = Path(cache_dir) / f"reference-{key}.npz"
+    if path.is_file():
+        with np.load(path) as arrays:
+            return motion_from_arrays(arrays), True
+    motion = compute_reference(spec, params)
+    with storage.atomic_path(path) as temporary, open(temporary, "wb") as stream:
+        np.savez_compressed(stream, **motion_to_arrays(motion))
+    return motion, False
+
+
+@dataclass(frozen=True)
+class SynthJob:
+    """What ``whip synth`` was asked to render."""
+
+    video: Path
+    calibration: Path | None
+    duration_s: float = 1.0
+    scene: SceneParams = field(default_factory=SceneParams)
+    reference: ReferenceParams = field(default_factory=ReferenceParams)
+    image_size: tuple[int, int] = (1280, 720)
+    distance_m: float = 2.1
+    calibration_views: int = 12
+    config_path: Path | None = None
+    cache_dir: Path = Path("results") / CACHE_DIR_NAME
+
+
+@dataclass(frozen=True)
+class SynthOutcome:
+    """What ``whip synth`` wrote."""
+
+    video: Path
+    truth: Path
+    calibration: Path | None
+    frames: int
+    release_frame: int
+    reference_source: str
+    reference_cached: bool
+    wall_s: float
+
+
+def run_synth(job: SynthJob) -> SynthOutcome:
+    """Render a whip video with its truth table, and optionally a calibration folder."""
+    started = time.perf_counter()
+    config = load_config(job.config_path)
+    if Path(job.video).suffix.lower() != ".mp4":
+        raise ConfigError(f"{job.video}: the synthetic video must be an .mp4 file name")
+    reference = replace(job.reference, duration_s=max(job.reference.duration_s, job.duration_s + 0.01))
+    motion, cached = reference_motion(config.whip, reference, job.cache_dir)
+    camera = synthetic.scene_camera(image_size=job.image_size, distance_m=job.distance_m)
+    frames = synthetic.render_whip_video(camera, config.whip, motion, job.scene, job.duration_s)
+    with storage.atomic_path(job.video) as temporary:
+        count = write_video(temporary, frames, job.scene.fps)
+    truth = synthetic.truth_table(camera, config.whip, motion, job.scene, job.duration_s)
+    truth_path = Path(job.video).with_suffix(".truth.parquet")
+    storage.write_table(truth_path, truth)
+    metadata = {
+        "video": Path(job.video).name,
+        "release_frame": synthetic.release_frame(job.scene),
+        "release_after_frame_start": job.scene.release_phase,
+        "fps": job.scene.fps,
+        "frames": count,
+        "duration_s": job.duration_s,
+        "scene": asdict(job.scene),
+        "reference": {
+            **asdict(reference),
+            "source": motion.source,
+            "resolved_backend": resolve_backend(reference),
+        },
+        "camera": camera_to_json(camera),
+        "whip": asdict(config.whip),
+        "version": __version__,
+    }
+    storage.write_json(Path(job.video).with_suffix(".truth.json"), metadata)
+    if job.calibration is not None:
+        write_synthetic_calibration(camera, Path(job.calibration), job.calibration_views, seed=job.scene.seed)
+    return SynthOutcome(
+        video=Path(job.video),
+        truth=truth_path,
+        calibration=None if job.calibration is None else Path(job.calibration),
+        frames=count,
+        release_frame=synthetic.release_frame(job.scene),
+        reference_source=motion.source,
+        reference_cached=cached,
+        wall_s=time.perf_counter() - started,
+    )
+
+
+def write_synthetic_calibration(camera: CameraModel, folder: Path, count: int, *, seed: int) -> None:
+    """Board views in varied poses (JPEG), the board in the swing plane (plane.png) and board.toml."""
+    rng = np.random.default_rng(seed + 1)
+    board = camera.board
+    plane = camera.require_plane()
+    poses = list(synthetic.board_view_poses(camera, board, count, rng=rng))
+    images = synthetic.render_boards(
+        camera, board, [*poses, (plane.rotation, plane.translation_m)], supersample=2, rng=rng
+    )
+    for index, image in enumerate(images[:-1]):
+        _, encoded = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        storage.write_bytes(folder / "views" / f"view{index:02d}.jpg", encoded.tobytes())
+    _, encoded = cv2.imencode(".png", images[-1])
+    storage.write_bytes(folder / "plane.png", encoded.tobytes())
+    pivot_mm = [round(1000.0 * v, 3) for v in board.pivot_board_m]
+    storage.write_bytes(
+        folder / "board.toml",
+        (
+            "# Synthetic board written by whip synth: the truth camera is in ../../videos/*.truth.json\n"
+            f'pattern = "{board.pattern}"\ncolumns = {board.columns}\nrows = {board.rows}\n'
+            f"square_mm = {1000.0 * board.square_m:g}\npivot_mm = [{pivot_mm[0]:g}, {pivot_mm[1]:g}]\n"
+        ).encode(),
+    )
+
+
+# ---------------------------------------------------------------- track
+
+
+def resolve_camera(calibration: Path, results_dir: Path) -> tuple[CameraModel, str]:
+    """The camera from camera.json, or by calibrating a folder that has none.
+
+    Returns the model and where it came from (a path, for the manifest).
+    """
+    calibration = Path(calibration)
+    if calibration.is_file():
+        return load_camera(calibration), str(calibration)
+    if calibration.is_dir() and (calibration / "camera.json").is_file():
+        return load_camera(calibration / "camera.json"), str(calibration / "camera.json")
+    if calibration.is_dir():
+        outcome = run_calibrate(calibration, out=Path(results_dir) / "calibration.json")
+        return outcome.camera, str(calibration)
+    raise CameraError(
+        f"{calibration}: no such calibration; give a calibration folder (board.toml, views/, plane.png) "
+        "or a camera.json"
+    )
+
+
+def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
+    """About ``count`` frames spread evenly through the video, decoded lazily."""
+    if frame_count is None:
+        frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
+    stride = max(1, frame_count // count)
+    return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
+
+
+@dataclass(frozen=True)
+class TrackOutcome:
+    """What ``whip track`` wrote and found."""
+
+    tracks_path: Path
+    summary: dict
+    tracks: Tracks
+    warnings: tuple[str, ...]
+
+
+def run_track(
+    video: Path,
+    calibration: Path,
+    *,
+    out_dir: Path | None = None,
+    config_path: Path | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
+) -> TrackOutcome:
+    """Track the whip in ``video``; write tracks.parquet/.csv, camera.json and track.json."""
+    started = time.perf_counter()
+    video = Path(video)
+    config = load_config(config_path)
+    info = probe_video(video)
+    out_dir = Path(out_dir) if out_dir is not None else Path("results") / video.stem
+    camera, camera_source = resolve_camera(calibration, out_dir)
+    params = config.track
+    context = prepare(
+        camera, config.whip, sample_frames(video, params.segment.background_frames, info.frame_count), params
+    )
+    reader = FrameReader(video)
+    frames = []
+    for index, frame in enumerate(reader):
+        frames.append(track_frame(frame, context, params))
+        if progress is not None:
+            progress(index + 1, info.frame_count)
+    warnings = []
+    if reader.stopped_by is not None:
+        warnings.append(
+            f"{video}: decoding stopped after {reader.decoded} frames ({reader.stopped_by}); "
+            f"tracked the {reader.decoded} frames that decode"
+        )
+    tracks = finish(frames, context, info.fps)
+    numbers = summary(tracks, config.whip)
+    storage.write_table(out_dir / "tracks.parquet", tracks.table)
+    storage.write_table(out_dir / "tracks.csv", tracks.table)
+    storage.write_json(out_dir / "camera.json", camera_to_json(tracks.camera))
+    document = {
+        "video": {"path": str(video), "sha256": storage.file_sha256(video), **asdict(info)},
+        "camera_source": camera_source,
+        "summary": numbers,
+        "release": asdict(tracks.release),
+        "quality_counts": tracks.table.drop_duplicates("frame").quality.value_counts().to_dict(),
+        "decoded_frames": reader.decoded,
+        "warnings": warnings,
+        "params": asdict(params),
+        "wall_s": time.perf_counter() - started,
+        "version": __version__,
+    }
+    storage.write_json(out_dir / "track.json", document)
+    return TrackOutcome(out_dir / "tracks.parquet", numbers, tracks, tuple(warnings))

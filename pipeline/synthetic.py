@@ -4,15 +4,38 @@ Rendering maps every output (sub-)pixel through the inverse camera to the
 plane of the object (undistort, cast the ray, intersect), so lens distortion
 and perspective are exact rather than drawn approximately in the image.
 
-This module so far renders calibration boards; the whip videos of the
-synthetic-footage issue build on the same inverse mapping.
+It renders calibration boards (chessboard and asymmetric circles) and whip
+videos: a rod of the spec's diameter over a textured, unevenly lit,
+cluttered background, with the pivot hardware, a support under the tip that
+is removed at release, motion blur over the exposure, sensor noise and
+brightness flicker. Everything is deterministic from a seed; writing the
+frames to disk is the runner's job.
 """
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 
-from pipeline.camera import BoardSpec, CameraModel, PlanePose, pixel_rays, rays_to_board
+import cv2
+import numpy as np
+import pandas as pd
+from scipy.spatial import cKDTree
+
+from pipeline.camera import (
+    BoardSpec,
+    CameraModel,
+    PlanePose,
+    pixel_rays,
+    pixel_to_world,
+    rays_to_board,
+    world_axes_from_pose,
+    world_to_pixel,
+)
+from pipeline.config import WhipSpec
+from pipeline.errors import PipelineError
+from pipeline.records import default_station_s_m
+from pipeline.reference import ReferenceMotion, stations_from_nodes
 
 BACKGROUND_GREY = 0.45
 BOARD_MARGIN_SQUARES = 1.0  # white border around the pattern, in squares
@@ -145,3 +168,331 @@ def board_view_poses(camera: CameraModel, board: BoardSpec, count: int, *, rng: 
             continue
         produced += 1
         yield rotation, translation
+
+
+# ---------------------------------------------------------------- whip scenes
+
+
+class SceneError(PipelineError):
+    """The scene cannot be rendered as asked."""
+
+
+# A large plane board keeps the pixel-to-plane map accurate over the whole
+# 2 m swing region (see tests/unit/test_calibrate.py).
+SCENE_BOARD = BoardSpec("chessboard", 11, 7, 0.1, pivot_board_m=(0.5, -0.1))
+SCENE_FOCAL_PX_PER_WIDTH = 1000.0 / 1280.0
+SCENE_DISTORTION = np.array([-0.18, 0.07, 0.0008, -0.0004, 0.0])
+
+
+def scene_camera(*, image_size: tuple[int, int] = (1280, 720), distance_m: float = 2.1) -> CameraModel:
+    """The truth camera of the synthetic scenes: a mildly distorted lens facing the swing plane.
+
+    Parameters
+    ----------
+    image_size : (width, height), pixels
+    distance_m : float
+        Camera-to-plane distance; 2.1 m frames the whole swing (x in [-1, 1] m,
+        y in [-1.05, 0] m) at 1280x720; about 1.5 m lets the tip leave the frame.
+    """
+    width, height = image_size
+    focal = SCENE_FOCAL_PX_PER_WIDTH * width
+    matrix = np.array(
+        [[focal, 0.0, width / 2 + 5.0], [0.0, focal * 1.003, height / 2 + 2.0], [0.0, 0.0, 1.0]]
+    )
+    rotation = rotation_from_euler(0.05, -0.08, 0.0)
+    # Keep the pivot at the same place in the image whatever the distance.
+    translation = np.array([-0.5, -0.45, 2.6]) * distance_m / 2.6
+    pivot = np.array(SCENE_BOARD.pivot_board_m)
+    plane = PlanePose(
+        rotation=rotation,
+        translation_m=translation,
+        world_axes_board=world_axes_from_pose(rotation, translation, matrix, pivot),
+        pivot_board_m=pivot,
+        pivot_source="board",
+        plane_rms_px=0.0,
+    )
+    return CameraModel(
+        image_size=(width, height),
+        camera_matrix=matrix,
+        distortion=SCENE_DISTORTION,
+        rms_px=0.0,
+        board=SCENE_BOARD,
+        plane=plane,
+    )
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """How a whip video looks.
+
+    Attributes
+    ----------
+    fps : float
+        Frames per second.
+    still_frames : int
+        Frames before release (the tip rests on a support).
+    release_phase : float
+        Release instant after the start of frame ``still_frames``'s interval,
+        as a fraction of a frame (0..1): truth is not frame-aligned.
+    exposure_s : float
+        Shutter time; motion blur integrates over it.
+    blur_samples : int
+        Whip positions averaged over the exposure.
+    noise_sigma : float
+        Gaussian sensor noise, grey levels (0..255).
+    flicker : float
+        Standard deviation of the per-frame brightness gain (relative).
+    whip_bgr : (3,) int
+        Colour of the whip, BGR 0..255.
+    occluder_s : (start, end) or None
+        Seconds after release during which a pole sweeps across the image.
+    seed : int
+    """
+
+    fps: float = 240.0
+    still_frames: int = 12
+    release_phase: float = 0.4
+    exposure_s: float = 1.0 / 1000.0
+    blur_samples: int = 6
+    noise_sigma: float = 2.0
+    flicker: float = 0.015
+    whip_bgr: tuple[int, int, int] = (40, 70, 205)
+    occluder_s: tuple[float, float] | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.fps > 0 and self.still_frames >= 1 and 0.0 <= self.release_phase < 1.0):
+            raise SceneError("scene: expected fps > 0, still_frames >= 1 and 0 <= release_phase < 1")
+        if not (0.0 < self.exposure_s <= 1.0 / self.fps and self.blur_samples >= 1):
+            raise SceneError("scene: expected 0 < exposure_s <= 1/fps and blur_samples >= 1")
+
+
+def frame_times_s(params: SceneParams, duration_s: float) -> np.ndarray:
+    """Exposure-centre time of every frame, seconds from release, (F,) float64."""
+    count = params.still_frames + int(np.floor(duration_s * params.fps))
+    return (np.arange(count) - params.still_frames - params.release_phase + 0.5) / params.fps
+
+
+def release_frame(params: SceneParams) -> int:
+    """Index of the first frame whose exposure centre is at or after release."""
+    return params.still_frames + (1 if params.release_phase > 0.5 else 0)
+
+
+class _Scene:
+    """Per-pixel plane coordinates and the static background, computed once."""
+
+    def __init__(self, camera: CameraModel, spec: WhipSpec, params: SceneParams, rng: np.random.Generator):
+        width, height = camera.image_size
+        rows, columns = np.mgrid[0:height, 0:width]
+        pixels = np.c_[columns.ravel(), rows.ravel()].astype(np.float64)
+        self.world_m = pixel_to_world(camera, pixels).reshape(height, width, 2)
+        step = np.linalg.norm(np.diff(self.world_m, axis=1), axis=-1)
+        self.pixel_m = float(np.nanmedian(step))
+        self.camera, self.spec, self.params = camera, spec, params
+        self.background = _background(self.world_m, spec, rng)
+        self.support = _support_mask(self.world_m, spec)
+
+    def whip_coverage(self, nodes_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pixels the whip covers, averaged over blur samples ``nodes_m`` (B, M, 2).
+
+        Returns
+        -------
+        rows, columns : (P,) int
+        coverage : (P,) float32, 0..1
+        """
+        height, width = self.world_m.shape[:2]
+        radius_px = self.spec.radius_m / self.pixel_m
+        candidates = np.zeros((height, width), np.uint8)
+        for nodes in nodes_m:
+            pixels = world_to_pixel(self.camera, nodes)
+            finite = np.all(np.isfinite(pixels), axis=1)
+            cv2.polylines(
+                candidates,
+                [np.round(pixels[finite] * 4).astype(np.int32)],
+                False,
+                1,
+                thickness=int(2 * radius_px + 8),
+                shift=2,
+            )
+        rows, columns = np.nonzero(candidates)
+        points = self.world_m[rows, columns]
+        keep = np.all(np.isfinite(points), axis=1)
+        rows, columns, points = rows[keep], columns[keep], points[keep]
+        total = np.zeros(rows.size)
+        for nodes in nodes_m:
+            distance = _distance_to_polyline(points, nodes)
+            # Box-filter coverage of a pixel by the rod's edge, to first order.
+            total += np.clip((self.spec.radius_m - distance) / self.pixel_m + 0.5, 0.0, 1.0)
+        return rows, columns, (total / len(nodes_m)).astype(np.float32)
+
+
+def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Distance (P,) from points (P, 2) to the polyline through nodes (M, 2).
+
+    Exact: the nearest point of the polyline lies on a segment next to one of
+    the few nodes nearest the point, so only those segments are measured.
+    The ends are flat: points beyond the end nodes are at infinite distance.
+    """
+    nearest = min(4, len(nodes))
+    _, node_index = cKDTree(nodes).query(points, k=nearest)
+    node_index = node_index.reshape(len(points), nearest)
+    segment = np.concatenate([node_index - 1, node_index], axis=1).clip(0, len(nodes) - 2)
+    start, end = nodes[segment], nodes[segment + 1]
+    direction = end - start
+    length2 = np.maximum(np.sum(direction**2, axis=-1), 1e-18)
+    relative = points[:, None, :] - start
+    along_raw = np.sum(relative * direction, axis=-1) / length2
+    along = np.clip(along_raw, 0.0, 1.0)
+    offset = relative - along[..., None] * direction
+    squared = np.sum(offset**2, axis=-1)
+    # The rod's ends are cut flat: nothing lies beyond the first or last node.
+    beyond = ((segment == 0) & (along_raw < 0.0)) | ((segment == len(nodes) - 2) & (along_raw > 1.0))
+    squared[beyond] = np.inf
+    return np.sqrt(np.min(squared, axis=1))
+
+
+def _smooth_noise(shape: tuple[int, int], sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+    field = cv2.GaussianBlur(rng.standard_normal(shape).astype(np.float32), (0, 0), sigma_px)
+    return (field - field.mean()) / (field.std() + 1e-12)
+
+
+def _background(world_m: np.ndarray, spec: WhipSpec, rng: np.random.Generator) -> np.ndarray:
+    """Textured, unevenly lit wall with clutter and the pivot bracket, (H, W, 3) float 0..255."""
+    height, width = world_m.shape[:2]
+    wall = (
+        175.0
+        + 12.0 * _smooth_noise((height, width), 30.0, rng)
+        + 5.0 * _smooth_noise((height, width), 1.5, rng)
+    )
+    image = np.repeat(wall[..., None], 3, axis=2) * np.array([1.0, 0.97, 0.93])
+    # Clutter: shelves, boxes and a cable, in random muted colours, kept off the pivot.
+    for _ in range(7):
+        x0, y0 = rng.uniform(0, width), rng.uniform(0, height)
+        w, h = rng.uniform(30, 160), rng.uniform(20, 120)
+        colour = rng.uniform(60, 220, 3)
+        cv2.rectangle(image, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), colour.tolist(), -1)
+    for _ in range(3):
+        points = np.cumsum(rng.normal(0, 25, (12, 2)), axis=0) + rng.uniform([0, 0], [width, height])
+        cv2.polylines(image, [points.astype(np.int32)], False, rng.uniform(40, 120, 3).tolist(), 2)
+    x_m, y_m = world_m[..., 0], world_m[..., 1]
+    with np.errstate(invalid="ignore"):
+        bracket = (np.abs(x_m) < 0.04) & (y_m > -0.05) & (y_m < 0.12)
+        bolt = x_m**2 + y_m**2 < (1.6 * spec.radius_m) ** 2
+    image[bracket] = (95.0, 95.0, 100.0)
+    image[bolt] = (55.0, 55.0, 60.0)
+    # Uneven light: brighter at one corner, a soft vignette.
+    rows, columns = np.mgrid[0:height, 0:width]
+    gradient = 0.75 + 0.35 * (columns / width) * (1.0 - 0.5 * rows / height)
+    vignette = 1.0 - 0.25 * (((columns - width / 2) / width) ** 2 + ((rows - height / 2) / height) ** 2)
+    return (image * (gradient * vignette)[..., None]).astype(np.float32)
+
+
+def _support_mask(world_m: np.ndarray, spec: WhipSpec) -> np.ndarray:
+    """The post under the tip before release, (H, W) bool."""
+    x_m, y_m = world_m[..., 0], world_m[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (np.abs(x_m - (spec.length_m - 0.03)) < 0.025) & (y_m < -spec.radius_m) & (y_m > -0.3)
+
+
+def _occluder_mask(shape: tuple[int, int], fraction: float) -> np.ndarray:
+    """A pole, 28 px wide, sweeping right to left as ``fraction`` goes 0..1, (H, W) bool."""
+    height, width = shape
+    centre = width * (1.1 - 1.2 * fraction)
+    columns = np.arange(width)[None, :] - (centre + 0.15 * (np.arange(height)[:, None] - height / 2))
+    return np.broadcast_to(np.abs(columns) < 14, shape)
+
+
+def whip_positions(motion: ReferenceMotion, t_s: np.ndarray) -> np.ndarray:
+    """Reference centreline at times ``t_s``, (len(t_s), M, 2); clamped (at rest before release)."""
+    t_clamped = np.clip(t_s, motion.t_s[0], motion.t_s[-1])
+    index = np.clip(np.searchsorted(motion.t_s, t_clamped, side="right") - 1, 0, motion.t_s.size - 2)
+    weight = (t_clamped - motion.t_s[index]) / (motion.t_s[index + 1] - motion.t_s[index])
+    return (
+        motion.nodes_m[index] * (1 - weight)[:, None, None]
+        + motion.nodes_m[index + 1] * weight[:, None, None]
+    )
+
+
+def render_whip_video(
+    camera: CameraModel, spec: WhipSpec, motion: ReferenceMotion, params: SceneParams, duration_s: float
+) -> Iterator[np.ndarray]:
+    """Frames (H, W, 3) uint8 BGR of the whip released at t = 0, one per :func:`frame_times_s`.
+
+    A generator: frames are made one at a time, so memory stays flat.
+    """
+    if motion.t_s[-1] < duration_s - 1e-9:
+        raise SceneError(
+            f"the reference covers {motion.t_s[-1]:.3f} s; the video asks for {duration_s:.3f} s"
+        )
+    rng = np.random.default_rng(params.seed)
+    scene = _Scene(camera, spec, params, rng)
+    whip_colour = np.array(params.whip_bgr, np.float32)
+    offsets = ((np.arange(params.blur_samples) + 0.5) / params.blur_samples - 0.5) * params.exposure_s
+    for t_s in frame_times_s(params, duration_s):
+        rows, columns, coverage = scene.whip_coverage(whip_positions(motion, t_s + offsets))
+        image = scene.background.copy()
+        if t_s < 0:
+            image[scene.support] = (120.0, 135.0, 150.0)
+        alpha = coverage[:, None]
+        image[rows, columns] = image[rows, columns] * (1 - alpha) + whip_colour * alpha
+        occluded = _occluder_at(params, t_s, image.shape[:2])
+        if occluded is not None:
+            image[occluded] = (70.0, 60.0, 55.0)
+        image *= np.float32(1.0 + params.flicker * rng.standard_normal())
+        image += np.float32(params.noise_sigma) * rng.standard_normal(image.shape, dtype=np.float32)
+        yield np.clip(image + 0.5, 0, 255).astype(np.uint8)
+
+
+def _occluder_at(params: SceneParams, t_s: float, shape: tuple[int, int]) -> np.ndarray | None:
+    if params.occluder_s is None:
+        return None
+    start, end = params.occluder_s
+    if not start <= t_s <= end:
+        return None
+    return _occluder_mask(shape, (t_s - start) / (end - start))
+
+
+def truth_table(
+    camera: CameraModel, spec: WhipSpec, motion: ReferenceMotion, params: SceneParams, duration_s: float
+) -> pd.DataFrame:
+    """Ground truth of a rendered video: the 11 stations of every frame.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns frame, t_s, station, s_m, x_m, y_m, x_px, y_px, visible
+        (the station is inside the image and not behind the occluder).
+    """
+    t_s = frame_times_s(params, duration_s)
+    station_s_m = default_station_s_m(spec.length_m)
+    staged = replace(motion, nodes_m=whip_positions(motion, t_s), t_s=t_s, energy_j=np.full(t_s.size, np.nan))
+    world = stations_from_nodes(staged, station_s_m)
+    pixels = world_to_pixel(camera, world.reshape(-1, 2)).reshape(world.shape)
+    width, height = camera.image_size
+    visible = (
+        (pixels[..., 0] >= 0)
+        & (pixels[..., 0] <= width - 1)
+        & (pixels[..., 1] >= 0)
+        & (pixels[..., 1] <= height - 1)
+    )
+    for frame, time in enumerate(t_s):
+        occluder = _occluder_at(params, time, (height, width))
+        if occluder is not None:
+            inside = visible[frame]
+            columns = np.round(pixels[frame, inside, 0]).astype(int)
+            rows = np.round(pixels[frame, inside, 1]).astype(int)
+            visible[frame, np.flatnonzero(inside)] = ~occluder[rows, columns]
+    frames, stations = np.meshgrid(np.arange(t_s.size), np.arange(station_s_m.size), indexing="ij")
+    return pd.DataFrame(
+        {
+            "frame": frames.ravel(),
+            "t_s": t_s[frames.ravel()],
+            "station": stations.ravel(),
+            "s_m": station_s_m[stations.ravel()],
+            "x_m": world[..., 0].ravel(),
+            "y_m": world[..., 1].ravel(),
+            "x_px": pixels[..., 0].ravel(),
+            "y_px": pixels[..., 1].ravel(),
+            "visible": visible.ravel(),
+        }
+    )

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from pipeline.config import WhipSpec
+from pipeline.reference import ReferenceMotion, motion_from_arrays
 
 TEST_SEED = 20181
 
@@ -20,3 +23,13 @@ def rng() -> np.random.Generator:
 def spec() -> WhipSpec:
     """The whip of the paper's Tab. 1."""
     return WhipSpec()
+
+
+REFERENCE_NPZ = Path(__file__).parent / "data" / "reference" / "rod_0p6s.npz"
+
+
+@pytest.fixture(scope="session")
+def rod_reference() -> ReferenceMotion:
+    """0.6 s of the Cosserat rod released from horizontal (tests/data/reference/make_reference.py)."""
+    with np.load(REFERENCE_NPZ) as arrays:
+        return motion_from_arrays(arrays)

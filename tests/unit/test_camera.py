@@ -26,7 +26,7 @@ def make_camera(pivot=(0.3, 0.1)) -> CameraModel:
     matrix = np.array([[1000.0, 0, 650], [0, 1002.0, 355], [0, 0, 1]])
     rotation = rotation_from_euler(0.15, -0.2, 0.05)
     translation = np.array([-0.2, -0.3, 2.5])
-    axes = world_axes_from_pose(rotation, matrix, np.array(pivot))
+    axes = world_axes_from_pose(rotation, translation, matrix, np.array(pivot))
     plane = PlanePose(
         rotation=rotation,
         translation_m=translation,
@@ -133,3 +133,11 @@ def test_intrinsics_only_model_refuses_plane_mapping():
 def test_bad_board_spec(kwargs, fragment):
     with pytest.raises(CameraError, match=fragment):
         BoardSpec(**({"pattern": "chessboard", "columns": 9, "rows": 6, "square_m": 0.02} | kwargs))
+
+
+@pytest.mark.parametrize("pivot", [(0.3, 0.1), (-0.4, 0.6)])
+def test_world_axes_point_right_and_up_in_the_image(pivot):
+    camera = make_camera(pivot)
+    origin, right, up = world_to_pixel(camera, np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]))
+    assert right[0] - origin[0] > 0.9 * abs(right[1] - origin[1])
+    assert origin[1] - up[1] > 0.9 * abs(up[0] - origin[0])

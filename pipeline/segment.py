@@ -1,0 +1,210 @@
+"""Segment the whip: background model, gain-normalised difference, hysteresis, pivot component.
+
+A thin rod covers under 1 % of the pixels, so global thresholds (Otsu) fail;
+instead each frame is compared with a temporal median background, after
+dividing out the frame's overall brightness (lighting flickers). Thresholds
+scale with the frame's own noise level. Regions much wider than the whip
+(a hand, a pole passing in front, the tip support) are cut away, and the
+connected component that reaches the pivot is the whip.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.config import SegmentParams
+from pipeline.errors import PipelineError
+
+
+class SegmentError(PipelineError):
+    """The frames cannot be segmented (e.g. no frames, mismatched sizes)."""
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The whip in one frame, cropped to its bounding box (plus a margin).
+
+    Attributes
+    ----------
+    mask : (h, w) bool
+        The component attached to the pivot, in the crop.
+    contrast : (h, w) float32
+        Colour difference to the background in the crop, grey levels, zero
+        where wide (non-whip) foreground was cut away.
+    offset_px : (2,) int
+        Image (x, y) of the crop's top-left pixel.
+    touches_wide : bool
+        Whether the whip's component borders a cut-away wide region (an
+        occluder or a support).
+    threshold : float
+        The low threshold used, grey levels.
+    image_size : (width, height)
+        Size of the whole frame.
+    """
+
+    mask: np.ndarray
+    contrast: np.ndarray
+    offset_px: np.ndarray
+    touches_wide: bool
+    threshold: float
+    image_size: tuple[int, int]
+
+
+def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
+    """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8), (H, W, 3) uint8."""
+    if len(frames) == 0:
+        raise SegmentError("no frames to build a background from")
+    shapes = {frame.shape for frame in frames}
+    if len(shapes) != 1:
+        raise SegmentError(f"frames of different sizes: {sorted(shapes)}")
+    return np.median(np.stack(frames), axis=0).astype(np.uint8)
+
+
+def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Largest per-channel difference to the gain-matched background, (H, W) uint8.
+
+    The frame's gain relative to the background (median ratio over a sparse
+    grid) is divided out first, so a global brightness flicker is not motion.
+    """
+    sample_frame = frame[::8, ::8].astype(np.float32)
+    sample_back = background[::8, ::8].astype(np.float32)
+    bright = sample_back > 20
+    gain = float(np.median(sample_frame[bright] / sample_back[bright])) if bright.any() else 1.0
+    difference = cv2.absdiff(frame, cv2.convertScaleAbs(background, alpha=gain))
+    if difference.ndim == 2:
+        return difference
+    blue, green, red = cv2.split(difference)
+    return cv2.max(cv2.max(blue, green), red)
+
+
+def segment_frame(
+    frame: np.ndarray,
+    background: np.ndarray,
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    params: SegmentParams,
+) -> Segmentation | None:
+    """Find the whip in ``frame``: the foreground component that reaches the pivot.
+
+    Parameters
+    ----------
+    frame, background : (H, W, 3) uint8
+    pivot_px : (2,) float64
+        The pivot O in the image, pixels (x, y).
+    whip_width_px : float
+        Expected apparent diameter of the whip near the pivot, pixels.
+    params : SegmentParams
+
+    Returns
+    -------
+    Segmentation, or None when no foreground reaches the pivot.
+    """
+    if frame.shape != background.shape:
+        raise SegmentError(f"frame is {frame.shape}, background {background.shape}; sizes must match")
+    contrast = contrast_image(frame, background)
+    noise = float(np.median(contrast[::4, ::4]))
+    low = max(params.min_contrast, params.low_factor * noise)
+    high = max(2.0 * params.min_contrast, params.high_factor * noise)
+    _, foreground = cv2.threshold(contrast, low, 1, cv2.THRESH_BINARY)
+    wide = _wide_regions(foreground, whip_width_px, params.wide_factor)
+    candidates = cv2.subtract(foreground, wide)
+    chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
+    if chosen is None:
+        return None
+    filled, (x0, y0, x1, y1) = chosen
+    mask = filled[y0:y1, x0:x1]
+    crop = contrast[y0:y1, x0:x1].astype(np.float32)
+    core = float(np.percentile(crop[mask], 90))
+    if params.relative_low * core > low:
+        low = params.relative_low * core
+        strong = (mask & (crop > low)).astype(np.uint8)
+        refined = _pivot_component(
+            strong, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, 0
+        )
+        if refined is None:
+            return None
+        mask = refined[0]
+    wide_crop = wide[y0:y1, x0:x1].astype(bool)
+    near = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    crop[wide_crop] = 0.0
+    height, width = contrast.shape
+    return Segmentation(
+        mask=mask,
+        contrast=crop,
+        offset_px=np.array([x0, y0]),
+        touches_wide=bool((near & wide_crop).any()),
+        threshold=low,
+        image_size=(width, height),
+    )
+
+
+def _wide_regions(foreground: np.ndarray, whip_width_px: float, wide_factor: float) -> np.ndarray:
+    """Foreground that survives an opening wider than the whip, grown by 2 px, (H, W) uint8 0/1.
+
+    Eroding first and dilating only where something survived keeps the cost
+    low when (as usual) nothing wide is in view.
+    """
+    diameter = max(3, int(np.ceil(wide_factor * whip_width_px)) | 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
+    eroded = cv2.erode(foreground, kernel)
+    if not eroded.any():
+        return eroded
+    opened = cv2.dilate(eroded, kernel)
+    return cv2.bitwise_and(cv2.dilate(opened, np.ones((5, 5), np.uint8)), 1)
+
+
+def _pivot_component(
+    candidates: np.ndarray,
+    contrast: np.ndarray,
+    pivot_px: np.ndarray,
+    radius_px: float,
+    high: float,
+    margin_px: int = 8,
+) -> tuple[np.ndarray, tuple[int, int, int, int]] | None:
+    """The largest 8-connected component near the pivot (within ``radius_px``) with a pixel above ``high``.
+
+    Flood fills from the foreground pixels near the pivot only, so the cost
+    grows with the whip's size, not the frame's.
+
+    Returns
+    -------
+    (mask (H, W) bool, bounding box (x0, y0, x1, y1) grown by ``margin_px``), or None.
+    """
+    height, width = candidates.shape
+    x, y = float(pivot_px[0]), float(pivot_px[1])
+    r = int(np.ceil(radius_px))
+    x0, x1 = max(0, int(x) - r), min(width, int(x) + r + 1)
+    y0, y1 = max(0, int(y) - r), min(height, int(y) + r + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    rows, columns = np.mgrid[y0:y1, x0:x1]
+    inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
+    seeds = np.c_[columns[inside], rows[inside]]
+    fill = np.zeros((height + 2, width + 2), np.uint8)
+    best = None
+    for value, (seed_x, seed_y) in enumerate(seeds, start=2):
+        if fill[seed_y + 1, seed_x + 1]:
+            continue
+        flags = 8 | (min(value, 255) << 8) | cv2.FLOODFILL_MASK_ONLY
+        area, _, _, (left, top, w, h) = cv2.floodFill(
+            candidates, fill, (int(seed_x), int(seed_y)), 0, 0, 0, flags
+        )
+        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == min(value, 255)
+        if float(contrast[top : top + h, left : left + w][box].max()) <= high:
+            continue
+        if best is None or area > best[0]:
+            best = (area, min(value, 255), (left, top, w, h))
+    if best is None:
+        return None
+    _, value, (left, top, w, h) = best
+    bounds = (
+        max(0, left - margin_px),
+        max(0, top - margin_px),
+        min(width, left + w + margin_px),
+        min(height, top + h + margin_px),
+    )
+    return fill[1:-1, 1:-1] == value, bounds

@@ -1,0 +1,209 @@
+"""From the whip's mask to a sub-pixel centreline from the pivot to the tip.
+
+Skeletonise (scikit-image), take the path from the pivot to the farthest
+skeleton pixel (spurs ignored), trim the forked end, extend along the end
+tangent to where the whip's contrast falls to half (raw skeletons stop half
+a width short of the tip), then fit a smoothing spline and pull it onto the
+contrast ridge across the whip, which is where the centreline is to a
+fraction of a pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.interpolate import make_splprep
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+from skimage.morphology import skeletonize
+
+from pipeline.config import SkeletonParams
+from pipeline.segment import Segmentation
+
+_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+@dataclass(frozen=True)
+class Centreline:
+    """The whip's centreline in one image.
+
+    Attributes
+    ----------
+    points_px : (P, 2) float64
+        Dense points (about 0.5 px apart) from the pivot to the tip, (x, y) pixels.
+    tip_at_border : bool
+        The centreline ends at the image border (the tip may be out of view).
+    """
+
+    points_px: np.ndarray
+    tip_at_border: bool
+
+
+def pivot_path(mask: np.ndarray, pivot_px: np.ndarray) -> np.ndarray | None:
+    """Skeleton path from the pixel nearest the pivot to the farthest skeleton pixel.
+
+    Returns
+    -------
+    (P, 2) float64 (x, y) pixels, or None if the skeleton is empty.
+    """
+    skeleton = skeletonize(mask)
+    rows, columns = np.nonzero(skeleton)
+    if rows.size < 2:
+        return None
+    index = -np.ones(mask.shape, dtype=np.int64)
+    index[rows, columns] = np.arange(rows.size)
+    height, width = mask.shape
+    sources, targets, weights = [], [], []
+    for dr, dc in _NEIGHBOURS:
+        r, c = rows + dr, columns + dc
+        inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+        neighbour = np.full(rows.size, -1)
+        neighbour[inside] = index[r[inside], c[inside]]
+        linked = neighbour >= 0
+        sources.append(np.flatnonzero(linked))
+        targets.append(neighbour[linked])
+        weights.append(np.full(int(linked.sum()), np.hypot(dr, dc)))
+    graph = coo_matrix(
+        (np.concatenate(weights), (np.concatenate(sources), np.concatenate(targets))), shape=(rows.size,) * 2
+    ).tocsr()
+    start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
+    distance, predecessors = dijkstra(graph, indices=start, return_predecessors=True)
+    distance[~np.isfinite(distance)] = -1.0
+    node = int(np.argmax(distance))
+    path = []
+    while node >= 0:
+        path.append(node)
+        node = int(predecessors[node])
+    path.reverse()
+    return np.c_[columns[path], rows[path]].astype(np.float64)
+
+
+def _cumulative_length(points: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+
+
+def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at (x, y) points (M, 2); 0 outside."""
+    map_x = points[:, 0:1].astype(np.float32)
+    map_y = points[:, 1:2].astype(np.float32)
+    return cv2.remap(
+        image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    ).ravel()
+
+
+def _extend_to_tip(
+    path: np.ndarray,
+    contrast: np.ndarray,
+    width_px: float,
+    params: SkeletonParams,
+    segmentation: Segmentation,
+    offset: np.ndarray,
+) -> tuple[np.ndarray, bool]:
+    """Trim the forked end and extend along the tangent to the half-contrast point."""
+    length = _cumulative_length(path)
+    keep = length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])
+    path, length = path[keep], length[keep]
+    tail = path[length >= length[-1] - params.tangent_widths * width_px]
+    if len(tail) < 2:
+        return path, False
+    direction = tail[-1] - tail[0]
+    direction /= np.linalg.norm(direction)
+    # Half the whip's contrast near the tip (not along the whole whip: the
+    # background behind the tip may differ from that behind the rest).
+    level = 0.5 * float(np.median(_sample(contrast, tail)))
+    steps = np.arange(0.0, params.max_extension_widths * width_px, 0.25)
+    ray = path[-1] + steps[:, None] * direction
+    width, height = segmentation.image_size
+    image_ray = ray + offset
+    inside = (
+        (image_ray[:, 0] >= 0)
+        & (image_ray[:, 0] <= width - 1)
+        & (image_ray[:, 1] >= 0)
+        & (image_ray[:, 1] <= height - 1)
+    )
+    values = np.where(inside, _sample(contrast, ray), 0.0)
+    below = np.flatnonzero(values < level)
+    if below.size == 0:
+        return np.vstack([path, ray[-1]]), False
+    first = int(below[0])
+    if first == 0:
+        return path, False
+    # Interpolate the half-level crossing between the last sample above and the first below.
+    fraction = (values[first - 1] - level) / max(values[first - 1] - values[first], 1e-9)
+    end = ray[first - 1] + fraction * (ray[first] - ray[first - 1])
+    end_image = end + offset
+    at_border = not inside[first] or bool(
+        end_image[0] < 1.5 or end_image[1] < 1.5 or end_image[0] > width - 2.5 or end_image[1] > height - 2.5
+    )
+    return np.vstack([path, end]), at_border
+
+
+def _spline(points: np.ndarray, smoothing_px: float, fixed_ends: bool):
+    """Smoothing spline through ``points`` parameterised by arc length; returns (spline, length)."""
+    length = _cumulative_length(points)
+    unique = np.r_[True, np.diff(length) > 1e-6]
+    points, length = points[unique], length[unique]
+    weights = np.ones(len(points))
+    if fixed_ends:
+        weights[[0, -1]] = 100.0
+    degree = min(3, len(points) - 1)
+    spline, _ = make_splprep(points.T, u=length, w=weights, k=degree, s=len(points) * smoothing_px**2)
+    return spline, float(length[-1])
+
+
+def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
+    """Points moved across the whip onto the contrast-weighted centre of each cross profile."""
+    u = np.arange(0.0, total_px, params.sample_step_px)[1:]
+    if u.size < 2:
+        return None
+    centre = spline(u).T
+    tangent = spline(u, 1).T
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.c_[-tangent[:, 1], tangent[:, 0]]
+    half = params.ridge_half_widths * width_px
+    offsets = np.linspace(-half, half, 2 * int(np.ceil(4 * half)) + 1)
+    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
+    profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(u), offsets.size)
+    profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
+    weight = profile.sum(axis=1)
+    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    return centre + shift[:, None] * normal
+
+
+def centreline(
+    segmentation: Segmentation, pivot_px: np.ndarray, width_px: float, params: SkeletonParams
+) -> Centreline | None:
+    """Sub-pixel centreline of the whip from the pivot to the tip.
+
+    Parameters
+    ----------
+    segmentation : Segmentation
+        The whip's component and contrast, cropped (:func:`pipeline.segment.segment_frame`).
+    pivot_px : (2,) float64
+        Image pixels (x, y).
+    width_px : float
+        Apparent whip diameter, pixels.
+    params : SkeletonParams
+
+    Returns
+    -------
+    Centreline, or None when the mask has no usable skeleton.
+    """
+    offset = segmentation.offset_px.astype(np.float64)
+    contrast = segmentation.contrast
+    pivot_px = np.asarray(pivot_px, float) - offset
+    path = pivot_path(segmentation.mask, pivot_px)
+    if path is None or _cumulative_length(path)[-1] < 4 * width_px:
+        return None
+    path, at_border = _extend_to_tip(path, contrast, width_px, params, segmentation, offset)
+    points = np.vstack([np.asarray(pivot_px, float), path])
+    spline, total = _spline(points, 1.0, fixed_ends=True)
+    ridge = _onto_ridge(spline, total, contrast, width_px, params)
+    if ridge is None:
+        return None
+    points = np.vstack([np.asarray(pivot_px, float), ridge, path[-1]])
+    spline, total = _spline(points, params.smoothing_px, fixed_ends=True)
+    dense = spline(np.linspace(0.0, total, max(int(np.ceil(total / 0.5)), 2) + 1)).T
+    return Centreline(points_px=dense + offset, tip_at_border=at_border)

@@ -1,0 +1,285 @@
+"""Tracking: segment -> skeleton -> stations for every frame, then the release instant.
+
+The stage functions here are pure: the runner decodes the video, feeds the
+frames in and writes the table. ``prepare`` needs a sample of frames spread
+over the video (for the background); ``track_frame`` is called once per
+frame; ``finish`` turns the per-frame results into the tidy tracks table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from pipeline.camera import CameraModel, pixel_size_m, pixel_to_board, pixel_to_world, world_to_pixel
+from pipeline.config import SegmentParams, TrackParams, WhipSpec
+from pipeline.errors import PipelineError
+from pipeline.records import default_station_s_m
+from pipeline.segment import background_model, segment_frame
+from pipeline.skeleton import centreline, pivot_path
+from pipeline.stations import (
+    QUALITY_NOT_FOUND,
+    QUALITY_OCCLUDED,
+    QUALITY_OK,
+    QUALITY_TRUNCATED,
+    Release,
+    arc_length,
+    find_release,
+    frame_quality,
+    place_stations,
+)
+
+USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
+
+
+class TrackError(PipelineError):
+    """The video cannot be tracked (no whip, no release, wrong camera)."""
+
+
+@dataclass(frozen=True)
+class TrackContext:
+    """What every frame's tracking needs: background, pivot, scale.
+
+    Attributes
+    ----------
+    camera : CameraModel
+        With its pivot set (from the board or found here).
+    background : (H, W, 3) uint8
+    pivot_px : (2,) float64
+    whip_width_px : float
+        Apparent whip diameter at the pivot, pixels.
+    spec : WhipSpec
+    """
+
+    camera: CameraModel
+    background: np.ndarray
+    pivot_px: np.ndarray
+    whip_width_px: float
+    spec: WhipSpec
+
+
+@dataclass(frozen=True)
+class FrameTrack:
+    """One frame's stations.
+
+    Attributes
+    ----------
+    stations_px, stations_m : (11, 2) float64
+        Image (x, y) pixels and world metres; NaN where not seen.
+    length_m : float
+        Measured length of the seen centreline (NaN if not found).
+    quality : str
+        One of :data:`pipeline.stations.QUALITIES`.
+    """
+
+    stations_px: np.ndarray
+    stations_m: np.ndarray
+    length_m: float
+    quality: str
+
+
+def prepare(
+    camera: CameraModel, spec: WhipSpec, sample_frames: Sequence[np.ndarray], params: TrackParams
+) -> TrackContext:
+    """Background, pivot and whip width from frames sampled through the video.
+
+    Raises
+    ------
+    TrackError
+        If the frames' size differs from the camera's, or the pivot cannot be found.
+    """
+    if not sample_frames:
+        raise TrackError("the video has no frames to track")
+    height, width = sample_frames[0].shape[:2]
+    if (width, height) != tuple(camera.image_size):
+        raise TrackError(
+            f"the video is {width}x{height} but the camera model is "
+            f"{camera.image_size[0]}x{camera.image_size[1]}; calibrate with this camera at this resolution"
+        )
+    plane = camera.require_plane()
+    background = background_model(sample_frames)
+    centre = np.array([width / 2.0, height / 2.0])
+    if plane.pivot_board_m is None:
+        width_px = 2.0 * spec.radius_m / pixel_size_m(camera, centre)
+        pivot_px = _find_pivot(sample_frames, background, width_px, params)
+        camera = camera.with_pivot(pixel_to_board(camera, pivot_px[None])[0], "track")
+    pivot_px = world_to_pixel(camera, np.zeros((1, 2)))[0]
+    if not np.all(np.isfinite(pivot_px)):
+        raise TrackError("the pivot does not project into the image; check the calibration")
+    width_px = 2.0 * spec.radius_m / pixel_size_m(camera, pivot_px)
+    return TrackContext(
+        camera=camera, background=background, pivot_px=pivot_px, whip_width_px=width_px, spec=spec
+    )
+
+
+def _find_pivot(
+    frames: Sequence[np.ndarray], background: np.ndarray, width_px: float, params: TrackParams
+) -> np.ndarray:
+    """The whip's fixed end: the skeleton end that stays put across sampled frames, pixels."""
+    ends = []
+    for frame in frames:
+        # With the pivot unknown, take the largest thin component and both of its path ends.
+        height, width = frame.shape[:2]
+        seg = segment_frame(
+            frame,
+            background,
+            np.array([width / 2, height / 2]),
+            width_px,
+            SegmentParams(**{**params.segment.__dict__, "pivot_radius_px": float(max(height, width))}),
+        )
+        if seg is None:
+            continue
+        path = pivot_path(seg.mask, np.array([0.0, 0.0]))
+        if path is None or len(path) < 10:
+            continue
+        far = pivot_path(seg.mask, path[-1])
+        if far is not None:
+            ends.extend([far[0] + seg.offset_px, far[-1] + seg.offset_px])
+    if len(ends) < 4:
+        raise TrackError(
+            "no whip found to locate the pivot; give pivot_mm in board.toml or check the video shows the whip"
+        )
+    points = np.array(ends)
+    tolerance = max(3.0, 1.5 * width_px)
+    counts = (np.linalg.norm(points[:, None] - points[None], axis=-1) < tolerance).sum(axis=1)
+    best = points[np.linalg.norm(points - points[np.argmax(counts)], axis=1) < tolerance]
+    if counts.max() < max(3, len(frames) // 3):
+        raise TrackError("the whip has no fixed end in this video; give pivot_mm in board.toml")
+    return best.mean(axis=0)
+
+
+def track_frame(frame: np.ndarray, context: TrackContext, params: TrackParams) -> FrameTrack:
+    """The 11 stations of the whip in one frame."""
+    station_s_m = default_station_s_m(context.spec.length_m)
+    missing = np.full((station_s_m.size, 2), np.nan)
+    not_found = FrameTrack(missing, missing, float("nan"), QUALITY_NOT_FOUND)
+    seg = segment_frame(frame, context.background, context.pivot_px, context.whip_width_px, params.segment)
+    if seg is None:
+        return not_found
+    line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton)
+    if line is None:
+        return not_found
+    points_m = pixel_to_world(context.camera, line.points_px)
+    points_m[0] = 0.0  # the centreline starts at the pivot by construction
+    finite = np.all(np.isfinite(points_m), axis=1)
+    points_m, points_px = points_m[finite], line.points_px[finite]
+    length_m = float(arc_length(points_m)[-1])
+    quality = frame_quality(
+        length_m / context.spec.length_m,
+        tip_at_border=line.tip_at_border,
+        touches_wide=seg.touches_wide,
+        params=params.stations,
+    )
+    stations_m = place_stations(points_m, station_s_m, context.spec.length_m, whole=quality == QUALITY_OK)
+    stations_px = np.full_like(stations_m, np.nan)
+    seen = np.all(np.isfinite(stations_m), axis=1)
+    if seen.any():
+        s = arc_length(points_m)
+        target = station_s_m * (length_m / context.spec.length_m) if quality == QUALITY_OK else station_s_m
+        for axis in range(2):
+            stations_px[seen, axis] = np.interp(target[seen], s, points_px[:, axis])
+    return FrameTrack(stations_px, stations_m, length_m, quality)
+
+
+@dataclass(frozen=True)
+class Tracks:
+    """The tracking result.
+
+    Attributes
+    ----------
+    table : pandas.DataFrame
+        frame, t_s, station, s_m, x_px, y_px, x_m, y_m, valid, quality, length_m.
+    release : Release
+        On the video's clock.
+    camera : CameraModel
+        The camera with the pivot and x direction used (x towards the side the
+        whip starts on).
+    fps : float
+    """
+
+    table: pd.DataFrame
+    release: Release
+    camera: CameraModel
+    fps: float
+
+
+def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> Tracks:
+    """Release instant, world x towards the starting side, and the tidy table.
+
+    Raises
+    ------
+    TrackError
+        If no frame shows the whip, or the whip never falls.
+    """
+    if not frames:
+        raise TrackError("the video has no frames")
+    stations_m = np.stack([f.stations_m for f in frames])
+    found = np.array([f.quality != QUALITY_NOT_FOUND for f in frames])
+    if found.mean() < 0.2:
+        raise TrackError(
+            f"the whip was found in only {found.sum()} of {len(frames)} frames; check that the video shows "
+            "the whip against a contrasting background and that the calibration's pivot is right"
+        )
+    camera = context.camera
+    early = stations_m[: max(5, len(frames) // 10), -1, 0]
+    if np.nanmedian(early) < 0:
+        camera = camera.with_mirrored_x()
+        stations_m = stations_m * np.array([-1.0, 1.0])
+    frame_time_s = np.arange(len(frames)) / fps
+    release = find_release(frame_time_s, stations_m[:, 2 : _release_station(stations_m) + 1, 1])
+    if release is None:
+        raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
+    table = _table(frames, stations_m, frame_time_s - release.time_s, context.spec)
+    return Tracks(table=table, release=release, camera=camera, fps=fps)
+
+
+def _release_station(stations_m: np.ndarray) -> int:
+    """The outermost station seen in most early frames (the tip may rest on a hidden support)."""
+    early = np.isfinite(stations_m[: max(10, len(stations_m) // 5), :, 1])
+    for station in range(stations_m.shape[1] - 1, 0, -1):
+        if early[:, station].mean() >= 0.8:
+            return station
+    return stations_m.shape[1] - 1
+
+
+def _table(
+    frames: Sequence[FrameTrack], stations_m: np.ndarray, t_s: np.ndarray, spec: WhipSpec
+) -> pd.DataFrame:
+    count, n_stations = stations_m.shape[:2]
+    station_s_m = default_station_s_m(spec.length_m)
+    pixels = np.stack([f.stations_px for f in frames])
+    # A frame whose length is off cannot say which station is wrong: keep them for inspection only.
+    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
+    frame_index = np.repeat(np.arange(count), n_stations)
+    return pd.DataFrame(
+        {
+            "frame": frame_index,
+            "t_s": t_s[frame_index],
+            "station": np.tile(np.arange(n_stations), count),
+            "s_m": np.tile(station_s_m, count),
+            "x_px": pixels[..., 0].ravel(),
+            "y_px": pixels[..., 1].ravel(),
+            "x_m": stations_m[..., 0].ravel(),
+            "y_m": stations_m[..., 1].ravel(),
+            "valid": (np.all(np.isfinite(stations_m), axis=2) & usable[:, None]).ravel(),
+            "quality": np.repeat([f.quality for f in frames], n_stations),
+            "length_m": np.repeat([f.length_m for f in frames], n_stations),
+        }
+    )
+
+
+def summary(tracks: Tracks, spec: WhipSpec) -> dict[str, float]:
+    """One-screen numbers: frames, fps, release, share ok, median length."""
+    per_frame = tracks.table.drop_duplicates("frame")
+    ok = per_frame.quality == QUALITY_OK
+    return {
+        "frames": len(per_frame),
+        "fps": float(tracks.fps),
+        "release_frame": int(tracks.release.frame),
+        "release_time_s": float(tracks.release.time_s),
+        "share_ok": float(ok.mean()),
+        "median_length_ratio": float(np.nanmedian(per_frame.length_m) / spec.length_m),
+    }

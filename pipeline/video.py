@@ -1,0 +1,147 @@
+"""Reading and writing video files with PyAV, one frame at a time.
+
+Frames are decoded lazily so memory stays flat whatever the video's length.
+A video that stops decoding part-way (truncated, corrupt) yields the frames
+that decode and records why it stopped, so the caller can say how many were
+used instead of failing outright.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+from pipeline.errors import PipelineError
+
+# rerun's browser decoder plays H.264 without B-frames (issue 4).
+H264_OPTIONS = {"bf": "0", "preset": "medium"}
+
+
+class VideoError(PipelineError):
+    """A video file is missing, unreadable or empty."""
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What a video file declares about itself.
+
+    Attributes
+    ----------
+    width, height : int, pixels
+    fps : float
+        Average frame rate, frames per second.
+    frame_count : int or None
+        Frames the container declares (0 or None when it does not say).
+    codec : str
+    """
+
+    width: int
+    height: int
+    fps: float
+    frame_count: int | None
+    codec: str
+
+
+def _open(path: Path) -> av.container.InputContainer:
+    if not path.is_file():
+        raise VideoError(f"{path}: no such video file; check the path")
+    try:
+        container = av.open(str(path))
+    except (av.error.FFmpegError, UnicodeDecodeError) as error:
+        raise VideoError(
+            f"{path}: not a video file FFmpeg can read ({error}); give an .mp4/.avi/.mov"
+        ) from None
+    if not container.streams.video:
+        container.close()
+        raise VideoError(f"{path}: the file has no video stream; give a video file")
+    return container
+
+
+def probe_video(path: Path) -> VideoInfo:
+    """Read a video's header (size, frame rate, codec) without decoding it."""
+    container = _open(path)
+    try:
+        stream = container.streams.video[0]
+        rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+        if not rate:
+            raise VideoError(f"{path}: the video does not declare a frame rate; re-encode it with one")
+        return VideoInfo(
+            width=stream.codec_context.width,
+            height=stream.codec_context.height,
+            fps=float(rate),
+            frame_count=int(stream.frames) or None,
+            codec=stream.codec_context.name,
+        )
+    finally:
+        container.close()
+
+
+class FrameReader:
+    """Iterate over a video's frames lazily.
+
+    After iteration, ``decoded`` is the number of frames read and ``stopped_by``
+    the decoding error that ended it early (None if the file ended normally).
+
+    Parameters
+    ----------
+    path : Path
+    pixel_format : {"bgr24", "gray"}
+        Format of the arrays yielded: (H, W, 3) or (H, W) uint8.
+    """
+
+    def __init__(self, path: Path, *, pixel_format: str = "bgr24") -> None:
+        self.path = Path(path)
+        self.pixel_format = pixel_format
+        self.info = probe_video(self.path)
+        self.decoded = 0
+        self.stopped_by: str | None = None
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        container = _open(self.path)
+        try:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            decoder = container.decode(stream)
+            while True:
+                try:
+                    frame = next(decoder)
+                except StopIteration:
+                    return
+                except (av.error.FFmpegError, EOFError) as error:
+                    self.stopped_by = str(error)
+                    return
+                self.decoded += 1
+                yield frame.to_ndarray(format=self.pixel_format)
+        finally:
+            container.close()
+
+
+def write_video(path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: int = 20) -> int:
+    """Encode BGR frames (H, W, 3) uint8 as H.264 yuv420p without B-frames.
+
+    Writes to ``path`` directly; callers wanting atomicity pass a temporary
+    name and rename. Returns the number of frames written.
+    """
+    container = av.open(str(path), mode="w", format="mp4")
+    try:
+        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+        stream.pix_fmt = "yuv420p"
+        stream.options = {**H264_OPTIONS, "crf": str(crf)}
+        count = 0
+        for image in frames:
+            if count == 0:
+                stream.height, stream.width = image.shape[:2]
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")
+            container.mux(stream.encode(frame))
+            count += 1
+        if count == 0:
+            raise VideoError(f"{path}: no frames to write")
+        container.mux(stream.encode(None))
+    finally:
+        container.close()
+    return count

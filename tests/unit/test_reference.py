@@ -1,0 +1,97 @@
+"""The reference motion: a Cosserat rod (PyElastica) and its PRBM fallback."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import WhipSpec
+from pipeline.reference import (
+    SOURCE_ROD,
+    ReferenceError,
+    ReferenceParams,
+    compute_reference,
+    reference_key,
+    stations_from_nodes,
+)
+
+ENERGY_DRIFT_REL = 0.01  # issue 4: < 1 % over 1 s with damping off
+CONVERGENCE_L = 0.002  # issue 4: 100 vs 200 elements within 0.2 % L
+ROD_VS_PRBM_MEAN_L = 0.005  # the prototype measured 0.11 % mean; allow margin for N = 19
+
+
+def test_cached_reference_is_the_rod_released_at_rest(rod_reference, spec):
+    assert rod_reference.source == SOURCE_ROD
+    start = rod_reference.nodes_m[0]
+    np.testing.assert_allclose(start[:, 0], rod_reference.node_s_m, atol=1e-9)
+    np.testing.assert_allclose(start[:, 1], 0.0, atol=1e-9)
+    # The base stays on the pivot while the tip falls.
+    assert np.abs(rod_reference.nodes_m[:, 0]).max() < 1e-9
+    assert rod_reference.nodes_m[-1, -1, 1] < -0.3 * spec.length_m
+
+
+LENGTH_REL = 0.003  # the soft rod stretches about 0.15 % under the swing's tension (measured)
+
+
+def test_rod_stays_inextensible(rod_reference, spec):
+    segments = np.linalg.norm(np.diff(rod_reference.nodes_m, axis=1), axis=-1)
+    np.testing.assert_allclose(segments.sum(axis=1), spec.length_m, rtol=LENGTH_REL)
+
+
+def test_stations_interpolate_the_nodes(rod_reference):
+    stations = stations_from_nodes(rod_reference)
+    assert stations.shape == (rod_reference.t_s.size, 11, 2)
+    # Nodes are 20 mm apart, so every even station sits on a node.
+    np.testing.assert_allclose(stations[:, 5], rod_reference.nodes_m[:, 25], atol=1e-12)
+
+
+def test_rod_agrees_with_a_fine_prbm(rod_reference, spec):
+    from pipeline.prbm import build_model
+    from pipeline.simulate import simulate
+
+    t_s = rod_reference.t_s[::24]
+    model = build_model(spec, 19, damping="off")
+    prbm = simulate(model, 1.0, t_s).stations_m
+    rod = stations_from_nodes(rod_reference)[::24]
+    window = t_s >= 0.1
+    error = np.linalg.norm(prbm - rod, axis=-1)[window]
+    assert error.mean() < ROD_VS_PRBM_MEAN_L * spec.length_m
+
+
+def test_key_changes_with_every_parameter(spec):
+    base = reference_key(spec, ReferenceParams(), "pyelastica")
+    assert reference_key(spec, ReferenceParams(elements=200), "pyelastica") != base
+    assert reference_key(WhipSpec(mass_kg=0.2), ReferenceParams(), "pyelastica") != base
+    assert reference_key(spec, ReferenceParams(), "prbm") != base
+
+
+def test_bad_parameters_are_named():
+    with pytest.raises(ReferenceError, match="backend"):
+        ReferenceParams(backend="magic")
+    with pytest.raises(ReferenceError, match="duration_s"):
+        ReferenceParams(duration_s=0.0)
+
+
+@pytest.mark.slow
+def test_rod_energy_is_conserved_without_damping(spec):
+    motion = compute_reference(spec, ReferenceParams(duration_s=1.0, output_rate_hz=500.0))
+    scale = spec.mass_kg * spec.gravity_m_s2 * spec.length_m / 2  # the potential energy released
+    drift = np.abs(motion.energy_j - motion.energy_j[0]).max()
+    assert drift < ENERGY_DRIFT_REL * scale
+
+
+@pytest.mark.slow
+def test_rod_converges_in_elements(spec):
+    coarse = compute_reference(spec, ReferenceParams(duration_s=1.0, output_rate_hz=500.0, elements=100))
+    fine = compute_reference(
+        spec, ReferenceParams(duration_s=1.0, output_rate_hz=500.0, elements=200, max_time_step_s=1e-5)
+    )
+    difference = np.linalg.norm(stations_from_nodes(coarse) - stations_from_nodes(fine), axis=-1)
+    assert difference.max() < CONVERGENCE_L * spec.length_m
+
+
+@pytest.mark.slow
+def test_prbm_fallback_says_what_it_is(spec):
+    motion = compute_reference(spec, ReferenceParams(duration_s=0.05, output_rate_hz=400.0, backend="prbm"))
+    assert "prbm" in motion.source and "99" in motion.source
+    assert np.isnan(motion.energy_j).all()

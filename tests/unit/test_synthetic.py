@@ -1,0 +1,139 @@
+"""The scene renderer: truth is where the pixels are, and renders are reproducible."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import runner
+from pipeline.camera import world_to_pixel
+from pipeline.synthetic import (
+    SceneError,
+    SceneParams,
+    frame_times_s,
+    release_frame,
+    render_whip_video,
+    scene_camera,
+    truth_table,
+)
+from pipeline.video import FrameReader, probe_video, write_video
+
+RIDGE_TOL_PX = 0.3  # issue 4: the whip's intensity ridge within 0.3 px of the truth stations
+FOCAL_REL_TOL = 0.005  # issue 4: calibrating the rendered views recovers fx, fy within 0.5 %
+CLEAN = SceneParams(noise_sigma=0.0, flicker=0.0)
+
+
+def _ridge_offsets_px(image: np.ndarray, background: np.ndarray, stations_px: np.ndarray) -> np.ndarray:
+    """Signed offset of the whip's contrast centroid across the whip at each interior station, pixels.
+
+    Independent of the tracker: sample the colour difference to the whip-free
+    background along the normal through each station and take its centroid.
+    """
+    contrast = np.linalg.norm(image.astype(np.float32) - background.astype(np.float32), axis=2)
+    offsets = []
+    steps = np.linspace(-6.0, 6.0, 49)
+    for k in range(1, len(stations_px) - 1):
+        tangent = stations_px[k + 1] - stations_px[k - 1]
+        normal = np.array([-tangent[1], tangent[0]]) / np.linalg.norm(tangent)
+        samples = stations_px[k] + steps[:, None] * normal
+        profile = cv2.remap(
+            contrast, samples[:, 0:1].astype(np.float32), samples[:, 1:2].astype(np.float32), cv2.INTER_LINEAR
+        ).ravel()
+        offsets.append(np.sum(steps * profile) / np.sum(profile))
+    return np.array(offsets)
+
+
+@pytest.fixture(scope="module")
+def clean_clip(rod_reference):
+    from pipeline.config import WhipSpec
+
+    spec = WhipSpec()
+    camera = scene_camera()
+    frames = list(render_whip_video(camera, spec, rod_reference, CLEAN, 0.3))
+    truth = truth_table(camera, spec, rod_reference, CLEAN, 0.3)
+    return camera, frames, truth
+
+
+def test_frame_times_put_release_between_frames():
+    params = SceneParams(fps=200.0, still_frames=5, release_phase=0.4)
+    t_s = frame_times_s(params, 0.1)
+    assert t_s.size == 5 + 20
+    first = release_frame(params)
+    assert t_s[first] >= 0 > t_s[first - 1]
+    np.testing.assert_allclose(np.diff(t_s), 1 / 200.0)
+
+
+def test_whip_ridge_lies_on_the_truth_stations(clean_clip):
+    _camera, frames, truth = clean_clip
+    # The background is the frame after the whip has left: compare where it was at rest...
+    background = frames[-1]
+    for frame in (2, 40, 70):
+        stations = truth[truth.frame == frame][["x_px", "y_px"]].to_numpy()
+        if frame >= 40:
+            background = frames[0]  # the whip has swung away from where it rested
+        offsets = _ridge_offsets_px(frames[frame], background, stations)
+        assert np.abs(offsets).max() < RIDGE_TOL_PX, (frame, offsets)
+
+
+def test_support_is_removed_at_release(clean_clip):
+    camera, frames, truth = clean_clip
+    post = world_to_pixel(camera, np.array([[0.97, -0.15]]))[0].round().astype(int)
+    first = int(truth.frame[truth.t_s >= 0].min())
+    before = frames[first - 1][post[1], post[0]].astype(int)
+    after = frames[first][post[1], post[0]].astype(int)
+    assert np.abs(before - after).sum() > 30
+
+
+def test_same_seed_same_frames_other_seed_other_noise(rod_reference, spec):
+    camera = scene_camera(image_size=(320, 180))
+    params = SceneParams(seed=3, still_frames=2)
+    first = list(render_whip_video(camera, spec, rod_reference, params, 0.01))
+    again = list(render_whip_video(camera, spec, rod_reference, params, 0.01))
+    other = list(render_whip_video(camera, spec, rod_reference, replace(params, seed=4), 0.01))
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not np.array_equal(first[0], other[0])
+
+
+def test_occluder_and_tip_out_are_in_the_truth(rod_reference, spec):
+    occluded = truth_table(scene_camera(), spec, rod_reference, SceneParams(occluder_s=(0.1, 0.3)), 0.3)
+    during = occluded[(occluded.t_s > 0.1) & (occluded.t_s < 0.3)]
+    assert not during.visible.all()
+    assert occluded[occluded.t_s < 0.1].visible.all()
+    near = truth_table(scene_camera(distance_m=1.2), spec, rod_reference, SceneParams(), 0.3)
+    last = near[near.frame == near.frame.max()].sort_values("station")
+    assert last.visible.iloc[0] and not last.visible.iloc[-1]
+
+
+def test_reference_too_short_is_an_error(rod_reference, spec):
+    with pytest.raises(SceneError, match="reference covers"):
+        next(render_whip_video(scene_camera(), spec, rod_reference, SceneParams(), 2.0))
+
+
+def test_video_is_h264_without_b_frames_and_decodes_every_frame(tmp_path, rod_reference, spec):
+    camera = scene_camera(image_size=(320, 180))
+    frames = list(render_whip_video(camera, spec, rod_reference, SceneParams(still_frames=3), 0.05))
+    path = tmp_path / "clip.mp4"
+    assert write_video(path, frames, 240.0) == len(frames)
+    info = probe_video(path)
+    assert (info.width, info.height, info.codec, info.fps) == (320, 180, "h264", 240.0)
+    with av.open(str(path)) as container:
+        kinds = {str(frame.pict_type) for frame in container.decode(video=0)}
+    assert "B" not in kinds and "3" not in kinds  # PictureType.B == 3
+    decoded = list(FrameReader(path))
+    assert len(decoded) == len(frames)
+    assert np.abs(decoded[5].astype(int) - frames[5]).mean() < 4.0
+
+
+def test_rendered_calibration_recovers_the_camera(tmp_path):
+    camera = scene_camera()
+    runner.write_synthetic_calibration(camera, tmp_path / "cal", 12, seed=5)
+    outcome = runner.run_calibrate(tmp_path / "cal")
+    fitted = outcome.camera.camera_matrix
+    assert fitted[0, 0] == pytest.approx(camera.camera_matrix[0, 0], rel=FOCAL_REL_TOL)
+    assert fitted[1, 1] == pytest.approx(camera.camera_matrix[1, 1], rel=FOCAL_REL_TOL)
+    assert Path(tmp_path / "cal" / "plane.png").is_file()
