@@ -249,7 +249,8 @@ def _track(args: argparse.Namespace) -> int:
     numbers = outcome.summary
     print(f"frames          {numbers['frames']} at {numbers['fps']:g} fps")
     print(
-        f"release         frame {numbers['release_frame']} (t = {numbers['release_time_s']:.4f} s in the video)"
+        f"release         frame {numbers['release_frame']} "
+        f"(t = {numbers['release_time_s']:.4f} s on the video's clock)"
     )
     print(f"frames ok       {100 * numbers['share_ok']:.1f} %")
     print(f"median length   {100 * numbers['median_length_ratio']:.2f} % of L")

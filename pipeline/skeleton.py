@@ -10,6 +10,7 @@ fraction of a pixel.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -93,28 +94,35 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     ).ravel()
 
 
+def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarray:
+    """The skeleton path without its forked last ``trim_widths`` whip widths."""
+    length = _cumulative_length(path)
+    return path[length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])]
+
+
 def _extend_to_tip(
-    path: np.ndarray,
+    spline,
+    total_px: float,
     contrast: np.ndarray,
     width_px: float,
     params: SkeletonParams,
-    segmentation: Segmentation,
-    offset: np.ndarray,
+    segmentation,
+    offset,
 ) -> tuple[np.ndarray, bool]:
-    """Trim the forked end and extend along the tangent to the half-contrast point."""
-    length = _cumulative_length(path)
-    keep = length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])
-    path, length = path[keep], length[keep]
-    tail = path[length >= length[-1] - params.tangent_widths * width_px]
-    if len(tail) < 2:
-        return path, False
-    direction = tail[-1] - tail[0]
-    direction /= np.linalg.norm(direction)
+    """From the spline's end, march along its end tangent to where the contrast falls to half.
+
+    Returns the tip (crop pixels) and whether it is at the image border.
+    """
+    start = spline(total_px)
+    # A secant over two widths: steadier than the derivative at a spline's free end.
+    direction = start - spline(max(0.0, total_px - 2.0 * width_px))
+    direction = direction / np.linalg.norm(direction)
+    tail_u = np.linspace(max(0.0, total_px - params.tangent_widths * width_px), total_px, 9)
     # Half the whip's contrast near the tip (not along the whole whip: the
     # background behind the tip may differ from that behind the rest).
-    level = 0.5 * float(np.median(_sample(contrast, tail)))
+    level = 0.5 * float(np.median(_sample(contrast, spline(tail_u).T)))
     steps = np.arange(0.0, params.max_extension_widths * width_px, 0.25)
-    ray = path[-1] + steps[:, None] * direction
+    ray = start + steps[:, None] * direction
     width, height = segmentation.image_size
     image_ray = ray + offset
     inside = (
@@ -126,10 +134,10 @@ def _extend_to_tip(
     values = np.where(inside, _sample(contrast, ray), 0.0)
     below = np.flatnonzero(values < level)
     if below.size == 0:
-        return np.vstack([path, ray[-1]]), False
+        return ray[-1], False
     first = int(below[0])
     if first == 0:
-        return path, False
+        return start, False
     # Interpolate the half-level crossing between the last sample above and the first below.
     fraction = (values[first - 1] - level) / max(values[first - 1] - values[first], 1e-9)
     end = ray[first - 1] + fraction * (ray[first] - ray[first - 1])
@@ -137,19 +145,27 @@ def _extend_to_tip(
     at_border = not inside[first] or bool(
         end_image[0] < 1.5 or end_image[1] < 1.5 or end_image[0] > width - 2.5 or end_image[1] > height - 2.5
     )
-    return np.vstack([path, end]), at_border
+    return end, at_border
 
 
 def _spline(points: np.ndarray, smoothing_px: float, fixed_ends: bool):
-    """Smoothing spline through ``points`` parameterised by arc length; returns (spline, length)."""
+    """Smoothing spline through ``points`` parameterised by arc length; returns (spline, length).
+
+    The first point (the pivot) is held; the last too when ``fixed_ends``.
+    """
     length = _cumulative_length(points)
     unique = np.r_[True, np.diff(length) > 1e-6]
     points, length = points[unique], length[unique]
     weights = np.ones(len(points))
+    weights[0] = 100.0  # the pivot
     if fixed_ends:
-        weights[[0, -1]] = 100.0
+        weights[-1] = 100.0
     degree = min(3, len(points) - 1)
-    spline, _ = make_splprep(points.T, u=length, w=weights, k=degree, s=len(points) * smoothing_px**2)
+    with warnings.catch_warnings():
+        # FITPACK warns when it cannot meet the smoothing target exactly and
+        # returns its closest approximation, which is what we want here.
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spline, _ = make_splprep(points.T, u=length, w=weights, k=degree, s=len(points) * smoothing_px**2)
     return spline, float(length[-1])
 
 
@@ -197,13 +213,26 @@ def centreline(
     path = pivot_path(segmentation.mask, pivot_px)
     if path is None or _cumulative_length(path)[-1] < 4 * width_px:
         return None
-    path, at_border = _extend_to_tip(path, contrast, width_px, params, segmentation, offset)
-    points = np.vstack([np.asarray(pivot_px, float), path])
-    spline, total = _spline(points, 1.0, fixed_ends=True)
+    points = np.vstack([pivot_px, _trim(path, width_px, params)])
+    spline, total = _spline(points, 1.0, fixed_ends=False)
     ridge = _onto_ridge(spline, total, contrast, width_px, params)
     if ridge is None:
         return None
-    points = np.vstack([np.asarray(pivot_px, float), ridge, path[-1]])
+    points = np.vstack([pivot_px, ridge])
+    spline, total = _spline(points, params.smoothing_px, fixed_ends=False)
+    tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
+    # Second pass: the first tip came from a straight extension past the
+    # trimmed fork; pull that stretch onto the ridge too and extend again from
+    # half a width before the tip, so a curled tip is followed.
+    points = np.vstack([pivot_px, ridge, tip])
     spline, total = _spline(points, params.smoothing_px, fixed_ends=True)
+    ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), contrast, width_px, params)
+    if ridge is None:
+        return None
+    spline, total = _spline(np.vstack([pivot_px, ridge]), params.smoothing_px, fixed_ends=False)
+    tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
+    u = np.arange(0.0, total, 0.5)
+    points = np.vstack([pivot_px, spline(u[1:]).T, tip])
+    spline, total = _spline(points, 0.05, fixed_ends=True)
     dense = spline(np.linspace(0.0, total, max(int(np.ceil(total / 0.5)), 2) + 1)).T
     return Centreline(points_px=dense + offset, tip_at_border=at_border)

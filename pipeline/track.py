@@ -224,8 +224,9 @@ def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> T
             "the whip against a contrasting background and that the calibration's pivot is right"
         )
     camera = context.camera
-    early = stations_m[: max(5, len(frames) // 10), -1, 0]
-    if np.nanmedian(early) < 0:
+    # Which side the whip starts on: any seen station of the first frames will do.
+    early = stations_m[: max(5, len(frames) // 10), 1:, 0]
+    if np.isfinite(early).any() and np.nanmedian(early) < 0:
         camera = camera.with_mirrored_x()
         stations_m = stations_m * np.array([-1.0, 1.0])
     frame_time_s = np.arange(len(frames)) / fps

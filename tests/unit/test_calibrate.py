@@ -126,7 +126,9 @@ def synthetic_setup():
     )
     views = {f"view{i:02d}.png": image for i, image in enumerate(images[:-1])}
     calibration = calibrate_camera(views, SYNTH_BOARD, plane_view=images[-1])
-    axes = world_axes_from_pose(plane_rotation, plane_translation, TRUTH_MATRIX, np.array(SYNTH_BOARD.pivot_board_m))
+    axes = world_axes_from_pose(
+        plane_rotation, plane_translation, TRUTH_MATRIX, np.array(SYNTH_BOARD.pivot_board_m)
+    )
     truth_plane = PlanePose(
         rotation=plane_rotation,
         translation_m=plane_translation,

@@ -1,0 +1,62 @@
+"""Segmentation on images made in the test."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.config import ConfigError, SegmentParams
+from pipeline.segment import SegmentError, background_model, contrast_image, segment_frame
+from tests.drawing import rod_image
+
+PARAMS = SegmentParams()
+PIVOT = np.array([20.0, 60.0])
+TIP = np.array([180.0, 60.0])
+
+
+def test_background_is_the_temporal_median(rng):
+    frames = [rng.integers(0, 255, (10, 12, 3), dtype=np.uint8) for _ in range(5)]
+    np.testing.assert_array_equal(
+        background_model(frames), np.median(np.stack(frames), axis=0).astype(np.uint8)
+    )
+    with pytest.raises(SegmentError, match="no frames"):
+        background_model([])
+
+
+def test_flicker_is_divided_out():
+    _, background = rod_image(np.array([PIVOT, TIP]))
+    brighter = np.clip(background.astype(float) * 1.05, 0, 255).astype(np.uint8)
+    assert contrast_image(brighter, background).max() <= 2
+
+
+def test_straight_rod_is_found_and_its_width_is_right(rng):
+    image, background = rod_image(np.array([PIVOT, TIP]), noise_sigma=2.0, rng=rng)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS)
+    assert seg is not None and not seg.touches_wide
+    mask = np.zeros(background.shape[:2], bool)
+    x0, y0 = seg.offset_px
+    mask[y0 : y0 + seg.mask.shape[0], x0 : x0 + seg.mask.shape[1]] = seg.mask
+    columns = mask[:, 40:160].sum(axis=0)
+    assert np.all((columns >= 4) & (columns <= 6))
+    assert mask[:, :15].sum() == 0 and mask[:, 185:].sum() == 0
+
+
+def test_wide_blob_is_cut_away_and_reported(rng):
+    image, background = rod_image(np.array([PIVOT, TIP]), noise_sigma=1.0, rng=rng)
+    cv2.rectangle(image, (120, 30), (150, 100), (60, 60, 60), -1)  # a pole in front of the rod
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS)
+    assert seg is not None and seg.touches_wide
+    x0, _ = seg.offset_px
+    assert x0 + np.flatnonzero(seg.mask.any(axis=0)).max() < 120  # the whip's component stops at the pole
+
+
+def test_no_whip_at_the_pivot_gives_none(rng):
+    image, background = rod_image(np.array([[100.0, 20.0], [180.0, 20.0]]), noise_sigma=1.0, rng=rng)
+    assert segment_frame(image, background, PIVOT, 5.0, PARAMS) is None
+    assert segment_frame(background, background, PIVOT, 5.0, PARAMS) is None
+
+
+def test_bad_parameters_are_named():
+    with pytest.raises(ConfigError, match="low_factor"):
+        SegmentParams(low_factor=0.0)

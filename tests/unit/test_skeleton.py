@@ -1,0 +1,76 @@
+"""Centrelines on rods drawn in the test: straight, arcs, with spurs, blur and noise."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pipeline.config import SegmentParams, SkeletonParams
+from pipeline.segment import segment_frame
+from pipeline.skeleton import centreline, pivot_path
+from tests.drawing import arc_nodes, distance_to_polyline, rod_image
+
+CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
+NOISY_CENTRE_TOL_PX = 0.35  # with sensor noise
+TIP_TOL_PX = 1.0  # the end of the centreline, along the rod
+PARAMS = SkeletonParams()
+
+
+def _line(image, background, pivot, width=5.0):
+    seg = segment_frame(image, background, pivot, width, SegmentParams())
+    assert seg is not None
+    return centreline(seg, pivot, width, PARAMS)
+
+
+def test_path_ignores_spurs():
+    mask = np.zeros((60, 120), bool)
+    mask[28:33, 10:110] = True
+    mask[10:30, 60:63] = True  # a spur sticking up from the middle
+    path = pivot_path(mask, np.array([10.0, 30.0]))
+    assert path[0][0] <= 12 and path[-1][0] >= 105
+    assert np.all(path[:, 1] >= 27)
+
+
+@settings(max_examples=15, deadline=None)
+@given(angle=st.floats(-0.6, 0.6), length=st.floats(100.0, 170.0))
+def test_straight_rod_centreline_and_tip(angle, length):
+    pivot = np.array([15.0, 100.0])
+    tip = pivot + length * np.array([np.cos(angle), np.sin(angle)])
+    image, background = rod_image(np.array([pivot, tip]), size=(200, 200))
+    line = _line(image, background, pivot)
+    distance = distance_to_polyline(line.points_px[5:-5], np.array([pivot - 100 * (tip - pivot), tip]))
+    assert distance.max() < CENTRE_TOL_PX
+    assert np.linalg.norm(line.points_px[-1] - tip) < TIP_TOL_PX
+    assert not line.tip_at_border
+
+
+@settings(max_examples=10, deadline=None)
+@given(radius=st.floats(90.0, 300.0), seed=st.integers(0, 1000))
+def test_noisy_arc_centreline(radius, seed):
+    rng = np.random.default_rng(seed)
+    centre = np.array([20.0, 100.0 + radius])
+    nodes = arc_nodes(centre, radius, -np.pi / 2, -np.pi / 2 + 150.0 / radius)
+    image, background = rod_image(nodes, size=(200, 200), noise_sigma=3.0, rng=rng)
+    line = _line(image, background, nodes[0])
+    interior = line.points_px[10:-10]
+    error = np.abs(np.linalg.norm(interior - centre, axis=1) - radius)
+    assert error.mean() < NOISY_CENTRE_TOL_PX / 2 and error.max() < 3 * NOISY_CENTRE_TOL_PX
+    assert np.linalg.norm(line.points_px[-1] - nodes[-1]) < 2 * TIP_TOL_PX
+
+
+def test_motion_blurred_rod_keeps_its_centre():
+    pivot, tip = np.array([15.0, 60.0]), np.array([175.0, 60.0])
+    image, background = rod_image(np.array([pivot, tip]))
+    blurred = cv2.blur(image, (1, 5))  # blur across the rod, symmetric about its centre
+    line = _line(blurred, background, pivot)
+    assert np.abs(line.points_px[10:-10, 1] - 60.0).max() < CENTRE_TOL_PX
+
+
+def test_rod_leaving_the_image_is_at_the_border():
+    pivot = np.array([15.0, 60.0])
+    image, background = rod_image(np.array([pivot, [260.0, 60.0]]))
+    line = _line(image, background, pivot)
+    assert line.tip_at_border
+    assert line.points_px[-1][0] > 196
