@@ -258,6 +258,63 @@ def _track(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _orders(text: str) -> tuple[int, ...]:
+    """``4,9,19`` or ``paper`` (Tab. 2's twelve orders)."""
+    from pipeline.config import PAPER_ORDERS
+
+    if text.strip().lower() == "paper":
+        return PAPER_ORDERS
+    try:
+        orders = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected orders such as 4,9,19 or 'paper', got {text!r}") from None
+    if not orders or any(not 1 <= order <= 199 for order in orders):
+        raise argparse.ArgumentTypeError(f"orders must be between 1 and 199, got {text!r}")
+    return orders
+
+
+def _add_fit(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "fit",
+        help="fit K_theta per PRBM order to tracked stations (grid + IPOPT)",
+        description="Fit K_theta by least squares over every valid tracked station from release to the end "
+        "of the window: the decade grid first, then IPOPT from its best point. Writes fits/N{N}.json "
+        "and sweep.csv (Tab. 2's equivalent) into the results folder.",
+    )
+    parser.add_argument("results", type=Path, help="results folder with tracks.parquet")
+    parser.add_argument(
+        "--orders", type=_orders, default=None, help="e.g. 4,9,19 or 'paper' (default 1,4,9,19)"
+    )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml ([whip], [simulation], [fit])")
+    parser.set_defaults(handler=_fit)
+
+
+def _print_fits(results) -> None:
+    print("order  K_theta     95% interval (log10)   K [N m/rad]  RMS [mm]  avg err %  status")
+    for r in sorted(results, key=lambda r: r.order):
+        low, high = r.interval_log10
+        print(
+            f"{r.order:>5}  {r.k_theta:<10.4g}  [{low:+.3f}, {high:+.3f}]       {r.k_n_m:<11.4g}  "
+            f"{1000 * r.rms_m:<8.2f}  {r.mean_average_percent:<9.2f}  {r.status}"
+        )
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from pipeline.runner import run_fit
+
+    outcome = run_fit(args.results, orders=args.orders, config_path=args.config, progress=_progress("fit"))
+    _print_fits(outcome.results)
+    print(f"sweep           {outcome.sweep_path}")
+    if outcome.failed:
+        print(
+            f"whip: error: IPOPT did not converge for order(s) {', '.join(map(str, outcome.failed))}; "
+            "their results are flagged (success = false), see fits/N*.json",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -271,6 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_calibrate(subparsers)
     _add_synth(subparsers)
     _add_track(subparsers)
+    _add_fit(subparsers)
     return parser
 
 

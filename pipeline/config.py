@@ -177,8 +177,9 @@ class SkeletonParams:
         Half-length of the cross profiles used to find the ridge.
     sample_step_px : float
         Spacing of the cross profiles along the whip.
-    smoothing_px : float
-        Expected scatter of centreline points; sets the spline's smoothing.
+    knot_spacing_widths : float
+        Knot spacing of the centreline's least-squares spline: smaller
+        follows tighter bends, larger averages more noise.
     """
 
     trim_widths: float = 1.5
@@ -186,7 +187,7 @@ class SkeletonParams:
     max_extension_widths: float = 5.0
     ridge_half_widths: float = 1.2
     sample_step_px: float = 2.0
-    smoothing_px: float = 0.3
+    knot_spacing_widths: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -212,6 +213,63 @@ class TrackParams:
     stations: StationParams = field(default_factory=StationParams)
 
 
+# ---------------------------------------------------------------- fitting
+
+PAPER_ORDERS = (1, 4, 9, 19, 29, 39, 49, 59, 69, 79, 89, 99)  # Tab. 2
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """How K_theta is fitted (NOTES.md 10).
+
+    Attributes
+    ----------
+    orders : tuple of int
+        PRBM orders to fit (``PAPER_ORDERS`` reproduces Tab. 2).
+    window_s : float
+        Observations from release to this time are fitted.
+    grid_log10 : tuple of float
+        Decade grid of log10 K_theta evaluated first (the paper's method and
+        Figs. 6-7); IPOPT refines from its best point.
+    lower_log10, upper_log10 : float
+        Bounds on log10 K_theta.
+    fit_damping : bool
+        Also fit the damping scale (bounds 0..damping_scale_max).
+    damping_scale_max : float
+    fit_release_offset : bool
+        Also fit a shift of the tracked release time, within +-max_release_offset_s.
+    max_release_offset_s : float
+    max_iter : int
+        IPOPT iteration limit.
+    tol : float
+        IPOPT convergence tolerance.
+    workers : int
+        Processes for an order sweep.
+    """
+
+    orders: tuple[int, ...] = (1, 4, 9, 19)
+    window_s: float = 1.0
+    grid_log10: tuple[float, ...] = (-7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0)
+    lower_log10: float = -8.0
+    upper_log10: float = 2.0
+    fit_damping: bool = False
+    damping_scale_max: float = 20.0
+    fit_release_offset: bool = False
+    max_release_offset_s: float = 0.01
+    max_iter: int = 50
+    tol: float = 1e-8
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.orders or any(not 1 <= order <= 199 for order in self.orders):
+            raise ConfigError(f"fit.orders: expected orders between 1 and 199, got {list(self.orders)}")
+        _check_positive("fit.window_s", self.window_s)
+        if not self.grid_log10:
+            raise ConfigError("fit.grid_log10: expected at least one grid value")
+        if self.max_iter < 1 or self.workers < 1:
+            raise ConfigError("fit.max_iter and fit.workers: expected positive integers")
+
+
 @dataclass(frozen=True)
 class Config:
     """The whole resolved configuration, one section per record."""
@@ -219,6 +277,7 @@ class Config:
     whip: WhipSpec = field(default_factory=WhipSpec)
     simulation: SimulationParams = field(default_factory=SimulationParams)
     track: TrackParams = field(default_factory=TrackParams)
+    fit: FitParams = field(default_factory=FitParams)
 
 
 def _type_matches(value: Any, annotation: Any) -> bool:
@@ -227,6 +286,9 @@ def _type_matches(value: Any, annotation: Any) -> bool:
         return value in get_args(annotation)
     if origin in (typing.Union, types.UnionType):
         return any(_type_matches(value, arg) for arg in get_args(annotation))
+    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
+        item = get_args(annotation)[0]
+        return isinstance(value, list | tuple) and all(_type_matches(v, item) for v in value)
     if origin is tuple:
         items = get_args(annotation)
         return (
@@ -272,6 +334,8 @@ def _coerce(value: Any, annotation: Any) -> Any:
     """TOML integers where floats are meant become floats; TOML arrays become tuples."""
     if annotation is float:
         return float(value)
+    if get_origin(annotation) is tuple and get_args(annotation)[-1] is Ellipsis:
+        return tuple(_coerce(v, get_args(annotation)[0]) for v in value)
     if get_origin(annotation) is tuple:
         return tuple(_coerce(v, a) for v, a in zip(value, get_args(annotation), strict=True))
     return value

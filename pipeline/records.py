@@ -143,3 +143,40 @@ class InitialState:
     def at_rest_horizontal(cls, n_links: int) -> InitialState:
         """Released from horizontal at rest (NOTES.md 6): all angles and rates zero."""
         return cls(np.zeros(n_links), np.zeros(n_links))
+
+
+@dataclass(frozen=True, eq=False)
+class ObservedStations:
+    """Tracked station positions after release: what the fit and the metrics compare with.
+
+    Attributes
+    ----------
+    t_s : (T,) float64
+        Seconds from release, strictly increasing, >= 0.
+    stations_m : (T, S, 2) float64
+        World positions, metres; NaN where the station was not validly seen.
+    station_s_m : (S,) float64
+        Arc length of each station, metres.
+    """
+
+    t_s: np.ndarray
+    stations_m: np.ndarray
+    station_s_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        t_s = frozen_array("t_s", self.t_s, (None,))
+        if t_s.size == 0 or t_s[0] < 0 or np.any(np.diff(t_s) <= 0):
+            raise RecordError("t_s: expected at least one time, strictly increasing from >= 0 s")
+        station_s_m = frozen_array("station_s_m", self.station_s_m, (None,))
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "station_s_m", station_s_m)
+        object.__setattr__(
+            self,
+            "stations_m",
+            frozen_array("stations_m", self.stations_m, (t_s.size, station_s_m.size, 2), allow_nan=True),
+        )
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(T, S) bool: stations with an observation."""
+        return np.all(np.isfinite(self.stations_m), axis=2)

@@ -18,12 +18,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from pipeline import __version__, report, storage, synthetic
 from pipeline.calibrate import CalibrationError, CalibrationParams, calibrate_camera
 from pipeline.camera import BoardSpec, CameraError, CameraModel, camera_from_json, camera_to_json
 from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
+from pipeline.fit import FitResult, build_problem, model_stations, sweep, window
 from pipeline.prbm import build_model
+from pipeline.records import ObservedStations
 from pipeline.reference import (
     ReferenceMotion,
     ReferenceParams,
@@ -35,7 +38,7 @@ from pipeline.reference import (
 )
 from pipeline.simulate import simulate
 from pipeline.synthetic import SceneParams
-from pipeline.track import Tracks, finish, prepare, summary, track_frame
+from pipeline.track import TrackError, Tracks, finish, prepare, summary, track_frame
 from pipeline.video import FrameReader, probe_video, write_video
 
 
@@ -464,8 +467,10 @@ def run_track(
     )
     reader = FrameReader(video)
     frames = []
+    previous = None
     for index, frame in enumerate(reader):
-        frames.append(track_frame(frame, context, params))
+        previous = track_frame(frame, context, params, previous)
+        frames.append(previous)
         if progress is not None:
             progress(index + 1, info.frame_count)
     warnings = []
@@ -493,3 +498,113 @@ def run_track(
     }
     storage.write_json(out_dir / "track.json", document)
     return TrackOutcome(out_dir / "tracks.parquet", numbers, tracks, tuple(warnings))
+
+
+# ---------------------------------------------------------------- fit
+
+
+def observations_from_tracks(table, length_m: float) -> ObservedStations:
+    """Valid stations from release on, as the record the fit and the metrics use."""
+    after = table[table.t_s >= 0]
+    if after.empty:
+        raise TrackError("the tracks have no frames after the release; re-track the video")
+    frames = np.sort(after.frame.unique())
+    stations = np.sort(after.station.unique())
+    positions = np.full((frames.size, stations.size, 2), np.nan)
+    row = np.searchsorted(frames, after.frame.to_numpy())
+    column = np.searchsorted(stations, after.station.to_numpy())
+    valid = after.valid.to_numpy(bool)
+    positions[row[valid], column[valid], 0] = after.x_m.to_numpy()[valid]
+    positions[row[valid], column[valid], 1] = after.y_m.to_numpy()[valid]
+    t_s = after.drop_duplicates("frame").sort_values("frame").t_s.to_numpy()
+    s_m = after.drop_duplicates("station").sort_values("station").s_m.to_numpy()
+    if not np.isclose(s_m[-1], length_m, rtol=1e-6):
+        raise TrackError(f"the tracks are for a whip of {s_m[-1]:g} m but the config says {length_m:g} m")
+    return ObservedStations(t_s=t_s, stations_m=positions, station_s_m=s_m)
+
+
+def read_tracks(results_dir: Path):
+    """The tracks table of a results folder, or a clear error naming the file."""
+    path = Path(results_dir) / "tracks.parquet"
+    if not path.is_file():
+        raise storage.StorageError(f"{path}: no tracks here; run whip track (or whip process) first")
+    return storage.read_table(path)
+
+
+def model_table(problem_t_s: np.ndarray, stations_m: np.ndarray, station_s_m: np.ndarray, order: int):
+    """Model stations at the observation times as a tidy table."""
+    n_t, n_s = stations_m.shape[:2]
+    return pd.DataFrame(
+        {
+            "order": order,
+            "t_s": np.repeat(problem_t_s, n_s),
+            "station": np.tile(np.arange(n_s), n_t),
+            "s_m": np.tile(station_s_m, n_t),
+            "x_m": stations_m[..., 0].ravel(),
+            "y_m": stations_m[..., 1].ravel(),
+        }
+    )
+
+
+def sweep_table(results: list[FitResult]) -> pd.DataFrame:
+    """Tab. 2's equivalent: one row per order."""
+    return pd.DataFrame(
+        [
+            {
+                "order": r.order,
+                "k_theta": r.k_theta,
+                "log10_k_theta": r.log10_k_theta,
+                "log10_k_theta_low95": r.interval_log10[0],
+                "log10_k_theta_high95": r.interval_log10[1],
+                "k_n_m_per_rad": r.k_n_m,
+                "damping_scale": r.damping_scale,
+                "release_offset_s": r.release_offset_s,
+                "sum_of_squares": r.sum_of_squares,
+                "average_error_percent": r.mean_average_percent,
+                "maximum_error_percent": r.max_maximum_percent,
+                "rms_m": r.rms_m,
+                "grid_best_log10_k_theta": r.grid_best_log10,
+                "status": r.status,
+                "success": r.success,
+                "iterations": r.iterations,
+                "wall_s": r.wall_s,
+            }
+            for r in sorted(results, key=lambda r: r.order)
+        ]
+    )
+
+
+@dataclass(frozen=True)
+class FitOutcome:
+    """What ``whip fit`` wrote."""
+
+    results: tuple[FitResult, ...]
+    sweep_path: Path
+    failed: tuple[int, ...]
+
+
+def run_fit(
+    results_dir: Path,
+    *,
+    orders: tuple[int, ...] | None = None,
+    config: Config | None = None,
+    config_path: Path | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
+) -> FitOutcome:
+    """Fit every order to the tracks in ``results_dir``; write fits/N{N}.json, model tables and sweep.csv."""
+    results_dir = Path(results_dir)
+    config = config if config is not None else load_config(config_path)
+    fit_params = config.fit if orders is None else replace(config.fit, orders=tuple(orders))
+    observations = observations_from_tracks(read_tracks(results_dir), config.whip.length_m)
+    results = sweep(config.whip, observations, config.simulation, fit_params, progress=progress)
+    window_obs = window(observations, fit_params.window_s)
+    for result in results:
+        storage.write_json(results_dir / "fits" / f"N{result.order}.json", result.to_json())
+        z = np.array([result.log10_k_theta, result.damping_scale, result.release_offset_s])
+        problem = build_problem(config.whip, result.order, window_obs, config.simulation)
+        table = model_table(window_obs.t_s, model_stations(problem, z), window_obs.station_s_m, result.order)
+        storage.write_table(results_dir / "fits" / f"N{result.order}.model.parquet", table)
+    sweep_path = results_dir / "sweep.csv"
+    storage.write_table(sweep_path, sweep_table(results))
+    failed = tuple(r.order for r in results if not r.success)
+    return FitOutcome(tuple(results), sweep_path, failed)

@@ -11,7 +11,7 @@ connected component that reaches the pivot is the whip.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -87,6 +87,8 @@ def segment_frame(
     pivot_px: np.ndarray,
     whip_width_px: float,
     params: SegmentParams,
+    *,
+    roi: tuple[int, int, int, int] | None = None,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -98,6 +100,9 @@ def segment_frame(
     whip_width_px : float
         Expected apparent diameter of the whip near the pivot, pixels.
     params : SegmentParams
+    roi : (x0, y0, x1, y1), optional
+        Search only this window (e.g. around the whip of the previous frame);
+        if the whip reaches the window's edge, the whole frame is searched.
 
     Returns
     -------
@@ -105,6 +110,43 @@ def segment_frame(
     """
     if frame.shape != background.shape:
         raise SegmentError(f"frame is {frame.shape}, background {background.shape}; sizes must match")
+    height, width = frame.shape[:2]
+    if roi is not None:
+        x0, y0, x1, y1 = roi
+        found = _segment(
+            frame[y0:y1, x0:x1],
+            background[y0:y1, x0:x1],
+            np.subtract(pivot_px, (x0, y0)),
+            whip_width_px,
+            params,
+        )
+        if found is not None:
+            edges = _touched_edges(found, (x1 - x0, y1 - y0))
+            inner = [x0 > 0, y0 > 0, x1 < width, y1 < height]
+            if not any(touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)):
+                return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
+    return _segment(frame, background, pivot_px, whip_width_px, params)
+
+
+def _touched_edges(found: Segmentation, size: tuple[int, int]) -> list[bool]:
+    """Whether the mask reaches the left, top, right and bottom edges of the searched window."""
+    rows, columns = np.nonzero(found.mask)
+    left, top = found.offset_px
+    return [
+        left + columns.min() <= 1,
+        top + rows.min() <= 1,
+        left + columns.max() >= size[0] - 2,
+        top + rows.max() >= size[1] - 2,
+    ]
+
+
+def _segment(
+    frame: np.ndarray,
+    background: np.ndarray,
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    params: SegmentParams,
+) -> Segmentation | None:
     contrast = contrast_image(frame, background)
     noise = float(np.median(contrast[::4, ::4]))
     low = max(params.min_contrast, params.low_factor * noise)

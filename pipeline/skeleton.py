@@ -10,12 +10,11 @@ fraction of a pixel.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.interpolate import make_splprep
+from scipy.interpolate import make_lsq_spline
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
@@ -148,25 +147,37 @@ def _extend_to_tip(
     return end, at_border
 
 
-def _spline(points: np.ndarray, smoothing_px: float, fixed_ends: bool):
-    """Smoothing spline through ``points`` parameterised by arc length; returns (spline, length).
+def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
+    """Least-squares cubic spline through ``points`` with knots every ``spacing_px`` of arc length.
 
-    The first point (the pivot) is held; the last too when ``fixed_ends``.
+    Fixed knots make this one linear solve (FITPACK's smoothing splines
+    search for knots and cost ten times more). The first point (the pivot)
+    is held; the last too when ``fixed_ends``.
+
+    Returns
+    -------
+    curve : callable
+        ``curve(u, nu=0)`` -> (2,) or (2, M) points (or derivatives) at arc lengths ``u``.
+    total : float
+        Arc length of the data polyline, pixels.
     """
     length = _cumulative_length(points)
     unique = np.r_[True, np.diff(length) > 1e-6]
     points, length = points[unique], length[unique]
+    total = float(length[-1])
     weights = np.ones(len(points))
     weights[0] = 100.0  # the pivot
     if fixed_ends:
         weights[-1] = 100.0
-    degree = min(3, len(points) - 1)
-    with warnings.catch_warnings():
-        # FITPACK warns when it cannot meet the smoothing target exactly and
-        # returns its closest approximation, which is what we want here.
-        warnings.simplefilter("ignore", RuntimeWarning)
-        spline, _ = make_splprep(points.T, u=length, w=weights, k=degree, s=len(points) * smoothing_px**2)
-    return spline, float(length[-1])
+    degree = 3 if len(points) >= 8 else 1
+    inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    knots = np.r_[[0.0] * (degree + 1), inner, [total] * (degree + 1)]
+    try:
+        spline = make_lsq_spline(length, points, knots, k=degree, w=weights)
+    except (ValueError, np.linalg.LinAlgError):
+        knots = np.r_[[0.0] * (degree + 1), [total] * (degree + 1)]
+        spline = make_lsq_spline(length, points, knots, k=degree, w=weights)
+    return (lambda u, nu=0: spline(u, nu).T), total
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
@@ -214,25 +225,27 @@ def centreline(
     if path is None or _cumulative_length(path)[-1] < 4 * width_px:
         return None
     points = np.vstack([pivot_px, _trim(path, width_px, params)])
-    spline, total = _spline(points, 1.0, fixed_ends=False)
+    spline, total = _spline(points, 2.0 * params.knot_spacing_widths * width_px, fixed_ends=False)
     ridge = _onto_ridge(spline, total, contrast, width_px, params)
     if ridge is None:
         return None
     points = np.vstack([pivot_px, ridge])
-    spline, total = _spline(points, params.smoothing_px, fixed_ends=False)
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=False)
     tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
     # Second pass: the first tip came from a straight extension past the
     # trimmed fork; pull that stretch onto the ridge too and extend again from
     # half a width before the tip, so a curled tip is followed.
     points = np.vstack([pivot_px, ridge, tip])
-    spline, total = _spline(points, params.smoothing_px, fixed_ends=True)
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
     ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), contrast, width_px, params)
     if ridge is None:
         return None
-    spline, total = _spline(np.vstack([pivot_px, ridge]), params.smoothing_px, fixed_ends=False)
+    spline, total = _spline(
+        np.vstack([pivot_px, ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
+    )
     tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
     u = np.arange(0.0, total, 0.5)
     points = np.vstack([pivot_px, spline(u[1:]).T, tip])
-    spline, total = _spline(points, 0.05, fixed_ends=True)
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
     dense = spline(np.linspace(0.0, total, max(int(np.ceil(total / 0.5)), 2) + 1)).T
     return Centreline(points_px=dense + offset, tip_at_border=at_border)

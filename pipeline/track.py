@@ -151,12 +151,38 @@ def _find_pivot(
     return best.mean(axis=0)
 
 
-def track_frame(frame: np.ndarray, context: TrackContext, params: TrackParams) -> FrameTrack:
-    """The 11 stations of the whip in one frame."""
+def search_window(previous: FrameTrack | None, context: TrackContext) -> tuple[int, int, int, int] | None:
+    """Where to look for the whip given the previous frame: its stations' box grown by a quarter of L.
+
+    None (search the whole frame) when the previous frame did not see the whip.
+    """
+    if previous is None or previous.quality == QUALITY_NOT_FOUND:
+        return None
+    points = np.vstack([previous.stations_px, context.pivot_px])
+    points = points[np.all(np.isfinite(points), axis=1)]
+    margin = 0.25 * context.spec.length_m / context.whip_width_px * 2.0 * context.spec.radius_m
+    margin = max(margin, 8.0 * context.whip_width_px)
+    width, height = context.background.shape[1], context.background.shape[0]
+    low = np.floor(points.min(axis=0) - margin).astype(int)
+    high = np.ceil(points.max(axis=0) + margin).astype(int)
+    return (max(0, low[0]), max(0, low[1]), min(width, high[0]), min(height, high[1]))
+
+
+def track_frame(
+    frame: np.ndarray, context: TrackContext, params: TrackParams, previous: FrameTrack | None = None
+) -> FrameTrack:
+    """The 11 stations of the whip in one frame (searching near ``previous`` first, if given)."""
     station_s_m = default_station_s_m(context.spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
     not_found = FrameTrack(missing, missing, float("nan"), QUALITY_NOT_FOUND)
-    seg = segment_frame(frame, context.background, context.pivot_px, context.whip_width_px, params.segment)
+    seg = segment_frame(
+        frame,
+        context.background,
+        context.pivot_px,
+        context.whip_width_px,
+        params.segment,
+        roi=search_window(previous, context),
+    )
     if seg is None:
         return not_found
     line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton)

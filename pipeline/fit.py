@@ -1,0 +1,364 @@
+"""Fit K_theta (and optionally the damping scale and a release offset) with IPOPT.
+
+The objective is the least-squares distance between the model's stations and
+the observed ones over every valid station of every frame from release to
+the end of the window, in units of the whip length:
+
+    f(z) = 1/(2 n) * sum_{t,k valid} |p_model,k(t; z) - p_obs,k(t)|^2 / L^2
+
+with z = [log10 K_theta, damping scale, release offset]. The objective is
+flat towards small K_theta (the whip then moves as a free chain) and has
+local minima, so the decade grid of the paper is evaluated first and IPOPT
+(through CasADi, with exact gradients from CVODES sensitivities and a
+limited-memory Hessian) refines from its best point. Both are reported.
+
+A 95 % interval for log10 K_theta comes from the Gauss-Newton curvature
+J^T J of the residuals and their variance. Residuals are correlated in time,
+so it is a lower bound on the true uncertainty; it says how sharply the data
+pin K_theta down, not how right the model is.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+
+import casadi as ca
+import numpy as np
+
+from pipeline.config import FitParams, SimulationParams, WhipSpec
+from pipeline.errors import PipelineError
+from pipeline.metrics import relative_error_percent, summarise
+from pipeline.prbm import build_model, spring_stiffness_n_m
+from pipeline.records import ObservedStations
+from pipeline.simulate import initial_state_vector, make_simulator
+
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+Z95 = 1.959963984540054
+
+
+class FitError(PipelineError):
+    """The fit could not be set up, or the solver failed."""
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """The objective at one point of the decade grid (damping scale 1, no offset)."""
+
+    log10_k_theta: float
+    objective: float
+    rms_m: float
+    mean_average_percent: float
+    station_mean_percent: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One order's fit. Lengths in metres, K in N m/rad."""
+
+    order: int
+    k_theta: float
+    log10_k_theta: float
+    interval_log10: tuple[float, float]
+    k_n_m: float
+    damping_scale: float
+    release_offset_s: float
+    objective: float
+    rms_m: float
+    mean_average_percent: float
+    max_maximum_percent: float
+    sum_of_squares: float
+    stations_used: int
+    frames_used: int
+    status: str
+    success: bool
+    iterations: int
+    wall_s: float
+    grid_best_log10: float
+    grid: tuple[GridPoint, ...] = field(default=())
+
+    def to_json(self) -> dict:
+        """Plain data for ``fits/N{N}.json``."""
+        return asdict(self)
+
+
+def window(observations: ObservedStations, window_s: float) -> ObservedStations:
+    """Observations with 0 < t <= window_s (t = 0 is the known initial state, not data)."""
+    keep = (observations.t_s > 0) & (observations.t_s <= window_s + 1e-9)
+    if keep.sum() < 2:
+        raise FitError(f"fewer than 2 tracked frames between release and {window_s:g} s; nothing to fit")
+    return ObservedStations(observations.t_s[keep], observations.stations_m[keep], observations.station_s_m)
+
+
+@dataclass(frozen=True, eq=False)
+class FitProblem:
+    """The CasADi functions of one order's fit.
+
+    Attributes
+    ----------
+    positions : casadi.Function
+        z (3) -> model stations (2S, T).
+    residuals : casadi.Function
+        z -> masked residuals / L, flattened (2 S T).
+    objective : casadi.Function
+        z -> f(z).
+    """
+
+    order: int
+    spec: WhipSpec
+    observations: ObservedStations
+    positions: ca.Function
+    residuals: ca.Function
+    objective: ca.Function
+    valid_count: int
+
+
+def build_problem(
+    spec: WhipSpec, order: int, observations: ObservedStations, simulation: SimulationParams
+) -> FitProblem:
+    """Set up the model, integrator and objective for one order."""
+    valid = observations.valid
+    count = int(valid.sum())
+    if count == 0:
+        raise FitError("no valid station observations in the fit window; check the tracking quality")
+    model = build_model(spec, order, damping=simulation.damping, station_s_m=observations.station_s_m)
+    simulator = make_simulator(model, observations.t_s, simulation)
+    x0 = initial_state_vector(model, None)
+    z = ca.MX.sym("z", 3)
+    states = simulator.integrator(x0=x0, p=ca.vertcat(z[0], z[1]))["xf"]
+    n_times = observations.t_s.size
+    positions = model.stations.map(n_times)(states) + z[2] * _station_velocity(model).map(n_times)(states)
+    # (T, S, 2) -> (2S, T), matching the interleaved x, y of model.stations.
+    observed = np.nan_to_num(observations.stations_m.reshape(n_times, -1).T)
+    mask = np.repeat(valid, 2, axis=1).T.astype(float)
+    residual = ca.vec((positions - observed) * mask) / spec.length_m
+    objective = 0.5 * ca.sumsqr(residual) / count
+    return FitProblem(
+        order=order,
+        spec=spec,
+        observations=observations,
+        positions=ca.Function("positions", [z], [positions]),
+        residuals=ca.Function("residuals", [z], [residual]),
+        objective=ca.Function("objective", [z], [objective]),
+        valid_count=count,
+    )
+
+
+def _station_velocity(model) -> ca.Function:
+    """State -> station velocities (2S): the stations' Jacobian times the link rates."""
+    x = ca.SX.sym("x", 2 * model.n_links)
+    direction = ca.vertcat(x[model.n_links :], ca.SX.zeros(model.n_links))
+    return ca.Function("station_velocity", [x], [ca.jtimes(model.stations(x), x, direction)])
+
+
+def model_stations(problem: FitProblem, z: np.ndarray) -> np.ndarray:
+    """Model station positions at the observation times, (T, S, 2) metres."""
+    flat = np.asarray(problem.positions(z)).T
+    return flat.reshape(flat.shape[0], -1, 2)
+
+
+def _grid_point(problem: FitProblem, log10_k: float) -> GridPoint:
+    z = np.array([log10_k, 1.0, 0.0])
+    errors = relative_error_percent(
+        model_stations(problem, z), problem.observations.stations_m, problem.spec.length_m
+    )
+    summary = summarise(errors, problem.observations.t_s, problem.spec.length_m)
+    # f = 1/(2n) sum |d|^2 / L^2 over valid stations, from the same simulation as the errors.
+    seen = np.isfinite(errors)
+    objective = 0.5 * float(np.sum((errors[seen] / 100.0) ** 2)) / problem.valid_count
+    with np.errstate(invalid="ignore"):
+        station_mean = np.nanmean(np.where(np.isfinite(errors), errors, np.nan), axis=0)
+    return GridPoint(
+        log10_k_theta=float(log10_k),
+        objective=objective,
+        rms_m=summary.rms_m,
+        mean_average_percent=summary.mean_average_percent,
+        station_mean_percent=tuple(float(v) for v in station_mean),
+    )
+
+
+def _free_indices(params: FitParams) -> list[int]:
+    """Indices of z that are fitted: log10 K_theta always, then damping scale and offset if asked."""
+    return [0] + [1] * params.fit_damping + [2] * params.fit_release_offset
+
+
+def _bounds(params: FitParams, problem: FitProblem) -> tuple[np.ndarray, np.ndarray]:
+    lower = [params.lower_log10, 1.0, 0.0]
+    upper = [params.upper_log10, 1.0, 0.0]
+    if params.fit_damping:
+        lower[1], upper[1] = 0.0, params.damping_scale_max
+    if params.fit_release_offset:
+        lower[2], upper[2] = -params.max_release_offset_s, params.max_release_offset_s
+    return np.array(lower), np.array(upper)
+
+
+def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[np.ndarray, dict]:
+    """IPOPT from ``start_log10``; returns the solution z and the solver's stats.
+
+    The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
+    the residual Jacobian J, which CVODES gives by forward sensitivities in
+    the 3 directions of z: far cheaper than an adjoint gradient plus a
+    quasi-Newton Hessian for a problem this small.
+    """
+    z = ca.MX.sym("z", 3)
+    empty = ca.MX.sym("p", 0, 1)
+    residual = problem.residuals(z)
+    # Forward sensitivities only in the directions being fitted (fixed ones have zero columns).
+    free = _free_indices(params)
+    seeds = np.zeros((3, len(free)))
+    seeds[free, range(len(free))] = 1.0
+    jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
+    scale = 1.0 / problem.valid_count
+    objective = 0.5 * scale * ca.sumsqr(residual)
+    gradient = scale * jacobian.T @ residual
+    lam_f = ca.MX.sym("lam_f")
+    lam_g = ca.MX.sym("lam_g", 0, 1)
+    hessian = ca.triu(lam_f * scale * jacobian.T @ jacobian)
+    solver = ca.nlpsol(
+        "fit",
+        "ipopt",
+        {"x": z, "f": problem.objective(z)},
+        {
+            "grad_f": ca.Function("grad_f", [z, empty], [objective, gradient]),
+            "hess_lag": ca.Function("hess_lag", [z, empty, lam_f, lam_g], [hessian]),
+            "ipopt": {"max_iter": params.max_iter, "tol": params.tol, "print_level": 0, "sb": "yes"},
+            "print_time": False,
+            "error_on_fail": False,
+        },
+    )
+    lower, upper = _bounds(params, problem)
+    start = np.clip(np.array([start_log10, 1.0, 0.0]), np.minimum(lower, upper), np.maximum(lower, upper))
+    try:
+        solution = solver(x0=start, lbx=lower, ubx=upper)
+    except RuntimeError as error:
+        raise FitError(f"{problem.order}R: IPOPT could not run ({_first_line(error)})") from error
+    return np.asarray(solution["x"]).ravel(), solver.stats()
+
+
+def _first_line(error: Exception) -> str:
+    return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
+
+
+def interval_log10(problem: FitProblem, z: np.ndarray, free: int) -> tuple[float, float]:
+    """95 % Gauss-Newton interval of log10 K_theta at ``z`` (see the module docstring)."""
+    z_sym = ca.MX.sym("z", 3)
+    jacobian = ca.Function("J", [z_sym], [ca.jacobian(problem.residuals(z_sym), z_sym)])
+    matrix = np.asarray(jacobian(z))
+    residual = np.asarray(problem.residuals(z)).ravel()
+    dof = max(2 * problem.valid_count - free, 1)
+    variance = float(residual @ residual) / dof
+    columns = [0, *[i for i in (1, 2) if np.any(matrix[:, i])][: free - 1]]
+    normal = matrix[:, columns].T @ matrix[:, columns]
+    try:
+        covariance = variance * np.linalg.inv(normal)
+    except np.linalg.LinAlgError:
+        return (float("-inf"), float("inf"))
+    half = Z95 * math.sqrt(max(covariance[0, 0], 0.0))
+    return (float(z[0] - half), float(z[0] + half))
+
+
+def fit_order(
+    spec: WhipSpec,
+    order: int,
+    observations: ObservedStations,
+    simulation: SimulationParams,
+    params: FitParams,
+    *,
+    strict: bool = True,
+) -> FitResult:
+    """Grid + IPOPT fit of one order to the observations in the window.
+
+    Raises
+    ------
+    FitError
+        When IPOPT fails or does not converge and ``strict`` (otherwise the
+        result is returned with ``success`` False and the solver's status).
+    """
+    started = time.perf_counter()
+    problem = build_problem(spec, order, window(observations, params.window_s), simulation)
+    grid = tuple(_grid_point(problem, value) for value in params.grid_log10)
+    finite = [point for point in grid if math.isfinite(point.objective)]
+    if not finite:
+        raise FitError(f"{order}R: the model could not be simulated at any grid point")
+    best = min(finite, key=lambda point: point.objective)
+    z, stats = refine(problem, best.log10_k_theta, params)
+    status = str(stats.get("return_status", "unknown"))
+    success = bool(stats.get("success", False)) and status in SUCCESS_STATUSES
+    if not success and strict:
+        raise FitError(
+            f"{order}R: IPOPT did not converge ({status}); try a wider window, other bounds "
+            "or more iterations (fit.max_iter)"
+        )
+    errors = relative_error_percent(
+        model_stations(problem, z), problem.observations.stations_m, spec.length_m
+    )
+    summary = summarise(errors, problem.observations.t_s, spec.length_m)
+    free = 1 + int(params.fit_damping) + int(params.fit_release_offset)
+    return FitResult(
+        order=order,
+        k_theta=float(10.0 ** z[0]),
+        log10_k_theta=float(z[0]),
+        interval_log10=interval_log10(problem, z, free),
+        k_n_m=float(spring_stiffness_n_m(spec, order, float(10.0 ** z[0]))),
+        damping_scale=float(z[1]),
+        release_offset_s=float(z[2]),
+        objective=float(problem.objective(z)),
+        rms_m=summary.rms_m,
+        mean_average_percent=summary.mean_average_percent,
+        max_maximum_percent=summary.max_maximum_percent,
+        sum_of_squares=summary.sum_of_squares,
+        stations_used=summary.stations_used,
+        frames_used=summary.frames_used,
+        status=status,
+        success=success,
+        iterations=int(stats.get("iter_count", -1)),
+        wall_s=time.perf_counter() - started,
+        grid_best_log10=best.log10_k_theta,
+        grid=grid,
+    )
+
+
+def _fit_in_worker(arguments) -> FitResult:
+    spec, order, observations, simulation, params = arguments
+    return fit_order(spec, order, observations, simulation, params, strict=False)
+
+
+def sweep(
+    spec: WhipSpec,
+    observations: ObservedStations,
+    simulation: SimulationParams,
+    params: FitParams,
+    *,
+    progress=None,
+) -> list[FitResult]:
+    """Fit every order of ``params.orders``, in parallel processes; failures are flagged, not raised.
+
+    CasADi objects are built inside each worker (they do not pickle).
+    """
+    tasks = [(spec, order, observations, simulation, params) for order in params.orders]
+    if params.workers == 1 or len(tasks) == 1:
+        results = []
+        for index, task in enumerate(tasks):
+            results.append(_fit_in_worker(task))
+            if progress is not None:
+                progress(index + 1, len(tasks))
+        return results
+    # Largest orders first, so the slowest fits do not start last.
+    order_of = sorted(range(len(tasks)), key=lambda i: -tasks[i][1])
+    results: list[FitResult | None] = [None] * len(tasks)
+    with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(_fit_in_worker, tasks[i]): i for i in order_of}
+        for done, future in enumerate(_as_completed(futures), start=1):
+            results[futures[future]] = future.result()
+            if progress is not None:
+                progress(done, len(tasks))
+    return [result for result in results if result is not None]
+
+
+def _as_completed(futures):
+    from concurrent.futures import as_completed
+
+    return as_completed(futures)
