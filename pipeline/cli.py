@@ -315,6 +315,57 @@ def _fit(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_report(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "report",
+        help="rebuild the error tables, figures and report from saved results",
+        description="Rebuild errors.csv, sweep.csv, figures/*.png, report.md and report.html from the saved "
+        "tracks and fits alone: no video decoding, no IPOPT unless --refit.",
+    )
+    parser.add_argument("results", type=Path, help="results folder (results/<video-stem>)")
+    parser.add_argument("--refit", action="store_true", help="re-run the fits first")
+    parser.add_argument(
+        "--recording", action="store_true", help="also rebuild recording.rrd (needs the video)"
+    )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml")
+    parser.set_defaults(handler=_report)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from pipeline.runner import run_report
+
+    outcome = run_report(args.results, refit=args.refit, recording=args.recording, config_path=args.config)
+    print(f"errors          {outcome.errors}")
+    print(f"figures         {len(outcome.figures)} in {outcome.markdown.parent / 'figures'}")
+    if outcome.recording is not None:
+        print(f"recording       {outcome.recording}")
+    print(f"report          {outcome.html}")
+    return EXIT_OK
+
+
+def _add_view(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "view",
+        help="open a results folder's recording in the rerun viewer",
+        description="Open results/<stem>/recording.rrd in the rerun viewer; without a display, say how to "
+        "view it in a browser or elsewhere.",
+    )
+    parser.add_argument("results", type=Path, help="results folder or a .rrd file")
+    parser.set_defaults(handler=_view)
+
+
+def _view(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from pipeline.runner import view_command
+
+    command, message = view_command(args.results)
+    print(message)
+    if command is not None:
+        subprocess.Popen(command)  # the viewer runs on after we exit
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -329,6 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_synth(subparsers)
     _add_track(subparsers)
     _add_fit(subparsers)
+    _add_report(subparsers)
+    _add_view(subparsers)
     return parser
 
 
@@ -336,9 +389,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``whip`` command; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.debug else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
-    )
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.debug:  # our own debug output only, not every library's
+        log.setLevel(logging.DEBUG)
     try:
         return args.handler(args)
     except PipelineError as error:

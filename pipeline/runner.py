@@ -8,8 +8,10 @@ pure stages over them, writes results atomically through
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
+import sys
 import time
 import tomllib
 from collections.abc import Callable
@@ -606,5 +608,178 @@ def run_fit(
         storage.write_table(results_dir / "fits" / f"N{result.order}.model.parquet", table)
     sweep_path = results_dir / "sweep.csv"
     storage.write_table(sweep_path, sweep_table(results))
+    # Which fits belong to this run: a report never mixes in older fits of other orders.
+    storage.write_json(
+        results_dir / "fits" / "index.json",
+        {
+            "orders": [r.order for r in results],
+            "fit": asdict(fit_params),
+            "simulation": asdict(config.simulation),
+        },
+    )
     failed = tuple(r.order for r in results if not r.success)
     return FitOutcome(tuple(results), sweep_path, failed)
+
+
+# ---------------------------------------------------------------- report and recording
+
+
+def read_json(path: Path, what: str) -> dict:
+    """A JSON results file, or a clear error naming it and what makes it."""
+    path = Path(path)
+    if not path.is_file():
+        raise storage.StorageError(f"{path}: missing; {what}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise storage.StorageError(f"{path}: not valid JSON ({error}); {what}") from error
+
+
+def load_fits(results_dir: Path) -> tuple[list[dict], dict[int, pd.DataFrame]]:
+    """The latest fit run's fits/N*.json and model tables (as listed in fits/index.json)."""
+    fits_dir = Path(results_dir) / "fits"
+    fits, models = [], {}
+    if not (fits_dir / "index.json").is_file():
+        return fits, models
+    for order in read_json(fits_dir / "index.json", "re-run whip fit")["orders"]:
+        fit = read_json(fits_dir / f"N{order}.json", "re-run whip fit")
+        model_path = fits_dir / f"N{order}.model.parquet"
+        if not model_path.is_file():
+            raise storage.StorageError(f"{model_path}: missing; re-run whip fit")
+        fits.append(fit)
+        models[int(order)] = storage.read_table(model_path)
+    return fits, models
+
+
+def truth_beside(video_path: str | None) -> pd.DataFrame | None:
+    """The synthetic truth table next to the video, if there is one."""
+    if not video_path:
+        return None
+    truth = Path(video_path).with_suffix(".truth.parquet")
+    return storage.read_table(truth) if truth.is_file() else None
+
+
+@dataclass(frozen=True)
+class ReportOutcome:
+    """What ``whip report`` wrote."""
+
+    markdown: Path
+    html: Path
+    figures: tuple[Path, ...]
+    errors: Path
+    recording: Path | None
+
+
+def report_inputs(results_dir: Path, config: Config) -> report.ReportInputs:
+    """Everything the report needs, read from the results folder (no video decoding)."""
+    results_dir = Path(results_dir)
+    tracks = read_tracks(results_dir)
+    track_info = read_json(results_dir / "track.json", "re-run whip track")
+    camera = read_json(results_dir / "camera.json", "re-run whip track")
+    fits, models = load_fits(results_dir)
+    video_path = track_info.get("video", {}).get("path")
+    return report.ReportInputs(
+        name=Path(video_path).stem if video_path else results_dir.name,
+        tracks=tracks,
+        track_info=track_info,
+        camera=camera,
+        fits=fits,
+        models=models,
+        truth=truth_beside(track_info.get("video", {}).get("path")),
+        length_m=config.whip.length_m,
+    )
+
+
+def run_report(
+    results_dir: Path,
+    *,
+    refit: bool = False,
+    recording: bool = False,
+    config_path: Path | None = None,
+) -> ReportOutcome:
+    """Rebuild errors.csv, sweep.csv, figures/, report.md and report.html from the saved results."""
+    results_dir = Path(results_dir)
+    config = load_config(config_path)
+    if refit:
+        run_fit(results_dir, config=config)
+    inputs = report_inputs(results_dir, config)
+    built = report.build_report(inputs)
+    figures = []
+    for name, data in built.figures.items():
+        storage.write_bytes(results_dir / "figures" / name, data)
+        figures.append(results_dir / "figures" / name)
+    storage.write_table(results_dir / "errors.csv", built.errors)
+    storage.write_table(results_dir / "sweep.csv", built.sweep)
+    storage.write_bytes(results_dir / "report.md", built.markdown.encode())
+    storage.write_bytes(results_dir / "report.html", built.html.encode())
+    recording_path = None
+    if recording:
+        recording_path = run_recording(
+            results_dir, inputs=inputs, errors=built.errors, markdown=built.markdown
+        )
+    return ReportOutcome(
+        markdown=results_dir / "report.md",
+        html=results_dir / "report.html",
+        figures=tuple(figures),
+        errors=results_dir / "errors.csv",
+        recording=recording_path,
+    )
+
+
+def playable_video(video: Path, results_dir: Path) -> Path:
+    """The video itself if rerun can play it (H.264 in MP4), else an H.264 copy in the results folder."""
+    info = probe_video(video)
+    if info.codec == "h264" and video.suffix.lower() == ".mp4":
+        return video
+    copy = Path(results_dir) / "video.mp4"
+    with storage.atomic_path(copy) as temporary:
+        write_video(temporary, FrameReader(video), info.fps)
+    return copy
+
+
+def run_recording(
+    results_dir: Path, *, inputs: report.ReportInputs, errors: pd.DataFrame, markdown: str
+) -> Path:
+    """Write recording.rrd: video, tracked stations, fitted models, errors and the report."""
+    from pipeline.rerun_log import RecordingInputs, write_recording
+
+    results_dir = Path(results_dir)
+    video = Path(str(inputs.track_info.get("video", {}).get("path", "")))
+    if not video.is_file():
+        raise storage.StorageError(
+            f"{video}: the tracked video is not there any more; the recording needs it"
+        )
+    camera = load_camera(results_dir / "camera.json")
+    path = results_dir / "recording.rrd"
+    with storage.atomic_path(path) as temporary:
+        write_recording(
+            RecordingInputs(
+                video=playable_video(video, results_dir),
+                tracks=inputs.tracks,
+                camera=camera,
+                models=inputs.models,
+                errors=errors,
+                report_markdown=markdown,
+            ),
+            temporary,
+        )
+    return path
+
+
+def view_command(results_dir: Path) -> tuple[list[str] | None, str]:
+    """How to open the recording: a command to run, or (None, instructions) when there is no display."""
+    path = Path(results_dir)
+    path = path if path.suffix == ".rrd" else path / "recording.rrd"
+    if not path.is_file():
+        raise storage.StorageError(
+            f"{path}: no recording; make one with whip process or whip report --recording"
+        )
+    has_display = (
+        bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or platform.system() != "Linux"
+    )
+    if not has_display:
+        return None, (
+            f"no display here. To view {path}: run  rerun --web-viewer {path}  and open the URL it prints, "
+            f"or copy the file to a machine with a display and run  rerun {path.name}"
+        )
+    return [sys.executable, "-m", "rerun", str(path)], f"opening {path} in the rerun viewer"

@@ -19,7 +19,7 @@ K_TRUE = 0.05
 
 @pytest.fixture
 def results_dir(tmp_path, spec):
-    """A results folder whose tracks are a 4R motion (K_theta = 0.05) seen at 100 fps from 5 frames before release."""
+    """Tracks of a 4R motion (K_theta = 0.05) at 100 fps, from 5 frames before release."""
     t_s = (np.arange(-5, 61)) / 100.0
     after = simulate(build_model(spec, 4), K_TRUE, t_s[t_s > 0]).stations_m
     stations = np.concatenate(
