@@ -366,6 +366,66 @@ def _view(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_process(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "process",
+        help="the whole job: calibrate, track, fit, report, recording (cached)",
+        description="Process a video end to end: calibrate (if given a folder of views), track the 11 "
+        "stations, fit K_theta for each order (grid + IPOPT), write the report and the rerun recording. "
+        "Each stage is cached by the hashes of its inputs, so a re-run does only what changed. "
+        "With no VIDEO, processes the bundled sample (videos/sample.mp4 with calibration/sample).",
+    )
+    parser.add_argument("video", type=Path, nargs="?", default=None, help="video file (default: the sample)")
+    parser.add_argument("--calibration", type=Path, default=None, help="calibration folder or camera.json")
+    parser.add_argument(
+        "--orders", type=_orders, default=None, help="e.g. 4,9,19 or 'paper' (default 1,4,9,19)"
+    )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml (every option of every stage)")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="results root (default results/)")
+    parser.add_argument("--no-recording", action="store_true", help="skip the rerun recording")
+    parser.set_defaults(handler=_process)
+
+
+def _process(args: argparse.Namespace) -> int:
+    from pipeline.runner import ProcessJob, run_process
+
+    outcome = run_process(
+        ProcessJob(
+            video=args.video,
+            calibration=args.calibration,
+            orders=args.orders,
+            config_path=args.config,
+            out=args.out,
+            recording=not args.no_recording,
+        ),
+        progress_for=_progress,
+    )
+    for warning in outcome.warnings:
+        log.warning(warning)
+    cached = [stage for stage, hit in outcome.cache_hits.items() if hit]
+    print(f"results         {outcome.results_dir}" + (f" (cached: {', '.join(cached)})" if cached else ""))
+    _print_fits([_FitRow(**fit) for fit in outcome.fits])
+    if outcome.recording is not None:
+        print(f"recording       {outcome.recording}  (open it with: whip view {outcome.results_dir})")
+    print(f"manifest        {outcome.manifest}")
+    print(f"report          {outcome.report}")
+    if outcome.failed_orders:
+        print(
+            f"whip: error: IPOPT did not converge for order(s) {', '.join(map(str, outcome.failed_orders))}; "
+            "they are flagged in the report; see fits/N*.json",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    return EXIT_OK
+
+
+class _FitRow:
+    """A saved fit (fits/N*.json) with attribute access, for printing."""
+
+    def __init__(self, **fields) -> None:
+        self.__dict__.update(fields)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -382,6 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_fit(subparsers)
     _add_report(subparsers)
     _add_view(subparsers)
+    _add_process(subparsers)
     return parser
 
 

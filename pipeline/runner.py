@@ -7,6 +7,7 @@ pure stages over them, writes results atomically through
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
@@ -454,15 +455,23 @@ def run_track(
     *,
     out_dir: Path | None = None,
     config_path: Path | None = None,
+    config: Config | None = None,
+    camera: CameraModel | None = None,
     progress: Callable[[int, int | None], None] | None = None,
 ) -> TrackOutcome:
-    """Track the whip in ``video``; write tracks.parquet/.csv, camera.json and track.json."""
+    """Track the whip in ``video``; write tracks.parquet/.csv, camera.json and track.json.
+
+    ``camera`` (already calibrated) takes precedence over ``calibration``.
+    """
     started = time.perf_counter()
     video = Path(video)
-    config = load_config(config_path)
+    config = config if config is not None else load_config(config_path)
     info = probe_video(video)
     out_dir = Path(out_dir) if out_dir is not None else Path("results") / video.stem
-    camera, camera_source = resolve_camera(calibration, out_dir)
+    if camera is None:
+        camera, camera_source = resolve_camera(calibration, out_dir)
+    else:
+        camera_source = str(calibration)
     params = config.track
     context = prepare(
         camera, config.whip, sample_frames(video, params.segment.background_frames, info.frame_count), params
@@ -696,10 +705,11 @@ def run_report(
     refit: bool = False,
     recording: bool = False,
     config_path: Path | None = None,
+    config: Config | None = None,
 ) -> ReportOutcome:
     """Rebuild errors.csv, sweep.csv, figures/, report.md and report.html from the saved results."""
     results_dir = Path(results_dir)
-    config = load_config(config_path)
+    config = config if config is not None else load_config(config_path)
     if refit:
         run_fit(results_dir, config=config)
     inputs = report_inputs(results_dir, config)
@@ -783,3 +793,203 @@ def view_command(results_dir: Path) -> tuple[list[str] | None, str]:
             f"or copy the file to a machine with a display and run  rerun {path.name}"
         )
     return [sys.executable, "-m", "rerun", str(path)], f"opening {path} in the rerun viewer"
+
+
+# ---------------------------------------------------------------- process (the whole job, cached)
+
+SAMPLE_VIDEO = Path("videos") / "sample.mp4"
+SAMPLE_CALIBRATION = Path("calibration") / "sample"
+CACHE_FILE = "cache.json"
+
+
+def _key(*parts: object) -> str:
+    """A content key: SHA-256 of the JSON of ``parts`` and the package version, 16 hex digits."""
+    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def calibration_files(folder: Path) -> dict[str, str]:
+    """Hashes of every input file of a calibration folder (board.toml, views/*, plane.png)."""
+    folder = Path(folder)
+    files = [folder / "board.toml", folder / "plane.png"]
+    views = folder / "views"
+    if views.is_dir():
+        files += sorted(p for p in views.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return {str(p.relative_to(folder)): storage.file_sha256(p) for p in files if p.is_file()}
+
+
+@dataclass(frozen=True)
+class ProcessJob:
+    """What ``whip process`` was asked to do."""
+
+    video: Path | None = None
+    calibration: Path | None = None
+    orders: tuple[int, ...] | None = None
+    config_path: Path | None = None
+    out: Path = Path("results")
+    recording: bool = True
+
+
+@dataclass(frozen=True)
+class ProcessOutcome:
+    """What ``whip process`` did and wrote."""
+
+    results_dir: Path
+    fits: tuple[dict, ...]
+    report: Path
+    recording: Path | None
+    manifest: Path
+    cache_hits: dict[str, bool]
+    warnings: tuple[str, ...]
+    failed_orders: tuple[int, ...]
+
+
+class _Cache:
+    """Stage keys and outputs in results/<stem>/cache.json; a stage is done if its key and files match."""
+
+    def __init__(self, results_dir: Path) -> None:
+        self.path = Path(results_dir) / CACHE_FILE
+        try:
+            self.entries = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            self.entries = {}  # a damaged cache only costs a recomputation
+
+    def hit(self, stage: str, key: str) -> bool:
+        entry = self.entries.get(stage)
+        return bool(entry and entry["key"] == key and all(Path(p).exists() for p in entry["outputs"]))
+
+    def store(self, stage: str, key: str, outputs: list[Path]) -> None:
+        self.entries[stage] = {"key": key, "outputs": [str(p) for p in outputs]}
+        storage.write_json(self.path, self.entries)
+
+
+def run_process(
+    job: ProcessJob, *, progress_for: Callable[[str], Callable | None] | None = None
+) -> ProcessOutcome:
+    """Calibrate -> track -> fit -> report -> recording, each stage cached by its inputs' hashes."""
+    started = time.perf_counter()
+    video = Path(job.video) if job.video is not None else SAMPLE_VIDEO
+    calibration = Path(job.calibration) if job.calibration is not None else _default_calibration(job.video)
+    config = load_config(job.config_path)
+    if job.orders is not None:
+        config = replace(config, fit=replace(config.fit, orders=tuple(job.orders)))
+    probe_video(video)  # fail early on a missing or unreadable video
+    results_dir = Path(job.out) / video.stem
+    cache = _Cache(results_dir)
+    timings, hits, warnings = {}, {}, []
+    progress_for = progress_for or (lambda stage: None)
+    inputs = {str(video): storage.file_sha256(video)}
+
+    # calibrate
+    tic = time.perf_counter()
+    camera, camera_key, camera_inputs = _calibrate_stage(calibration, results_dir, cache, hits)
+    inputs.update(camera_inputs)
+    timings["calibrate_s"] = time.perf_counter() - tic
+
+    # track
+    tic = time.perf_counter()
+    track_key = _key("track", inputs[str(video)], camera_key, asdict(config.track), asdict(config.whip))
+    track_outputs = [results_dir / n for n in ("tracks.parquet", "tracks.csv", "camera.json", "track.json")]
+    hits["track"] = cache.hit("track", track_key)
+    if not hits["track"]:
+        outcome = run_track(
+            video,
+            calibration,
+            out_dir=results_dir,
+            config=config,
+            camera=camera,
+            progress=progress_for("track"),
+        )
+        warnings.extend(outcome.warnings)
+        cache.store("track", track_key, track_outputs)
+    else:
+        warnings.extend(read_json(results_dir / "track.json", "re-run whip process").get("warnings", []))
+    timings["track_s"] = time.perf_counter() - tic
+
+    # fit
+    tic = time.perf_counter()
+    fit_key = _key("fit", track_key, asdict(config.fit), asdict(config.simulation), asdict(config.whip))
+    fit_outputs = [results_dir / "fits" / "index.json", results_dir / "sweep.csv"] + [
+        results_dir / "fits" / f"N{order}.{suffix}"
+        for order in config.fit.orders
+        for suffix in ("json", "model.parquet")
+    ]
+    hits["fit"] = cache.hit("fit", fit_key)
+    if not hits["fit"]:
+        run_fit(results_dir, config=config, progress=progress_for("fit"))
+        cache.store("fit", fit_key, fit_outputs)
+    timings["fit_s"] = time.perf_counter() - tic
+
+    # report (+ recording)
+    tic = time.perf_counter()
+    report_key = _key("report", fit_key, job.recording)
+    report_outputs = [results_dir / "report.md", results_dir / "report.html", results_dir / "errors.csv"]
+    if job.recording:
+        report_outputs.append(results_dir / "recording.rrd")
+    hits["report"] = cache.hit("report", report_key)
+    if not hits["report"]:
+        run_report(results_dir, recording=job.recording, config=config)
+        cache.store("report", report_key, report_outputs)
+    timings["report_s"] = time.perf_counter() - tic
+
+    fits, _ = load_fits(results_dir)
+    timings["total_s"] = time.perf_counter() - started
+    manifest_path = results_dir / "manifest.json"
+    storage.write_json(
+        manifest_path,
+        manifest(
+            config,
+            inputs=inputs,
+            timings_s=timings,
+            extra={
+                "job": "process",
+                "video": str(video),
+                "calibration": str(calibration),
+                "cache_hits": hits,
+                "stage_keys": {
+                    "calibrate": camera_key,
+                    "track": track_key,
+                    "fit": fit_key,
+                    "report": report_key,
+                },
+                "warnings": warnings,
+            },
+        ),
+    )
+    return ProcessOutcome(
+        results_dir=results_dir,
+        fits=tuple(fits),
+        report=results_dir / "report.html",
+        recording=results_dir / "recording.rrd" if job.recording else None,
+        manifest=manifest_path,
+        cache_hits=hits,
+        warnings=tuple(warnings),
+        failed_orders=tuple(f["order"] for f in fits if not f["success"]),
+    )
+
+
+def _default_calibration(video: Path | None) -> Path:
+    if video is None:
+        return SAMPLE_CALIBRATION
+    raise CameraError("--calibration: give the calibration folder (or camera.json) for this video")
+
+
+def _calibrate_stage(
+    calibration: Path, results_dir: Path, cache: _Cache, hits: dict
+) -> tuple[CameraModel, str, dict[str, str]]:
+    """The camera: calibrated from a folder of views (cached), or read from a camera.json."""
+    calibration = Path(calibration)
+    if calibration.is_dir() and (calibration / "views").is_dir():
+        files = calibration_files(calibration)
+        key = _key("calibrate", files, asdict(CalibrationParams()))
+        out = results_dir / "calibration.json"
+        hits["calibrate"] = cache.hit("calibrate", key)
+        if not hits["calibrate"]:
+            run_calibrate(calibration, out=out)
+            cache.store("calibrate", key, [out])
+        inputs = {str(calibration / name): digest for name, digest in files.items()}
+        return load_camera(out), key, inputs
+    camera, source = resolve_camera(calibration, results_dir)
+    hits["calibrate"] = True  # nothing to compute: a camera model was given
+    digest = storage.file_sha256(Path(source))
+    return camera, _key("camera", digest), {source: digest}

@@ -127,7 +127,8 @@ def write_video(path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: in
     Writes to ``path`` directly; callers wanting atomicity pass a temporary
     name and rename. Returns the number of frames written.
     """
-    container = av.open(str(path), mode="w", format="mp4")
+    # faststart puts the index first, so a copy cut short still decodes up to the cut.
+    container = av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"})
     try:
         stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
         stream.pix_fmt = "yuv420p"
