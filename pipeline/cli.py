@@ -21,6 +21,11 @@ EXIT_INTERRUPTED = 130
 log = logging.getLogger("whip")
 
 
+def _warn(message: str) -> None:
+    """A warning the user should read: one line on stderr (not through logging, which may be captured)."""
+    print(f"whip: warning: {message}", file=sys.stderr)
+
+
 def _integer(text: str) -> int:
     try:
         value = int(text)
@@ -124,7 +129,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     else:
         print(f"pixel at pivot  {outcome.pixel_size_at_pivot_m * 1000:.3f} mm")
     for warning in outcome.warnings:
-        log.warning(warning)
+        _warn(warning)
     print(f"camera model    {outcome.camera_path}")
     return EXIT_OK
 
@@ -245,7 +250,7 @@ def _track(args: argparse.Namespace) -> int:
         args.video, args.calibration, out_dir=args.out, config_path=args.config, progress=_progress("track")
     )
     for warning in outcome.warnings:
-        log.warning(warning)
+        _warn(warning)
     numbers = outcome.summary
     print(f"frames          {numbers['frames']} at {numbers['fps']:g} fps")
     print(
@@ -401,7 +406,7 @@ def _process(args: argparse.Namespace) -> int:
         progress_for=_progress,
     )
     for warning in outcome.warnings:
-        log.warning(warning)
+        _warn(warning)
     cached = [stage for stage, hit in outcome.cache_hits.items() if hit]
     print(f"results         {outcome.results_dir}" + (f" (cached: {', '.join(cached)})" if cached else ""))
     _print_fits([_FitRow(**fit) for fit in outcome.fits])

@@ -485,9 +485,11 @@ def run_track(
         if progress is not None:
             progress(index + 1, info.frame_count)
     warnings = []
-    if reader.stopped_by is not None:
+    declared = info.frame_count
+    if reader.stopped_by is not None or (declared and reader.decoded < declared):
+        why = reader.stopped_by or f"the file declares {declared}; it may be truncated"
         warnings.append(
-            f"{video}: decoding stopped after {reader.decoded} frames ({reader.stopped_by}); "
+            f"{video}: decoding stopped after {reader.decoded} frames ({why}); "
             f"tracked the {reader.decoded} frames that decode"
         )
     tracks = finish(frames, context, info.fps)

@@ -58,7 +58,7 @@ def _open(path: Path) -> av.container.InputContainer:
         ) from None
     if not container.streams.video:
         container.close()
-        raise VideoError(f"{path}: the file has no video stream; give a video file")
+        raise VideoError(f"{path}: the file has no video frames (no video stream); give a video with frames")
     return container
 
 
