@@ -206,11 +206,25 @@ class StationParams:
 
 @dataclass(frozen=True)
 class TrackParams:
-    """Every tracking setting, by stage."""
+    """Every tracking setting, by stage.
+
+    Attributes
+    ----------
+    workers : int
+        Processes tracking chunks of frames in parallel (1: in this process).
+    chunk_frames : int
+        Frames per chunk; each chunk's first frame searches the whole image.
+    """
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     skeleton: SkeletonParams = field(default_factory=SkeletonParams)
     stations: StationParams = field(default_factory=StationParams)
+    workers: int = 2
+    chunk_frames: int = 32
+
+    def __post_init__(self) -> None:
+        if self.workers < 1 or self.chunk_frames < 1:
+            raise ConfigError("track.workers and track.chunk_frames: expected positive integers")
 
 
 # ---------------------------------------------------------------- fitting

@@ -195,35 +195,105 @@ def _bounds(params: FitParams, problem: FitProblem) -> tuple[np.ndarray, np.ndar
     return np.array(lower), np.array(upper)
 
 
+class _GaussNewtonTerms:
+    """Residuals r and their Jacobian J at the last z, shared by IPOPT's gradient and Hessian.
+
+    IPOPT asks for the gradient and then the Hessian at the same point; both
+    come from one forward-sensitivity integration instead of two.
+    """
+
+    def __init__(self, function: ca.Function, scale: float) -> None:
+        self.function, self.scale = function, scale
+        self.z: np.ndarray | None = None
+        self.r = self.jacobian = np.zeros(0)
+
+    def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.z is None or not np.array_equal(z, self.z):
+            r, jacobian = self.function(z)
+            self.z, self.r, self.jacobian = z.copy(), np.asarray(r).ravel(), np.asarray(jacobian)
+        return self.r, self.jacobian
+
+
+class _Gradient(ca.Callback):
+    """(z, p) -> (f, J^T r / n) for IPOPT."""
+
+    def __init__(self, terms: _GaussNewtonTerms) -> None:
+        ca.Callback.__init__(self)
+        self.terms = terms
+        self.construct("fit_grad_f", {})
+
+    def get_n_in(self) -> int:
+        return 2
+
+    def get_n_out(self) -> int:
+        return 2
+
+    def get_sparsity_in(self, index: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(3, 1) if index == 0 else ca.Sparsity.dense(0, 1)
+
+    def get_sparsity_out(self, index: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, 1) if index == 0 else ca.Sparsity.dense(3, 1)
+
+    def eval(self, arguments):
+        r, jacobian = self.terms.at(np.asarray(arguments[0]).ravel())
+        return [0.5 * self.terms.scale * float(r @ r), self.terms.scale * (jacobian.T @ r)]
+
+
+class _Hessian(ca.Callback):
+    """(z, p, lam_f, lam_g) -> upper triangle of lam_f J^T J / n for IPOPT."""
+
+    def __init__(self, terms: _GaussNewtonTerms) -> None:
+        ca.Callback.__init__(self)
+        self.terms = terms
+        self.construct("fit_hess_lag", {})
+
+    def get_n_in(self) -> int:
+        return 4
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, index: int) -> ca.Sparsity:
+        return [
+            ca.Sparsity.dense(3, 1),
+            ca.Sparsity.dense(0, 1),
+            ca.Sparsity.dense(1, 1),
+            ca.Sparsity.dense(0, 1),
+        ][index]
+
+    def get_sparsity_out(self, index: int) -> ca.Sparsity:
+        return ca.Sparsity.upper(3)
+
+    def eval(self, arguments):
+        _, jacobian = self.terms.at(np.asarray(arguments[0]).ravel())
+        hessian = float(arguments[2]) * self.terms.scale * (jacobian.T @ jacobian)
+        return [ca.project(ca.DM(hessian), ca.Sparsity.upper(3))]
+
+
 def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[np.ndarray, dict]:
     """IPOPT from ``start_log10``; returns the solution z and the solver's stats.
 
     The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
     the residual Jacobian J, which CVODES gives by forward sensitivities in
-    the 3 directions of z: far cheaper than an adjoint gradient plus a
+    the directions being fitted: far cheaper than an adjoint gradient plus a
     quasi-Newton Hessian for a problem this small.
     """
     z = ca.MX.sym("z", 3)
-    empty = ca.MX.sym("p", 0, 1)
     residual = problem.residuals(z)
     # Forward sensitivities only in the directions being fitted (fixed ones have zero columns).
     free = _free_indices(params)
     seeds = np.zeros((3, len(free)))
     seeds[free, range(len(free))] = 1.0
     jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
-    scale = 1.0 / problem.valid_count
-    objective = 0.5 * scale * ca.sumsqr(residual)
-    gradient = scale * jacobian.T @ residual
-    lam_f = ca.MX.sym("lam_f")
-    lam_g = ca.MX.sym("lam_g", 0, 1)
-    hessian = ca.triu(lam_f * scale * jacobian.T @ jacobian)
+    terms = _GaussNewtonTerms(ca.Function("r_and_J", [z], [residual, jacobian]), 1.0 / problem.valid_count)
+    gradient, hessian = _Gradient(terms), _Hessian(terms)  # kept alive while the solver runs
     solver = ca.nlpsol(
         "fit",
         "ipopt",
         {"x": z, "f": problem.objective(z)},
         {
-            "grad_f": ca.Function("grad_f", [z, empty], [objective, gradient]),
-            "hess_lag": ca.Function("hess_lag", [z, empty, lam_f, lam_g], [hessian]),
+            "grad_f": gradient,
+            "hess_lag": hessian,
             "ipopt": {"max_iter": params.max_iter, "tol": params.tol, "print_level": 0, "sb": "yes"},
             "print_time": False,
             "error_on_fail": False,

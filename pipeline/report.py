@@ -48,36 +48,8 @@ def model_positions_png(result: SimResult, *, every_s: float = 0.1, title: str |
     bytes
         A PNG image.
     """
-    plt = _pyplot()
-    instants = np.arange(result.t_s[0], result.t_s[-1] + 1e-9, every_s)
-    rows = np.unique([int(np.argmin(np.abs(result.t_s - t))) for t in instants])
-    figure, axes = plt.subplots(figsize=(7, 4.5), dpi=120)
-    colours = plt.cm.viridis(np.linspace(0, 1, rows.size))
-    for colour, row in zip(colours, rows, strict=True):
-        xy = result.stations_m[row]
-        axes.plot(
-            xy[:, 0],
-            xy[:, 1],
-            "-o",
-            color=colour,
-            markersize=2.5,
-            lw=1.4,
-            label=f"t = {result.t_s[row]:.1f} s",
-        )
-    axes.plot([0], [0], "ks", markersize=6)
-    axes.set_aspect("equal")
-    axes.set_xlabel("x (m)")
-    axes.set_ylabel("y (m)")
-    axes.grid(alpha=0.3)
-    axes.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    axes.set_title(
-        title or f"{result.order}R PRBM, K_theta = {result.k_theta:g}: positions every {every_s:g} s"
-    )
-    figure.tight_layout()
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
-    plt.close(figure)
-    return buffer.getvalue()
+    default = f"{result.order}R PRBM, K_theta = {result.k_theta:g}: positions every {every_s:g} s"
+    return figure_positions(result.t_s, result.stations_m, title or default, every_s)
 
 
 # ---------------------------------------------------------------- the results report
@@ -208,12 +180,11 @@ def sweep_from_fits(fits: list[dict]) -> pd.DataFrame:
 
 
 def figure_positions(t_s: np.ndarray, stations_m: np.ndarray, title: str, every_s: float = 0.1) -> bytes:
-    """Fig. 3: a whip drawn every ``every_s`` seconds, from station positions (T, S, 2)."""
+    """Fig. 3: a whip drawn every ``every_s`` seconds, from station positions (T, S, 2), metres."""
     plt = _pyplot()
-    instants = np.arange(every_s, t_s[-1] + 1e-9, every_s)
+    instants = np.arange(0.0, t_s[-1] + 1e-9, every_s)
     rows = np.unique([int(np.argmin(np.abs(t_s - t))) for t in instants])
     figure, axes = plt.subplots(figsize=(7, 4.5), dpi=110)
-    axes.plot([0, 1.0], [0, 0], color="0.6", lw=1.0, label="t = 0 s")
     for colour, row in zip(plt.cm.viridis(np.linspace(0, 1, rows.size)), rows, strict=True):
         axes.plot(
             *stations_m[row].T, "-o", color=colour, markersize=2.5, lw=1.4, label=f"t = {t_s[row]:.1f} s"

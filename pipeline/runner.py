@@ -15,8 +15,11 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -41,7 +44,7 @@ from pipeline.reference import (
 )
 from pipeline.simulate import simulate
 from pipeline.synthetic import SceneParams
-from pipeline.track import TrackError, Tracks, finish, prepare, summary, track_frame
+from pipeline.track import TrackError, Tracks, finish, prepare, summary, track_chunk
 from pipeline.video import FrameReader, probe_video, write_video
 
 
@@ -439,6 +442,45 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
     return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
 
 
+def _chunks(frames, size: int):
+    chunk = []
+    for frame in frames:
+        chunk.append(frame)
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
+
+
+def track_frames(frames, context, params, *, progress=None, total: int | None = None) -> list:
+    """Track a stream of frames in chunks, in worker processes when ``params.workers`` > 1.
+
+    Frames are decoded here and sent to the workers a chunk at a time, with
+    at most two chunks per worker in flight, so memory stays flat.
+    """
+    done: list = []
+
+    def collect(result: list) -> None:
+        done.extend(result)
+        if progress is not None:
+            progress(len(done), total)
+
+    if params.workers == 1:
+        for chunk in _chunks(frames, params.chunk_frames):
+            collect(track_chunk(chunk, context, params))
+        return done
+    with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
+        pending = deque()
+        for chunk in _chunks(frames, params.chunk_frames):
+            pending.append(pool.submit(track_chunk, chunk, context, params))
+            if len(pending) >= 2 * params.workers:
+                collect(pending.popleft().result())
+        while pending:
+            collect(pending.popleft().result())
+    return done
+
+
 @dataclass(frozen=True)
 class TrackOutcome:
     """What ``whip track`` wrote and found."""
@@ -477,13 +519,7 @@ def run_track(
         camera, config.whip, sample_frames(video, params.segment.background_frames, info.frame_count), params
     )
     reader = FrameReader(video)
-    frames = []
-    previous = None
-    for index, frame in enumerate(reader):
-        previous = track_frame(frame, context, params, previous)
-        frames.append(previous)
-        if progress is not None:
-            progress(index + 1, info.frame_count)
+    frames = track_frames(reader, context, params, progress=progress, total=info.frame_count)
     warnings = []
     declared = info.frame_count
     if reader.stopped_by is not None or (declared and reader.decoded < declared):

@@ -210,6 +210,15 @@ def track_frame(
     return FrameTrack(stations_px, stations_m, length_m, quality)
 
 
+def track_chunk(frames: Sequence[np.ndarray], context: TrackContext, params: TrackParams) -> list[FrameTrack]:
+    """Track consecutive frames, each searched near the previous one's whip."""
+    tracked, previous = [], None
+    for frame in frames:
+        previous = track_frame(frame, context, params, previous)
+        tracked.append(previous)
+    return tracked
+
+
 @dataclass(frozen=True)
 class Tracks:
     """The tracking result.
