@@ -23,7 +23,7 @@ APPLICATION_ID = "whip_pipeline"
 VIDEO = "video"
 TRACKED_PX = "video/tracked"
 CENTRELINE_PX = "video/tracked/centreline"
-MODEL_PX = "video/model"  # + /N{order}
+MODEL_PX = "video/model"  # + /N{order} (links between stations), /N{order}/stations
 WORLD_OBSERVED = "world/observed"
 WORLD_MODEL = "world/model"  # + /N{order}
 ERRORS = "errors"  # + /N{order}/average, /N{order}/maximum
@@ -176,6 +176,15 @@ def _log_model(
         columns=rr.LineStrips2D.columns(strips=list(pixels), colors=np.tile(colour, (t_s.size, 1))).partition(
             np.ones(t_s.size, int)
         ),
+    )
+    recording.send_columns(
+        f"{MODEL_PX}/N{order}/stations",
+        indexes=_indexes(frame_index, time_s),
+        columns=rr.Points2D.columns(
+            positions=pixels.reshape(-1, 2),
+            colors=np.tile(colour, (pixels.shape[0] * count, 1)),
+            radii=np.full(pixels.shape[0] * count, 2.0, np.float32),
+        ).partition(np.full(t_s.size, count)),
     )
     recording.send_columns(
         f"{WORLD_MODEL}/N{order}",

@@ -71,3 +71,23 @@ def test_records_are_frozen():
     with pytest.raises(AttributeError):
         spec.length_m = 2.0  # type: ignore[misc]
     assert math.isclose(spec.length_m, 1.0)
+
+
+def test_readme_documents_every_option_with_its_default():
+    """The whip.toml in the README parses, and it is exactly the defaults: the docs cannot drift."""
+    import re
+    from pathlib import Path
+
+    from pipeline.config import Config, config_from_toml, config_to_mapping
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    block = re.search(r"## Configuration \(`whip.toml`\).*?```toml\n(.*?)```", readme, re.S).group(1)
+    documented = config_to_mapping(config_from_toml(block))
+    assert documented == config_to_mapping(Config())
+
+    def keys(mapping, prefix=""):
+        for name, value in mapping.items():
+            yield from keys(value, f"{prefix}{name}.") if isinstance(value, dict) else [f"{prefix}{name}"]
+
+    for key in keys(config_to_mapping(Config())):
+        assert re.search(rf"^{re.escape(key.split('.')[-1])} = ", block, re.M), f"{key} is not in the README"
