@@ -271,7 +271,7 @@ class FitParams:
     fit_release_offset: bool = False
     max_release_offset_s: float = 0.01
     max_iter: int = 50
-    tol: float = 1e-8
+    tol: float = 1e-6
     workers: int = 2
 
     def __post_init__(self) -> None:

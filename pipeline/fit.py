@@ -6,11 +6,12 @@ the end of the window, in units of the whip length:
 
     f(z) = 1/(2 n) * sum_{t,k valid} |p_model,k(t; z) - p_obs,k(t)|^2 / L^2
 
-with z = [log10 K_theta, damping scale, release offset]. The objective is
+with z = [log10 K_theta, damping scale, release offset in ms]. The objective is
 flat towards small K_theta (the whip then moves as a free chain) and has
 local minima, so the decade grid of the paper is evaluated first and IPOPT
-(through CasADi, with exact gradients from CVODES sensitivities and a
-limited-memory Hessian) refines from its best point. Both are reported.
+(through CasADi, with exact gradients J^T r from CVODES forward sensitivities
+and the Gauss-Newton Hessian J^T J) refines from its best point. Both are
+reported.
 
 A 95 % interval for log10 K_theta comes from the Gauss-Newton curvature
 J^T J of the residuals and their variance. Residuals are correlated in time,
@@ -37,6 +38,8 @@ from pipeline.records import ObservedStations
 from pipeline.simulate import initial_state_vector, make_simulator
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+# The release offset is a decision variable in milliseconds, so all of z is of order one for IPOPT.
+OFFSET_UNIT_S = 1e-3
 Z95 = 1.959963984540054
 
 
@@ -130,7 +133,8 @@ def build_problem(
     z = ca.MX.sym("z", 3)
     states = simulator.integrator(x0=x0, p=ca.vertcat(z[0], z[1]))["xf"]
     n_times = observations.t_s.size
-    positions = model.stations.map(n_times)(states) + z[2] * _station_velocity(model).map(n_times)(states)
+    offset_s = z[2] * OFFSET_UNIT_S
+    positions = model.stations.map(n_times)(states) + offset_s * _station_velocity(model).map(n_times)(states)
     # (T, S, 2) -> (2S, T), matching the interleaved x, y of model.stations.
     observed = np.nan_to_num(observations.stations_m.reshape(n_times, -1).T)
     mask = np.repeat(valid, 2, axis=1).T.astype(float)
@@ -152,6 +156,11 @@ def _station_velocity(model) -> ca.Function:
     x = ca.SX.sym("x", 2 * model.n_links)
     direction = ca.vertcat(x[model.n_links :], ca.SX.zeros(model.n_links))
     return ca.Function("station_velocity", [x], [ca.jtimes(model.stations(x), x, direction)])
+
+
+def decision_vector(log10_k_theta: float, damping_scale: float, release_offset_s: float) -> np.ndarray:
+    """z for :func:`model_stations` from a fit's values (the offset in IPOPT's units)."""
+    return np.array([log10_k_theta, damping_scale, release_offset_s / OFFSET_UNIT_S])
 
 
 def model_stations(problem: FitProblem, z: np.ndarray) -> np.ndarray:
@@ -191,7 +200,8 @@ def _bounds(params: FitParams, problem: FitProblem) -> tuple[np.ndarray, np.ndar
     if params.fit_damping:
         lower[1], upper[1] = 0.0, params.damping_scale_max
     if params.fit_release_offset:
-        lower[2], upper[2] = -params.max_release_offset_s, params.max_release_offset_s
+        limit = params.max_release_offset_s / OFFSET_UNIT_S
+        lower[2], upper[2] = -limit, limit
     return np.array(lower), np.array(upper)
 
 
@@ -287,6 +297,9 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[
     jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
     terms = _GaussNewtonTerms(ca.Function("r_and_J", [z], [residual, jacobian]), 1.0 / problem.valid_count)
     gradient, hessian = _Gradient(terms), _Hessian(terms)  # kept alive while the solver runs
+    lower, upper = _bounds(params, problem)
+    start = np.clip(np.array([start_log10, 1.0, 0.0]), np.minimum(lower, upper), np.maximum(lower, upper))
+    start_objective = float(problem.objective(start))
     solver = ca.nlpsol(
         "fit",
         "ipopt",
@@ -294,13 +307,25 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[
         {
             "grad_f": gradient,
             "hess_lag": hessian,
-            "ipopt": {"max_iter": params.max_iter, "tol": params.tol, "print_level": 0, "sb": "yes"},
+            # The objective is scaled to about 1 at the start, so tol is relative to the fit's own size.
+            # Gauss-Newton converges only linearly where the model cannot fit exactly, and the
+            # objective (plain integration) and gradient (sensitivities) differ at the integrator's
+            # tolerance; so accept a point once its scaled gradient is below 1e-3 and the objective
+            # stopped changing (relative 1e-9).
+            "ipopt": {
+                "max_iter": params.max_iter,
+                "tol": params.tol,
+                "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
+                "acceptable_tol": 1e-3,
+                "acceptable_iter": 1,
+                "acceptable_obj_change_tol": 1e-9,
+                "print_level": 0,
+                "sb": "yes",
+            },
             "print_time": False,
             "error_on_fail": False,
         },
     )
-    lower, upper = _bounds(params, problem)
-    start = np.clip(np.array([start_log10, 1.0, 0.0]), np.minimum(lower, upper), np.maximum(lower, upper))
     try:
         solution = solver(x0=start, lbx=lower, ubx=upper)
     except RuntimeError as error:
@@ -374,7 +399,7 @@ def fit_order(
         interval_log10=interval_log10(problem, z, free),
         k_n_m=float(spring_stiffness_n_m(spec, order, float(10.0 ** z[0]))),
         damping_scale=float(z[1]),
-        release_offset_s=float(z[2]),
+        release_offset_s=float(z[2] * OFFSET_UNIT_S),
         objective=float(problem.objective(z)),
         rms_m=summary.rms_m,
         mean_average_percent=summary.mean_average_percent,

@@ -38,8 +38,9 @@ def test_recovers_a_known_k_theta_with_its_interval(spec, rng, order, k_theta):
     assert len(result.grid) == len(FitParams().grid_log10)
 
 
-def test_grid_then_refine_escapes_the_plateau_that_traps_a_local_start(spec, rod_reference):
-    """The Cosserat rod seen by an undamped 4R model: from K_theta = 1e-7 IPOPT alone stays on the plateau."""
+def test_grid_then_refine_escapes_the_local_minimum_that_traps_a_local_start(spec, rod_reference):
+    """The Cosserat rod seen by an undamped 4R model has a second minimum near K_theta = 25 (an
+    almost rigid whip); IPOPT started beyond it stays there, the grid + refine does not."""
     t_s = np.arange(1, 73) / FPS  # 0.6 s, what the cached rod covers
     rod = stations_from_nodes(rod_reference)
     index = np.searchsorted(rod_reference.t_s, t_s - 1e-9)
@@ -47,11 +48,11 @@ def test_grid_then_refine_escapes_the_plateau_that_traps_a_local_start(spec, rod
     simulation = SimulationParams(damping="off")
     params = FitParams(window_s=0.6)
     problem = build_problem(spec, 4, window(observations, params.window_s), simulation)
-    trapped, stats = refine(problem, -7.0, params)
+    trapped, stats = refine(problem, 1.8, params)
     found = fit_order(spec, 4, observations, simulation, params)
-    assert stats["success"] and trapped[0] < -4.0  # IPOPT "converges", far out on the plateau ...
-    assert float(problem.objective(trapped)) > 5 * found.objective  # ... at a much worse objective
-    assert found.log10_k_theta > -1.0  # grid + refine reaches the optimum near K_theta = 1
+    assert stats["success"] and trapped[0] > 1.0  # IPOPT "converges" at the stiff local minimum ...
+    assert float(problem.objective(trapped)) > 10 * found.objective  # ... far worse than the optimum
+    assert abs(found.log10_k_theta) < 0.2  # grid + refine reaches the optimum near K_theta = 1
     assert found.objective <= min(point.objective for point in found.grid)
 
 
