@@ -379,7 +379,7 @@ def fit_order(
     if not finite:
         raise FitError(f"{order}R: the model could not be simulated at any grid point")
     best = min(finite, key=lambda point: point.objective)
-    z, stats = refine(problem, best.log10_k_theta, params)
+    z, stats = refine(problem, _bracketed_start(grid, best), params)
     status = str(stats.get("return_status", "unknown"))
     success = bool(stats.get("success", False)) and status in SUCCESS_STATUSES
     if not success and strict:
@@ -414,6 +414,25 @@ def fit_order(
         grid_best_log10=best.log10_k_theta,
         grid=grid,
     )
+
+
+def _bracketed_start(grid: tuple[GridPoint, ...], best: GridPoint) -> float:
+    """Vertex of the parabola through log f at the best grid point and its neighbours.
+
+    Starting IPOPT there, inside the bracket, saves it iterations (each costs
+    a sensitivity integration); at the grid's ends, the best point itself.
+    """
+    values = sorted(grid, key=lambda point: point.log10_k_theta)
+    index = values.index(best)
+    if index in (0, len(values) - 1):
+        return best.log10_k_theta
+    left, right = values[index - 1], values[index + 1]
+    x = np.array([left.log10_k_theta, best.log10_k_theta, right.log10_k_theta])
+    y = np.log([max(p.objective, 1e-300) for p in (left, best, right)])
+    curvature, slope, _ = np.polyfit(x, y, 2)
+    if not (np.isfinite(curvature) and curvature > 0):
+        return best.log10_k_theta
+    return float(np.clip(-slope / (2 * curvature), x[0], x[2]))
 
 
 def _fit_in_worker(arguments) -> FitResult:
