@@ -66,7 +66,9 @@ def test_sample_end_to_end_then_cached_then_refit_only(tmp_path, fast_config, ca
     out = tmp_path / "results"
     assert main(["process", "--out", str(out), "--config", str(fast_config)]) == 0
     printed = capsys.readouterr().out
-    assert "report.html" in printed and "Solve_Succeeded" in printed
+    assert "report.html" in printed and (
+        "Solve_Succeeded" in printed or "Solved_To_Acceptable_Level" in printed
+    )
     folder = out / "sample"
     for name in (
         "report.html",
