@@ -15,7 +15,6 @@ import subprocess
 import sys
 import time
 import tomllib
-from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
@@ -45,7 +44,7 @@ from pipeline.reference import (
 from pipeline.simulate import simulate
 from pipeline.synthetic import SceneParams
 from pipeline.track import TrackError, Tracks, finish, prepare, summary, track_chunk
-from pipeline.video import FrameReader, probe_video, write_video
+from pipeline.video import FrameReader, VideoError, probe_video, read_range, write_video
 
 
 def load_config(path: Path | None) -> Config:
@@ -453,12 +452,28 @@ def _chunks(frames, size: int):
         yield chunk
 
 
-def track_frames(frames, context, params, *, progress=None, total: int | None = None) -> list:
-    """Track a stream of frames in chunks, in worker processes when ``params.workers`` > 1.
+def _track_range(video: Path, start: int, stop: int, context, params) -> list:
+    """In a worker: decode frames start .. stop - 1 of the video and track them."""
+    return track_chunk(list(read_range(video, start, stop)), context, params)
 
-    Frames are decoded here and sent to the workers a chunk at a time, with
-    at most two chunks per worker in flight, so memory stays flat.
+
+def _ranges(count: int, parts: int, minimum: int) -> list[tuple[int, int]]:
+    size = max(minimum, -(-count // parts))
+    return [(start, min(start + size, count)) for start in range(0, count, size)]
+
+
+def track_frames(
+    video: Path, context, params, *, progress=None, total: int | None = None
+) -> tuple[list, FrameReader]:
+    """Track every frame of ``video``; returns the frames' tracks and the reader (decoded count, errors).
+
+    With ``params.workers`` > 1 and a declared frame count, each worker decodes
+    and tracks its own contiguous ranges of frames (seeking to a keyframe), so
+    no frames cross between processes and memory stays flat. If the video cannot
+    be split (no timestamps, a varying frame rate, a truncated file), it is
+    tracked in this process instead, frame by frame.
     """
+    reader = FrameReader(video)
     done: list = []
 
     def collect(result: list) -> None:
@@ -466,19 +481,25 @@ def track_frames(frames, context, params, *, progress=None, total: int | None = 
         if progress is not None:
             progress(len(done), total)
 
-    if params.workers == 1:
-        for chunk in _chunks(frames, params.chunk_frames):
-            collect(track_chunk(chunk, context, params))
-        return done
-    with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
-        pending = deque()
-        for chunk in _chunks(frames, params.chunk_frames):
-            pending.append(pool.submit(track_chunk, chunk, context, params))
-            if len(pending) >= 2 * params.workers:
-                collect(pending.popleft().result())
-        while pending:
-            collect(pending.popleft().result())
-    return done
+    if params.workers > 1 and total:
+        try:
+            ranges = _ranges(total, 4 * params.workers, params.chunk_frames)
+            with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
+                futures = [
+                    pool.submit(_track_range, video, start, stop, context, params) for start, stop in ranges
+                ]
+                for future, (start, stop) in zip(futures, ranges, strict=True):
+                    result = future.result()
+                    collect(result)
+                    if len(result) != stop - start:
+                        raise VideoError(f"{video}: range {start}-{stop} gave {len(result)} frames")
+            reader.decoded = len(done)
+            return done, reader
+        except VideoError:
+            done.clear()  # fall back to one process, which reads what decodes and says so
+    for chunk in _chunks(reader, params.chunk_frames):
+        collect(track_chunk(chunk, context, params))
+    return done, reader
 
 
 @dataclass(frozen=True)
@@ -518,8 +539,7 @@ def run_track(
     context = prepare(
         camera, config.whip, sample_frames(video, params.segment.background_frames, info.frame_count), params
     )
-    reader = FrameReader(video)
-    frames = track_frames(reader, context, params, progress=progress, total=info.frame_count)
+    frames, reader = track_frames(video, context, params, progress=progress, total=info.frame_count)
     warnings = []
     declared = info.frame_count
     if reader.stopped_by is not None or (declared and reader.decoded < declared):

@@ -121,6 +121,44 @@ class FrameReader:
             container.close()
 
 
+def read_range(path: Path, start: int, stop: int, *, pixel_format: str = "bgr24") -> Iterator[np.ndarray]:
+    """Frames ``start`` .. ``stop - 1`` of a constant-frame-rate video, seeking to a keyframe first.
+
+    Frame indices come from presentation timestamps (index = (pts - first pts) x time base x fps).
+
+    Raises
+    ------
+    VideoError
+        If the stream has no timestamps to seek by, or frames are missing inside the range.
+    """
+    container = _open(Path(path))
+    try:
+        stream = container.streams.video[0]
+        fps = float(stream.average_rate or stream.guessed_rate)
+        first_pts = stream.start_time or 0
+        if start > 0:
+            container.seek(first_pts + int(start / fps / stream.time_base), stream=stream, backward=True)
+        expected = start
+        for frame in container.decode(stream):
+            if frame.pts is None:
+                raise VideoError(f"{path}: frames without timestamps; cannot split the video for workers")
+            index = round(float((frame.pts - first_pts) * stream.time_base) * fps)
+            if index < start:
+                continue
+            if index >= stop:
+                return
+            if index != expected:
+                raise VideoError(
+                    f"{path}: frame {expected} is missing (found {index}); the frame rate varies"
+                )
+            expected += 1
+            yield frame.to_ndarray(format=pixel_format)
+    except av.error.FFmpegError as error:
+        raise VideoError(f"{path}: decoding failed at frame {expected} ({error})") from None
+    finally:
+        container.close()
+
+
 def write_video(path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: int = 20) -> int:
     """Encode BGR frames (H, W, 3) uint8 as H.264 yuv420p without B-frames.
 

@@ -21,7 +21,7 @@ from pipeline.synthetic import (
     scene_camera,
     truth_table,
 )
-from pipeline.video import FrameReader, probe_video, write_video
+from pipeline.video import FrameReader, probe_video, read_range, write_video
 
 RIDGE_TOL_PX = 0.3  # issue 4: the whip's intensity ridge within 0.3 px of the truth stations
 FOCAL_REL_TOL = 0.005  # issue 4: calibrating the rendered views recovers fx, fy within 0.5 %
@@ -127,6 +127,10 @@ def test_video_is_h264_without_b_frames_and_decodes_every_frame(tmp_path, rod_re
     decoded = list(FrameReader(path))
     assert len(decoded) == len(frames)
     assert np.abs(decoded[5].astype(int) - frames[5]).mean() < 4.0
+    # A range read by seeking gives exactly the same frames as reading from the start.
+    middle = list(read_range(path, 7, 11))
+    assert len(middle) == 4 and all(np.array_equal(a, b) for a, b in zip(middle, decoded[7:11], strict=True))
+    assert len(list(read_range(path, len(frames) - 2, len(frames) + 5))) == 2
 
 
 def test_rendered_calibration_recovers_the_camera(tmp_path):
