@@ -35,24 +35,10 @@ def atomic_open(path: Path, mode: str = "wb") -> Iterator[IO[Any]]:
 
     On any exception the temporary file is removed and ``path`` is untouched.
     """
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    except OSError as error:
-        raise StorageError(
-            f"cannot write to {path.parent}: {error.strerror}; choose a writable output folder"
-        ) from error
-    try:
-        with os.fdopen(handle, mode) as stream:
-            yield stream
-            stream.flush()
-            os.fsync(stream.fileno())
-        _publish(temporary, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temporary)
-        raise
+    with atomic_path(path) as temporary, open(temporary, mode) as stream:
+        yield stream
+        stream.flush()
+        os.fsync(stream.fileno())
 
 
 def _publish(temporary: str, path: Path) -> None:
