@@ -134,7 +134,8 @@ class SegmentParams:
     min_contrast : float
         Floor of the low threshold, grey levels (0..255).
     wide_factor : float
-        Foreground regions wider than this many whip widths are not whip.
+        Foreground regions wider than this many whip widths (plus 4 px for
+        blurred edges) are not whip.
     pivot_radius_px : float
         The whip's component must come this close to the pivot.
     relative_low : float

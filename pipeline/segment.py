@@ -153,6 +153,10 @@ def _segment(
     high = max(2.0 * params.min_contrast, params.high_factor * noise)
     _, foreground = cv2.threshold(contrast, low, 1, cv2.THRESH_BINARY)
     wide = _wide_regions(foreground, whip_width_px, params.wide_factor)
+    # Near the pivot the median background holds part of the whip (it is there in most frames),
+    # so the difference is fat there without anything in front: never cut at the pivot.
+    exempt_px = int(np.ceil(3 * params.wide_factor * whip_width_px))
+    cv2.circle(wide, (round(float(pivot_px[0])), round(float(pivot_px[1]))), exempt_px, 0, -1)
     candidates = cv2.subtract(foreground, wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
@@ -190,7 +194,9 @@ def _wide_regions(foreground: np.ndarray, whip_width_px: float, wide_factor: flo
     Eroding first and dilating only where something survived keeps the cost
     low when (as usual) nothing wide is in view.
     """
-    diameter = max(3, int(np.ceil(wide_factor * whip_width_px)) | 1)
+    # Plus 4 px: anti-aliased edges, blur and compression widen a thin whip's foreground by about
+    # 2 px a side whatever its width, which matters when the whip is only 2-3 px wide.
+    diameter = (int(np.ceil(wide_factor * whip_width_px)) + 4) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
     eroded = cv2.erode(foreground, kernel)
     if not eroded.any():

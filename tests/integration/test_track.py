@@ -149,3 +149,20 @@ def test_cli_tracks_the_bundled_sample(tmp_path, capsys):
     )
     seen = both[both.valid]
     assert seen.error_px.mean() <= MEAN_PX  # with the calibrated, not the true, camera
+
+
+def test_whip_starting_on_the_left_is_mirrored_to_positive_x(tmp_path, rod_reference, spec):
+    """World x points to the side the whip starts on, whichever side of the image that is."""
+    camera = scene_camera(image_size=(640, 360))
+    mirrored = camera.with_mirrored_x()  # renders world +x to the image's left
+    params = SceneParams(seed=5)
+    video = tmp_path / "left.mp4"
+    write_video(video, render_whip_video(mirrored, spec, rod_reference, params, 0.5), params.fps)
+    storage.write_json(tmp_path / "camera.json", camera_to_json(camera))  # x to the right, as calibrated
+    truth = truth_table(mirrored, spec, rod_reference, params, 0.5)
+    outcome = run_track(video, tmp_path / "camera.json", out_dir=tmp_path / "out")
+    both = joined(outcome.tracks.table, truth)
+    ok = both[both.quality == QUALITY_OK]
+    assert len(ok) > 0.5 * len(both)
+    assert np.hypot(ok.x_m - ok.x_m_true, ok.y_m - ok.y_m_true).mean() < 0.003
+    assert ok[ok.station == 10].x_m.iloc[0] > 0.9  # the tip starts at +L
