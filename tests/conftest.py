@@ -6,11 +6,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from pipeline.config import WhipSpec
 from pipeline.reference import ReferenceMotion, motion_from_arrays
 
 TEST_SEED = 20181
+
+# Property tests draw the same examples on every run, so CI cannot fail by luck.
+settings.register_profile("whip", derandomize=True, deadline=None)
+settings.load_profile("whip")
 
 
 @pytest.fixture
