@@ -8,6 +8,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
+from types import SimpleNamespace
 
 from pipeline import __version__
 from pipeline.errors import PipelineError
@@ -409,7 +410,7 @@ def _process(args: argparse.Namespace) -> int:
         _warn(warning)
     cached = [stage for stage, hit in outcome.cache_hits.items() if hit]
     print(f"results         {outcome.results_dir}" + (f" (cached: {', '.join(cached)})" if cached else ""))
-    _print_fits([_FitRow(**fit) for fit in outcome.fits])
+    _print_fits([SimpleNamespace(**fit) for fit in outcome.fits])
     if outcome.recording is not None:
         print(f"recording       {outcome.recording}  (open it with: whip view {outcome.results_dir})")
     print(f"manifest        {outcome.manifest}")
@@ -422,13 +423,6 @@ def _process(args: argparse.Namespace) -> int:
         )
         return EXIT_ERROR
     return EXIT_OK
-
-
-class _FitRow:
-    """A saved fit (fits/N*.json) with attribute access, for printing."""
-
-    def __init__(self, **fields) -> None:
-        self.__dict__.update(fields)
 
 
 def build_parser() -> argparse.ArgumentParser:

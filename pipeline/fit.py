@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 
@@ -465,14 +465,8 @@ def sweep(
     results: list[FitResult | None] = [None] * len(tasks)
     with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
         futures = {pool.submit(_fit_in_worker, tasks[i]): i for i in order_of}
-        for done, future in enumerate(_as_completed(futures), start=1):
+        for done, future in enumerate(as_completed(futures), start=1):
             results[futures[future]] = future.result()
             if progress is not None:
                 progress(done, len(tasks))
     return [result for result in results if result is not None]
-
-
-def _as_completed(futures):
-    from concurrent.futures import as_completed
-
-    return as_completed(futures)

@@ -17,7 +17,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from pipeline.camera import CameraModel, world_to_pixel
-from pipeline.stations import QUALITIES
 
 APPLICATION_ID = "whip_pipeline"
 VIDEO = "video"
@@ -210,6 +209,3 @@ def _log_errors(recording, errors: pd.DataFrame, frames: pd.DataFrame) -> None:
                 indexes=indexes,
                 columns=rr.Scalars.columns(scalars=values.to_numpy()),
             )
-
-
-__all__ = ["QUALITIES", "RecordingInputs", "blueprint", "write_recording"]

@@ -100,18 +100,13 @@ def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarr
 
 
 def _extend_to_tip(
-    spline,
-    total_px: float,
-    contrast: np.ndarray,
-    width_px: float,
-    params: SkeletonParams,
-    segmentation,
-    offset,
+    spline, total_px: float, segmentation: Segmentation, width_px: float, params: SkeletonParams
 ) -> tuple[np.ndarray, bool]:
     """From the spline's end, march along its end tangent to where the contrast falls to half.
 
     Returns the tip (crop pixels) and whether it is at the image border.
     """
+    contrast, offset = segmentation.contrast, segmentation.offset_px.astype(np.float64)
     start = spline(total_px)
     # A secant over two widths: steadier than the derivative at a spline's free end.
     direction = start - spline(max(0.0, total_px - 2.0 * width_px))
@@ -231,7 +226,7 @@ def centreline(
         return None
     points = np.vstack([pivot_px, ridge])
     spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=False)
-    tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
+    tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
     # Second pass: the first tip came from a straight extension past the
     # trimmed fork; pull that stretch onto the ridge too and extend again from
     # half a width before the tip, so a curled tip is followed.
@@ -243,7 +238,7 @@ def centreline(
     spline, total = _spline(
         np.vstack([pivot_px, ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
     )
-    tip, at_border = _extend_to_tip(spline, total, contrast, width_px, params, segmentation, offset)
+    tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
     u = np.arange(0.0, total, 0.5)
     points = np.vstack([pivot_px, spline(u[1:]).T, tip])
     spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)

@@ -9,13 +9,13 @@ frame; ``finish`` turns the per-frame results into the tidy tracks table.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
 
 from pipeline.camera import CameraModel, pixel_size_m, pixel_to_board, pixel_to_world, world_to_pixel
-from pipeline.config import SegmentParams, TrackParams, WhipSpec
+from pipeline.config import TrackParams, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.records import default_station_s_m
 from pipeline.segment import background_model, segment_frame
@@ -128,7 +128,7 @@ def _find_pivot(
             background,
             np.array([width / 2, height / 2]),
             width_px,
-            SegmentParams(**{**params.segment.__dict__, "pivot_radius_px": float(max(height, width))}),
+            replace(params.segment, pivot_radius_px=float(max(height, width))),
         )
         if seg is None:
             continue
@@ -152,16 +152,16 @@ def _find_pivot(
 
 
 def search_window(previous: FrameTrack | None, context: TrackContext) -> tuple[int, int, int, int] | None:
-    """Where to look for the whip given the previous frame: its stations' box grown by a quarter of L.
+    """Where to look for the whip given the previous frame: its stations' box grown by 8 whip widths.
 
-    None (search the whole frame) when the previous frame did not see the whip.
+    None (search the whole frame) when the previous frame did not see the whip; the
+    segmentation also searches the whole frame when the whip reaches the window's edge.
     """
     if previous is None or previous.quality == QUALITY_NOT_FOUND:
         return None
     points = np.vstack([previous.stations_px, context.pivot_px])
     points = points[np.all(np.isfinite(points), axis=1)]
-    margin = 0.25 * context.spec.length_m / context.whip_width_px * 2.0 * context.spec.radius_m
-    margin = max(margin, 8.0 * context.whip_width_px)
+    margin = 8.0 * context.whip_width_px
     width, height = context.background.shape[1], context.background.shape[0]
     low = np.floor(points.min(axis=0) - margin).astype(int)
     high = np.ceil(points.max(axis=0) + margin).astype(int)
