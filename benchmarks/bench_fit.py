@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.config import PAPER_ORDERS, FitParams, SimulationParams, WhipSpec
-from pipeline.fit import build_problem, fit_order, sweep, window
+from pipeline.fit import build_problem, evaluate_grid, fit_order, sweep, window
 from pipeline.records import ObservedStations
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,11 +32,12 @@ def observations() -> ObservedStations:
 
 
 def grid_only(spec, order, observed, simulation, params) -> tuple[float, float]:
-    """The paper's method: the objective at each decade, keep the best."""
+    """The paper's method: the objective at each decade (threads as in the fit), keep the best."""
     started = time.perf_counter()
     problem = build_problem(spec, order, window(observed, params.window_s), simulation)
-    values = [float(problem.objective(np.array([g, 1.0, 0.0]))) for g in params.grid_log10]
-    return params.grid_log10[int(np.argmin(values))], time.perf_counter() - started
+    grid = evaluate_grid(problem, params.grid_log10, params.workers)
+    best = min(grid, key=lambda point: point.objective)
+    return best.log10_k_theta, time.perf_counter() - started
 
 
 def main() -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
@@ -41,6 +42,11 @@ SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 # The release offset is a decision variable in milliseconds, so all of z is of order one for IPOPT.
 OFFSET_UNIT_S = 1e-3
 Z95 = 1.959963984540054
+# IPOPT's "acceptable" stop (see _ipopt_options). With f scaled to 1 at the start, a scaled gradient
+# of 1e-3 leaves a Newton step of about 1e-3 in log10 K_theta (0.2 % in K_theta), far inside the
+# interval any tracked video gives; a relative change of 1e-4 in f is the step before.
+ACCEPTABLE_GRADIENT = 1e-3
+ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 
 
 class FitError(PipelineError):
@@ -82,10 +88,14 @@ class FitResult:
     wall_s: float
     grid_best_log10: float
     grid: tuple[GridPoint, ...] = field(default=())
+    model_stations_m: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """(T, S, 2) the model's stations at the fit window's times; not part of the json."""
 
     def to_json(self) -> dict:
         """Plain data for ``fits/N{N}.json``."""
-        return asdict(self)
+        data = asdict(self)
+        data.pop("model_stations_m")
+        return data
 
 
 def window(observations: ObservedStations, window_s: float) -> ObservedStations:
@@ -133,8 +143,10 @@ def build_problem(
     z = ca.MX.sym("z", 3)
     states = simulator.integrator(x0=x0, p=ca.vertcat(z[0], z[1]))["xf"]
     n_times = observations.t_s.size
-    offset_s = z[2] * OFFSET_UNIT_S
-    positions = model.stations.map(n_times)(states) + offset_s * _station_velocity(model).map(n_times)(states)
+    # The states feed one mapped function only: CasADi integrates once more for every other use of
+    # them when it differentiates the graph.
+    offsets = ca.repmat(z[2] * OFFSET_UNIT_S, 1, n_times)
+    positions = _shifted_stations(model).map(n_times)(states, offsets)
     # (T, S, 2) -> (2S, T), matching the interleaved x, y of model.stations.
     observed = np.nan_to_num(observations.stations_m.reshape(n_times, -1).T)
     mask = np.repeat(valid, 2, axis=1).T.astype(float)
@@ -151,29 +163,22 @@ def build_problem(
     )
 
 
-def _station_velocity(model) -> ca.Function:
-    """State -> station velocities (2S): the stations' Jacobian times the link rates."""
+def _shifted_stations(model) -> ca.Function:
+    """(state, offset_s) -> stations (2S) a time offset_s later, to first order.
+
+    The shift is the stations' Jacobian times the link rates, times the offset.
+    """
     x = ca.SX.sym("x", 2 * model.n_links)
+    offset_s = ca.SX.sym("offset_s")
     direction = ca.vertcat(x[model.n_links :], ca.SX.zeros(model.n_links))
-    return ca.Function("station_velocity", [x], [ca.jtimes(model.stations(x), x, direction)])
+    stations = model.stations(x)
+    shifted = stations + offset_s * ca.jtimes(stations, x, direction)
+    return ca.Function("shifted_stations", [x, offset_s], [shifted])
 
 
-def decision_vector(log10_k_theta: float, damping_scale: float, release_offset_s: float) -> np.ndarray:
-    """z for :func:`model_stations` from a fit's values (the offset in IPOPT's units)."""
-    return np.array([log10_k_theta, damping_scale, release_offset_s / OFFSET_UNIT_S])
-
-
-def model_stations(problem: FitProblem, z: np.ndarray) -> np.ndarray:
-    """Model station positions at the observation times, (T, S, 2) metres."""
-    flat = np.asarray(problem.positions(z)).T
-    return flat.reshape(flat.shape[0], -1, 2)
-
-
-def _grid_point(problem: FitProblem, log10_k: float) -> GridPoint:
-    z = np.array([log10_k, 1.0, 0.0])
-    errors = relative_error_percent(
-        model_stations(problem, z), problem.observations.stations_m, problem.spec.length_m
-    )
+def _grid_point(problem: FitProblem, log10_k: float, stations_m: np.ndarray) -> GridPoint:
+    """Summarise the model's stations (T, S, 2) at one grid value against the observations."""
+    errors = relative_error_percent(stations_m, problem.observations.stations_m, problem.spec.length_m)
     summary = summarise(errors, problem.observations.t_s, problem.spec.length_m)
     # f = 1/(2n) sum |d|^2 / L^2 over valid stations, from the same simulation as the errors.
     seen = np.isfinite(errors)
@@ -187,6 +192,43 @@ def _grid_point(problem: FitProblem, log10_k: float) -> GridPoint:
         mean_average_percent=summary.mean_average_percent,
         station_mean_percent=tuple(float(v) for v in station_mean),
     )
+
+
+def evaluate_grid(
+    problem: FitProblem, grid_log10: tuple[float, ...], threads: int = 1
+) -> tuple[GridPoint, ...]:
+    """The objective and error summary at each grid value (damping scale 1, no offset).
+
+    The simulations run in ``threads`` threads of one CasADi map. If any of them
+    fails, each is run alone and the failed ones get an infinite objective.
+    """
+    values = np.asarray(grid_log10, dtype=float)
+    z = np.vstack([values, np.ones_like(values), np.zeros_like(values)])
+    n_times = problem.observations.t_s.size
+    try:
+        mapped = problem.positions.map(values.size, "thread", max(1, min(threads, values.size)))
+        flat = np.asarray(mapped(z))
+        columns = [flat[:, i * n_times : (i + 1) * n_times] for i in range(values.size)]
+    except RuntimeError:
+        columns = [_positions_or_none(problem, z[:, i]) for i in range(values.size)]
+    return tuple(
+        _grid_point(problem, value, _as_stations(column))
+        if column is not None
+        else GridPoint(float(value), math.inf, math.inf, math.inf, ())
+        for value, column in zip(values, columns, strict=True)
+    )
+
+
+def _positions_or_none(problem: FitProblem, z: np.ndarray) -> np.ndarray | None:
+    try:
+        return np.asarray(problem.positions(z))
+    except RuntimeError:
+        return None
+
+
+def _as_stations(flat: np.ndarray) -> np.ndarray:
+    """(2S, T) interleaved positions -> (T, S, 2)."""
+    return flat.T.reshape(flat.shape[1], -1, 2)
 
 
 def _free_indices(params: FitParams) -> list[int]:
@@ -206,22 +248,57 @@ def _bounds(params: FitParams, problem: FitProblem) -> tuple[np.ndarray, np.ndar
 
 
 class _GaussNewtonTerms:
-    """Residuals r and their Jacobian J at the last z, shared by IPOPT's gradient and Hessian.
+    """Residuals r, their Jacobian J and the model's stations at recent z, shared by IPOPT's callbacks.
 
-    IPOPT asks for the gradient and then the Hessian at the same point; both
-    come from one forward-sensitivity integration instead of two.
+    IPOPT asks for f at a trial point and, once it accepts the point, for the
+    gradient and the Hessian there: all three come from one forward-sensitivity
+    integration. A few recent points are kept, since the solution IPOPT returns
+    need not be the last point it tried.
     """
 
-    def __init__(self, function: ca.Function, scale: float) -> None:
-        self.function, self.scale = function, scale
-        self.z: np.ndarray | None = None
-        self.r = self.jacobian = np.zeros(0)
+    def __init__(self, function: ca.Function, scale: float, keep: int = 8) -> None:
+        self.function, self.scale, self.keep = function, scale, keep
+        self.cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
 
-    def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if self.z is None or not np.array_equal(z, self.z):
-            r, jacobian = self.function(z)
-            self.z, self.r, self.jacobian = z.copy(), np.asarray(r).ravel(), np.asarray(jacobian)
-        return self.r, self.jacobian
+    def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r (2ST,), J (2ST, 3) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
+        key = np.asarray(z, dtype=float).tobytes()
+        if key in self.cache:
+            self.cache.move_to_end(key)
+        else:
+            r, jacobian, positions = self.function(z)
+            self.cache[key] = (np.asarray(r).ravel(), np.asarray(jacobian), np.asarray(positions))
+            if len(self.cache) > self.keep:
+                self.cache.popitem(last=False)
+        return self.cache[key]
+
+    def objective(self, z: np.ndarray) -> float:
+        r = self.at(z)[0]
+        return 0.5 * self.scale * float(r @ r)
+
+
+class _Objective(ca.Callback):
+    """z -> f for IPOPT, from the shared terms."""
+
+    def __init__(self, terms: _GaussNewtonTerms) -> None:
+        ca.Callback.__init__(self)
+        self.terms = terms
+        self.construct("fit_f", {})
+
+    def get_n_in(self) -> int:
+        return 1
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_sparsity_in(self, index: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(3, 1)
+
+    def get_sparsity_out(self, index: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(1, 1)
+
+    def eval(self, arguments):
+        return [self.terms.objective(np.asarray(arguments[0]).ravel())]
 
 
 class _Gradient(ca.Callback):
@@ -245,8 +322,9 @@ class _Gradient(ca.Callback):
         return ca.Sparsity.dense(1, 1) if index == 0 else ca.Sparsity.dense(3, 1)
 
     def eval(self, arguments):
-        r, jacobian = self.terms.at(np.asarray(arguments[0]).ravel())
-        return [0.5 * self.terms.scale * float(r @ r), self.terms.scale * (jacobian.T @ r)]
+        z = np.asarray(arguments[0]).ravel()
+        r, jacobian, _ = self.terms.at(z)
+        return [self.terms.objective(z), self.terms.scale * (jacobian.T @ r)]
 
 
 class _Hessian(ca.Callback):
@@ -275,18 +353,47 @@ class _Hessian(ca.Callback):
         return ca.Sparsity.upper(3)
 
     def eval(self, arguments):
-        _, jacobian = self.terms.at(np.asarray(arguments[0]).ravel())
+        _, jacobian, _ = self.terms.at(np.asarray(arguments[0]).ravel())
         hessian = float(arguments[2]) * self.terms.scale * (jacobian.T @ jacobian)
         return [ca.project(ca.DM(hessian), ca.Sparsity.upper(3))]
 
 
-def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[np.ndarray, dict]:
-    """IPOPT from ``start_log10``; returns the solution z and the solver's stats.
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """IPOPT's answer and what the fit reports from it, all at the solution z.
+
+    Attributes
+    ----------
+    z : (3,) float64
+        [log10 K_theta, damping scale, release offset in ms].
+    stats : dict
+        IPOPT's statistics (``return_status``, ``iter_count``, ...).
+    residual : (2 S T,) float64
+        Masked residuals / L.
+    jacobian : (2 S T, F) float64
+        d residual / d z in the F fitted directions.
+    stations_m : (T, S, 2) float64
+        The model's stations.
+    objective : float
+        f(z).
+    """
+
+    z: np.ndarray
+    stats: dict
+    residual: np.ndarray
+    jacobian: np.ndarray
+    stations_m: np.ndarray
+    objective: float
+
+
+def refine(problem: FitProblem, start_log10: float, params: FitParams) -> Refinement:
+    """IPOPT from ``start_log10``.
 
     The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
     the residual Jacobian J, which CVODES gives by forward sensitivities in
     the directions being fitted: far cheaper than an adjoint gradient plus a
-    quasi-Newton Hessian for a problem this small.
+    quasi-Newton Hessian for a problem this small. f comes from the same
+    integration, so an accepted step costs one integration.
     """
     z = ca.MX.sym("z", 3)
     residual = problem.residuals(z)
@@ -295,64 +402,87 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> tuple[
     seeds = np.zeros((3, len(free)))
     seeds[free, range(len(free))] = 1.0
     jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
-    terms = _GaussNewtonTerms(ca.Function("r_and_J", [z], [residual, jacobian]), 1.0 / problem.valid_count)
-    gradient, hessian = _Gradient(terms), _Hessian(terms)  # kept alive while the solver runs
+    terms = _GaussNewtonTerms(
+        ca.Function("r_J_positions", [z], [residual, jacobian, problem.positions(z)]),
+        1.0 / problem.valid_count,
+    )
+    objective, gradient, hessian = _Objective(terms), _Gradient(terms), _Hessian(terms)  # kept alive
     lower, upper = _bounds(params, problem)
     start = np.clip(np.array([start_log10, 1.0, 0.0]), np.minimum(lower, upper), np.maximum(lower, upper))
-    start_objective = float(problem.objective(start))
     solver = ca.nlpsol(
         "fit",
         "ipopt",
-        {"x": z, "f": problem.objective(z)},
+        {"x": z, "f": objective(z)},
         {
             "grad_f": gradient,
             "hess_lag": hessian,
-            # The objective is scaled to about 1 at the start, so tol is relative to the fit's own size.
-            # Gauss-Newton converges only linearly where the model cannot fit exactly, and the
-            # objective (plain integration) and gradient (sensitivities) differ at the integrator's
-            # tolerance; so accept a point once its scaled gradient is below 1e-3 and the objective
-            # stopped changing (relative 1e-9).
-            "ipopt": {
-                "max_iter": params.max_iter,
-                "tol": params.tol,
-                "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
-                "acceptable_tol": 1e-3,
-                "acceptable_iter": 1,
-                "acceptable_obj_change_tol": 1e-9,
-                "print_level": 0,
-                "sb": "yes",
-            },
+            "ipopt": _ipopt_options(params, terms.objective(start)),
             "print_time": False,
             "error_on_fail": False,
+            # f is a callback without derivatives: no nlp_grad (it only serves multipliers we do not use).
+            "no_nlp_grad": True,
         },
     )
     try:
         solution = solver(x0=start, lbx=lower, ubx=upper)
     except RuntimeError as error:
         raise FitError(f"{problem.order}R: IPOPT could not run ({_first_line(error)})") from error
-    return np.asarray(solution["x"]).ravel(), solver.stats()
+    z_best = np.asarray(solution["x"]).ravel()
+    r, jacobian_best, positions = terms.at(z_best)
+    return Refinement(
+        z=z_best,
+        stats=solver.stats(),
+        residual=r,
+        jacobian=jacobian_best[:, free],
+        stations_m=_as_stations(positions),
+        objective=terms.objective(z_best),
+    )
+
+
+def _ipopt_options(params: FitParams, start_objective: float) -> dict:
+    """IPOPT's options: the objective scaled to about 1 at the start, so tol is relative to the fit.
+
+    Gauss-Newton converges only linearly where the model cannot fit exactly,
+    and f is only known to about the integrator's tolerance, so near the
+    optimum IPOPT's line search ends up chasing integration noise (tens of
+    backtracks, each an integration). A point is therefore accepted once its
+    scaled gradient is below ACCEPTABLE_GRADIENT and f changed by less than
+    ACCEPTABLE_OBJECTIVE_CHANGE (relative) in the last step.
+    """
+    return {
+        "max_iter": params.max_iter,
+        "tol": params.tol,
+        "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
+        "acceptable_tol": ACCEPTABLE_GRADIENT,
+        "acceptable_iter": 1,
+        "acceptable_obj_change_tol": ACCEPTABLE_OBJECTIVE_CHANGE,
+        "print_level": 0,
+        "sb": "yes",
+    }
 
 
 def _first_line(error: Exception) -> str:
     return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__
 
 
-def interval_log10(problem: FitProblem, z: np.ndarray, free: int) -> tuple[float, float]:
-    """95 % Gauss-Newton interval of log10 K_theta at ``z`` (see the module docstring)."""
-    z_sym = ca.MX.sym("z", 3)
-    jacobian = ca.Function("J", [z_sym], [ca.jacobian(problem.residuals(z_sym), z_sym)])
-    matrix = np.asarray(jacobian(z))
-    residual = np.asarray(problem.residuals(z)).ravel()
-    dof = max(2 * problem.valid_count - free, 1)
-    variance = float(residual @ residual) / dof
-    columns = [0, *[i for i in (1, 2) if np.any(matrix[:, i])][: free - 1]]
-    normal = matrix[:, columns].T @ matrix[:, columns]
+def interval_log10(refinement: Refinement, valid_count: int) -> tuple[float, float]:
+    """95 % Gauss-Newton interval of log10 K_theta at the solution (see the module docstring).
+
+    Fitted directions whose Jacobian column is zero (a damping scale with
+    damping off) carry no information and are left out of the curvature.
+    """
+    jacobian = refinement.jacobian
+    keep = [0, *[i for i in range(1, jacobian.shape[1]) if np.any(jacobian[:, i])]]
+    jacobian = jacobian[:, keep]
+    dof = max(2 * valid_count - len(keep), 1)
+    variance = float(refinement.residual @ refinement.residual) / dof
     try:
-        covariance = variance * np.linalg.inv(normal)
+        covariance = variance * np.linalg.inv(jacobian.T @ jacobian)
     except np.linalg.LinAlgError:
         return (float("-inf"), float("inf"))
     half = Z95 * math.sqrt(max(covariance[0, 0], 0.0))
-    return (float(z[0] - half), float(z[0] + half))
+    centre = float(refinement.z[0])
+    return (centre - half, centre + half)
 
 
 def fit_order(
@@ -363,8 +493,12 @@ def fit_order(
     params: FitParams,
     *,
     strict: bool = True,
+    threads: int | None = None,
 ) -> FitResult:
     """Grid + IPOPT fit of one order to the observations in the window.
+
+    The grid's simulations run in ``threads`` threads (default
+    ``params.workers``).
 
     Raises
     ------
@@ -374,12 +508,13 @@ def fit_order(
     """
     started = time.perf_counter()
     problem = build_problem(spec, order, window(observations, params.window_s), simulation)
-    grid = tuple(_grid_point(problem, value) for value in params.grid_log10)
+    grid = evaluate_grid(problem, params.grid_log10, params.workers if threads is None else threads)
     finite = [point for point in grid if math.isfinite(point.objective)]
     if not finite:
         raise FitError(f"{order}R: the model could not be simulated at any grid point")
     best = min(finite, key=lambda point: point.objective)
-    z, stats = refine(problem, _bracketed_start(grid, best), params)
+    refined = refine(problem, _bracketed_start(grid, best), params)
+    z, stats = refined.z, refined.stats
     status = str(stats.get("return_status", "unknown"))
     success = bool(stats.get("success", False)) and status in SUCCESS_STATUSES
     if not success and strict:
@@ -387,20 +522,17 @@ def fit_order(
             f"{order}R: IPOPT did not converge ({status}); try a wider window, other bounds "
             "or more iterations (fit.max_iter)"
         )
-    errors = relative_error_percent(
-        model_stations(problem, z), problem.observations.stations_m, spec.length_m
-    )
+    errors = relative_error_percent(refined.stations_m, problem.observations.stations_m, spec.length_m)
     summary = summarise(errors, problem.observations.t_s, spec.length_m)
-    free = 1 + int(params.fit_damping) + int(params.fit_release_offset)
     return FitResult(
         order=order,
         k_theta=float(10.0 ** z[0]),
         log10_k_theta=float(z[0]),
-        interval_log10=interval_log10(problem, z, free),
+        interval_log10=interval_log10(refined, problem.valid_count),
         k_n_m=float(spring_stiffness_n_m(spec, order, float(10.0 ** z[0]))),
         damping_scale=float(z[1]),
         release_offset_s=float(z[2] * OFFSET_UNIT_S),
-        objective=float(problem.objective(z)),
+        objective=refined.objective,
         rms_m=summary.rms_m,
         mean_average_percent=summary.mean_average_percent,
         max_maximum_percent=summary.max_maximum_percent,
@@ -413,6 +545,7 @@ def fit_order(
         wall_s=time.perf_counter() - started,
         grid_best_log10=best.log10_k_theta,
         grid=grid,
+        model_stations_m=refined.stations_m,
     )
 
 
@@ -436,8 +569,8 @@ def _bracketed_start(grid: tuple[GridPoint, ...], best: GridPoint) -> float:
 
 
 def _fit_in_worker(arguments) -> FitResult:
-    spec, order, observations, simulation, params = arguments
-    return fit_order(spec, order, observations, simulation, params, strict=False)
+    spec, order, observations, simulation, params, threads = arguments
+    return fit_order(spec, order, observations, simulation, params, strict=False, threads=threads)
 
 
 def sweep(
@@ -452,7 +585,9 @@ def sweep(
 
     CasADi objects are built inside each worker (they do not pickle).
     """
-    tasks = [(spec, order, observations, simulation, params) for order in params.orders]
+    # One order alone uses the workers as threads for its grid; several share them as processes.
+    threads = params.workers if len(params.orders) == 1 else 1
+    tasks = [(spec, order, observations, simulation, params, threads) for order in params.orders]
     if params.workers == 1 or len(tasks) == 1:
         results = []
         for index, task in enumerate(tasks):

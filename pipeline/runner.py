@@ -29,7 +29,7 @@ from pipeline import __version__, report, storage, synthetic
 from pipeline.calibrate import CalibrationError, CalibrationParams, calibrate_camera
 from pipeline.camera import BoardSpec, CameraError, CameraModel, camera_from_json, camera_to_json
 from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
-from pipeline.fit import FitResult, build_problem, decision_vector, model_stations, sweep, window
+from pipeline.fit import FitResult, sweep, window
 from pipeline.prbm import build_model
 from pipeline.records import ObservedStations
 from pipeline.reference import (
@@ -669,9 +669,7 @@ def run_fit(
     window_obs = window(observations, fit_params.window_s)
     for result in results:
         storage.write_json(results_dir / "fits" / f"N{result.order}.json", result.to_json())
-        z = decision_vector(result.log10_k_theta, result.damping_scale, result.release_offset_s)
-        problem = build_problem(config.whip, result.order, window_obs, config.simulation)
-        table = model_table(window_obs.t_s, model_stations(problem, z), window_obs.station_s_m, result.order)
+        table = model_table(window_obs.t_s, result.model_stations_m, window_obs.station_s_m, result.order)
         storage.write_table(results_dir / "fits" / f"N{result.order}.model.parquet", table)
     sweep_path = results_dir / "sweep.csv"
     storage.write_table(sweep_path, sweep_table(results))

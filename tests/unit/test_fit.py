@@ -48,10 +48,10 @@ def test_grid_then_refine_escapes_the_local_minimum_that_traps_a_local_start(spe
     simulation = SimulationParams(damping="off")
     params = FitParams(window_s=0.6)
     problem = build_problem(spec, 4, window(observations, params.window_s), simulation)
-    trapped, stats = refine(problem, 1.8, params)
+    trapped = refine(problem, 1.8, params)
     found = fit_order(spec, 4, observations, simulation, params)
-    assert stats["success"] and trapped[0] > 1.0  # IPOPT "converges" at the stiff local minimum ...
-    assert float(problem.objective(trapped)) > 10 * found.objective  # ... far worse than the optimum
+    assert trapped.stats["success"] and trapped.z[0] > 1.0  # IPOPT "converges" at the stiff local minimum ...
+    assert float(problem.objective(trapped.z)) > 10 * found.objective  # ... far worse than the optimum
     assert abs(found.log10_k_theta) < 0.2  # grid + refine reaches the optimum near K_theta = 1
     assert found.objective <= min(point.objective for point in found.grid)
 
