@@ -43,8 +43,8 @@ from pipeline.reference import (
 )
 from pipeline.simulate import simulate
 from pipeline.synthetic import SceneParams
-from pipeline.track import TrackError, Tracks, finish, prepare, summary, track_chunk
-from pipeline.video import FrameReader, VideoError, probe_video, read_range, write_video
+from pipeline.track import TrackContext, TrackError, Tracks, finish, prepare, summary, track_chunk
+from pipeline.video import FrameReader, VideoError, keyframe_indices, probe_video, read_range, write_video
 
 
 def load_config(path: Path | None) -> Config:
@@ -434,11 +434,39 @@ def resolve_camera(calibration: Path, results_dir: Path) -> tuple[CameraModel, s
 
 
 def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
-    """About ``count`` frames spread evenly through the video, decoded lazily."""
+    """About ``count`` frames spread evenly through the video, in this process.
+
+    Every stride-th frame of one sequential pass (only those are converted),
+    unless the keyframes are dense enough to seek to instead
+    (:func:`_seek_samples`).
+    """
+    samples = _seek_samples(path, count, frame_count)
+    if samples is not None:
+        return samples
     if frame_count is None:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
     stride = max(1, frame_count // count)
     return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
+
+
+def _seek_samples(path: Path, count: int, frame_count: int | None) -> list[np.ndarray] | None:
+    """The samples by seeking, when every evenly spaced target has a keyframe within half a stride.
+
+    A keyframe decodes on its own, so then sampling costs ``count`` frames
+    (all-intra footage, or keyframes at least every stride) with the same
+    spread as a sequential pass; otherwise None.
+    """
+    if not frame_count or frame_count < 2 * count:
+        return None
+    try:
+        keys = np.asarray(keyframe_indices(path))
+        targets = np.linspace(0, frame_count - 1, count)
+        nearest = keys[np.abs(keys[None, :] - targets[:, None]).argmin(axis=1)] if keys.size else keys
+        if keys.size == 0 or np.abs(nearest - targets).max() > 0.5 * frame_count / count:
+            return None
+        return [next(read_range(path, int(index), int(index) + 1)) for index in np.unique(nearest)]
+    except (VideoError, StopIteration):
+        return None  # no timestamps, or a frame missing where it was expected
 
 
 def _chunks(frames, size: int):
@@ -452,54 +480,116 @@ def _chunks(frames, size: int):
         yield chunk
 
 
+def _in_worker_process() -> None:
+    """The workers share the cores between them: OpenCV's own thread pool would only oversubscribe them."""
+    cv2.setNumThreads(1)
+
+
+def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int, list[np.ndarray]]:
+    """In a worker: every stride-th frame (by global index) of frames start .. stop - 1, and how many."""
+    _in_worker_process()
+    first = -(-start // stride) * stride
+    frames = list(read_range(video, first, stop, stride=stride, threads=1)) if first < stop else []
+    expected = len(range(first, stop, stride))
+    if len(frames) != expected:
+        raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
+    return start, frames
+
+
 def _track_range(video: Path, start: int, stop: int, context, params) -> list:
-    """In a worker: decode frames start .. stop - 1 of the video and track them."""
-    return track_chunk(list(read_range(video, start, stop)), context, params)
+    """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
+    _in_worker_process()
+    return track_chunk(read_range(video, start, stop, threads=1), context, params)
 
 
-def _ranges(count: int, parts: int, minimum: int) -> list[tuple[int, int]]:
-    size = max(minimum, -(-count // parts))
-    return [(start, min(start + size, count)) for start in range(0, count, size)]
+def _ranges(
+    count: int, parts: int, minimum: int, keyframes: list[int] | None = None
+) -> list[tuple[int, int]]:
+    """Contiguous ranges covering frames 0 .. count - 1, about ``count / parts`` long.
 
-
-def track_frames(
-    video: Path, context, params, *, progress=None, total: int | None = None
-) -> tuple[list, FrameReader]:
-    """Track every frame of ``video``; returns the frames' tracks and the reader (decoded count, errors).
-
-    With ``params.workers`` > 1 and a declared frame count, each worker decodes
-    and tracks its own contiguous ranges of frames (seeking to a keyframe), so
-    no frames cross between processes and memory stays flat. If the video cannot
-    be split (no timestamps, a varying frame rate, a truncated file), it is
-    tracked in this process instead, frame by frame.
+    With ``keyframes``, each range starts at the keyframe nearest its even
+    split point, so a worker's seek lands on its first frame instead of
+    decoding up to a keyframe interval of frames that another worker tracks.
     """
-    reader = FrameReader(video)
-    done: list = []
+    size = max(minimum, -(-count // parts))
+    starts = list(range(0, count, size))
+    if keyframes:
+        keys = np.asarray([k for k in keyframes if 0 < k < count])
+        if keys.size:
+            snapped = {int(keys[np.abs(keys - start).argmin()]) for start in starts[1:]}
+            starts = [0, *sorted(k for k in snapped if k >= minimum and count - k >= minimum)]
+    stops = [*starts[1:], count]
+    return list(zip(starts, stops, strict=True))
 
-    def collect(result: list) -> None:
-        done.extend(result)
-        if progress is not None:
-            progress(len(done), total)
 
+@dataclass(frozen=True)
+class TrackedFrames:
+    """What :func:`track_video` found: the context, every frame's track and how decoding went."""
+
+    context: TrackContext
+    frames: list
+    decoded: int
+    stopped_by: str | None
+
+
+def track_video(
+    video: Path, camera: CameraModel, spec, params, *, total: int | None, progress=None
+) -> TrackedFrames:
+    """Sample the background, prepare the context and track every frame of ``video``.
+
+    With ``params.workers`` > 1 and a declared frame count, one pool of
+    worker processes does both passes: each worker decodes its own contiguous
+    ranges (starting at keyframes), first keeping every stride-th frame for
+    the background, then tracking; no frames cross between processes but the
+    samples, and memory stays flat. If the video cannot be split (no
+    timestamps, a varying frame rate, a truncated file), everything runs in
+    this process, frame by frame.
+    """
     if params.workers > 1 and total:
         try:
-            ranges = _ranges(total, 4 * params.workers, params.chunk_frames)
-            with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
-                futures = [
-                    pool.submit(_track_range, video, start, stop, context, params) for start, stop in ranges
-                ]
-                for future, (start, stop) in zip(futures, ranges, strict=True):
-                    result = future.result()
-                    collect(result)
-                    if len(result) != stop - start:
-                        raise VideoError(f"{video}: range {start}-{stop} gave {len(result)} frames")
-            reader.decoded = len(done)
-            return done, reader
+            return _track_in_pool(video, camera, spec, params, total, progress)
         except VideoError:
-            done.clear()  # fall back to one process, which reads what decodes and says so
+            pass  # fall back to one process, which reads what decodes and says so
+    context = prepare(camera, spec, sample_frames(video, params.segment.background_frames, total), params)
+    reader = FrameReader(video)
+    done: list = []
     for chunk in _chunks(reader, params.chunk_frames):
-        collect(track_chunk(chunk, context, params))
-    return done, reader
+        done.extend(track_chunk(chunk, context, params))
+        if progress is not None:
+            progress(len(done), total)
+    return TrackedFrames(context, done, reader.decoded, reader.stopped_by)
+
+
+def _track_in_pool(video: Path, camera: CameraModel, spec, params, total: int, progress) -> TrackedFrames:
+    keyframes = _keyframes_or_none(video)
+    count = params.segment.background_frames
+    with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
+        samples = _seek_samples(video, count, total)
+        if samples is None:
+            stride = max(1, total // count)
+            halves = _ranges(total, params.workers, stride, keyframes)
+            parts = [pool.submit(_sample_range, video, start, stop, stride) for start, stop in halves]
+            samples = [frame for part in parts for frame in part.result()[1]][:count]
+        context = prepare(camera, spec, samples, params)
+        del samples
+        ranges = _ranges(total, 8 * params.workers, params.chunk_frames, keyframes)
+        futures = [pool.submit(_track_range, video, start, stop, context, params) for start, stop in ranges]
+        done: list = []
+        for future, (start, stop) in zip(futures, ranges, strict=True):
+            result = future.result()
+            if len(result) != stop - start:
+                raise VideoError(f"{video}: range {start}-{stop} gave {len(result)} frames")
+            done.extend(result)
+            if progress is not None:
+                progress(len(done), total)
+    return TrackedFrames(context, done, len(done), None)
+
+
+def _keyframes_or_none(video: Path) -> list[int] | None:
+    try:
+        return keyframe_indices(video)
+    except VideoError:
+        return None
 
 
 @dataclass(frozen=True)
@@ -536,19 +626,16 @@ def run_track(
     else:
         camera_source = str(calibration)
     params = config.track
-    context = prepare(
-        camera, config.whip, sample_frames(video, params.segment.background_frames, info.frame_count), params
-    )
-    frames, reader = track_frames(video, context, params, progress=progress, total=info.frame_count)
+    tracked = track_video(video, camera, config.whip, params, total=info.frame_count, progress=progress)
     warnings = []
     declared = info.frame_count
-    if reader.stopped_by is not None or (declared and reader.decoded < declared):
-        why = reader.stopped_by or f"the file declares {declared}; it may be truncated"
+    if tracked.stopped_by is not None or (declared and tracked.decoded < declared):
+        why = tracked.stopped_by or f"the file declares {declared}; it may be truncated"
         warnings.append(
-            f"{video}: decoding stopped after {reader.decoded} frames ({why}); "
-            f"tracked the {reader.decoded} frames that decode"
+            f"{video}: decoding stopped after {tracked.decoded} frames ({why}); "
+            f"tracked the {tracked.decoded} frames that decode"
         )
-    tracks = finish(frames, context, info.fps)
+    tracks = finish(tracked.frames, tracked.context, info.fps)
     numbers = summary(tracks, config.whip)
     storage.write_table(out_dir / "tracks.parquet", tracks.table)
     storage.write_table(out_dir / "tracks.csv", tracks.table)
@@ -559,7 +646,7 @@ def run_track(
         "summary": numbers,
         "release": asdict(tracks.release),
         "quality_counts": tracks.table.drop_duplicates("frame").quality.value_counts().to_dict(),
-        "decoded_frames": reader.decoded,
+        "decoded_frames": tracked.decoded,
         "warnings": warnings,
         "params": asdict(params),
         "wall_s": time.perf_counter() - started,

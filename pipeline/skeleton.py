@@ -21,8 +21,12 @@ from skimage.morphology import skeletonize
 
 from pipeline.config import SkeletonParams
 from pipeline.segment import Segmentation
+from pipeline.stations import arc_length
 
-_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+# A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
+STRAIGHT_TIP_PX = 0.25
+# Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
+_FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
 
 @dataclass(frozen=True)
@@ -52,24 +56,21 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray) -> np.ndarray | None:
     rows, columns = np.nonzero(skeleton)
     if rows.size < 2:
         return None
-    index = -np.ones(mask.shape, dtype=np.int64)
-    index[rows, columns] = np.arange(rows.size)
-    height, width = mask.shape
+    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
+    index = np.full((mask.shape[0] + 2, mask.shape[1] + 2), -1, dtype=np.int32)
+    index[rows + 1, columns + 1] = np.arange(rows.size, dtype=np.int32)
     sources, targets, weights = [], [], []
-    for dr, dc in _NEIGHBOURS:
-        r, c = rows + dr, columns + dc
-        inside = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-        neighbour = np.full(rows.size, -1)
-        neighbour[inside] = index[r[inside], c[inside]]
-        linked = neighbour >= 0
-        sources.append(np.flatnonzero(linked))
+    for dr, dc in _FORWARD_NEIGHBOURS:  # each edge once; the graph is undirected
+        neighbour = index[rows + 1 + dr, columns + 1 + dc]
+        linked = np.flatnonzero(neighbour >= 0)
+        sources.append(linked)
         targets.append(neighbour[linked])
-        weights.append(np.full(int(linked.sum()), np.hypot(dr, dc)))
+        weights.append(np.full(linked.size, np.hypot(dr, dc)))
     graph = coo_matrix(
         (np.concatenate(weights), (np.concatenate(sources), np.concatenate(targets))), shape=(rows.size,) * 2
     ).tocsr()
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
-    distance, predecessors = dijkstra(graph, indices=start, return_predecessors=True)
+    distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
     path = []
@@ -77,11 +78,7 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray) -> np.ndarray | None:
         path.append(node)
         node = int(predecessors[node])
     path.reverse()
-    return np.c_[columns[path], rows[path]].astype(np.float64)
-
-
-def _cumulative_length(points: np.ndarray) -> np.ndarray:
-    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+    return np.column_stack([columns[path], rows[path]]).astype(np.float64)
 
 
 def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -95,7 +92,7 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarray:
     """The skeleton path without its forked last ``trim_widths`` whip widths."""
-    length = _cumulative_length(path)
+    length = arc_length(path)
     return path[length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])]
 
 
@@ -156,8 +153,8 @@ def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
     total : float
         Arc length of the data polyline, pixels.
     """
-    length = _cumulative_length(points)
-    unique = np.r_[True, np.diff(length) > 1e-6]
+    length = arc_length(points)
+    unique = np.concatenate(([True], np.diff(length) > 1e-6))
     points, length = points[unique], length[unique]
     total = float(length[-1])
     weights = np.ones(len(points))
@@ -166,13 +163,19 @@ def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
         weights[-1] = 100.0
     degree = 3 if len(points) >= 8 else 1
     inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
-    knots = np.r_[[0.0] * (degree + 1), inner, [total] * (degree + 1)]
+    knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
     try:
-        spline = make_lsq_spline(length, points, knots, k=degree, w=weights)
+        spline = _lsq_spline(length, points, knots, degree, weights)
     except (ValueError, np.linalg.LinAlgError):
-        knots = np.r_[[0.0] * (degree + 1), [total] * (degree + 1)]
-        spline = make_lsq_spline(length, points, knots, k=degree, w=weights)
+        knots = np.concatenate((np.zeros(degree + 1), np.full(degree + 1, total)))
+        spline = _lsq_spline(length, points, knots, degree, weights)
     return (lambda u, nu=0: spline(u, nu).T), total
+
+
+def _lsq_spline(length, points, knots, degree, weights):
+    # The banded normal equations: about three times faster than the default QR and, with knots a
+    # few pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px).
+    return make_lsq_spline(length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False)
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
@@ -183,15 +186,62 @@ def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, 
     centre = spline(u).T
     tangent = spline(u, 1).T
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    normal = np.c_[-tangent[:, 1], tangent[:, 0]]
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    return centre + _ridge_shift(centre, normal, contrast, width_px, params)[:, None] * normal
+
+
+def _ridge_shift(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
+) -> np.ndarray:
+    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid."""
     half = params.ridge_half_widths * width_px
     offsets = np.linspace(-half, half, 2 * int(np.ceil(4 * half)) + 1)
     samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
-    profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(u), offsets.size)
+    profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
     profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
     weight = profile.sum(axis=1)
-    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
-    return centre + shift[:, None] * normal
+    return np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+
+
+def _extension_on_ridge(
+    start: np.ndarray, tip: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
+) -> bool:
+    """Whether the straight extension from ``start`` to ``tip`` lies on the contrast ridge.
+
+    Cross profiles every sample step, stopping half a width short of the tip
+    (where the profile fades), must all centre within STRAIGHT_TIP_PX of the
+    line; then a second pass would change nothing.
+    """
+    direction = tip - start
+    length = float(np.hypot(*direction))
+    usable = length - 0.5 * width_px
+    if usable <= 0:
+        return True
+    direction = direction / length
+    along = np.arange(0.0, usable, params.sample_step_px)
+    centre = start + along[:, None] * direction
+    normal = np.broadcast_to(np.array([-direction[1], direction[0]]), centre.shape)
+    return bool(np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)) <= STRAIGHT_TIP_PX))
+
+
+def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
+    """Pull the first tip's straight extension onto the ridge too, and extend again.
+
+    The first tip came from a straight extension past the trimmed fork; a
+    curled tip leaves that line, so the whole path (with the tip) is pulled
+    onto the ridge again and extended from half a width before the tip.
+
+    Returns (spline, total, tip, at_border), or None when no ridge is left.
+    """
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
+    ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
+    if ridge is None:
+        return None
+    spline, total = _spline(
+        np.vstack([points[0], ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
+    )
+    tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
+    return spline, total, tip, at_border
 
 
 def centreline(
@@ -217,7 +267,7 @@ def centreline(
     contrast = segmentation.contrast
     pivot_px = np.asarray(pivot_px, float) - offset
     path = pivot_path(segmentation.mask, pivot_px)
-    if path is None or _cumulative_length(path)[-1] < 4 * width_px:
+    if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
     points = np.vstack([pivot_px, _trim(path, width_px, params)])
     spline, total = _spline(points, 2.0 * params.knot_spacing_widths * width_px, fixed_ends=False)
@@ -227,18 +277,11 @@ def centreline(
     points = np.vstack([pivot_px, ridge])
     spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=False)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    # Second pass: the first tip came from a straight extension past the
-    # trimmed fork; pull that stretch onto the ridge too and extend again from
-    # half a width before the tip, so a curled tip is followed.
-    points = np.vstack([pivot_px, ridge, tip])
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
-    ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), contrast, width_px, params)
-    if ridge is None:
-        return None
-    spline, total = _spline(
-        np.vstack([pivot_px, ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
-    )
-    tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
+    if not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
+        second = _second_pass(np.vstack([pivot_px, ridge, tip]), segmentation, width_px, params)
+        if second is None:
+            return None
+        spline, total, tip, at_border = second
     u = np.arange(0.0, total, 0.5)
     points = np.vstack([pivot_px, spline(u[1:]).T, tip])
     spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)

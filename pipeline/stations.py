@@ -22,7 +22,8 @@ QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED, QUALITY_NOT_FOUND,
 
 def arc_length(points: np.ndarray) -> np.ndarray:
     """Cumulative length along points (P, 2), starting at 0, (P,)."""
-    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+    steps = np.diff(points, axis=0)
+    return np.concatenate(([0.0], np.cumsum(np.sqrt((steps**2).sum(axis=1)))))
 
 
 def place_stations(

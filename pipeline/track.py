@@ -8,7 +8,7 @@ frame; ``finish`` turns the per-frame results into the tidy tracks table.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -210,8 +210,8 @@ def track_frame(
     return FrameTrack(stations_px, stations_m, length_m, quality)
 
 
-def track_chunk(frames: Sequence[np.ndarray], context: TrackContext, params: TrackParams) -> list[FrameTrack]:
-    """Track consecutive frames, each searched near the previous one's whip."""
+def track_chunk(frames: Iterable[np.ndarray], context: TrackContext, params: TrackParams) -> list[FrameTrack]:
+    """Track consecutive frames (read lazily), each searched near the previous one's whip."""
     tracked, previous = [], None
     for frame in frames:
         previous = track_frame(frame, context, params, previous)

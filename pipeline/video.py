@@ -121,10 +121,42 @@ class FrameReader:
             container.close()
 
 
-def read_range(path: Path, start: int, stop: int, *, pixel_format: str = "bgr24") -> Iterator[np.ndarray]:
-    """Frames ``start`` .. ``stop - 1`` of a constant-frame-rate video, seeking to a keyframe first.
+def keyframe_indices(path: Path) -> list[int]:
+    """Indices of the keyframes of a constant-frame-rate video, sorted, read from its packets (no decoding).
 
-    Frame indices come from presentation timestamps (index = (pts - first pts) x time base x fps).
+    Raises
+    ------
+    VideoError
+        If the packets carry no timestamps.
+    """
+    container = _open(Path(path))
+    try:
+        stream = container.streams.video[0]
+        fps = float(stream.average_rate or stream.guessed_rate)
+        first_pts = stream.start_time or 0
+        indices = []
+        for packet in container.demux(stream):
+            if packet.is_keyframe:
+                if packet.pts is None:
+                    raise VideoError(f"{path}: packets without timestamps; cannot seek")
+                indices.append(round(float((packet.pts - first_pts) * stream.time_base) * fps))
+        return sorted(indices)
+    except av.error.FFmpegError as error:
+        raise VideoError(f"{path}: reading packets failed ({error})") from None
+    finally:
+        container.close()
+
+
+def read_range(
+    path: Path, start: int, stop: int, *, pixel_format: str = "bgr24", stride: int = 1, threads: int = 0
+) -> Iterator[np.ndarray]:
+    """Frames ``start``, ``start + stride``, ... below ``stop`` of a constant-frame-rate video.
+
+    Seeks to the keyframe before ``start`` first, decodes every frame from
+    there, and converts only the ones yielded. Frame indices come from
+    presentation timestamps (index = (pts - first pts) x time base x fps).
+    ``threads`` = 1 decodes in this thread only (for worker processes that
+    already share the cores); 0 lets FFmpeg choose.
 
     Raises
     ------
@@ -134,6 +166,8 @@ def read_range(path: Path, start: int, stop: int, *, pixel_format: str = "bgr24"
     container = _open(Path(path))
     try:
         stream = container.streams.video[0]
+        if threads:
+            stream.codec_context.thread_count = threads
         fps = float(stream.average_rate or stream.guessed_rate)
         first_pts = stream.start_time or 0
         if start > 0:
@@ -152,25 +186,29 @@ def read_range(path: Path, start: int, stop: int, *, pixel_format: str = "bgr24"
                     f"{path}: frame {expected} is missing (found {index}); the frame rate varies"
                 )
             expected += 1
-            yield frame.to_ndarray(format=pixel_format)
+            if (index - start) % stride == 0:
+                yield frame.to_ndarray(format=pixel_format)
     except av.error.FFmpegError as error:
         raise VideoError(f"{path}: decoding failed at frame {expected} ({error})") from None
     finally:
         container.close()
 
 
-def write_video(path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: int = 20) -> int:
+def write_video(
+    path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: int = 20, keyframe_interval: int = 250
+) -> int:
     """Encode BGR frames (H, W, 3) uint8 as H.264 yuv420p without B-frames.
 
-    Writes to ``path`` directly; callers wanting atomicity pass a temporary
-    name and rename. Returns the number of frames written.
+    A keyframe comes at least every ``keyframe_interval`` frames (libx264's
+    default 250). Writes to ``path`` directly; callers wanting atomicity pass
+    a temporary name and rename. Returns the number of frames written.
     """
     # faststart puts the index first, so a copy cut short still decodes up to the cut.
     container = av.open(str(path), mode="w", format="mp4", options={"movflags": "faststart"})
     try:
         stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
         stream.pix_fmt = "yuv420p"
-        stream.options = {**H264_OPTIONS, "crf": str(crf)}
+        stream.options = {**H264_OPTIONS, "crf": str(crf), "g": str(keyframe_interval)}
         count = 0
         for image in frames:
             if count == 0:

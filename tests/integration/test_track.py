@@ -11,6 +11,7 @@ import pytest
 from pipeline import storage
 from pipeline.camera import camera_to_json
 from pipeline.cli import main
+from pipeline.config import Config, TrackParams
 from pipeline.runner import run_track
 from pipeline.stations import QUALITY_OCCLUDED, QUALITY_OK, QUALITY_TRUNCATED
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera, truth_table
@@ -87,6 +88,15 @@ def test_metres_and_outputs(plain_clip, spec):
         "y_m",
         "valid",
     ]
+
+
+def test_one_process_tracks_exactly_as_the_worker_pool(plain_clip, tmp_path):
+    """The pool samples the same frames for the background and tracks the same ranges' frames."""
+    outcome, _, _ = plain_clip
+    video = outcome.tracks_path.parents[1] / "plain.mp4"
+    config = Config(track=TrackParams(workers=1))
+    alone = run_track(video, video.with_suffix(".camera.json"), out_dir=tmp_path / "alone", config=config)
+    pd.testing.assert_frame_equal(alone.tracks.table, outcome.tracks.table)
 
 
 def test_occluder_frames_are_flagged_and_no_station_sits_on_it(tmp_path, rod_reference, spec):

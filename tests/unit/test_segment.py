@@ -15,13 +15,25 @@ PIVOT = np.array([20.0, 60.0])
 TIP = np.array([180.0, 60.0])
 
 
-def test_background_is_the_temporal_median(rng):
-    frames = [rng.integers(0, 255, (10, 12, 3), dtype=np.uint8) for _ in range(5)]
+@pytest.mark.parametrize("count", [1, 3, 5, 31])
+def test_background_is_the_temporal_median(rng, count):
+    frames = [rng.integers(0, 256, (10, 12, 3), dtype=np.uint8) for _ in range(count)]
     np.testing.assert_array_equal(
         background_model(frames), np.median(np.stack(frames), axis=0).astype(np.uint8)
     )
+
+
+@pytest.mark.parametrize("count", [2, 4, 30])
+def test_background_of_an_even_count_is_the_upper_middle_value(rng, count):
+    frames = [rng.integers(0, 256, (10, 12, 3), dtype=np.uint8) for _ in range(count)]
+    np.testing.assert_array_equal(background_model(frames), np.sort(np.stack(frames), axis=0)[count // 2])
+
+
+def test_background_rejects_no_frames_and_mixed_sizes():
     with pytest.raises(SegmentError, match="no frames"):
         background_model([])
+    with pytest.raises(SegmentError, match="different sizes"):
+        background_model([np.zeros((4, 4, 3), np.uint8), np.zeros((4, 5, 3), np.uint8)])
 
 
 def test_flicker_is_divided_out():

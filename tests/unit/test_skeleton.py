@@ -9,12 +9,13 @@ from hypothesis import strategies as st
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import centreline, pivot_path
+from pipeline.skeleton import _extension_on_ridge, centreline, pivot_path
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
 NOISY_CENTRE_TOL_PX = 0.35  # with sensor noise
 TIP_TOL_PX = 1.0  # the end of the centreline, along the rod
+HOOK_TIP_TOL_PX = 3.0  # a tip curled through 90 degrees in five whip widths
 PARAMS = SkeletonParams()
 
 
@@ -74,3 +75,25 @@ def test_rod_leaving_the_image_is_at_the_border():
     line = _line(image, background, pivot)
     assert line.tip_at_border
     assert line.points_px[-1][0] > 196
+
+
+def test_hooked_tip_is_followed_by_the_second_pass():
+    """The end turns through 90 degrees on a 25 px radius: the straight extension leaves the ridge,
+    so the second pass runs (without it the tip is 3.6 px off)."""
+    pivot = np.array([15.0, 60.0])
+    straight = np.linspace(pivot, [130.0, 60.0], 40)
+    hook = arc_nodes(np.array([130.0, 85.0]), 25.0, -np.pi / 2, 0.0)
+    nodes = np.vstack([straight, hook[1:]])
+    image, background = rod_image(nodes, size=(220, 160))
+    line = _line(image, background, pivot)
+    assert np.linalg.norm(line.points_px[-1] - nodes[-1]) < HOOK_TIP_TOL_PX
+
+
+def test_extension_on_the_ridge_only_when_the_rod_goes_straight_on():
+    pivot = np.array([15.0, 60.0])
+    image, background = rod_image(np.array([pivot, [120.0, 60.0], [150.0, 80.0]]), size=(200, 120))
+    seg = segment_frame(image, background, pivot, 5.0, SegmentParams())
+    contrast, offset = seg.contrast, seg.offset_px.astype(float)
+    start = np.array([100.0, 60.0]) - offset
+    assert _extension_on_ridge(start, np.array([118.0, 60.0]) - offset, contrast, 5.0, PARAMS)
+    assert not _extension_on_ridge(start, np.array([150.0, 60.0]) - offset, contrast, 5.0, PARAMS)
