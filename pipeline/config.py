@@ -212,9 +212,13 @@ class TrackParams:
     Attributes
     ----------
     workers : int
-        Processes tracking chunks of frames in parallel (1: in this process).
+        Processes tracking ranges of frames in parallel (1: in this process).
     chunk_frames : int
-        Frames per chunk; each chunk's first frame searches the whole image.
+        Shortest range a worker tracks; in one process, frames per batch.
+    min_frames_per_worker : int
+        Below this many frames per worker, one process tracks the whole
+        video: a worker takes about a second to start, which short videos do
+        not repay.
     """
 
     segment: SegmentParams = field(default_factory=SegmentParams)
@@ -222,10 +226,14 @@ class TrackParams:
     stations: StationParams = field(default_factory=StationParams)
     workers: int = 2
     chunk_frames: int = 32
+    min_frames_per_worker: int = 250
 
     def __post_init__(self) -> None:
-        if self.workers < 1 or self.chunk_frames < 1:
-            raise ConfigError("track.workers and track.chunk_frames: expected positive integers")
+        if self.workers < 1 or self.chunk_frames < 1 or self.min_frames_per_worker < 0:
+            raise ConfigError(
+                "track.workers and track.chunk_frames: expected positive integers; "
+                "track.min_frames_per_worker: expected an integer >= 0"
+            )
 
 
 # ---------------------------------------------------------------- fitting

@@ -446,6 +446,12 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
     if frame_count is None:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
     stride = max(1, frame_count // count)
+    try:
+        samples = list(read_range(path, 0, frame_count, stride=stride))[:count]
+        if len(samples) == min(count, len(range(0, frame_count, stride))):
+            return samples
+    except VideoError:
+        pass  # no timestamps or missing frames: count frames as they decode
     return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
 
 
@@ -469,15 +475,12 @@ def _seek_samples(path: Path, count: int, frame_count: int | None) -> list[np.nd
         return None  # no timestamps, or a frame missing where it was expected
 
 
-def _chunks(frames, size: int):
-    chunk = []
-    for frame in frames:
-        chunk.append(frame)
-        if len(chunk) == size:
-            yield chunk
-            chunk = []
-    if chunk:
-        yield chunk
+def _reporting(frames, every: int, total: int | None, progress):
+    """The frames, calling ``progress(count, total)`` after every ``every`` of them."""
+    for count, frame in enumerate(frames, start=1):
+        yield frame
+        if progress is not None and count % every == 0:
+            progress(count, total)
 
 
 def _in_worker_process() -> None:
@@ -537,26 +540,24 @@ def track_video(
 ) -> TrackedFrames:
     """Sample the background, prepare the context and track every frame of ``video``.
 
-    With ``params.workers`` > 1 and a declared frame count, one pool of
-    worker processes does both passes: each worker decodes its own contiguous
-    ranges (starting at keyframes), first keeping every stride-th frame for
-    the background, then tracking; no frames cross between processes but the
-    samples, and memory stays flat. If the video cannot be split (no
-    timestamps, a varying frame rate, a truncated file), everything runs in
-    this process, frame by frame.
+    With ``params.workers`` > 1 and a declared frame count of at least
+    ``params.min_frames_per_worker`` per worker, one pool of worker processes does both
+    passes: each worker decodes its own contiguous ranges (starting at
+    keyframes), first keeping every stride-th frame for the background, then
+    tracking; no frames cross between processes but the samples, and memory
+    stays flat. Otherwise, or if the video cannot be split (no timestamps, a
+    varying frame rate, a truncated file), everything runs in this process,
+    frame by frame.
     """
-    if params.workers > 1 and total:
+    if params.workers > 1 and total and total >= params.workers * params.min_frames_per_worker:
         try:
             return _track_in_pool(video, camera, spec, params, total, progress)
         except VideoError:
             pass  # fall back to one process, which reads what decodes and says so
     context = prepare(camera, spec, sample_frames(video, params.segment.background_frames, total), params)
     reader = FrameReader(video)
-    done: list = []
-    for chunk in _chunks(reader, params.chunk_frames):
-        done.extend(track_chunk(chunk, context, params))
-        if progress is not None:
-            progress(len(done), total)
+    # Frames stream through one at a time: holding even a few dozen lets glibc's heap grow for good.
+    done = track_chunk(_reporting(reader, params.chunk_frames, total, progress), context, params)
     return TrackedFrames(context, done, reader.decoded, reader.stopped_by)
 
 

@@ -148,13 +148,14 @@ def segment_frame(
 
 def _touched_edges(found: Segmentation, size: tuple[int, int]) -> list[bool]:
     """Whether the mask reaches the left, top, right and bottom edges of the searched window."""
-    rows, columns = np.nonzero(found.mask)
+    rows = np.flatnonzero(found.mask.any(axis=1))
+    columns = np.flatnonzero(found.mask.any(axis=0))
     left, top = found.offset_px
     return [
-        left + columns.min() <= 1,
-        top + rows.min() <= 1,
-        left + columns.max() >= size[0] - 2,
-        top + rows.max() >= size[1] - 2,
+        left + columns[0] <= 1,
+        top + rows[0] <= 1,
+        left + columns[-1] >= size[0] - 2,
+        top + rows[-1] >= size[1] - 2,
     ]
 
 

@@ -25,6 +25,9 @@ from pipeline.stations import arc_length
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
+# Spacing of the output centreline: chords this short on a bend of radius R differ from the curve by
+# 1 / (8 R) px (0.005 px for R = 25 px), and every point is later mapped through the camera model.
+OUTPUT_SPACING_PX = 1.0
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -36,7 +39,7 @@ class Centreline:
     Attributes
     ----------
     points_px : (P, 2) float64
-        Dense points (about 0.5 px apart) from the pivot to the tip, (x, y) pixels.
+        Points OUTPUT_SPACING_PX apart from the pivot to the tip, (x, y) pixels.
     tip_at_border : bool
         The centreline ends at the image border (the tip may be out of view).
     """
@@ -282,8 +285,10 @@ def centreline(
         if second is None:
             return None
         spline, total, tip, at_border = second
-    u = np.arange(0.0, total, 0.5)
-    points = np.vstack([pivot_px, spline(u[1:]).T, tip])
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
-    dense = spline(np.linspace(0.0, total, max(int(np.ceil(total / 0.5)), 2) + 1)).T
-    return Centreline(points_px=dense + offset, tip_at_border=at_border)
+    # The tip lies on the curve's end tangent, so the straight extension continues it smoothly.
+    curve = spline(np.linspace(0.0, total, max(int(np.ceil(total / OUTPUT_SPACING_PX)), 2) + 1)).T
+    curve[0] = pivot_px
+    extension = tip - curve[-1]
+    steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
+    tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
+    return Centreline(points_px=np.vstack([curve, tail]) + offset, tip_at_border=at_border)

@@ -23,6 +23,7 @@ MEAN_PX = 0.5
 P95_PX = 1.5
 TIP_P95_PX = 2.0
 RELEASE_FRAMES = 1.0
+SAME_PX = 0.05  # one process vs the worker pool: far below the tracking error
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -46,7 +47,9 @@ def joined(tracks: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
 def plain_clip(tmp_path_factory, rod_reference, spec):
     tmp_path = tmp_path_factory.mktemp("plain")
     video, camera_path, truth, params = render(tmp_path, rod_reference, spec, name="plain", seed=1)
-    outcome = run_track(video, camera_path, out_dir=tmp_path / "out")
+    # Workers even for this short clip, so the pool's path is the one measured against the truth.
+    pool = Config(track=TrackParams(min_frames_per_worker=0))
+    outcome = run_track(video, camera_path, out_dir=tmp_path / "out", config=pool)
     return outcome, truth, params
 
 
@@ -90,13 +93,17 @@ def test_metres_and_outputs(plain_clip, spec):
     ]
 
 
-def test_one_process_tracks_exactly_as_the_worker_pool(plain_clip, tmp_path):
-    """The pool samples the same frames for the background and tracks the same ranges' frames."""
+def test_one_process_tracks_as_the_worker_pool(plain_clip, tmp_path):
+    """The pool samples the same frames for the background; its ranges' first frames search the
+    whole image (so their noise level, and threshold, differ a little), nothing else differs."""
     outcome, _, _ = plain_clip
     video = outcome.tracks_path.parents[1] / "plain.mp4"
     config = Config(track=TrackParams(workers=1))
     alone = run_track(video, video.with_suffix(".camera.json"), out_dir=tmp_path / "alone", config=config)
-    pd.testing.assert_frame_equal(alone.tracks.table, outcome.tracks.table)
+    a, b = alone.tracks.table, outcome.tracks.table
+    pd.testing.assert_frame_equal(a[["frame", "station", "quality"]], b[["frame", "station", "quality"]])
+    assert np.nanmax(np.abs(a[["x_px", "y_px"]].to_numpy() - b[["x_px", "y_px"]].to_numpy())) < SAME_PX
+    assert alone.tracks.release.time_s == pytest.approx(outcome.tracks.release.time_s, abs=1e-4)
 
 
 def test_occluder_frames_are_flagged_and_no_station_sits_on_it(tmp_path, rod_reference, spec):
