@@ -255,21 +255,22 @@ def _pivot_component(
         return None
     rows, columns = np.mgrid[y0:y1, x0:x1]
     inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
-    seeds = np.c_[columns[inside], rows[inside]]
+    seeds = np.column_stack([columns[inside], rows[inside]])
     fill = np.zeros((height + 2, width + 2), np.uint8)
     best = None
-    for value, (seed_x, seed_y) in enumerate(seeds, start=2):
-        if fill[seed_y + 1, seed_x + 1]:
-            continue
-        flags = 8 | (min(value, 255) << 8) | cv2.FLOODFILL_MASK_ONLY
+    label = 1  # each component filled gets its own label, 2..255, in the mask
+    while seeds.size and label < 255:
+        label += 1
+        flags = 8 | (label << 8) | cv2.FLOODFILL_MASK_ONLY
         area, _, _, (left, top, w, h) = cv2.floodFill(
-            candidates, fill, (int(seed_x), int(seed_y)), 0, 0, 0, flags
+            candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
-        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == min(value, 255)
+        seeds = seeds[fill[seeds[:, 1] + 1, seeds[:, 0] + 1] == 0]  # the seeds no component holds yet
+        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label
         if float(contrast[top : top + h, left : left + w][box].max()) <= high:
             continue
         if best is None or area > best[0]:
-            best = (area, min(value, 255), (left, top, w, h))
+            best = (area, label, (left, top, w, h))
     if best is None:
         return None
     _, value, (left, top, w, h) = best
