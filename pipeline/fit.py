@@ -277,49 +277,55 @@ class _GaussNewtonTerms:
         return 0.5 * self.scale * float(r @ r)
 
 
-class _Objective(ca.Callback):
-    """z -> f for IPOPT, from the shared terms."""
+class _TermsCallback(ca.Callback):
+    """A CasADi callback that reads the shared :class:`_GaussNewtonTerms`; subclasses give the
+    input and output sparsities and ``eval``."""
 
-    def __init__(self, terms: _GaussNewtonTerms) -> None:
+    def __init__(self, terms: _GaussNewtonTerms, name: str) -> None:
         ca.Callback.__init__(self)
         self.terms = terms
-        self.construct("fit_f", {})
+        self.construct(name, {})
+
+    def inputs(self) -> list[ca.Sparsity]:
+        raise NotImplementedError
+
+    def outputs(self) -> list[ca.Sparsity]:
+        raise NotImplementedError
 
     def get_n_in(self) -> int:
-        return 1
+        return len(self.inputs())
 
     def get_n_out(self) -> int:
-        return 1
+        return len(self.outputs())
 
     def get_sparsity_in(self, index: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(3, 1)
+        return self.inputs()[index]
 
     def get_sparsity_out(self, index: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(1, 1)
+        return self.outputs()[index]
+
+
+class _Objective(_TermsCallback):
+    """z -> f for IPOPT, from the shared terms."""
+
+    def inputs(self) -> list[ca.Sparsity]:
+        return [ca.Sparsity.dense(3, 1)]
+
+    def outputs(self) -> list[ca.Sparsity]:
+        return [ca.Sparsity.dense(1, 1)]
 
     def eval(self, arguments):
         return [self.terms.objective(np.asarray(arguments[0]).ravel())]
 
 
-class _Gradient(ca.Callback):
+class _Gradient(_TermsCallback):
     """(z, p) -> (f, J^T r / n) for IPOPT."""
 
-    def __init__(self, terms: _GaussNewtonTerms) -> None:
-        ca.Callback.__init__(self)
-        self.terms = terms
-        self.construct("fit_grad_f", {})
+    def inputs(self) -> list[ca.Sparsity]:
+        return [ca.Sparsity.dense(3, 1), ca.Sparsity.dense(0, 1)]
 
-    def get_n_in(self) -> int:
-        return 2
-
-    def get_n_out(self) -> int:
-        return 2
-
-    def get_sparsity_in(self, index: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(3, 1) if index == 0 else ca.Sparsity.dense(0, 1)
-
-    def get_sparsity_out(self, index: int) -> ca.Sparsity:
-        return ca.Sparsity.dense(1, 1) if index == 0 else ca.Sparsity.dense(3, 1)
+    def outputs(self) -> list[ca.Sparsity]:
+        return [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(3, 1)]
 
     def eval(self, arguments):
         z = np.asarray(arguments[0]).ravel()
@@ -327,30 +333,19 @@ class _Gradient(ca.Callback):
         return [self.terms.objective(z), self.terms.scale * (jacobian.T @ r)]
 
 
-class _Hessian(ca.Callback):
+class _Hessian(_TermsCallback):
     """(z, p, lam_f, lam_g) -> upper triangle of lam_f J^T J / n for IPOPT."""
 
-    def __init__(self, terms: _GaussNewtonTerms) -> None:
-        ca.Callback.__init__(self)
-        self.terms = terms
-        self.construct("fit_hess_lag", {})
-
-    def get_n_in(self) -> int:
-        return 4
-
-    def get_n_out(self) -> int:
-        return 1
-
-    def get_sparsity_in(self, index: int) -> ca.Sparsity:
+    def inputs(self) -> list[ca.Sparsity]:
         return [
             ca.Sparsity.dense(3, 1),
             ca.Sparsity.dense(0, 1),
             ca.Sparsity.dense(1, 1),
             ca.Sparsity.dense(0, 1),
-        ][index]
+        ]
 
-    def get_sparsity_out(self, index: int) -> ca.Sparsity:
-        return ca.Sparsity.upper(3)
+    def outputs(self) -> list[ca.Sparsity]:
+        return [ca.Sparsity.upper(3)]
 
     def eval(self, arguments):
         _, jacobian, _ = self.terms.at(np.asarray(arguments[0]).ravel())
@@ -406,7 +401,9 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> Refine
         ca.Function("r_J_positions", [z], [residual, jacobian, problem.positions(z)]),
         1.0 / problem.valid_count,
     )
-    objective, gradient, hessian = _Objective(terms), _Gradient(terms), _Hessian(terms)  # kept alive
+    # Kept alive while the solver runs.
+    objective = _Objective(terms, "fit_f")
+    gradient, hessian = _Gradient(terms, "fit_grad_f"), _Hessian(terms, "fit_hess_lag")
     lower, upper = _bounds(params, problem)
     start = np.clip(np.array([start_log10, 1.0, 0.0]), np.minimum(lower, upper), np.maximum(lower, upper))
     solver = ca.nlpsol(

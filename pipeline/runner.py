@@ -440,7 +440,7 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
     unless the keyframes are dense enough to seek to instead
     (:func:`_seek_samples`).
     """
-    samples = _seek_samples(path, count, frame_count)
+    samples = _seek_samples(path, count, frame_count, _keyframes_or_none(path))
     if samples is not None:
         return samples
     if frame_count is None:
@@ -455,21 +455,23 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
     return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
 
 
-def _seek_samples(path: Path, count: int, frame_count: int | None) -> list[np.ndarray] | None:
+def _seek_samples(
+    path: Path, count: int, frame_count: int | None, keyframes: list[int] | None
+) -> list[np.ndarray] | None:
     """The samples by seeking, when every evenly spaced target has a keyframe within half a stride.
 
     A keyframe decodes on its own, so then sampling costs ``count`` frames
     (all-intra footage, or keyframes at least every stride) with the same
     spread as a sequential pass; otherwise None.
     """
-    if not frame_count or frame_count < 2 * count:
+    if not frame_count or frame_count < 2 * count or not keyframes:
+        return None
+    keys = np.asarray(keyframes)
+    targets = np.linspace(0, frame_count - 1, count)
+    nearest = keys[np.abs(keys[None, :] - targets[:, None]).argmin(axis=1)]
+    if np.abs(nearest - targets).max() > 0.5 * frame_count / count:
         return None
     try:
-        keys = np.asarray(keyframe_indices(path))
-        targets = np.linspace(0, frame_count - 1, count)
-        nearest = keys[np.abs(keys[None, :] - targets[:, None]).argmin(axis=1)] if keys.size else keys
-        if keys.size == 0 or np.abs(nearest - targets).max() > 0.5 * frame_count / count:
-            return None
         return [next(read_range(path, int(index), int(index) + 1)) for index in np.unique(nearest)]
     except (VideoError, StopIteration):
         return None  # no timestamps, or a frame missing where it was expected
@@ -565,7 +567,7 @@ def _track_in_pool(video: Path, camera: CameraModel, spec, params, total: int, p
     keyframes = _keyframes_or_none(video)
     count = params.segment.background_frames
     with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
-        samples = _seek_samples(video, count, total)
+        samples = _seek_samples(video, count, total, keyframes)
         if samples is None:
             stride = max(1, total // count)
             halves = _ranges(total, params.workers, stride, keyframes)

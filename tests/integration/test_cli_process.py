@@ -31,6 +31,11 @@ def no_partial_files(folder: Path) -> bool:
     return not any(".part" in p.name for p in folder.rglob("*"))
 
 
+def process(video: Path, calibration: Path, out: Path, *options: str) -> int:
+    """``whip process VIDEO --calibration ... --out ... [options]``; the exit code."""
+    return main(["process", str(video), "--calibration", str(calibration), "--out", str(out), *options])
+
+
 def one_line_error(capsys) -> str:
     err = capsys.readouterr().err
     assert "Traceback" not in err
@@ -137,7 +142,7 @@ def test_missing_video(tmp_path, capsys):
 def test_file_that_is_not_a_video(tmp_path, capsys):
     fake = tmp_path / "notes.mp4"
     fake.write_text("these are not frames\n")
-    assert main(["process", str(fake), "--calibration", str(CALIBRATION), "--out", str(tmp_path)]) == 1
+    assert process(fake, CALIBRATION, tmp_path) == 1
     assert "not a video" in one_line_error(capsys)
 
 
@@ -147,7 +152,7 @@ def test_video_with_zero_frames(tmp_path, clip, capsys):
         stream = container.add_stream("libx264", rate=240)
         stream.width, stream.height, stream.pix_fmt = 640, 360, "yuv420p"
         container.start_encoding()  # a header and no frames
-    code = main(["process", str(empty), "--calibration", str(clip / "camera.json"), "--out", str(tmp_path)])
+    code = process(empty, clip / "camera.json", tmp_path)
     assert code == 1
     assert "no video frames" in one_line_error(capsys)
 
@@ -156,19 +161,7 @@ def test_truncated_video_uses_the_frames_that_decode(tmp_path, clip, fast_config
     data = (clip / "clip.mp4").read_bytes()
     cut = tmp_path / "cut.mp4"
     cut.write_bytes(data[: int(len(data) * 0.7)])
-    code = main(
-        [
-            "process",
-            str(cut),
-            "--calibration",
-            str(clip / "camera.json"),
-            "--out",
-            str(tmp_path),
-            "--config",
-            str(fast_config),
-            "--no-recording",
-        ]
-    )
+    code = process(cut, clip / "camera.json", tmp_path, "--config", str(fast_config), "--no-recording")
     assert code == 0
     err = capsys.readouterr().err
     assert "decoding stopped after" in err and "frames that decode" in err
@@ -179,9 +172,7 @@ def test_truncated_video_uses_the_frames_that_decode(tmp_path, clip, fast_config
 def test_video_without_a_whip(tmp_path, clip, capsys):
     grey = tmp_path / "grey.mp4"
     write_video(grey, [np.full((360, 640, 3), 128, np.uint8) for _ in range(30)], 240.0)
-    assert (
-        main(["process", str(grey), "--calibration", str(clip / "camera.json"), "--out", str(tmp_path)]) == 1
-    )
+    assert process(grey, clip / "camera.json", tmp_path) == 1
     assert "whip was found in only 0 of 30 frames" in one_line_error(capsys)
 
 
@@ -204,26 +195,14 @@ def test_bad_calibration_folders(tmp_path, damage, message, capsys):
     else:
         toml = (folder / "board.toml").read_text().replace("columns = 11", "columns = 10")
         (folder / "board.toml").write_text(toml)
-    assert main(["process", str(SAMPLE), "--calibration", str(folder), "--out", str(tmp_path / "out")]) == 1
+    assert process(SAMPLE, folder, tmp_path / "out") == 1
     assert message in one_line_error(capsys)
     assert no_partial_files(tmp_path)
 
 
 def test_camera_for_another_image_size(tmp_path, clip, capsys):
     storage.write_json(tmp_path / "camera.json", camera_to_json(scene_camera()))  # 1280x720
-    assert (
-        main(
-            [
-                "process",
-                str(clip / "clip.mp4"),
-                "--calibration",
-                str(tmp_path / "camera.json"),
-                "--out",
-                str(tmp_path),
-            ]
-        )
-        == 1
-    )
+    assert process(clip / "clip.mp4", tmp_path / "camera.json", tmp_path) == 1
     assert "the video is 640x360 but the camera model is 1280x720" in one_line_error(capsys)
 
 
@@ -234,21 +213,7 @@ def test_camera_for_another_image_size(tmp_path, clip, capsys):
 def test_invalid_config(tmp_path, clip, text, message, capsys):
     config = tmp_path / "whip.toml"
     config.write_text(text)
-    assert (
-        main(
-            [
-                "process",
-                str(clip / "clip.mp4"),
-                "--calibration",
-                str(clip / "camera.json"),
-                "--config",
-                str(config),
-                "--out",
-                str(tmp_path),
-            ]
-        )
-        == 1
-    )
+    assert process(clip / "clip.mp4", clip / "camera.json", tmp_path, "--config", str(config)) == 1
     assert message in one_line_error(capsys)
 
 
@@ -262,18 +227,8 @@ def test_order_out_of_range(capsys):
 def test_solver_failure_is_reported_and_flagged(tmp_path, clip, capsys):
     config = tmp_path / "whip.toml"
     config.write_text(FAST.replace("[fit]\n", "[fit]\nmax_iter = 1\n"))
-    code = main(
-        [
-            "process",
-            str(clip / "clip.mp4"),
-            "--calibration",
-            str(clip / "camera.json"),
-            "--config",
-            str(config),
-            "--out",
-            str(tmp_path),
-            "--no-recording",
-        ]
+    code = process(
+        clip / "clip.mp4", clip / "camera.json", tmp_path, "--config", str(config), "--no-recording"
     )
     assert code == 1
     assert "did not converge" in one_line_error(capsys)
@@ -283,18 +238,7 @@ def test_solver_failure_is_reported_and_flagged(tmp_path, clip, capsys):
 def test_unwritable_results_folder_keeps_earlier_results(tmp_path, clip, fast_config, capsys):
     blocker = tmp_path / "results"
     blocker.write_text("a file where the results folder should be\n")
-    code = main(
-        [
-            "process",
-            str(clip / "clip.mp4"),
-            "--calibration",
-            str(clip / "camera.json"),
-            "--out",
-            str(blocker),
-            "--config",
-            str(fast_config),
-        ]
-    )
+    code = process(clip / "clip.mp4", clip / "camera.json", blocker, "--config", str(fast_config))
     assert code == 1
     assert "choose a writable output folder" in one_line_error(capsys)
     assert blocker.read_text() == "a file where the results folder should be\n"
