@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from pipeline.errors import PipelineError
@@ -180,3 +181,72 @@ class ObservedStations:
     def valid(self) -> np.ndarray:
         """(T, S) bool: stations with an observation."""
         return np.all(np.isfinite(self.stations_m), axis=2)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanarFrame:
+    """A decoded 4:2:0 video frame kept as its three planes, converted to BGR only where looked at.
+
+    Converting a whole 1280x720 frame to BGR costs about as much as decoding
+    it, and tracking looks at a window around the whip; any window's pixels
+    equal those of the whole frame's conversion (each pixel depends only on
+    its own luma and its 2x2 block's chroma).
+
+    Attributes
+    ----------
+    luma : (H, W) uint8
+        Y, limited range; H and W even.
+    chroma_blue, chroma_red : (H / 2, W / 2) uint8
+        Cb (U) and Cr (V).
+    """
+
+    luma: np.ndarray
+    chroma_blue: np.ndarray
+    chroma_red: np.ndarray
+
+    def __post_init__(self) -> None:
+        height, width = self.luma.shape
+        half = (height // 2, width // 2)
+        if height % 2 or width % 2 or self.chroma_blue.shape != half or self.chroma_red.shape != half:
+            raise RecordError(
+                f"PlanarFrame: expected even luma (H, W) and chroma (H/2, W/2), got {self.luma.shape}, "
+                f"{self.chroma_blue.shape}, {self.chroma_red.shape}"
+            )
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(H, W, 3), as the BGR array would be."""
+        return (*self.luma.shape, 3)
+
+    def bgr(self, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """BGR pixels (h, w, 3) uint8 of ``window`` = (x0, y0, x1, y1), or of the whole frame (BT.601)."""
+        height, width = self.luma.shape
+        x0, y0, x1, y1 = window if window is not None else (0, 0, width, height)
+        # Whole chroma blocks: start on even pixels, end on even pixels (the size is even).
+        even_x0, even_y0 = x0 - x0 % 2, y0 - y0 % 2
+        even_x1, even_y1 = x1 + x1 % 2, y1 + y1 % 2
+        rows, columns = even_y1 - even_y0, even_x1 - even_x0
+        # cv2 wants I420 as one (3 rows / 2, columns) image: Y, then U and V each packed row after row.
+        packed = np.empty((rows * 3 // 2, columns), np.uint8)
+        packed[:rows] = self.luma[even_y0:even_y1, even_x0:even_x1]
+        chroma = packed[rows:].reshape(2, -1)
+        block = np.s_[even_y0 // 2 : even_y1 // 2, even_x0 // 2 : even_x1 // 2]
+        chroma[0] = self.chroma_blue[block].ravel()
+        chroma[1] = self.chroma_red[block].ravel()
+        converted = cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_I420)
+        return converted[y0 - even_y0 : y1 - even_y0, x0 - even_x0 : x1 - even_x0]
+
+
+def bgr_pixels(
+    frame: np.ndarray | PlanarFrame, window: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
+    """The (h, w, 3) or (h, w) uint8 pixels of ``window`` = (x0, y0, x1, y1) (or all) of a frame.
+
+    ``frame`` is an image array or a :class:`PlanarFrame`; an array's window is a view.
+    """
+    if isinstance(frame, PlanarFrame):
+        return frame.bgr(window)
+    if window is None:
+        return frame
+    x0, y0, x1, y1 = window
+    return frame[y0:y1, x0:x1]

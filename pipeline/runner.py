@@ -433,7 +433,12 @@ def resolve_camera(calibration: Path, results_dir: Path) -> tuple[CameraModel, s
     )
 
 
-def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
+# Tracking keeps 4:2:0 frames in their planes and converts only the window it searches; the background
+# samples are read the same way, so both go through the same colour conversion.
+TRACKING_PIXELS = "planar"
+
+
+def sample_frames(path: Path, count: int, frame_count: int | None) -> list:
     """About ``count`` frames spread evenly through the video, in this process.
 
     Every stride-th frame of one sequential pass (only those are converted),
@@ -447,12 +452,13 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
     stride = max(1, frame_count // count)
     try:
-        samples = list(read_range(path, 0, frame_count, stride=stride))[:count]
+        samples = list(read_range(path, 0, frame_count, stride=stride, pixel_format=TRACKING_PIXELS))[:count]
         if len(samples) == min(count, len(range(0, frame_count, stride))):
             return samples
     except VideoError:
         pass  # no timestamps or missing frames: count frames as they decode
-    return [frame for index, frame in enumerate(FrameReader(path)) if index % stride == 0][:count]
+    reader = FrameReader(path, pixel_format=TRACKING_PIXELS)
+    return [frame for index, frame in enumerate(reader) if index % stride == 0][:count]
 
 
 def _seek_samples(
@@ -472,7 +478,10 @@ def _seek_samples(
     if np.abs(nearest - targets).max() > 0.5 * frame_count / count:
         return None
     try:
-        return [next(read_range(path, int(index), int(index) + 1)) for index in np.unique(nearest)]
+        return [
+            next(read_range(path, int(index), int(index) + 1, pixel_format=TRACKING_PIXELS))
+            for index in np.unique(nearest)
+        ]
     except (VideoError, StopIteration):
         return None  # no timestamps, or a frame missing where it was expected
 
@@ -494,7 +503,11 @@ def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int,
     """In a worker: every stride-th frame (by global index) of frames start .. stop - 1, and how many."""
     _in_worker_process()
     first = -(-start // stride) * stride
-    frames = list(read_range(video, first, stop, stride=stride, threads=1)) if first < stop else []
+    frames = (
+        list(read_range(video, first, stop, stride=stride, threads=1, pixel_format=TRACKING_PIXELS))
+        if first < stop
+        else []
+    )
     expected = len(range(first, stop, stride))
     if len(frames) != expected:
         raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
@@ -504,7 +517,9 @@ def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int,
 def _track_range(video: Path, start: int, stop: int, context, params) -> list:
     """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
     _in_worker_process()
-    return track_chunk(read_range(video, start, stop, threads=1), context, params)
+    return track_chunk(
+        read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS), context, params
+    )
 
 
 def _ranges(
@@ -557,7 +572,7 @@ def track_video(
         except VideoError:
             pass  # fall back to one process, which reads what decodes and says so
     context = prepare(camera, spec, sample_frames(video, params.segment.background_frames, total), params)
-    reader = FrameReader(video)
+    reader = FrameReader(video, pixel_format=TRACKING_PIXELS)
     # Frames stream through one at a time: holding even a few dozen lets glibc's heap grow for good.
     done = track_chunk(_reporting(reader, params.chunk_frames, total, progress), context, params)
     return TrackedFrames(context, done, reader.decoded, reader.stopped_by)

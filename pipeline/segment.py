@@ -18,6 +18,7 @@ import numpy as np
 
 from pipeline.config import SegmentParams
 from pipeline.errors import PipelineError
+from pipeline.records import PlanarFrame, bgr_pixels
 
 
 class SegmentError(PipelineError):
@@ -100,7 +101,7 @@ def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 
 def segment_frame(
-    frame: np.ndarray,
+    frame: np.ndarray | PlanarFrame,
     background: np.ndarray,
     pivot_px: np.ndarray,
     whip_width_px: float,
@@ -112,7 +113,9 @@ def segment_frame(
 
     Parameters
     ----------
-    frame, background : (H, W, 3) uint8
+    frame : (H, W, 3) uint8 or PlanarFrame
+        Only the searched window is converted from a PlanarFrame.
+    background : (H, W, 3) uint8
     pivot_px : (2,) float64
         The pivot O in the image, pixels (x, y).
     whip_width_px : float
@@ -132,7 +135,7 @@ def segment_frame(
     if roi is not None:
         x0, y0, x1, y1 = roi
         found = _segment(
-            frame[y0:y1, x0:x1],
+            bgr_pixels(frame, roi),
             background[y0:y1, x0:x1],
             np.subtract(pivot_px, (x0, y0)),
             whip_width_px,
@@ -143,7 +146,7 @@ def segment_frame(
             inner = [x0 > 0, y0 > 0, x1 < width, y1 < height]
             if not any(touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)):
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
-    return _segment(frame, background, pivot_px, whip_width_px, params)
+    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params)
 
 
 def _touched_edges(found: Segmentation, size: tuple[int, int]) -> list[bool]:
@@ -172,9 +175,7 @@ def _segment(
     high = max(2.0 * params.min_contrast, params.high_factor * noise)
     _, foreground = cv2.threshold(contrast, low, 1, cv2.THRESH_BINARY)
     wide = _wide_regions(foreground, whip_width_px, params.wide_factor)
-    # Near the pivot the median background holds part of the whip (it is there in most frames),
-    # so the difference is fat there without anything in front: never cut at the pivot.
-    exempt_px = int(np.ceil(3 * params.wide_factor * whip_width_px))
+    exempt_px = uncut_radius_px(whip_width_px, params)
     cv2.circle(wide, (round(float(pivot_px[0])), round(float(pivot_px[1]))), exempt_px, 0, -1)
     candidates = cv2.subtract(foreground, wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
@@ -204,6 +205,15 @@ def _segment(
         threshold=low,
         image_size=(width, height),
     )
+
+
+def uncut_radius_px(whip_width_px: float, params: SegmentParams) -> int:
+    """Radius around the pivot inside which wide foreground is never cut away, pixels.
+
+    Near the pivot the median background holds part of the whip (it is there
+    in most frames), so the difference is fat there with nothing in front.
+    """
+    return int(np.ceil(3 * params.wide_factor * whip_width_px))
 
 
 def _wide_regions(foreground: np.ndarray, whip_width_px: float, wide_factor: float) -> np.ndarray:

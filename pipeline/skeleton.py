@@ -28,6 +28,12 @@ STRAIGHT_TIP_PX = 0.25
 # Spacing of the output centreline: chords this short on a bend of radius R differ from the curve by
 # 1 / (8 R) px (0.005 px for R = 25 px), and every point is later mapped through the camera model.
 OUTPUT_SPACING_PX = 1.0
+# The skeleton is found on the mask max-pooled by whole factors that keep the whip at least this wide:
+# the path only seeds the ridge search, which recovers the centre to a fraction of a pixel, and thinning
+# costs grow with the box's area times the whip's width.
+POOLED_WIDTH_PX = 2.0
+# Cross profiles are sampled (bilinearly) this densely: their centroid moves by under 0.01 px from 4 a pixel.
+PROFILE_SAMPLES_PER_PX = 2
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -48,13 +54,27 @@ class Centreline:
     tip_at_border: bool
 
 
-def pivot_path(mask: np.ndarray, pivot_px: np.ndarray) -> np.ndarray | None:
+def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.ndarray | None:
     """Skeleton path from the pixel nearest the pivot to the farthest skeleton pixel.
+
+    Parameters
+    ----------
+    mask : (H, W) bool
+    pivot_px : (2,) float64
+        (x, y) pixels in the mask.
+    pool : int
+        Skeletonise the mask max-pooled over ``pool`` x ``pool`` blocks (a
+        connected mask stays connected); the path is mapped back to the
+        blocks' centres, so it is on a grid ``pool`` pixels apart.
 
     Returns
     -------
     (P, 2) float64 (x, y) pixels, or None if the skeleton is empty.
     """
+    if pool > 1:
+        block_centre = (pool - 1) / 2.0
+        path = pivot_path(_max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool)
+        return None if path is None else path * pool + block_centre
     skeleton = skeletonize(mask)
     rows, columns = np.nonzero(skeleton)
     if rows.size < 2:
@@ -82,6 +102,15 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray) -> np.ndarray | None:
         node = int(predecessors[node])
     path.reverse()
     return np.column_stack([columns[path], rows[path]]).astype(np.float64)
+
+
+def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:
+    """(ceil(H / pool), ceil(W / pool)) bool: whether each pool x pool block of ``mask`` holds a pixel."""
+    height, width = -(-mask.shape[0] // pool), -(-mask.shape[1] // pool)
+    padded = np.zeros((height * pool, width * pool), np.float32)
+    padded[: mask.shape[0], : mask.shape[1]] = mask
+    # With a whole factor, INTER_AREA is each block's mean: positive where any pixel of the block is set.
+    return cv2.resize(padded, (width, height), interpolation=cv2.INTER_AREA) > 0
 
 
 def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -198,7 +227,7 @@ def _ridge_shift(
 ) -> np.ndarray:
     """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid."""
     half = params.ridge_half_widths * width_px
-    offsets = np.linspace(-half, half, 2 * int(np.ceil(4 * half)) + 1)
+    offsets = np.linspace(-half, half, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half)) + 1)
     samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
     profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
     profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
@@ -269,7 +298,7 @@ def centreline(
     offset = segmentation.offset_px.astype(np.float64)
     contrast = segmentation.contrast
     pivot_px = np.asarray(pivot_px, float) - offset
-    path = pivot_path(segmentation.mask, pivot_px)
+    path = pivot_path(segmentation.mask, pivot_px, pool=max(1, int(width_px // POOLED_WIDTH_PX)))
     if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
     points = np.vstack([pivot_px, _trim(path, width_px, params)])

@@ -17,8 +17,8 @@ import pandas as pd
 from pipeline.camera import CameraModel, pixel_size_m, pixel_to_board, pixel_to_world, world_to_pixel
 from pipeline.config import TrackParams, WhipSpec
 from pipeline.errors import PipelineError
-from pipeline.records import default_station_s_m
-from pipeline.segment import background_model, segment_frame
+from pipeline.records import PlanarFrame, bgr_pixels, default_station_s_m
+from pipeline.segment import background_model, segment_frame, uncut_radius_px
 from pipeline.skeleton import centreline, pivot_path
 from pipeline.stations import (
     QUALITY_NOT_FOUND,
@@ -82,9 +82,15 @@ class FrameTrack:
 
 
 def prepare(
-    camera: CameraModel, spec: WhipSpec, sample_frames: Sequence[np.ndarray], params: TrackParams
+    camera: CameraModel,
+    spec: WhipSpec,
+    sample_frames: Sequence[np.ndarray | PlanarFrame],
+    params: TrackParams,
 ) -> TrackContext:
     """Background, pivot and whip width from frames sampled through the video.
+
+    The frames are arrays or PlanarFrames, read as the tracked frames will be
+    (the background must be converted to BGR the same way as they are).
 
     Raises
     ------
@@ -93,6 +99,7 @@ def prepare(
     """
     if not sample_frames:
         raise TrackError("the video has no frames to track")
+    sample_frames = [bgr_pixels(frame) for frame in sample_frames]
     height, width = sample_frames[0].shape[:2]
     if (width, height) != tuple(camera.image_size):
         raise TrackError(
@@ -169,7 +176,10 @@ def search_window(previous: FrameTrack | None, context: TrackContext) -> tuple[i
 
 
 def track_frame(
-    frame: np.ndarray, context: TrackContext, params: TrackParams, previous: FrameTrack | None = None
+    frame: np.ndarray | PlanarFrame,
+    context: TrackContext,
+    params: TrackParams,
+    previous: FrameTrack | None = None,
 ) -> FrameTrack:
     """The 11 stations of the whip in one frame (searching near ``previous`` first, if given)."""
     station_s_m = default_station_s_m(context.spec.length_m)
@@ -188,10 +198,15 @@ def track_frame(
     line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton)
     if line is None:
         return not_found
-    points_m = pixel_to_world(context.camera, line.points_px)
+    points_px = line.points_px
+    if seg.touches_wide and not _leaves_uncut_disc(points_px, context, params):
+        # Nothing is cut for being wide near the pivot, so a whip confined there that touches a cut-away
+        # occluder may be the occluder's own piece: only the pivot counts as seen.
+        points_px = points_px[:1]
+    points_m = pixel_to_world(context.camera, points_px)
     points_m[0] = 0.0  # the centreline starts at the pivot by construction
     finite = np.all(np.isfinite(points_m), axis=1)
-    points_m, points_px = points_m[finite], line.points_px[finite]
+    points_m, points_px = points_m[finite], points_px[finite]
     length_m = float(arc_length(points_m)[-1])
     quality = frame_quality(
         length_m / context.spec.length_m,
@@ -210,7 +225,15 @@ def track_frame(
     return FrameTrack(stations_px, stations_m, length_m, quality)
 
 
-def track_chunk(frames: Iterable[np.ndarray], context: TrackContext, params: TrackParams) -> list[FrameTrack]:
+def _leaves_uncut_disc(points_px: np.ndarray, context: TrackContext, params: TrackParams) -> bool:
+    """Whether a centreline (P, 2) reaches a whip width beyond the disc where nothing wide is cut."""
+    radius_px = uncut_radius_px(context.whip_width_px, params.segment) + context.whip_width_px
+    return bool(np.any(np.hypot(*(points_px - context.pivot_px).T) > radius_px))
+
+
+def track_chunk(
+    frames: Iterable[np.ndarray | PlanarFrame], context: TrackContext, params: TrackParams
+) -> list[FrameTrack]:
     """Track consecutive frames (read lazily), each searched near the previous one's whip."""
     tracked, previous = [], None
     for frame in frames:

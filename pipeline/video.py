@@ -17,9 +17,28 @@ import av
 import numpy as np
 
 from pipeline.errors import PipelineError
+from pipeline.records import PlanarFrame
 
 # rerun's browser decoder plays H.264 without B-frames (issue 4).
 H264_OPTIONS = {"bf": "0", "preset": "medium"}
+
+
+def _pixels(frame: av.VideoFrame, pixel_format: str) -> np.ndarray | PlanarFrame:
+    """The decoded frame as an array in ``pixel_format``, or for "planar" a :class:`PlanarFrame`.
+
+    "planar" keeps an even-sized limited-range yuv420p frame in its planes
+    (views, no copy) and converts any other frame to a BGR array.
+    """
+    if pixel_format != "planar":
+        return frame.to_ndarray(format=pixel_format)
+    full_range = frame.color_range == 2  # AVCOL_RANGE_JPEG: cv2's conversion assumes limited range
+    if frame.format.name != "yuv420p" or full_range or frame.width % 2 or frame.height % 2:
+        return frame.to_ndarray(format="bgr24")
+    luma, blue, red = (
+        np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
+        for plane in frame.planes
+    )
+    return PlanarFrame(luma, blue, red)
 
 
 class VideoError(PipelineError):
@@ -90,8 +109,10 @@ class FrameReader:
     Parameters
     ----------
     path : Path
-    pixel_format : {"bgr24", "gray"}
-        Format of the arrays yielded: (H, W, 3) or (H, W) uint8.
+    pixel_format : {"bgr24", "gray", "planar"}
+        Format of the frames yielded: (H, W, 3) or (H, W) uint8 arrays, or
+        for "planar" :class:`PlanarFrame` where the video is 4:2:0 (BGR
+        arrays otherwise).
     """
 
     def __init__(self, path: Path, *, pixel_format: str = "bgr24") -> None:
@@ -116,7 +137,7 @@ class FrameReader:
                     self.stopped_by = str(error)
                     return
                 self.decoded += 1
-                yield frame.to_ndarray(format=self.pixel_format)
+                yield _pixels(frame, self.pixel_format)
         finally:
             container.close()
 
@@ -155,6 +176,7 @@ def read_range(
     Seeks to the keyframe before ``start`` first, decodes every frame from
     there, and converts only the ones yielded. Frame indices come from
     presentation timestamps (index = (pts - first pts) x time base x fps).
+    ``pixel_format`` as for :class:`FrameReader`.
     ``threads`` = 1 decodes in this thread only (for worker processes that
     already share the cores); 0 lets FFmpeg choose.
 
@@ -187,7 +209,7 @@ def read_range(
                 )
             expected += 1
             if (index - start) % stride == 0:
-                yield frame.to_ndarray(format=pixel_format)
+                yield _pixels(frame, pixel_format)
     except av.error.FFmpegError as error:
         raise VideoError(f"{path}: decoding failed at frame {expected} ({error})") from None
     finally:

@@ -12,11 +12,12 @@ from pipeline import storage
 from pipeline.camera import camera_to_json
 from pipeline.cli import main
 from pipeline.config import Config, TrackParams
-from pipeline.runner import run_track
+from pipeline.records import PlanarFrame
+from pipeline.runner import TRACKING_PIXELS, run_track, sample_frames
 from pipeline.stations import QUALITY_OCCLUDED, QUALITY_OK, QUALITY_TRUNCATED
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera, truth_table
-from pipeline.track import TrackError
-from pipeline.video import write_video
+from pipeline.track import TrackError, prepare, track_chunk
+from pipeline.video import read_range, write_video
 
 # Issue 5 targets on rendered footage with truth.
 MEAN_PX = 0.5
@@ -104,6 +105,23 @@ def test_one_process_tracks_as_the_worker_pool(plain_clip, tmp_path):
     pd.testing.assert_frame_equal(a[["frame", "station", "quality"]], b[["frame", "station", "quality"]])
     assert np.nanmax(np.abs(a[["x_px", "y_px"]].to_numpy() - b[["x_px", "y_px"]].to_numpy())) < SAME_PX
     assert alone.tracks.release.time_s == pytest.approx(outcome.tracks.release.time_s, abs=1e-4)
+
+
+def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(plain_clip, spec):
+    """Tracking reads 4:2:0 frames as planes and converts only the window it searches."""
+    outcome, _, _ = plain_clip
+    video = outcome.tracks_path.parents[1] / "plain.mp4"
+    params = TrackParams()
+    context = prepare(outcome.tracks.camera, spec, sample_frames(video, 15, None), params)
+    planar = list(read_range(video, 20, 60, pixel_format=TRACKING_PIXELS))
+    assert all(isinstance(frame, PlanarFrame) for frame in planar)
+    windowed = track_chunk(planar, context, params)
+    whole = track_chunk([frame.bgr() for frame in planar], context, params)
+    assert all(
+        np.array_equal(a.stations_px, b.stations_px, equal_nan=True)
+        for a, b in zip(windowed, whole, strict=True)
+    )
+    assert sum(np.isfinite(track.stations_px).all() for track in windowed) >= 35
 
 
 def test_occluder_frames_are_flagged_and_no_station_sits_on_it(tmp_path, rod_reference, spec):

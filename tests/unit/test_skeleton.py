@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import _extension_on_ridge, centreline, pivot_path
+from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
@@ -32,6 +33,29 @@ def test_path_ignores_spurs():
     path = pivot_path(mask, np.array([10.0, 30.0]))
     assert path[0][0] <= 12 and path[-1][0] >= 105
     assert np.all(path[:, 1] >= 27)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    height=st.integers(1, 23), width=st.integers(1, 23), pool=st.integers(2, 5), seed=st.integers(0, 10_000)
+)
+def test_max_pooled_marks_every_block_holding_a_pixel(height, width, pool, seed):
+    mask = np.random.default_rng(seed).random((height, width)) < 0.05
+    expected = np.zeros((-(-height // pool), -(-width // pool)), bool)
+    for row, column in zip(*np.nonzero(mask), strict=True):
+        expected[row // pool, column // pool] = True
+    assert np.array_equal(_max_pooled(mask, pool), expected)
+
+
+@pytest.mark.parametrize("pool", [2, 3])
+def test_pooled_path_follows_the_rod_to_its_ends(pool):
+    """On the pooled grid the path is within a block of the rod's axis and reaches both ends."""
+    pivot, tip = np.array([12.0, 20.0]), np.array([150.0, 110.0])
+    mask = np.zeros((130, 170), np.uint8)
+    cv2.line(mask, (12, 20), (150, 110), 1, thickness=7)
+    path = pivot_path(mask.astype(bool), pivot, pool=pool)
+    assert distance_to_polyline(path, np.array([pivot, tip])).max() <= pool
+    assert np.linalg.norm(path[0] - pivot) <= pool and np.linalg.norm(path[-1] - tip) <= 3 + pool
 
 
 @settings(max_examples=15, deadline=None)

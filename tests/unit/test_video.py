@@ -1,15 +1,19 @@
-"""Keyframes, strided range reads and the background's frame sampling, on videos made in the test."""
+"""Keyframes, strided range reads, planar frames and the background's sampling, on videos made in the test."""
 
 from __future__ import annotations
 
 from itertools import pairwise
 
+import av
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline import runner
-from pipeline.video import FrameReader, keyframe_indices, read_range, write_video
+from pipeline.records import PlanarFrame, bgr_pixels
+from pipeline.video import FrameReader, _pixels, keyframe_indices, read_range, write_video
 
 FRAMES = 60
 
@@ -22,7 +26,14 @@ def clip(path, keyframe_interval: int):
     )
     frames = [np.roll(base, 4 * index, axis=1) for index in range(FRAMES)]
     write_video(path, frames, 120.0, keyframe_interval=keyframe_interval)
-    return list(FrameReader(path))
+    return [bgr_pixels(frame) for frame in FrameReader(path, pixel_format=runner.TRACKING_PIXELS)]
+
+
+def same_frames(got, expected) -> bool:
+    """Equal counts and pixels (frames read for tracking compared through their BGR conversion)."""
+    return len(got) == len(expected) and all(
+        np.array_equal(bgr_pixels(a), b) for a, b in zip(got, expected, strict=True)
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,26 +55,23 @@ def test_keyframes_are_where_the_encoder_put_them(dense, sparse):
 
 def test_a_strided_range_is_the_same_frames_as_a_sequential_read(sparse):
     path, decoded = sparse
-    strided = list(read_range(path, 13, 50, stride=7, threads=1))
-    expected = decoded[13:50:7]
-    assert len(strided) == len(expected)
-    assert all(np.array_equal(a, b) for a, b in zip(strided, expected, strict=True))
+    strided = list(read_range(path, 13, 50, stride=7, threads=1, pixel_format="planar"))
+    assert same_frames(strided, decoded[13:50:7])
+    swscaled = list(read_range(path, 13, 50, stride=7, threads=1))
+    assert same_frames(swscaled, list(FrameReader(path))[13:50:7])
 
 
 def test_samples_seek_to_keyframes_when_every_target_has_one_near(dense):
     path, decoded = dense
     samples = runner.sample_frames(path, 6, FRAMES)
     # Targets 0, 11.8, 23.6, 35.4, 47.2, 59: the keyframes within half a stride (5 frames).
-    expected = [decoded[index] for index in (0, 10, 25, 35, 45, 55)]
-    assert len(samples) == len(expected)
-    assert all(np.array_equal(a, b) for a, b in zip(samples, expected, strict=True))
+    assert same_frames(samples, [decoded[index] for index in (0, 10, 25, 35, 45, 55)])
 
 
 def test_samples_come_from_one_pass_when_keyframes_are_sparse(sparse):
     path, decoded = sparse
     samples = runner.sample_frames(path, 6, FRAMES)
-    expected = decoded[::10][:6]
-    assert all(np.array_equal(a, b) for a, b in zip(samples, expected, strict=True))
+    assert same_frames(samples, decoded[::10][:6])
 
 
 def test_worker_sampling_gives_the_sequential_samples(sparse):
@@ -71,8 +79,7 @@ def test_worker_sampling_gives_the_sequential_samples(sparse):
     stride = 10
     parts = [runner._sample_range(path, start, stop, stride) for start, stop in [(0, 40), (40, FRAMES)]]
     samples = [frame for _, frames in parts for frame in frames]
-    assert all(np.array_equal(a, b) for a, b in zip(samples, decoded[::stride], strict=True))
-    assert len(samples) == len(decoded[::stride])
+    assert same_frames(samples, decoded[::stride])
 
 
 @pytest.mark.parametrize(
@@ -85,3 +92,35 @@ def test_ranges_cover_every_frame_once_and_start_at_keyframes(keyframes):
     if keyframes:
         assert {start for start, _ in ranges} <= set(keyframes)
         assert len(ranges) >= 6
+
+
+# cv2's BT.601 conversion (chroma repeated over its 2x2 block) against FFmpeg's swscale (chroma
+# interpolated): on smooth colours they differ by rounding and interpolation only.
+SWSCALE_MEAN_GREY = 1.5
+SWSCALE_MAX_GREY = 6
+
+
+@settings(max_examples=25, deadline=None)
+@given(x0=st.integers(0, 300), y0=st.integers(0, 180), width=st.integers(1, 120), height=st.integers(1, 90))
+def test_a_planar_window_is_that_window_of_the_whole_conversion(sparse, x0, y0, width, height):
+    frame = next(read_range(sparse[0], 20, 21, pixel_format="planar"))
+    window = (x0, y0, min(x0 + width, 320), min(y0 + height, 192))
+    whole = frame.bgr()
+    assert np.array_equal(frame.bgr(window), whole[window[1] : window[3], window[0] : window[2]])
+
+
+def test_planar_conversion_agrees_with_ffmpegs(sparse):
+    path, decoded = sparse
+    difference = np.abs(decoded[20].astype(int) - list(FrameReader(path))[20])
+    assert difference.mean() < SWSCALE_MEAN_GREY and difference.max() <= SWSCALE_MAX_GREY
+
+
+def test_only_limited_range_420_frames_stay_planar():
+    rgb = np.random.default_rng(0).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+    assert isinstance(_pixels(frame.reformat(format="yuv420p"), "planar"), PlanarFrame)
+    for other in (frame, frame.reformat(format="yuv444p"), frame.reformat(format="yuvj420p")):
+        pixels = _pixels(other, "planar")
+        assert isinstance(pixels, np.ndarray) and pixels.shape == (64, 96, 3)
+    odd = av.VideoFrame.from_ndarray(rgb[:63, :95].copy(), format="rgb24").reformat(format="yuv420p")
+    assert isinstance(_pixels(odd, "planar"), np.ndarray)
