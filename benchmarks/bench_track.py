@@ -6,12 +6,18 @@ swinging), then for each, in a fresh process: decode only, and the whole
 ``run_track`` (with a camera.json made beforehand, so calibration is not
 timed; process start-up and the worker pool are). Prints frames per second,
 the ratio to decoding, and peak resident memory (which should not grow with
-the video's length; the worker processes' memory is not included).
+the video's length; the worker processes' memory is not included). Each is
+run ``--repeat`` times (default 3), interleaved, and the fastest run of each
+is reported: this machine's speed drifts by over 1.5x within an hour, mostly
+when the hypervisor takes CPU time for other machines (the table's last
+column: the share of both cores' time stolen during the reported runs).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -53,7 +59,14 @@ def looped_video(path: Path, frames: int) -> None:
     write_video(path, stream(), 240.0)
 
 
+def stolen_s() -> float:
+    """CPU seconds the hypervisor gave to other machines so far (the steal column of /proc/stat)."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
+
+
 def measure(mode: str, video: Path, out: Path, camera: Path) -> dict:
+    stolen_before = stolen_s()
     completed = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(video), str(camera), str(out)],
         capture_output=True,
@@ -61,12 +74,23 @@ def measure(mode: str, video: Path, out: Path, camera: Path) -> dict:
         check=True,
         cwd=REPO,
     )
-    return json.loads(completed.stdout.strip().splitlines()[-1])
+    run = json.loads(completed.stdout.strip().splitlines()[-1])
+    # Share of the machine's CPU time taken by the hypervisor during the run (0 on a quiet host).
+    run["steal"] = (stolen_s() - stolen_before) / (run["wall_s"] * os.cpu_count())
+    return run
+
+
+def fastest(runs: list[dict]) -> dict:
+    """The run with the shortest wall time (the one least disturbed by the rest of the machine)."""
+    return min(runs, key=lambda run: run["wall_s"])
 
 
 def main() -> None:
     from pipeline.runner import run_calibrate
 
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each, interleaved; the fastest counts")
+    repeat = parser.parse_args().repeat
     with tempfile.TemporaryDirectory() as folder:
         camera = Path(folder) / "camera.json"
         run_calibrate(CALIBRATION, out=camera)  # once, outside the timings
@@ -74,16 +98,22 @@ def main() -> None:
         for frames in (300, 3000):
             video = Path(folder) / f"loop{frames}.mp4"
             looped_video(video, frames)
-            decode = measure("decode", video, Path(folder) / "out", camera)
-            track = measure("track", video, Path(folder) / f"out{frames}", camera)
-            rows.append((frames, decode, track))
-    print("| frames | decode fps | track fps | track / decode time | decode peak MB | track peak MB |")
-    print("|---|---|---|---|---|---|")
+            decodes, tracks = [], []
+            for _ in range(repeat):  # interleaved, so a slow spell of the machine hits both alike
+                decodes.append(measure("decode", video, Path(folder) / "out", camera))
+                tracks.append(measure("track", video, Path(folder) / f"out{frames}", camera))
+            rows.append((frames, fastest(decodes), fastest(tracks)))
+    print(
+        "| frames | decode fps | track fps | track / decode time | decode peak MB | track peak MB "
+        "| CPU stolen (decode, track) |"
+    )
+    print("|---|---|---|---|---|---|---|")
     for frames, decode, track in rows:
         print(
             f"| {frames} | {decode['frames'] / decode['wall_s']:.0f} "
             f"| {track['frames'] / track['wall_s']:.0f} "
-            f"| {track['wall_s'] / decode['wall_s']:.1f} | {decode['peak_mb']:.0f} | {track['peak_mb']:.0f} |"
+            f"| {track['wall_s'] / decode['wall_s']:.1f} | {decode['peak_mb']:.0f} | {track['peak_mb']:.0f} "
+            f"| {decode['steal']:.0%}, {track['steal']:.0%} |"
         )
 
 

@@ -31,7 +31,7 @@ from pipeline.camera import BoardSpec, CameraError, CameraModel, camera_from_jso
 from pipeline.config import Config, ConfigError, config_from_toml, config_to_mapping
 from pipeline.fit import FitResult, sweep, window
 from pipeline.prbm import build_model
-from pipeline.records import ObservedStations
+from pipeline.records import ObservedStations, bgr_pixels
 from pipeline.reference import (
     ReferenceMotion,
     ReferenceParams,
@@ -438,8 +438,17 @@ def resolve_camera(calibration: Path, results_dir: Path) -> tuple[CameraModel, s
 TRACKING_PIXELS = "planar"
 
 
-def sample_frames(path: Path, count: int, frame_count: int | None) -> list:
-    """About ``count`` frames spread evenly through the video, in this process.
+def _read_samples(path: Path, start: int, stop: int, stride: int, *, threads: int = 0) -> list[np.ndarray]:
+    """Frames start, start + stride, ... below stop as BGR arrays, each converted as it is read.
+
+    Converted one by one, the planes of no more than one frame are held beside the arrays.
+    """
+    frames = read_range(path, start, stop, stride=stride, threads=threads, pixel_format=TRACKING_PIXELS)
+    return [bgr_pixels(frame) for frame in frames]
+
+
+def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
+    """About ``count`` frames (BGR arrays) spread evenly through the video, in this process.
 
     Every stride-th frame of one sequential pass (only those are converted),
     unless the keyframes are dense enough to seek to instead
@@ -452,13 +461,13 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
     stride = max(1, frame_count // count)
     try:
-        samples = list(read_range(path, 0, frame_count, stride=stride, pixel_format=TRACKING_PIXELS))[:count]
+        samples = _read_samples(path, 0, frame_count, stride)[:count]
         if len(samples) == min(count, len(range(0, frame_count, stride))):
             return samples
     except VideoError:
         pass  # no timestamps or missing frames: count frames as they decode
     reader = FrameReader(path, pixel_format=TRACKING_PIXELS)
-    return [frame for index, frame in enumerate(reader) if index % stride == 0][:count]
+    return [bgr_pixels(frame) for index, frame in enumerate(reader) if index % stride == 0][:count]
 
 
 def _seek_samples(
@@ -478,12 +487,12 @@ def _seek_samples(
     if np.abs(nearest - targets).max() > 0.5 * frame_count / count:
         return None
     try:
-        return [
-            next(read_range(path, int(index), int(index) + 1, pixel_format=TRACKING_PIXELS))
-            for index in np.unique(nearest)
-        ]
-    except (VideoError, StopIteration):
-        return None  # no timestamps, or a frame missing where it was expected
+        samples = [_read_samples(path, int(index), int(index) + 1, 1) for index in np.unique(nearest)]
+    except VideoError:
+        return None  # no timestamps
+    if not all(samples):
+        return None  # a frame missing where it was expected
+    return [frame for (frame,) in samples]
 
 
 def _reporting(frames, every: int, total: int | None, progress):
@@ -503,11 +512,7 @@ def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int,
     """In a worker: every stride-th frame (by global index) of frames start .. stop - 1, and how many."""
     _in_worker_process()
     first = -(-start // stride) * stride
-    frames = (
-        list(read_range(video, first, stop, stride=stride, threads=1, pixel_format=TRACKING_PIXELS))
-        if first < stop
-        else []
-    )
+    frames = _read_samples(video, first, stop, stride, threads=1) if first < stop else []
     expected = len(range(first, stop, stride))
     if len(frames) != expected:
         raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
