@@ -83,6 +83,22 @@ def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
     return median
 
 
+def quantile(values: np.ndarray, fraction: float) -> float:
+    """The ``fraction`` quantile of ``values`` (any shape), interpolated linearly as ``np.quantile``.
+
+    By partial sorting: about five times faster than ``np.percentile`` on the
+    few thousand values of a frame's samples, where its set-up dominates.
+    """
+    flat = np.ravel(values)
+    if flat.size == 0:
+        raise ValueError("quantile of no values")
+    position = fraction * (flat.size - 1)
+    below = int(position)
+    above = min(below + 1, flat.size - 1)
+    part = np.partition(flat, [below, above] if above != below else below)
+    return float(part[below]) + (position - below) * (float(part[above]) - float(part[below]))
+
+
 def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """Largest per-channel difference to the gain-matched background, (H, W) uint8.
 
@@ -92,7 +108,7 @@ def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     sample_frame = frame[::8, ::8].astype(np.float32)
     sample_back = background[::8, ::8].astype(np.float32)
     bright = sample_back > 20
-    gain = float(np.median(sample_frame[bright] / sample_back[bright])) if bright.any() else 1.0
+    gain = quantile(sample_frame[bright] / sample_back[bright], 0.5) if bright.any() else 1.0
     difference = cv2.absdiff(frame, cv2.convertScaleAbs(background, alpha=gain))
     if difference.ndim == 2:
         return difference
@@ -170,20 +186,18 @@ def _segment(
     params: SegmentParams,
 ) -> Segmentation | None:
     contrast = contrast_image(frame, background)
-    noise = float(np.median(contrast[::4, ::4]))
+    noise = quantile(contrast[::4, ::4], 0.5)
     low = max(params.min_contrast, params.low_factor * noise)
     high = max(2.0 * params.min_contrast, params.high_factor * noise)
     _, foreground = cv2.threshold(contrast, low, 1, cv2.THRESH_BINARY)
-    wide = _wide_regions(foreground, whip_width_px, params.wide_factor)
-    exempt_px = uncut_radius_px(whip_width_px, params)
-    cv2.circle(wide, (round(float(pivot_px[0])), round(float(pivot_px[1]))), exempt_px, 0, -1)
+    wide = _wide_regions(foreground, pivot_px, whip_width_px, params)
     candidates = cv2.subtract(foreground, wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
     mask, (x0, y0, x1, y1) = chosen
     crop = contrast[y0:y1, x0:x1].astype(np.float32)
-    core = float(np.percentile(crop[mask], 90))
+    core = quantile(crop[mask], 0.9)
     if params.relative_low * core > low:
         low = params.relative_low * core
         strong = (mask & (crop > low)).astype(np.uint8)
@@ -216,15 +230,54 @@ def uncut_radius_px(whip_width_px: float, params: SegmentParams) -> int:
     return int(np.ceil(3 * params.wide_factor * whip_width_px))
 
 
-def _wide_regions(foreground: np.ndarray, whip_width_px: float, wide_factor: float) -> np.ndarray:
-    """Foreground that survives an opening wider than the whip, grown by 2 px, (H, W) uint8 0/1.
+def _wide_regions(
+    foreground: np.ndarray, pivot_px: np.ndarray, whip_width_px: float, params: SegmentParams
+) -> np.ndarray:
+    """Foreground wider than the whip, grown by 2 px, outside the uncut disc at the pivot, (H, W) uint8 0/1.
 
-    Eroding first and dilating only where something survived keeps the cost
-    low when (as usual) nothing wide is in view.
+    A cheap erosion first rules out (as usual) that anything wide is in view;
+    only then does the exact opening run.
     """
+    diameter = _wide_diameter_px(whip_width_px, params.wide_factor)
+    exempt_px = uncut_radius_px(whip_width_px, params)
+    centre = (round(float(pivot_px[0])), round(float(pivot_px[1])))
+    if not _could_be_wide(foreground, centre, diameter, exempt_px):
+        return np.zeros_like(foreground)
+    wide = _opened(foreground, diameter)
+    cv2.circle(wide, centre, exempt_px, 0, -1)
+    return wide
+
+
+def _wide_diameter_px(whip_width_px: float, wide_factor: float) -> int:
+    """Odd diameter of the disc that a wide region holds and the whip does not, pixels."""
     # Plus 4 px: anti-aliased edges, blur and compression widen a thin whip's foreground by about
     # 2 px a side whatever its width, which matters when the whip is only 2-3 px wide.
-    diameter = (int(np.ceil(wide_factor * whip_width_px)) + 4) | 1
+    return (int(np.ceil(wide_factor * whip_width_px)) + 4) | 1
+
+
+def _could_be_wide(foreground: np.ndarray, centre: tuple[int, int], diameter: int, exempt_px: int) -> bool:
+    """False only if :func:`_opened` would find nothing wide outside the uncut disc.
+
+    A pixel farther than the disc's radius r from the background has the
+    whole disc in the foreground, so also the largest square inside it
+    (half-side r / sqrt 2, less 3 % for the distance transform's chamfer
+    approximation): the square's erosion, several times cheaper than the
+    distance transform, keeps every such pixel (and parts of a whip blurred
+    to that width, where the exact opening then runs). Those closer to the pivot
+    than the uncut radius less what they are grown by (r + 3 px, with
+    rounding) only grow inside the disc, which is cleared.
+    """
+    radius = diameter / 2.0
+    half = max(1, int(radius / np.sqrt(2) / 1.03))
+    survivors = cv2.erode(foreground, np.ones((2 * half + 1, 2 * half + 1), np.uint8))
+    inner = int(exempt_px - radius - 5)
+    if inner > 0:
+        cv2.circle(survivors, centre, inner, 0, -1)
+    return bool(survivors.any())
+
+
+def _opened(foreground: np.ndarray, diameter: int) -> np.ndarray:
+    """Foreground that survives an opening by a disc of ``diameter``, grown by 2 px, (H, W) uint8 0/1."""
     # Erosion by the disc is "farther than its radius from the background": a distance transform
     # costs the same whatever the disc's size, where erode grows with it.
     distance = cv2.distanceTransform(foreground, cv2.DIST_L2, cv2.DIST_MASK_5)
@@ -276,8 +329,8 @@ def _pivot_component(
             candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
         seeds = seeds[fill[seeds[:, 1] + 1, seeds[:, 0] + 1] == 0]  # the seeds no component holds yet
-        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label
-        if float(contrast[top : top + h, left : left + w][box].max()) <= high:
+        box = cv2.compare(fill[top + 1 : top + h + 1, left + 1 : left + w + 1], label, cv2.CMP_EQ)
+        if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
             continue
         if best is None or area > best[0]:
             best = (area, label, (left, top, w, h))

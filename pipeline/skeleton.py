@@ -20,7 +20,7 @@ from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
 from pipeline.config import SkeletonParams
-from pipeline.segment import Segmentation
+from pipeline.segment import Segmentation, quantile
 from pipeline.stations import arc_length
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
@@ -143,7 +143,7 @@ def _extend_to_tip(
     tail_u = np.linspace(max(0.0, total_px - params.tangent_widths * width_px), total_px, 9)
     # Half the whip's contrast near the tip (not along the whole whip: the
     # background behind the tip may differ from that behind the rest).
-    level = 0.5 * float(np.median(_sample(contrast, spline(tail_u).T)))
+    level = 0.5 * quantile(_sample(contrast, spline(tail_u).T), 0.5)
     steps = np.arange(0.0, params.max_extension_widths * width_px, 0.25)
     ray = start + steps[:, None] * direction
     width, height = segmentation.image_size

@@ -5,9 +5,21 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.config import ConfigError, SegmentParams
-from pipeline.segment import SegmentError, background_model, contrast_image, segment_frame
+from pipeline.segment import (
+    SegmentError,
+    _could_be_wide,
+    _opened,
+    _wide_diameter_px,
+    background_model,
+    contrast_image,
+    quantile,
+    segment_frame,
+    uncut_radius_px,
+)
 from tests.drawing import rod_image
 
 PARAMS = SegmentParams()
@@ -72,3 +84,48 @@ def test_no_whip_at_the_pivot_gives_none(rng):
 def test_bad_parameters_are_named():
     with pytest.raises(ConfigError, match="low_factor"):
         SegmentParams(low_factor=0.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(size=st.integers(1, 400), fraction=st.floats(0.0, 1.0), seed=st.integers(0, 10_000))
+def test_quantile_is_numpys(size, fraction, seed):
+    values = np.random.default_rng(seed).normal(size=size).astype(np.float32)
+    assert quantile(values, fraction) == pytest.approx(float(np.quantile(values, fraction)), abs=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 100_000),
+    blob_px=st.integers(1, 20),
+    whip_width_px=st.floats(2.0, 8.0),
+    pivot=st.tuples(st.integers(0, 159), st.integers(0, 119)),
+)
+def test_the_cheap_wide_check_never_misses_what_the_opening_finds(seed, blob_px, whip_width_px, pivot):
+    """Rods of any width, a blob of random size anywhere (also on the pivot), noise: whenever the check says
+    nothing can be wide, the exact opening (outside the uncut disc) finds nothing either."""
+    rng = np.random.default_rng(seed)
+    foreground = (rng.random((120, 160)) < 0.02).astype(np.uint8)
+    for _ in range(3):
+        start, end = rng.integers(0, 160, 2), rng.integers(0, 120, 2)
+        thickness = int(rng.integers(1, 14))
+        cv2.line(
+            foreground, (int(start[0]), int(end[0])), (int(start[1]), int(end[1])), 1, thickness=thickness
+        )
+    centre = rng.integers(0, 160), rng.integers(0, 120)
+    cv2.circle(foreground, (int(centre[0]), int(centre[1])), blob_px, 1, -1)
+    params = SegmentParams()
+    diameter = _wide_diameter_px(whip_width_px, params.wide_factor)
+    exempt_px = uncut_radius_px(whip_width_px, params)
+    exact = _opened(foreground, diameter)
+    cv2.circle(exact, pivot, exempt_px, 0, -1)
+    assert _could_be_wide(foreground, pivot, diameter, exempt_px) or not exact.any()
+
+
+def test_the_cheap_wide_check_passes_a_rod_with_a_fat_pivot_and_stops_at_a_pole():
+    foreground = np.zeros((120, 200), np.uint8)
+    cv2.line(foreground, (20, 60), (180, 60), 1, thickness=7)  # 9 px: the 5 px rod with its blurred edges
+    cv2.circle(foreground, (20, 60), 12, 1, -1)  # the median's ghost of the whip at the pivot
+    diameter, exempt_px = _wide_diameter_px(5.0, PARAMS.wide_factor), uncut_radius_px(5.0, PARAMS)
+    assert not _could_be_wide(foreground, (20, 60), diameter, exempt_px)
+    cv2.rectangle(foreground, (120, 30), (150, 100), 1, -1)
+    assert _could_be_wide(foreground, (20, 60), diameter, exempt_px)
