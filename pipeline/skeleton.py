@@ -26,8 +26,9 @@ from pipeline.stations import arc_length
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
 # Spacing of the output centreline: chords this short on a bend of radius R differ from the curve by
-# 1 / (8 R) px (0.005 px for R = 25 px), and every point is later mapped through the camera model.
-OUTPUT_SPACING_PX = 1.0
+# 4 / (8 R) px (0.02 px for R = 25 px) and are shorter than the arc by 4 / (24 R^2) (0.03 %), and every
+# point is later mapped through the camera model.
+OUTPUT_SPACING_PX = 2.0
 # The skeleton is found on the mask max-pooled by whole factors that keep the whip at least this wide:
 # the path only seeds the ridge search, which recovers the centre to a fraction of a pixel, and thinning
 # costs grow with the box's area times the whip's width.
