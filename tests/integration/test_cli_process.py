@@ -116,7 +116,16 @@ def test_interrupted_run_leaves_no_partial_files_and_resumes(tmp_path, fast_conf
         str(fast_config),
     ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.Popen(command, cwd=REPO, env=env, stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        command,
+        cwd=REPO,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A suite started in the background by a non-interactive shell ignores SIGINT, and so would the
+        # child (Python keeps an ignored SIGINT ignored): give it the default, as in a terminal.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     cache = out / "sample" / "cache.json"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not (cache.is_file() and "calibrate" in cache.read_text()):
