@@ -279,40 +279,34 @@ class _GaussNewtonTerms:
 
 class _TermsCallback(ca.Callback):
     """A CasADi callback that reads the shared :class:`_GaussNewtonTerms`; subclasses give the
-    input and output sparsities and ``eval``."""
+    input and output sparsities (``SPARSITY_IN``, ``SPARSITY_OUT``) and ``eval``."""
+
+    SPARSITY_IN: tuple[ca.Sparsity, ...] = ()
+    SPARSITY_OUT: tuple[ca.Sparsity, ...] = ()
 
     def __init__(self, terms: _GaussNewtonTerms, name: str) -> None:
         ca.Callback.__init__(self)
         self.terms = terms
         self.construct(name, {})
 
-    def inputs(self) -> list[ca.Sparsity]:
-        raise NotImplementedError
-
-    def outputs(self) -> list[ca.Sparsity]:
-        raise NotImplementedError
-
     def get_n_in(self) -> int:
-        return len(self.inputs())
+        return len(self.SPARSITY_IN)
 
     def get_n_out(self) -> int:
-        return len(self.outputs())
+        return len(self.SPARSITY_OUT)
 
     def get_sparsity_in(self, index: int) -> ca.Sparsity:
-        return self.inputs()[index]
+        return self.SPARSITY_IN[index]
 
     def get_sparsity_out(self, index: int) -> ca.Sparsity:
-        return self.outputs()[index]
+        return self.SPARSITY_OUT[index]
 
 
 class _Objective(_TermsCallback):
     """z -> f for IPOPT, from the shared terms."""
 
-    def inputs(self) -> list[ca.Sparsity]:
-        return [ca.Sparsity.dense(3, 1)]
-
-    def outputs(self) -> list[ca.Sparsity]:
-        return [ca.Sparsity.dense(1, 1)]
+    SPARSITY_IN = (ca.Sparsity.dense(3, 1),)
+    SPARSITY_OUT = (ca.Sparsity.dense(1, 1),)
 
     def eval(self, arguments):
         return [self.terms.objective(np.asarray(arguments[0]).ravel())]
@@ -321,11 +315,8 @@ class _Objective(_TermsCallback):
 class _Gradient(_TermsCallback):
     """(z, p) -> (f, J^T r / n) for IPOPT."""
 
-    def inputs(self) -> list[ca.Sparsity]:
-        return [ca.Sparsity.dense(3, 1), ca.Sparsity.dense(0, 1)]
-
-    def outputs(self) -> list[ca.Sparsity]:
-        return [ca.Sparsity.dense(1, 1), ca.Sparsity.dense(3, 1)]
+    SPARSITY_IN = (ca.Sparsity.dense(3, 1), ca.Sparsity.dense(0, 1))
+    SPARSITY_OUT = (ca.Sparsity.dense(1, 1), ca.Sparsity.dense(3, 1))
 
     def eval(self, arguments):
         z = np.asarray(arguments[0]).ravel()
@@ -336,21 +327,18 @@ class _Gradient(_TermsCallback):
 class _Hessian(_TermsCallback):
     """(z, p, lam_f, lam_g) -> upper triangle of lam_f J^T J / n for IPOPT."""
 
-    def inputs(self) -> list[ca.Sparsity]:
-        return [
-            ca.Sparsity.dense(3, 1),
-            ca.Sparsity.dense(0, 1),
-            ca.Sparsity.dense(1, 1),
-            ca.Sparsity.dense(0, 1),
-        ]
-
-    def outputs(self) -> list[ca.Sparsity]:
-        return [ca.Sparsity.upper(3)]
+    SPARSITY_IN = (
+        ca.Sparsity.dense(3, 1),
+        ca.Sparsity.dense(0, 1),
+        ca.Sparsity.dense(1, 1),
+        ca.Sparsity.dense(0, 1),
+    )
+    SPARSITY_OUT = (ca.Sparsity.upper(3),)
 
     def eval(self, arguments):
         _, jacobian, _ = self.terms.at(np.asarray(arguments[0]).ravel())
         hessian = float(arguments[2]) * self.terms.scale * (jacobian.T @ jacobian)
-        return [ca.project(ca.DM(hessian), ca.Sparsity.upper(3))]
+        return [ca.project(ca.DM(hessian), self.SPARSITY_OUT[0])]
 
 
 @dataclass(frozen=True, eq=False)

@@ -264,8 +264,8 @@ def _could_be_wide(foreground: np.ndarray, centre: tuple[int, int], diameter: in
     approximation): the square's erosion, several times cheaper than the
     distance transform, keeps every such pixel (and parts of a whip blurred
     to that width, where the exact opening then runs). Those closer to the pivot
-    than the uncut radius less what they are grown by (r + 3 px, with
-    rounding) only grow inside the disc, which is cleared.
+    than the uncut radius less what they are grown by (r + 3 px, and 2 px for
+    the circles' rasterisation) only grow inside the disc, which is cleared.
     """
     radius = diameter / 2.0
     half = max(1, int(radius / np.sqrt(2) / 1.03))

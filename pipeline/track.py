@@ -207,7 +207,8 @@ def track_frame(
     points_m[0] = 0.0  # the centreline starts at the pivot by construction
     finite = np.all(np.isfinite(points_m), axis=1)
     points_m, points_px = points_m[finite], points_px[finite]
-    length_m = float(arc_length(points_m)[-1])
+    s_m = arc_length(points_m)
+    length_m = float(s_m[-1])
     quality = frame_quality(
         length_m / context.spec.length_m,
         tip_at_border=line.tip_at_border,
@@ -218,10 +219,9 @@ def track_frame(
     stations_px = np.full_like(stations_m, np.nan)
     seen = np.all(np.isfinite(stations_m), axis=1)
     if seen.any():
-        s = arc_length(points_m)
         target = station_s_m * (length_m / context.spec.length_m) if quality == QUALITY_OK else station_s_m
         for axis in range(2):
-            stations_px[seen, axis] = np.interp(target[seen], s, points_px[:, axis])
+            stations_px[seen, axis] = np.interp(target[seen], s_m, points_px[:, axis])
     return FrameTrack(stations_px, stations_m, length_m, quality)
 
 
