@@ -31,13 +31,15 @@ CHILD = r"""
 import json, sys, time
 from pathlib import Path
 from pipeline.video import FrameReader
-from pipeline.runner import run_track
+from pipeline.config import Config
+from pipeline.jobs.track import TrackJob, run_track
 mode, video, calibration, out = sys.argv[1:5]
 start = time.perf_counter()
 if mode == "decode":
     frames = sum(1 for _ in FrameReader(Path(video)))
 else:
-    frames = run_track(Path(video), Path(calibration), out_dir=Path(out)).summary["frames"]
+    job = TrackJob(Path(video), Path(calibration), results_dir=Path(out))
+    frames = run_track(job, Config()).summary["frames"]
 wall = time.perf_counter() - start
 # VmHWM, not ru_maxrss: the latter keeps the forking parent's high-water mark across exec.
 status = Path("/proc/self/status").read_text()
@@ -86,14 +88,15 @@ def fastest(runs: list[dict]) -> dict:
 
 
 def main() -> None:
-    from pipeline.runner import run_calibrate
+    from pipeline.config import Config
+    from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="runs of each, interleaved; the fastest counts")
     repeat = parser.parse_args().repeat
     with tempfile.TemporaryDirectory() as folder:
         camera = Path(folder) / "camera.json"
-        run_calibrate(CALIBRATION, out=camera)  # once, outside the timings
+        run_calibrate(CalibrateJob(CALIBRATION, out=camera), Config())  # once, outside the timings
         rows = []
         for frames in (300, 3000):
             video = Path(folder) / f"loop{frames}.mp4"

@@ -20,37 +20,16 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from pipeline.camera import BoardSpec, CameraModel, PlanePose, world_axes_from_pose
+from pipeline.boards import BoardSpec, detect_board
+from pipeline.camera import CameraModel, PlanePose
+from pipeline.config import CalibrationParams
 from pipeline.errors import PipelineError
 
-_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 _CALIBRATE_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
 
 
 class CalibrationError(PipelineError):
     """The board photographs cannot give a camera model; the message says why and what to do."""
-
-
-@dataclass(frozen=True)
-class CalibrationParams:
-    """Options of the calibration stage.
-
-    Attributes
-    ----------
-    min_views : int
-        Fewest usable views accepted for the intrinsics.
-    subpix_window_fraction : float
-        cornerSubPix half-window as a fraction of the square size in pixels.
-    subpix_window_px : int or None
-        A fixed half-window instead (OpenCV's own test uses 5).
-    rms_warning_px : float
-        Above this overall RMS, the result carries a warning naming the worst views.
-    """
-
-    min_views: int = 6
-    subpix_window_fraction: float = 0.15
-    subpix_window_px: int | None = None
-    rms_warning_px: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,45 +38,6 @@ class Calibration:
 
     camera: CameraModel
     warnings: tuple[str, ...]
-
-
-def _subpix_half_window(corners: np.ndarray, board: BoardSpec, params: CalibrationParams) -> int:
-    if params.subpix_window_px is not None:
-        return params.subpix_window_px
-    grid = corners.reshape(board.rows, board.columns, 2)
-    square_px = float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=-1)))
-    return int(np.clip(round(params.subpix_window_fraction * square_px), 2, 15))
-
-
-def detect_board(
-    gray: np.ndarray, board: BoardSpec, params: CalibrationParams | None = None
-) -> np.ndarray | None:
-    """Find the board's points in one grey image.
-
-    Parameters
-    ----------
-    gray : (H, W) uint8
-    board : BoardSpec
-    params : CalibrationParams, optional
-
-    Returns
-    -------
-    (rows * columns, 2) float32 or None
-        Sub-pixel image points in OpenCV's order, or None if the board is not found.
-    """
-    params = CalibrationParams() if params is None else params
-    if board.pattern == "chessboard":
-        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-        found, corners = cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)
-        if not found:
-            return None
-        half = _subpix_half_window(corners, board, params)
-        corners = cv2.cornerSubPix(gray, corners, (half, half), (-1, -1), _SUBPIX_CRITERIA)
-    else:
-        found, corners = cv2.findCirclesGrid(gray, board.pattern_size, flags=cv2.CALIB_CB_ASYMMETRIC_GRID)
-        if not found:
-            return None
-    return corners.reshape(-1, 2).astype(np.float32)
 
 
 def _suggest_sizes(gray: np.ndarray, board: BoardSpec) -> list[tuple[int, int]]:
@@ -109,11 +49,7 @@ def _suggest_sizes(gray: np.ndarray, board: BoardSpec) -> list[tuple[int, int]]:
     for columns, rows in sorted(candidates):
         if min(columns, rows) < 2:
             continue
-        if board.pattern == "chessboard":
-            found, _ = cv2.findChessboardCorners(gray, (columns, rows), flags=cv2.CALIB_CB_FAST_CHECK)
-        else:
-            found, _ = cv2.findCirclesGrid(gray, (columns, rows), flags=cv2.CALIB_CB_ASYMMETRIC_GRID)
-        if found:
+        if board.kind.quick_check(gray, (columns, rows)):
             matches.append((columns, rows))
     return matches
 
@@ -228,7 +164,7 @@ def calibrate_camera(
 def plane_pose(
     gray: np.ndarray, camera: CameraModel, board: BoardSpec, params: CalibrationParams | None = None
 ) -> PlanePose:
-    """Pose of the board lying in the swing plane, and the world axes in it.
+    """Pose of the board lying in the swing plane.
 
     Raises
     ------
@@ -258,14 +194,4 @@ def plane_pose(
     projected, _ = cv2.projectPoints(obj, rvec, tvec, camera.camera_matrix, camera.distortion)
     plane_rms = float(np.sqrt(np.mean(np.sum((projected.reshape(-1, 2) - points) ** 2, axis=-1))))
     rotation, _ = cv2.Rodrigues(rvec)
-    pivot = None if board.pivot_board_m is None else np.asarray(board.pivot_board_m, float)
-    reference = pivot if pivot is not None else obj[:, :2].mean(axis=0)
-    axes = world_axes_from_pose(rotation, tvec, camera.camera_matrix, reference)
-    return PlanePose(
-        rotation=rotation,
-        translation_m=tvec.ravel(),
-        world_axes_board=axes,
-        pivot_board_m=pivot,
-        pivot_source="board" if pivot is not None else "track",
-        plane_rms_px=plane_rms,
-    )
+    return PlanePose(rotation=rotation, translation_m=tvec.ravel(), plane_rms_px=plane_rms)

@@ -1,4 +1,4 @@
-"""Camera maths: the camera model, pixel <-> swing-plane mapping, camera.json.
+"""Camera maths: the camera model, the whip's anchor, pixel <-> swing-plane mapping, their JSON.
 
 Frames
 ------
@@ -10,10 +10,10 @@ Board
     its first inner corner (or circle), x along its rows, y along its
     columns, z = 0 on the board, metres.
 World
-    Origin at the pivot O, in the swing plane, metres; x along the board's
-    rows (horizontal) pointing to the image's right, y up (the in-plane
-    direction that points up the image). The tracking stage may mirror x so
-    that it points towards the side the whip starts on.
+    Given by an :class:`Anchor`, the whip's own record beside the camera:
+    origin at the pivot O, in the swing plane, metres; x along the board's
+    rows (horizontal), y up (the in-plane direction that points up the
+    image); x points towards the side the whip starts on (tracking settles it).
 
 ``pixel_to_world`` undistorts (iterated to a 1e-12 px reprojection
 change), casts the ray and intersects it with the plane;
@@ -25,19 +25,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import cv2
 import numpy as np
 
+from pipeline.boards import BoardError, BoardSpec
 from pipeline.errors import PipelineError
 from pipeline.records import frozen_array
 
 SCHEMA = "whip-pipeline/camera"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the world frame (pivot, x direction) moved to anchor.json
+ANCHOR_SCHEMA = "whip-pipeline/anchor"
+ANCHOR_SCHEMA_VERSION = 1
 
-PatternKind = Literal["chessboard", "circles-asymmetric"]
-PivotSource = Literal["board", "track"]
+AnchorSource = Literal["board", "silhouette", "motion"]
 
 # Iterate the undistortion to convergence (OpenCV's default stops after 5 iterations).
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -47,65 +49,9 @@ class CameraError(PipelineError):
     """A camera model is missing, malformed or unusable for the request."""
 
 
-@dataclass(frozen=True)
-class BoardSpec:
-    """A calibration board.
-
-    Attributes
-    ----------
-    pattern : {"chessboard", "circles-asymmetric"}
-    columns, rows : int
-        Inner corners (chessboard) or circles (asymmetric grid) per row and
-        per column, as OpenCV's ``patternSize = (columns, rows)``.
-    square_m : float
-        Chessboard square side; for the asymmetric grid, OpenCV's spacing
-        unit (circle centres in one row are ``2 * square_m`` apart, rows are
-        ``square_m`` apart), metres.
-    pivot_board_m : (2,) tuple of float, optional
-        The pivot O in the plane board's frame, metres.
-    """
-
-    pattern: PatternKind
-    columns: int
-    rows: int
-    square_m: float
-    pivot_board_m: tuple[float, float] | None = None
-
-    def __post_init__(self) -> None:
-        if self.pattern not in ("chessboard", "circles-asymmetric"):
-            raise CameraError(f"pattern: expected 'chessboard' or 'circles-asymmetric', got {self.pattern!r}")
-        for name in ("columns", "rows"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-                raise CameraError(f"{name}: expected an integer >= 2, got {value!r}")
-        if not (math.isfinite(self.square_m) and self.square_m > 0):
-            raise CameraError(f"square size: expected a positive length, got {self.square_m!r}")
-        if self.pivot_board_m is not None:
-            pivot = tuple(float(v) for v in self.pivot_board_m)
-            if len(pivot) != 2 or not all(math.isfinite(v) for v in pivot):
-                raise CameraError(f"pivot: expected two finite numbers, got {self.pivot_board_m!r}")
-            object.__setattr__(self, "pivot_board_m", pivot)
-
-    @property
-    def pattern_size(self) -> tuple[int, int]:
-        """OpenCV's ``(points per row, points per column)``."""
-        return (self.columns, self.rows)
-
-    def object_points_m(self) -> np.ndarray:
-        """(rows * columns, 3) float32 board points in OpenCV's detection order, metres."""
-        row, column = np.mgrid[0 : self.rows, 0 : self.columns]
-        if self.pattern == "chessboard":
-            x, y = column * self.square_m, row * self.square_m
-        else:
-            x, y = (2 * column + row % 2) * self.square_m, row * self.square_m
-        points = np.zeros((self.rows * self.columns, 3), np.float32)
-        points[:, 0], points[:, 1] = x.ravel(), y.ravel()
-        return points
-
-
 @dataclass(frozen=True, eq=False)
 class PlanePose:
-    """Pose of the swing plane and the world frame in it.
+    """Pose of the swing plane: the board lying in it, as the camera sees it.
 
     Attributes
     ----------
@@ -113,33 +59,17 @@ class PlanePose:
         Board-to-camera rotation R (X_cam = R X_board + t).
     translation_m : (3,) float64
         Board-to-camera translation t, metres.
-    world_axes_board : (2, 2) float64
-        Rows are the world x and y unit vectors in board (x, y) coordinates.
-    pivot_board_m : (2,) float64 or None
-        World origin in board coordinates; None until the pivot is known.
-    pivot_source : {"board", "track"}
-        Where the pivot came from: ``board.toml`` or the tracking stage.
     plane_rms_px : float
         Reprojection RMS of the plane view, pixels.
     """
 
     rotation: np.ndarray
     translation_m: np.ndarray
-    world_axes_board: np.ndarray
-    pivot_board_m: np.ndarray | None
-    pivot_source: PivotSource
     plane_rms_px: float
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation", frozen_array("rotation", self.rotation, (3, 3)))
         object.__setattr__(self, "translation_m", frozen_array("translation_m", self.translation_m, (3,)))
-        object.__setattr__(
-            self, "world_axes_board", frozen_array("world_axes_board", self.world_axes_board, (2, 2))
-        )
-        if self.pivot_board_m is not None:
-            object.__setattr__(self, "pivot_board_m", frozen_array("pivot_board_m", self.pivot_board_m, (2,)))
-        if self.pivot_source not in ("board", "track"):
-            raise CameraError(f"pivot_source: expected 'board' or 'track', got {self.pivot_source!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,11 +85,11 @@ class CameraModel:
         k1, k2, p1, p2, k3 (OpenCV's model).
     rms_px : float
         Overall reprojection RMS of the intrinsic calibration, pixels.
+    board : BoardSpec
     per_view_rms_px : dict of str to float
     views_used : tuple of str
     views_rejected : tuple of (str, str)
         File name and the reason it was rejected.
-    board : BoardSpec
     plane : PlanePose or None
         None when no plane view was given: intrinsics only.
     """
@@ -191,27 +121,61 @@ class CameraModel:
             )
         return self.plane
 
-    def require_pivot(self) -> tuple[PlanePose, np.ndarray]:
-        plane = self.require_plane()
-        if plane.pivot_board_m is None:
-            raise CameraError(
-                "the pivot O is not known yet: give pivot_mm in board.toml or locate it by tracking"
-            )
-        return plane, plane.pivot_board_m
 
-    def with_pivot(self, pivot_board_m: np.ndarray, source: PivotSource) -> CameraModel:
-        """A copy whose world origin is ``pivot_board_m`` (board frame, metres)."""
-        plane = replace(
-            self.require_plane(), pivot_board_m=np.asarray(pivot_board_m, float), pivot_source=source
+@dataclass(frozen=True, eq=False)
+class Anchor:
+    """The whip's world frame in the swing plane: where its pivot is and which way x points.
+
+    It belongs to the whip, not to the camera: tracking can estimate it, and two
+    whips in one video would have two anchors and one camera.
+
+    Attributes
+    ----------
+    pivot_board_m : (2,) float64
+        The pivot O (the world origin) in the plane board's frame, metres.
+    world_axes_board : (2, 2) float64
+        Rows are the world x and y unit vectors in board (x, y) coordinates;
+        y points up, x towards the side the whip starts on.
+    source : {"board", "silhouette", "motion"}
+        Where the pivot came from: ``pivot_mm`` in board.toml, the whip's
+        visible fixed end, or its centre of rotation.
+    pivot_sigma_px : float or None
+        Standard uncertainty of the pivot in the image, pixels (None: not estimated).
+    """
+
+    pivot_board_m: np.ndarray
+    world_axes_board: np.ndarray
+    source: AnchorSource
+    pivot_sigma_px: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pivot_board_m", frozen_array("pivot_board_m", self.pivot_board_m, (2,)))
+        object.__setattr__(
+            self, "world_axes_board", frozen_array("world_axes_board", self.world_axes_board, (2, 2))
         )
-        return replace(self, plane=plane)
+        if self.source not in get_args(AnchorSource):
+            raise CameraError(f"anchor source: expected one of {get_args(AnchorSource)}, got {self.source!r}")
 
-    def with_mirrored_x(self) -> CameraModel:
-        """A copy whose world x axis points the other way (y stays up)."""
-        plane = self.require_plane()
-        axes = plane.world_axes_board.copy()
+    def mirrored(self) -> Anchor:
+        """The same anchor with world x pointing the other way (y stays up)."""
+        axes = self.world_axes_board.copy()
         axes[0] *= -1
-        return replace(self, plane=replace(plane, world_axes_board=axes))
+        return replace(self, world_axes_board=axes)
+
+
+def anchor_at(camera: CameraModel, pivot_board_m: np.ndarray, source: AnchorSource, **extra: Any) -> Anchor:
+    """The anchor with its pivot at ``pivot_board_m`` (board frame, metres), x to the image's right, y up."""
+    plane = camera.require_plane()
+    pivot = np.asarray(pivot_board_m, float)
+    axes = world_axes_from_pose(plane.rotation, plane.translation_m, camera.camera_matrix, pivot)
+    return Anchor(pivot_board_m=pivot, world_axes_board=axes, source=source, **extra)
+
+
+def board_anchor(camera: CameraModel) -> Anchor | None:
+    """The anchor board.toml gives (its ``pivot_mm``), or None when it gives no pivot."""
+    if camera.board.pivot_board_m is None:
+        return None
+    return anchor_at(camera, np.asarray(camera.board.pivot_board_m), "board")
 
 
 def _as_points(points: np.ndarray, name: str) -> np.ndarray:
@@ -286,26 +250,29 @@ def board_to_pixel(camera: CameraModel, board_m: np.ndarray) -> np.ndarray:
     return out
 
 
-def board_to_world(camera: CameraModel, board_m: np.ndarray) -> np.ndarray:
-    """Board (M, 2) metres to world (M, 2) metres (origin O, x horizontal, y up)."""
-    plane, pivot = camera.require_pivot()
-    return (_as_points(board_m, "board_m") - pivot) @ plane.world_axes_board.T
+def board_to_world(anchor: Anchor, board_m: np.ndarray) -> np.ndarray:
+    """Board (M, 2) metres to world (M, 2) metres (origin O, x towards the whip's side, y up)."""
+    return (_as_points(board_m, "board_m") - anchor.pivot_board_m) @ anchor.world_axes_board.T
 
 
-def world_to_board(camera: CameraModel, world_m: np.ndarray) -> np.ndarray:
+def world_to_board(anchor: Anchor, world_m: np.ndarray) -> np.ndarray:
     """World (M, 2) metres to board (M, 2) metres."""
-    plane, pivot = camera.require_pivot()
-    return _as_points(world_m, "world_m") @ plane.world_axes_board + pivot
+    return _as_points(world_m, "world_m") @ anchor.world_axes_board + anchor.pivot_board_m
 
 
-def pixel_to_world(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
+def pixel_to_world(camera: CameraModel, anchor: Anchor, pixels: np.ndarray) -> np.ndarray:
     """Image pixels (M, 2) to world metres (M, 2) in the swing plane."""
-    return board_to_world(camera, pixel_to_board(camera, pixels))
+    return board_to_world(anchor, pixel_to_board(camera, pixels))
 
 
-def world_to_pixel(camera: CameraModel, world_m: np.ndarray) -> np.ndarray:
+def world_to_pixel(camera: CameraModel, anchor: Anchor, world_m: np.ndarray) -> np.ndarray:
     """World metres (M, 2) in the swing plane to image pixels (M, 2)."""
-    return board_to_pixel(camera, world_to_board(camera, world_m))
+    return board_to_pixel(camera, world_to_board(anchor, world_m))
+
+
+def pivot_pixel(camera: CameraModel, anchor: Anchor) -> np.ndarray:
+    """(2,) float64: the pivot O in the image, pixels."""
+    return board_to_pixel(camera, anchor.pivot_board_m.reshape(1, 2))[0]
 
 
 def pixel_size_m(camera: CameraModel, pixel: np.ndarray) -> float:
@@ -367,34 +334,33 @@ def camera_to_json(camera: CameraModel) -> dict[str, Any]:
         "plane_note": "no plane view: intrinsics only; add plane.png to map pixels to the swing plane",
     }
     if camera.plane is not None:
-        plane = camera.plane
         document.pop("plane_note")
-        pivot_px = None
-        pixel_size = None
-        if plane.pivot_board_m is not None:
-            pivot_px = board_to_pixel(camera, plane.pivot_board_m.reshape(1, 2))[0].tolist()
-            pixel_size = pixel_size_m(camera, np.asarray(pivot_px))
         document["plane"] = {
-            "rotation": plane.rotation.tolist(),
-            "translation_m": plane.translation_m.tolist(),
-            "world_x_in_board": plane.world_axes_board[0].tolist(),
-            "world_y_in_board": plane.world_axes_board[1].tolist(),
-            "pivot_board_m": None if plane.pivot_board_m is None else plane.pivot_board_m.tolist(),
-            "pivot_source": plane.pivot_source,
-            "pivot_px": pivot_px,
-            "pixel_size_at_pivot_m": pixel_size,
-            "plane_rms_px": plane.plane_rms_px,
+            "rotation": camera.plane.rotation.tolist(),
+            "translation_m": camera.plane.translation_m.tolist(),
+            "plane_rms_px": camera.plane.plane_rms_px,
         }
     return document
 
 
-def _get(document: dict, key: str, kind: type | tuple[type, ...], where: str = "") -> Any:
+def _get(
+    document: dict, key: str, kind: type | tuple[type, ...], where: str = "", what: str = "camera.json"
+) -> Any:
     if not isinstance(document, dict) or key not in document:
-        raise CameraError(f"camera.json: missing key {where}{key}")
+        raise CameraError(f"{what}: missing key {where}{key}")
     value = document[key]
     if not isinstance(value, kind) or isinstance(value, bool):
-        raise CameraError(f"camera.json: {where}{key} has the wrong type ({type(value).__name__})")
+        raise CameraError(f"{what}: {where}{key} has the wrong type ({type(value).__name__})")
     return value
+
+
+def _check_schema(document: Any, schema: str, version: int, what: str, fix: str) -> None:
+    if not isinstance(document, dict) or document.get("schema") != schema:
+        raise CameraError(f"{what}: not a whip-pipeline document of this kind (expected schema {schema!r})")
+    if document.get("version") != version:
+        raise CameraError(
+            f"{what}: schema version {document.get('version')!r} is not supported (expected {version}); {fix}"
+        )
 
 
 def camera_from_json(document: Any) -> CameraModel:
@@ -405,13 +371,7 @@ def camera_from_json(document: Any) -> CameraModel:
     CameraError
         Naming the first key that is missing or malformed.
     """
-    if not isinstance(document, dict) or document.get("schema") != SCHEMA:
-        raise CameraError(f"camera.json: not a whip-pipeline camera model (expected schema {SCHEMA!r})")
-    if document.get("version") != SCHEMA_VERSION:
-        raise CameraError(
-            f"camera.json: schema version {document.get('version')!r} is not supported "
-            f"(expected {SCHEMA_VERSION}); recalibrate with this version of whip"
-        )
+    _check_schema(document, SCHEMA, SCHEMA_VERSION, "camera.json", "recalibrate with this version of whip")
     try:
         board_doc = _get(document, "board", dict)
         pivot = board_doc.get("pivot_board_m")
@@ -430,19 +390,9 @@ def camera_from_json(document: Any) -> CameraModel:
         plane_doc = document.get("plane")
         plane = None
         if plane_doc is not None:
-            pivot_plane = plane_doc.get("pivot_board_m")
             plane = PlanePose(
                 rotation=np.array(_get(plane_doc, "rotation", list, "plane."), float),
                 translation_m=np.array(_get(plane_doc, "translation_m", list, "plane."), float),
-                world_axes_board=np.array(
-                    [
-                        _get(plane_doc, "world_x_in_board", list, "plane."),
-                        _get(plane_doc, "world_y_in_board", list, "plane."),
-                    ],
-                    float,
-                ),
-                pivot_board_m=None if pivot_plane is None else np.array(pivot_plane, float),
-                pivot_source=_get(plane_doc, "pivot_source", str, "plane."),
                 plane_rms_px=float(_get(plane_doc, "plane_rms_px", (int, float), "plane.")),
             )
         return CameraModel(
@@ -456,5 +406,55 @@ def camera_from_json(document: Any) -> CameraModel:
             views_rejected=tuple((r["name"], r["reason"]) for r in _get(document, "views_rejected", list)),
             plane=plane,
         )
-    except (ValueError, TypeError, KeyError) as error:
+    except (ValueError, TypeError, KeyError, BoardError) as error:
         raise CameraError(f"camera.json: malformed value ({error})") from error
+
+
+# ---------------------------------------------------------------- anchor.json
+
+
+def anchor_to_json(anchor: Anchor, camera: CameraModel) -> dict[str, Any]:
+    """The versioned ``anchor.json`` document, with the pivot's pixel and the pixel size there."""
+    pivot_px = pivot_pixel(camera, anchor)
+    sigma_px = anchor.pivot_sigma_px
+    pixel_m = pixel_size_m(camera, pivot_px)
+    return {
+        "schema": ANCHOR_SCHEMA,
+        "version": ANCHOR_SCHEMA_VERSION,
+        "pivot_board_m": anchor.pivot_board_m.tolist(),
+        "world_x_in_board": anchor.world_axes_board[0].tolist(),
+        "world_y_in_board": anchor.world_axes_board[1].tolist(),
+        "source": anchor.source,
+        "pivot_px": pivot_px.tolist(),
+        "pivot_sigma_px": sigma_px,
+        "pivot_sigma_mm": None if sigma_px is None else 1000.0 * sigma_px * pixel_m,
+        "pixel_size_at_pivot_m": pixel_m,
+    }
+
+
+def anchor_from_json(document: Any) -> Anchor:
+    """Rebuild an anchor from ``anchor.json``.
+
+    Raises
+    ------
+    CameraError
+        Naming the first key that is missing or malformed.
+    """
+    what = "anchor.json"
+    _check_schema(document, ANCHOR_SCHEMA, ANCHOR_SCHEMA_VERSION, what, "re-run whip track")
+    sigma = document.get("pivot_sigma_px")
+    try:
+        return Anchor(
+            pivot_board_m=np.array(_get(document, "pivot_board_m", list, what=what), float),
+            world_axes_board=np.array(
+                [
+                    _get(document, "world_x_in_board", list, what=what),
+                    _get(document, "world_y_in_board", list, what=what),
+                ],
+                float,
+            ),
+            source=_get(document, "source", str, what=what),
+            pivot_sigma_px=None if sigma is None else float(sigma),
+        )
+    except (ValueError, TypeError) as error:
+        raise CameraError(f"{what}: malformed value ({error})") from error

@@ -8,9 +8,9 @@ import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
-from types import SimpleNamespace
 
 from pipeline import __version__
+from pipeline.config import DAMPING_LAWS, MAX_ORDER, PAPER_ORDERS
 from pipeline.errors import PipelineError
 
 EXIT_OK = 0
@@ -42,7 +42,7 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
         description="Simulate the N-R PRBM released from horizontal at rest and write the 11 stations "
         "(s = 0, 0.1 L, ..., L) at every sample as a tidy table.",
     )
-    parser.add_argument("--order", type=_integer, default=4, help="PRBM order N, 1..199 (default 4)")
+    parser.add_argument("--order", type=_integer, default=4, help=f"PRBM order N, 1..{MAX_ORDER} (default 4)")
     parser.add_argument(
         "--k-theta", type=float, default=1e-4, help="stiffness coefficient K_theta (default 1e-4)"
     )
@@ -50,9 +50,10 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--fps", type=float, default=100.0, help="samples per second (default 100)")
     parser.add_argument(
         "--damping",
-        choices=["eq12", "consistent", "off"],
+        choices=list(DAMPING_LAWS),
         default=None,
-        help="damping law (default from the config: eq12)",
+        help="damping law (default from the config): "
+        + "; ".join(f"{name}: {law.summary}" for name, law in DAMPING_LAWS.items()),
     )
     parser.add_argument("--damping-scale", type=float, default=1.0, help="damping multiplier (default 1)")
     parser.add_argument("--config", type=Path, default=None, help="whip.toml with [whip] and [simulation]")
@@ -66,8 +67,14 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_simulate)
 
 
+def _config(args: argparse.Namespace):
+    from pipeline.jobs.common import load_config
+
+    return load_config(args.config)
+
+
 def _simulate(args: argparse.Namespace) -> int:
-    from pipeline.runner import SimulateJob, run_simulate
+    from pipeline.jobs.simulate import SimulateJob, run_simulate
 
     outcome = run_simulate(
         SimulateJob(
@@ -79,8 +86,9 @@ def _simulate(args: argparse.Namespace) -> int:
             damping_scale=args.damping_scale,
             damping=args.damping,
             plot=args.plot,
-            config_path=args.config,
-        )
+            config_file=args.config,
+        ),
+        _config(args),
     )
     print(
         f"simulated {args.order}R PRBM, K_theta = {args.k_theta:g}: {outcome.n_samples} samples "
@@ -106,13 +114,14 @@ def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="where to write camera.json (default: in the folder)"
     )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml ([calibrate])")
     parser.set_defaults(handler=_calibrate)
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from pipeline.runner import run_calibrate
+    from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
 
-    outcome = run_calibrate(args.folder, out=args.out)
+    outcome = run_calibrate(CalibrateJob(args.folder, out=args.out), _config(args))
     camera = outcome.camera
     k = camera.camera_matrix
     print(f"views used      {len(camera.views_used)}")
@@ -172,9 +181,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _synth(args: argparse.Namespace) -> int:
-    from pipeline.reference import ReferenceParams
-    from pipeline.runner import SynthJob, run_synth
-    from pipeline.synthetic import SceneParams
+    from pipeline.jobs.synth import run_synth, synth_job
 
     try:
         size = _size(args.size)
@@ -182,18 +189,18 @@ def _synth(args: argparse.Namespace) -> int:
         print(f"whip: error: {error}", file=sys.stderr)
         return EXIT_USAGE
     outcome = run_synth(
-        SynthJob(
-            video=args.video,
-            calibration=None if args.no_calibration else args.calibration,
+        synth_job(
+            args.video,
+            None if args.no_calibration else args.calibration,
             duration_s=args.duration,
-            scene=SceneParams(
-                fps=args.fps, seed=args.seed, occluder_s=(0.25, 0.4) if args.occluder else None
-            ),
-            reference=ReferenceParams(backend=args.reference),
+            fps=args.fps,
+            seed=args.seed,
+            occluder=args.occluder,
+            tip_out=args.tip_out,
             image_size=size,
-            distance_m=1.5 if args.tip_out else 2.1,
-            config_path=args.config,
-        )
+            reference_backend=args.reference,
+        ),
+        _config(args),
     )
     cached = " (cached)" if outcome.reference_cached else ""
     print(f"reference  {outcome.reference_source}{cached}")
@@ -245,10 +252,12 @@ def _progress(label: str):
 
 
 def _track(args: argparse.Namespace) -> int:
-    from pipeline.runner import run_track
+    from pipeline.jobs.track import TrackJob, run_track
 
     outcome = run_track(
-        args.video, args.calibration, out_dir=args.out, config_path=args.config, progress=_progress("track")
+        TrackJob(args.video, args.calibration, results_dir=args.out),
+        _config(args),
+        progress=_progress("track"),
     )
     for warning in outcome.warnings:
         _warn(warning)
@@ -265,18 +274,16 @@ def _track(args: argparse.Namespace) -> int:
 
 
 def _orders(text: str) -> tuple[int, ...]:
-    """``4,9,19`` or ``paper`` (Tab. 2's twelve orders)."""
-    from pipeline.config import PAPER_ORDERS
-
+    """``4,9,19`` or ``paper`` (Tab. 2's twelve orders); each order once, in the order given."""
     if text.strip().lower() == "paper":
         return PAPER_ORDERS
     try:
         orders = tuple(int(part) for part in text.split(",") if part.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected orders such as 4,9,19 or 'paper', got {text!r}") from None
-    if not orders or any(not 1 <= order <= 199 for order in orders):
-        raise argparse.ArgumentTypeError(f"orders must be between 1 and 199, got {text!r}")
-    return orders
+    if not orders or any(not 1 <= order <= MAX_ORDER for order in orders):
+        raise argparse.ArgumentTypeError(f"orders must be between 1 and {MAX_ORDER}, got {text!r}")
+    return tuple(dict.fromkeys(orders))
 
 
 def _add_fit(subparsers: argparse._SubParsersAction) -> None:
@@ -295,20 +302,20 @@ def _add_fit(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_fit)
 
 
-def _print_fits(results) -> None:
+def _print_fits(results: Sequence) -> None:
     print("order  K_theta     95% interval (log10)   K [N m/rad]  RMS [mm]  avg err %  status")
     for r in sorted(results, key=lambda r: r.order):
         low, high = r.interval_log10
         print(
-            f"{r.order:>5}  {r.k_theta:<10.4g}  [{low:+.3f}, {high:+.3f}]       {r.k_n_m:<11.4g}  "
+            f"{r.order:>5}  {r.k_theta:<10.4g}  [{low:+.3f}, {high:+.3f}]       {r.k_n_m_per_rad:<11.4g}  "
             f"{1000 * r.rms_m:<8.2f}  {r.mean_average_percent:<9.2f}  {r.status}"
         )
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from pipeline.runner import run_fit
+    from pipeline.jobs.fit import FitJob, run_fit
 
-    outcome = run_fit(args.results, orders=args.orders, config_path=args.config, progress=_progress("fit"))
+    outcome = run_fit(FitJob(args.results, orders=args.orders), _config(args), progress=_progress("fit"))
     _print_fits(outcome.results)
     print(f"sweep           {outcome.sweep_path}")
     if outcome.failed:
@@ -338,9 +345,9 @@ def _add_report(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _report(args: argparse.Namespace) -> int:
-    from pipeline.runner import run_report
+    from pipeline.jobs.report import ReportJob, run_report
 
-    outcome = run_report(args.results, refit=args.refit, recording=args.recording, config_path=args.config)
+    outcome = run_report(ReportJob(args.results, refit=args.refit, recording=args.recording), _config(args))
     print(f"errors          {outcome.errors}")
     print(f"figures         {len(outcome.figures)} in {outcome.markdown.parent / 'figures'}")
     if outcome.recording is not None:
@@ -363,7 +370,7 @@ def _add_view(subparsers: argparse._SubParsersAction) -> None:
 def _view(args: argparse.Namespace) -> int:
     import subprocess
 
-    from pipeline.runner import view_command
+    from pipeline.jobs.report import view_command
 
     command, message = view_command(args.results)
     print(message)
@@ -393,24 +400,25 @@ def _add_process(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _process(args: argparse.Namespace) -> int:
-    from pipeline.runner import ProcessJob, run_process
+    from pipeline.jobs.process import ProcessJob, run_process
 
     outcome = run_process(
         ProcessJob(
             video=args.video,
             calibration=args.calibration,
             orders=args.orders,
-            config_path=args.config,
             out=args.out,
             recording=not args.no_recording,
+            config_file=args.config,
         ),
+        _config(args),
         progress_for=_progress,
     )
     for warning in outcome.warnings:
         _warn(warning)
     cached = [stage for stage, hit in outcome.cache_hits.items() if hit]
     print(f"results         {outcome.results_dir}" + (f" (cached: {', '.join(cached)})" if cached else ""))
-    _print_fits([SimpleNamespace(**fit) for fit in outcome.fits])
+    _print_fits(outcome.fits)
     if outcome.recording is not None:
         print(f"recording       {outcome.recording}  (open it with: whip view {outcome.results_dir})")
     print(f"manifest        {outcome.manifest}")

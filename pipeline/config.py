@@ -1,42 +1,209 @@
-"""Frozen parameter records and their TOML loading.
+"""Frozen parameter records, their TOML loading, and the registries of choices.
 
-Every option of every stage lives in one of these records. They are built
-from a parsed TOML mapping by :func:`config_from_mapping`, which rejects
-unknown keys and wrong types with a message naming the key, so a typo in a
-``whip.toml`` never passes silently.
+Every option of every stage lives in one of these records, one record per
+``whip.toml`` section. Each option's bounds are declared beside it (see
+:func:`option`) and checked when the record is built, so a value out of range
+fails at load time with a message naming the key, never later in a stage.
+:func:`config_from_mapping` also rejects unknown keys and wrong types.
+
+Choices that can be extended are registries: a damping law is one entry of
+:data:`DAMPING_LAWS`; the CLI and the error messages list the registry.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args, get_origin
+from typing import Any, ClassVar, get_args, get_origin
 
 from pipeline.errors import PipelineError
 
-DampingModel = Literal["eq12", "consistent", "off"]
-"""Hysteresis damping variants (NOTES.md 5).
+MAX_ORDER = 199
+"""Largest PRBM order accepted (orders are 1..MAX_ORDER)."""
 
-``eq12``
-    The paper's Eq. 12 as printed: c_eq = eta * sqrt(K * m_i), in SI units.
-``consistent``
-    The dimensionally consistent variant c_eq = eta * sqrt(K * I_C).
-``off``
-    No damping.
-"""
+PAPER_ORDERS = (1, 4, 9, 19, 29, 39, 49, 59, 69, 79, 89, 99)
+"""The twelve orders of the paper's Tab. 2."""
 
 
 class ConfigError(PipelineError, ValueError):
-    """A configuration value is missing, unknown or of the wrong type."""
+    """A configuration value is missing, unknown, of the wrong type or out of range."""
 
 
-def _check_positive(name: str, value: float) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise ConfigError(f"{name}: expected a finite positive number, got {value!r}")
+# ---------------------------------------------------------------- registries
+
+
+@dataclass(frozen=True)
+class DampingLaw:
+    """A joint damping law of the PRBM: the viscous coefficient of every spring joint.
+
+    Attributes
+    ----------
+    name : str
+        The value of ``[simulation] damping``.
+    summary : str
+        One line for the CLI's help and the report.
+    coefficient : callable
+        ``coefficient(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale)`` -> the
+        joint's coefficient c (N m s/rad for a physical law). Written with arithmetic and ``** 0.5``
+        only, so it works on floats and on CasADi expressions alike; ``scale`` is the fitted or
+        configured damping multiplier.
+    """
+
+    name: str
+    summary: str
+    coefficient: Callable[..., Any]
+
+
+def _eq12(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
+    # The paper's Eq. 12 as printed, in SI units: sqrt(K m) is kg m/s, not a rotational damping.
+    return scale * loss_coefficient * (stiffness * link_mass_kg) ** 0.5
+
+
+def _consistent(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
+    # Eq. 12 with the link's centroidal inertia instead of its mass: N m s/rad, as a joint needs.
+    return scale * loss_coefficient * (stiffness * link_inertia_kg_m2) ** 0.5
+
+
+def _off(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
+    return 0.0 * scale
+
+
+DAMPING_LAWS: dict[str, DampingLaw] = {
+    law.name: law
+    for law in (
+        DampingLaw("eq12", "the paper's Eq. 12 as printed: c = eta sqrt(K m_i)", _eq12),
+        DampingLaw("consistent", "dimensionally consistent Eq. 12: c = eta sqrt(K I_C)", _consistent),
+        DampingLaw("off", "no damping", _off),
+    )
+}
+"""Damping laws by name; adding a law is adding an entry here."""
+
+
+# ---------------------------------------------------------------- declared bounds
+
+
+def option(
+    default: Any = dataclasses.MISSING,
+    *,
+    default_factory: Any = dataclasses.MISSING,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    choices: Callable[[], Mapping[str, Any]] | tuple[str, ...] | None = None,
+    increasing: bool = False,
+    unique: bool = False,
+) -> Any:
+    """A dataclass field with its bounds, checked by :func:`check_options` when the record is built.
+
+    Parameters
+    ----------
+    low, high : float, optional
+        Bounds of the value (of each item, for a tuple).
+    low_open, high_open : bool
+        Exclude the bound itself.
+    choices : tuple of str, or a callable returning a registry
+        The allowed values (a registry's keys).
+    increasing : bool
+        A tuple's items must increase strictly.
+    unique : bool
+        A tuple's items must be distinct.
+    """
+    metadata = {
+        "low": low,
+        "high": high,
+        "low_open": low_open,
+        "high_open": high_open,
+        "choices": choices,
+        "increasing": increasing,
+        "unique": unique,
+    }
+    if default_factory is not dataclasses.MISSING:
+        return field(default_factory=default_factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
+
+def choices_of(metadata: Mapping[str, Any]) -> tuple[str, ...] | None:
+    """The allowed values an option declares, or None."""
+    choices = metadata.get("choices")
+    if choices is None:
+        return None
+    return tuple(choices()) if callable(choices) else tuple(choices)
+
+
+def describe_bounds(metadata: Mapping[str, Any], *, integer: bool) -> str:
+    """What an option accepts, in words, e.g. "a number > 0" or "an integer in [1, 199]"."""
+    noun = "an integer" if integer else "a finite number"
+    low, high = metadata.get("low"), metadata.get("high")
+    if low is not None and high is not None:
+        left = "(" if metadata["low_open"] else "["
+        right = ")" if metadata["high_open"] else "]"
+        return f"{noun} in {left}{low:g}, {high:g}{right}"
+    if low is not None:
+        return f"{noun} {'>' if metadata['low_open'] else '>='} {low:g}"
+    if high is not None:
+        return f"{noun} {'<' if metadata['high_open'] else '<='} {high:g}"
+    return noun
+
+
+def _within(value: float, metadata: Mapping[str, Any]) -> bool:
+    if isinstance(value, float) and not math.isfinite(value):
+        return False
+    low, high = metadata.get("low"), metadata.get("high")
+    if low is not None and (value <= low if metadata["low_open"] else value < low):
+        return False
+    return not (high is not None and (value >= high if metadata["high_open"] else value > high))
+
+
+def check_options(record: Any, section: str) -> None:
+    """Check every declared bound of a record's fields; raise naming ``section.key`` on the first failure.
+
+    Raises
+    ------
+    ConfigError
+        ``"<section>.<key>: expected <what it accepts>, got <value>"``.
+    """
+    for item in dataclasses.fields(record):
+        metadata = item.metadata
+        if not metadata:
+            continue
+        value = getattr(record, item.name)
+        if value is None:
+            continue
+        key = f"{section}.{item.name}" if section else item.name
+        choices = choices_of(metadata)
+        if choices is not None and value not in choices:
+            raise ConfigError(f"{key}: expected one of {', '.join(repr(c) for c in choices)}, got {value!r}")
+        items = value if isinstance(value, tuple) else (value,)
+        numeric = [v for v in items if isinstance(v, int | float) and not isinstance(v, bool)]
+        integer = all(isinstance(v, int) for v in numeric)
+        bad = [v for v in numeric if not _within(v, metadata)]
+        if bad:
+            what = describe_bounds(metadata, integer=integer)
+            each = " each" if isinstance(value, tuple) else ""
+            raise ConfigError(f"{key}: expected{each} {what}, got {_show(value)}")
+        if metadata["increasing"] and any(b <= a for a, b in itertools.pairwise(items)):
+            raise ConfigError(f"{key}: expected increasing values, got {_show(value)}")
+        if metadata["unique"] and len(set(items)) != len(items):
+            raise ConfigError(f"{key}: expected distinct values, got {_show(value)}")
+
+
+def _show(value: Any) -> str:
+    return repr(list(value)) if isinstance(value, tuple) else repr(value)
+
+
+def _require(condition: bool, key: str, message: str) -> None:
+    if not condition:
+        raise ConfigError(f"{key}: {message}")
+
+
+# ---------------------------------------------------------------- the whip and the model
 
 
 @dataclass(frozen=True)
@@ -57,15 +224,21 @@ class WhipSpec:
         Gravitational acceleration g, m/s^2.
     """
 
-    length_m: float = 1.0
-    radius_m: float = 0.005
-    mass_kg: float = 0.15
-    youngs_modulus_pa: float = 0.0229e9
-    gravity_m_s2: float = 9.81
+    SECTION: ClassVar[str] = "whip"
+
+    length_m: float = option(1.0, low=0.0, low_open=True)
+    radius_m: float = option(0.005, low=0.0, low_open=True)
+    mass_kg: float = option(0.15, low=0.0, low_open=True)
+    youngs_modulus_pa: float = option(0.0229e9, low=0.0, low_open=True)
+    gravity_m_s2: float = option(9.81, low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
-        for item in dataclasses.fields(self):
-            _check_positive(f"whip.{item.name}", getattr(self, item.name))
+        check_options(self, self.SECTION)
+        _require(
+            self.radius_m < 0.5 * self.length_m,
+            "whip.radius_m",
+            f"expected a radius below half the length ({self.length_m:g} m), got {self.radius_m!r}",
+        )
 
     @property
     def second_moment_m4(self) -> float:
@@ -79,7 +252,7 @@ class WhipSpec:
 
     @property
     def loss_coefficient(self) -> float:
-        """Ashby's loss coefficient eta = 4e-2 / E with E in GPa (paper, before Eq. 12)."""
+        """Ashby's loss coefficient eta = 4e-2 / E with E in GPa (the paper, before Eq. 12)."""
         return 4e-2 / (self.youngs_modulus_pa / 1e9)
 
 
@@ -89,8 +262,8 @@ class SimulationParams:
 
     Attributes
     ----------
-    damping : {"eq12", "consistent", "off"}
-        Which hysteresis damping law to use (see :data:`DampingModel`).
+    damping : str
+        A key of :data:`DAMPING_LAWS` (``eq12``, ``consistent``, ``off``).
     rtol, atol : float
         Relative and absolute tolerances of CVODES (BDF). The state is link
         angles (rad) and rates (rad/s); ``atol`` applies to both.
@@ -98,22 +271,46 @@ class SimulationParams:
         CVODES step budget between two output times.
     """
 
-    damping: DampingModel = "eq12"
-    rtol: float = 1e-6
-    atol: float = 1e-6
-    max_num_steps: int = 100_000
+    SECTION: ClassVar[str] = "simulation"
+
+    damping: str = option("eq12", choices=lambda: DAMPING_LAWS)
+    rtol: float = option(1e-6, low=0.0, high=0.1, low_open=True)
+    atol: float = option(1e-6, low=0.0, high=0.1, low_open=True)
+    max_num_steps: int = option(100_000, low=1)
 
     def __post_init__(self) -> None:
-        if self.damping not in get_args(DampingModel):
-            raise ConfigError(
-                f"simulation.damping: expected one of {get_args(DampingModel)}, got {self.damping!r}"
-            )
-        _check_positive("simulation.rtol", self.rtol)
-        _check_positive("simulation.atol", self.atol)
-        if self.max_num_steps < 1:
-            raise ConfigError(
-                f"simulation.max_num_steps: expected a positive integer, got {self.max_num_steps!r}"
-            )
+        check_options(self, self.SECTION)
+
+
+# ---------------------------------------------------------------- calibration
+
+
+@dataclass(frozen=True)
+class CalibrationParams:
+    """Options of the calibration stage.
+
+    Attributes
+    ----------
+    min_views : int
+        Fewest usable board views accepted for the intrinsics.
+    subpix_window_fraction : float
+        cornerSubPix half-window as a fraction of the square size in pixels.
+    subpix_window_px : int
+        A fixed half-window instead (OpenCV's own sample uses 5); 0 chooses it
+        from the square size.
+    rms_warning_px : float
+        Above this overall RMS, the result carries a warning naming the worst views.
+    """
+
+    SECTION: ClassVar[str] = "calibrate"
+
+    min_views: int = option(6, low=3)
+    subpix_window_fraction: float = option(0.15, low=0.0, high=0.5, low_open=True)
+    subpix_window_px: int = option(0, low=0, high=50)
+    rms_warning_px: float = option(1.0, low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
 
 
 # ---------------------------------------------------------------- tracking
@@ -143,23 +340,23 @@ class SegmentParams:
         contrast are dropped (faint halos, compression ringing at edges).
     """
 
-    background_frames: int = 31
-    low_factor: float = 5.0
-    high_factor: float = 12.0
-    min_contrast: float = 10.0
-    wide_factor: float = 2.5
-    pivot_radius_px: float = 15.0
-    relative_low: float = 0.3
+    SECTION: ClassVar[str] = "track.segment"
+
+    background_frames: int = option(31, low=3, high=255)
+    low_factor: float = option(5.0, low=0.0, low_open=True)
+    high_factor: float = option(12.0, low=0.0, low_open=True)
+    min_contrast: float = option(10.0, low=0.0, high=255.0)
+    wide_factor: float = option(2.5, low=1.0, low_open=True)
+    pivot_radius_px: float = option(15.0, low=0.0, low_open=True)
+    relative_low: float = option(0.3, low=0.0, high=1.0, high_open=True)
 
     def __post_init__(self) -> None:
-        if not (self.background_frames >= 3 and 0 < self.low_factor <= self.high_factor):
-            raise ConfigError(
-                "track.segment: expected background_frames >= 3 and 0 < low_factor <= high_factor"
-            )
-        if not (self.wide_factor > 1.0 and self.pivot_radius_px > 0 and self.min_contrast >= 0):
-            raise ConfigError(
-                "track.segment: expected wide_factor > 1, pivot_radius_px > 0, min_contrast >= 0"
-            )
+        check_options(self, self.SECTION)
+        _require(
+            self.low_factor <= self.high_factor,
+            f"{self.SECTION}.high_factor",
+            f"expected at least low_factor ({self.low_factor:g}), got {self.high_factor!r}",
+        )
 
 
 @dataclass(frozen=True)
@@ -183,12 +380,17 @@ class SkeletonParams:
         follows tighter bends, larger averages more noise.
     """
 
-    trim_widths: float = 1.5
-    tangent_widths: float = 4.0
-    max_extension_widths: float = 5.0
-    ridge_half_widths: float = 1.2
-    sample_step_px: float = 2.0
-    knot_spacing_widths: float = 3.0
+    SECTION: ClassVar[str] = "track.skeleton"
+
+    trim_widths: float = option(1.5, low=0.0)
+    tangent_widths: float = option(4.0, low=0.0, low_open=True)
+    max_extension_widths: float = option(5.0, low=0.0)
+    ridge_half_widths: float = option(1.2, low=0.0, low_open=True)
+    sample_step_px: float = option(2.0, low=0.0, low_open=True)
+    knot_spacing_widths: float = option(3.0, low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
 
 
 @dataclass(frozen=True)
@@ -199,63 +401,53 @@ class StationParams:
     ----------
     length_tolerance : (low, high)
         Measured length as a fraction of nominal L that counts as the whole
-        whip (issue 5: 97-102 %).
+        whip (97-102 %: the tracker's length error on sharp footage is under
+        1 %, and a whip cannot be longer than itself).
     """
 
-    length_tolerance: tuple[float, float] = (0.97, 1.02)
+    SECTION: ClassVar[str] = "track.stations"
+
+    length_tolerance: tuple[float, float] = option((0.97, 1.02), low=0.5, high=1.5, increasing=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+        low, high = self.length_tolerance
+        _require(
+            low <= 1.0 <= high,
+            f"{self.SECTION}.length_tolerance",
+            f"expected [low, high] with low <= 1 <= high, got {[low, high]!r}",
+        )
 
 
 @dataclass(frozen=True)
 class TrackParams:
-    """Every tracking setting, by stage.
+    """Every tracking setting, by stage."""
 
-    Attributes
-    ----------
-    workers : int
-        Processes tracking ranges of frames in parallel (1: in this process).
-    chunk_frames : int
-        Shortest range a worker tracks; in one process, frames per batch.
-    min_frames_per_worker : int
-        Below this many frames per worker, one process tracks the whole
-        video: a worker takes about a second to start, which short videos do
-        not repay.
-    """
+    SECTION: ClassVar[str] = "track"
 
     segment: SegmentParams = field(default_factory=SegmentParams)
     skeleton: SkeletonParams = field(default_factory=SkeletonParams)
     stations: StationParams = field(default_factory=StationParams)
-    workers: int = 2
-    chunk_frames: int = 32
-    min_frames_per_worker: int = 250
-
-    def __post_init__(self) -> None:
-        if self.workers < 1 or self.chunk_frames < 1 or self.min_frames_per_worker < 0:
-            raise ConfigError(
-                "track.workers and track.chunk_frames: expected positive integers; "
-                "track.min_frames_per_worker: expected an integer >= 0"
-            )
 
 
 # ---------------------------------------------------------------- fitting
 
-PAPER_ORDERS = (1, 4, 9, 19, 29, 39, 49, 59, 69, 79, 89, 99)  # Tab. 2
-
 
 @dataclass(frozen=True)
 class FitParams:
-    """How K_theta is fitted (NOTES.md 10).
+    """How K_theta is fitted: the decade grid of the paper, then IPOPT on log10 K_theta.
 
     Attributes
     ----------
     orders : tuple of int
-        PRBM orders to fit (``PAPER_ORDERS`` reproduces Tab. 2).
+        PRBM orders to fit (``PAPER_ORDERS`` reproduces Tab. 2), each once.
     window_s : float
         Observations from release to this time are fitted.
     grid_log10 : tuple of float
         Decade grid of log10 K_theta evaluated first (the paper's method and
         Figs. 6-7); IPOPT refines from its best point.
     lower_log10, upper_log10 : float
-        Bounds on log10 K_theta.
+        Bounds on log10 K_theta; the grid lies within them.
     fit_damping : bool
         Also fit the damping scale (bounds 0..damping_scale_max).
     damping_scale_max : float
@@ -266,31 +458,70 @@ class FitParams:
         IPOPT iteration limit.
     tol : float
         IPOPT convergence tolerance.
-    workers : int
-        Processes for an order sweep.
     """
 
-    orders: tuple[int, ...] = (1, 4, 9, 19)
-    window_s: float = 1.0
-    grid_log10: tuple[float, ...] = (-7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0)
-    lower_log10: float = -8.0
-    upper_log10: float = 2.0
+    SECTION: ClassVar[str] = "fit"
+
+    orders: tuple[int, ...] = option((1, 4, 9, 19), low=1, high=MAX_ORDER, unique=True)
+    window_s: float = option(1.0, low=0.0, low_open=True)
+    grid_log10: tuple[float, ...] = option(
+        (-7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0, 1.0), low=-20.0, high=20.0, increasing=True
+    )
+    lower_log10: float = option(-8.0, low=-20.0, high=20.0)
+    upper_log10: float = option(2.0, low=-20.0, high=20.0)
     fit_damping: bool = False
-    damping_scale_max: float = 20.0
+    damping_scale_max: float = option(20.0, low=0.0, low_open=True)
     fit_release_offset: bool = False
-    max_release_offset_s: float = 0.01
-    max_iter: int = 50
-    tol: float = 1e-6
-    workers: int = 2
+    max_release_offset_s: float = option(0.01, low=0.0, high=1.0, low_open=True)
+    max_iter: int = option(50, low=1)
+    tol: float = option(1e-6, low=0.0, high=1.0, low_open=True)
 
     def __post_init__(self) -> None:
-        if not self.orders or any(not 1 <= order <= 199 for order in self.orders):
-            raise ConfigError(f"fit.orders: expected orders between 1 and 199, got {list(self.orders)}")
-        _check_positive("fit.window_s", self.window_s)
-        if not self.grid_log10:
-            raise ConfigError("fit.grid_log10: expected at least one grid value")
-        if self.max_iter < 1 or self.workers < 1:
-            raise ConfigError("fit.max_iter and fit.workers: expected positive integers")
+        check_options(self, self.SECTION)
+        _require(bool(self.orders), "fit.orders", "expected at least one order")
+        _require(bool(self.grid_log10), "fit.grid_log10", "expected at least one grid value")
+        _require(
+            self.lower_log10 < self.upper_log10,
+            "fit.lower_log10",
+            f"expected less than fit.upper_log10 ({self.upper_log10:g}), got {self.lower_log10!r}",
+        )
+        outside = [v for v in self.grid_log10 if not self.lower_log10 <= v <= self.upper_log10]
+        _require(
+            not outside,
+            "fit.grid_log10",
+            f"expected values within [fit.lower_log10, fit.upper_log10] = "
+            f"[{self.lower_log10:g}, {self.upper_log10:g}], got {list(self.grid_log10)!r}",
+        )
+
+
+# ---------------------------------------------------------------- execution
+
+
+@dataclass(frozen=True)
+class ExecutionParams:
+    """How work is spread over processes. Not part of any result's cache key: see the README.
+
+    Attributes
+    ----------
+    workers : int
+        Processes for tracking ranges of frames and for the orders of a sweep
+        (1: everything in this process).
+    chunk_frames : int
+        Shortest range of frames a tracking worker takes.
+    min_frames_per_worker : int
+        Below this many frames per worker, one process tracks the whole
+        video: a worker takes about a second to start, which short videos do
+        not repay.
+    """
+
+    SECTION: ClassVar[str] = "execution"
+
+    workers: int = option(2, low=1, high=1024)
+    chunk_frames: int = option(32, low=1)
+    min_frames_per_worker: int = option(250, low=0)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
 
 
 @dataclass(frozen=True)
@@ -299,14 +530,23 @@ class Config:
 
     whip: WhipSpec = field(default_factory=WhipSpec)
     simulation: SimulationParams = field(default_factory=SimulationParams)
+    calibrate: CalibrationParams = field(default_factory=CalibrationParams)
     track: TrackParams = field(default_factory=TrackParams)
     fit: FitParams = field(default_factory=FitParams)
+    execution: ExecutionParams = field(default_factory=ExecutionParams)
+
+    def results_key_parts(self) -> dict[str, Any]:
+        """The sections that shape results, for cache keys (execution is left out: see the README)."""
+        mapping = config_to_mapping(self)
+        mapping.pop("execution")
+        return mapping
+
+
+# ---------------------------------------------------------------- loading
 
 
 def _type_matches(value: Any, annotation: Any) -> bool:
     origin = get_origin(annotation)
-    if origin is Literal:
-        return value in get_args(annotation)
     if origin in (typing.Union, types.UnionType):
         return any(_type_matches(value, arg) for arg in get_args(annotation))
     if origin is tuple and get_args(annotation)[-1] is Ellipsis:
@@ -330,36 +570,69 @@ def _type_matches(value: Any, annotation: Any) -> bool:
     raise TypeError(f"unsupported annotation {annotation!r}")  # a programming error
 
 
-def _record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
+def _type_name(annotation: Any) -> str:
+    origin = get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in get_args(annotation) if a is not type(None))
+    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
+        return f"a list of {_type_name(get_args(annotation)[0])}"
+    if origin is tuple:
+        return f"a list of {len(get_args(annotation))} {_type_name(get_args(annotation)[0])}"
+    names = {float: "number", int: "integer", bool: "boolean (true or false)", str: "string"}
+    return names.get(annotation, getattr(annotation, "__name__", str(annotation)))
+
+
+def record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
+    """Build the frozen record ``cls`` from a parsed TOML table, checking names, types and bounds.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        Its fields' annotations say the accepted types; nested dataclasses are sub-tables.
+    mapping : dict
+        The parsed table; missing keys take their defaults.
+    section : str
+        Dotted name of the table, used in error messages.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a value of the wrong type, or out of range; the message names the key.
+    """
     if not isinstance(mapping, dict):
         raise ConfigError(f"{section}: expected a table, got {type(mapping).__name__}")
     hints = typing.get_type_hints(cls)
-    known = {item.name for item in dataclasses.fields(cls)}
-    unknown = sorted(set(mapping) - known)
+    fields = {item.name: item for item in dataclasses.fields(cls)}
+    unknown = sorted(set(mapping) - set(fields))
     if unknown:
-        raise ConfigError(f"{section}.{unknown[0]}: unknown key; valid keys are {', '.join(sorted(known))}")
+        prefix = f"{section}." if section else ""
+        raise ConfigError(f"{prefix}{unknown[0]}: unknown key; valid keys are {', '.join(sorted(fields))}")
     values = {}
     for name, value in mapping.items():
         annotation = hints[name]
+        key = f"{section}.{name}" if section else name
         if dataclasses.is_dataclass(annotation):
-            values[name] = _record_from_mapping(annotation, value, f"{section}.{name}" if section else name)
+            values[name] = record_from_mapping(annotation, value, key)  # type: ignore[arg-type]
             continue
         if not _type_matches(value, annotation):
-            expected = getattr(annotation, "__name__", str(annotation))
-            raise ConfigError(
-                f"{section}.{name}: expected {expected}, got {value!r} ({type(value).__name__})"
-            )
+            choices = choices_of(fields[name].metadata)
+            expected = f"one of {', '.join(repr(c) for c in choices)}" if choices else _type_name(annotation)
+            raise ConfigError(f"{key}: expected {expected}, got {value!r} ({type(value).__name__})")
         values[name] = _coerce(value, annotation)
     return cls(**values)
 
 
 def _coerce(value: Any, annotation: Any) -> Any:
     """TOML integers where floats are meant become floats; TOML arrays become tuples."""
+    origin = get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        matching = [a for a in get_args(annotation) if a is not type(None) and _type_matches(value, a)]
+        return _coerce(value, matching[0]) if matching else value
     if annotation is float:
         return float(value)
-    if get_origin(annotation) is tuple and get_args(annotation)[-1] is Ellipsis:
+    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
         return tuple(_coerce(v, get_args(annotation)[0]) for v in value)
-    if get_origin(annotation) is tuple:
+    if origin is tuple:
         return tuple(_coerce(v, a) for v, a in zip(value, get_args(annotation), strict=True))
     return value
 
@@ -385,7 +658,7 @@ def config_from_mapping(mapping: dict[str, Any]) -> Config:
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown section; valid sections are {', '.join(sorted(known))}")
     hints = typing.get_type_hints(Config)
-    sections = {name: _record_from_mapping(hints[name], value, name) for name, value in mapping.items()}
+    sections = {name: record_from_mapping(hints[name], value, name) for name, value in mapping.items()}
     return Config(**sections)
 
 
@@ -398,6 +671,6 @@ def config_from_toml(text: str) -> Config:
     return config_from_mapping(mapping)
 
 
-def config_to_mapping(config: Config) -> dict[str, Any]:
-    """The configuration as plain data, for manifests and round trips."""
+def config_to_mapping(config: Any) -> dict[str, Any]:
+    """A configuration (or one of its records) as plain data, for manifests and round trips."""
     return dataclasses.asdict(config)

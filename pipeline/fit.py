@@ -24,9 +24,9 @@ from __future__ import annotations
 import math
 import time
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
+from collections.abc import Callable
+from concurrent.futures import Executor, as_completed
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -35,7 +35,7 @@ from pipeline.config import FitParams, SimulationParams, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.metrics import relative_error_percent, summarise
 from pipeline.prbm import build_model, spring_stiffness_n_m
-from pipeline.records import ObservedStations
+from pipeline.records import FitResult, GridPoint, StationTracks
 from pipeline.simulate import initial_state_vector, make_simulator
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -53,57 +53,15 @@ class FitError(PipelineError):
     """The fit could not be set up, or the solver failed."""
 
 
-@dataclass(frozen=True)
-class GridPoint:
-    """The objective at one point of the decade grid (damping scale 1, no offset)."""
+def window(observations: StationTracks, window_s: float) -> StationTracks:
+    """The valid observations with 0 < t <= window_s, invalid stations NaN.
 
-    log10_k_theta: float
-    objective: float
-    rms_m: float
-    mean_average_percent: float
-    station_mean_percent: tuple[float, ...]
-
-
-@dataclass(frozen=True)
-class FitResult:
-    """One order's fit. Lengths in metres, K in N m/rad."""
-
-    order: int
-    k_theta: float
-    log10_k_theta: float
-    interval_log10: tuple[float, float]
-    k_n_m: float
-    damping_scale: float
-    release_offset_s: float
-    objective: float
-    rms_m: float
-    mean_average_percent: float
-    max_maximum_percent: float
-    sum_of_squares: float
-    stations_used: int
-    frames_used: int
-    status: str
-    success: bool
-    iterations: int
-    wall_s: float
-    grid_best_log10: float
-    grid: tuple[GridPoint, ...] = field(default=())
-    model_stations_m: np.ndarray | None = field(default=None, repr=False, compare=False)
-    """(T, S, 2) the model's stations at the fit window's times; not part of the json."""
-
-    def to_json(self) -> dict:
-        """Plain data for ``fits/N{N}.json``."""
-        data = asdict(self)
-        data.pop("model_stations_m")
-        return data
-
-
-def window(observations: ObservedStations, window_s: float) -> ObservedStations:
-    """Observations with 0 < t <= window_s (t = 0 is the known initial state, not data)."""
+    t = 0 is the known initial state, not data.
+    """
     keep = (observations.t_s > 0) & (observations.t_s <= window_s + 1e-9)
     if keep.sum() < 2:
         raise FitError(f"fewer than 2 tracked frames between release and {window_s:g} s; nothing to fit")
-    return ObservedStations(observations.t_s[keep], observations.stations_m[keep], observations.station_s_m)
+    return observations.select(keep).observations()
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,7 +80,7 @@ class FitProblem:
 
     order: int
     spec: WhipSpec
-    observations: ObservedStations
+    observations: StationTracks
     positions: ca.Function
     residuals: ca.Function
     objective: ca.Function
@@ -130,9 +88,12 @@ class FitProblem:
 
 
 def build_problem(
-    spec: WhipSpec, order: int, observations: ObservedStations, simulation: SimulationParams
+    spec: WhipSpec, order: int, observations: StationTracks, simulation: SimulationParams
 ) -> FitProblem:
-    """Set up the model, integrator and objective for one order."""
+    """Set up the model, integrator and objective for one order.
+
+    ``observations`` are those of the window (:func:`window`): NaN where not valid.
+    """
     valid = observations.valid
     count = int(valid.sum())
     if count == 0:
@@ -473,17 +434,16 @@ def interval_log10(refinement: Refinement, valid_count: int) -> tuple[float, flo
 def fit_order(
     spec: WhipSpec,
     order: int,
-    observations: ObservedStations,
+    observations: StationTracks,
     simulation: SimulationParams,
     params: FitParams,
     *,
     strict: bool = True,
-    threads: int | None = None,
+    threads: int = 1,
 ) -> FitResult:
-    """Grid + IPOPT fit of one order to the observations in the window.
+    """Grid + IPOPT fit of one order to the valid observations in the window.
 
-    The grid's simulations run in ``threads`` threads (default
-    ``params.workers``).
+    The grid's simulations run in ``threads`` threads of one CasADi map.
 
     Raises
     ------
@@ -493,7 +453,7 @@ def fit_order(
     """
     started = time.perf_counter()
     problem = build_problem(spec, order, window(observations, params.window_s), simulation)
-    grid = evaluate_grid(problem, params.grid_log10, params.workers if threads is None else threads)
+    grid = evaluate_grid(problem, params.grid_log10, threads)
     finite = [point for point in grid if math.isfinite(point.objective)]
     if not finite:
         raise FitError(f"{order}R: the model could not be simulated at any grid point")
@@ -514,7 +474,7 @@ def fit_order(
         k_theta=float(10.0 ** z[0]),
         log10_k_theta=float(z[0]),
         interval_log10=interval_log10(refined, problem.valid_count),
-        k_n_m=float(spring_stiffness_n_m(spec, order, float(10.0 ** z[0]))),
+        k_n_m_per_rad=float(spring_stiffness_n_m(spec, order, float(10.0 ** z[0]))),
         damping_scale=float(z[1]),
         release_offset_s=float(z[2] * OFFSET_UNIT_S),
         objective=refined.objective,
@@ -560,31 +520,42 @@ def _fit_in_worker(arguments) -> FitResult:
 
 def sweep(
     spec: WhipSpec,
-    observations: ObservedStations,
+    observations: StationTracks,
     simulation: SimulationParams,
     params: FitParams,
     *,
-    progress=None,
+    executor: Executor | None = None,
+    threads: int = 1,
+    progress: Callable[[int, int], None] | None = None,
 ) -> list[FitResult]:
-    """Fit every order of ``params.orders``, in parallel processes; failures are flagged, not raised.
+    """Fit every order of ``params.orders``; failures are flagged (``success`` False), not raised.
 
-    CasADi objects are built inside each worker (they do not pickle).
+    Parameters
+    ----------
+    executor : concurrent.futures.Executor, optional
+        Runs each order as a task (largest orders first, so the slowest fits
+        do not start last); CasADi objects are built inside each task, since
+        they do not pickle. Without one, the orders run here in turn.
+    threads : int
+        Threads of each order's decade grid.
+    progress : callable, optional
+        ``progress(done, total)`` after each order.
+
+    Returns
+    -------
+    list of FitResult
+        In the order of ``params.orders``.
     """
-    # One order alone uses the workers as threads for its grid; several share them as processes.
-    threads = params.workers if len(params.orders) == 1 else 1
     tasks = [(spec, order, observations, simulation, params, threads) for order in params.orders]
-    if params.workers == 1 or len(tasks) == 1:
-        results = []
+    results: list[FitResult | None] = [None] * len(tasks)
+    if executor is None:
         for index, task in enumerate(tasks):
-            results.append(_fit_in_worker(task))
+            results[index] = _fit_in_worker(task)
             if progress is not None:
                 progress(index + 1, len(tasks))
-        return results
-    # Largest orders first, so the slowest fits do not start last.
-    order_of = sorted(range(len(tasks)), key=lambda i: -tasks[i][1])
-    results: list[FitResult | None] = [None] * len(tasks)
-    with ProcessPoolExecutor(max_workers=params.workers, mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(_fit_in_worker, tasks[i]): i for i in order_of}
+    else:
+        largest_first = sorted(range(len(tasks)), key=lambda i: -tasks[i][1])
+        futures = {executor.submit(_fit_in_worker, tasks[i]): i for i in largest_first}
         for done, future in enumerate(as_completed(futures), start=1):
             results[futures[future]] = future.result()
             if progress is not None:

@@ -1,4 +1,6 @@
-"""Error metrics between a model and the observed whip (NOTES.md 8-9).
+"""Error metrics between a model and the observed whip.
+
+The paper does not define its relative error; these are the choices made.
 
 Definitions
 -----------
@@ -124,7 +126,10 @@ class ErrorSummary:
 
 
 def tab2_sum_of_squares(errors: np.ndarray, t_s: np.ndarray, times_s=PAPER_TIMES_S) -> float:
-    """Sum over ``times_s`` of (average relative error at that time, %)^2 (NOTES.md 9)."""
+    """Sum over ``times_s`` of (average relative error at that time, %)^2.
+
+    Tab. 2's printed values (106 to 137) match this sum over the five instants of Figs. 4-5.
+    """
     average = average_error_percent(errors_at_times(errors, t_s, times_s))
     return float(np.sum(average**2)) if np.all(np.isfinite(average)) else float("nan")
 

@@ -44,12 +44,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from pipeline.config import DampingModel, WhipSpec
+from pipeline.config import DAMPING_LAWS, MAX_ORDER, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.records import default_station_s_m
-
-MAX_ORDER = 199
-"""Largest PRBM order accepted (orders are 1..MAX_ORDER)."""
 
 
 class ModelError(PipelineError, ValueError):
@@ -82,7 +79,7 @@ class PrbmModel:
 
     spec: WhipSpec
     order: int
-    damping: DampingModel
+    damping: str
     station_s_m: np.ndarray
     ode: ca.Function
     stations: ca.Function
@@ -167,16 +164,18 @@ def absolute_from_state(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(state[..., :n_links], axis=-1), np.cumsum(state[..., n_links:], axis=-1)
 
 
-def _damping_coefficient(
-    spec: WhipSpec, order: int, damping: DampingModel, stiffness: ca.SX, scale: ca.SX
-) -> ca.SX:
-    """Equivalent viscous damping c_eq of each joint, N m s/rad (NOTES.md 5)."""
-    mass_kg = spec.mass_kg / (order + 1)
-    if damping == "off":
-        return ca.SX(0.0)
-    if damping == "eq12":
-        return scale * spec.loss_coefficient * ca.sqrt(stiffness * mass_kg)
-    return scale * spec.loss_coefficient * ca.sqrt(stiffness * link_inertia_kg_m2(spec, order))
+def _damping_coefficient(spec: WhipSpec, order: int, damping: str, stiffness: ca.SX, scale: ca.SX) -> ca.SX:
+    """Equivalent viscous damping c_eq of each joint, from the law's entry in :data:`DAMPING_LAWS`."""
+    law = DAMPING_LAWS[damping]
+    return ca.SX(
+        law.coefficient(
+            stiffness,
+            spec.mass_kg / (order + 1),
+            link_inertia_kg_m2(spec, order),
+            spec.loss_coefficient,
+            scale,
+        )
+    )
 
 
 def _absolute_angles(theta: list, theta_dot: list) -> tuple[list, list]:
@@ -346,7 +345,7 @@ def build_model(
     spec: WhipSpec,
     order: int,
     *,
-    damping: DampingModel = "eq12",
+    damping: str = "eq12",
     station_s_m: np.ndarray | None = None,
 ) -> PrbmModel:
     """Build the N-R PRBM's equations of motion as CasADi Functions.
@@ -374,8 +373,9 @@ def build_model(
         outside [0, L].
     """
     _check_order(order)
-    if damping not in ("eq12", "consistent", "off"):
-        raise ModelError(f"damping: expected 'eq12', 'consistent' or 'off', got {damping!r}")
+    if damping not in DAMPING_LAWS:
+        laws = ", ".join(repr(name) for name in DAMPING_LAWS)
+        raise ModelError(f"damping: expected one of {laws}, got {damping!r}")
     stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
     if (
         stations.ndim != 1

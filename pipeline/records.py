@@ -14,7 +14,9 @@ Time
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import typing
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -61,26 +63,153 @@ def frozen_array(
 
 
 def default_station_s_m(length_m: float, count: int = 11) -> np.ndarray:
-    """Arc lengths of the stations s_k = k L / (count - 1), metres (NOTES.md 7)."""
+    """Arc lengths of the stations s_k = k L / (count - 1), metres: the base, 9 interior points, the tip."""
     return np.linspace(0.0, length_m, count)
 
 
 @dataclass(frozen=True, eq=False)
-class SimResult:
-    """A simulated PRBM motion.
+class StationTracks:
+    """Positions of the arc-length stations over time: tracked, simulated or rendered truth.
+
+    Observed and simulated motion are this one record, so every metric compares
+    like with like for any PRBM order. Only ``t_s``, ``station_s_m`` and
+    ``stations_m`` are required; a tracked video also carries its frames,
+    pixels, per-frame quality and measured length.
 
     Attributes
     ----------
     t_s : (T,) float64
-        Sample times, seconds from release, strictly increasing.
+        Seconds from release (negative before it), strictly increasing.
+    station_s_m : (S,) float64
+        Arc length of each station from the pivot, metres, non-decreasing.
+    stations_m : (T, S, 2) float64
+        World positions (x, y), metres; NaN where not seen.
+    valid : (T, S) bool
+        Stations that count as observations (seen, in a usable frame); by
+        default every finite station. Never True where ``stations_m`` is NaN.
+    frame : (T,) int64 or None
+        Video frame index of each time.
+    stations_px : (T, S, 2) float64 or None
+        Image positions, pixels; NaN where not seen.
+    quality : (T,) str or None
+        Per-frame quality flag (``pipeline.stations.QUALITIES``).
+    length_m : (T,) float64 or None
+        Measured length of the seen centreline, metres (NaN if not found).
+    """
+
+    t_s: np.ndarray
+    station_s_m: np.ndarray
+    stations_m: np.ndarray
+    valid: np.ndarray | None = None
+    frame: np.ndarray | None = None
+    stations_px: np.ndarray | None = None
+    quality: np.ndarray | None = None
+    length_m: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        t_s = frozen_array("t_s", self.t_s, (None,))
+        if np.any(np.diff(t_s) <= 0):
+            raise RecordError("t_s: expected strictly increasing times")
+        station_s_m = frozen_array("station_s_m", self.station_s_m, (None,))
+        if station_s_m.size == 0 or station_s_m[0] < 0 or np.any(np.diff(station_s_m) < 0):
+            raise RecordError("station_s_m: expected at least one arc length, non-decreasing from >= 0 m")
+        n_t, n_s = t_s.size, station_s_m.size
+        stations_m = frozen_array("stations_m", self.stations_m, (n_t, n_s, 2), allow_nan=True)
+        seen = np.all(np.isfinite(stations_m), axis=2)
+        valid = seen if self.valid is None else frozen_flags("valid", self.valid, (n_t, n_s))
+        if np.any(valid & ~seen):
+            raise RecordError("valid: a station marked valid has no position (NaN in stations_m)")
+        for name, value in (("t_s", t_s), ("station_s_m", station_s_m), ("stations_m", stations_m)):
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "valid", frozen_flags("valid", valid, (n_t, n_s)))
+        if self.frame is not None:
+            object.__setattr__(self, "frame", frozen_integers("frame", self.frame, (n_t,)))
+        if self.stations_px is not None:
+            object.__setattr__(
+                self,
+                "stations_px",
+                frozen_array("stations_px", self.stations_px, (n_t, n_s, 2), allow_nan=True),
+            )
+        if self.quality is not None:
+            quality = np.array(self.quality, dtype=object)
+            if quality.shape != (n_t,) or not all(isinstance(q, str) for q in quality):
+                raise RecordError(f"quality: expected {n_t} strings, got shape {quality.shape}")
+            quality.flags.writeable = False
+            object.__setattr__(self, "quality", quality)
+        if self.length_m is not None:
+            object.__setattr__(
+                self, "length_m", frozen_array("length_m", self.length_m, (n_t,), allow_nan=True)
+            )
+
+    @property
+    def n_times(self) -> int:
+        """T, the number of times."""
+        return int(self.t_s.size)
+
+    @property
+    def n_stations(self) -> int:
+        """S, the number of stations."""
+        return int(self.station_s_m.size)
+
+    @property
+    def observed_m(self) -> np.ndarray:
+        """(T, S, 2) float64: positions of the valid stations, NaN elsewhere."""
+        return np.where(self.valid[..., None], self.stations_m, np.nan)
+
+    def select(self, keep: np.ndarray) -> StationTracks:
+        """The times where ``keep`` (T,) bool is True, with everything that goes with them."""
+        keep = np.asarray(keep, bool)
+
+        def part(value):
+            return None if value is None else value[keep]
+
+        return StationTracks(
+            t_s=self.t_s[keep],
+            station_s_m=self.station_s_m,
+            stations_m=self.stations_m[keep],
+            valid=self.valid[keep],
+            frame=part(self.frame),
+            stations_px=part(self.stations_px),
+            quality=part(self.quality),
+            length_m=part(self.length_m),
+        )
+
+    def observations(self) -> StationTracks:
+        """Only what counts as observed: invalid stations set to NaN (frames and pixels kept)."""
+        return replace(self, stations_m=self.observed_m, valid=None)
+
+
+def frozen_flags(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a read-only bool array of ``shape``, or a RecordError naming ``name``."""
+    array = np.array(value, copy=True)
+    if array.shape != shape or array.dtype != bool:
+        raise RecordError(f"{name}: expected a bool array of shape {shape}, got {array.dtype} {array.shape}")
+    array.flags.writeable = False
+    return array
+
+
+def frozen_integers(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a read-only int64 array of ``shape``, or a RecordError naming ``name``."""
+    array = np.array(value, copy=True)
+    if array.shape != shape or not np.issubdtype(array.dtype, np.integer):
+        raise RecordError(f"{name}: expected integers of shape {shape}, got {array.dtype} {array.shape}")
+    array = array.astype(np.int64)
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """A simulated PRBM motion: its stations (the same record as tracked motion) and its state.
+
+    Attributes
+    ----------
+    stations : StationTracks
+        The stations at the sample times, seconds from release.
     angles_rad : (T, n) float64
         Absolute link angles from the world x axis, n = order + 1 links.
     rates_rad_s : (T, n) float64
         Absolute angular rates of the links.
-    station_s_m : (S,) float64
-        Arc length of each station from the pivot, metres.
-    stations_m : (T, S, 2) float64
-        Station positions (x, y) in the world frame, metres.
     order : int
         PRBM order N (N springs, N + 1 links).
     k_theta : float
@@ -89,33 +218,38 @@ class SimResult:
         Multiplier applied to the damping law's coefficient.
     """
 
-    t_s: np.ndarray
+    stations: StationTracks
     angles_rad: np.ndarray
     rates_rad_s: np.ndarray
-    station_s_m: np.ndarray
-    stations_m: np.ndarray
     order: int
     k_theta: float
     damping_scale: float
 
     def __post_init__(self) -> None:
-        n_links = self.order + 1
-        t_s = frozen_array("t_s", self.t_s, (None,))
-        if t_s.size and np.any(np.diff(t_s) <= 0):
-            raise RecordError("t_s: expected strictly increasing times")
-        n_t = t_s.size
-        station_s_m = frozen_array("station_s_m", self.station_s_m, (None,))
-        object.__setattr__(self, "t_s", t_s)
-        object.__setattr__(self, "station_s_m", station_s_m)
-        object.__setattr__(self, "angles_rad", frozen_array("angles_rad", self.angles_rad, (n_t, n_links)))
-        object.__setattr__(self, "rates_rad_s", frozen_array("rates_rad_s", self.rates_rad_s, (n_t, n_links)))
-        object.__setattr__(
-            self, "stations_m", frozen_array("stations_m", self.stations_m, (n_t, station_s_m.size, 2))
-        )
+        shape = (self.stations.n_times, self.order + 1)
+        object.__setattr__(self, "angles_rad", frozen_array("angles_rad", self.angles_rad, shape))
+        object.__setattr__(self, "rates_rad_s", frozen_array("rates_rad_s", self.rates_rad_s, shape))
+        if not np.all(np.isfinite(self.stations.stations_m)):
+            raise RecordError("stations_m: expected finite simulated positions")
         if not (np.isfinite(self.k_theta) and self.k_theta > 0):
             raise RecordError(f"k_theta: expected a finite positive number, got {self.k_theta!r}")
         if not (np.isfinite(self.damping_scale) and self.damping_scale >= 0):
             raise RecordError(f"damping_scale: expected a finite number >= 0, got {self.damping_scale!r}")
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """(T,) float64 sample times, seconds from release."""
+        return self.stations.t_s
+
+    @property
+    def station_s_m(self) -> np.ndarray:
+        """(S,) float64 station arc lengths, metres."""
+        return self.stations.station_s_m
+
+    @property
+    def stations_m(self) -> np.ndarray:
+        """(T, S, 2) float64 station positions, metres, world frame."""
+        return self.stations.stations_m
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,45 +276,201 @@ class InitialState:
 
     @classmethod
     def at_rest_horizontal(cls, n_links: int) -> InitialState:
-        """Released from horizontal at rest (NOTES.md 6): all angles and rates zero."""
+        """The paper's release: straight along +x, at rest (all angles and rates zero)."""
         return cls(np.zeros(n_links), np.zeros(n_links))
 
 
 @dataclass(frozen=True, eq=False)
-class ObservedStations:
-    """Tracked station positions after release: what the fit and the metrics compare with.
+class Segmentation:
+    """The whip in one frame, cropped to its bounding box (plus a margin).
 
     Attributes
     ----------
-    t_s : (T,) float64
-        Seconds from release, strictly increasing, >= 0.
-    stations_m : (T, S, 2) float64
-        World positions, metres; NaN where the station was not validly seen.
-    station_s_m : (S,) float64
-        Arc length of each station, metres.
+    mask : (h, w) bool
+        The component attached to the pivot, in the crop.
+    contrast : (h, w) float32
+        Colour difference to the background in the crop, grey levels, zero
+        where wide (non-whip) foreground was cut away.
+    offset_px : (2,) int
+        Image (x, y) of the crop's top-left pixel.
+    touches_wide : bool
+        Whether the whip's component borders a cut-away wide region (an
+        occluder or a support).
+    threshold : float
+        The low threshold used, grey levels.
+    image_size : (width, height)
+        Size of the whole frame.
     """
 
-    t_s: np.ndarray
-    stations_m: np.ndarray
-    station_s_m: np.ndarray
+    mask: np.ndarray
+    contrast: np.ndarray
+    offset_px: np.ndarray
+    touches_wide: bool
+    threshold: float
+    image_size: tuple[int, int]
 
-    def __post_init__(self) -> None:
-        t_s = frozen_array("t_s", self.t_s, (None,))
-        if t_s.size == 0 or t_s[0] < 0 or np.any(np.diff(t_s) <= 0):
-            raise RecordError("t_s: expected at least one time, strictly increasing from >= 0 s")
-        station_s_m = frozen_array("station_s_m", self.station_s_m, (None,))
-        object.__setattr__(self, "t_s", t_s)
-        object.__setattr__(self, "station_s_m", station_s_m)
-        object.__setattr__(
-            self,
-            "stations_m",
-            frozen_array("stations_m", self.stations_m, (t_s.size, station_s_m.size, 2), allow_nan=True),
+
+# ---------------------------------------------------------------- fits
+
+FIT_SCHEMA = "whip-pipeline/fit"
+FIT_SCHEMA_VERSION = 1
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """The objective at one point of the decade grid (damping scale 1, no offset).
+
+    Attributes
+    ----------
+    log10_k_theta : float
+    objective : float
+        f = 1/(2n) sum |d|^2 / L^2 (inf where the simulation failed).
+    rms_m : float
+        RMS station distance, metres.
+    mean_average_percent : float
+        Time mean of the average relative error, % of L.
+    station_mean_percent : tuple of float
+        Mean error of each station over time, % of L (Figs. 6-7).
+    """
+
+    log10_k_theta: float
+    objective: float
+    rms_m: float
+    mean_average_percent: float
+    station_mean_percent: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One order's fit; travels to and from ``fits/N{N}.json`` with its type (:meth:`from_json`).
+
+    Attributes
+    ----------
+    order : int
+    k_theta : float
+        Fitted stiffness coefficient of Eq. 3.
+    log10_k_theta : float
+    interval_log10 : (low, high)
+        95 % Gauss-Newton interval of log10 K_theta.
+    k_n_m_per_rad : float
+        The joint stiffness K of Eq. 3 at the fitted K_theta, N m/rad.
+    damping_scale : float
+    release_offset_s : float
+    objective : float
+    rms_m : float
+    mean_average_percent, max_maximum_percent : float
+        Time mean of the average and largest station error, % of L.
+    sum_of_squares : float
+        Tab. 2's sum of squared average errors at the paper's instants.
+    stations_used, frames_used : int
+    status : str
+        IPOPT's return status.
+    success : bool
+    iterations : int
+    wall_s : float
+    grid_best_log10 : float
+        Best point of the decade grid.
+    grid : tuple of GridPoint
+    model_stations_m : (T, S, 2) float64 or None
+        The model's stations at the fit window's times; not part of the JSON.
+    """
+
+    order: int
+    k_theta: float
+    log10_k_theta: float
+    interval_log10: tuple[float, float]
+    k_n_m_per_rad: float
+    damping_scale: float
+    release_offset_s: float
+    objective: float
+    rms_m: float
+    mean_average_percent: float
+    max_maximum_percent: float
+    sum_of_squares: float
+    stations_used: int
+    frames_used: int
+    status: str
+    success: bool
+    iterations: int
+    wall_s: float
+    grid_best_log10: float
+    grid: tuple[GridPoint, ...] = field(default=())
+    model_stations_m: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data for ``fits/N{N}.json``, with the schema and its version."""
+        data = asdict(self)
+        data.pop("model_stations_m")
+        return {"schema": FIT_SCHEMA, "version": FIT_SCHEMA_VERSION, **data}
+
+    @classmethod
+    def from_json(cls, document: Any, *, source: str = "fit") -> FitResult:
+        """Rebuild a fit from :meth:`to_json`'s document.
+
+        Raises
+        ------
+        RecordError
+            Naming ``source`` and the missing or malformed key, or an unknown schema version.
+        """
+        if not isinstance(document, dict) or document.get("schema") != FIT_SCHEMA:
+            raise RecordError(f"{source}: not a whip-pipeline fit (expected schema {FIT_SCHEMA!r})")
+        if document.get("version") != FIT_SCHEMA_VERSION:
+            raise RecordError(
+                f"{source}: fit schema version {document.get('version')!r} is not supported "
+                f"(expected {FIT_SCHEMA_VERSION}); re-run whip fit"
+            )
+        values = _typed_fields(cls, document, source, skip={"model_stations_m", "grid"})
+        grid = document.get("grid", [])
+        if not isinstance(grid, list):
+            raise RecordError(f"{source}: grid: expected a list, got {type(grid).__name__}")
+        points = tuple(
+            GridPoint(**_typed_fields(GridPoint, point, f"{source}: grid[{index}]", skip=set()))
+            for index, point in enumerate(grid)
         )
+        return cls(**values, grid=points)
 
-    @property
-    def valid(self) -> np.ndarray:
-        """(T, S) bool: stations with an observation."""
-        return np.all(np.isfinite(self.stations_m), axis=2)
+
+def _typed_fields(cls: type, document: Any, source: str, skip: set[str]) -> dict[str, Any]:
+    """The fields of dataclass ``cls`` read from ``document``, each checked against its annotation."""
+    if not isinstance(document, dict):
+        raise RecordError(f"{source}: expected an object, got {type(document).__name__}")
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for item in fields(cls):
+        if item.name in skip:
+            continue
+        if item.name not in document:
+            raise RecordError(f"{source}: missing key {item.name!r}")
+        value, annotation = document[item.name], hints[item.name]
+        try:
+            values[item.name] = _typed(value, annotation)
+        except (TypeError, ValueError):
+            raise RecordError(f"{source}: {item.name}: expected {annotation}, got {value!r}") from None
+    return values
+
+
+def _typed(value: Any, annotation: Any) -> Any:
+    origin = typing.get_origin(annotation)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise TypeError
+        items = typing.get_args(annotation)
+        if items[-1] is Ellipsis:
+            return tuple(_typed(v, items[0]) for v in value)
+        if len(items) != len(value):
+            raise ValueError
+        return tuple(_typed(v, a) for v, a in zip(value, items, strict=True))
+    if annotation is float:
+        if value is None:  # JSON has no NaN or infinity: an unknown value is written as null
+            return float("nan")
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise TypeError
+        return float(value)
+    if annotation is int or annotation is bool or annotation is str:
+        if type(value) is not annotation:
+            raise TypeError
+        return value
+    raise TypeError(f"unsupported annotation {annotation!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from pipeline.camera import Anchor, CameraModel, pivot_pixel, pixel_size_m
 from pipeline.metrics import (
     PAPER_TIMES_S,
     average_error_percent,
@@ -19,7 +20,8 @@ from pipeline.metrics import (
     relative_error_by_arc_percent,
     relative_error_percent,
 )
-from pipeline.records import SimResult
+from pipeline.records import FitResult, SimResult, StationTracks
+from pipeline.tables import sweep_table
 
 
 def _pyplot():
@@ -63,28 +65,31 @@ class ReportInputs:
     ----------
     name : str
         The results folder's name (the video's stem).
-    tracks : pandas.DataFrame
-        tracks.parquet.
+    tracks : StationTracks
+        The tracked stations of every frame.
     track_info : dict
         track.json (video, release, summary).
-    camera : dict
-        camera.json of the tracking.
-    fits : list of dict
-        fits/N*.json, one per order.
-    models : dict of int to pandas.DataFrame
-        fits/N*.model.parquet: the fitted model's stations at the observation times.
-    truth : pandas.DataFrame or None
-        ``<video>.truth.parquet`` when the video is synthetic.
+    camera : CameraModel
+        The camera the video was tracked with.
+    anchor : Anchor
+        The whip's world frame used by the tracking.
+    fits : list of FitResult
+        One per order, in the order they were fitted.
+    models : dict of int to StationTracks
+        The fitted model's stations at the observation times, by order.
+    truth : StationTracks or None
+        The rendered truth when the video is synthetic (``valid`` = visible).
     length_m : float
     """
 
     name: str
-    tracks: pd.DataFrame
+    tracks: StationTracks
     track_info: dict
-    camera: dict
-    fits: list[dict]
-    models: dict[int, pd.DataFrame]
-    truth: pd.DataFrame | None
+    camera: CameraModel
+    anchor: Anchor
+    fits: list[FitResult]
+    models: dict[int, StationTracks]
+    truth: StationTracks | None
     length_m: float
 
 
@@ -108,38 +113,27 @@ def _png(figure) -> bytes:
     return buffer.getvalue()
 
 
-def _stack(table: pd.DataFrame, columns=("x_m", "y_m")) -> tuple[np.ndarray, np.ndarray]:
-    """(times (T,), positions (T, S, 2)) from a tidy station table sorted by time and station."""
-    ordered = table.sort_values(["t_s", "station"])
-    t_s = ordered.t_s.unique()
-    return t_s, ordered[list(columns)].to_numpy(float).reshape(t_s.size, -1, 2)
-
-
-def _observed_at(tracks: pd.DataFrame, t_s: np.ndarray) -> np.ndarray:
-    """Valid tracked stations (metres) at the model's times, NaN elsewhere, (T, S, 2)."""
-    rows = tracks.assign(x_m=tracks.x_m.where(tracks.valid), y_m=tracks.y_m.where(tracks.valid))
-    times, positions = _stack(rows)
-    index = np.searchsorted(times, t_s - 1e-9)
-    return positions[np.clip(index, 0, times.size - 1)]
+def _observed_at(tracks: StationTracks, t_s: np.ndarray) -> np.ndarray:
+    """Valid tracked stations (metres) at the frames nearest the model's times ``t_s``, (T, S, 2)."""
+    index = np.searchsorted(tracks.t_s, t_s - 1e-9)
+    return tracks.observed_m[np.clip(index, 0, tracks.n_times - 1)]
 
 
 def error_table(inputs: ReportInputs) -> pd.DataFrame:
     """errors.csv: every order x time x station, in percent of L and of s_k."""
     frames = []
     for order, model in sorted(inputs.models.items()):
-        t_s, model_m = _stack(model)
-        observed_m = _observed_at(inputs.tracks, t_s)
-        s_m = model.sort_values(["t_s", "station"]).s_m.to_numpy()[: model_m.shape[1]]
-        errors = relative_error_percent(model_m, observed_m, inputs.length_m)
-        by_arc = relative_error_by_arc_percent(model_m, observed_m, s_m)
+        observed_m = _observed_at(inputs.tracks, model.t_s)
+        errors = relative_error_percent(model.stations_m, observed_m, inputs.length_m)
+        by_arc = relative_error_by_arc_percent(model.stations_m, observed_m, model.station_s_m)
         n_t, n_s = errors.shape
         frames.append(
             pd.DataFrame(
                 {
                     "order": order,
-                    "t_s": np.repeat(t_s, n_s),
+                    "t_s": np.repeat(model.t_s, n_s),
                     "station": np.tile(np.arange(n_s), n_t),
-                    "s_m": np.tile(s_m, n_t),
+                    "s_m": np.tile(model.station_s_m, n_t),
                     "error_percent": errors.ravel(),
                     "error_by_arc_percent": by_arc.ravel(),
                 }
@@ -154,29 +148,10 @@ def _errors_matrix(errors: pd.DataFrame, order: int) -> tuple[np.ndarray, np.nda
     return t_s, subset.error_percent.to_numpy().reshape(t_s.size, -1)
 
 
-def _best_order(fits: list[dict]) -> int | None:
-    good = [fit for fit in fits if fit["success"]] or fits
-    return min(good, key=lambda fit: fit["rms_m"])["order"] if good else None
-
-
-def sweep_from_fits(fits: list[dict]) -> pd.DataFrame:
-    """Tab. 2's equivalent from the saved fits."""
-    rows = [
-        {
-            "order": f["order"],
-            "k_theta": f["k_theta"],
-            "log10_k_theta_low95": f["interval_log10"][0],
-            "log10_k_theta_high95": f["interval_log10"][1],
-            "k_n_m_per_rad": f["k_n_m"],
-            "sum_of_squares": f["sum_of_squares"],
-            "average_error_percent": f["mean_average_percent"],
-            "maximum_error_percent": f["max_maximum_percent"],
-            "rms_mm": 1000.0 * f["rms_m"],
-            "status": f["status"],
-        }
-        for f in sorted(fits, key=lambda f: f["order"])
-    ]
-    return pd.DataFrame(rows)
+def best_order(fits: list[FitResult]) -> int | None:
+    """The converged order with the smallest RMS (any order if none converged), or None."""
+    good = [fit for fit in fits if fit.success] or fits
+    return min(good, key=lambda fit: fit.rms_m).order if good else None
 
 
 def figure_positions(t_s: np.ndarray, stations_m: np.ndarray, title: str, every_s: float = 0.1) -> bytes:
@@ -236,21 +211,19 @@ def _error_axes(axes, xlabel: str, title: str) -> None:
     axes.set_title(title, fontsize=10)
 
 
-def figure_grid(fit: dict) -> bytes:
+def figure_grid(fit: FitResult) -> bytes:
     """Figs. 6-7: average error per station for every K_theta of the decade grid."""
     plt = _pyplot()
     figure, axes = plt.subplots(figsize=(6.5, 4), dpi=110)
-    for point in fit["grid"]:
+    for point in fit.grid:
         axes.plot(
-            point["station_mean_percent"],
+            point.station_mean_percent,
             "-o",
             markersize=3,
-            label=f"K_theta = 1e{point['log10_k_theta']:+.0f}",
+            label=f"K_theta = 1e{point.log10_k_theta:+.0f}",
         )
     axes.set_yscale("log")
-    _error_axes(
-        axes, "station (0 = base, 10 = tip)", f"{fit['order']}R: mean error per station over the grid"
-    )
+    _error_axes(axes, "station (0 = base, 10 = tip)", f"{fit.order}R: mean error per station over the grid")
     return _png(figure)
 
 
@@ -277,22 +250,21 @@ def figure_over_time(errors: pd.DataFrame) -> bytes:
     return _png(figure)
 
 
-def figure_objective(fits: list[dict]) -> bytes:
+def figure_objective(fits: list[FitResult]) -> bytes:
     """The objective against log10 K_theta on the grid, with IPOPT's optimum marked."""
     plt = _pyplot()
     figure, axes = plt.subplots(figsize=(6.5, 4), dpi=110)
-    for fit in sorted(fits, key=lambda f: f["order"]):
-        grid = fit["grid"]
+    for fit in sorted(fits, key=lambda f: f.order):
         line = axes.plot(
-            [g["log10_k_theta"] for g in grid], [g["objective"] for g in grid], "-o", markersize=3
+            [g.log10_k_theta for g in fit.grid], [g.objective for g in fit.grid], "-o", markersize=3
         )
         axes.plot(
-            [fit["log10_k_theta"]],
-            [fit["objective"]],
+            [fit.log10_k_theta],
+            [fit.objective],
             "*",
             markersize=12,
             color=line[0].get_color(),
-            label=f"{fit['order']}R optimum {fit['k_theta']:.3g}",
+            label=f"{fit.order}R optimum {fit.k_theta:.3g}",
         )
     axes.set_yscale("log")
     axes.set_xlabel("log10 K_theta")
@@ -337,13 +309,13 @@ def _html_table(table: pd.DataFrame) -> str:
 def build_report(inputs: ReportInputs) -> Report:
     """Tables, figures and the report text, from the saved results alone."""
     errors = error_table(inputs)
-    sweep = sweep_from_fits(inputs.fits)
+    sweep = sweep_table(inputs.fits)
     figures: dict[str, bytes] = {}
-    best = _best_order(inputs.fits)
+    best = best_order(inputs.fits)
     blocks: list[tuple] = [("h1", f"whip-pipeline report: {inputs.name}")]
-    blocks += _summary_blocks(inputs)
+    blocks += _summary_blocks(inputs, sweep)
     if best is not None and best in inputs.models:
-        t_s, model_m = _stack(inputs.models[best])
+        t_s, model_m = inputs.models[best].t_s, inputs.models[best].stations_m
         observed_m = _observed_at(inputs.tracks, t_s)
         _, matrix = _errors_matrix(errors, best)
         figures["fig3_model_positions.png"] = figure_positions(
@@ -361,7 +333,7 @@ def build_report(inputs: ReportInputs) -> Report:
         ]
     if inputs.fits:
         for fit in inputs.fits:
-            figures[f"fig6_7_grid_N{fit['order']}.png"] = figure_grid(fit)
+            figures[f"fig6_7_grid_N{fit.order}.png"] = figure_grid(fit)
         figures["objective.png"] = figure_objective(inputs.fits)
     if not errors.empty:
         figures["fig8_orders.png"] = figure_orders(errors)
@@ -378,22 +350,21 @@ def build_report(inputs: ReportInputs) -> Report:
     )
 
 
-def _summary_blocks(inputs: ReportInputs) -> list[tuple]:
+def _summary_blocks(inputs: ReportInputs, sweep: pd.DataFrame) -> list[tuple]:
     info, summary = inputs.track_info, inputs.track_info.get("summary", {})
     video = info.get("video", {})
-    plane = inputs.camera.get("plane") or {}
     nan = float("nan")
     video_name = Path(str(video.get("path", "?"))).name
     digest = str(video.get("sha256", ""))[:16]
-    pixel_mm = 1000 * (plane.get("pixel_size_at_pivot_m") or nan)
+    pixel_mm = 1000 * pixel_size_m(inputs.camera, pivot_pixel(inputs.camera, inputs.anchor))
     qualities = ", ".join(
         f"{count} {quality}" for quality, count in sorted(info.get("quality_counts", {}).items())
     )
     lines = [
         f"Video: {video_name}, {video.get('width')}x{video.get('height')} px, {video.get('fps', 0):g} fps, "
         f"{summary.get('frames')} frames, sha256 {digest}...",
-        f"Calibration: RMS {inputs.camera.get('rms_px', nan):.3f} px, pixel at the pivot {pixel_mm:.3f} mm, "
-        f"pivot from the {plane.get('pivot_source')}.",
+        f"Calibration: RMS {inputs.camera.rms_px:.3f} px, pixel at the pivot {pixel_mm:.3f} mm, "
+        f"pivot from the {inputs.anchor.source}.",
         f"Release: frame {summary.get('release_frame')} "
         f"(t = {summary.get('release_time_s', nan):.4f} s on the video's clock).",
         f"Tracking: {100 * summary.get('share_ok', nan):.1f} % of frames ok, "
@@ -404,49 +375,49 @@ def _summary_blocks(inputs: ReportInputs) -> list[tuple]:
         fits = pd.DataFrame(
             [
                 {
-                    "order": f["order"],
-                    "K_theta": f["k_theta"],
-                    "log10 95% low": f["interval_log10"][0],
-                    "log10 95% high": f["interval_log10"][1],
-                    "K (N m/rad)": f["k_n_m"],
-                    "RMS (mm)": 1000 * f["rms_m"],
-                    "stations used": f["stations_used"],
-                    "status": f["status"] + ("" if f["success"] else " (FLAGGED: not converged)"),
-                    "iterations": f["iterations"],
+                    "order": f.order,
+                    "K_theta": f.k_theta,
+                    "log10 95% low": f.interval_log10[0],
+                    "log10 95% high": f.interval_log10[1],
+                    "K (N m/rad)": f.k_n_m_per_rad,
+                    "RMS (mm)": 1000 * f.rms_m,
+                    "stations used": f.stations_used,
+                    "status": f.status + ("" if f.success else " (FLAGGED: not converged)"),
+                    "iterations": f.iterations,
                 }
-                for f in sorted(inputs.fits, key=lambda f: f["order"])
+                for f in sorted(inputs.fits, key=lambda f: f.order)
             ]
         )
-        blocks += [
-            ("h2", "Fitted orders"),
-            ("table", fits),
-            ("h2", "Tab. 2 equivalent"),
-            ("table", sweep_from_fits(inputs.fits)),
-        ]
+        blocks += [("h2", "Fitted orders"), ("table", fits), ("h2", "Tab. 2 equivalent"), ("table", sweep)]
     return blocks
 
 
 def _truth_figures(inputs: ReportInputs, best: int | None) -> dict[str, bytes]:
     truth, tracks = inputs.truth, inputs.tracks
-    both = tracks.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
-    both = both[both.valid]
-    distance = np.hypot(both.x_px - both.x_px_true, both.y_px - both.y_px_true)
-    table = both.assign(d=distance).pivot_table(index="t_s", columns="station", values="d")
-    figures = {
-        "tracked_vs_truth.png": figure_against_truth(
+    assert truth is not None  # called only for synthetic videos
+    figures = {}
+    if tracks.frame is not None and truth.frame is not None and tracks.stations_px is not None:
+        assert truth.stations_px is not None  # rendered truth always has pixels
+        row = np.searchsorted(truth.frame, tracks.frame)
+        known = (row < truth.n_times) & (truth.frame[np.clip(row, 0, truth.n_times - 1)] == tracks.frame)
+        distance = np.linalg.norm(tracks.stations_px[known] - truth.stations_px[row[known]], axis=-1)
+        distance[~tracks.valid[known]] = np.nan
+        seen = np.isfinite(distance).any(axis=1)
+        figures["tracked_vs_truth.png"] = figure_against_truth(
             "Tracked stations against the rendered truth",
-            table.index.to_numpy(),
-            table.to_numpy(),
+            tracks.t_s[known][seen],
+            distance[seen],
             "error (px)",
         )
-    }
     if best is not None and best in inputs.models:
-        t_s, model_m = _stack(inputs.models[best])
-        truth_t, truth_m = _stack(truth)
-        index = np.clip(np.searchsorted(truth_t, t_s), 0, truth_t.size - 1)
-        distance_mm = 1000 * np.linalg.norm(model_m - truth_m[index], axis=-1)
+        model = inputs.models[best]
+        index = np.clip(np.searchsorted(truth.t_s, model.t_s), 0, truth.n_times - 1)
+        distance_mm = 1000 * np.linalg.norm(model.stations_m - truth.stations_m[index], axis=-1)
         figures["model_vs_reference.png"] = figure_against_truth(
-            f"Fitted {best}R model against the reference motion (truth)", t_s, distance_mm, "distance (mm)"
+            f"Fitted {best}R model against the reference motion (truth)",
+            model.t_s,
+            distance_mm,
+            "distance (mm)",
         )
     return figures
 

@@ -16,7 +16,8 @@ import pandas as pd
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline.camera import CameraModel, world_to_pixel
+from pipeline.camera import Anchor, CameraModel, world_to_pixel
+from pipeline.records import StationTracks
 
 APPLICATION_ID = "whip_pipeline"
 VIDEO = "video"
@@ -46,22 +47,25 @@ class RecordingInputs:
     Attributes
     ----------
     video : Path
-        An MP4 with H.264 (re-encoded by the runner if needed).
-    tracks : pandas.DataFrame
-        tracks.parquet.
+        An MP4 with H.264 (re-encoded by the job if needed).
+    tracks : StationTracks
+        The tracked stations of every frame (with frames, pixels and quality).
     camera : CameraModel
-        The tracking camera (pivot and x direction as in the tracks).
-    models : dict of int to pandas.DataFrame
-        Fitted model stations (t_s, station, x_m, y_m) per order.
+        The tracking camera.
+    anchor : Anchor
+        The world frame of the tracks.
+    models : dict of int to StationTracks
+        Fitted model stations per order, at tracked frames' times.
     errors : pandas.DataFrame
         errors.csv (order, t_s, station, error_percent).
     report_markdown : str
     """
 
     video: Path
-    tracks: pd.DataFrame
+    tracks: StationTracks
     camera: CameraModel
-    models: dict[int, pd.DataFrame]
+    anchor: Anchor
+    models: dict[int, StationTracks]
     errors: pd.DataFrame
     report_markdown: str
 
@@ -86,14 +90,15 @@ def write_recording(inputs: RecordingInputs, path: Path) -> None:
     """Write the ``.rrd`` at ``path`` (the caller makes it atomic)."""
     recording = rr.RecordingStream(APPLICATION_ID, recording_id=f"whip-{Path(inputs.video).stem}")
     recording.save(str(path), default_blueprint=blueprint())
-    frames = inputs.tracks.drop_duplicates("frame").sort_values("frame")
-    frame_index = frames.frame.to_numpy()
-    time_s = frames.t_s.to_numpy()
+    tracks = inputs.tracks
+    if tracks.frame is None or tracks.stations_px is None or tracks.quality is None:
+        raise ValueError("a recording needs tracked stations with frames, pixels and quality")
+    frame_index, time_s = tracks.frame, tracks.t_s
     _log_video(recording, inputs.video, frame_index, time_s)
-    _log_tracks(recording, inputs.tracks, frame_index, time_s)
+    _log_tracks(recording, tracks, frame_index, time_s)
     for colour, (order, model) in zip(_cycle(MODEL_COLOURS), sorted(inputs.models.items()), strict=False):
-        _log_model(recording, inputs.camera, order, model, frames, colour)
-    _log_errors(recording, inputs.errors, frames)
+        _log_model(recording, inputs.camera, inputs.anchor, order, model, tracks, colour)
+    _log_errors(recording, inputs.errors, tracks)
     recording.log(
         REPORT, rr.TextDocument(inputs.report_markdown, media_type=rr.MediaType.MARKDOWN), static=True
     )
@@ -124,56 +129,60 @@ def _log_video(
     )
 
 
-def _log_tracks(recording: rr.RecordingStream, tracks: pd.DataFrame, frame_index, time_s) -> None:
-    ordered = tracks.sort_values(["frame", "station"])
-    seen = ordered[np.isfinite(ordered.x_px) & np.isfinite(ordered.y_px)]
-    lengths = seen.groupby("frame").size().reindex(frame_index, fill_value=0).to_numpy()
-    colours = np.array([QUALITY_COLOURS.get(q, (255, 255, 255)) for q in seen.quality], dtype=np.uint8)
+def _log_tracks(recording: rr.RecordingStream, tracks: StationTracks, frame_index, time_s) -> None:
+    assert tracks.stations_px is not None and tracks.quality is not None  # checked by write_recording
+    seen = np.all(np.isfinite(tracks.stations_px), axis=2)
+    lengths = seen.sum(axis=1)
+    station = np.broadcast_to(np.arange(tracks.n_stations), seen.shape)[seen]
+    quality = np.broadcast_to(tracks.quality[:, None], seen.shape)[seen]
+    colours = np.array([QUALITY_COLOURS.get(q, (255, 255, 255)) for q in quality], dtype=np.uint8)
     recording.send_columns(
         TRACKED_PX,
         indexes=_indexes(frame_index, time_s),
         columns=rr.Points2D.columns(
-            positions=seen[["x_px", "y_px"]].to_numpy(),
+            positions=tracks.stations_px[seen],
             colors=colours.reshape(-1, 3),
-            labels=seen.station.astype(str).to_numpy(),
-            radii=np.full(len(seen), 3.0, np.float32),
+            labels=station.astype(str),
+            radii=np.full(int(seen.sum()), 3.0, np.float32),
         ).partition(lengths),
     )
-    strips = [seen[seen.frame == f][["x_px", "y_px"]].to_numpy() for f in frame_index]
+    strips = [pixels[row] for pixels, row in zip(tracks.stations_px, seen, strict=True)]
     recording.send_columns(
         CENTRELINE_PX,
         indexes=_indexes(frame_index, time_s),
         columns=rr.LineStrips2D.columns(strips=strips).partition(np.ones(len(strips), int)),
     )
-    world = ordered.assign(x_m=ordered.x_m.where(ordered.valid), y_m=ordered.y_m.where(ordered.valid))
-    world = world[np.isfinite(world.x_m)]
-    world_lengths = world.groupby("frame").size().reindex(frame_index, fill_value=0).to_numpy()
+    world = tracks.observed_m
+    valid = np.all(np.isfinite(world), axis=2)
     recording.send_columns(
         WORLD_OBSERVED,
         indexes=_indexes(frame_index, time_s),
         columns=rr.Points3D.columns(
-            positions=np.c_[world.x_m, world.y_m, np.zeros(len(world))],
-            radii=np.full(len(world), 0.008, np.float32),
-        ).partition(world_lengths),
+            positions=np.c_[world[valid], np.zeros(int(valid.sum()))],
+            radii=np.full(int(valid.sum()), 0.008, np.float32),
+        ).partition(valid.sum(axis=1)),
     )
 
 
+def _frames_at(tracks: StationTracks, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The tracked frames (indices, times) at ``t_s``: the model was simulated at those frames' times."""
+    assert tracks.frame is not None  # checked by write_recording
+    row = np.clip(np.searchsorted(tracks.t_s, t_s - 1e-9), 0, tracks.n_times - 1)
+    return tracks.frame[row], tracks.t_s[row]
+
+
 def _log_model(
-    recording, camera: CameraModel, order: int, model: pd.DataFrame, frames: pd.DataFrame, colour
+    recording, camera: CameraModel, anchor: Anchor, order: int, model: StationTracks, tracks, colour
 ) -> None:
-    ordered = model.sort_values(["t_s", "station"])
-    t_s = ordered.t_s.unique()
-    world = ordered[["x_m", "y_m"]].to_numpy().reshape(t_s.size, -1, 2)
-    # The model was simulated at the tracked frames' times: find those frames.
-    row = np.clip(np.searchsorted(frames.t_s.to_numpy(), t_s - 1e-9), 0, len(frames) - 1)
-    frame_index, time_s = frames.frame.to_numpy()[row], frames.t_s.to_numpy()[row]
-    pixels = world_to_pixel(camera, world.reshape(-1, 2)).reshape(world.shape)
-    count = world.shape[1]
+    world = model.stations_m
+    frame_index, time_s = _frames_at(tracks, model.t_s)
+    pixels = world_to_pixel(camera, anchor, world.reshape(-1, 2)).reshape(world.shape)
+    n_t, count = world.shape[:2]
     recording.send_columns(
         f"{MODEL_PX}/N{order}",
         indexes=_indexes(frame_index, time_s),
-        columns=rr.LineStrips2D.columns(strips=list(pixels), colors=np.tile(colour, (t_s.size, 1))).partition(
-            np.ones(t_s.size, int)
+        columns=rr.LineStrips2D.columns(strips=list(pixels), colors=np.tile(colour, (n_t, 1))).partition(
+            np.ones(n_t, int)
         ),
     )
     recording.send_columns(
@@ -181,28 +190,27 @@ def _log_model(
         indexes=_indexes(frame_index, time_s),
         columns=rr.Points2D.columns(
             positions=pixels.reshape(-1, 2),
-            colors=np.tile(colour, (pixels.shape[0] * count, 1)),
-            radii=np.full(pixels.shape[0] * count, 2.0, np.float32),
-        ).partition(np.full(t_s.size, count)),
+            colors=np.tile(colour, (n_t * count, 1)),
+            radii=np.full(n_t * count, 2.0, np.float32),
+        ).partition(np.full(n_t, count)),
     )
     recording.send_columns(
         f"{WORLD_MODEL}/N{order}",
         indexes=_indexes(frame_index, time_s),
         columns=rr.LineStrips3D.columns(
-            strips=[np.c_[w, np.zeros(count)] for w in world], colors=np.tile(colour, (t_s.size, 1))
-        ).partition(np.ones(t_s.size, int)),
+            strips=[np.c_[w, np.zeros(count)] for w in world], colors=np.tile(colour, (n_t, 1))
+        ).partition(np.ones(n_t, int)),
     )
 
 
-def _log_errors(recording, errors: pd.DataFrame, frames: pd.DataFrame) -> None:
+def _log_errors(recording, errors: pd.DataFrame, tracks: StationTracks) -> None:
     if errors.empty:
         return
     for order in sorted(errors.order.unique()):
         subset = errors[errors.order == order]
         per_time = subset.groupby("t_s").error_percent
         t_s = per_time.mean().index.to_numpy()
-        row = np.clip(np.searchsorted(frames.t_s.to_numpy(), t_s - 1e-9), 0, len(frames) - 1)
-        indexes = _indexes(frames.frame.to_numpy()[row], t_s)
+        indexes = _indexes(_frames_at(tracks, t_s)[0], t_s)
         for name, values in (("average", per_time.mean()), ("maximum", per_time.max())):
             recording.send_columns(
                 f"{ERRORS}/N{order}/{name}",

@@ -11,48 +11,19 @@ connected component that reaches the pivot is the whip.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
 from pipeline.config import SegmentParams
 from pipeline.errors import PipelineError
-from pipeline.records import PlanarFrame, bgr_pixels
+from pipeline.numerics import quantile
+from pipeline.records import PlanarFrame, Segmentation, bgr_pixels
 
 
 class SegmentError(PipelineError):
     """The frames cannot be segmented (e.g. no frames, mismatched sizes)."""
-
-
-@dataclass(frozen=True)
-class Segmentation:
-    """The whip in one frame, cropped to its bounding box (plus a margin).
-
-    Attributes
-    ----------
-    mask : (h, w) bool
-        The component attached to the pivot, in the crop.
-    contrast : (h, w) float32
-        Colour difference to the background in the crop, grey levels, zero
-        where wide (non-whip) foreground was cut away.
-    offset_px : (2,) int
-        Image (x, y) of the crop's top-left pixel.
-    touches_wide : bool
-        Whether the whip's component borders a cut-away wide region (an
-        occluder or a support).
-    threshold : float
-        The low threshold used, grey levels.
-    image_size : (width, height)
-        Size of the whole frame.
-    """
-
-    mask: np.ndarray
-    contrast: np.ndarray
-    offset_px: np.ndarray
-    touches_wide: bool
-    threshold: float
-    image_size: tuple[int, int]
 
 
 def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
@@ -81,22 +52,6 @@ def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
         # Fewer than middle + 1 values below the candidate: the median is at least the candidate.
         median = np.where(below <= middle, candidate, median)
     return median
-
-
-def quantile(values: np.ndarray, fraction: float) -> float:
-    """The ``fraction`` quantile of ``values`` (any shape), interpolated linearly as ``np.quantile``.
-
-    By partial sorting: about five times faster than ``np.percentile`` on the
-    few thousand values of a frame's samples, where its set-up dominates.
-    """
-    flat = np.ravel(values)
-    if flat.size == 0:
-        raise ValueError("quantile of no values")
-    position = fraction * (flat.size - 1)
-    below = int(position)
-    above = min(below + 1, flat.size - 1)
-    part = np.partition(flat, [below, above] if above != below else below)
-    return float(part[below]) + (position - below) * (float(part[above]) - float(part[below]))
 
 
 def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ import numpy as np
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
 from pipeline.prbm import PrbmModel, absolute_from_state, state_from_absolute
-from pipeline.records import InitialState, RecordError, SimResult, frozen_array
+from pipeline.records import InitialState, RecordError, SimResult, StationTracks, frozen_array
 
 
 class SimulationError(PipelineError, RuntimeError):
@@ -116,7 +116,7 @@ def parameter_vector(k_theta: float, damping_scale: float) -> np.ndarray:
 
 
 def initial_state_vector(model: PrbmModel, initial: InitialState | None) -> np.ndarray:
-    """The CasADi state for ``initial`` (default: horizontal at rest, NOTES.md 6)."""
+    """The CasADi state for ``initial`` (default: the paper's release, straight along +x at rest)."""
     initial = InitialState.at_rest_horizontal(model.n_links) if initial is None else initial
     if initial.angles_rad.size != model.n_links:
         raise SimulationError(
@@ -158,11 +158,9 @@ def run(
     positions = np.asarray(model.stations.map(states.shape[0])(states.T))
     stations = positions.T.reshape(states.shape[0], -1, 2)
     return SimResult(
-        t_s=simulator.t_s,
+        stations=StationTracks(t_s=simulator.t_s, station_s_m=model.station_s_m, stations_m=stations),
         angles_rad=angles,
         rates_rad_s=rates,
-        station_s_m=model.station_s_m,
-        stations_m=stations,
         order=model.order,
         k_theta=float(k_theta),
         damping_scale=float(damping_scale),

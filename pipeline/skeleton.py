@@ -20,8 +20,8 @@ from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
 from pipeline.config import SkeletonParams
-from pipeline.segment import Segmentation, quantile
-from pipeline.stations import arc_length
+from pipeline.numerics import arc_length, quantile
+from pipeline.records import Segmentation
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25

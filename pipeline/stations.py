@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config import StationParams
+from pipeline.numerics import arc_length
 
 QUALITY_OK = "ok"
 QUALITY_OCCLUDED = "occluded"
@@ -18,12 +19,6 @@ QUALITY_TRUNCATED = "truncated"
 QUALITY_NOT_FOUND = "not_found"
 QUALITY_BAD_LENGTH = "bad_length"
 QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED, QUALITY_NOT_FOUND, QUALITY_BAD_LENGTH)
-
-
-def arc_length(points: np.ndarray) -> np.ndarray:
-    """Cumulative length along points (P, 2), starting at 0, (P,)."""
-    steps = np.diff(points, axis=0)
-    return np.concatenate(([0.0], np.cumsum(np.sqrt((steps**2).sum(axis=1)))))
 
 
 def place_stations(

@@ -1,4 +1,4 @@
-"""Result files: atomic writes, tidy tables and manifests.
+"""Result files: atomic writes, JSON and tables on disk, file hashes.
 
 Every file is written to a temporary name in its destination folder and
 renamed into place, so an interrupted run never leaves a half-written
@@ -20,7 +20,6 @@ import numpy as np
 import pandas as pd
 
 from pipeline.errors import PipelineError
-from pipeline.records import SimResult
 
 TABLE_SUFFIXES = (".csv", ".parquet")
 
@@ -118,23 +117,6 @@ def read_table(path: Path) -> pd.DataFrame:
         return pd.read_csv(path) if path.suffix.lower() == ".csv" else pd.read_parquet(path)
     except (ValueError, OSError) as error:
         raise StorageError(f"{path}: cannot read the table ({error})") from error
-
-
-def sim_result_table(result: SimResult) -> pd.DataFrame:
-    """A simulated motion as a tidy table: one row per time and station.
-
-    Columns: ``t_s``, ``station``, ``s_m``, ``x_m``, ``y_m``.
-    """
-    n_t, n_stations, _ = result.stations_m.shape
-    return pd.DataFrame(
-        {
-            "t_s": np.repeat(result.t_s, n_stations),
-            "station": np.tile(np.arange(n_stations), n_t),
-            "s_m": np.tile(result.station_s_m, n_t),
-            "x_m": result.stations_m[:, :, 0].ravel(),
-            "y_m": result.stations_m[:, :, 1].ravel(),
-        }
-    )
 
 
 def file_sha256(path: Path) -> str:

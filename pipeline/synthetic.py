@@ -22,20 +22,22 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
+from pipeline.boards import BoardSpec
 from pipeline.camera import (
-    BoardSpec,
+    Anchor,
     CameraModel,
     PlanePose,
+    board_anchor,
     pixel_rays,
     pixel_to_world,
     rays_to_board,
-    world_axes_from_pose,
     world_to_pixel,
 )
 from pipeline.config import WhipSpec
 from pipeline.errors import PipelineError
-from pipeline.records import default_station_s_m
+from pipeline.records import StationTracks, default_station_s_m
 from pipeline.reference import ReferenceMotion, stations_from_nodes
+from pipeline.tables import station_table
 
 BACKGROUND_GREY = 0.45
 BOARD_MARGIN_SQUARES = 1.0  # white border around the pattern, in squares
@@ -43,30 +45,12 @@ BOARD_MARGIN_SQUARES = 1.0  # white border around the pattern, in squares
 
 def _board_intensity(board: BoardSpec, xy_m: np.ndarray) -> np.ndarray:
     """Reflectance (0 black .. 1 white) of the board at board points (M, 2); NaN off the plane."""
-    square = board.square_m
-    x, y = xy_m[:, 0] / square, xy_m[:, 1] / square
-    if board.pattern == "chessboard":
-        extent_x, extent_y = (-1.0, board.columns), (-1.0, board.rows)
-    else:
-        extent_x, extent_y = (-1.0, 2.0 * (board.columns - 1) + 2.0), (-1.0, float(board.rows))
+    x, y = xy_m[:, 0] / board.square_m, xy_m[:, 1] / board.square_m
+    (x0, x1), (y0, y1) = board.kind.extent_squares(board.columns, board.rows)
     margin = BOARD_MARGIN_SQUARES
-    on_board = (
-        (x > extent_x[0] - margin)
-        & (x < extent_x[1] + margin)
-        & (y > extent_y[0] - margin)
-        & (y < extent_y[1] + margin)
-    )
+    on_board = (x > x0 - margin) & (x < x1 + margin) & (y > y0 - margin) & (y < y1 + margin)
     value = np.where(on_board, 0.92, BACKGROUND_GREY)
-    if board.pattern == "chessboard":
-        in_pattern = (x > extent_x[0]) & (x < extent_x[1]) & (y > extent_y[0]) & (y < extent_y[1])
-        dark = ((np.floor(x) + np.floor(y)) % 2 == 0) & in_pattern
-    else:
-        row = np.round(y)
-        column = np.round((x - row % 2) / 2.0)
-        centre_x, centre_y = 2.0 * column + row % 2, row
-        valid = (row >= 0) & (row < board.rows) & (column >= 0) & (column < board.columns)
-        dark = valid & ((x - centre_x) ** 2 + (y - centre_y) ** 2 < 0.4**2)
-    value = np.where(dark, 0.08, value)
+    value = np.where(board.kind.dark(x, y, board.columns, board.rows), 0.08, value)
     return np.where(np.isnan(x), BACKGROUND_GREY, value)
 
 
@@ -107,14 +91,7 @@ def render_boards(
     ]
     images = []
     for rotation, translation in poses:
-        pose = PlanePose(
-            rotation=rotation,
-            translation_m=translation,
-            world_axes_board=np.eye(2),
-            pivot_board_m=None,
-            pivot_source="track",
-            plane_rms_px=0.0,
-        )
+        pose = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.0)
         total = sum(_board_intensity(board, rays_to_board(pose, sample)) for sample in rays)
         image = 255.0 * np.asarray(total).reshape(height, width) / len(rays)
         image += rng.normal(0.0, noise_sigma, image.shape)
@@ -202,15 +179,7 @@ def scene_camera(*, image_size: tuple[int, int] = (1280, 720), distance_m: float
     rotation = rotation_from_euler(0.05, -0.08, 0.0)
     # Keep the pivot at the same place in the image whatever the distance.
     translation = np.array([-0.5, -0.45, 2.6]) * distance_m / 2.6
-    pivot = np.array(SCENE_BOARD.pivot_board_m)
-    plane = PlanePose(
-        rotation=rotation,
-        translation_m=translation,
-        world_axes_board=world_axes_from_pose(rotation, translation, matrix, pivot),
-        pivot_board_m=pivot,
-        pivot_source="board",
-        plane_rms_px=0.0,
-    )
+    plane = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.0)
     return CameraModel(
         image_size=(width, height),
         camera_matrix=matrix,
@@ -219,6 +188,14 @@ def scene_camera(*, image_size: tuple[int, int] = (1280, 720), distance_m: float
         board=SCENE_BOARD,
         plane=plane,
     )
+
+
+def scene_anchor(camera: CameraModel) -> Anchor:
+    """The truth anchor of a scene camera: the pivot where its board says, x to the image's right."""
+    anchor = board_anchor(camera)
+    if anchor is None:
+        raise SceneError("the scene camera's board gives no pivot")
+    return anchor
 
 
 @dataclass(frozen=True)
@@ -281,11 +258,19 @@ def release_frame(params: SceneParams) -> int:
 class _Scene:
     """Per-pixel plane coordinates and the static background, computed once."""
 
-    def __init__(self, camera: CameraModel, spec: WhipSpec, params: SceneParams, rng: np.random.Generator):
+    def __init__(
+        self,
+        camera: CameraModel,
+        anchor: Anchor,
+        spec: WhipSpec,
+        params: SceneParams,
+        rng: np.random.Generator,
+    ):
         width, height = camera.image_size
         rows, columns = np.mgrid[0:height, 0:width]
         pixels = np.c_[columns.ravel(), rows.ravel()].astype(np.float64)
-        self.world_m = pixel_to_world(camera, pixels).reshape(height, width, 2)
+        self.world_m = pixel_to_world(camera, anchor, pixels).reshape(height, width, 2)
+        self.anchor = anchor
         step = np.linalg.norm(np.diff(self.world_m, axis=1), axis=-1)
         self.pixel_m = float(np.nanmedian(step))
         self.camera, self.spec, self.params = camera, spec, params
@@ -304,7 +289,7 @@ class _Scene:
         radius_px = self.spec.radius_m / self.pixel_m
         candidates = np.zeros((height, width), np.uint8)
         for nodes in nodes_m:
-            pixels = world_to_pixel(self.camera, nodes)
+            pixels = world_to_pixel(self.camera, self.anchor, nodes)
             finite = np.all(np.isfinite(pixels), axis=1)
             cv2.polylines(
                 candidates,
@@ -414,18 +399,25 @@ def whip_positions(motion: ReferenceMotion, t_s: np.ndarray) -> np.ndarray:
 
 
 def render_whip_video(
-    camera: CameraModel, spec: WhipSpec, motion: ReferenceMotion, params: SceneParams, duration_s: float
+    camera: CameraModel,
+    spec: WhipSpec,
+    motion: ReferenceMotion,
+    params: SceneParams,
+    duration_s: float,
+    *,
+    anchor: Anchor | None = None,
 ) -> Iterator[np.ndarray]:
     """Frames (H, W, 3) uint8 BGR of the whip released at t = 0, one per :func:`frame_times_s`.
 
-    A generator: frames are made one at a time, so memory stays flat.
+    A generator: frames are made one at a time, so memory stays flat. The
+    whip hangs from ``anchor`` (default: the scene's, :func:`scene_anchor`).
     """
     if motion.t_s[-1] < duration_s - 1e-9:
         raise SceneError(
             f"the reference covers {motion.t_s[-1]:.3f} s; the video asks for {duration_s:.3f} s"
         )
     rng = np.random.default_rng(params.seed)
-    scene = _Scene(camera, spec, params, rng)
+    scene = _Scene(camera, anchor or scene_anchor(camera), spec, params, rng)
     whip_colour = np.array(params.whip_bgr, np.float32)
     offsets = ((np.arange(params.blur_samples) + 0.5) / params.blur_samples - 0.5) * params.exposure_s
     for t_s in frame_times_s(params, duration_s):
@@ -452,22 +444,26 @@ def _occluder_at(params: SceneParams, t_s: float, shape: tuple[int, int]) -> np.
     return _occluder_mask(shape, (t_s - start) / (end - start))
 
 
-def truth_table(
-    camera: CameraModel, spec: WhipSpec, motion: ReferenceMotion, params: SceneParams, duration_s: float
-) -> pd.DataFrame:
-    """Ground truth of a rendered video: the 11 stations of every frame.
+def truth_tracks(
+    camera: CameraModel,
+    spec: WhipSpec,
+    motion: ReferenceMotion,
+    params: SceneParams,
+    duration_s: float,
+    *,
+    anchor: Anchor | None = None,
+) -> StationTracks:
+    """Ground truth of a rendered video: the 11 stations of every frame, visible or not.
 
-    Returns
-    -------
-    pandas.DataFrame
-        Columns frame, t_s, station, s_m, x_m, y_m, x_px, y_px, visible
-        (the station is inside the image and not behind the occluder).
+    ``valid`` marks the stations that are visible: inside the image and not
+    behind the occluder.
     """
+    anchor = anchor or scene_anchor(camera)
     t_s = frame_times_s(params, duration_s)
     station_s_m = default_station_s_m(spec.length_m)
     staged = replace(motion, nodes_m=whip_positions(motion, t_s), t_s=t_s, energy_j=np.full(t_s.size, np.nan))
     world = stations_from_nodes(staged, station_s_m)
-    pixels = world_to_pixel(camera, world.reshape(-1, 2)).reshape(world.shape)
+    pixels = world_to_pixel(camera, anchor, world.reshape(-1, 2)).reshape(world.shape)
     width, height = camera.image_size
     visible = (
         (pixels[..., 0] >= 0)
@@ -482,17 +478,24 @@ def truth_table(
             columns = np.round(pixels[frame, inside, 0]).astype(int)
             rows = np.round(pixels[frame, inside, 1]).astype(int)
             visible[frame, np.flatnonzero(inside)] = ~occluder[rows, columns]
-    frames, stations = np.meshgrid(np.arange(t_s.size), np.arange(station_s_m.size), indexing="ij")
-    return pd.DataFrame(
-        {
-            "frame": frames.ravel(),
-            "t_s": t_s[frames.ravel()],
-            "station": stations.ravel(),
-            "s_m": station_s_m[stations.ravel()],
-            "x_m": world[..., 0].ravel(),
-            "y_m": world[..., 1].ravel(),
-            "x_px": pixels[..., 0].ravel(),
-            "y_px": pixels[..., 1].ravel(),
-            "visible": visible.ravel(),
-        }
+    return StationTracks(
+        t_s=t_s,
+        station_s_m=station_s_m,
+        stations_m=world,
+        valid=visible,
+        frame=np.arange(t_s.size),
+        stations_px=pixels,
     )
+
+
+def truth_table(
+    camera: CameraModel,
+    spec: WhipSpec,
+    motion: ReferenceMotion,
+    params: SceneParams,
+    duration_s: float,
+    *,
+    anchor: Anchor | None = None,
+) -> pd.DataFrame:
+    """:func:`truth_tracks` as the station table (``valid`` = visible)."""
+    return station_table(truth_tracks(camera, spec, motion, params, duration_s, anchor=anchor))

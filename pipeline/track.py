@@ -12,12 +12,20 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-import pandas as pd
 
-from pipeline.camera import CameraModel, pixel_size_m, pixel_to_board, pixel_to_world, world_to_pixel
+from pipeline.camera import (
+    Anchor,
+    CameraModel,
+    anchor_at,
+    pivot_pixel,
+    pixel_size_m,
+    pixel_to_board,
+    pixel_to_world,
+)
 from pipeline.config import TrackParams, WhipSpec
 from pipeline.errors import PipelineError
-from pipeline.records import PlanarFrame, bgr_pixels, default_station_s_m
+from pipeline.numerics import arc_length
+from pipeline.records import PlanarFrame, StationTracks, bgr_pixels, default_station_s_m
 from pipeline.segment import background_model, segment_frame, uncut_radius_px
 from pipeline.skeleton import centreline, pivot_path
 from pipeline.stations import (
@@ -26,7 +34,6 @@ from pipeline.stations import (
     QUALITY_OK,
     QUALITY_TRUNCATED,
     Release,
-    arc_length,
     find_release,
     frame_quality,
     place_stations,
@@ -46,7 +53,8 @@ class TrackContext:
     Attributes
     ----------
     camera : CameraModel
-        With its pivot set (from the board or found here).
+    anchor : Anchor
+        The whip's world frame (pivot from the board or found here).
     background : (H, W, 3) uint8
     pivot_px : (2,) float64
     whip_width_px : float
@@ -55,6 +63,7 @@ class TrackContext:
     """
 
     camera: CameraModel
+    anchor: Anchor
     background: np.ndarray
     pivot_px: np.ndarray
     whip_width_px: float
@@ -86,11 +95,15 @@ def prepare(
     spec: WhipSpec,
     sample_frames: Sequence[np.ndarray | PlanarFrame],
     params: TrackParams,
+    *,
+    anchor: Anchor | None = None,
 ) -> TrackContext:
     """Background, pivot and whip width from frames sampled through the video.
 
     The frames are arrays or PlanarFrames, read as the tracked frames will be
     (the background must be converted to BGR the same way as they are).
+    Without an ``anchor`` (board.toml gave no pivot), the pivot is found from
+    the frames.
 
     Raises
     ------
@@ -99,26 +112,31 @@ def prepare(
     """
     if not sample_frames:
         raise TrackError("the video has no frames to track")
-    sample_frames = [bgr_pixels(frame) for frame in sample_frames]
-    height, width = sample_frames[0].shape[:2]
+    frames = [bgr_pixels(frame) for frame in sample_frames]
+    height, width = frames[0].shape[:2]
     if (width, height) != tuple(camera.image_size):
         raise TrackError(
             f"the video is {width}x{height} but the camera model is "
             f"{camera.image_size[0]}x{camera.image_size[1]}; calibrate with this camera at this resolution"
         )
-    plane = camera.require_plane()
-    background = background_model(sample_frames)
-    centre = np.array([width / 2.0, height / 2.0])
-    if plane.pivot_board_m is None:
+    camera.require_plane()
+    background = background_model(frames)
+    if anchor is None:
+        centre = np.array([width / 2.0, height / 2.0])
         width_px = 2.0 * spec.radius_m / pixel_size_m(camera, centre)
-        pivot_px = _find_pivot(sample_frames, background, width_px, params)
-        camera = camera.with_pivot(pixel_to_board(camera, pivot_px[None])[0], "track")
-    pivot_px = world_to_pixel(camera, np.zeros((1, 2)))[0]
+        pivot_px = _find_pivot(frames, background, width_px, params)
+        anchor = anchor_at(camera, pixel_to_board(camera, pivot_px[None])[0], "silhouette")
+    pivot_px = pivot_pixel(camera, anchor)
     if not np.all(np.isfinite(pivot_px)):
         raise TrackError("the pivot does not project into the image; check the calibration")
     width_px = 2.0 * spec.radius_m / pixel_size_m(camera, pivot_px)
     return TrackContext(
-        camera=camera, background=background, pivot_px=pivot_px, whip_width_px=width_px, spec=spec
+        camera=camera,
+        anchor=anchor,
+        background=background,
+        pivot_px=pivot_px,
+        whip_width_px=width_px,
+        spec=spec,
     )
 
 
@@ -203,7 +221,7 @@ def track_frame(
         # Nothing is cut for being wide near the pivot, so a whip confined there that touches a cut-away
         # occluder may be the occluder's own piece: only the pivot counts as seen.
         points_px = points_px[:1]
-    points_m = pixel_to_world(context.camera, points_px)
+    points_m = pixel_to_world(context.camera, context.anchor, points_px)
     points_m[0] = 0.0  # the centreline starts at the pivot by construction
     finite = np.all(np.isfinite(points_m), axis=1)
     points_m, points_px = points_m[finite], points_px[finite]
@@ -248,24 +266,24 @@ class Tracks:
 
     Attributes
     ----------
-    table : pandas.DataFrame
-        frame, t_s, station, s_m, x_px, y_px, x_m, y_m, valid, quality, length_m.
+    stations : StationTracks
+        Every frame: times from release, stations in pixels and metres,
+        validity, quality and measured length.
     release : Release
         On the video's clock.
-    camera : CameraModel
-        The camera with the pivot and x direction used (x towards the side the
-        whip starts on).
+    anchor : Anchor
+        The world frame used (x towards the side the whip starts on).
     fps : float
     """
 
-    table: pd.DataFrame
+    stations: StationTracks
     release: Release
-    camera: CameraModel
+    anchor: Anchor
     fps: float
 
 
 def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> Tracks:
-    """Release instant, world x towards the starting side, and the tidy table.
+    """Release instant, world x towards the starting side, and the stations of every frame.
 
     Raises
     ------
@@ -281,18 +299,29 @@ def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> T
             f"the whip was found in only {found.sum()} of {len(frames)} frames; check that the video shows "
             "the whip against a contrasting background and that the calibration's pivot is right"
         )
-    camera = context.camera
+    anchor = context.anchor
     # Which side the whip starts on: any seen station of the first frames will do.
     early = stations_m[: max(5, len(frames) // 10), 1:, 0]
     if np.isfinite(early).any() and np.nanmedian(early) < 0:
-        camera = camera.with_mirrored_x()
+        anchor = anchor.mirrored()
         stations_m = stations_m * np.array([-1.0, 1.0])
     frame_time_s = np.arange(len(frames)) / fps
     release = find_release(frame_time_s, stations_m[:, 2 : _release_station(stations_m) + 1, 1])
     if release is None:
         raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
-    table = _table(frames, stations_m, frame_time_s - release.time_s, context.spec)
-    return Tracks(table=table, release=release, camera=camera, fps=fps)
+    # A frame whose length is off cannot say which station is wrong: keep it for inspection only.
+    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
+    tracks = StationTracks(
+        t_s=frame_time_s - release.time_s,
+        station_s_m=default_station_s_m(context.spec.length_m),
+        stations_m=stations_m,
+        valid=np.all(np.isfinite(stations_m), axis=2) & usable[:, None],
+        frame=np.arange(len(frames)),
+        stations_px=np.stack([f.stations_px for f in frames]),
+        quality=np.array([f.quality for f in frames], dtype=object),
+        length_m=np.array([f.length_m for f in frames]),
+    )
+    return Tracks(stations=tracks, release=release, anchor=anchor, fps=fps)
 
 
 def _release_station(stations_m: np.ndarray) -> int:
@@ -304,41 +333,22 @@ def _release_station(stations_m: np.ndarray) -> int:
     return stations_m.shape[1] - 1
 
 
-def _table(
-    frames: Sequence[FrameTrack], stations_m: np.ndarray, t_s: np.ndarray, spec: WhipSpec
-) -> pd.DataFrame:
-    count, n_stations = stations_m.shape[:2]
-    station_s_m = default_station_s_m(spec.length_m)
-    pixels = np.stack([f.stations_px for f in frames])
-    # A frame whose length is off cannot say which station is wrong: keep them for inspection only.
-    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
-    frame_index = np.repeat(np.arange(count), n_stations)
-    return pd.DataFrame(
-        {
-            "frame": frame_index,
-            "t_s": t_s[frame_index],
-            "station": np.tile(np.arange(n_stations), count),
-            "s_m": np.tile(station_s_m, count),
-            "x_px": pixels[..., 0].ravel(),
-            "y_px": pixels[..., 1].ravel(),
-            "x_m": stations_m[..., 0].ravel(),
-            "y_m": stations_m[..., 1].ravel(),
-            "valid": (np.all(np.isfinite(stations_m), axis=2) & usable[:, None]).ravel(),
-            "quality": np.repeat([f.quality for f in frames], n_stations),
-            "length_m": np.repeat([f.length_m for f in frames], n_stations),
-        }
-    )
+def quality_counts(tracks: Tracks) -> dict[str, int]:
+    """How many frames have each quality flag."""
+    assert tracks.stations.quality is not None  # tracking always sets it
+    names, counts = np.unique(tracks.stations.quality.astype(str), return_counts=True)
+    return {str(name): int(count) for name, count in zip(names, counts, strict=True)}
 
 
 def summary(tracks: Tracks, spec: WhipSpec) -> dict[str, float]:
     """One-screen numbers: frames, fps, release, share ok, median length."""
-    per_frame = tracks.table.drop_duplicates("frame")
-    ok = per_frame.quality == QUALITY_OK
+    stations = tracks.stations
+    assert stations.quality is not None and stations.length_m is not None  # tracking always sets them
     return {
-        "frames": len(per_frame),
+        "frames": stations.n_times,
         "fps": float(tracks.fps),
         "release_frame": int(tracks.release.frame),
         "release_time_s": float(tracks.release.time_s),
-        "share_ok": float(ok.mean()),
-        "median_length_ratio": float(np.nanmedian(per_frame.length_m) / spec.length_m),
+        "share_ok": float(np.mean(stations.quality == QUALITY_OK)),
+        "median_length_ratio": float(np.nanmedian(stations.length_m) / spec.length_m),
     }

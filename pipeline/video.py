@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.errors import PipelineError
 from pipeline.records import PlanarFrame
 
-# rerun's browser decoder plays H.264 without B-frames (issue 4).
+# rerun's browser decoder plays H.264 only without B-frames.
 H264_OPTIONS = {"bf": "0", "preset": "medium"}
 
 

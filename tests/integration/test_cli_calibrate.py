@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import EXIT_ERROR, EXIT_OK, main
-from pipeline.runner import load_camera
+from pipeline.jobs.calibrate import load_camera
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
 BOARD_TOML = 'pattern = "chessboard"\ncolumns = 9\nrows = 6\nsquare_mm = 25.0\n'
@@ -34,9 +34,9 @@ def test_calibrate_writes_camera_json_and_prints_table(tmp_path, capsys):
     for label in ("views used", "views rejected", "RMS", "fx, fy", "cx, cy", "pixel at pivot"):
         assert label in out
     document = json.loads((folder / "camera.json").read_text())
-    assert document["schema"] == "whip-pipeline/camera" and document["version"] == 1
-    assert document["plane"]["pivot_source"] == "board"
-    assert document["plane"]["pixel_size_at_pivot_m"] > 0
+    assert document["schema"] == "whip-pipeline/camera" and document["version"] == 2
+    assert document["board"]["pivot_board_m"] == [0.1, 0.05]
+    assert set(document["plane"]) == {"rotation", "translation_m", "plane_rms_px"}
     camera = load_camera(folder)
     assert camera.rms_px < 0.25 and len(camera.views_used) == 13
 
@@ -80,7 +80,7 @@ def _no_board(folder: Path) -> None:
         (13, BOARD_TOML, _different_size, "different image sizes"),
         (13, BOARD_TOML.replace("columns = 9", "columns = 10"), None, "columns=9, rows=6"),
         (13, BOARD_TOML, _blank_plane, "plane.png does not show"),
-        (13, BOARD_TOML + "colour = 'red'\n", None, "unknown key 'colour'"),
+        (13, BOARD_TOML + "colour = 'red'\n", None, "colour: unknown key"),
     ],
 )
 def test_bad_calibration_folders(tmp_path, capsys, views, board, mutate, fragment):

@@ -24,7 +24,7 @@ from pipeline.video import write_video
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "videos" / "sample.mp4"
 CALIBRATION = REPO / "calibration" / "sample"
-FAST = '[fit]\nwindow_s = 0.3\nworkers = 1\norders = [4]\n[simulation]\ndamping = "off"\n'
+FAST = '[fit]\nwindow_s = 0.3\norders = [4]\n[simulation]\ndamping = "off"\n[execution]\nworkers = 1\n'
 
 
 def no_partial_files(folder: Path) -> bool:

@@ -36,7 +36,7 @@ def test_simulate_writes_table_plot_and_manifest(tmp_path, capsys):
     )
     assert code == EXIT_OK
     table = pd.read_csv(out)
-    assert list(table.columns) == ["t_s", "station", "s_m", "x_m", "y_m"]
+    assert list(table.columns) == ["t_s", "station", "s_m", "x_m", "y_m", "valid"]
     assert len(table) == 51 * 11
     # The table holds the same motion as the library call.
     expected = simulate(build_model(WhipSpec(), 4), 1e-4, np.arange(51) / 50).stations_m

@@ -13,7 +13,10 @@ import pytest
 from rerun.chunk import RrdReader
 
 from pipeline.cli import main
-from pipeline.runner import run_fit, run_report, run_track
+from pipeline.jobs.common import load_config
+from pipeline.jobs.fit import FitJob, run_fit
+from pipeline.jobs.report import ReportJob, run_report
+from pipeline.jobs.track import TrackJob, run_track
 
 REPO = Path(__file__).resolve().parents[2]
 FIGURE_MIN_BYTES = 10_000
@@ -23,11 +26,14 @@ FIGURE_MIN_STD = 10.0  # grey-level spread of a figure with content (a blank one
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     out = tmp_path_factory.mktemp("results") / "sample"
-    run_track(REPO / "videos" / "sample.mp4", REPO / "calibration" / "sample", out_dir=out)
-    config = out.parent / "fast.toml"
-    config.write_text('[simulation]\ndamping = "off"\n[fit]\nwindow_s = 1.0\nworkers = 1\n')
-    run_fit(out, orders=(1, 4), config_path=config)
-    outcome = run_report(out, recording=True, config_path=config)
+    config_file = out.parent / "fast.toml"
+    config_file.write_text('[simulation]\ndamping = "off"\n[fit]\nwindow_s = 1.0\n[execution]\nworkers = 1\n')
+    config = load_config(config_file)
+    run_track(
+        TrackJob(REPO / "videos" / "sample.mp4", REPO / "calibration" / "sample", results_dir=out), config
+    )
+    run_fit(FitJob(out, orders=(1, 4)), config)
+    outcome = run_report(ReportJob(out, recording=True), config)
     return out, outcome
 
 
@@ -75,7 +81,7 @@ def test_regenerating_gives_the_same_tables(results, tmp_path):
     copy = tmp_path / "again"
     shutil.copytree(out, copy)
     (copy / "errors.csv").unlink()
-    run_report(copy)
+    run_report(ReportJob(copy), load_config(out.parent / "fast.toml"))
     assert (copy / "errors.csv").read_bytes() == (out / "errors.csv").read_bytes()
     assert (copy / "sweep.csv").read_bytes() == (out / "sweep.csv").read_bytes()
     assert (copy / "report.md").read_bytes() == (out / "report.md").read_bytes()

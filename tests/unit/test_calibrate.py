@@ -5,15 +5,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.calibrate import CalibrationError, CalibrationParams, calibrate_camera
-from pipeline.camera import (
-    BoardSpec,
-    CameraModel,
-    PlanePose,
-    pixel_to_world,
-    world_axes_from_pose,
-    world_to_pixel,
-)
+from pipeline.boards import BoardSpec
+from pipeline.calibrate import CalibrationError, calibrate_camera
+from pipeline.camera import CameraModel, PlanePose, board_anchor, pixel_to_world, world_to_pixel
+from pipeline.config import CalibrationParams
 from pipeline.synthetic import board_view_poses, render_boards, rotation_from_euler
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
@@ -21,10 +16,10 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
 OPENCV_RMS_PX = 0.196334638034
 OPENCV_MATRIX = (532.80992189, 532.93346422, 342.4952186, 233.8879292)
 OPENCV_RMS_TOL_PX = 0.01  # OpenCV's own tolerance
-MATRIX_L1_TOL_PX = 1.0  # issue 3 (OpenCV's own test allows 10)
-DEFAULT_RECIPE_RMS_PX = 0.25  # issue 3: the project's window rule must not be worse than this
-FOCAL_REL_TOL = 0.005  # issue 3: synthetic fx, fy within 0.5 %
-PLANE_ERROR_M = 0.5e-3  # issue 3: pixel -> plane within 0.5 mm over the whip's region
+MATRIX_L1_TOL_PX = 1.0  # OpenCV's own test allows 10
+DEFAULT_RECIPE_RMS_PX = 0.25  # the project's window rule must not be worse than this on OpenCV's views
+FOCAL_REL_TOL = 0.005  # synthetic fx, fy within 0.5 %
+PLANE_ERROR_M = 0.5e-3  # pixel -> plane within 0.5 mm over the whip's region
 
 OPENCV_BOARD = BoardSpec("chessboard", 9, 6, 1.0)
 
@@ -126,17 +121,7 @@ def synthetic_setup():
     )
     views = {f"view{i:02d}.png": image for i, image in enumerate(images[:-1])}
     calibration = calibrate_camera(views, SYNTH_BOARD, plane_view=images[-1])
-    axes = world_axes_from_pose(
-        plane_rotation, plane_translation, TRUTH_MATRIX, np.array(SYNTH_BOARD.pivot_board_m)
-    )
-    truth_plane = PlanePose(
-        rotation=plane_rotation,
-        translation_m=plane_translation,
-        world_axes_board=axes,
-        pivot_board_m=np.array(SYNTH_BOARD.pivot_board_m),
-        pivot_source="board",
-        plane_rms_px=0.0,
-    )
+    truth_plane = PlanePose(rotation=plane_rotation, translation_m=plane_translation, plane_rms_px=0.0)
     return replace(truth, plane=truth_plane), calibration.camera
 
 
@@ -151,10 +136,10 @@ def test_synthetic_pixel_to_plane_over_the_whip_region(synthetic_setup):
     truth, camera = synthetic_setup
     x, y = np.meshgrid(np.linspace(-1.0, 1.0, 21), np.linspace(-1.2, 0.0, 13))
     world = np.c_[x.ravel(), y.ravel()]
-    pixels = world_to_pixel(truth, world)
+    pixels = world_to_pixel(truth, board_anchor(truth), world)
     inside = (pixels[:, 0] > 0) & (pixels[:, 0] < 1279) & (pixels[:, 1] > 0) & (pixels[:, 1] < 719)
     assert inside.all(), "the whip region must be in view for this test to mean anything"
-    error = np.linalg.norm(pixel_to_world(camera, pixels) - world, axis=1)
+    error = np.linalg.norm(pixel_to_world(camera, board_anchor(camera), pixels) - world, axis=1)
     assert error.max() < PLANE_ERROR_M
 
 

@@ -3,22 +3,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.boards import BoardError, BoardSpec
 from pipeline.camera import (
-    BoardSpec,
+    Anchor,
     CameraError,
     CameraModel,
     PlanePose,
+    anchor_at,
+    anchor_from_json,
+    anchor_to_json,
+    board_anchor,
     board_to_pixel,
     camera_from_json,
     camera_to_json,
     pixel_to_board,
     pixel_to_world,
-    world_axes_from_pose,
     world_to_pixel,
 )
 from pipeline.synthetic import rotation_from_euler
 
-ROUND_TRIP_M = 1e-9  # issue 3: plane -> pixel -> plane below 1e-9 m
+ROUND_TRIP_M = 1e-9  # plane -> pixel -> plane: far below any camera's resolution
 
 
 def make_camera(pivot=(0.3, 0.1)) -> CameraModel:
@@ -26,15 +30,7 @@ def make_camera(pivot=(0.3, 0.1)) -> CameraModel:
     matrix = np.array([[1000.0, 0, 650], [0, 1002.0, 355], [0, 0, 1]])
     rotation = rotation_from_euler(0.15, -0.2, 0.05)
     translation = np.array([-0.2, -0.3, 2.5])
-    axes = world_axes_from_pose(rotation, translation, matrix, np.array(pivot))
-    plane = PlanePose(
-        rotation=rotation,
-        translation_m=translation,
-        world_axes_board=axes,
-        pivot_board_m=np.array(pivot),
-        pivot_source="board",
-        plane_rms_px=0.05,
-    )
+    plane = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.05)
     return CameraModel(
         image_size=(1280, 720),
         camera_matrix=matrix,
@@ -46,53 +42,79 @@ def make_camera(pivot=(0.3, 0.1)) -> CameraModel:
 
 
 CAMERA = make_camera()
+ANCHOR = board_anchor(CAMERA)
 
 
 @given(st.lists(st.tuples(st.floats(-1.0, 1.0), st.floats(-1.1, 0.1)), min_size=1, max_size=50))
 @settings(max_examples=60, deadline=None)
 def test_world_pixel_world_round_trip(points):
     world = np.array(points)
-    back = pixel_to_world(CAMERA, world_to_pixel(CAMERA, world))
+    back = pixel_to_world(CAMERA, ANCHOR, world_to_pixel(CAMERA, ANCHOR, world))
     assert np.abs(back - world).max() < ROUND_TRIP_M
 
 
 def test_pixel_world_pixel_round_trip_over_the_image():
     columns, rows = np.meshgrid(np.linspace(0, 1279, 17), np.linspace(0, 719, 9))
     pixels = np.c_[columns.ravel(), rows.ravel()]
-    back = world_to_pixel(CAMERA, pixel_to_world(CAMERA, pixels))
+    back = world_to_pixel(CAMERA, ANCHOR, pixel_to_world(CAMERA, ANCHOR, pixels))
     assert np.abs(back - pixels).max() < 1e-6
 
 
 def test_world_axes_are_right_and_up_in_the_image():
-    origin = world_to_pixel(CAMERA, np.zeros((1, 2)))[0]
-    right = world_to_pixel(CAMERA, np.array([[0.1, 0.0]]))[0]
-    up = world_to_pixel(CAMERA, np.array([[0.0, 0.1]]))[0]
+    origin = world_to_pixel(CAMERA, ANCHOR, np.zeros((1, 2)))[0]
+    right = world_to_pixel(CAMERA, ANCHOR, np.array([[0.1, 0.0]]))[0]
+    up = world_to_pixel(CAMERA, ANCHOR, np.array([[0.0, 0.1]]))[0]
     assert right[0] > origin[0] + 30 and abs(right[1] - origin[1]) < abs(right[0] - origin[0])
     assert up[1] < origin[1] - 30
 
 
 def test_pivot_maps_to_world_origin_and_nan_stays_nan():
     pivot_px = board_to_pixel(CAMERA, np.array([[0.3, 0.1]]))
-    np.testing.assert_allclose(pixel_to_world(CAMERA, pivot_px), [[0.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(pixel_to_world(CAMERA, ANCHOR, pivot_px), [[0.0, 0.0]], atol=1e-12)
     out = pixel_to_board(CAMERA, np.array([[np.nan, 1.0], [640.0, 360.0]]))
     assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
 
 
 def test_mirrored_x_flips_only_x():
-    mirrored = CAMERA.with_mirrored_x()
-    pixels = world_to_pixel(CAMERA, np.array([[0.4, -0.3]]))
-    np.testing.assert_allclose(pixel_to_world(mirrored, pixels), [[-0.4, -0.3]], atol=1e-9)
+    mirrored = ANCHOR.mirrored()
+    pixels = world_to_pixel(CAMERA, ANCHOR, np.array([[0.4, -0.3]]))
+    np.testing.assert_allclose(pixel_to_world(CAMERA, mirrored, pixels), [[-0.4, -0.3]], atol=1e-9)
 
 
-def test_camera_json_round_trip():
-    document = camera_to_json(CAMERA)
-    assert document["plane"]["pivot_source"] == "board"
-    assert 1e-3 < document["plane"]["pixel_size_at_pivot_m"] < 5e-3  # 2.5 m away at f = 1000 px
-    back = camera_from_json(document)
+def test_camera_and_anchor_json_round_trip():
+    back = camera_from_json(camera_to_json(CAMERA))
     np.testing.assert_array_equal(back.camera_matrix, CAMERA.camera_matrix)
     np.testing.assert_array_equal(back.distortion, CAMERA.distortion)
-    pixels = world_to_pixel(CAMERA, np.array([[0.5, -0.5]]))
-    np.testing.assert_allclose(pixel_to_world(back, pixels), [[0.5, -0.5]], atol=1e-9)
+    document = anchor_to_json(ANCHOR, back)
+    assert document["source"] == "board"
+    assert 1e-3 < document["pixel_size_at_pivot_m"] < 5e-3  # 2.5 m away at f = 1000 px
+    anchor = anchor_from_json(document)
+    pixels = world_to_pixel(CAMERA, ANCHOR, np.array([[0.5, -0.5]]))
+    np.testing.assert_allclose(pixel_to_world(back, anchor, pixels), [[0.5, -0.5]], atol=1e-9)
+
+
+def test_the_anchor_is_the_whips_not_the_cameras():
+    """Two whips hung from two pivots in one plane share one camera: each maps to its own world."""
+    second = anchor_at(CAMERA, ANCHOR.pivot_board_m + 0.2 * ANCHOR.world_axes_board[0], "motion")
+    pixel = world_to_pixel(CAMERA, ANCHOR, np.array([[0.2, 0.0]]))  # where the second pivot is
+    np.testing.assert_allclose(pixel_to_world(CAMERA, second, pixel), [[0.0, 0.0]], atol=1e-9)
+    with pytest.raises(CameraError, match="anchor source"):
+        Anchor(np.zeros(2), np.eye(2), "guess")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("mutate", "fragment"),
+    [
+        (lambda d: d.pop("pivot_board_m"), "missing key pivot_board_m"),
+        (lambda d: d.update(version=9), "schema version"),
+        (lambda d: d.update(source="hunch"), "anchor source"),
+    ],
+)
+def test_bad_anchor_json_names_the_problem(mutate, fragment):
+    document = anchor_to_json(ANCHOR, CAMERA)
+    mutate(document)
+    with pytest.raises(CameraError, match=fragment):
+        anchor_from_json(document)
 
 
 @pytest.mark.parametrize(
@@ -100,7 +122,7 @@ def test_camera_json_round_trip():
     [
         (lambda d: d.pop("camera_matrix"), "missing key camera_matrix"),
         (lambda d: d.update(version=99), "schema version"),
-        (lambda d: d.update(schema="other"), "not a whip-pipeline camera model"),
+        (lambda d: d.update(schema="other"), "not a whip-pipeline document"),
         (lambda d: d["distortion"].pop("k3"), "distortion.k3"),
         (lambda d: d.update(camera_matrix=[[1, 2], [3, 4]]), "camera_matrix"),
         (lambda d: d["plane"].update(rotation="identity"), "plane.rotation"),
@@ -123,7 +145,7 @@ def test_intrinsics_only_model_refuses_plane_mapping():
     )
     assert camera_to_json(intrinsics)["plane"] is None
     with pytest.raises(CameraError, match=r"plane\.png"):
-        pixel_to_world(intrinsics, np.zeros((1, 2)))
+        pixel_to_board(intrinsics, np.zeros((1, 2)))
 
 
 @pytest.mark.parametrize(
@@ -131,13 +153,15 @@ def test_intrinsics_only_model_refuses_plane_mapping():
     [({"pattern": "dots"}, "pattern"), ({"columns": 1}, "columns"), ({"square_m": 0.0}, "square")],
 )
 def test_bad_board_spec(kwargs, fragment):
-    with pytest.raises(CameraError, match=fragment):
+    with pytest.raises(BoardError, match=fragment):
         BoardSpec(**({"pattern": "chessboard", "columns": 9, "rows": 6, "square_m": 0.02} | kwargs))
 
 
 @pytest.mark.parametrize("pivot", [(0.3, 0.1), (-0.4, 0.6)])
 def test_world_axes_point_right_and_up_in_the_image(pivot):
     camera = make_camera(pivot)
-    origin, right, up = world_to_pixel(camera, np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]))
+    origin, right, up = world_to_pixel(
+        camera, board_anchor(camera), np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]])
+    )
     assert right[0] - origin[0] > 0.9 * abs(right[1] - origin[1])
     assert origin[1] - up[1] > 0.9 * abs(up[0] - origin[0])

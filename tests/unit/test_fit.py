@@ -2,20 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 import numpy as np
 import pytest
 
 from pipeline.config import FitParams, SimulationParams
-from pipeline.fit import FitError, build_problem, fit_order, refine, sweep, window
+from pipeline.fit import build_problem, fit_order, refine, sweep, window
 from pipeline.prbm import build_model
-from pipeline.records import ObservedStations, default_station_s_m
+from pipeline.records import StationTracks, default_station_s_m
 from pipeline.reference import stations_from_nodes
 from pipeline.simulate import simulate
 
-RECOVERY_REL = 0.05  # issue 6: recovered within 5 %
-NOISE_M = 0.001  # issue 6: 1 mm Gaussian noise
+RECOVERY_REL = 0.05  # a known K_theta recovered within 5 %
+NOISE_M = 0.001  # 1 mm Gaussian noise on every station, a camera's typical error
 FPS = 120.0
 
 
@@ -23,7 +24,7 @@ def observed(spec, order, k_theta, rng, *, duration_s=1.0, damping="eq12"):
     t_s = np.arange(1, int(duration_s * FPS) + 1) / FPS
     truth = simulate(build_model(spec, order, damping=damping), k_theta, t_s).stations_m
     noisy = truth + rng.normal(0.0, NOISE_M, truth.shape)
-    return ObservedStations(t_s, noisy, default_station_s_m(spec.length_m))
+    return StationTracks(t_s, default_station_s_m(spec.length_m), noisy)
 
 
 @pytest.mark.parametrize(("order", "k_theta"), [(4, 0.8), (4, 2e-3), (9, 1.3), (9, 1e-3)])
@@ -44,7 +45,7 @@ def test_grid_then_refine_escapes_the_local_minimum_that_traps_a_local_start(spe
     t_s = np.arange(1, 73) / FPS  # 0.6 s, what the cached rod covers
     rod = stations_from_nodes(rod_reference)
     index = np.searchsorted(rod_reference.t_s, t_s - 1e-9)
-    observations = ObservedStations(t_s, rod[index], default_station_s_m(spec.length_m))
+    observations = StationTracks(t_s, default_station_s_m(spec.length_m), rod[index])
     simulation = SimulationParams(damping="off")
     params = FitParams(window_s=0.6)
     problem = build_problem(spec, 4, window(observations, params.window_s), simulation)
@@ -61,9 +62,7 @@ def test_fitting_damping_and_release_offset(spec, rng):
     model = build_model(spec, 4, damping="eq12")
     shift_s = 0.003
     truth = simulate(model, 0.5, t_s + shift_s, damping_scale=2.0).stations_m
-    observations = ObservedStations(
-        t_s, truth + rng.normal(0, NOISE_M, truth.shape), default_station_s_m(1.0)
-    )
+    observations = StationTracks(t_s, default_station_s_m(1.0), truth + rng.normal(0, NOISE_M, truth.shape))
     params = FitParams(fit_damping=True, fit_release_offset=True)
     result = fit_order(spec, 4, observations, SimulationParams(), params)
     assert result.k_theta == pytest.approx(0.5, rel=0.1)
@@ -75,21 +74,15 @@ def test_missing_observations_are_skipped(spec, rng):
     observations = observed(spec, 4, 0.8, rng)
     stations = observations.stations_m.copy()
     stations[::3, 5:] = np.nan  # a third of the frames lose their outer half
-    holed = ObservedStations(observations.t_s, stations, observations.station_s_m)
+    holed = StationTracks(observations.t_s, observations.station_s_m, stations)
     result = fit_order(spec, 4, holed, SimulationParams(), FitParams())
     assert result.stations_used == int(np.isfinite(stations[..., 0]).sum())
     assert result.k_theta == pytest.approx(0.8, rel=RECOVERY_REL)
 
 
-def test_impossible_bounds_give_a_clear_error(spec, rng):
-    observations = observed(spec, 1, 1e-2, rng, duration_s=0.3)
-    with pytest.raises(FitError, match="1R: IPOPT"):
-        fit_order(spec, 1, observations, SimulationParams(), FitParams(lower_log10=1.0, upper_log10=-1.0))
-
-
 def test_sweep_flags_failures_instead_of_raising(spec, rng):
     observations = observed(spec, 1, 1e-2, rng, duration_s=0.3)
-    params = FitParams(orders=(1, 4), max_iter=1, workers=1)
+    params = FitParams(orders=(1, 4), max_iter=1)
     results = sweep(spec, observations, SimulationParams(), params)
     assert [r.order for r in results] == [1, 4]
     assert all(not r.success and r.status == "Maximum_Iterations_Exceeded" for r in results)
@@ -97,8 +90,10 @@ def test_sweep_flags_failures_instead_of_raising(spec, rng):
 
 def test_sweep_in_worker_processes_matches_serial(spec, rng):
     observations = observed(spec, 1, 1e-2, rng, duration_s=0.3)
-    serial = sweep(spec, observations, SimulationParams(), FitParams(orders=(1, 2), workers=1))
-    parallel = sweep(spec, observations, SimulationParams(), replace(FitParams(orders=(1, 2)), workers=2))
+    params = FitParams(orders=(1, 2))
+    serial = sweep(spec, observations, SimulationParams(), params)
+    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as executor:
+        parallel = sweep(spec, observations, SimulationParams(), params, executor=executor)
     for a, b in zip(serial, parallel, strict=True):
         assert a.order == b.order
         assert a.log10_k_theta == pytest.approx(b.log10_k_theta, abs=1e-9)

@@ -1,4 +1,13 @@
-"""The import layering of DESIGN.md, checked by parsing every module's imports."""
+"""The import layering of DESIGN.md, checked by parsing every module's imports (subpackages included).
+
+A module may import only modules of a strictly lower layer, so the pure
+stages, which share a layer, never import one another; the CLI may import
+only jobs (and config, errors, the package's version); heavy libraries are
+imported only where DESIGN.md says. The checker is tested on small package
+trees made in the test, so that it is known to catch what it must.
+"""
+
+from __future__ import annotations
 
 import ast
 from pathlib import Path
@@ -7,61 +16,225 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[2] / "pipeline"
 
-# Lower number = lower layer; a module may import only modules of a lower
-# layer (or its own layer where listed as a peer-free stage set).
-LAYER = {
+# Lower number = lower layer (DESIGN.md, "Layers"). "" is the package's own __init__ (its version).
+LAYERS = {
+    "": -1,
     "errors": 0,
     "records": 1,
-    "config": 1,
-    "camera": 2,
-    "video": 2,
-    "storage": 2,
-    "calibrate": 3,
-    "segment": 3,
-    "skeleton": 3.5,  # consumes the Segmentation record
-    "stations": 3,
-    "prbm": 3,
-    "metrics": 3,
-    "simulate": 4,
-    "track": 4,
-    "fit": 5,
-    "report": 6,
-    "rerun_log": 6,
-    "synthetic": 6,
-    "reference": 5,
-    "runner": 7,
-    "cli": 8,
+    "config": 2,
+    "numerics": 3,  # shared numerical helpers, so that no stage imports another
+    "boards": 3,  # the board pattern registry and board.toml
+    "camera": 4,
+    "video": 4,
+    "storage": 4,
+    "tables": 4,
+    # pure stages: peers, none imports another
+    "calibrate": 5,
+    "segment": 5,
+    "skeleton": 5,
+    "stations": 5,
+    "prbm": 5,
+    "metrics": 5,
+    "simulate": 6,
+    "track": 7,
+    "reference": 7,
+    "fit": 8,
+    "report": 9,
+    "rerun_log": 9,
+    "synthetic": 9,
+    "jobs": 10,
+    "jobs.common": 10,
+    "jobs.layout": 10,
+    "jobs.cache": 11,
+    "jobs.frames": 11,
+    "jobs.calibrate": 12,
+    "jobs.simulate": 12,
+    "jobs.synth": 12,
+    "jobs.track": 13,
+    "jobs.fit": 13,
+    "jobs.report": 14,
+    "jobs.process": 15,
+    "jobs.batch": 16,
+    "cli": 20,
 }
-ONLY_IMPORTED_BY = {"matplotlib": {"report"}, "rerun": {"rerun_log"}, "casadi": {"prbm", "simulate", "fit"}}
+ONLY_IMPORTED_BY = {
+    "matplotlib": {"report"},
+    "rerun": {"rerun_log"},
+    "casadi": {"prbm", "simulate", "fit"},
+    "dask": {"jobs.batch"},
+    "distributed": {"jobs.batch"},
+    "elastica": {"reference"},
+}
+CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs
 
 
-def imports_of(path: Path) -> set[str]:
+def module_name(path: Path, root: Path) -> str:
+    """Dotted name of a module inside the package rooted at ``root`` ("" for the package itself)."""
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imported_modules(path: Path, root: Path, package: str) -> set[str]:
+    """Every module ``path`` imports, relative imports resolved: package-relative dotted names for the
+    package's own modules (and each ``from x import y`` also as ``x.y``), absolute names for others."""
+    this = module_name(path, root)
+    is_package = path.name == "__init__.py"
     names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-            if node.module == "pipeline":
-                names.update(f"pipeline.{alias.name}" for alias in node.names)
-    return names
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = this.split(".") if this else []
+                base = base if is_package else base[:-1]
+                base = base[: len(base) - (node.level - 1)] if node.level > 1 else base
+                absolute = ".".join([package, *base, *([node.module] if node.module else [])])
+            else:
+                absolute = node.module or ""
+            names.add(absolute)
+            names.update(f"{absolute}.{alias.name}" for alias in node.names)
+    own = {
+        n.removeprefix(package).removeprefix(".")
+        for n in names
+        if n == package or n.startswith(package + ".")
+    }
+    return own | {f"!{n}" for n in names if not (n == package or n.startswith(package + "."))}
 
 
-MODULES = sorted(p for p in PACKAGE.glob("*.py") if p.stem != "__init__")
+def known_module(name: str, layers: dict[str, float]) -> str | None:
+    """The longest registered module that ``name`` is or is inside (``x.y`` from ``from x import y``)."""
+    parts = name.split(".") if name else []
+    for end in range(len(parts), -1, -1):
+        candidate = ".".join(parts[:end])
+        if candidate in layers:
+            return candidate
+    return None
+
+
+def violations(
+    root: Path,
+    package: str,
+    layers: dict[str, float],
+    only_imported_by: dict[str, set[str]],
+    cli_may_import: tuple[str, ...],
+) -> list[str]:
+    """Every breach of the layering in the package at ``root``, as readable lines."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        this = module_name(path, root)
+        if this not in layers:
+            found.append(f"{this or package}: has no layer")
+            continue
+        names = imported_modules(path, root, package)
+        libraries = {name[1:].split(".")[0] for name in names if name.startswith("!")}
+        for top in sorted(libraries & set(only_imported_by)):
+            if this not in only_imported_by[top]:
+                found.append(f"{this}: imports {top}, which only {sorted(only_imported_by[top])} may")
+        targets = {known_module(name, layers) for name in names if not name.startswith("!")}
+        for target in sorted(t for t in targets if t is not None):
+            if target == this or (target and this.startswith(target + ".")):
+                continue  # the module's own package
+            if layers[target] >= layers[this]:
+                found.append(f"{this} (layer {layers[this]}) imports {target} (layer {layers[target]})")
+            if this == "cli" and not any(target == a or target.startswith("jobs") for a in cli_may_import):
+                found.append(f"cli: imports {target}; the CLI calls jobs only")
+    return found
+
+
+def package_violations() -> list[str]:
+    return violations(PACKAGE, "pipeline", LAYERS, ONLY_IMPORTED_BY, CLI_MAY_IMPORT)
 
 
 def test_every_module_has_a_layer():
-    assert {p.stem for p in MODULES} <= set(LAYER), "add new modules to LAYER"
+    missing = [v for v in package_violations() if v.endswith("has no layer")]
+    assert not missing, "add new modules to LAYERS (and to DESIGN.md): " + "; ".join(missing)
 
 
-@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.stem)
-def test_imports_go_downward_only(path):
-    for name in imports_of(path):
-        if name.startswith("pipeline."):
-            target = name.split(".")[1]
-            if target == "__init__" or target not in LAYER:
-                continue
-            assert LAYER[target] < LAYER[path.stem] or target == "errors", f"{path.stem} imports {target}"
-        top = name.split(".")[0]
-        if top in ONLY_IMPORTED_BY:
-            assert path.stem in ONLY_IMPORTED_BY[top], f"only {ONLY_IMPORTED_BY[top]} may import {top}"
+def test_the_package_follows_its_layers():
+    assert package_violations() == []
+
+
+# ---------------------------------------------------------------- the checker catches what it must
+
+TOY_LAYERS = {
+    "": -1,
+    "errors": 0,
+    "metrics": 5,
+    "segment": 5,
+    "runner": 7,
+    "jobs": 10,
+    "jobs.track": 12,
+    "cli": 20,
+}
+
+
+def toy_package(tmp_path: Path, files: dict[str, str]) -> Path:
+    root = tmp_path / "toy"
+    for name, text in {"__init__.py": "", "errors.py": "", "jobs/__init__.py": "", **files}.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(text)
+    return root
+
+
+def toy_violations(root: Path) -> list[str]:
+    return violations(root, "toy", TOY_LAYERS, {"casadi": {"metrics"}}, CLI_MAY_IMPORT)
+
+
+def test_a_clean_toy_package_passes(tmp_path):
+    root = toy_package(
+        tmp_path,
+        {
+            "metrics.py": "from . import errors\nfrom toy.errors import X\n",
+            "segment.py": "import casadi_free\n",
+            "runner.py": "from .metrics import f\n",
+            "jobs/track.py": "from ..runner import g\nfrom . import common_free\n",
+            "cli.py": "from toy.jobs.track import run\nfrom toy import errors\n",
+        },
+    )
+    assert toy_violations(root) == []
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["from . import runner\n", "from .runner import g\n", "import toy.runner\n", "from toy import runner\n"],
+)
+def test_an_upward_import_is_caught_absolute_or_relative(tmp_path, text):
+    root = toy_package(tmp_path, {"metrics.py": text, "runner.py": ""})
+    assert toy_violations(root) == ["metrics (layer 5) imports runner (layer 7)"]
+
+
+@pytest.mark.parametrize("text", ["from ..runner import g\n", "from toy.cli import main\n"])
+def test_a_module_in_a_subpackage_is_checked(tmp_path, text):
+    root = toy_package(tmp_path, {"runner.py": "", "cli.py": "", "jobs/track.py": text})
+    found = toy_violations(root)
+    if "runner" in text:
+        assert found == []  # jobs (12) may import runner (7)
+    else:
+        assert found == ["jobs.track (layer 12) imports cli (layer 20)"]
+
+
+def test_importing_into_a_subpackage_from_below_is_caught(tmp_path):
+    root = toy_package(tmp_path, {"runner.py": "from .jobs.track import run\n", "jobs/track.py": ""})
+    assert toy_violations(root) == ["runner (layer 7) imports jobs.track (layer 12)"]
+
+
+def test_stages_of_one_layer_do_not_import_each_other(tmp_path):
+    root = toy_package(tmp_path, {"metrics.py": "", "segment.py": "from toy.metrics import f\n"})
+    assert toy_violations(root) == ["segment (layer 5) imports metrics (layer 5)"]
+
+
+def test_the_cli_may_call_only_jobs(tmp_path):
+    root = toy_package(tmp_path, {"runner.py": "", "cli.py": "from toy.runner import run\n"})
+    assert toy_violations(root) == ["cli: imports runner; the CLI calls jobs only"]
+
+
+def test_a_heavy_library_outside_its_module_is_caught(tmp_path):
+    root = toy_package(tmp_path, {"metrics.py": "import casadi\n", "segment.py": "from casadi import MX\n"})
+    assert toy_violations(root) == ["segment: imports casadi, which only ['metrics'] may"]
+
+
+def test_an_unregistered_module_is_caught(tmp_path):
+    root = toy_package(tmp_path, {"extra.py": ""})
+    assert toy_violations(root) == ["extra: has no layer"]

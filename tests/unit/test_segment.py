@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.config import ConfigError, SegmentParams
+from pipeline.numerics import quantile
 from pipeline.segment import (
     SegmentError,
     _could_be_wide,
@@ -16,7 +17,6 @@ from pipeline.segment import (
     _wide_diameter_px,
     background_model,
     contrast_image,
-    quantile,
     segment_frame,
     uncut_radius_px,
 )

@@ -10,14 +10,17 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import runner
 from pipeline.camera import world_to_pixel
+from pipeline.config import Config
+from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
+from pipeline.jobs.synth import write_synthetic_calibration
 from pipeline.synthetic import (
     SceneError,
     SceneParams,
     frame_times_s,
     release_frame,
     render_whip_video,
+    scene_anchor,
     scene_camera,
     truth_table,
 )
@@ -82,7 +85,7 @@ def test_whip_ridge_lies_on_the_truth_stations(clean_clip):
 
 def test_support_is_removed_at_release(clean_clip):
     camera, frames, truth = clean_clip
-    post = world_to_pixel(camera, np.array([[0.97, -0.15]]))[0].round().astype(int)
+    post = world_to_pixel(camera, scene_anchor(camera), np.array([[0.97, -0.15]]))[0].round().astype(int)
     first = int(truth.frame[truth.t_s >= 0].min())
     before = frames[first - 1][post[1], post[0]].astype(int)
     after = frames[first][post[1], post[0]].astype(int)
@@ -102,11 +105,11 @@ def test_same_seed_same_frames_other_seed_other_noise(rod_reference, spec):
 def test_occluder_and_tip_out_are_in_the_truth(rod_reference, spec):
     occluded = truth_table(scene_camera(), spec, rod_reference, SceneParams(occluder_s=(0.1, 0.3)), 0.3)
     during = occluded[(occluded.t_s > 0.1) & (occluded.t_s < 0.3)]
-    assert not during.visible.all()
-    assert occluded[occluded.t_s < 0.1].visible.all()
+    assert not during.valid.all()
+    assert occluded[occluded.t_s < 0.1].valid.all()
     near = truth_table(scene_camera(distance_m=1.2), spec, rod_reference, SceneParams(), 0.3)
     last = near[near.frame == near.frame.max()].sort_values("station")
-    assert last.visible.iloc[0] and not last.visible.iloc[-1]
+    assert last.valid.iloc[0] and not last.valid.iloc[-1]
 
 
 def test_reference_too_short_is_an_error(rod_reference, spec):
@@ -135,8 +138,8 @@ def test_video_is_h264_without_b_frames_and_decodes_every_frame(tmp_path, rod_re
 
 def test_rendered_calibration_recovers_the_camera(tmp_path):
     camera = scene_camera()
-    runner.write_synthetic_calibration(camera, tmp_path / "cal", 12, seed=5)
-    outcome = runner.run_calibrate(tmp_path / "cal")
+    write_synthetic_calibration(camera, tmp_path / "cal", 12, seed=5)
+    outcome = run_calibrate(CalibrateJob(tmp_path / "cal"), Config())
     fitted = outcome.camera.camera_matrix
     assert fitted[0, 0] == pytest.approx(camera.camera_matrix[0, 0], rel=FOCAL_REL_TOL)
     assert fitted[1, 1] == pytest.approx(camera.camera_matrix[1, 1], rel=FOCAL_REL_TOL)

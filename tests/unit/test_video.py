@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline import runner
+from pipeline.jobs import frames as scheduling
 from pipeline.records import PlanarFrame, bgr_pixels
 from pipeline.video import FrameReader, _pixels, keyframe_indices, read_range, write_video
 
@@ -26,7 +26,7 @@ def clip(path, keyframe_interval: int):
     )
     frames = [np.roll(base, 4 * index, axis=1) for index in range(FRAMES)]
     write_video(path, frames, 120.0, keyframe_interval=keyframe_interval)
-    return [bgr_pixels(frame) for frame in FrameReader(path, pixel_format=runner.TRACKING_PIXELS)]
+    return [bgr_pixels(frame) for frame in FrameReader(path, pixel_format=scheduling.TRACKING_PIXELS)]
 
 
 def same_frames(got, expected) -> bool:
@@ -63,21 +63,21 @@ def test_a_strided_range_is_the_same_frames_as_a_sequential_read(sparse):
 
 def test_samples_seek_to_keyframes_when_every_target_has_one_near(dense):
     path, decoded = dense
-    samples = runner.sample_frames(path, 6, FRAMES)
+    samples = scheduling.sample_frames(path, 6, FRAMES)
     # Targets 0, 11.8, 23.6, 35.4, 47.2, 59: the keyframes within half a stride (5 frames).
     assert same_frames(samples, [decoded[index] for index in (0, 10, 25, 35, 45, 55)])
 
 
 def test_samples_come_from_one_pass_when_keyframes_are_sparse(sparse):
     path, decoded = sparse
-    samples = runner.sample_frames(path, 6, FRAMES)
+    samples = scheduling.sample_frames(path, 6, FRAMES)
     assert same_frames(samples, decoded[::10][:6])
 
 
 def test_worker_sampling_gives_the_sequential_samples(sparse):
     path, decoded = sparse
     stride = 10
-    parts = [runner._sample_range(path, start, stop, stride) for start, stop in [(0, 40), (40, FRAMES)]]
+    parts = [scheduling._sample_range(path, start, stop, stride) for start, stop in [(0, 40), (40, FRAMES)]]
     samples = [frame for _, frames in parts for frame in frames]
     assert same_frames(samples, decoded[::stride])
 
@@ -86,7 +86,7 @@ def test_worker_sampling_gives_the_sequential_samples(sparse):
     "keyframes", [None, [0, 250, 500, 750, 1000, 1250, 1500, 1750, 2000, 2250, 2500, 2750]]
 )
 def test_ranges_cover_every_frame_once_and_start_at_keyframes(keyframes):
-    ranges = runner._ranges(3000, 8, 32, keyframes)
+    ranges = scheduling.ranges(3000, 8, 32, keyframes)
     assert ranges[0][0] == 0 and ranges[-1][1] == 3000
     assert all(stop == start for (_, stop), (start, _) in pairwise(ranges))
     if keyframes:

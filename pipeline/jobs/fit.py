@@ -1,0 +1,126 @@
+"""``whip fit``: the tracks of a results folder -> fits/N{N}.json, the models' stations and sweep.csv."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import Executor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from pipeline import storage
+from pipeline.config import Config
+from pipeline.fit import sweep, window
+from pipeline.jobs.common import Progress, process_pool, read_json
+from pipeline.jobs.layout import ResultsDir
+from pipeline.records import FitResult, RecordError, StationTracks
+from pipeline.tables import TableError, station_table, station_tracks, sweep_table
+
+
+@dataclass(frozen=True)
+class FitJob:
+    """What ``whip fit`` was asked to do.
+
+    Attributes
+    ----------
+    results_dir : Path
+        A results folder with tracks.parquet.
+    orders : tuple of int, optional
+        Overrides ``[fit] orders``.
+    """
+
+    results_dir: Path
+    orders: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class FitOutcome:
+    """What ``whip fit`` wrote."""
+
+    results: tuple[FitResult, ...]
+    sweep_path: Path
+    failed: tuple[int, ...]
+
+
+def read_tracks(results: ResultsDir, length_m: float) -> StationTracks:
+    """The tracked stations of a results folder, or a clear error naming the file and the column."""
+    path = results.tracks
+    if not path.is_file():
+        raise storage.StorageError(f"{path}: no tracks here; run whip track (or whip process) first")
+    try:
+        return station_tracks(storage.read_table(path), length_m=length_m, source=str(path))
+    except TableError as error:
+        raise TableError(f"{error}; re-run whip track, or fix the table") from None
+
+
+def fit_outputs(results: ResultsDir, orders: tuple[int, ...]) -> list[Path]:
+    """The files :func:`run_fit` writes for ``orders``."""
+    per_order = [path for order in orders for path in (results.fit(order), results.model(order))]
+    return [results.fits_index, results.sweep, *per_order]
+
+
+def run_fit(
+    job: FitJob,
+    config: Config,
+    *,
+    executor_for: Callable[[int], Executor] | None = None,
+    progress: Progress | None = None,
+) -> FitOutcome:
+    """Fit every order to the tracks; write fits/N{N}.json, model tables, fits/index.json and sweep.csv.
+
+    ``executor_for(workers)`` gives the executor for a sweep of several orders
+    (default :func:`pipeline.jobs.common.process_pool`); a single order runs
+    here with its grid in ``execution.workers`` threads.
+    """
+    results_dir = ResultsDir(job.results_dir)
+    fit_params = config.fit if job.orders is None else replace(config.fit, orders=tuple(job.orders))
+    observations = read_tracks(results_dir, config.whip.length_m)
+    workers = config.execution.workers
+    arguments = (config.whip, observations, config.simulation, fit_params)
+    if len(fit_params.orders) > 1 and workers > 1:
+        with (executor_for or process_pool)(workers) as executor:
+            results = sweep(*arguments, executor=executor, progress=progress)
+    else:
+        results = sweep(*arguments, threads=workers, progress=progress)
+    window_obs = window(observations, fit_params.window_s)
+    for result in results:
+        storage.write_json(results_dir.fit(result.order), result.to_json())
+        model = StationTracks(
+            t_s=window_obs.t_s, station_s_m=window_obs.station_s_m, stations_m=result.model_stations_m
+        )
+        storage.write_table(
+            results_dir.model(result.order), station_table(model, constants={"order": result.order})
+        )
+    storage.write_table(results_dir.sweep, sweep_table(results))
+    # Which fits belong to this run: a report never mixes in older fits of other orders.
+    storage.write_json(
+        results_dir.fits_index,
+        {
+            "orders": [r.order for r in results],
+            "fit": asdict(fit_params),
+            "simulation": asdict(config.simulation),
+        },
+    )
+    failed = tuple(r.order for r in results if not r.success)
+    return FitOutcome(tuple(results), results_dir.sweep, failed)
+
+
+def load_fits(results: ResultsDir, length_m: float) -> tuple[list[FitResult], dict[int, StationTracks]]:
+    """The latest fit run's fits and model stations (the orders fits/index.json lists)."""
+    fits: list[FitResult] = []
+    models: dict[int, StationTracks] = {}
+    if not results.fits_index.is_file():
+        return fits, models
+    for order in read_json(results.fits_index, "re-run whip fit")["orders"]:
+        path = results.fit(order)
+        try:
+            fit = FitResult.from_json(read_json(path, "re-run whip fit"), source=str(path))
+        except RecordError as error:
+            raise storage.StorageError(str(error)) from None
+        model_path = results.model(order)
+        if not model_path.is_file():
+            raise storage.StorageError(f"{model_path}: missing; re-run whip fit")
+        models[int(order)] = station_tracks(
+            storage.read_table(model_path), length_m=length_m, source=str(model_path)
+        )
+        fits.append(fit)
+    return fits, models

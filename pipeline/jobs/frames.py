@@ -1,0 +1,219 @@
+"""Frame scheduling for tracking: sampling the background, splitting a video into ranges for workers.
+
+Tracking keeps 4:2:0 frames in their planes and converts only the window it
+searches; the background samples are read the same way, so both go through
+the same colour conversion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from concurrent.futures import Executor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.camera import Anchor, CameraModel
+from pipeline.config import ExecutionParams, TrackParams, WhipSpec
+from pipeline.jobs.common import Progress
+from pipeline.records import PlanarFrame, bgr_pixels
+from pipeline.track import FrameTrack, TrackContext, prepare, track_chunk
+from pipeline.video import FrameReader, VideoError, keyframe_indices, read_range
+
+TRACKING_PIXELS = "planar"
+
+
+def _read_samples(path: Path, start: int, stop: int, stride: int, *, threads: int = 0) -> list[np.ndarray]:
+    """Frames start, start + stride, ... below stop as BGR arrays, each converted as it is read.
+
+    Converted one by one, the planes of no more than one frame are held beside the arrays.
+    """
+    frames = read_range(path, start, stop, stride=stride, threads=threads, pixel_format=TRACKING_PIXELS)
+    return [bgr_pixels(frame) for frame in frames]
+
+
+def keyframes_or_none(video: Path) -> list[int] | None:
+    """The video's keyframe indices, or None when its packets carry no timestamps."""
+    try:
+        return keyframe_indices(video)
+    except VideoError:
+        return None
+
+
+def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
+    """About ``count`` frames (BGR arrays) spread evenly through the video, in this process.
+
+    Every stride-th frame of one sequential pass (only those are converted),
+    unless the keyframes are dense enough to seek to instead
+    (:func:`seek_samples`).
+    """
+    samples = seek_samples(path, count, frame_count, keyframes_or_none(path))
+    if samples is not None:
+        return samples
+    if frame_count is None:
+        frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
+    stride = max(1, frame_count // count)
+    try:
+        samples = _read_samples(path, 0, frame_count, stride)[:count]
+        if len(samples) == min(count, len(range(0, frame_count, stride))):
+            return samples
+    except VideoError:
+        pass  # no timestamps or missing frames: count frames as they decode
+    reader = FrameReader(path, pixel_format=TRACKING_PIXELS)
+    return [bgr_pixels(frame) for index, frame in enumerate(reader) if index % stride == 0][:count]
+
+
+def seek_samples(
+    path: Path, count: int, frame_count: int | None, keyframes: list[int] | None
+) -> list[np.ndarray] | None:
+    """The samples by seeking, when every evenly spaced target has a keyframe within half a stride.
+
+    A keyframe decodes on its own, so then sampling costs ``count`` frames
+    (all-intra footage, or keyframes at least every stride) with the same
+    spread as a sequential pass; otherwise None.
+    """
+    if not frame_count or frame_count < 2 * count or not keyframes:
+        return None
+    keys = np.asarray(keyframes)
+    targets = np.linspace(0, frame_count - 1, count)
+    nearest = keys[np.abs(keys[None, :] - targets[:, None]).argmin(axis=1)]
+    if np.abs(nearest - targets).max() > 0.5 * frame_count / count:
+        return None
+    try:
+        samples = [_read_samples(path, int(index), int(index) + 1, 1) for index in np.unique(nearest)]
+    except VideoError:
+        return None  # no timestamps
+    if not all(samples):
+        return None  # a frame missing where it was expected
+    return [frame for (frame,) in samples]
+
+
+def _reporting(
+    frames: Iterable[np.ndarray | PlanarFrame], every: int, total: int | None, progress: Progress | None
+) -> Iterator[np.ndarray | PlanarFrame]:
+    """The frames, calling ``progress(count, total)`` after every ``every`` of them."""
+    for count, frame in enumerate(frames, start=1):
+        yield frame
+        if progress is not None and count % every == 0:
+            progress(count, total)
+
+
+def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int, list[np.ndarray]]:
+    """In a worker: every stride-th frame (by global index) of frames start .. stop - 1."""
+    first = -(-start // stride) * stride
+    frames = _read_samples(video, first, stop, stride, threads=1) if first < stop else []
+    expected = len(range(first, stop, stride))
+    if len(frames) != expected:
+        raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
+    return start, frames
+
+
+def _track_range(video: Path, start: int, stop: int, context: TrackContext, params: TrackParams) -> list:
+    """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
+    return track_chunk(
+        read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS), context, params
+    )
+
+
+def ranges(count: int, parts: int, minimum: int, keyframes: list[int] | None = None) -> list[tuple[int, int]]:
+    """Contiguous ranges covering frames 0 .. count - 1, about ``count / parts`` long.
+
+    With ``keyframes``, each range starts at the keyframe nearest its even
+    split point, so a worker's seek lands on its first frame instead of
+    decoding up to a keyframe interval of frames that another worker tracks.
+    """
+    size = max(minimum, -(-count // parts))
+    starts = list(range(0, count, size))
+    if keyframes:
+        keys = np.asarray([k for k in keyframes if 0 < k < count])
+        if keys.size:
+            snapped = {int(keys[np.abs(keys - start).argmin()]) for start in starts[1:]}
+            starts = [0, *sorted(k for k in snapped if k >= minimum and count - k >= minimum)]
+    stops = [*starts[1:], count]
+    return list(zip(starts, stops, strict=True))
+
+
+@dataclass(frozen=True)
+class TrackedFrames:
+    """What :func:`track_video` found: the context, every frame's track and how decoding went."""
+
+    context: TrackContext
+    frames: list[FrameTrack]
+    decoded: int
+    stopped_by: str | None
+
+
+def splits(execution: ExecutionParams, total: int | None) -> bool:
+    """Whether a video of ``total`` frames is worth splitting between ``execution.workers`` processes."""
+    return bool(
+        execution.workers > 1 and total and total >= execution.workers * execution.min_frames_per_worker
+    )
+
+
+def track_video(
+    video: Path,
+    camera: CameraModel,
+    anchor: Anchor | None,
+    spec: WhipSpec,
+    params: TrackParams,
+    execution: ExecutionParams,
+    *,
+    total: int | None,
+    executor: Executor | None = None,
+    progress: Progress | None = None,
+) -> TrackedFrames:
+    """Sample the background, prepare the context and track every frame of ``video``.
+
+    With an ``executor`` and a declared frame count, its workers do both
+    passes: each decodes its own contiguous ranges (starting at keyframes),
+    first keeping every stride-th frame for the background, then tracking;
+    no frames cross between processes but the samples, and memory stays flat.
+    Otherwise, or if the video cannot be split (no timestamps, a varying
+    frame rate, a truncated file), everything runs in this process, frame by frame.
+    """
+    if executor is not None and total:
+        try:
+            return _track_with(executor, video, camera, anchor, spec, params, execution, total, progress)
+        except VideoError:
+            pass  # fall back to one process, which reads what decodes and says so
+    samples = sample_frames(video, params.segment.background_frames, total)
+    context = prepare(camera, spec, samples, params, anchor=anchor)
+    reader = FrameReader(video, pixel_format=TRACKING_PIXELS)
+    # Frames stream through one at a time: holding even a few dozen lets glibc's heap grow for good.
+    done = track_chunk(_reporting(reader, execution.chunk_frames, total, progress), context, params)
+    return TrackedFrames(context, done, reader.decoded, reader.stopped_by)
+
+
+def _track_with(
+    executor: Executor,
+    video: Path,
+    camera: CameraModel,
+    anchor: Anchor | None,
+    spec: WhipSpec,
+    params: TrackParams,
+    execution: ExecutionParams,
+    total: int,
+    progress: Progress | None,
+) -> TrackedFrames:
+    keyframes = keyframes_or_none(video)
+    count = params.segment.background_frames
+    samples = seek_samples(video, count, total, keyframes)
+    if samples is None:
+        stride = max(1, total // count)
+        halves = ranges(total, execution.workers, stride, keyframes)
+        parts = [executor.submit(_sample_range, video, start, stop, stride) for start, stop in halves]
+        samples = [frame for part in parts for frame in part.result()[1]][:count]
+    context = prepare(camera, spec, samples, params, anchor=anchor)
+    del samples
+    pieces = ranges(total, 8 * execution.workers, execution.chunk_frames, keyframes)
+    futures = [executor.submit(_track_range, video, start, stop, context, params) for start, stop in pieces]
+    done: list[FrameTrack] = []
+    for future, (start, stop) in zip(futures, pieces, strict=True):
+        result = future.result()
+        if len(result) != stop - start:
+            raise VideoError(f"{video}: range {start}-{stop} gave {len(result)} frames")
+        done.extend(result)
+        if progress is not None:
+            progress(len(done), total)
+    return TrackedFrames(context, done, len(done), None)

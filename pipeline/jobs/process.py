@@ -1,0 +1,166 @@
+"""``whip process``: calibrate -> track -> fit -> report -> recording, each stage cached."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from pipeline import storage
+from pipeline.camera import CameraError, CameraModel
+from pipeline.config import Config
+from pipeline.jobs.cache import StageCache, content_key
+from pipeline.jobs.calibrate import CalibrateJob, calibration_hashes, load_camera, run_calibrate
+from pipeline.jobs.common import Progress, manifest, read_json
+from pipeline.jobs.fit import FitJob, fit_outputs, load_fits, run_fit
+from pipeline.jobs.layout import RESULTS_ROOT, SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir
+from pipeline.jobs.report import ReportJob, report_outputs, run_report
+from pipeline.jobs.track import TrackJob, resolve_camera, run_track, track_outputs
+from pipeline.records import FitResult
+from pipeline.video import probe_video
+
+
+@dataclass(frozen=True)
+class ProcessJob:
+    """What ``whip process`` was asked to do.
+
+    Attributes
+    ----------
+    video : Path or None
+        None: the bundled sample.
+    calibration : Path or None
+        A calibration folder or camera.json (None only with the sample).
+    orders : tuple of int, optional
+        Overrides ``[fit] orders``.
+    out : Path
+        The results root; results go to ``out/<video stem>``.
+    recording : bool
+        Also write the rerun recording.
+    config_file : Path or None
+        The whip.toml the config came from, hashed into the manifest (never re-read).
+    """
+
+    video: Path | None = None
+    calibration: Path | None = None
+    orders: tuple[int, ...] | None = None
+    out: Path = RESULTS_ROOT
+    recording: bool = True
+    config_file: Path | None = None
+
+
+@dataclass(frozen=True)
+class ProcessOutcome:
+    """What ``whip process`` did and wrote."""
+
+    results_dir: Path
+    fits: tuple[FitResult, ...]
+    report: Path
+    recording: Path | None
+    manifest: Path
+    cache_hits: dict[str, bool]
+    warnings: tuple[str, ...]
+    failed_orders: tuple[int, ...]
+
+
+def _default_calibration(video: Path | None) -> Path:
+    if video is None:
+        return SAMPLE_CALIBRATION
+    raise CameraError("--calibration: give the calibration folder (or camera.json) for this video")
+
+
+def _calibrate_stage(
+    calibration: Path, results: ResultsDir, cache: StageCache, config: Config
+) -> tuple[CameraModel, str, dict[str, str]]:
+    """The camera: calibrated from a folder of views (cached), or read from a camera.json."""
+    calibration = Path(calibration)
+    folder = CalibrationFolder(calibration)
+    if calibration.is_dir() and folder.views_dir.is_dir():
+        files = calibration_hashes(calibration)
+        key = content_key("calibrate", files, config.results_key_parts()["calibrate"])
+        cache.stage(
+            "calibrate",
+            key,
+            [results.calibration],
+            lambda: run_calibrate(CalibrateJob(calibration, out=results.calibration), config),
+        )
+        inputs = {str(calibration / name): digest for name, digest in files.items()}
+        return load_camera(results.calibration), key, inputs
+    camera, source = resolve_camera(calibration, results, config)
+    cache.hits["calibrate"] = True  # nothing to compute: a camera model was given
+    digest = storage.file_sha256(Path(source))
+    key = content_key("camera", digest)
+    cache.keys["calibrate"] = key
+    return camera, key, {source: digest}
+
+
+def run_process(
+    job: ProcessJob, config: Config, *, progress_for: Callable[[str], Progress | None] | None = None
+) -> ProcessOutcome:
+    """Calibrate -> track -> fit -> report -> recording, each stage cached by its inputs' hashes."""
+    started = time.perf_counter()
+    video = Path(job.video) if job.video is not None else SAMPLE_VIDEO
+    calibration = Path(job.calibration) if job.calibration is not None else _default_calibration(job.video)
+    if job.orders is not None:
+        config = replace(config, fit=replace(config.fit, orders=tuple(job.orders)))
+    probe_video(video)  # fail early on a missing or unreadable video
+    results = ResultsDir.for_video(video, job.out)
+    cache = StageCache(results)
+    warnings: list[str] = []
+    progress_for = progress_for or (lambda stage: None)
+    inputs = {str(video): storage.file_sha256(video)}
+    if job.config_file is not None:
+        inputs[str(job.config_file)] = storage.file_sha256(job.config_file)
+    parts = config.results_key_parts()
+
+    camera, camera_key, camera_inputs = _calibrate_stage(calibration, results, cache, config)
+    inputs.update(camera_inputs)
+
+    track_key = content_key("track", inputs[str(video)], camera_key, parts["track"], parts["whip"])
+
+    def track() -> None:
+        outcome = run_track(
+            TrackJob(video, calibration, results.root, camera), config, progress=progress_for("track")
+        )
+        warnings.extend(outcome.warnings)
+
+    if cache.stage("track", track_key, track_outputs(results), track):
+        warnings.extend(read_json(results.track_info, "re-run whip process").get("warnings", []))
+
+    fit_key = content_key("fit", track_key, parts["fit"], parts["simulation"], parts["whip"])
+    cache.stage(
+        "fit",
+        fit_key,
+        fit_outputs(results, config.fit.orders),
+        lambda: run_fit(FitJob(results.root), config, progress=progress_for("fit")),
+    )
+
+    report_key = content_key("report", fit_key, job.recording)
+    cache.stage(
+        "report",
+        report_key,
+        report_outputs(results, job.recording),
+        lambda: run_report(ReportJob(results.root, recording=job.recording), config),
+    )
+
+    fits, _ = load_fits(results, config.whip.length_m)
+    timings = {**cache.timings_s, "total_s": time.perf_counter() - started}
+    extra = {
+        "job": "process",
+        "video": str(video),
+        "calibration": str(calibration),
+        "cache_hits": cache.hits,
+        "stage_keys": cache.keys,
+        "warnings": warnings,
+    }
+    storage.write_json(results.manifest, manifest(config, inputs=inputs, timings_s=timings, extra=extra))
+    return ProcessOutcome(
+        results_dir=results.root,
+        fits=tuple(fits),
+        report=results.report_html,
+        recording=results.recording if job.recording else None,
+        manifest=results.manifest,
+        cache_hits=dict(cache.hits),
+        warnings=tuple(warnings),
+        failed_orders=tuple(f.order for f in fits if not f.success),
+    )

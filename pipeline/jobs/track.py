@@ -1,0 +1,126 @@
+"""``whip track``: a video -> the stations of every frame (tracks.parquet), the anchor and track.json."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from pipeline import __version__, storage
+from pipeline.camera import CameraError, CameraModel, anchor_to_json, board_anchor, camera_to_json
+from pipeline.config import Config
+from pipeline.jobs.calibrate import CalibrateJob, load_camera, run_calibrate
+from pipeline.jobs.common import Progress, log, process_pool
+from pipeline.jobs.frames import splits, track_video
+from pipeline.jobs.layout import CalibrationFolder, ResultsDir
+from pipeline.tables import station_table
+from pipeline.track import Tracks, finish, quality_counts, summary
+from pipeline.video import probe_video
+
+
+@dataclass(frozen=True)
+class TrackJob:
+    """What ``whip track`` was asked to do.
+
+    Attributes
+    ----------
+    video : Path
+    calibration : Path
+        A calibration folder (with camera.json, or board.toml + views/) or a camera.json.
+    results_dir : Path or None
+        Where to write (default ``results/<video stem>``).
+    camera : CameraModel or None
+        An already calibrated camera, which takes precedence over ``calibration``.
+    """
+
+    video: Path
+    calibration: Path
+    results_dir: Path | None = None
+    camera: CameraModel | None = None
+
+
+@dataclass(frozen=True)
+class TrackOutcome:
+    """What ``whip track`` wrote and found."""
+
+    tracks_path: Path
+    summary: dict
+    tracks: Tracks
+    warnings: tuple[str, ...]
+
+
+def resolve_camera(calibration: Path, results: ResultsDir, config: Config) -> tuple[CameraModel, str]:
+    """The camera from camera.json, or by calibrating a folder that has none.
+
+    Returns the model and where it came from (a path, for the manifest).
+    """
+    calibration = Path(calibration)
+    folder = CalibrationFolder(calibration)
+    if calibration.is_file():
+        return load_camera(calibration), str(calibration)
+    if calibration.is_dir() and folder.camera.is_file():
+        return load_camera(folder.camera), str(folder.camera)
+    if calibration.is_dir():
+        outcome = run_calibrate(CalibrateJob(calibration, out=results.calibration), config)
+        return outcome.camera, str(calibration)
+    raise CameraError(
+        f"{calibration}: no such calibration; give a calibration folder (board.toml, views/, plane.png) "
+        "or a camera.json"
+    )
+
+
+def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None) -> TrackOutcome:
+    """Track the whip in the video; write tracks.parquet/.csv, camera.json, anchor.json and track.json."""
+    started = time.perf_counter()
+    video = Path(job.video)
+    info = probe_video(video)
+    results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
+    if job.camera is None:
+        camera, camera_source = resolve_camera(job.calibration, results, config)
+    else:
+        camera, camera_source = job.camera, str(job.calibration)
+    camera.require_plane()
+    execution = config.execution
+    split = splits(execution, info.frame_count)
+    log.debug("tracking %s: %s", video, f"{execution.workers} workers" if split else "one process")
+    arguments = (video, camera, board_anchor(camera), config.whip, config.track, execution)
+    if split:
+        with process_pool(execution.workers) as pool:
+            tracked = track_video(*arguments, total=info.frame_count, executor=pool, progress=progress)
+    else:
+        tracked = track_video(*arguments, total=info.frame_count, progress=progress)
+    warnings = []
+    declared = info.frame_count
+    if tracked.stopped_by is not None or (declared and tracked.decoded < declared):
+        why = tracked.stopped_by or f"the file declares {declared}; it may be truncated"
+        warnings.append(
+            f"{video}: decoding stopped after {tracked.decoded} frames ({why}); "
+            f"tracked the {tracked.decoded} frames that decode"
+        )
+    tracks = finish(tracked.frames, tracked.context, info.fps)
+    numbers = summary(tracks, config.whip)
+    table = station_table(tracks.stations)
+    storage.write_table(results.tracks, table)
+    storage.write_table(results.tracks_csv, table)
+    storage.write_json(results.camera, camera_to_json(camera))
+    storage.write_json(results.anchor, anchor_to_json(tracks.anchor, camera))
+    document = {
+        "video": {"path": str(video), "sha256": storage.file_sha256(video), **asdict(info)},
+        "camera_source": camera_source,
+        "summary": numbers,
+        "release": asdict(tracks.release),
+        "quality_counts": quality_counts(tracks),
+        "decoded_frames": tracked.decoded,
+        "warnings": warnings,
+        "params": asdict(config.track),
+        "execution": asdict(execution),
+        "wall_s": time.perf_counter() - started,
+        "version": __version__,
+    }
+    storage.write_json(results.track_info, document)
+    return TrackOutcome(results.tracks, numbers, tracks, tuple(warnings))
+
+
+def track_outputs(results: ResultsDir) -> list[Path]:
+    """The files :func:`run_track` writes."""
+    return [results.tracks, results.tracks_csv, results.camera, results.anchor, results.track_info]
