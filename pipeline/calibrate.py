@@ -140,7 +140,7 @@ def calibrate_camera(
         per_view[name] = float(np.sqrt(np.mean(np.sum((projected - img) ** 2, axis=-1))))
     warnings = []
     if rms > params.rms_warning_px:
-        worst = sorted(per_view, key=per_view.get, reverse=True)[:3]
+        worst = sorted(per_view, key=lambda name: per_view[name], reverse=True)[:3]
         warnings.append(
             f"reprojection RMS {rms:.2f} px is above {params.rms_warning_px:g} px; worst views: "
             + ", ".join(f"{n} ({per_view[n]:.2f} px)" for n in worst)

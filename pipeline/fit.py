@@ -169,7 +169,9 @@ def evaluate_grid(
     try:
         mapped = problem.positions.map(values.size, "thread", max(1, min(threads, values.size)))
         flat = np.asarray(mapped(z))
-        columns = [flat[:, i * n_times : (i + 1) * n_times] for i in range(values.size)]
+        columns: list[np.ndarray | None] = [
+            flat[:, i * n_times : (i + 1) * n_times] for i in range(values.size)
+        ]
     except RuntimeError:
         columns = [_positions_or_none(problem, z[:, i]) for i in range(values.size)]
     return tuple(

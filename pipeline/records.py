@@ -100,7 +100,8 @@ class StationTracks:
     t_s: np.ndarray
     station_s_m: np.ndarray
     stations_m: np.ndarray
-    valid: np.ndarray | None = None
+    # None asks for the default (every finite station); __post_init__ always stores an array.
+    valid: np.ndarray = None  # type: ignore[assignment]
     frame: np.ndarray | None = None
     stations_px: np.ndarray | None = None
     quality: np.ndarray | None = None
@@ -176,7 +177,8 @@ class StationTracks:
 
     def observations(self) -> StationTracks:
         """Only what counts as observed: invalid stations set to NaN (frames and pixels kept)."""
-        return replace(self, stations_m=self.observed_m, valid=None)
+        observed = self.observed_m
+        return replace(self, stations_m=observed, valid=np.all(np.isfinite(observed), axis=2))
 
 
 def frozen_flags(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:

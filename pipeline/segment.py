@@ -241,7 +241,7 @@ def _opened(foreground: np.ndarray, diameter: int) -> np.ndarray:
         return eroded
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
     opened = cv2.dilate(eroded, kernel)
-    return cv2.bitwise_and(cv2.dilate(opened, np.ones((5, 5), np.uint8)), 1)
+    return (cv2.dilate(opened, np.ones((5, 5), np.uint8)) > 0).astype(np.uint8)
 
 
 def _pivot_component(
@@ -284,7 +284,7 @@ def _pivot_component(
             candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
         seeds = seeds[fill[seeds[:, 1] + 1, seeds[:, 0] + 1] == 0]  # the seeds no component holds yet
-        box = cv2.compare(fill[top + 1 : top + h + 1, left + 1 : left + w + 1], label, cv2.CMP_EQ)
+        box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).astype(np.uint8)
         if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
             continue
         if best is None or area > best[0]:

@@ -97,12 +97,12 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
     distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
-    path = []
+    nodes: list[int] = []
     while node >= 0:
-        path.append(node)
+        nodes.append(node)
         node = int(predecessors[node])
-    path.reverse()
-    return np.column_stack([columns[path], rows[path]]).astype(np.float64)
+    nodes.reverse()
+    return np.column_stack([columns[nodes], rows[nodes]]).astype(np.float64)
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:

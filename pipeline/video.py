@@ -17,7 +17,7 @@ import av
 import numpy as np
 
 from pipeline.errors import PipelineError
-from pipeline.records import PlanarFrame
+from pipeline.records import PlanarFrame, bgr_pixels
 
 # rerun's browser decoder plays H.264 only without B-frames.
 H264_OPTIONS = {"bf": "0", "preset": "medium"}
@@ -35,7 +35,7 @@ def _pixels(frame: av.VideoFrame, pixel_format: str) -> np.ndarray | PlanarFrame
     if frame.format.name != "yuv420p" or full_range or frame.width % 2 or frame.height % 2:
         return frame.to_ndarray(format="bgr24")
     luma, blue, red = (
-        np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
+        np.frombuffer(memoryview(plane), np.uint8).reshape(plane.height, plane.line_size)[:, : plane.width]
         for plane in frame.planes
     )
     return PlanarFrame(luma, blue, red)
@@ -66,6 +66,14 @@ class VideoInfo:
     codec: str
 
 
+def _frame_rate(stream: av.video.stream.VideoStream, path: Path) -> Fraction:
+    """The stream's average frame rate (or FFmpeg's guess), frames per second."""
+    rate = stream.average_rate or stream.guessed_rate or stream.base_rate
+    if not rate:
+        raise VideoError(f"{path}: the video does not declare a frame rate; re-encode it with one")
+    return Fraction(rate)
+
+
 def _open(path: Path) -> av.container.InputContainer:
     if not path.is_file():
         raise VideoError(f"{path}: no such video file; check the path")
@@ -86,13 +94,10 @@ def probe_video(path: Path) -> VideoInfo:
     container = _open(path)
     try:
         stream = container.streams.video[0]
-        rate = stream.average_rate or stream.guessed_rate or stream.base_rate
-        if not rate:
-            raise VideoError(f"{path}: the video does not declare a frame rate; re-encode it with one")
         return VideoInfo(
             width=stream.codec_context.width,
             height=stream.codec_context.height,
-            fps=float(rate),
+            fps=float(_frame_rate(stream, path)),
             frame_count=int(stream.frames) or None,
             codec=stream.codec_context.name,
         )
@@ -122,7 +127,7 @@ class FrameReader:
         self.decoded = 0
         self.stopped_by: str | None = None
 
-    def __iter__(self) -> Iterator[np.ndarray]:
+    def __iter__(self) -> Iterator[np.ndarray | PlanarFrame]:
         container = _open(self.path)
         try:
             stream = container.streams.video[0]
@@ -153,14 +158,15 @@ def keyframe_indices(path: Path) -> list[int]:
     container = _open(Path(path))
     try:
         stream = container.streams.video[0]
-        fps = float(stream.average_rate or stream.guessed_rate)
+        fps = float(_frame_rate(stream, path))
+        time_base = Fraction(stream.time_base or 1)
         first_pts = stream.start_time or 0
         indices = []
         for packet in container.demux(stream):
             if packet.is_keyframe:
                 if packet.pts is None:
                     raise VideoError(f"{path}: packets without timestamps; cannot seek")
-                indices.append(round(float((packet.pts - first_pts) * stream.time_base) * fps))
+                indices.append(round(float((packet.pts - first_pts) * time_base) * fps))
         return sorted(indices)
     except av.error.FFmpegError as error:
         raise VideoError(f"{path}: reading packets failed ({error})") from None
@@ -170,7 +176,7 @@ def keyframe_indices(path: Path) -> list[int]:
 
 def read_range(
     path: Path, start: int, stop: int, *, pixel_format: str = "bgr24", stride: int = 1, threads: int = 0
-) -> Iterator[np.ndarray]:
+) -> Iterator[np.ndarray | PlanarFrame]:
     """Frames ``start``, ``start + stride``, ... below ``stop`` of a constant-frame-rate video.
 
     Seeks to the keyframe before ``start`` first, decodes every frame from
@@ -190,15 +196,16 @@ def read_range(
         stream = container.streams.video[0]
         if threads:
             stream.codec_context.thread_count = threads
-        fps = float(stream.average_rate or stream.guessed_rate)
+        fps = float(_frame_rate(stream, path))
+        time_base = Fraction(stream.time_base or 1)
         first_pts = stream.start_time or 0
         if start > 0:
-            container.seek(first_pts + int(start / fps / stream.time_base), stream=stream, backward=True)
+            container.seek(first_pts + int(start / fps / time_base), stream=stream, backward=True)
         expected = start
         for frame in container.decode(stream):
             if frame.pts is None:
                 raise VideoError(f"{path}: frames without timestamps; cannot split the video for workers")
-            index = round(float((frame.pts - first_pts) * stream.time_base) * fps)
+            index = round(float((frame.pts - first_pts) * time_base) * fps)
             if index < start:
                 continue
             if index >= stop:
@@ -217,9 +224,14 @@ def read_range(
 
 
 def write_video(
-    path: Path, frames: Iterable[np.ndarray], fps: float, *, crf: int = 20, keyframe_interval: int = 250
+    path: Path,
+    frames: Iterable[np.ndarray | PlanarFrame],
+    fps: float,
+    *,
+    crf: int = 20,
+    keyframe_interval: int = 250,
 ) -> int:
-    """Encode BGR frames (H, W, 3) uint8 as H.264 yuv420p without B-frames.
+    """Encode frames (BGR (H, W, 3) uint8, or PlanarFrames) as H.264 yuv420p without B-frames.
 
     A keyframe comes at least every ``keyframe_interval`` frames (libx264's
     default 250). Writes to ``path`` directly; callers wanting atomicity pass
@@ -232,7 +244,8 @@ def write_video(
         stream.pix_fmt = "yuv420p"
         stream.options = {**H264_OPTIONS, "crf": str(crf), "g": str(keyframe_interval)}
         count = 0
-        for image in frames:
+        for frame_or_planes in frames:
+            image = bgr_pixels(frame_or_planes)
             if count == 0:
                 stream.height, stream.width = image.shape[:2]
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="bgr24")

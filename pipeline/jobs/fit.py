@@ -9,7 +9,7 @@ from pathlib import Path
 
 from pipeline import storage
 from pipeline.config import Config
-from pipeline.fit import sweep, window
+from pipeline.fit import FitError, sweep, window
 from pipeline.jobs.common import Progress, process_pool, read_json
 from pipeline.jobs.layout import ResultsDir
 from pipeline.records import FitResult, RecordError, StationTracks
@@ -84,6 +84,8 @@ def run_fit(
     window_obs = window(observations, fit_params.window_s)
     for result in results:
         storage.write_json(results_dir.fit(result.order), result.to_json())
+        if result.model_stations_m is None:
+            raise FitError(f"{result.order}R: the fit returned no model stations")
         model = StationTracks(
             t_s=window_obs.t_s, station_s_m=window_obs.station_s_m, stations_m=result.model_stations_m
         )
