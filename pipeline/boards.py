@@ -20,8 +20,9 @@ from typing import ClassVar
 import cv2
 import numpy as np
 
-from pipeline.config import CalibrationParams, ConfigError, check_options, option, record_from_mapping
+from pipeline.config import CalibrationParams
 from pipeline.errors import PipelineError
+from pipeline.options import ConfigError, check_options, option, record_from_mapping
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 0.1)
 

@@ -21,6 +21,7 @@ LAYERS = {
     "": -1,
     "errors": 0,
     "records": 1,
+    "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
     "boards": 3,  # the board pattern registry and board.toml
