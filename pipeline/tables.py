@@ -236,7 +236,7 @@ def _of_kind(values: pd.Series, kind: str) -> bool:
         )
     if kind == "bool":
         return pd.api.types.is_bool_dtype(values)
-    return pd.api.types.is_object_dtype(values) or pd.api.types.is_string_dtype(values)
+    return bool(values.map(lambda value: isinstance(value, str)).all())
 
 
 def _arc_lengths(table: pd.DataFrame, n_stations: int, length_m: float | None, source: str) -> np.ndarray:

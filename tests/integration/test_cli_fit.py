@@ -81,3 +81,28 @@ def test_solver_failure_is_flagged_and_exits_non_zero(results_dir, tmp_path, cap
     assert main(["fit", str(results_dir), "--orders", "4", "--config", str(config)]) == 1
     assert "did not converge" in capsys.readouterr().err
     assert json.loads((results_dir / "fits" / "N4.json").read_text())["success"] is False
+
+
+@pytest.mark.parametrize("column", ["t_s", "station", "x_m", "y_m"])
+def test_a_tracks_table_without_a_required_column_is_one_line_naming_it(results_dir, column, capsys):
+    path = results_dir / "tracks.parquet"
+    storage.write_table(path, pd.read_parquet(path).drop(columns=column))
+    assert main(["fit", str(results_dir), "--orders", "4"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("whip: error:") and f"column '{column}' is missing" in err
+    assert not (results_dir / "fits").exists()
+
+
+def test_a_minimal_tracks_table_fits(results_dir, capsys):
+    """frame, t_s, station, x_m, y_m are enough: arc lengths from L, every finite station valid."""
+    path = results_dir / "tracks.parquet"
+    storage.write_table(path, pd.read_parquet(path)[["frame", "t_s", "station", "x_m", "y_m"]])
+    assert main(["fit", str(results_dir), "--orders", "4"]) == 0
+    fit4 = json.loads((results_dir / "fits" / "N4.json").read_text())
+    assert fit4["k_theta"] == pytest.approx(K_TRUE, rel=1e-3) and fit4["success"]
+
+
+def test_repeated_orders_are_fitted_once(results_dir, capsys):
+    assert main(["fit", str(results_dir), "--orders", "4,1,4"]) == 0
+    assert list(pd.read_csv(results_dir / "sweep.csv").order) == [1, 4]
+    assert json.loads((results_dir / "fits" / "index.json").read_text())["orders"] == [4, 1]

@@ -17,6 +17,7 @@ from pipeline.jobs.common import load_config
 from pipeline.jobs.fit import FitJob, run_fit
 from pipeline.jobs.report import ReportJob, run_report
 from pipeline.jobs.track import TrackJob, run_track
+from pipeline.tables import SWEEP_COLUMNS
 
 REPO = Path(__file__).resolve().parents[2]
 FIGURE_MIN_BYTES = 10_000
@@ -85,6 +86,19 @@ def test_regenerating_gives_the_same_tables(results, tmp_path):
     assert (copy / "errors.csv").read_bytes() == (out / "errors.csv").read_bytes()
     assert (copy / "sweep.csv").read_bytes() == (out / "sweep.csv").read_bytes()
     assert (copy / "report.md").read_bytes() == (out / "report.md").read_bytes()
+
+
+def test_sweep_csv_has_one_layout_whichever_command_wrote_it_last(results, tmp_path):
+    out, _ = results
+    copy = tmp_path / "layout"
+    shutil.copytree(out, copy)
+    config = str(out.parent / "fast.toml")
+    assert main(["fit", str(copy), "--orders", "1,4", "--config", config]) == 0
+    after_fit = pd.read_csv(copy / "sweep.csv")
+    assert main(["report", str(copy), "--config", config]) == 0
+    after_report = pd.read_csv(copy / "sweep.csv")
+    assert list(after_fit.columns) == [c.name for c in SWEEP_COLUMNS] == list(after_report.columns)
+    pd.testing.assert_frame_equal(after_fit, after_report)
 
 
 def test_recording_holds_the_video_and_the_tracks(results):
