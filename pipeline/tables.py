@@ -73,7 +73,7 @@ SWEEP_COLUMNS: tuple[Column, ...] = (
     Column("k_n_m_per_rad", "float", "N m/rad", True, "joint stiffness K at the fitted K_theta (Eq. 3)"),
     Column("damping_scale", "float", "", True, "damping multiplier (1 unless fitted)"),
     Column("release_offset_s", "float", "s", True, "fitted release-time shift (0 unless fitted)"),
-    Column("objective", "float", "", True, "least-squares objective 1/(2n) sum |d|^2 / L^2"),
+    Column("objective", "float", "", True, "least-squares objective: half the mean squared station distance / L^2"),
     Column("sum_of_squares", "float", "%^2", True, "Tab. 2: sum of squared average errors at 0.1..0.9 s"),
     Column("average_error_percent", "float", "% of L", True, "time mean of the average station error"),
     Column("maximum_error_percent", "float", "% of L", True, "largest station error"),

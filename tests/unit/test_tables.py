@@ -141,3 +141,13 @@ def test_the_sweep_table_has_its_one_layout_sorted_by_order():
     assert list(table.order) == [1, 4, 9]
     assert table.k_n_m_per_rad.tolist() == [1e-3] * 3 and table.rms_m.tolist() == [0.002] * 3
     assert list(sweep_table([]).columns) == [c.name for c in SWEEP_COLUMNS]
+
+
+def test_the_readme_shows_both_schemas_as_the_code_has_them():
+    from pathlib import Path
+
+    from pipeline.tables import schema_markdown
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    assert schema_markdown(STATION_COLUMNS) in readme
+    assert schema_markdown(SWEEP_COLUMNS) in readme
