@@ -1,20 +1,28 @@
-"""The ``whip`` command line: argument parsing, logging, exit codes; nothing else."""
+"""The ``whip`` command line: argument parsing, progress, exit codes; each subcommand calls one job.
+
+Exit codes: 0 done and reliable; 1 bad input, a failed solve, or a result
+marked unreliable by its gates (the results are still written, so the user
+can see why); 2 bad arguments; 3 a bug; 130 interrupted.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import sys
+import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 from pipeline import __version__
 from pipeline.config import DAMPING_LAWS, MAX_ORDER, PAPER_ORDERS
 from pipeline.errors import PipelineError
 
 EXIT_OK = 0
-EXIT_ERROR = 1  # an input or setting the user can fix
+EXIT_ERROR = 1  # an input or setting the user can fix, or a result its gates mark unreliable
 EXIT_USAGE = 2  # argparse's own code for bad arguments
 EXIT_BUG = 3  # anything unexpected
 EXIT_INTERRUPTED = 130
@@ -35,9 +43,68 @@ def _integer(text: str) -> int:
     return value
 
 
-def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
+def _orders(text: str) -> tuple[int, ...]:
+    """``4,9,19`` or ``paper`` (Tab. 2's twelve orders); each order once, in the order given."""
+    if text.strip().lower() == "paper":
+        return PAPER_ORDERS
+    try:
+        orders = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected orders such as 4,9,19 or 'paper', got {text!r}") from None
+    if not orders or any(not 1 <= order <= MAX_ORDER for order in orders):
+        raise argparse.ArgumentTypeError(f"orders must be between 1 and {MAX_ORDER}, got {text!r}")
+    return tuple(dict.fromkeys(orders))
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 1280x720, got {text!r}") from None
+    return width, height
+
+
+def _config(args: argparse.Namespace):
+    from pipeline.jobs.common import load_config
+
+    return load_config(args.config)
+
+
+# ---------------------------------------------------------------- progress
+
+
+def _progress(label: str) -> Callable[[int, int | None], None] | None:
+    """A progress bar on stderr for a long stage (tqdm), on a terminal only."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar: dict[str, Any] = {}
+
+    def show(done: int, total: int | None) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(
+                total=total, desc=label, unit="frame" if label == "track" else "order", leave=False
+            )
+        bar["bar"].update(done - bar["bar"].n)
+        if total and done >= total:
+            bar["bar"].close()
+
+    return show
+
+
+def _stage_line(stage: str, cached: bool, seconds: float) -> None:
+    """One plain line per finished stage, so a log file (or a terminal) shows where the run is."""
+    print(f"whip: {stage:<9} {'cached' if cached else f'done in {seconds:.1f} s'}", file=sys.stderr)
+
+
+# ---------------------------------------------------------------- simulate
+
+
+def _add_simulate(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "simulate",
+        parents=[common],
         help="simulate the N-R PRBM released from horizontal",
         description="Simulate the N-R PRBM released from horizontal at rest and write the 11 stations "
         "(s = 0, 0.1 L, ..., L) at every sample as a tidy table.",
@@ -58,19 +125,13 @@ def _add_simulate(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--damping-scale", type=float, default=1.0, help="damping multiplier (default 1)")
     parser.add_argument("--config", type=Path, default=None, help="whip.toml with [whip] and [simulation]")
     parser.add_argument(
-        "--out",
+        "--table",
         type=Path,
         default=Path("results/simulate/stations.csv"),
-        help="station table, .csv or .parquet (default results/simulate/stations.csv)",
+        help="the station table to write, .csv or .parquet (default results/simulate/stations.csv)",
     )
     parser.add_argument("--plot", type=Path, default=None, help="also write a Fig. 3-style PNG here")
     parser.set_defaults(handler=_simulate)
-
-
-def _config(args: argparse.Namespace):
-    from pipeline.jobs.common import load_config
-
-    return load_config(args.config)
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -82,7 +143,7 @@ def _simulate(args: argparse.Namespace) -> int:
             k_theta=args.k_theta,
             duration_s=args.duration,
             fps=args.fps,
-            out=args.out,
+            out=args.table,
             damping_scale=args.damping_scale,
             damping=args.damping,
             plot=args.plot,
@@ -102,17 +163,24 @@ def _simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
+# ---------------------------------------------------------------- calibrate
+
+
+def _add_calibrate(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "calibrate",
+        parents=[common],
         help="calibrate the camera and the swing plane from board photos",
-        description="Calibrate from a folder with board.toml, views/ (8+ photos of the board in varied "
+        description="Calibrate from a folder with board.toml, views/ (photos of the board in varied "
         "poses) and optionally plane.png (the board flat in the swing plane, rows horizontal). "
         "Writes camera.json into the folder.",
     )
     parser.add_argument("folder", type=Path, help="calibration folder, e.g. calibration/sample")
     parser.add_argument(
-        "--out", type=Path, default=None, help="where to write camera.json (default: in the folder)"
+        "--camera",
+        type=Path,
+        default=None,
+        help="where to write the camera model (default: camera.json in the folder)",
     )
     parser.add_argument("--config", type=Path, default=None, help="whip.toml ([calibrate])")
     parser.set_defaults(handler=_calibrate)
@@ -121,7 +189,7 @@ def _add_calibrate(subparsers: argparse._SubParsersAction) -> None:
 def _calibrate(args: argparse.Namespace) -> int:
     from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
 
-    outcome = run_calibrate(CalibrateJob(args.folder, out=args.out), _config(args))
+    outcome = run_calibrate(CalibrateJob(args.folder, out=args.camera), _config(args))
     camera = outcome.camera
     k = camera.camera_matrix
     print(f"views used      {len(camera.views_used)}")
@@ -144,9 +212,13 @@ def _calibrate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_synth(subparsers: argparse._SubParsersAction) -> None:
+# ---------------------------------------------------------------- synth
+
+
+def _add_synth(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "synth",
+        parents=[common],
         help="render a synthetic whip video with ground truth (regenerates the bundled sample)",
         description="Render a whip video through a known camera from a reference motion (a Cosserat rod "
         "with PyElastica, else a 99R PRBM), with <video>.truth.parquet/.truth.json beside it and "
@@ -159,7 +231,7 @@ def _add_synth(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--no-calibration", action="store_true", help="do not write a calibration folder")
     parser.add_argument("--duration", type=float, default=1.0, help="seconds after release (default 1)")
     parser.add_argument("--fps", type=float, default=240.0, help="frame rate (default 240)")
-    parser.add_argument("--size", default="1280x720", help="WIDTHxHEIGHT (default 1280x720)")
+    parser.add_argument("--size", type=_size, default=(1280, 720), help="WIDTHxHEIGHT (default 1280x720)")
     parser.add_argument("--seed", type=_integer, default=0, help="random seed (default 0)")
     parser.add_argument("--occluder", action="store_true", help="a pole crosses the whip 0.25-0.4 s")
     parser.add_argument("--tip-out", action="store_true", help="frame the camera so the tip leaves the view")
@@ -170,24 +242,9 @@ def _add_synth(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_synth)
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--size: expected WIDTHxHEIGHT such as 1280x720, got {text!r}"
-        ) from None
-    return width, height
-
-
 def _synth(args: argparse.Namespace) -> int:
     from pipeline.jobs.synth import run_synth, synth_job
 
-    try:
-        size = _size(args.size)
-    except argparse.ArgumentTypeError as error:
-        print(f"whip: error: {error}", file=sys.stderr)
-        return EXIT_USAGE
     outcome = run_synth(
         synth_job(
             args.video,
@@ -197,7 +254,7 @@ def _synth(args: argparse.Namespace) -> int:
             seed=args.seed,
             occluder=args.occluder,
             tip_out=args.tip_out,
-            image_size=size,
+            image_size=args.size,
             reference_backend=args.reference,
         ),
         _config(args),
@@ -212,43 +269,35 @@ def _synth(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_track(subparsers: argparse._SubParsersAction) -> None:
+# ---------------------------------------------------------------- track
+
+
+def _add_track(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "track",
+        parents=[common],
         help="track the whip's 11 stations in every frame of a video",
         description="Segment and skeletonise the whip in every frame, place the 11 arc-length stations "
         "(base, 9 interior, tip) in pixels and metres, find the release instant, and write "
-        "results/<video-stem>/tracks.parquet and .csv.",
+        "tracks.parquet and .csv into the results folder. Exits 1 when a tracking gate fails.",
     )
-    parser.add_argument("video", type=Path, help="video file (mp4, avi, mov, ...)")
+    parser.add_argument("video", type=Path, help="video file (mp4, avi, mov, mkv, ...)")
     parser.add_argument(
         "--calibration",
         type=Path,
         required=True,
         help="calibration folder (with camera.json or board.toml + views/) or a camera.json",
     )
-    parser.add_argument("--out", type=Path, default=None, help="results folder (default results/<stem>)")
-    parser.add_argument("--config", type=Path, default=None, help="whip.toml ([whip], [track.*])")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="results folder (default results/<video stem>)"
+    )
+    parser.add_argument("--config", type=Path, default=None, help="whip.toml ([whip], [track.*], [video])")
     parser.set_defaults(handler=_track)
 
 
-def _progress(label: str):
-    """A one-line progress display on stderr (only on a terminal)."""
-    if not sys.stderr.isatty():
-        return None
-
-    def show(done: int, total: int | None) -> None:
-        if total:
-            width = 30
-            filled = int(width * done / total)
-            sys.stderr.write(f"\r{label} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
-        else:
-            sys.stderr.write(f"\r{label} {done}")
-        if total and done >= total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show
+def _print_failed(checks: Sequence) -> None:
+    for check in checks:
+        print(f"whip: unreliable: {check.message}", file=sys.stderr)
 
 
 def _track(args: argparse.Namespace) -> int:
@@ -270,25 +319,17 @@ def _track(args: argparse.Namespace) -> int:
     print(f"frames ok       {100 * numbers['share_ok']:.1f} %")
     print(f"median length   {100 * numbers['median_length_ratio']:.2f} % of L")
     print(f"tracks          {outcome.tracks_path}")
-    return EXIT_OK
+    _print_failed(outcome.failed)
+    return EXIT_ERROR if outcome.failed else EXIT_OK
 
 
-def _orders(text: str) -> tuple[int, ...]:
-    """``4,9,19`` or ``paper`` (Tab. 2's twelve orders); each order once, in the order given."""
-    if text.strip().lower() == "paper":
-        return PAPER_ORDERS
-    try:
-        orders = tuple(int(part) for part in text.split(",") if part.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected orders such as 4,9,19 or 'paper', got {text!r}") from None
-    if not orders or any(not 1 <= order <= MAX_ORDER for order in orders):
-        raise argparse.ArgumentTypeError(f"orders must be between 1 and {MAX_ORDER}, got {text!r}")
-    return tuple(dict.fromkeys(orders))
+# ---------------------------------------------------------------- fit
 
 
-def _add_fit(subparsers: argparse._SubParsersAction) -> None:
+def _add_fit(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "fit",
+        parents=[common],
         help="fit K_theta per PRBM order to tracked stations (grid + IPOPT)",
         description="Fit K_theta by least squares over every valid tracked station from release to the end "
         "of the window: the decade grid first, then IPOPT from its best point. Writes fits/N{N}.json "
@@ -312,6 +353,14 @@ def _print_fits(results: Sequence) -> None:
         )
 
 
+def _not_converged(orders: Sequence[int]) -> None:
+    print(
+        f"whip: error: IPOPT did not converge for order(s) {', '.join(map(str, orders))}; "
+        "their results are flagged (success = false), see fits/N*.json",
+        file=sys.stderr,
+    )
+
+
 def _fit(args: argparse.Namespace) -> int:
     from pipeline.jobs.fit import FitJob, run_fit
 
@@ -319,21 +368,22 @@ def _fit(args: argparse.Namespace) -> int:
     _print_fits(outcome.results)
     print(f"sweep           {outcome.sweep_path}")
     if outcome.failed:
-        print(
-            f"whip: error: IPOPT did not converge for order(s) {', '.join(map(str, outcome.failed))}; "
-            "their results are flagged (success = false), see fits/N*.json",
-            file=sys.stderr,
-        )
+        _not_converged(outcome.failed)
         return EXIT_ERROR
     return EXIT_OK
 
 
-def _add_report(subparsers: argparse._SubParsersAction) -> None:
+# ---------------------------------------------------------------- report and view
+
+
+def _add_report(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "report",
+        parents=[common],
         help="rebuild the error tables, figures and report from saved results",
-        description="Rebuild errors.csv, sweep.csv, figures/*.png, report.md and report.html from the saved "
-        "tracks and fits alone: no video decoding, no IPOPT unless --refit.",
+        description="Rebuild errors.csv, sweep.csv, figures/*.png, report.md, report.html and the verdict "
+        "from the saved tracks and fits alone: no video decoding, no IPOPT unless --refit. Exits 1 when "
+        "the result is unreliable.",
     )
     parser.add_argument("results", type=Path, help="results folder (results/<video-stem>)")
     parser.add_argument("--refit", action="store_true", help="re-run the fits first")
@@ -342,6 +392,16 @@ def _add_report(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--config", type=Path, default=None, help="whip.toml")
     parser.set_defaults(handler=_report)
+
+
+def _print_verdict(verdict) -> None:
+    for note in verdict.notes:
+        _warn(note.message)
+    if verdict.reliable:
+        print(f"verdict         reliable ({verdict.preferred_order}R: every gate passed)")
+        return
+    print("verdict         UNRELIABLE: see the report's first lines")
+    _print_failed(verdict.failed)
 
 
 def _report(args: argparse.Namespace) -> int:
@@ -353,12 +413,14 @@ def _report(args: argparse.Namespace) -> int:
     if outcome.recording is not None:
         print(f"recording       {outcome.recording}")
     print(f"report          {outcome.html}")
-    return EXIT_OK
+    _print_verdict(outcome.verdict)
+    return EXIT_OK if outcome.verdict.reliable else EXIT_ERROR
 
 
-def _add_view(subparsers: argparse._SubParsersAction) -> None:
+def _add_view(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "view",
+        parents=[common],
         help="open a results folder's recording in the rerun viewer",
         description="Open results/<stem>/recording.rrd in the rerun viewer; without a display, say how to "
         "view it in a browser or elsewhere.",
@@ -379,14 +441,19 @@ def _view(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _add_process(subparsers: argparse._SubParsersAction) -> None:
+# ---------------------------------------------------------------- process
+
+
+def _add_process(subparsers, common: argparse.ArgumentParser) -> None:
     parser = subparsers.add_parser(
         "process",
+        parents=[common],
         help="the whole job: calibrate, track, fit, report, recording (cached)",
         description="Process a video end to end: calibrate (if given a folder of views), track the 11 "
         "stations, fit K_theta for each order (grid + IPOPT), write the report and the rerun recording. "
         "Each stage is cached by the hashes of its inputs, so a re-run does only what changed. "
-        "With no VIDEO, processes the bundled sample (videos/sample.mp4 with calibration/sample).",
+        "With no VIDEO, processes the bundled sample (videos/sample.mp4 with calibration/sample). "
+        "Exits 1 when the result is unreliable (its gates failed); the report says why.",
     )
     parser.add_argument("video", type=Path, nargs="?", default=None, help="video file (default: the sample)")
     parser.add_argument("--calibration", type=Path, default=None, help="calibration folder or camera.json")
@@ -394,7 +461,9 @@ def _add_process(subparsers: argparse._SubParsersAction) -> None:
         "--orders", type=_orders, default=None, help="e.g. 4,9,19 or 'paper' (default 1,4,9,19)"
     )
     parser.add_argument("--config", type=Path, default=None, help="whip.toml (every option of every stage)")
-    parser.add_argument("--out", type=Path, default=Path("results"), help="results root (default results/)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="results folder (default results/<video stem>)"
+    )
     parser.add_argument("--no-recording", action="store_true", help="skip the rerun recording")
     parser.set_defaults(handler=_process)
 
@@ -407,12 +476,13 @@ def _process(args: argparse.Namespace) -> int:
             video=args.video,
             calibration=args.calibration,
             orders=args.orders,
-            out=args.out,
+            results_dir=args.out,
             recording=not args.no_recording,
             config_file=args.config,
         ),
         _config(args),
         progress_for=_progress,
+        stage_done=_stage_line,
     )
     for warning in outcome.warnings:
         _warn(warning)
@@ -420,36 +490,47 @@ def _process(args: argparse.Namespace) -> int:
     print(f"results         {outcome.results_dir}" + (f" (cached: {', '.join(cached)})" if cached else ""))
     _print_fits(outcome.fits)
     if outcome.recording is not None:
-        print(f"recording       {outcome.recording}  (open it with: whip view {outcome.results_dir})")
+        print(
+            f"recording       {outcome.recording}  "
+            f"(open it with: whip view {shlex.quote(str(outcome.results_dir))})"
+        )
     print(f"manifest        {outcome.manifest}")
     print(f"report          {outcome.report}")
+    _print_verdict(outcome.verdict)
     if outcome.failed_orders:
-        print(
-            f"whip: error: IPOPT did not converge for order(s) {', '.join(map(str, outcome.failed_orders))}; "
-            "they are flagged in the report; see fits/N*.json",
-            file=sys.stderr,
-        )
-        return EXIT_ERROR
-    return EXIT_OK
+        _not_converged(outcome.failed_orders)
+    return EXIT_ERROR if outcome.failed_orders or not outcome.verdict.reliable else EXIT_OK
+
+
+# ---------------------------------------------------------------- main
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``whip`` argument parser with every subcommand."""
+    # --debug is accepted before or after the subcommand; SUPPRESS keeps a subcommand's default from
+    # overwriting a --debug given before it.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--debug", action="store_true", default=argparse.SUPPRESS, help="tracebacks, debug log"
+    )
     parser = argparse.ArgumentParser(
         prog="whip",
         description="Turn a video of a falling flexible whip into a validated N-R PRBM.",
     )
     parser.add_argument("--version", action="version", version=f"whip-pipeline {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and the debug log")
     subparsers = parser.add_subparsers(title="commands", dest="command", required=True)
-    _add_simulate(subparsers)
-    _add_calibrate(subparsers)
-    _add_synth(subparsers)
-    _add_track(subparsers)
-    _add_fit(subparsers)
-    _add_report(subparsers)
-    _add_view(subparsers)
-    _add_process(subparsers)
+    for add in (
+        _add_simulate,
+        _add_calibrate,
+        _add_synth,
+        _add_track,
+        _add_fit,
+        _add_report,
+        _add_view,
+        _add_process,
+    ):
+        add(subparsers, common)
     return parser
 
 
@@ -457,11 +538,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``whip`` command; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="whip: %(levelname)s: %(message)s")
     if args.debug:  # our own debug output only, not every library's
         log.setLevel(logging.DEBUG)
+    started = time.perf_counter()
     try:
-        return args.handler(args)
+        code = args.handler(args)
+        log.debug("%s finished in %.1f s", args.command, time.perf_counter() - started)
+        return code
     except PipelineError as error:
         if args.debug:
             traceback.print_exc()

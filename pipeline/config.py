@@ -371,6 +371,77 @@ class FitParams:
         )
 
 
+# ---------------------------------------------------------------- footage and result gates
+
+
+@dataclass(frozen=True)
+class VideoParams:
+    """What the user knows about the footage that its file may not say.
+
+    Attributes
+    ----------
+    fps : float
+        The frame rate the video was filmed at, frames per second; 0 takes the
+        container's. Phone slow motion often declares its playback rate
+        (e.g. 30 fps for 240 fps footage), which puts every time off by that factor.
+    """
+
+    SECTION: ClassVar[str] = "video"
+
+    fps: float = option(0.0, low=0.0, high=100_000.0)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+
+
+@dataclass(frozen=True)
+class GateParams:
+    """Thresholds of the footage checks and result gates (their reasons are in the README).
+
+    Attributes
+    ----------
+    min_fall_frames : float
+        Footage with fewer frames than this in the whip's first 2 cm of fall
+        (the drop the release is fitted on) is refused: the release cannot be found.
+    comfortable_fall_frames : float
+        Below this many, a warning: the release is found to only a fraction of the fall.
+    max_tip_step_of_length : float
+        Footage in which the tip, at a rigid whip's peak speed sqrt(3 g L),
+        moves more than this share of L between frames is refused.
+    min_share_ok : float
+        Share of the frames after release tracked whole (quality ok).
+    gravity_ratio : (low, high)
+        The whip's initial fall acceleration over g on the video's clock; outside
+        it, the clock (frame rate) is wrong.
+    max_rms_of_length : float
+        Fitted RMS station error over L (the paper's best model averages 5.25 % of L).
+    max_phase_rms_of_length : float
+        RMS over L in any tenth of the fit window: above it, the model misses that part of the swing.
+    max_interval_log10 : float
+        Full width of the 95 % interval of log10 K_theta, decades.
+    """
+
+    SECTION: ClassVar[str] = "gates"
+
+    min_fall_frames: float = option(4.0, low=3.0, high=1000.0)
+    comfortable_fall_frames: float = option(12.0, low=3.0, high=1000.0)
+    max_tip_step_of_length: float = option(0.1, low=0.0, high=1.0, low_open=True)
+    min_share_ok: float = option(0.8, low=0.0, high=1.0)
+    gravity_ratio: tuple[float, float] = option((0.4, 2.5), low=0.01, high=100.0, increasing=True)
+    max_rms_of_length: float = option(0.05, low=0.0, high=1.0, low_open=True)
+    max_phase_rms_of_length: float = option(0.1, low=0.0, high=1.0, low_open=True)
+    max_interval_log10: float = option(1.0, low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+        require(
+            self.min_fall_frames <= self.comfortable_fall_frames,
+            f"{self.SECTION}.comfortable_fall_frames",
+            f"expected at least min_fall_frames ({self.min_fall_frames:g}), "
+            f"got {self.comfortable_fall_frames!r}",
+        )
+
+
 # ---------------------------------------------------------------- execution
 
 
@@ -410,6 +481,8 @@ class Config:
     calibrate: CalibrationParams = field(default_factory=CalibrationParams)
     track: TrackParams = field(default_factory=TrackParams)
     fit: FitParams = field(default_factory=FitParams)
+    video: VideoParams = field(default_factory=VideoParams)
+    gates: GateParams = field(default_factory=GateParams)
     execution: ExecutionParams = field(default_factory=ExecutionParams)
 
     def results_key_parts(self) -> dict[str, Any]:

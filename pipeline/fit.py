@@ -49,6 +49,10 @@ ACCEPTABLE_GRADIENT = 1e-3
 ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 
 
+StopRequested = Callable[[], bool]
+"""Polled during long computations: True asks them to stop (they raise KeyboardInterrupt)."""
+
+
 class FitError(PipelineError):
     """The fit could not be set up, or the solver failed."""
 
@@ -219,9 +223,15 @@ class _GaussNewtonTerms:
     need not be the last point it tried.
     """
 
-    def __init__(self, function: ca.Function, scale: float, keep: int = 8) -> None:
+    def __init__(
+        self, function: ca.Function, scale: float, keep: int = 8, stop_requested: StopRequested | None = None
+    ) -> None:
         self.function, self.scale, self.keep = function, scale, keep
+        self.stop_requested = stop_requested or (lambda: False)
         self.cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        # Set when Ctrl-C arrived inside a callback: from then on every callback answers NaN, so
+        # IPOPT gives up at once, and refine() raises KeyboardInterrupt once the solver has returned.
+        self.interrupted = False
 
     def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(r (2ST,), J (2ST, 3) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
@@ -264,6 +274,21 @@ class _TermsCallback(ca.Callback):
     def get_sparsity_out(self, index: int) -> ca.Sparsity:
         return self.SPARSITY_OUT[index]
 
+    def eval(self, arguments):
+        # A KeyboardInterrupt must not unwind through CasADi and IPOPT's C++ frames (they would print it
+        # as a failed evaluation and go on): note it, answer NaN until the solver stops.
+        if self.terms.stop_requested():
+            self.terms.interrupted = True
+        if not self.terms.interrupted:
+            try:
+                return self.evaluate(arguments)
+            except KeyboardInterrupt:
+                self.terms.interrupted = True
+        return [ca.DM(sparsity, np.nan) for sparsity in self.SPARSITY_OUT]
+
+    def evaluate(self, arguments) -> list:
+        raise TypeError(f"{type(self).__name__} must define evaluate")  # a programming error
+
 
 class _Objective(_TermsCallback):
     """z -> f for IPOPT, from the shared terms."""
@@ -271,7 +296,7 @@ class _Objective(_TermsCallback):
     SPARSITY_IN = (ca.Sparsity.dense(3, 1),)
     SPARSITY_OUT = (ca.Sparsity.dense(1, 1),)
 
-    def eval(self, arguments):
+    def evaluate(self, arguments):
         return [self.terms.objective(np.asarray(arguments[0]).ravel())]
 
 
@@ -281,7 +306,7 @@ class _Gradient(_TermsCallback):
     SPARSITY_IN = (ca.Sparsity.dense(3, 1), ca.Sparsity.dense(0, 1))
     SPARSITY_OUT = (ca.Sparsity.dense(1, 1), ca.Sparsity.dense(3, 1))
 
-    def eval(self, arguments):
+    def evaluate(self, arguments):
         z = np.asarray(arguments[0]).ravel()
         r, jacobian, _ = self.terms.at(z)
         return [self.terms.objective(z), self.terms.scale * (jacobian.T @ r)]
@@ -298,7 +323,7 @@ class _Hessian(_TermsCallback):
     )
     SPARSITY_OUT = (ca.Sparsity.upper(3),)
 
-    def eval(self, arguments):
+    def evaluate(self, arguments):
         _, jacobian, _ = self.terms.at(np.asarray(arguments[0]).ravel())
         hessian = float(arguments[2]) * self.terms.scale * (jacobian.T @ jacobian)
         return [ca.project(ca.DM(hessian), self.SPARSITY_OUT[0])]
@@ -332,14 +357,18 @@ class Refinement:
     objective: float
 
 
-def refine(problem: FitProblem, start_log10: float, params: FitParams) -> Refinement:
+def refine(
+    problem: FitProblem, start_log10: float, params: FitParams, *, stop_requested: StopRequested | None = None
+) -> Refinement:
     """IPOPT from ``start_log10``.
 
     The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
     the residual Jacobian J, which CVODES gives by forward sensitivities in
     the directions being fitted: far cheaper than an adjoint gradient plus a
     quasi-Newton Hessian for a problem this small. f comes from the same
-    integration, so an accepted step costs one integration.
+    integration, so an accepted step costs one integration. When
+    ``stop_requested()`` turns true, the solver is stopped at its next
+    evaluation and KeyboardInterrupt raised.
     """
     z = ca.MX.sym("z", 3)
     residual = problem.residuals(z)
@@ -351,6 +380,7 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> Refine
     terms = _GaussNewtonTerms(
         ca.Function("r_J_positions", [z], [residual, jacobian, problem.positions(z)]),
         1.0 / problem.valid_count,
+        stop_requested=stop_requested,
     )
     # Kept alive while the solver runs.
     objective = _Objective(terms, "fit_f")
@@ -374,7 +404,11 @@ def refine(problem: FitProblem, start_log10: float, params: FitParams) -> Refine
     try:
         solution = solver(x0=start, lbx=lower, ubx=upper)
     except RuntimeError as error:
+        if terms.interrupted:
+            raise KeyboardInterrupt from None
         raise FitError(f"{problem.order}R: IPOPT could not run ({_first_line(error)})") from error
+    if terms.interrupted:
+        raise KeyboardInterrupt
     z_best = np.asarray(solution["x"]).ravel()
     r, jacobian_best, positions = terms.at(z_best)
     return Refinement(
@@ -442,10 +476,13 @@ def fit_order(
     *,
     strict: bool = True,
     threads: int = 1,
+    stop_requested: StopRequested | None = None,
 ) -> FitResult:
     """Grid + IPOPT fit of one order to the valid observations in the window.
 
     The grid's simulations run in ``threads`` threads of one CasADi map.
+    ``stop_requested()`` is polled between the grid and the solver and by the
+    solver's callbacks; when it turns true, KeyboardInterrupt is raised.
 
     Raises
     ------
@@ -460,7 +497,9 @@ def fit_order(
     if not finite:
         raise FitError(f"{order}R: the model could not be simulated at any grid point")
     best = min(finite, key=lambda point: point.objective)
-    refined = refine(problem, _bracketed_start(grid, best), params)
+    if stop_requested is not None and stop_requested():
+        raise KeyboardInterrupt
+    refined = refine(problem, _bracketed_start(grid, best), params, stop_requested=stop_requested)
     z, stats = refined.z, refined.stats
     status = str(stats.get("return_status", "unknown"))
     success = bool(stats.get("success", False)) and status in SUCCESS_STATUSES
@@ -515,9 +554,18 @@ def _bracketed_start(grid: tuple[GridPoint, ...], best: GridPoint) -> float:
     return float(np.clip(-slope / (2 * curvature), x[0], x[2]))
 
 
-def _fit_in_worker(arguments) -> FitResult:
+def _fit_in_worker(arguments, stop_requested: StopRequested | None = None) -> FitResult:
     spec, order, observations, simulation, params, threads = arguments
-    return fit_order(spec, order, observations, simulation, params, strict=False, threads=threads)
+    return fit_order(
+        spec,
+        order,
+        observations,
+        simulation,
+        params,
+        strict=False,
+        threads=threads,
+        stop_requested=stop_requested,
+    )
 
 
 def sweep(
@@ -529,6 +577,7 @@ def sweep(
     executor: Executor | None = None,
     threads: int = 1,
     progress: Callable[[int, int], None] | None = None,
+    stop_requested: StopRequested | None = None,
 ) -> list[FitResult]:
     """Fit every order of ``params.orders``; failures are flagged (``success`` False), not raised.
 
@@ -542,6 +591,8 @@ def sweep(
         Threads of each order's decade grid.
     progress : callable, optional
         ``progress(done, total)`` after each order.
+    stop_requested : callable, optional
+        Polled by fits run here (not by an executor's): true stops them (KeyboardInterrupt).
 
     Returns
     -------
@@ -552,7 +603,7 @@ def sweep(
     results: list[FitResult | None] = [None] * len(tasks)
     if executor is None:
         for index, task in enumerate(tasks):
-            results[index] = _fit_in_worker(task)
+            results[index] = _fit_in_worker(task, stop_requested)
             if progress is not None:
                 progress(index + 1, len(tasks))
     else:

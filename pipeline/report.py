@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.camera import Anchor, CameraModel, pivot_pixel, pixel_size_m
+from pipeline.gates import Verdict
 from pipeline.metrics import (
     PAPER_TIMES_S,
     average_error_percent,
@@ -80,6 +81,8 @@ class ReportInputs:
     truth : StationTracks or None
         The rendered truth when the video is synthetic (``valid`` = visible).
     length_m : float
+    verdict : Verdict
+        Whether the result can be trusted, and every gate.
     """
 
     name: str
@@ -91,6 +94,7 @@ class ReportInputs:
     models: dict[int, StationTracks]
     truth: StationTracks | None
     length_m: float
+    verdict: Verdict
 
 
 @dataclass(frozen=True)
@@ -313,6 +317,7 @@ def build_report(inputs: ReportInputs) -> Report:
     figures: dict[str, bytes] = {}
     best = best_order(inputs.fits)
     blocks: list[tuple] = [("h1", f"whip-pipeline report: {inputs.name}")]
+    blocks += verdict_blocks(inputs.verdict)
     blocks += _summary_blocks(inputs, sweep)
     if best is not None and best in inputs.models:
         t_s, model_m = inputs.models[best].t_s, inputs.models[best].stations_m
@@ -348,6 +353,16 @@ def build_report(inputs: ReportInputs) -> Report:
         errors=errors,
         sweep=sweep,
     )
+
+
+def verdict_blocks(verdict: Verdict) -> list[tuple]:
+    """The report's first lines: reliable or not, and why."""
+    notes = [("p", f"Note: {check.message}.") for check in verdict.notes]
+    if verdict.reliable:
+        order = verdict.preferred_order
+        return [("p", f"Result: reliable (every gate passed for the preferred order, {order}R)."), *notes]
+    lines = [("p", "RESULT UNRELIABLE: do not cite these numbers until the causes below are fixed.")]
+    return [*lines, *[("p", f"- {check.message}") for check in verdict.failed], *notes]
 
 
 def _summary_blocks(inputs: ReportInputs, sweep: pd.DataFrame) -> list[tuple]:

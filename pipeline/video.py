@@ -31,7 +31,7 @@ def _pixels(frame: av.VideoFrame, pixel_format: str) -> np.ndarray | PlanarFrame
     """
     if pixel_format != "planar":
         return frame.to_ndarray(format=pixel_format)
-    full_range = frame.color_range == 2  # AVCOL_RANGE_JPEG: cv2's conversion assumes limited range
+    full_range = frame.color_range == FULL_RANGE  # cv2's conversion assumes limited range
     if frame.format.name != "yuv420p" or full_range or frame.width % 2 or frame.height % 2:
         return frame.to_ndarray(format="bgr24")
     luma, blue, red = (
@@ -57,6 +57,13 @@ class VideoInfo:
     frame_count : int or None
         Frames the container declares (0 or None when it does not say).
     codec : str
+    pixel_format : str
+        FFmpeg's name of the decoded pixel format ("yuv420p", "gray", "yuv444p10le", ...).
+    full_range : bool
+        Full-range ("JPEG") levels rather than the limited range of broadcast video.
+    timestamp_fps : float or None
+        The frame rate the packets' timestamps give (over the first packets),
+        None when they carry none.
     """
 
     width: int
@@ -64,6 +71,22 @@ class VideoInfo:
     fps: float
     frame_count: int | None
     codec: str
+    pixel_format: str = ""
+    full_range: bool = False
+    timestamp_fps: float | None = None
+
+    @property
+    def greyscale(self) -> bool:
+        """Luminance only: the pixel format has no colour planes."""
+        return self.pixel_format.startswith(("gray", "y8", "ya")) or self.pixel_format in ("monob", "monow")
+
+    @property
+    def bits_per_sample(self) -> int:
+        """Bits of each colour sample (8 for ordinary footage)."""
+        try:
+            return int(av.VideoFormat(self.pixel_format).components[0].bits)
+        except (ValueError, IndexError, TypeError):
+            return 8
 
 
 def _frame_rate(stream: av.video.stream.VideoStream, path: Path) -> Fraction:
@@ -77,6 +100,8 @@ def _frame_rate(stream: av.video.stream.VideoStream, path: Path) -> Fraction:
 def _open(path: Path) -> av.container.InputContainer:
     if not path.is_file():
         raise VideoError(f"{path}: no such video file; check the path")
+    if path.stat().st_size == 0:
+        raise VideoError(f"{path}: the file is empty (0 bytes); copy the video again")
     try:
         container = av.open(str(path))
     except (av.error.FFmpegError, UnicodeDecodeError) as error:
@@ -89,20 +114,53 @@ def _open(path: Path) -> av.container.InputContainer:
     return container
 
 
-def probe_video(path: Path) -> VideoInfo:
-    """Read a video's header (size, frame rate, codec) without decoding it."""
+def probe_video(path: Path, *, timestamp_packets: int = 0) -> VideoInfo:
+    """Read a video's header (size, frame rate, codec, pixel format) without decoding it.
+
+    With ``timestamp_packets`` > 0, also the frame rate of that many packets'
+    timestamps (demuxed, not decoded: a few milliseconds).
+    """
     container = _open(path)
     try:
         stream = container.streams.video[0]
+        context = stream.codec_context
         return VideoInfo(
-            width=stream.codec_context.width,
-            height=stream.codec_context.height,
+            width=context.width,
+            height=context.height,
             fps=float(_frame_rate(stream, path)),
             frame_count=int(stream.frames) or None,
-            codec=stream.codec_context.name,
+            codec=context.name,
+            pixel_format=str(context.pix_fmt or ""),
+            full_range=int(getattr(context, "color_range", 0) or 0) == FULL_RANGE,
+            timestamp_fps=_timestamp_rate(container, stream, timestamp_packets)
+            if timestamp_packets
+            else None,
         )
     finally:
         container.close()
+
+
+FULL_RANGE = 2  # FFmpeg's AVCOL_RANGE_JPEG
+
+
+def _timestamp_rate(container, stream, count: int) -> float | None:
+    """Frames per second from the median interval of the first ``count`` packets' timestamps."""
+    time_base = Fraction(stream.time_base or 1)
+    pts = []
+    try:
+        for packet in container.demux(stream):
+            if packet.pts is not None:
+                pts.append(packet.pts)
+            if len(pts) >= count:
+                break
+    except av.error.FFmpegError:
+        pass  # a damaged tail: the packets read so far still say the rate
+    # Over the whole span rather than the median step: containers such as Matroska round each
+    # timestamp to a millisecond, which makes single steps at 240 fps 4 or 5 ms.
+    unique = np.unique(pts)
+    if unique.size < 2:
+        return None
+    return float((unique.size - 1) / (float(unique[-1] - unique[0]) * time_base))
 
 
 class FrameReader:

@@ -14,6 +14,9 @@ from pipeline import __version__, storage
 from pipeline.jobs.common import log
 from pipeline.jobs.layout import ResultsDir
 
+STAGES = ("calibrate", "track", "fit", "report")
+"""The cached stages of ``whip process``, in order."""
+
 
 def content_key(*parts: object) -> str:
     """A content key: SHA-256 of the JSON of ``parts`` and the package version, 16 hex digits."""
@@ -61,9 +64,14 @@ class StageCache:
         self.entries[stage] = {"key": key, "outputs": [self._relative(p) for p in outputs]}
         storage.write_json(self.results.cache, self.entries)
 
-    def forget(self, stage: str) -> None:
-        """Drop a stage's entry (its outputs are about to change by other means)."""
-        if self.entries.pop(stage, None) is not None:
+    def invalidate_from(self, stage: str) -> None:
+        """Drop ``stage``'s entry and those of every stage after it: their outputs are being rewritten.
+
+        A job run on its own (``whip fit``, ``whip report``) calls this, so a
+        later ``whip process`` never takes their outputs for its own.
+        """
+        later = STAGES[STAGES.index(stage) :]
+        if any(self.entries.pop(name, None) is not None for name in later):
             storage.write_json(self.results.cache, self.entries)
 
     def stage(self, stage: str, key: str, outputs: Sequence[Path], compute: Callable[[], object]) -> bool:

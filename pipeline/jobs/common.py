@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import platform
+import signal
 import subprocess
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -85,15 +88,64 @@ def manifest(config: Config, *, inputs: dict[str, str], timings_s: dict[str, flo
     }
 
 
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[Callable[[], bool]]:
+    """While CasADi runs in this process, Ctrl-C is noted rather than raised; raised on leaving.
+
+    CasADi checks for Ctrl-C inside its integrators and, when it finds one,
+    prints the failing function's inputs and raises a RuntimeError. Noting
+    the key press instead lets the computation stop at a point of our
+    choosing: yields ``stop_requested()``, which long loops (the fit's
+    solver callbacks) poll; a KeyboardInterrupt follows when the block ends.
+    """
+    pressed: list[bool] = []
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous is signal.SIG_IGN:
+        yield lambda: False  # signals reach only the main thread; an ignored Ctrl-C stays ignored
+        return
+    signal.signal(signal.SIGINT, lambda signum, frame: pressed.append(True))
+    try:
+        yield lambda: bool(pressed)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pressed:
+        raise KeyboardInterrupt
+
+
 def _worker_initialiser() -> None:
-    """Workers share the cores between them: OpenCV's own thread pool would only oversubscribe them."""
+    """Set up a worker process.
+
+    Ctrl-C reaches every process of the terminal's group: the workers ignore
+    it and the parent, which alone decides, stops them (:class:`WorkerPool`).
+    Workers share the cores between them, so OpenCV's own thread pool would
+    only oversubscribe them.
+    """
     import cv2
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)
+
+
+class WorkerPool(ProcessPoolExecutor):
+    """A spawn process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
+
+    The standard pool waits for running tasks on exit, which for a fit can be
+    many seconds after the user asked to stop.
+    """
+
+    def __exit__(self, exc_type, exc, traceback):
+        if exc_type is None:
+            return super().__exit__(exc_type, exc, traceback)
+        self.shutdown(wait=False, cancel_futures=True)
+        # The pool keeps its worker processes in a private mapping; terminating them is the only way
+        # to stop a task that is already running.
+        processes = getattr(self, "_processes", None) or {}
+        for process in list(processes.values()):
+            with contextlib.suppress(OSError, AttributeError):
+                process.terminate()
+        return False
 
 
 def process_pool(workers: int) -> Executor:
     """The default executor: ``workers`` fresh (spawned) processes, each single-threaded in OpenCV."""
-    return ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_initialiser
-    )
+    return WorkerPool(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_initialiser)

@@ -10,8 +10,11 @@ from pathlib import Path
 from pipeline import storage
 from pipeline.config import Config
 from pipeline.fit import FitError, sweep, window
-from pipeline.jobs.common import Progress, process_pool, read_json
-from pipeline.jobs.layout import ResultsDir
+from pipeline.gates import Check, fit_checks
+from pipeline.jobs.cache import StageCache
+from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, read_json
+from pipeline.jobs.layout import ResultsDir, move_aside
+from pipeline.jobs.lock import results_lock
 from pipeline.records import FitResult, RecordError, StationTracks
 from pipeline.tables import TableError, station_table, station_tracks, sweep_table
 
@@ -39,6 +42,7 @@ class FitOutcome:
     results: tuple[FitResult, ...]
     sweep_path: Path
     failed: tuple[int, ...]
+    checks: tuple[Check, ...]
 
 
 def read_tracks(results: ResultsDir, length_m: float) -> StationTracks:
@@ -72,16 +76,31 @@ def run_fit(
     here with its grid in ``execution.workers`` threads.
     """
     results_dir = ResultsDir(job.results_dir)
-    fit_params = config.fit if job.orders is None else replace(config.fit, orders=tuple(job.orders))
+    with results_lock(results_dir):
+        return _fit(job, config, results_dir, executor_for, progress)
+
+
+def _fit(
+    job: FitJob,
+    config: Config,
+    results_dir: ResultsDir,
+    executor_for: Callable[[int], Executor] | None,
+    progress: Progress | None,
+) -> FitOutcome:
+    orders = config.fit.orders if job.orders is None else tuple(dict.fromkeys(job.orders))
+    fit_params = replace(config.fit, orders=orders)
     observations = read_tracks(results_dir, config.whip.length_m)
+    StageCache(results_dir).invalidate_from("fit")
     workers = config.execution.workers
     arguments = (config.whip, observations, config.simulation, fit_params)
     if len(fit_params.orders) > 1 and workers > 1:
         with (executor_for or process_pool)(workers) as executor:
             results = sweep(*arguments, executor=executor, progress=progress)
     else:
-        results = sweep(*arguments, threads=workers, progress=progress)
+        with deferred_interrupts() as stop_requested:
+            results = sweep(*arguments, threads=workers, progress=progress, stop_requested=stop_requested)
     window_obs = window(observations, fit_params.window_s)
+    checks: list[Check] = []
     for result in results:
         storage.write_json(results_dir.fit(result.order), result.to_json())
         if result.model_stations_m is None:
@@ -92,6 +111,9 @@ def run_fit(
         storage.write_table(
             results_dir.model(result.order), station_table(model, constants={"order": result.order})
         )
+        checks += fit_checks(
+            result, model, observations, config.whip, config.gates, window_s=fit_params.window_s
+        )
     storage.write_table(results_dir.sweep, sweep_table(results))
     # Which fits belong to this run: a report never mixes in older fits of other orders.
     storage.write_json(
@@ -100,10 +122,20 @@ def run_fit(
             "orders": [r.order for r in results],
             "fit": asdict(fit_params),
             "simulation": asdict(config.simulation),
+            "checks": [c.to_json() for c in checks],
         },
     )
+    _move_other_orders_aside(results_dir, {r.order for r in results})
     failed = tuple(r.order for r in results if not r.success)
-    return FitOutcome(tuple(results), results_dir.sweep, failed)
+    return FitOutcome(tuple(results), results_dir.sweep, failed, tuple(checks))
+
+
+def _move_other_orders_aside(results: ResultsDir, orders: set[int]) -> None:
+    """Fits of orders this run did not fit go to stale/, so the folder holds one run's results."""
+    for path in sorted(results.fits_dir.glob("N*.*")):
+        order = path.name[1:].split(".")[0]
+        if order.isdigit() and int(order) not in orders:
+            move_aside(results, path)
 
 
 def load_fits(results: ResultsDir, length_m: float) -> tuple[list[FitResult], dict[int, StationTracks]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,21 @@ class ResultsDir:
     def cache(self) -> Path:
         """The stage cache (keys and outputs of each stage)."""
         return self.root / "cache.json"
+
+    @property
+    def lock(self) -> Path:
+        """Held by the run writing to the folder."""
+        return self.root / "whip.lock"
+
+    @property
+    def stale(self) -> Path:
+        """Outputs of earlier runs that no longer match the latest one, moved aside."""
+        return self.root / "stale"
+
+    @property
+    def verdict(self) -> Path:
+        """Whether the result can be trusted: every gate and its value."""
+        return self.root / "verdict.json"
 
     @property
     def calibration(self) -> Path:
@@ -165,3 +181,14 @@ def simulation_manifest(table: Path) -> Path:
     """The manifest beside ``whip simulate``'s table."""
     table = Path(table)
     return table.with_name(table.name + ".manifest.json")
+
+
+def move_aside(results: ResultsDir, path: Path) -> Path:
+    """Move an output that no longer matches the latest run into ``stale/`` (same relative path).
+
+    Nothing is deleted: an earlier result of the same name in stale/ is replaced.
+    """
+    target = results.stale / Path(path).resolve().relative_to(results.root.resolve())
+    target.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(path, target)
+    return target

@@ -10,13 +10,15 @@ from pathlib import Path
 from pipeline import storage
 from pipeline.camera import CameraError, CameraModel
 from pipeline.config import Config
+from pipeline.gates import Verdict
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import CalibrateJob, calibration_hashes, load_camera, run_calibrate
 from pipeline.jobs.common import Progress, manifest, read_json
 from pipeline.jobs.fit import FitJob, fit_outputs, load_fits, run_fit
-from pipeline.jobs.layout import RESULTS_ROOT, SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir
+from pipeline.jobs.layout import SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir, move_aside
+from pipeline.jobs.lock import results_lock
 from pipeline.jobs.report import ReportJob, report_outputs, run_report
-from pipeline.jobs.track import TrackJob, resolve_camera, run_track, track_outputs
+from pipeline.jobs.track import TrackJob, check_footage, resolve_camera, run_track, track_outputs
 from pipeline.records import FitResult
 from pipeline.video import probe_video
 
@@ -32,9 +34,9 @@ class ProcessJob:
     calibration : Path or None
         A calibration folder or camera.json (None only with the sample).
     orders : tuple of int, optional
-        Overrides ``[fit] orders``.
-    out : Path
-        The results root; results go to ``out/<video stem>``.
+        Overrides ``[fit] orders`` (each order once).
+    results_dir : Path or None
+        The results folder (default ``results/<video stem>``).
     recording : bool
         Also write the rerun recording.
     config_file : Path or None
@@ -44,7 +46,7 @@ class ProcessJob:
     video: Path | None = None
     calibration: Path | None = None
     orders: tuple[int, ...] | None = None
-    out: Path = RESULTS_ROOT
+    results_dir: Path | None = None
     recording: bool = True
     config_file: Path | None = None
 
@@ -61,12 +63,11 @@ class ProcessOutcome:
     cache_hits: dict[str, bool]
     warnings: tuple[str, ...]
     failed_orders: tuple[int, ...]
+    verdict: Verdict
 
 
-def _default_calibration(video: Path | None) -> Path:
-    if video is None:
-        return SAMPLE_CALIBRATION
-    raise CameraError("--calibration: give the calibration folder (or camera.json) for this video")
+StageDone = Callable[[str, bool, float], None]
+"""``stage_done(stage, cached, seconds)``: called as each stage finishes."""
 
 
 def _calibrate_stage(
@@ -95,28 +96,60 @@ def _calibrate_stage(
 
 
 def run_process(
-    job: ProcessJob, config: Config, *, progress_for: Callable[[str], Progress | None] | None = None
+    job: ProcessJob,
+    config: Config,
+    *,
+    progress_for: Callable[[str], Progress | None] | None = None,
+    stage_done: StageDone | None = None,
 ) -> ProcessOutcome:
-    """Calibrate -> track -> fit -> report -> recording, each stage cached by its inputs' hashes."""
-    started = time.perf_counter()
+    """Calibrate -> track -> fit -> report -> recording, each stage cached by its inputs' hashes.
+
+    The results folder is locked for the run; the verdict (result gates) is in
+    the outcome, the manifest and the report.
+    """
     video = Path(job.video) if job.video is not None else SAMPLE_VIDEO
-    calibration = Path(job.calibration) if job.calibration is not None else _default_calibration(job.video)
+    probe_video(video)  # a missing or unreadable video is said before anything about its calibration
+    if job.calibration is None and job.video is not None:
+        raise CameraError("--calibration: give the calibration folder (or camera.json) for this video")
+    calibration = Path(job.calibration) if job.calibration is not None else SAMPLE_CALIBRATION
     if job.orders is not None:
-        config = replace(config, fit=replace(config.fit, orders=tuple(job.orders)))
-    probe_video(video)  # fail early on a missing or unreadable video
-    results = ResultsDir.for_video(video, job.out)
+        config = replace(config, fit=replace(config.fit, orders=tuple(dict.fromkeys(job.orders))))
+    check_footage(video, config)  # footage too slow to track is refused before anything is written
+    results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
+    with results_lock(results) as took_over:
+        return _process(job, config, video, calibration, results, took_over, progress_for, stage_done)
+
+
+def _process(
+    job: ProcessJob,
+    config: Config,
+    video: Path,
+    calibration: Path,
+    results: ResultsDir,
+    took_over: str | None,
+    progress_for: Callable[[str], Progress | None] | None,
+    stage_done: StageDone | None,
+) -> ProcessOutcome:
+    started = time.perf_counter()
     cache = StageCache(results)
-    warnings: list[str] = []
+    warnings: list[str] = [f"{results.root}: {took_over}"] if took_over else []
     progress_for = progress_for or (lambda stage: None)
     inputs = {str(video): storage.file_sha256(video)}
     if job.config_file is not None:
         inputs[str(job.config_file)] = storage.file_sha256(job.config_file)
     parts = config.results_key_parts()
 
+    def done(stage: str) -> None:
+        if stage_done is not None:
+            stage_done(stage, cache.hits[stage], cache.timings_s.get(f"{stage}_s", 0.0))
+
     camera, camera_key, camera_inputs = _calibrate_stage(calibration, results, cache, config)
     inputs.update(camera_inputs)
+    done("calibrate")
 
-    track_key = content_key("track", inputs[str(video)], camera_key, parts["track"], parts["whip"])
+    track_key = content_key(
+        "track", inputs[str(video)], camera_key, parts["track"], parts["whip"], parts["video"]
+    )
 
     def track() -> None:
         outcome = run_track(
@@ -126,14 +159,16 @@ def run_process(
 
     if cache.stage("track", track_key, track_outputs(results), track):
         warnings.extend(read_json(results.track_info, "re-run whip process").get("warnings", []))
+    done("track")
 
-    fit_key = content_key("fit", track_key, parts["fit"], parts["simulation"], parts["whip"])
+    fit_key = content_key("fit", track_key, parts["fit"], parts["simulation"], parts["whip"], parts["gates"])
     cache.stage(
         "fit",
         fit_key,
         fit_outputs(results, config.fit.orders),
         lambda: run_fit(FitJob(results.root), config, progress=progress_for("fit")),
     )
+    done("fit")
 
     report_key = content_key("report", fit_key, job.recording)
     cache.stage(
@@ -142,8 +177,12 @@ def run_process(
         report_outputs(results, job.recording),
         lambda: run_report(ReportJob(results.root, recording=job.recording), config),
     )
+    if not job.recording and results.recording.exists():
+        move_aside(results, results.recording)  # a recording of an earlier run would not match this one
+    done("report")
 
     fits, _ = load_fits(results, config.whip.length_m)
+    judged = Verdict.from_json(read_json(results.verdict, "re-run whip report"))
     timings = {**cache.timings_s, "total_s": time.perf_counter() - started}
     extra = {
         "job": "process",
@@ -152,6 +191,7 @@ def run_process(
         "cache_hits": cache.hits,
         "stage_keys": cache.keys,
         "warnings": warnings,
+        "verdict": judged.to_json(),
     }
     storage.write_json(results.manifest, manifest(config, inputs=inputs, timings_s=timings, extra=extra))
     return ProcessOutcome(
@@ -163,4 +203,5 @@ def run_process(
         cache_hits=dict(cache.hits),
         warnings=tuple(warnings),
         failed_orders=tuple(f.order for f in fits if not f.success),
+        verdict=judged,
     )

@@ -14,10 +14,13 @@ import pandas as pd
 from pipeline import report, storage
 from pipeline.camera import anchor_from_json
 from pipeline.config import Config
+from pipeline.gates import Check, Verdict, verdict
+from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import load_camera
 from pipeline.jobs.common import read_json
 from pipeline.jobs.fit import FitJob, load_fits, read_tracks, run_fit
-from pipeline.jobs.layout import ResultsDir, truth_files
+from pipeline.jobs.layout import ResultsDir, move_aside, truth_files
+from pipeline.jobs.lock import results_lock
 from pipeline.records import StationTracks
 from pipeline.tables import station_tracks
 from pipeline.video import FrameReader, probe_video, write_video
@@ -50,6 +53,7 @@ class ReportOutcome:
     figures: tuple[Path, ...]
     errors: Path
     recording: Path | None
+    verdict: Verdict
 
 
 def truth_beside(video_path: str | None, length_m: float) -> StationTracks | None:
@@ -71,6 +75,12 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
     anchor = anchor_from_json(read_json(results.anchor, "re-run whip track"))
     fits, models = load_fits(results, length_m)
     video_path = track_info.get("video", {}).get("path")
+    fit_checks = read_json(results.fits_index, "re-run whip fit").get("checks", []) if fits else []
+    judged = verdict(
+        [Check.from_json(c) for c in track_info.get("checks", [])],
+        [Check.from_json(c) for c in fit_checks],
+        report.best_order(fits),
+    )
     return report.ReportInputs(
         name=Path(video_path).stem if video_path else results.root.name,
         tracks=tracks,
@@ -81,20 +91,31 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
         models=models,
         truth=truth_beside(video_path, length_m),
         length_m=length_m,
+        verdict=judged,
     )
 
 
 def run_report(job: ReportJob, config: Config) -> ReportOutcome:
     """Rebuild errors.csv, sweep.csv, figures/, report.md and report.html from the saved results."""
     results = ResultsDir(job.results_dir)
+    with results_lock(results):
+        return _report(job, config, results)
+
+
+def _report(job: ReportJob, config: Config, results: ResultsDir) -> ReportOutcome:
     if job.refit:
         run_fit(FitJob(results.root), config)
+    StageCache(results).invalidate_from("report")
     inputs = report_inputs(results, config)
     built = report.build_report(inputs)
     figures = []
     for name, data in built.figures.items():
         storage.write_bytes(results.figure(name), data)
         figures.append(results.figure(name))
+    for path in sorted(results.figures_dir.glob("*")):
+        if path.name not in built.figures:
+            move_aside(results, path)  # a figure of an order or a truth this run does not have
+    storage.write_json(results.verdict, inputs.verdict.to_json())
     storage.write_table(results.errors, built.errors)
     storage.write_table(results.sweep, built.sweep)
     storage.write_bytes(results.report_markdown, built.markdown.encode())
@@ -108,19 +129,25 @@ def run_report(job: ReportJob, config: Config) -> ReportOutcome:
         figures=tuple(figures),
         errors=results.errors,
         recording=recording_path,
+        verdict=inputs.verdict,
     )
 
 
 def report_outputs(results: ResultsDir, recording: bool) -> list[Path]:
     """The files :func:`run_report` writes (those the cache checks)."""
-    outputs = [results.report_markdown, results.report_html, results.errors]
+    outputs = [results.report_markdown, results.report_html, results.errors, results.verdict]
     return [*outputs, results.recording] if recording else outputs
 
 
-def playable_video(video: Path, results: ResultsDir) -> Path:
-    """The video itself if rerun can play it (H.264 in MP4), else an H.264 copy in the results folder."""
+def playable_video(video: Path, results: ResultsDir, *, complete: bool) -> Path:
+    """The video itself if rerun can play it, else an H.264 copy of the frames that decode.
+
+    rerun plays H.264 in MP4 and reads the whole file's index: a cut-short
+    file (``complete`` False) or another codec or container is re-encoded
+    into the results folder.
+    """
     info = probe_video(video)
-    if info.codec == "h264" and video.suffix.lower() == ".mp4":
+    if complete and info.codec == "h264" and video.suffix.lower() == ".mp4":
         return video
     with storage.atomic_path(results.playable_video) as temporary:
         write_video(temporary, FrameReader(video), info.fps)
@@ -133,15 +160,18 @@ def run_recording(
     """Write recording.rrd: video, tracked stations, fitted models, errors and the report."""
     from pipeline.rerun_log import RecordingInputs, write_recording
 
-    video = Path(str(inputs.track_info.get("video", {}).get("path", "")))
+    video_info = inputs.track_info.get("video", {})
+    video = Path(str(video_info.get("path", "")))
     if not video.is_file():
         raise storage.StorageError(
             f"{video}: the tracked video is not there any more; the recording needs it"
         )
+    declared = video_info.get("frame_count") or 0
+    complete = inputs.track_info.get("decoded_frames", declared) >= declared
     with storage.atomic_path(results.recording) as temporary:
         write_recording(
             RecordingInputs(
-                video=playable_video(video, results),
+                video=playable_video(video, results, complete=complete),
                 tracks=inputs.tracks,
                 camera=inputs.camera,
                 anchor=inputs.anchor,

@@ -10,7 +10,7 @@ import numpy as np
 
 from pipeline import report, storage
 from pipeline.config import Config, ConfigError
-from pipeline.jobs.common import manifest
+from pipeline.jobs.common import deferred_interrupts, manifest
 from pipeline.jobs.layout import simulation_manifest
 from pipeline.prbm import build_model
 from pipeline.simulate import simulate
@@ -75,9 +75,10 @@ def run_simulate(job: SimulateJob, config: Config) -> SimulateOutcome:
     t_s = np.arange(n_samples) / job.fps
 
     started = time.perf_counter()
-    model = build_model(config.whip, job.order, damping=config.simulation.damping)
-    built = time.perf_counter()
-    result = simulate(model, job.k_theta, t_s, damping_scale=job.damping_scale, params=config.simulation)
+    with deferred_interrupts():  # Ctrl-C waits for the integration rather than dumping CasADi's inputs
+        model = build_model(config.whip, job.order, damping=config.simulation.damping)
+        built = time.perf_counter()
+        result = simulate(model, job.k_theta, t_s, damping_scale=job.damping_scale, params=config.simulation)
     simulated = time.perf_counter()
 
     storage.write_table(job.out, station_table(result.stations))

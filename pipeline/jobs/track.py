@@ -9,13 +9,19 @@ from pathlib import Path
 from pipeline import __version__, storage
 from pipeline.camera import CameraError, CameraModel, anchor_to_json, board_anchor, camera_to_json
 from pipeline.config import Config
+from pipeline.gates import Check, FootageError, footage_checks, tracking_checks
+from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import CalibrateJob, load_camera, run_calibrate
 from pipeline.jobs.common import Progress, log, process_pool
 from pipeline.jobs.frames import splits, track_video
 from pipeline.jobs.layout import CalibrationFolder, ResultsDir
+from pipeline.jobs.lock import results_lock
 from pipeline.tables import station_table
 from pipeline.track import Tracks, finish, quality_counts, summary
-from pipeline.video import probe_video
+from pipeline.video import VideoInfo, probe_video
+
+# Packets whose timestamps give the frame rate to compare with the container's (demuxed, not decoded).
+TIMESTAMP_PACKETS = 600
 
 
 @dataclass(frozen=True)
@@ -47,6 +53,12 @@ class TrackOutcome:
     summary: dict
     tracks: Tracks
     warnings: tuple[str, ...]
+    checks: tuple[Check, ...]
+
+    @property
+    def failed(self) -> tuple[Check, ...]:
+        """The tracking gates that failed (the footage checks only warn)."""
+        return tuple(c for c in self.checks if not c.passed and c.stage == "track")
 
 
 def resolve_camera(calibration: Path, results: ResultsDir, config: Config) -> tuple[CameraModel, str]:
@@ -69,12 +81,44 @@ def resolve_camera(calibration: Path, results: ResultsDir, config: Config) -> tu
     )
 
 
+def check_footage(video: Path, config: Config) -> tuple[VideoInfo, float, list[Check]]:
+    """The video's header, the frame rate to use and the footage checks; refuses footage too slow to track.
+
+    Raises
+    ------
+    FootageError
+        When the frame rate is below what the whip's motion needs (the message says what rate is).
+    """
+    info = probe_video(video, timestamp_packets=TIMESTAMP_PACKETS)
+    fps = config.video.fps or info.fps
+    footage = footage_checks(info, config.whip, config.gates, fps=fps)
+    refused = [c for c in footage if c.name == "frame_rate" and not c.passed]
+    if refused:
+        raise FootageError(f"{video}: {refused[0].message}")
+    return info, fps, footage
+
+
 def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None) -> TrackOutcome:
     """Track the whip in the video; write tracks.parquet/.csv, camera.json, anchor.json and track.json."""
+    video = Path(job.video)
+    info, fps, footage = check_footage(video, config)
+    results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
+    with results_lock(results):
+        return _track(job, config, results, info, fps, footage, progress)
+
+
+def _track(
+    job: TrackJob,
+    config: Config,
+    results: ResultsDir,
+    info: VideoInfo,
+    fps: float,
+    footage: list[Check],
+    progress: Progress | None,
+) -> TrackOutcome:
     started = time.perf_counter()
     video = Path(job.video)
-    info = probe_video(video)
-    results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
+    StageCache(results).invalidate_from("track")
     if job.camera is None:
         camera, camera_source = resolve_camera(job.calibration, results, config)
     else:
@@ -89,7 +133,7 @@ def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None
             tracked = track_video(*arguments, total=info.frame_count, executor=pool, progress=progress)
     else:
         tracked = track_video(*arguments, total=info.frame_count, progress=progress)
-    warnings = []
+    warnings = [f"{video}: {c.message}" for c in footage if not c.passed]
     declared = info.frame_count
     if tracked.stopped_by is not None or (declared and tracked.decoded < declared):
         why = tracked.stopped_by or f"the file declares {declared}; it may be truncated"
@@ -97,8 +141,11 @@ def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None
             f"{video}: decoding stopped after {tracked.decoded} frames ({why}); "
             f"tracked the {tracked.decoded} frames that decode"
         )
-    tracks = finish(tracked.frames, tracked.context, info.fps)
+    tracks = finish(tracked.frames, tracked.context, fps)
     numbers = summary(tracks, config.whip)
+    gates = tracking_checks(
+        tracks.stations, config.whip, config.gates, release_time_s=tracks.release.time_s, fps=fps
+    )
     table = station_table(tracks.stations)
     storage.write_table(results.tracks, table)
     storage.write_table(results.tracks_csv, table)
@@ -111,14 +158,16 @@ def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None
         "release": asdict(tracks.release),
         "quality_counts": quality_counts(tracks),
         "decoded_frames": tracked.decoded,
+        "fps_used": fps,
         "warnings": warnings,
+        "checks": [c.to_json() for c in (*footage, *gates)],
         "params": asdict(config.track),
         "execution": asdict(execution),
         "wall_s": time.perf_counter() - started,
         "version": __version__,
     }
     storage.write_json(results.track_info, document)
-    return TrackOutcome(results.tracks, numbers, tracks, tuple(warnings))
+    return TrackOutcome(results.tracks, numbers, tracks, tuple(warnings), (*footage, *gates))
 
 
 def track_outputs(results: ResultsDir) -> list[Path]:

@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -28,7 +29,7 @@ def test_simulate_writes_table_plot_and_manifest(tmp_path, capsys):
             "1",
             "--fps",
             "50",
-            "--out",
+            "--table",
             str(out),
             "--plot",
             str(plot),
@@ -55,7 +56,7 @@ def test_simulate_parquet_and_config(tmp_path):
     config.write_text('[whip]\nlength_m = 2.0\n[simulation]\ndamping = "off"\n')
     out = tmp_path / "s.parquet"
     assert (
-        main(["simulate", "--order", "2", "--duration", "0.2", "--config", str(config), "--out", str(out)])
+        main(["simulate", "--order", "2", "--duration", "0.2", "--config", str(config), "--table", str(out)])
         == 0
     )
     table = pd.read_parquet(out)
@@ -70,14 +71,14 @@ def test_simulate_parquet_and_config(tmp_path):
         (["--k-theta", "-1"], "k_theta"),
         (["--duration", "0"], "--duration"),
         (["--fps", "-5"], "--fps"),
-        (["--out", "table.txt"], ".csv or .parquet"),
+        (["--table", "table.txt"], ".csv or .parquet"),
         (["--config", "missing.toml"], "config file not found"),
     ],
 )
 def test_bad_simulate_arguments_give_one_line(tmp_path, capsys, arguments, fragment):
     out = tmp_path / "x.csv"
-    full = ["simulate", "--duration", "0.1", "--out", str(out), *arguments]
-    if "--out" in arguments:
+    full = ["simulate", "--duration", "0.1", "--table", str(out), *arguments]
+    if "--table" in arguments:
         full = [
             "simulate",
             "--duration",
@@ -96,14 +97,14 @@ def test_bad_simulate_arguments_give_one_line(tmp_path, capsys, arguments, fragm
 def test_bad_config_key_is_named(tmp_path, capsys):
     config = tmp_path / "whip.toml"
     config.write_text("[whip]\nlenght_m = 2.0\n")
-    assert main(["simulate", "--config", str(config), "--out", str(tmp_path / "x.csv")]) == EXIT_ERROR
+    assert main(["simulate", "--config", str(config), "--table", str(tmp_path / "x.csv")]) == EXIT_ERROR
     assert "whip.lenght_m: unknown key" in capsys.readouterr().err
 
 
 def test_unwritable_output_is_one_line(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
-    assert main(["simulate", "--duration", "0.1", "--out", str(blocker / "x.csv")]) == EXIT_ERROR
+    assert main(["simulate", "--duration", "0.1", "--table", str(blocker / "x.csv")]) == EXIT_ERROR
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "cannot write" in err
 
@@ -116,13 +117,13 @@ def test_failed_write_leaves_earlier_result_intact(tmp_path, monkeypatch):
         raise KeyboardInterrupt  # as if the user pressed Ctrl-C mid-write
 
     monkeypatch.setattr(pd.DataFrame, "to_csv", broken)
-    assert main(["simulate", "--duration", "0.1", "--out", str(out)]) == 130
+    assert main(["simulate", "--duration", "0.1", "--table", str(out)]) == 130
     assert out.read_text() == "earlier result\n"
     assert not list(tmp_path.glob("*.part"))
 
 
 def test_debug_shows_the_traceback(tmp_path, capsys):
-    assert main(["--debug", "simulate", "--order", "0", "--out", str(tmp_path / "x.csv")]) == EXIT_ERROR
+    assert main(["--debug", "simulate", "--order", "0", "--table", str(tmp_path / "x.csv")]) == EXIT_ERROR
     assert "Traceback" in capsys.readouterr().err
 
 
@@ -135,8 +136,9 @@ def test_usage_errors_and_help():
     assert caught.value.code == 0
 
 
-def test_console_script_entry_point_runs():
-    completed = subprocess.run(
-        [sys.executable, "-m", "pipeline.cli", "--version"], capture_output=True, text=True, check=False
-    )
+def test_the_installed_console_script_runs():
+    """The ``whip`` executable the install put beside this interpreter (not ``python -m``)."""
+    script = Path(sys.executable).parent / "whip"
+    assert script.is_file(), f"{script}: the package's console script is not installed"
+    completed = subprocess.run([str(script), "--version"], capture_output=True, text=True, check=False)
     assert completed.returncode == 0 and "whip-pipeline" in completed.stdout
