@@ -278,7 +278,7 @@ def tracking_checks(
     message = f"the whip starts to fall at {ratio:.2g} g on the video's clock"
     if not plausible and np.isfinite(ratio) and ratio > 0:
         # Falling at g means the clock runs at fps * sqrt(g / a) frames per second of real time.
-        implied = fps / math.sqrt(ratio)
+        implied = _common_rate(fps / math.sqrt(ratio))
         message += (
             f": the clock is wrong; the video was probably filmed at about {implied:.0f} fps, not {fps:g} "
             f"(slow-motion files often state their playback rate): set [video] fps = {implied:.0f}"
@@ -298,6 +298,16 @@ def tracking_checks(
         )
     )
     return checks
+
+
+# Frame rates cameras film at; a rate implied by gravity is only known to about 10 % (the whip's first
+# fall is near, not exactly, free fall), so it is snapped to the nearest of these within 15 %.
+COMMON_FPS = (24, 25, 30, 48, 50, 60, 90, 100, 120, 150, 180, 200, 240, 250, 300, 400, 480, 500, 960, 1000)
+
+
+def _common_rate(estimate: float) -> float:
+    nearest = min(COMMON_FPS, key=lambda rate: abs(math.log(rate / estimate)))
+    return float(nearest) if abs(nearest / estimate - 1.0) <= 0.15 else estimate
 
 
 # ---------------------------------------------------------------- fits

@@ -306,11 +306,13 @@ def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> T
         anchor = anchor.mirrored()
         stations_m = stations_m * np.array([-1.0, 1.0])
     frame_time_s = np.arange(len(frames)) / fps
-    release = find_release(frame_time_s, stations_m[:, 2 : _release_station(stations_m) + 1, 1])
+    # A frame whose length is off cannot say which station is wrong: keep it for inspection only, and
+    # keep it out of the release (a tip support taken for the whip would fake a jump at release).
+    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
+    usable_m = np.where(usable[:, None, None], stations_m, np.nan)
+    release = find_release(frame_time_s, usable_m[:, 2 : _release_station(usable_m) + 1, 1])
     if release is None:
         raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
-    # A frame whose length is off cannot say which station is wrong: keep it for inspection only.
-    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),

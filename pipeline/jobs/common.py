@@ -130,8 +130,19 @@ class WorkerPool(ProcessPoolExecutor):
     """A spawn process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
 
     The standard pool waits for running tasks on exit, which for a fit can be
-    many seconds after the user asked to stop.
+    many seconds after the user asked to stop. Workers are started with Ctrl-C
+    ignored (a disposition a new process inherits), so that one pressed while a
+    worker is still importing does not print its traceback.
     """
+
+    def submit(self, fn, /, *args, **kwargs):
+        if threading.current_thread() is not threading.main_thread():
+            return super().submit(fn, *args, **kwargs)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the pool starts its workers in submit
+        try:
+            return super().submit(fn, *args, **kwargs)
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
     def __exit__(self, exc_type, exc, traceback):
         if exc_type is None:

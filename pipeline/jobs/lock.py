@@ -13,6 +13,7 @@ from pathlib import Path
 
 from pipeline.errors import PipelineError
 from pipeline.jobs.layout import ResultsDir
+from pipeline.storage import StorageError
 
 
 class LockError(PipelineError):
@@ -52,7 +53,12 @@ def results_lock(results: ResultsDir) -> Iterator[str | None]:
         When a live process holds it: who, since when, and what to do.
     """
     path = results.lock
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise StorageError(
+            f"cannot write to {path.parent}: {error.strerror}; choose a writable output folder"
+        ) from None
     me = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
@@ -63,6 +69,10 @@ def results_lock(results: ResultsDir) -> Iterator[str | None]:
     for _attempt in range(2):
         try:
             descriptor = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except PermissionError as error:
+            raise StorageError(
+                f"cannot write to {path.parent}: {error.strerror}; choose a writable output folder"
+            ) from None
         except FileExistsError:
             holder = _holder(path)
             if holder and holder.get("pid") == me["pid"] and holder.get("host") == me["host"]:

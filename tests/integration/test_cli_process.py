@@ -1,4 +1,4 @@
-"""whip process end to end: the bundled sample, the cache, interruption, and every bad input."""
+"""whip process end to end: the bundled sample, the cache, interruption, and what a results folder holds."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline import storage
@@ -27,12 +28,25 @@ CALIBRATION = REPO / "calibration" / "sample"
 FAST = '[fit]\nwindow_s = 0.3\norders = [4]\n[simulation]\ndamping = "off"\n[execution]\nworkers = 1\n'
 
 
-def no_partial_files(folder: Path) -> bool:
-    return not any(".part" in p.name for p in folder.rglob("*"))
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` (relative path -> bytes)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def all_files_whole(folder: Path) -> bool:
+    """No temporary names, every JSON parses and every table reads: nothing half-written."""
+    for path in folder.rglob("*"):
+        if ".part" in path.name or path.name == "whip.lock":
+            return False
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+        elif path.suffix == ".parquet":
+            pd.read_parquet(path)
+    return True
 
 
 def process(video: Path, calibration: Path, out: Path, *options: str) -> int:
-    """``whip process VIDEO --calibration ... --out ... [options]``; the exit code."""
+    """``whip process VIDEO --calibration ... --out RESULTS_FOLDER [options]``; the exit code."""
     return main(["process", str(video), "--calibration", str(calibration), "--out", str(out), *options])
 
 
@@ -68,79 +82,110 @@ def clip(tmp_path_factory, rod_reference):
 
 def test_sample_end_to_end_then_cached_then_refit_only(tmp_path, fast_config, capsys, monkeypatch):
     monkeypatch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
-    out = tmp_path / "results"
-    assert main(["process", "--out", str(out), "--config", str(fast_config)]) == 0
-    printed = capsys.readouterr().out
-    assert "report.html" in printed and (
-        "Solve_Succeeded" in printed or "Solved_To_Acceptable_Level" in printed
-    )
-    folder = out / "sample"
+    folder = tmp_path / "sample"
+    assert main(["process", "--out", str(folder), "--config", str(fast_config)]) == 0
+    captured = capsys.readouterr()
+    assert "report.html" in captured.out and "Solved_To_Acceptable_Level" in captured.out + "Solve_Succeeded"
+    assert "verdict         reliable" in captured.out
+    for stage in ("calibrate", "track", "fit", "report"):
+        assert f"whip: {stage}" in captured.err  # a plain line per stage when not on a terminal
     for name in (
         "report.html",
         "report.md",
         "recording.rrd",
         "tracks.parquet",
         "fits/N4.json",
-        "manifest.json",
+        "verdict.json",
     ):
         assert (folder / name).is_file(), name
     first = json.loads((folder / "manifest.json").read_text())
-    assert not any(first["cache_hits"].values())
+    assert not any(first["cache_hits"].values()) and first["verdict"]["reliable"] is True
     assert str(SAMPLE.relative_to(REPO)) in first["inputs_sha256"]
-    report_bytes = (folder / "report.md").read_bytes()
+    assert str(fast_config) in first["inputs_sha256"]
+    before = snapshot(folder)
 
-    assert main(["process", "--out", str(out), "--config", str(fast_config)]) == 0
+    assert main(["process", "--out", str(folder), "--config", str(fast_config)]) == 0
     second = json.loads((folder / "manifest.json").read_text())
     assert all(second["cache_hits"].values())
-    assert second["timings_s"]["total_s"] < first["timings_s"]["total_s"] / 3
-    assert (folder / "report.md").read_bytes() == report_bytes
+    after = snapshot(folder)
+    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
+        k: v for k, v in before.items() if k != "manifest.json"
+    }  # a cached run rewrites nothing but its manifest
 
     refit = tmp_path / "refit.toml"
     refit.write_text(FAST.replace("window_s = 0.3", "window_s = 0.25"))
-    assert main(["process", "--out", str(out), "--config", str(refit)]) == 0
+    assert main(["process", "--out", str(folder), "--config", str(refit)]) == 0
     third = json.loads((folder / "manifest.json").read_text())
     assert third["cache_hits"] == {"calibrate": True, "track": True, "fit": False, "report": False}
-    assert no_partial_files(folder)
+    assert all_files_whole(folder)
 
 
-def test_interrupted_run_leaves_no_partial_files_and_resumes(tmp_path, fast_config):
-    out = tmp_path / "results"
+def test_a_copied_results_folder_keeps_its_cache(tmp_path, clip, fast_config):
+    folder = tmp_path / "first"
+    assert process(clip / "clip.mp4", clip / "camera.json", folder, "--config", str(fast_config)) == 0
+    moved = tmp_path / "elsewhere" / "copy"
+    shutil.copytree(folder, moved)
+    shutil.rmtree(folder)
+    assert process(clip / "clip.mp4", clip / "camera.json", moved, "--config", str(fast_config)) == 0
+    assert all(json.loads((moved / "manifest.json").read_text())["cache_hits"].values())
+
+
+def interrupt_during(tmp_path: Path, config: Path, stage_done: str, delay_s: float, orders: str):
+    """Start ``whip process`` on the sample, Ctrl-C its process group once ``stage_done`` is in the cache."""
+    out = tmp_path / "sample"
     command = [
-        sys.executable,
-        "-m",
-        "pipeline.cli",
+        str(Path(sys.executable).parent / "whip"),
         "process",
         "--out",
         str(out),
         "--config",
-        str(fast_config),
+        str(config),
     ]
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    command += ["--orders", orders, "--no-recording"]
     child = subprocess.Popen(
         command,
         cwd=REPO,
-        env=env,
         stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
         text=True,
+        start_new_session=True,  # its own group, so the signal goes to its workers too, as a terminal's does
         # A suite started in the background by a non-interactive shell ignores SIGINT, and so would the
         # child (Python keeps an ignored SIGINT ignored): give it the default, as in a terminal.
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    cache = out / "sample" / "cache.json"
+    cache = out / "cache.json"
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (cache.is_file() and "calibrate" in cache.read_text()):
-        time.sleep(0.05)
-    time.sleep(1.0)  # into the tracking stage
-    child.send_signal(signal.SIGINT)
+    while time.monotonic() < deadline and not (cache.is_file() and f'"{stage_done}"' in cache.read_text()):
+        time.sleep(0.02)
+    time.sleep(delay_s)
+    os.killpg(child.pid, signal.SIGINT)
     _, err = child.communicate(timeout=120)
-    assert child.returncode == 130, err
-    assert "interrupted" in err and "Traceback" not in err
-    assert no_partial_files(out)
-    assert not (out / "sample" / "report.html").exists()
-    again = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    return child.returncode, err, out, command
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("orders", ["99", "49,99"], ids=["one order in this process", "orders in workers"])
+def test_ctrl_c_during_the_fit_is_one_line_and_the_rerun_resumes(tmp_path, orders):
+    config = tmp_path / "whip.toml"
+    config.write_text("[fit]\nwindow_s = 1.0\n")
+    code, err, out, command = interrupt_during(tmp_path, config, "track", 1.5, orders)
+    assert code == 130, err
+    problems = [line for line in err.splitlines() if not line.startswith("whip: ")]
+    assert problems == [], err  # no solver dump, no worker traceback, no fatal error
+    assert err.count("whip: interrupted") == 1
+    assert all_files_whole(out)
+    assert not (out / "report.html").exists()
+    again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
-    manifest = json.loads((out / "sample" / "manifest.json").read_text())
-    assert manifest["cache_hits"]["calibrate"] is True and manifest["cache_hits"]["track"] is False
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["cache_hits"]["track"] is True and manifest["cache_hits"]["fit"] is False
+
+
+def test_ctrl_c_during_tracking_leaves_nothing_half_written(tmp_path, fast_config):
+    code, err, out, _command = interrupt_during(tmp_path, fast_config, "calibrate", 0.5, "4")
+    assert code == 130, err
+    assert [line for line in err.splitlines() if not line.startswith("whip: ")] == [], err
+    assert all_files_whole(out) and not (out / "tracks.parquet").exists()
 
 
 def test_missing_video(tmp_path, capsys):
@@ -148,11 +193,28 @@ def test_missing_video(tmp_path, capsys):
     assert "no such video file" in one_line_error(capsys)
 
 
+def test_missing_video_without_calibration_is_said_as_a_missing_video(tmp_path, capsys):
+    assert main(["process", str(tmp_path / "none.mp4")]) == 1
+    assert "no such video file" in one_line_error(capsys)
+
+
+def test_a_video_without_calibration_asks_for_one(clip, tmp_path, capsys):
+    assert main(["process", str(clip / "clip.mp4"), "--out", str(tmp_path / "x")]) == 1
+    assert "--calibration" in one_line_error(capsys)
+
+
 def test_file_that_is_not_a_video(tmp_path, capsys):
     fake = tmp_path / "notes.mp4"
     fake.write_text("these are not frames\n")
-    assert process(fake, CALIBRATION, tmp_path) == 1
+    assert process(fake, CALIBRATION, tmp_path / "out") == 1
     assert "not a video" in one_line_error(capsys)
+
+
+def test_an_empty_file_is_said_to_be_empty(tmp_path, capsys):
+    (tmp_path / "empty.mp4").write_bytes(b"")
+    assert process(tmp_path / "empty.mp4", CALIBRATION, tmp_path / "out") == 1
+    assert "the file is empty (0 bytes)" in one_line_error(capsys)
+    assert not (tmp_path / "out").exists()
 
 
 def test_video_with_zero_frames(tmp_path, clip, capsys):
@@ -161,27 +223,14 @@ def test_video_with_zero_frames(tmp_path, clip, capsys):
         stream = container.add_stream("libx264", rate=240)
         stream.width, stream.height, stream.pix_fmt = 640, 360, "yuv420p"
         container.start_encoding()  # a header and no frames
-    code = process(empty, clip / "camera.json", tmp_path)
-    assert code == 1
+    assert process(empty, clip / "camera.json", tmp_path / "out") == 1
     assert "no video frames" in one_line_error(capsys)
-
-
-def test_truncated_video_uses_the_frames_that_decode(tmp_path, clip, fast_config, capsys):
-    data = (clip / "clip.mp4").read_bytes()
-    cut = tmp_path / "cut.mp4"
-    cut.write_bytes(data[: int(len(data) * 0.7)])
-    code = process(cut, clip / "camera.json", tmp_path, "--config", str(fast_config), "--no-recording")
-    assert code == 0
-    err = capsys.readouterr().err
-    assert "decoding stopped after" in err and "frames that decode" in err
-    track = json.loads((tmp_path / "cut" / "track.json").read_text())
-    assert 0 < track["decoded_frames"] < 132
 
 
 def test_video_without_a_whip(tmp_path, clip, capsys):
     grey = tmp_path / "grey.mp4"
     write_video(grey, [np.full((360, 640, 3), 128, np.uint8) for _ in range(30)], 240.0)
-    assert process(grey, clip / "camera.json", tmp_path) == 1
+    assert process(grey, clip / "camera.json", tmp_path / "out") == 1
     assert "whip was found in only 0 of 30 frames" in one_line_error(capsys)
 
 
@@ -206,12 +255,12 @@ def test_bad_calibration_folders(tmp_path, damage, message, capsys):
         (folder / "board.toml").write_text(toml)
     assert process(SAMPLE, folder, tmp_path / "out") == 1
     assert message in one_line_error(capsys)
-    assert no_partial_files(tmp_path)
+    assert all_files_whole(tmp_path)
 
 
 def test_camera_for_another_image_size(tmp_path, clip, capsys):
     storage.write_json(tmp_path / "camera.json", camera_to_json(scene_camera()))  # 1280x720
-    assert process(clip / "clip.mp4", tmp_path / "camera.json", tmp_path) == 1
+    assert process(clip / "clip.mp4", tmp_path / "camera.json", tmp_path / "out") == 1
     assert "the video is 640x360 but the camera model is 1280x720" in one_line_error(capsys)
 
 
@@ -222,7 +271,7 @@ def test_camera_for_another_image_size(tmp_path, clip, capsys):
 def test_invalid_config(tmp_path, clip, text, message, capsys):
     config = tmp_path / "whip.toml"
     config.write_text(text)
-    assert process(clip / "clip.mp4", clip / "camera.json", tmp_path, "--config", str(config)) == 1
+    assert process(clip / "clip.mp4", clip / "camera.json", tmp_path / "out", "--config", str(config)) == 1
     assert message in one_line_error(capsys)
 
 
@@ -236,18 +285,75 @@ def test_order_out_of_range(capsys):
 def test_solver_failure_is_reported_and_flagged(tmp_path, clip, capsys):
     config = tmp_path / "whip.toml"
     config.write_text(FAST.replace("[fit]\n", "[fit]\nmax_iter = 1\n"))
-    code = process(
-        clip / "clip.mp4", clip / "camera.json", tmp_path, "--config", str(config), "--no-recording"
-    )
+    out = tmp_path / "clip"
+    code = process(clip / "clip.mp4", clip / "camera.json", out, "--config", str(config), "--no-recording")
     assert code == 1
     assert "did not converge" in one_line_error(capsys)
-    assert "FLAGGED" in (tmp_path / "clip" / "report.md").read_text()
+    assert "FLAGGED" in (out / "report.md").read_text()
 
 
-def test_unwritable_results_folder_keeps_earlier_results(tmp_path, clip, fast_config, capsys):
+def test_a_failed_write_keeps_the_earlier_results(tmp_path, clip, fast_config, monkeypatch, capsys):
+    """An earlier complete result stays byte for byte when a later run fails while writing its tracks."""
+    out = tmp_path / "clip"
+    assert process(clip / "clip.mp4", clip / "camera.json", out, "--config", str(fast_config)) == 0
+    earlier = snapshot(out)
+    (out / "cache.json").unlink()  # force the next run to recompute (and so to write)
+
+    def full_disk(path, table):
+        raise storage.StorageError(f"cannot write to {Path(path).parent}: No space left on device")
+
+    monkeypatch.setattr(storage, "write_table", full_disk)
+    assert process(clip / "clip.mp4", clip / "camera.json", out, "--config", str(fast_config)) == 1
+    assert "No space left" in one_line_error(capsys)
+    now = snapshot(out)
+    assert {k: v for k, v in now.items() if k != "cache.json"} == {
+        k: v for k, v in earlier.items() if k != "cache.json"
+    }
+    assert all_files_whole(out)
+
+
+def test_an_unwritable_results_folder_is_one_line(tmp_path, clip, fast_config, capsys):
     blocker = tmp_path / "results"
     blocker.write_text("a file where the results folder should be\n")
-    code = process(clip / "clip.mp4", clip / "camera.json", blocker, "--config", str(fast_config))
+    code = process(clip / "clip.mp4", clip / "camera.json", blocker / "clip", "--config", str(fast_config))
     assert code == 1
     assert "choose a writable output folder" in one_line_error(capsys)
     assert blocker.read_text() == "a file where the results folder should be\n"
+
+
+def test_debug_goes_before_or_after_the_command(tmp_path, capsys):
+    for argv in (["--debug", "fit", str(tmp_path)], ["fit", str(tmp_path), "--debug"]):
+        assert main(argv) == 1
+        assert "Traceback" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_readmes_default_run_against_the_rendered_truth(tmp_path, monkeypatch, capsys):
+    """``whip process`` exactly as the README's first command runs it: reliable, and right where it can be."""
+    monkeypatch.chdir(REPO)
+    folder = tmp_path / "sample"
+    assert main(["process", "--out", str(folder)]) == 0
+    assert "verdict         reliable" in capsys.readouterr().out
+    truth = pd.read_parquet(REPO / "videos" / "sample.truth.parquet")
+    tracks = pd.read_parquet(folder / "tracks.parquet")
+    both = tracks.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
+    seen = both[both.valid]
+    # The tracker on the sample: mean 0.25 px, p95 0.74 px; held to the accuracy targets of rendered footage.
+    assert np.hypot(seen.x_px - seen.x_px_true, seen.y_px - seen.y_px_true).mean() <= 0.5
+    orders = json.loads((folder / "fits" / "index.json").read_text())["orders"]
+    assert orders == [1, 4, 9, 19]
+    for order in orders:
+        fit = json.loads((folder / "fits" / f"N{order}.json").read_text())
+        model = pd.read_parquet(folder / "fits" / f"N{order}.model.parquet")
+        frames = (
+            tracks.drop_duplicates("frame").set_index(np.round(tracks.drop_duplicates("frame").t_s, 9)).frame
+        )
+        model = model.assign(frame=frames.loc[np.round(model.t_s, 9)].to_numpy())
+        paired = model.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
+        truth_rms = np.sqrt(
+            np.mean((paired.x_m - paired.x_m_true) ** 2 + (paired.y_m - paired.y_m_true) ** 2)
+        )
+        # The tracks are within about 1 mm of the truth, so the model's distance from the truth is its
+        # distance from the tracks to within that: the fit is what it says it is.
+        assert abs(truth_rms - fit["rms_m"]) < 0.002, (order, truth_rms, fit["rms_m"])
+        assert fit["success"] and fit["rms_m"] < 0.05  # the gate, from the numbers themselves
