@@ -32,7 +32,7 @@ TABLE_2 = [
     (89, 0.1, 0.09, 0.005),
     (99, 0.1, 0.10, 0.005),
 ]
-TABLE_2_REL_TOL = 0.02  # NOTES.md 2: E I = 0.01036 N m^2 reproduces the column to ~2 %
+TABLE_2_REL_TOL = 0.02  # the paper's K column implies E I = 0.01036 N m^2; it is reproduced to ~2 %
 
 
 @pytest.mark.parametrize(("order", "k_theta", "k_printed", "resolution"), TABLE_2)

@@ -15,9 +15,11 @@ from pipeline.reference import (
     stations_from_nodes,
 )
 
-ENERGY_DRIFT_REL = 0.01  # issue 4: < 1 % over 1 s with damping off
-CONVERGENCE_L = 0.002  # issue 4: 100 vs 200 elements within 0.2 % L
-ROD_VS_PRBM_MEAN_L = 0.005  # the prototype measured 0.11 % mean; allow margin for N = 19
+ENERGY_DRIFT_REL = 0.01  # < 1 % of the released potential energy over 1 s, damping off
+CONVERGENCE_L = 0.002  # 100 vs 200 elements within 0.2 % of L: far below what a camera resolves
+# Measured 0.086 % of L (mean over stations and t >= 0.1 s) for the undamped 19R at K_theta = 1; the
+# margin covers other CasADi and SUNDIALS builds, not a different model.
+ROD_VS_PRBM_MEAN_L = 0.0015
 
 
 def test_cached_reference_is_the_rod_released_at_rest(rod_reference, spec):

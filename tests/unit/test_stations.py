@@ -20,7 +20,7 @@ from pipeline.stations import (
     place_stations,
 )
 
-# With 0.5 mm white noise per station: 0.6 frame, or 2.5 ms at high frame rates (issue 5: one frame).
+# With 0.5 mm white noise per station: 0.6 frame, or 2.5 ms at high frame rates (the target is a frame).
 RELEASE_TOL_FRAMES = 0.6
 RELEASE_TOL_FLOOR_S = 0.0025  # at high frame rates the fall, not the frame, sets the precision
 S_M = default_station_s_m(1.0)

@@ -26,8 +26,8 @@ from pipeline.synthetic import (
 )
 from pipeline.video import FrameReader, probe_video, read_range, write_video
 
-RIDGE_TOL_PX = 0.3  # issue 4: the whip's intensity ridge within 0.3 px of the truth stations
-FOCAL_REL_TOL = 0.005  # issue 4: calibrating the rendered views recovers fx, fy within 0.5 %
+RIDGE_TOL_PX = 0.3  # the whip's intensity ridge within 0.3 px of the truth stations
+FOCAL_REL_TOL = 0.005  # calibrating the rendered views recovers fx, fy within 0.5 %
 CLEAN = SceneParams(noise_sigma=0.0, flicker=0.0)
 
 
