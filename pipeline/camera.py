@@ -31,11 +31,13 @@ import cv2
 import numpy as np
 
 from pipeline.boards import BoardError, BoardSpec
+from pipeline.config import DISTORTION_MODELS, ConfigError, distortion_model_for
 from pipeline.errors import PipelineError
-from pipeline.records import frozen_array
+from pipeline.records import RecordError, frozen_array
 
 SCHEMA = "whip-pipeline/camera"
-SCHEMA_VERSION = 2  # 2: the world frame (pivot, x direction) moved to anchor.json
+SCHEMA_VERSION = 3  # 3: distortion of any OpenCV length with its model, uncertainties, coverage
+READABLE_VERSIONS = (2, 3)  # 2: five coefficients, no uncertainties (read as k1k2p1p2k3)
 ANCHOR_SCHEMA = "whip-pipeline/anchor"
 ANCHOR_SCHEMA_VERSION = 1
 
@@ -50,6 +52,43 @@ class CameraError(PipelineError):
 
 
 @dataclass(frozen=True, eq=False)
+class PlaneUncertainty:
+    """How well the pixel -> plane mapping is known over a region of the swing plane.
+
+    The standard uncertainty of a board point mapped from a pixel, propagated
+    from the intrinsics' covariance (through the plane pose solved with them)
+    and from the plane view's corner noise; "radial" is sqrt of the trace of
+    the point's 2x2 covariance.
+
+    Attributes
+    ----------
+    region : str
+        What was evaluated: ``"swing area"`` (the half-disc of the whip's
+        length below the pivot, within the image) or ``"plane board"`` (the
+        board in plane.png, when no pivot is known).
+    radius_m : float
+        The whip's length used for the swing area, metres (0 for the plane board).
+    max_mm, median_mm : float
+        Largest and median radial standard uncertainty over the region, millimetres.
+    tip_mm : float
+        Largest over the tip's path when the whip is straight (the arc of
+        radius ``radius_m``), millimetres (NaN for the plane board).
+    region_px : (K, 2) float64
+        The region's outline in the image, pixels (for the report's figure).
+    """
+
+    region: str
+    radius_m: float
+    max_mm: float
+    median_mm: float
+    tip_mm: float
+    region_px: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "region_px", frozen_array("region_px", self.region_px, (None, 2)))
+
+
+@dataclass(frozen=True, eq=False)
 class PlanePose:
     """Pose of the swing plane: the board lying in it, as the camera sees it.
 
@@ -61,15 +100,144 @@ class PlanePose:
         Board-to-camera translation t, metres.
     plane_rms_px : float
         Reprojection RMS of the plane view, pixels.
+    uncertainty : PlaneUncertainty or None
+        The mapping's uncertainty over the swing area (None: not estimated).
     """
 
     rotation: np.ndarray
     translation_m: np.ndarray
     plane_rms_px: float
+    uncertainty: PlaneUncertainty | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation", frozen_array("rotation", self.rotation, (3, 3)))
         object.__setattr__(self, "translation_m", frozen_array("translation_m", self.translation_m, (3,)))
+
+
+@dataclass(frozen=True, eq=False)
+class IntrinsicsUncertainty:
+    """Standard deviations of the intrinsics, as the Matlab toolbox and ``calibrateCameraExtended`` give them.
+
+    Attributes
+    ----------
+    sigma_matrix_px : (4,) float64
+        Standard deviations of fx, fy, cx, cy, pixels.
+    sigma_distortion : (n,) float64
+        Of each distortion coefficient (the camera's model's, in its order).
+    noise_px : float
+        Standard deviation of one corner coordinate, estimated from the residuals, pixels.
+    correlation : (4 + n, 4 + n) float64
+        Correlation matrix of (fx, fy, cx, cy, distortion...).
+    """
+
+    sigma_matrix_px: np.ndarray
+    sigma_distortion: np.ndarray
+    noise_px: float
+    correlation: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "sigma_matrix_px", frozen_array("sigma_matrix_px", self.sigma_matrix_px, (4,))
+        )
+        object.__setattr__(
+            self, "sigma_distortion", frozen_array("sigma_distortion", self.sigma_distortion, (None,))
+        )
+        size = 4 + len(self.sigma_distortion)
+        object.__setattr__(self, "correlation", frozen_array("correlation", self.correlation, (size, size)))
+
+    def covariance(self) -> np.ndarray:
+        """(4 + n, 4 + n) covariance of (fx, fy, cx, cy, distortion...)."""
+        sigma = np.r_[self.sigma_matrix_px, self.sigma_distortion]
+        return self.correlation * np.outer(sigma, sigma)
+
+
+@dataclass(frozen=True, eq=False)
+class ModelSelection:
+    """How the distortion model was chosen: held-out reprojection error of each candidate.
+
+    Attributes
+    ----------
+    chosen : str
+        A key of :data:`pipeline.config.DISTORTION_MODELS`.
+    held_out_rms_px : dict of str to float
+        Each candidate's reprojection RMS on views it was not fitted to, pixels.
+    training_rms_px : dict of str to float
+        Each candidate's RMS fitted to all views, pixels.
+    standard_error_px : dict of str to float
+        Standard error of each candidate's held-out mean square minus the best's, px^2.
+    folds : int
+        Folds over views (as many as views: leave-one-view-out).
+    reason : str
+        One sentence: why this model.
+    """
+
+    chosen: str
+    held_out_rms_px: dict[str, float]
+    training_rms_px: dict[str, float]
+    standard_error_px: dict[str, float]
+    folds: int
+    reason: str
+
+
+@dataclass(frozen=True, eq=False)
+class Coverage:
+    """Where in the image the views' corners were seen, and their residuals there.
+
+    Square cells of ``cell_px`` pixels tile the image from its top-left corner.
+
+    Attributes
+    ----------
+    cell_px : float
+        Side of a cell, pixels.
+    counts : (R, C) int64
+        Corners seen in each cell, over all views used.
+    mean_residual_px : (R, C, 2) float64
+        Mean residual vector (projected - detected) in each cell, pixels; NaN where empty.
+    rms_residual_px : (R, C) float64
+        RMS residual length in each cell, pixels; NaN where empty.
+    views : (R, C) int64
+        Views whose corners' convex hull contains the cell's centre: where
+        the distortion is interpolated between corners (> 0) rather than
+        extrapolated (0).
+    """
+
+    cell_px: float
+    counts: np.ndarray
+    mean_residual_px: np.ndarray
+    rms_residual_px: np.ndarray
+    views: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("counts", "views"):
+            grid = np.array(getattr(self, name), dtype=np.int64)
+            if grid.ndim != 2 or (grid < 0).any():
+                raise CameraError(f"coverage {name}: expected a 2-D grid of counts, got shape {grid.shape}")
+            grid.setflags(write=False)
+            object.__setattr__(self, name, grid)
+        if self.views.shape != self.counts.shape:
+            raise CameraError("coverage: views and counts must be grids of one shape")
+        rows, columns = self.counts.shape
+        object.__setattr__(
+            self,
+            "mean_residual_px",
+            frozen_array("mean_residual_px", self.mean_residual_px, (rows, columns, 2), allow_nan=True),
+        )
+        object.__setattr__(
+            self,
+            "rms_residual_px",
+            frozen_array("rms_residual_px", self.rms_residual_px, (rows, columns), allow_nan=True),
+        )
+
+    def covered(self, pixels: np.ndarray) -> np.ndarray:
+        """(M,) bool: whether each pixel (M, 2) lies in a cell where corners were seen."""
+        pixels = np.asarray(pixels, float).reshape(-1, 2)
+        column = np.floor((pixels[:, 0] + 0.5) / self.cell_px).astype(np.int64)
+        row = np.floor((pixels[:, 1] + 0.5) / self.cell_px).astype(np.int64)
+        rows, columns = self.counts.shape
+        inside = (row >= 0) & (row < rows) & (column >= 0) & (column < columns)
+        out = np.zeros(len(pixels), bool)
+        out[inside] = self.views[row[inside], column[inside]] > 0
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,8 +249,9 @@ class CameraModel:
     image_size : (width, height) tuple of int, pixels
     camera_matrix : (3, 3) float64
         K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], pixels.
-    distortion : (5,) float64
-        k1, k2, p1, p2, k3 (OpenCV's model).
+    distortion : (n,) float64
+        OpenCV's coefficients k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4]]]:
+        n = 4, 5, 8 or 12, as ``distortion_model`` says.
     rms_px : float
         Overall reprojection RMS of the intrinsic calibration, pixels.
     board : BoardSpec
@@ -92,6 +261,15 @@ class CameraModel:
         File name and the reason it was rejected.
     plane : PlanePose or None
         None when no plane view was given: intrinsics only.
+    distortion_model : str
+        A key of :data:`pipeline.config.DISTORTION_MODELS`; "" infers it from
+        the number of coefficients.
+    uncertainty : IntrinsicsUncertainty or None
+        Standard deviations of the intrinsics (None: not estimated, e.g. a truth camera).
+    model_selection : ModelSelection or None
+        The held-out comparison that chose the distortion model.
+    coverage : Coverage or None
+        Where corners were seen, and the residuals there.
     """
 
     image_size: tuple[int, int]
@@ -103,14 +281,43 @@ class CameraModel:
     views_used: tuple[str, ...] = ()
     views_rejected: tuple[tuple[str, str], ...] = ()
     plane: PlanePose | None = None
+    distortion_model: str = ""
+    uncertainty: IntrinsicsUncertainty | None = None
+    model_selection: ModelSelection | None = None
+    coverage: Coverage | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "camera_matrix", frozen_array("camera_matrix", self.camera_matrix, (3, 3)))
-        object.__setattr__(self, "distortion", frozen_array("distortion", self.distortion, (5,)))
+        distortion = frozen_array("distortion", np.ravel(self.distortion), (None,))
+        object.__setattr__(self, "distortion", distortion)
+        try:
+            model = (
+                DISTORTION_MODELS[self.distortion_model]
+                if self.distortion_model
+                else distortion_model_for(len(distortion))
+            )
+        except (KeyError, ConfigError):
+            raise CameraError(
+                f"distortion: {len(distortion)} coefficients with model {self.distortion_model!r}; expected "
+                + ", ".join(f"{m.name} ({len(m.coefficients)})" for m in DISTORTION_MODELS.values())
+            ) from None
+        if len(model.coefficients) != len(distortion):
+            raise CameraError(
+                f"distortion: model {model.name} has {len(model.coefficients)} coefficients, "
+                f"got {len(distortion)}"
+            )
+        object.__setattr__(self, "distortion_model", model.name)
+        if self.uncertainty is not None and len(self.uncertainty.sigma_distortion) != len(distortion):
+            raise CameraError("uncertainty: expected one standard deviation per distortion coefficient")
         width, height = (int(v) for v in self.image_size)
         if width < 1 or height < 1:
             raise CameraError(f"image_size: expected positive width and height, got {self.image_size!r}")
         object.__setattr__(self, "image_size", (width, height))
+
+    @property
+    def distortion_names(self) -> tuple[str, ...]:
+        """The names of ``distortion``'s coefficients, in order."""
+        return DISTORTION_MODELS[self.distortion_model].coefficients
 
     def require_plane(self) -> PlanePose:
         """The plane pose, or a clear error saying which photo to add."""
@@ -310,36 +517,111 @@ def world_axes_from_pose(
 # ---------------------------------------------------------------- camera.json
 
 
+def _board_to_json(board: BoardSpec) -> dict[str, Any]:
+    document: dict[str, Any] = {
+        "pattern": board.pattern,
+        "columns": board.columns,
+        "rows": board.rows,
+        "square_m": board.square_m,
+        "pivot_board_m": None if board.pivot_board_m is None else list(board.pivot_board_m),
+    }
+    if board.dictionary is not None:
+        document |= {"dictionary": board.dictionary, "marker_m": board.marker_m}
+    return document
+
+
+def _nan_to_none(array: np.ndarray) -> Any:
+    """A nested list with NaN written as null (JSON has no NaN)."""
+    values = np.asarray(array, dtype=object)
+    values[np.isnan(np.asarray(array, float))] = None
+    return values.tolist()
+
+
+def _none_to_nan(value: Any) -> np.ndarray:
+    return np.array(value, dtype=object).astype(float)  # None -> nan
+
+
+def _uncertainty_to_json(camera: CameraModel) -> dict[str, Any] | None:
+    u = camera.uncertainty
+    if u is None:
+        return None
+    return {
+        "sigma_px": dict(zip(("fx", "fy", "cx", "cy"), u.sigma_matrix_px.tolist(), strict=True)),
+        "sigma_distortion": dict(zip(camera.distortion_names, u.sigma_distortion.tolist(), strict=True)),
+        "noise_px": u.noise_px,
+        "correlation": u.correlation.tolist(),
+        "note": "standard deviations (1 sigma); the toolbox and whip calibrate print 3 sigma",
+    }
+
+
+def _selection_to_json(selection: ModelSelection | None) -> dict[str, Any] | None:
+    if selection is None:
+        return None
+    return {
+        "chosen": selection.chosen,
+        "held_out_rms_px": dict(selection.held_out_rms_px),
+        "training_rms_px": dict(selection.training_rms_px),
+        "standard_error_px": dict(selection.standard_error_px),
+        "folds": selection.folds,
+        "reason": selection.reason,
+    }
+
+
+def _coverage_to_json(coverage: Coverage | None) -> dict[str, Any] | None:
+    if coverage is None:
+        return None
+    return {
+        "cell_px": coverage.cell_px,
+        "counts": coverage.counts.tolist(),
+        "views": coverage.views.tolist(),
+        "mean_residual_px": _nan_to_none(np.round(coverage.mean_residual_px, 5)),
+        "rms_residual_px": _nan_to_none(np.round(coverage.rms_residual_px, 5)),
+    }
+
+
+def _plane_to_json(plane: PlanePose) -> dict[str, Any]:
+    document: dict[str, Any] = {
+        "rotation": plane.rotation.tolist(),
+        "translation_m": plane.translation_m.tolist(),
+        "plane_rms_px": plane.plane_rms_px,
+    }
+    u = plane.uncertainty
+    if u is not None:
+        document["uncertainty"] = {
+            "region": u.region,
+            "radius_m": u.radius_m,
+            "max_mm": u.max_mm,
+            "median_mm": u.median_mm,
+            "tip_mm": None if not math.isfinite(u.tip_mm) else u.tip_mm,
+            "region_px": np.round(u.region_px, 2).tolist(),
+            "note": "standard uncertainty (1 sigma) of a pixel mapped to the plane, millimetres",
+        }
+    return document
+
+
 def camera_to_json(camera: CameraModel) -> dict[str, Any]:
     """The versioned ``camera.json`` document of a camera model."""
-    board = camera.board
     document: dict[str, Any] = {
         "schema": SCHEMA,
         "version": SCHEMA_VERSION,
         "image_size": list(camera.image_size),
         "camera_matrix": camera.camera_matrix.tolist(),
-        "distortion": dict(zip(("k1", "k2", "p1", "p2", "k3"), camera.distortion.tolist(), strict=True)),
+        "distortion_model": camera.distortion_model,
+        "distortion": dict(zip(camera.distortion_names, camera.distortion.tolist(), strict=True)),
         "rms_px": camera.rms_px,
         "per_view_rms_px": dict(camera.per_view_rms_px),
         "views_used": list(camera.views_used),
         "views_rejected": [{"name": name, "reason": reason} for name, reason in camera.views_rejected],
-        "board": {
-            "pattern": board.pattern,
-            "columns": board.columns,
-            "rows": board.rows,
-            "square_m": board.square_m,
-            "pivot_board_m": None if board.pivot_board_m is None else list(board.pivot_board_m),
-        },
+        "uncertainty": _uncertainty_to_json(camera),
+        "model_selection": _selection_to_json(camera.model_selection),
+        "coverage": _coverage_to_json(camera.coverage),
+        "board": _board_to_json(camera.board),
         "plane": None,
         "plane_note": "no plane view: intrinsics only; add plane.png to map pixels to the swing plane",
     }
     if camera.plane is not None:
         document.pop("plane_note")
-        document["plane"] = {
-            "rotation": camera.plane.rotation.tolist(),
-            "translation_m": camera.plane.translation_m.tolist(),
-            "plane_rms_px": camera.plane.plane_rms_px,
-        }
+        document["plane"] = _plane_to_json(camera.plane)
     return document
 
 
@@ -354,47 +636,120 @@ def _get(
     return value
 
 
-def _check_schema(document: Any, schema: str, version: int, what: str, fix: str) -> None:
+def _check_schema(document: Any, schema: str, versions: tuple[int, ...], what: str, fix: str) -> None:
     if not isinstance(document, dict) or document.get("schema") != schema:
         raise CameraError(f"{what}: not a whip-pipeline document of this kind (expected schema {schema!r})")
-    if document.get("version") != version:
+    if document.get("version") not in versions:
+        expected = " or ".join(str(v) for v in versions)
         raise CameraError(
-            f"{what}: schema version {document.get('version')!r} is not supported (expected {version}); {fix}"
+            f"{what}: schema version {document.get('version')!r} is not supported "
+            f"(expected {expected}); {fix}"
         )
 
 
+def _board_from_json(board_doc: dict) -> BoardSpec:
+    pivot = board_doc.get("pivot_board_m")
+    marker = board_doc.get("marker_m")
+    return BoardSpec(
+        pattern=_get(board_doc, "pattern", str, "board."),
+        columns=_get(board_doc, "columns", int, "board."),
+        rows=_get(board_doc, "rows", int, "board."),
+        square_m=float(_get(board_doc, "square_m", (int, float), "board.")),
+        pivot_board_m=None if pivot is None else tuple(pivot),
+        dictionary=board_doc.get("dictionary"),
+        marker_m=None if marker is None else float(marker),
+    )
+
+
+def _distortion_from_json(document: dict) -> tuple[str, list[float]]:
+    distortion_doc = _get(document, "distortion", dict)
+    if document.get("version") == 2:
+        model = DISTORTION_MODELS["k1k2p1p2k3"]
+    else:
+        name = _get(document, "distortion_model", str)
+        if name not in DISTORTION_MODELS:
+            raise CameraError(
+                f"camera.json: distortion_model: expected one of {', '.join(DISTORTION_MODELS)}, got {name!r}"
+            )
+        model = DISTORTION_MODELS[name]
+    values = [float(_get(distortion_doc, k, (int, float), "distortion.")) for k in model.coefficients]
+    return model.name, values
+
+
+def _uncertainty_from_json(doc: dict | None, names: tuple[str, ...]) -> IntrinsicsUncertainty | None:
+    if doc is None:
+        return None
+    sigma = _get(doc, "sigma_px", dict, "uncertainty.")
+    sigma_distortion = _get(doc, "sigma_distortion", dict, "uncertainty.")
+    return IntrinsicsUncertainty(
+        sigma_matrix_px=np.array([float(sigma[k]) for k in ("fx", "fy", "cx", "cy")]),
+        sigma_distortion=np.array([float(sigma_distortion[k]) for k in names]),
+        noise_px=float(_get(doc, "noise_px", (int, float), "uncertainty.")),
+        correlation=np.array(_get(doc, "correlation", list, "uncertainty."), float),
+    )
+
+
+def _selection_from_json(doc: dict | None) -> ModelSelection | None:
+    if doc is None:
+        return None
+    return ModelSelection(
+        chosen=_get(doc, "chosen", str, "model_selection."),
+        held_out_rms_px={str(k): float(v) for k, v in _get(doc, "held_out_rms_px", dict).items()},
+        training_rms_px={str(k): float(v) for k, v in _get(doc, "training_rms_px", dict).items()},
+        standard_error_px={str(k): float(v) for k, v in _get(doc, "standard_error_px", dict).items()},
+        folds=int(_get(doc, "folds", int, "model_selection.")),
+        reason=str(doc.get("reason", "")),
+    )
+
+
+def _coverage_from_json(doc: dict | None) -> Coverage | None:
+    if doc is None:
+        return None
+    return Coverage(
+        cell_px=float(_get(doc, "cell_px", (int, float), "coverage.")),
+        counts=np.array(_get(doc, "counts", list, "coverage."), np.int64),
+        mean_residual_px=_none_to_nan(_get(doc, "mean_residual_px", list, "coverage.")),
+        rms_residual_px=_none_to_nan(_get(doc, "rms_residual_px", list, "coverage.")),
+        views=np.array(_get(doc, "views", list, "coverage."), np.int64),
+    )
+
+
+def _plane_from_json(plane_doc: dict | None) -> PlanePose | None:
+    if plane_doc is None:
+        return None
+    u = plane_doc.get("uncertainty")
+    uncertainty = None
+    if u is not None:
+        tip = u.get("tip_mm")
+        uncertainty = PlaneUncertainty(
+            region=str(_get(u, "region", str, "plane.uncertainty.")),
+            radius_m=float(_get(u, "radius_m", (int, float), "plane.uncertainty.")),
+            max_mm=float(_get(u, "max_mm", (int, float), "plane.uncertainty.")),
+            median_mm=float(_get(u, "median_mm", (int, float), "plane.uncertainty.")),
+            tip_mm=math.nan if tip is None else float(tip),
+            region_px=np.array(_get(u, "region_px", list, "plane.uncertainty."), float).reshape(-1, 2),
+        )
+    return PlanePose(
+        rotation=np.array(_get(plane_doc, "rotation", list, "plane."), float),
+        translation_m=np.array(_get(plane_doc, "translation_m", list, "plane."), float),
+        plane_rms_px=float(_get(plane_doc, "plane_rms_px", (int, float), "plane.")),
+        uncertainty=uncertainty,
+    )
+
+
 def camera_from_json(document: Any) -> CameraModel:
-    """Rebuild a camera model from ``camera.json``, checking the schema.
+    """Rebuild a camera model from ``camera.json`` (schema version 3, or 2), checking the schema.
 
     Raises
     ------
     CameraError
         Naming the first key that is missing or malformed.
     """
-    _check_schema(document, SCHEMA, SCHEMA_VERSION, "camera.json", "recalibrate with this version of whip")
+    _check_schema(document, SCHEMA, READABLE_VERSIONS, "camera.json", "recalibrate with this version of whip")
     try:
-        board_doc = _get(document, "board", dict)
-        pivot = board_doc.get("pivot_board_m")
-        board = BoardSpec(
-            pattern=_get(board_doc, "pattern", str, "board."),
-            columns=_get(board_doc, "columns", int, "board."),
-            rows=_get(board_doc, "rows", int, "board."),
-            square_m=float(_get(board_doc, "square_m", (int, float), "board.")),
-            pivot_board_m=None if pivot is None else tuple(pivot),
-        )
-        distortion_doc = _get(document, "distortion", dict)
-        distortion = [
-            float(_get(distortion_doc, k, (int, float), "distortion."))
-            for k in ("k1", "k2", "p1", "p2", "k3")
-        ]
-        plane_doc = document.get("plane")
-        plane = None
-        if plane_doc is not None:
-            plane = PlanePose(
-                rotation=np.array(_get(plane_doc, "rotation", list, "plane."), float),
-                translation_m=np.array(_get(plane_doc, "translation_m", list, "plane."), float),
-                plane_rms_px=float(_get(plane_doc, "plane_rms_px", (int, float), "plane.")),
-            )
+        board = _board_from_json(_get(document, "board", dict))
+        model, distortion = _distortion_from_json(document)
+        names = DISTORTION_MODELS[model].coefficients
         return CameraModel(
             image_size=tuple(_get(document, "image_size", list)),
             camera_matrix=np.array(_get(document, "camera_matrix", list), float),
@@ -404,9 +759,13 @@ def camera_from_json(document: Any) -> CameraModel:
             per_view_rms_px={str(k): float(v) for k, v in _get(document, "per_view_rms_px", dict).items()},
             views_used=tuple(_get(document, "views_used", list)),
             views_rejected=tuple((r["name"], r["reason"]) for r in _get(document, "views_rejected", list)),
-            plane=plane,
+            plane=_plane_from_json(document.get("plane")),
+            distortion_model=model,
+            uncertainty=_uncertainty_from_json(document.get("uncertainty"), names),
+            model_selection=_selection_from_json(document.get("model_selection")),
+            coverage=_coverage_from_json(document.get("coverage")),
         )
-    except (ValueError, TypeError, KeyError, BoardError) as error:
+    except (ValueError, TypeError, KeyError, BoardError, RecordError) as error:
         raise CameraError(f"camera.json: malformed value ({error})") from error
 
 
@@ -441,7 +800,7 @@ def anchor_from_json(document: Any) -> Anchor:
         Naming the first key that is missing or malformed.
     """
     what = "anchor.json"
-    _check_schema(document, ANCHOR_SCHEMA, ANCHOR_SCHEMA_VERSION, what, "re-run whip track")
+    _check_schema(document, ANCHOR_SCHEMA, (ANCHOR_SCHEMA_VERSION,), what, "re-run whip track")
     sigma = document.get("pivot_sigma_px")
     try:
         return Anchor(

@@ -124,24 +124,82 @@ def _calibrate(args: argparse.Namespace) -> int:
     outcome = run_calibrate(CalibrateJob(args.folder, out=args.out), _config(args))
     camera = outcome.camera
     k = camera.camera_matrix
-    print(f"views used      {len(camera.views_used)}")
+    total = len(camera.views_used) + len(camera.views_rejected)
+    print(f"views used      {len(camera.views_used)} of {total}")
     print(
         f"views rejected  {len(camera.views_rejected)}"
         + "".join(f"\n  {name}: {reason}" for name, reason in camera.views_rejected)
     )
     print(f"RMS             {camera.rms_px:.3f} px")
-    print(f"fx, fy          {k[0, 0]:.2f}, {k[1, 1]:.2f} px")
-    print(f"cx, cy          {k[0, 2]:.2f}, {k[1, 2]:.2f} px")
+    _print_model(camera)
+    sigma = None if camera.uncertainty is None else 3.0 * camera.uncertainty.sigma_matrix_px
+    pm = (lambda i: "") if sigma is None else (lambda i: f" +- {sigma[i]:.2f}")
+    print(
+        f"fx, fy          {k[0, 0]:.2f}{pm(0)}, {k[1, 1]:.2f}{pm(1)} px"
+        + ("" if sigma is None else " (3 sigma)")
+    )
+    print(
+        f"cx, cy          {k[0, 2]:.2f}{pm(2)}, {k[1, 2]:.2f}{pm(3)} px"
+        + ("" if sigma is None else " (3 sigma)")
+    )
+    _print_distortion(camera)
+    _print_per_view(camera)
     if camera.plane is None:
         print("plane           none: intrinsics only (add plane.png to map pixels to the swing plane)")
-    elif outcome.pixel_size_at_pivot_m is None:
-        print("pixel at pivot  unknown until tracking locates the pivot (no pivot_mm in board.toml)")
     else:
-        print(f"pixel at pivot  {outcome.pixel_size_at_pivot_m * 1000:.3f} mm")
+        _print_plane(camera.plane)
+        if outcome.pixel_size_at_pivot_m is None:
+            print("pixel at pivot  unknown until tracking locates the pivot (no pivot_mm in board.toml)")
+        else:
+            print(f"pixel at pivot  {outcome.pixel_size_at_pivot_m * 1000:.3f} mm")
     for warning in outcome.warnings:
         _warn(warning)
     print(f"camera model    {outcome.camera_path}")
     return EXIT_OK
+
+
+def _print_model(camera) -> None:
+    selection = camera.model_selection
+    if selection is None:
+        print(f"distortion      {camera.distortion_model}")
+        return
+    held = ", ".join(f"{name} {rms:.3f}" for name, rms in selection.held_out_rms_px.items())
+    print(f"distortion      {selection.chosen}: {selection.reason}")
+    print(f"  held-out RMS  {held} px")
+
+
+def _print_distortion(camera) -> None:
+    sigma = None if camera.uncertainty is None else 3.0 * camera.uncertainty.sigma_distortion
+    parts = [
+        f"{name} {value:.5g}" + ("" if sigma is None else f" +- {sigma[i]:.2g}")
+        for i, (name, value) in enumerate(zip(camera.distortion_names, camera.distortion, strict=True))
+    ]
+    for start in range(0, len(parts), 4):
+        label = "distortion" if start == 0 else ""
+        print(f"  {label:<14}{', '.join(parts[start : start + 4])}")
+
+
+def _print_per_view(camera) -> None:
+    errors = camera.per_view_rms_px
+    if not errors:
+        return
+    cells = [f"{name} {errors[name]:.3f}" for name in camera.views_used]
+    width = max(len(c) for c in cells) + 2
+    print("per-view RMS (px)")
+    for start in range(0, len(cells), 4):
+        print("  " + "".join(c.ljust(width) for c in cells[start : start + 4]).rstrip())
+
+
+def _print_plane(plane) -> None:
+    print(f"plane           plane.png reprojects to {plane.plane_rms_px:.3f} px RMS")
+    u = plane.uncertainty
+    if u is None:
+        return
+    tip = "" if u.tip_mm != u.tip_mm else f", {u.tip_mm:.2f} mm at the tip"  # NaN: no tip path
+    print(
+        f"plane error     {u.median_mm:.2f} mm median, {u.max_mm:.2f} mm max over the {u.region}{tip} "
+        f"(1 sigma; 3 sigma {3 * u.max_mm:.2f} mm)"
+    )
 
 
 def _add_synth(subparsers: argparse._SubParsersAction) -> None:

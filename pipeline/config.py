@@ -178,9 +178,12 @@ def check_options(record: Any, section: str) -> None:
             continue
         key = f"{section}.{item.name}" if section else item.name
         choices = choices_of(metadata)
-        if choices is not None and value not in choices:
-            raise ConfigError(f"{key}: expected one of {', '.join(repr(c) for c in choices)}, got {value!r}")
         items = value if isinstance(value, tuple) else (value,)
+        if choices is not None and any(v not in choices for v in items):
+            each = " each" if isinstance(value, tuple) else ""
+            raise ConfigError(
+                f"{key}: expected{each} one of {', '.join(repr(c) for c in choices)}, got {_show(value)}"
+            )
         numeric = [v for v in items if isinstance(v, int | float) and not isinstance(v, bool)]
         integer = all(isinstance(v, int) for v in numeric)
         bad = [v for v in numeric if not _within(v, metadata)]
@@ -286,31 +289,130 @@ class SimulationParams:
 
 
 @dataclass(frozen=True)
+class DistortionModel:
+    """A lens distortion model OpenCV can fit.
+
+    Attributes
+    ----------
+    name : str
+        The value in ``[calibrate] distortion_models`` and in camera.json.
+    summary : str
+        One line for the CLI and the report.
+    coefficients : tuple of str
+        The coefficients the model stores, in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6 ...).
+    opencv_flags : tuple of str
+        The ``cv2.CALIB_*`` flags that make ``calibrateCamera`` fit exactly those.
+    """
+
+    name: str
+    summary: str
+    coefficients: tuple[str, ...]
+    opencv_flags: tuple[str, ...]
+
+
+DISTORTION_COEFFICIENTS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tx", "ty")
+"""OpenCV's distortion coefficients, in its order."""
+
+DISTORTION_MODELS: dict[str, DistortionModel] = {
+    model.name: model
+    for model in (
+        DistortionModel(
+            "k1k2p1p2",
+            "radial k1 k2, tangential p1 p2 (the Matlab toolbox's default)",
+            DISTORTION_COEFFICIENTS[:4],
+            ("CALIB_FIX_K3",),
+        ),
+        DistortionModel(
+            "k1k2p1p2k3",
+            "radial k1 k2 k3, tangential p1 p2 (OpenCV's default)",
+            DISTORTION_COEFFICIENTS[:5],
+            (),
+        ),
+        DistortionModel(
+            "rational",
+            "rational radial (k1 k2 k3) / (k4 k5 k6), tangential p1 p2 (wide-angle lenses)",
+            DISTORTION_COEFFICIENTS[:8],
+            ("CALIB_RATIONAL_MODEL",),
+        ),
+        DistortionModel(
+            "thin-prism",
+            "rational with thin-prism s1..s4 (decentred or tilted elements)",
+            DISTORTION_COEFFICIENTS[:12],
+            ("CALIB_RATIONAL_MODEL", "CALIB_THIN_PRISM_MODEL"),
+        ),
+    )
+}
+"""Distortion models by name; adding a model is adding an entry here."""
+
+
+def distortion_model_for(count: int) -> DistortionModel:
+    """The model that stores ``count`` coefficients.
+
+    Raises
+    ------
+    ConfigError
+        If no model stores that many.
+    """
+    for model in DISTORTION_MODELS.values():
+        if len(model.coefficients) == count:
+            return model
+    counts = ", ".join(str(len(m.coefficients)) for m in DISTORTION_MODELS.values())
+    raise ConfigError(f"distortion: expected {counts} coefficients, got {count}")
+
+
+@dataclass(frozen=True)
 class CalibrationParams:
     """Options of the calibration stage.
 
     Attributes
     ----------
     min_views : int
-        Fewest usable board views accepted for the intrinsics.
+        Fewest usable board views accepted for the intrinsics (after views
+        whose error is far above the rest are dropped).
     subpix_window_fraction : float
-        cornerSubPix half-window as a fraction of the square size in pixels.
+        cornerSubPix half-window as a fraction of the view's median square
+        side in pixels (capped so the window stays within one square).
     subpix_window_px : int
         A fixed half-window instead (OpenCV's own sample uses 5); 0 chooses it
         from the square size.
     rms_warning_px : float
         Above this overall RMS, the result carries a warning naming the worst views.
+    distortion_models : tuple of str
+        Candidate distortion models (keys of :data:`DISTORTION_MODELS`),
+        simplest first; the one with the lowest held-out error is kept, or a
+        simpler one within a standard error of it.
+    holdout_folds : int
+        Folds over views for the held-out error (views are dealt round-robin;
+        as many folds as views is leave-one-view-out).
+    outlier_factor : float
+        A view whose reprojection RMS exceeds this multiple of the median
+        view's is dropped, with the reason.
+    coverage_cells : int
+        Cells across the image width of the coverage map (square cells).
+    plane_error_warning_mm : float
+        Warn when the pixel -> plane mapping's standard uncertainty exceeds
+        this anywhere in the swing area, millimetres.
     """
 
     SECTION: ClassVar[str] = "calibrate"
 
-    min_views: int = option(6, low=3)
-    subpix_window_fraction: float = option(0.15, low=0.0, high=0.5, low_open=True)
+    min_views: int = option(8, low=3)
+    subpix_window_fraction: float = option(0.2, low=0.0, high=0.5, low_open=True)
     subpix_window_px: int = option(0, low=0, high=50)
     rms_warning_px: float = option(1.0, low=0.0, low_open=True)
+    distortion_models: tuple[str, ...] = option(
+        ("k1k2p1p2", "k1k2p1p2k3", "rational"), choices=lambda: DISTORTION_MODELS, unique=True
+    )
+    holdout_folds: int = option(5, low=2, high=1000)
+    outlier_factor: float = option(3.0, low=1.0, low_open=True)
+    coverage_cells: int = option(16, low=2, high=200)
+    plane_error_warning_mm: float = option(1.0, low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
+        _require(
+            bool(self.distortion_models), f"{self.SECTION}.distortion_models", "expected at least one model"
+        )
 
 
 # ---------------------------------------------------------------- tracking

@@ -290,6 +290,65 @@ def figure_against_truth(title: str, t_s: np.ndarray, distance: np.ndarray, unit
     return _png(figure)
 
 
+def figure_calibration(camera: CameraModel) -> bytes:
+    """The calibration at a glance: per-view errors, residual vectors and coverage.
+
+    Left: each view's reprojection RMS (views dropped for errors far above
+    the rest are listed). Middle: the mean residual vector (projected -
+    detected) in each cell of the image, magnified. Right: how many views'
+    corners cover each cell (0: the distortion is extrapolated there), with
+    the swing area's outline and the pixel -> plane uncertainty.
+    """
+    plt = _pyplot()
+    figure, (bars, arrows, cover) = plt.subplots(1, 3, figsize=(13, 4), dpi=110)
+    names = list(camera.views_used)
+    errors = [camera.per_view_rms_px.get(name, np.nan) for name in names]
+    if names:
+        bars.bar(np.arange(len(names)), errors, color="tab:blue")
+        bars.axhline(camera.rms_px, color="k", lw=1, ls="--", label=f"overall {camera.rms_px:.3f} px")
+        bars.set_xticks(np.arange(len(names)), names, rotation=90, fontsize=6)
+        bars.legend(fontsize=7)
+    dropped = [name for name, reason in camera.views_rejected if "reprojection error" in reason]
+    missing = len(camera.views_rejected) - len(dropped)
+    bars.set_title(
+        f"{len(names)} views used, {len(dropped)} dropped, {missing} without the board", fontsize=9
+    )
+    bars.set_ylabel("reprojection RMS (px)")
+    width, height = camera.image_size
+    coverage = camera.coverage
+    if coverage is None:
+        for axes in (arrows, cover):
+            axes.text(0.5, 0.5, "no calibration record\n(camera given, not calibrated here)", ha="center")
+    else:
+        rows, columns = coverage.counts.shape
+        y, x = (np.mgrid[0:rows, 0:columns] + 0.5) * coverage.cell_px - 0.5
+        residual = coverage.mean_residual_px
+        longest = float(np.nanmax(np.linalg.norm(residual, axis=-1))) if np.isfinite(residual).any() else 0.0
+        scale = 0.8 * coverage.cell_px / longest if longest > 0 else 1.0
+        arrows.quiver(
+            x, y, residual[..., 0] * scale, residual[..., 1] * scale, angles="xy", scale_units="xy", scale=1.0
+        )
+        arrows.set_title(f"mean residual per cell, x{scale:.0f} (largest {longest:.3f} px)", fontsize=9)
+        image = cover.imshow(
+            coverage.views, extent=(-0.5, width - 0.5, height - 0.5, -0.5), cmap="viridis", vmin=0
+        )
+        figure.colorbar(image, ax=cover, fraction=0.035, label="views covering")
+        plane = camera.plane
+        if plane is not None and plane.uncertainty is not None:
+            u = plane.uncertainty
+            outline = u.region_px[np.all(np.isfinite(u.region_px), axis=1)]
+            label = f"{u.region}: plane error <= {u.max_mm:.2f} mm (1 sigma)"
+            cover.plot(*np.r_[outline, outline[:1]].T, "r-", lw=1.2, label=label)
+            cover.legend(fontsize=7, loc="lower right")
+        cover.set_title(f"coverage: {coverage.counts.sum()} corners", fontsize=9)
+    for axes in (arrows, cover):
+        axes.set_xlim(-0.5, width - 0.5)
+        axes.set_ylim(height - 0.5, -0.5)
+        axes.set_aspect("equal")
+        axes.set_xlabel("x (px)")
+    return _png(figure)
+
+
 def _markdown_table(table: pd.DataFrame, digits: int = 4) -> str:
     def cell(value) -> str:
         if isinstance(value, float | np.floating):
@@ -340,6 +399,7 @@ def build_report(inputs: ReportInputs) -> Report:
         figures["fig9_error_over_time.png"] = figure_over_time(errors)
     if inputs.truth is not None:
         figures.update(_truth_figures(inputs, best))
+    figures["calibration.png"] = figure_calibration(inputs.camera)
     blocks += [("h2", "Figures"), *[("img", name) for name in figures]]
     return Report(
         markdown=_to_markdown(blocks),

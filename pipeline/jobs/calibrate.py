@@ -70,7 +70,7 @@ def load_board(path: Path) -> BoardSpec:
 def read_gray(path: Path) -> np.ndarray:
     """Read an image as 8-bit grey, or say clearly that it cannot be read."""
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
+    if image is None or image.size == 0:
         raise CalibrationError(f"{path}: cannot read this image; replace or remove the file")
     return image
 
@@ -89,7 +89,9 @@ def run_calibrate(job: CalibrateJob, config: Config) -> CalibrateOutcome:
         )
     views = {p.name: read_gray(p) for p in files}
     plane = read_gray(folder.plane) if folder.plane.is_file() else None
-    calibration = calibrate_camera(views, board, plane_view=plane, params=config.calibrate)
+    calibration = calibrate_camera(
+        views, board, plane_view=plane, params=config.calibrate, swing_radius_m=config.whip.length_m
+    )
     camera_path = Path(job.out) if job.out is not None else folder.camera
     storage.write_json(camera_path, camera_to_json(calibration.camera))
     pixel_size = None
