@@ -19,7 +19,9 @@ point is fixed the same way in every photo (:func:`detect_board`):
   origin is the top-left inner corner, x points right and y down.
 
 Every labelling is also made right-handed in the image (a printed board is
-seen from its front), so no view is ever mirrored.
+seen from its front), so no view is ever mirrored, and one that does not fit
+the printed geometry (a circle grid numbered along the wrong lattice
+direction) is refused rather than used.
 """
 
 from __future__ import annotations
@@ -187,48 +189,40 @@ def refine_corners(gray: np.ndarray, image_px: np.ndarray, half_windows: np.ndar
 
 # ---------------------------------------------------------------- orientation
 
-_DIHEDRAL = [
-    np.array(m, float)
-    for m in (
-        [[1, 0], [0, 1]],
-        [[-1, 0], [0, -1]],
-        [[0, -1], [1, 0]],
-        [[0, 1], [-1, 0]],
-        [[-1, 0], [0, 1]],
-        [[1, 0], [0, -1]],
-        [[0, 1], [1, 0]],
-        [[0, -1], [-1, 0]],
-    )
-]
 
-
-def grid_symmetries(points_squares: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """The relabellings of a point pattern that map it onto itself.
+def label_relabellings(columns: int, rows: int) -> list[np.ndarray]:
+    """Every way of renumbering a ``rows x columns`` grid of labels that keeps it a grid.
 
     Returns
     -------
-    list of (permutation (N,) int, determinant +1 or -1)
-        ``points[permutation[i]]`` is the image of ``points[i]`` under a
-        rotation (det +1) or reflection (det -1) of the plane that maps the
-        set onto itself; the identity comes first.
+    list of (rows * columns,) int permutations
+        ``permutation[i]`` is the new label of the point labelled ``i``: the
+        grid's flips along either axis and the half turn (and, for a square
+        grid, its transposes); the identity first.
     """
-    points = np.asarray(points_squares, float)
-    index = {tuple(np.round(p, 6)): i for i, p in enumerate(points)}
+    labels = np.arange(rows * columns).reshape(rows, columns)
+    grids = [labels, labels[:, ::-1], labels[::-1, :], labels[::-1, ::-1]]
+    if rows == columns:
+        grids += [g.T for g in grids]
     found = []
-    for transform in _DIHEDRAL:
-        mapped = points @ transform.T
-        mapped += points.min(axis=0) - mapped.min(axis=0)
-        permutation = [index.get(tuple(np.round(p, 6))) for p in mapped]
-        if all(i is not None for i in permutation):
-            found.append((np.array(permutation, np.int64), float(np.linalg.det(transform))))
+    for grid in grids:
+        permutation = np.empty(rows * columns, np.int64)
+        permutation[grid.ravel()] = labels.ravel()
+        found.append(permutation)
     return found
 
 
-def _homography_jacobian(object_squares: np.ndarray, image_px: np.ndarray) -> np.ndarray | None:
-    """(2, 2) d(image)/d(board) of the board-to-image homography at the board's centre."""
+def _homography_fit(object_squares: np.ndarray, image_px: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """Board-to-image homography and its RMS residual, pixels."""
     homography, _ = cv2.findHomography(object_squares, image_px, 0)
     if homography is None:
-        return None
+        return None, math.inf
+    projected = cv2.perspectiveTransform(object_squares.reshape(-1, 1, 2), homography).reshape(-1, 2)
+    return homography, float(np.sqrt(np.mean(np.sum((projected - image_px) ** 2, axis=1))))
+
+
+def _jacobian_at_centre(homography: np.ndarray, object_squares: np.ndarray) -> np.ndarray:
+    """(2, 2) d(image)/d(board) of a homography at the board's centre."""
     x, y = object_squares.mean(axis=0)
     (a, b, c), (d, e, f), (g, h, i) = homography
     w = g * x + h * y + i
@@ -252,6 +246,14 @@ def _chessboard_dark_score(gray: np.ndarray, image_px: np.ndarray, columns: int,
     return float(values[~even].mean() - values[even].mean())
 
 
+# Labellings whose homography fits agree to this relative tolerance describe the same geometry (a
+# symmetry of the pattern); a wrong labelling misses by a grid step.
+_SAME_FIT = 1e-3
+# A homography through correctly numbered points misses by at most 3 % of their spacing even through
+# strong barrel distortion (k1 = -0.4, rendered); a misnumbered grid by 70 %: a quarter separates them.
+_WRONG_FIT_SHARE = 0.25
+
+
 def orient_grid(
     gray: np.ndarray,
     image_px: np.ndarray,
@@ -259,52 +261,61 @@ def orient_grid(
     orientation: Orientation,
     *,
     score: Callable[[np.ndarray, np.ndarray, int, int], float] | None = None,
-) -> np.ndarray:
+) -> np.ndarray | None:
     """Relabel a full-grid detection the same way in every photo (see the module's docstring).
+
+    Of the grid's renumberings (:func:`label_relabellings`), those whose
+    board-to-image homography fits best are the ones that match the printed
+    geometry (a detector can number an asymmetric circle grid's rows from the
+    wrong side); of those, the right-handed ones (a board seen from its
+    front); of those, the one the colouring picks ("pattern", when it can),
+    else the one whose rows point most nearly to the image's right.
 
     Parameters
     ----------
     image_px : (N, 2) float64
         The detector's points, in the detector's labelling.
     orientation : {"pattern", "image"}
-        "pattern": the colouring decides when it can (``score``), else the image;
-        "image": the labelling whose rows point most nearly to the image's right.
     score : callable, optional
         ``(gray, image_px, columns, rows) -> float``, larger when the labelling
         matches the printed colouring.
 
     Returns
     -------
-    (N, 2) float64
+    (N, 2) float64 or None
+        None when no renumbering fits the printed geometry (the detector
+        numbered the points inconsistently): the view cannot be used.
     """
     squares = board.kind.points_squares(board.columns, board.rows)
-    jacobian = _homography_jacobian(squares, image_px)
-    if jacobian is None:
-        return image_px
-    handedness = math.copysign(1.0, float(np.linalg.det(jacobian)))
-    candidates = []
-    for permutation, determinant in grid_symmetries(squares):
-        if handedness * determinant < 0:
-            continue  # a mirrored labelling: the board would be seen from behind
+    fits = []
+    for permutation in label_relabellings(board.columns, board.rows):
         relabelled = np.empty_like(image_px)
         relabelled[permutation] = image_px
-        candidates.append(relabelled)
-    if not candidates:
-        return image_px
+        homography, residual = _homography_fit(squares, relabelled)
+        if homography is not None:
+            fits.append((residual, relabelled, _jacobian_at_centre(homography, squares)))
+    if not fits:
+        return None
+    best = min(residual for residual, _, _ in fits)
+    distances = np.linalg.norm(image_px[:, None] - image_px[None], axis=-1)
+    np.fill_diagonal(distances, np.inf)
+    if best > _WRONG_FIT_SHARE * float(np.median(distances.min(axis=1))):
+        return None
+    fits = [f for f in fits if f[0] <= best * (1 + _SAME_FIT) + 1e-9]
+    candidates = [(points, jacobian) for _, points, jacobian in fits if np.linalg.det(jacobian) > 0]
+    if not candidates:  # every geometric labelling is mirrored: keep them rather than none
+        candidates = [(points, jacobian) for _, points, jacobian in fits]
     if orientation == "pattern" and score is not None and len(candidates) > 1:
-        scores = np.array([score(gray, c, board.columns, board.rows) for c in candidates])
+        scores = np.array([score(gray, points, board.columns, board.rows) for points, _ in candidates])
         # Labellings the colouring cannot tell apart sample the same squares: equal scores.
         keep = scores >= scores.max() - 1e-3 * (1.0 + abs(scores.max()))
         candidates = [c for c, k in zip(candidates, keep, strict=True) if k]
 
-    def rightwards(candidate: np.ndarray) -> tuple[float, float]:
-        along_rows = _homography_jacobian(squares, candidate)
-        if along_rows is None:
-            return (-math.inf, -math.inf)
-        direction = along_rows[:, 0] / (np.linalg.norm(along_rows[:, 0]) + 1e-300)
-        return (round(float(direction[0]), 9), -float(direction[1]))
+    def rightwards(candidate: tuple[np.ndarray, np.ndarray]) -> tuple[float, float]:
+        along_rows = candidate[1][:, 0] / (np.linalg.norm(candidate[1][:, 0]) + 1e-300)
+        return (round(float(along_rows[0]), 9), -float(along_rows[1]))
 
-    return max(candidates, key=rightwards)
+    return max(candidates, key=rightwards)[0]
 
 
 # ---------------------------------------------------------------- chessboard
@@ -332,8 +343,8 @@ def _detect_chessboard(
     ids = np.arange(len(corners))
     windows = subpix_half_windows(*grid_spacing_px(corners, ids, board.columns, board.rows), params)
     corners = refine_corners(gray, corners, windows)
-    corners = orient_grid(gray, corners, board, orientation, score=_chessboard_dark_score)
-    return Detection(corners, ids, window_px=int(np.median(windows)))
+    oriented = orient_grid(gray, corners, board, orientation, score=_chessboard_dark_score)
+    return None if oriented is None else Detection(oriented, ids, window_px=int(np.median(windows)))
 
 
 def _chessboard_found(gray: np.ndarray, board: BoardSpec) -> bool:
@@ -368,7 +379,7 @@ def _detect_circles(
     if not found:
         return None
     points = orient_grid(gray, centres.reshape(-1, 2).astype(np.float64), board, "image")
-    return Detection(points, np.arange(len(points)))
+    return None if points is None else Detection(points, np.arange(len(points)))
 
 
 def _circles_found(gray: np.ndarray, board: BoardSpec) -> bool:

@@ -556,25 +556,23 @@ def _with_pose(camera: CameraModel, values: np.ndarray) -> CameraModel:
     )
 
 
-def plane_uncertainty(
-    camera: CameraModel,
-    board: BoardSpec,
-    detection: Detection,
-    *,
-    noise_px: float,
-    radius_m: float | None,
-) -> PlaneUncertainty:
-    """Standard uncertainty of the pixel -> plane mapping over the swing area (or the plane board).
+def mapping_sigma_mm(
+    camera: CameraModel, board: BoardSpec, detection: Detection, pixels: np.ndarray, *, noise_px: float
+) -> np.ndarray:
+    """Radial standard uncertainty of pixels (M, 2) mapped to the plane, millimetres, (M,).
 
     Linear propagation: a board point x(u) mapped from pixel u depends on the
     intrinsics theta and the plane pose p, and p was solved from the plane
-    view with theta, so dp = G dtheta + dp_noise with G = -(J_p^T J_p)^-1
-    J_p^T J_theta (the pose's normal equations) and cov(dp_noise) = s^2
-    (J_p^T J_p)^-1 (s the corner noise). Then cov x = M cov(theta) M^T +
-    D_p cov(dp_noise) D_p^T with M = D_theta + D_p G.
+    view (``detection``) with theta, so dp = G dtheta + dp_noise with G =
+    -(J_p^T J_p)^-1 J_p^T J_theta (the pose's normal equations) and
+    cov(dp_noise) = s^2 (J_p^T J_p)^-1 (s = ``noise_px``, the corner noise).
+    Then cov x = M cov(theta) M^T + D_p cov(dp_noise) D_p^T with M = D_theta
+    + D_p G; D_theta and D_p by central differences of the mapping, steps of
+    a hundredth of a standard deviation. "Radial" is sqrt(trace cov x).
     """
     plane = camera.require_plane()
-    assert camera.uncertainty is not None  # calibrate_camera estimates it before the plane
+    if camera.uncertainty is None:
+        raise CalibrationError("the camera has no intrinsics uncertainty to propagate; recalibrate")
     covariance_theta = camera.uncertainty.covariance()
     rvec, _ = cv2.Rodrigues(plane.rotation)
     _, jacobian = cv2.projectPoints(
@@ -585,33 +583,46 @@ def plane_uncertainty(
     normal_pose = j_pose.T @ j_pose
     gain = -np.linalg.solve(normal_pose, j_pose.T @ j_theta)
     covariance_noise = noise_px**2 * np.linalg.inv(normal_pose)
-
-    region, pixels, tip, outline = _swing_region(camera, board, radius_m)
-    theta = np.r_[
-        camera.camera_matrix[0, 0], camera.camera_matrix[1, 1], camera.camera_matrix[:2, 2], camera.distortion
-    ]
+    pixels = np.asarray(pixels, float).reshape(-1, 2)
+    if len(pixels) == 0:
+        return np.empty(0)
+    k = camera.camera_matrix
+    theta = np.r_[k[0, 0], k[1, 1], k[0, 2], k[1, 2], camera.distortion]
     pose = np.r_[rvec.ravel(), plane.translation_m]
-    theta_steps = 0.01 * np.sqrt(np.diag(covariance_theta)) + 1e-12
-    pose_steps = 0.01 * np.sqrt(np.diag(covariance_noise)) + 1e-12
+    d_theta = _mapping_jacobian(
+        camera, pixels, theta, 0.01 * np.sqrt(np.diag(covariance_theta)) + 1e-12, _with_intrinsics
+    )
+    d_pose = _mapping_jacobian(
+        camera, pixels, pose, 0.01 * np.sqrt(np.diag(covariance_noise)) + 1e-12, _with_pose
+    )
+    through_theta = d_theta + d_pose @ gain
+    covariance = through_theta @ covariance_theta @ np.swapaxes(through_theta, 1, 2)
+    covariance += d_pose @ covariance_noise @ np.swapaxes(d_pose, 1, 2)
+    return 1000.0 * np.sqrt(np.trace(covariance, axis1=1, axis2=2))
 
-    def sigma_mm(points: np.ndarray) -> np.ndarray:
-        if len(points) == 0:
-            return np.array([math.nan])
-        d_theta = _mapping_jacobian(camera, points, theta, theta_steps, _with_intrinsics)
-        d_pose = _mapping_jacobian(camera, points, pose, pose_steps, _with_pose)
-        through_theta = d_theta + d_pose @ gain
-        covariance = through_theta @ covariance_theta @ np.swapaxes(through_theta, 1, 2)
-        covariance += d_pose @ covariance_noise @ np.swapaxes(d_pose, 1, 2)
-        return 1000.0 * np.sqrt(np.trace(covariance, axis1=1, axis2=2))
 
-    area = sigma_mm(pixels)
-    tip_sigma = sigma_mm(tip)
+def plane_uncertainty(
+    camera: CameraModel,
+    board: BoardSpec,
+    detection: Detection,
+    *,
+    noise_px: float,
+    radius_m: float | None,
+) -> PlaneUncertainty:
+    """The pixel -> plane mapping's standard uncertainty over the swing area (or the plane board).
+
+    See :func:`mapping_sigma_mm`; the swing area is the half-disc of radius
+    ``radius_m`` below the pivot, within the image, and the tip's path its arc.
+    """
+    region, pixels, tip, outline = _swing_region(camera, board, radius_m)
+    area = mapping_sigma_mm(camera, board, detection, pixels, noise_px=noise_px)
+    tip_sigma = mapping_sigma_mm(camera, board, detection, tip, noise_px=noise_px)
     return PlaneUncertainty(
         region=region,
         radius_m=0.0 if region != "swing area" else float(radius_m or 0.0),
-        max_mm=float(np.nanmax(area)),
-        median_mm=float(np.nanmedian(area)),
-        tip_mm=float(np.nanmax(tip_sigma)) if np.isfinite(tip_sigma).any() else math.nan,
+        max_mm=float(np.max(area)) if area.size else math.nan,
+        median_mm=float(np.median(area)) if area.size else math.nan,
+        tip_mm=float(np.max(tip_sigma)) if tip_sigma.size else math.nan,
         region_px=outline,
     )
 
@@ -763,6 +774,11 @@ def calibrate_camera(
         coverage=coverage_map(image_size, used, [residuals[n] for n in names], params.coverage_cells),
     )
     warnings = _rms_warnings(camera, params) + [f"dropped {name}: {reason}" for name, reason in dropped]
+    if board.pattern == "circles-asymmetric" and board.rows % 2 == 0:
+        warnings.append(
+            f"an asymmetric circle grid with an even number of rows ({board.rows}) looks the same turned "
+            "half round: OpenCV numbers some views wrongly and they are refused; print one with odd rows"
+        )
     if plane_view is not None:
         camera, plane_warnings = _with_plane(camera, board, plane_view, params, swing_radius_m)
         warnings += plane_warnings

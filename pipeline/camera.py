@@ -423,13 +423,18 @@ def rays_to_board(plane: PlanePose, rays: np.ndarray) -> np.ndarray:
 
     Rays parallel to the plane or meeting it behind the camera give NaN.
     """
-    normal = plane.rotation[:, 2]
-    along = rays @ normal
+    rotation, translation = plane.rotation, plane.translation_m
+    x, y, z = rays[:, 0], rays[:, 1], rays[:, 2]
+    # Column by column rather than matrix products: a (M, 3) @ (3, 3) product goes through BLAS, whose
+    # threads spin against other processes on a shared machine (ten times slower on 2 busy cores).
+    along = x * rotation[0, 2] + y * rotation[1, 2] + z * rotation[2, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
-        scale = (normal @ plane.translation_m) / np.where(np.abs(along) > 1e-12, along, np.nan)
+        scale = float(rotation[:, 2] @ translation) / np.where(np.abs(along) > 1e-12, along, np.nan)
     scale[~(scale > 0)] = np.nan
-    points_board = (rays * scale[:, None] - plane.translation_m) @ plane.rotation
-    return points_board[:, :2]
+    cx, cy, cz = x * scale - translation[0], y * scale - translation[1], z * scale - translation[2]
+    board_x = cx * rotation[0, 0] + cy * rotation[1, 0] + cz * rotation[2, 0]
+    board_y = cx * rotation[0, 1] + cy * rotation[1, 1] + cz * rotation[2, 1]
+    return np.stack([board_x, board_y], axis=1)
 
 
 def pixel_to_board(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:

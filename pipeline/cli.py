@@ -130,8 +130,9 @@ def _calibrate(args: argparse.Namespace) -> int:
         f"views rejected  {len(camera.views_rejected)}"
         + "".join(f"\n  {name}: {reason}" for name, reason in camera.views_rejected)
     )
-    print(f"RMS             {camera.rms_px:.3f} px")
-    _print_model(camera)
+    held = None if camera.model_selection is None else camera.model_selection.held_out_rms_px
+    held_text = "" if held is None else f" (held-out {held[camera.distortion_model]:.3f} px)"
+    print(f"RMS             {camera.rms_px:.3f} px{held_text}")
     sigma = None if camera.uncertainty is None else 3.0 * camera.uncertainty.sigma_matrix_px
     pm = (lambda i: "") if sigma is None else (lambda i: f" +- {sigma[i]:.2f}")
     print(
@@ -142,6 +143,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         f"cx, cy          {k[0, 2]:.2f}{pm(2)}, {k[1, 2]:.2f}{pm(3)} px"
         + ("" if sigma is None else " (3 sigma)")
     )
+    _print_model(camera)
     _print_distortion(camera)
     _print_per_view(camera)
     if camera.plane is None:
@@ -174,9 +176,11 @@ def _print_distortion(camera) -> None:
         f"{name} {value:.5g}" + ("" if sigma is None else f" +- {sigma[i]:.2g}")
         for i, (name, value) in enumerate(zip(camera.distortion_names, camera.distortion, strict=True))
     ]
+    note = "" if sigma is None else " (3 sigma)"
     for start in range(0, len(parts), 4):
-        label = "distortion" if start == 0 else ""
-        print(f"  {label:<14}{', '.join(parts[start : start + 4])}")
+        label = "coefficients" if start == 0 else ""
+        end = note if start + 4 >= len(parts) else ","
+        print(f"  {label:<14}{', '.join(parts[start : start + 4])}{end}")
 
 
 def _print_per_view(camera) -> None:

@@ -27,18 +27,51 @@ def make_folder(
     return folder
 
 
+SHORT_WHIP = (
+    "[whip]\nlength_m = 0.3\n"  # OpenCV's board is 23 cm wide, 0.35 m away: a 30 cm whip fits its frame
+)
+
+
 def test_calibrate_writes_camera_json_and_prints_table(tmp_path, capsys):
-    folder = make_folder(tmp_path, plane="left12.jpg", board=BOARD_TOML + "pivot_mm = [100.0, 50.0]\n")
-    assert main(["calibrate", str(folder)]) == EXIT_OK
+    folder = make_folder(tmp_path, plane="left01.jpg", board=BOARD_TOML + "pivot_mm = [100.0, 50.0]\n")
+    (tmp_path / "whip.toml").write_text(SHORT_WHIP)
+    assert main(["calibrate", str(folder), "--config", str(tmp_path / "whip.toml")]) == EXIT_OK
     out = capsys.readouterr().out
-    for label in ("views used", "views rejected", "RMS", "fx, fy", "cx, cy", "pixel at pivot"):
-        assert label in out
+    for label in (
+        "views used      13 of 13",
+        "views rejected",
+        "RMS",
+        "fx, fy",
+        "cx, cy",
+        "(3 sigma)",
+        "held-out RMS",
+        "per-view RMS",
+        "left14.jpg",
+        "plane error",
+        "mm max over the swing area",
+        "pixel at pivot",
+    ):
+        assert label in out, label
+    assert out.count(" +- ") >= 4 + 4  # fx, fy, cx, cy and every distortion coefficient
     document = json.loads((folder / "camera.json").read_text())
-    assert document["schema"] == "whip-pipeline/camera" and document["version"] == 2
+    assert document["schema"] == "whip-pipeline/camera" and document["version"] == 3
     assert document["board"]["pivot_board_m"] == [0.1, 0.05]
-    assert set(document["plane"]) == {"rotation", "translation_m", "plane_rms_px"}
+    assert set(document["plane"]) == {"rotation", "translation_m", "plane_rms_px", "uncertainty"}
+    assert document["distortion_model"] == document["model_selection"]["chosen"]
+    assert set(document["distortion"]) == set(document["uncertainty"]["sigma_distortion"])
+    assert document["plane"]["uncertainty"]["max_mm"] > 0
     camera = load_camera(folder)
     assert camera.rms_px < 0.25 and len(camera.views_used) == 13
+    assert camera.coverage is not None and camera.coverage.counts.sum() == 13 * 54
+
+
+def test_large_plane_error_and_uncovered_swing_area_warn(tmp_path, capsys):
+    folder = make_folder(tmp_path, plane="left01.jpg", board=BOARD_TOML + "pivot_mm = [100.0, 50.0]\n")
+    (tmp_path / "whip.toml").write_text(SHORT_WHIP + "[calibrate]\nplane_error_warning_mm = 0.001\n")
+    assert main(["calibrate", str(folder), "--config", str(tmp_path / "whip.toml")]) == EXIT_OK
+    err = capsys.readouterr().err
+    assert "standard uncertainty over the swing area (above 0.001 mm)" in err
+    assert "of the swing area lies outside the image region the board views covered" in err
 
 
 def test_intrinsics_only_without_plane_view(tmp_path, capsys):
@@ -62,6 +95,11 @@ def _blank_plane(folder: Path) -> None:
     cv2.imwrite(str(folder / "plane.png"), np.full((480, 640), 127, np.uint8))
 
 
+def _level_plane(folder: Path) -> None:
+    # left01 shows the board with its 9-corner rows horizontal, as plane.png should.
+    cv2.imwrite(str(folder / "plane.png"), cv2.imread(str(DATA / "left01.jpg"), cv2.IMREAD_GRAYSCALE))
+
+
 def _no_views(folder: Path) -> None:
     shutil.rmtree(folder / "views")
 
@@ -81,6 +119,15 @@ def _no_board(folder: Path) -> None:
         (13, BOARD_TOML.replace("columns = 9", "columns = 10"), None, "columns=9, rows=6"),
         (13, BOARD_TOML, _blank_plane, "plane.png does not show"),
         (13, BOARD_TOML + "colour = 'red'\n", None, "colour: unknown key"),
+        (13, BOARD_TOML.replace("columns = 9\nrows = 6", "columns = 6\nrows = 9"), _level_plane, "swapped"),
+        (13, BOARD_TOML.replace("25.0", "2500.0"), _level_plane, "give square_mm in millimetres"),
+        (13, BOARD_TOML.replace('"chessboard"', '"charuco"'), None, "missing key 'dictionary'"),
+        (
+            13,
+            'pattern = "charuco"\ncolumns = 9\nrows = 6\nsquare_mm = 25\nmarker_mm = 30\ndictionary = "DICT_4X4_50"\n',
+            None,
+            "marker size",
+        ),
     ],
 )
 def test_bad_calibration_folders(tmp_path, capsys, views, board, mutate, fragment):
