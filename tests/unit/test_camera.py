@@ -1,3 +1,6 @@
+import json
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -8,6 +11,9 @@ from pipeline.camera import (
     Anchor,
     CameraError,
     CameraModel,
+    Coverage,
+    IntrinsicsUncertainty,
+    ModelSelection,
     PlanePose,
     anchor_at,
     anchor_from_json,
@@ -165,3 +171,94 @@ def test_world_axes_point_right_and_up_in_the_image(pivot):
     )
     assert right[0] - origin[0] > 0.9 * abs(right[1] - origin[1])
     assert origin[1] - up[1] > 0.9 * abs(up[0] - origin[0])
+
+
+# ---------------------------------------------------------------- distortion models and calibration records
+
+
+def _rational_camera() -> CameraModel:
+    base = make_camera()
+    distortion = np.array([0.8, -0.3, 0.001, -0.0007, 0.02, 1.1, -0.2, 0.05])  # k1 k2 p1 p2 k3 k4 k5 k6
+    rows, columns = 3, 4
+    return replace(
+        base,
+        distortion=distortion,
+        distortion_model="",
+        uncertainty=IntrinsicsUncertainty(
+            sigma_matrix_px=np.array([0.3, 0.31, 0.5, 0.45]),
+            sigma_distortion=np.linspace(1e-3, 8e-3, 8),
+            noise_px=0.12,
+            correlation=np.eye(12),
+        ),
+        coverage=Coverage(
+            cell_px=80.0,
+            counts=np.arange(rows * columns).reshape(rows, columns),
+            mean_residual_px=np.where(
+                np.arange(rows * columns * 2).reshape(rows, columns, 2) < 2, np.nan, 0.01
+            ),
+            rms_residual_px=np.full((rows, columns), 0.2),
+            views=np.ones((rows, columns), np.int64),
+        ),
+        model_selection=ModelSelection(
+            chosen="rational",
+            held_out_rms_px={"k1k2p1p2": 0.4, "rational": 0.2},
+            training_rms_px={"k1k2p1p2": 0.39, "rational": 0.18},
+            standard_error_px={"k1k2p1p2": 0.01, "rational": 0.0},
+            folds=5,
+            reason="lowest held-out error",
+        ),
+    )
+
+
+def test_a_rational_lens_maps_pixels_both_ways_and_round_trips():
+    camera = _rational_camera()
+    assert camera.distortion_model == "rational" and len(camera.distortion_names) == 8
+    anchor = board_anchor(camera)
+    world = np.array([[0.5, -0.5], [-0.8, -0.2], [0.0, -1.0]])
+    back = pixel_to_world(camera, anchor, world_to_pixel(camera, anchor, world))
+    assert np.abs(back - world).max() < ROUND_TRIP_M
+    document = camera_to_json(camera)
+    assert document["version"] == 3 and list(document["distortion"]) == list(camera.distortion_names)
+    again = camera_from_json(json.loads(json.dumps(document)))  # through real JSON: NaN must become null
+    np.testing.assert_array_equal(again.distortion, camera.distortion)
+    np.testing.assert_array_equal(again.uncertainty.sigma_distortion, camera.uncertainty.sigma_distortion)
+    np.testing.assert_array_equal(again.coverage.counts, camera.coverage.counts)
+    assert np.isnan(again.coverage.mean_residual_px[0, 0]).all()
+    assert again.model_selection.held_out_rms_px == camera.model_selection.held_out_rms_px
+
+
+def test_a_version_2_camera_json_still_reads():
+    document = camera_to_json(CAMERA)
+    document["version"] = 2
+    for key in ("distortion_model", "uncertainty", "model_selection", "coverage"):
+        document.pop(key)
+    camera = camera_from_json(document)
+    assert camera.distortion_model == "k1k2p1p2k3" and camera.uncertainty is None
+    np.testing.assert_array_equal(camera.distortion, CAMERA.distortion)
+
+
+@pytest.mark.parametrize(
+    ("change", "fragment"),
+    [
+        ({"distortion": np.zeros(6), "distortion_model": ""}, "6 coefficients"),
+        ({"distortion": np.zeros(6)}, "k1k2p1p2k3 has 5 coefficients, got 6"),
+        ({"distortion": np.zeros(5), "distortion_model": "rational"}, "rational has 8 coefficients"),
+        ({"distortion_model": "fisheye"}, "model 'fisheye'"),
+    ],
+)
+def test_distortion_of_the_wrong_length_is_refused(change, fragment):
+    with pytest.raises(CameraError, match=fragment):
+        replace(CAMERA, **change)
+
+
+def test_unknown_distortion_model_in_json_is_named():
+    document = camera_to_json(_rational_camera())
+    document["distortion_model"] = "fisheye"
+    with pytest.raises(CameraError, match="distortion_model"):
+        camera_from_json(document)
+
+
+def test_coverage_says_where_corners_were_seen():
+    coverage = _rational_camera().coverage
+    covered = coverage.covered(np.array([[10.0, 10.0], [-5.0, 10.0], [10.0, 1000.0]]))
+    assert covered.tolist() == [True, False, False]
