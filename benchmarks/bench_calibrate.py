@@ -152,7 +152,7 @@ def print_selection(camera) -> None:
         print(
             f"    {name:<12} held-out RMS {held:.4f} px, "
             f"training RMS {selection.training_rms_px[name]:.4f} px, "
-            f"standard error of the difference {selection.standard_error_px[name]:.2e} px^2"
+            f"standard error of the difference {selection.standard_error_px2[name]:.2e} px^2"
         )
     names = ", ".join(camera.distortion_names)
     sigma = 3 * camera.uncertainty.sigma_distortion

@@ -189,15 +189,26 @@ def _image_points(detection: Detection) -> np.ndarray:
 def _fit(
     board: BoardSpec, detections: Sequence[Detection], image_size: tuple[int, int], model: DistortionModel
 ) -> _Fit:
-    rms, matrix, distortion, rvecs, tvecs = cv2.calibrateCamera(
-        [_object_points(board, d) for d in detections],
-        [_image_points(d) for d in detections],
-        image_size,
-        None,
-        None,
-        flags=_flags(model),
-        criteria=_CALIBRATE_CRITERIA,
-    )
+    try:
+        rms, matrix, distortion, rvecs, tvecs = cv2.calibrateCamera(
+            [_object_points(board, d) for d in detections],
+            [_image_points(d) for d in detections],
+            image_size,
+            None,
+            None,
+            flags=_flags(model),
+            criteria=_CALIBRATE_CRITERIA,
+        )
+    except cv2.error as error:
+        raise CalibrationError(
+            f"OpenCV could not fit the {model.name} model to {len(detections)} views "
+            f"({str(error).strip().splitlines()[-1]}); add views of the board in varied, tilted poses"
+        ) from None
+    if not np.all(np.isfinite(matrix)) or not np.all(np.isfinite(distortion)):
+        raise CalibrationError(
+            f"the {model.name} model diverged on {len(detections)} views; add views of the board in varied, "
+            "tilted poses"
+        )
     coefficients = np.asarray(distortion, float).ravel()[: len(model.coefficients)]
     return _Fit(model, float(rms), matrix, coefficients, tuple(rvecs), tuple(tvecs))
 
@@ -303,13 +314,23 @@ def select_model(
 ) -> ModelSelection:
     """Choose the distortion model by held-out reprojection error (see the module's docstring)."""
     folds = _folds(len(detections), params.holdout_folds)
-    models = [DISTORTION_MODELS[name] for name in params.distortion_models]
     weights = np.array([len(d.ids) for d in detections], float)
     held: dict[str, np.ndarray] = {}
     training: dict[str, float] = {}
-    for model in models:
-        held[model.name] = _held_out_square_errors(board, detections, image_size, model, folds)
-        training[model.name] = _fit(board, detections, image_size, model).rms_px
+    failed: list[str] = []
+    for name in params.distortion_models:
+        model = DISTORTION_MODELS[name]
+        try:
+            held[name] = _held_out_square_errors(board, detections, image_size, model, folds)
+            training[name] = _fit(board, detections, image_size, model).rms_px
+        except CalibrationError:
+            failed.append(name)  # a model too rich for these views: it cannot be chosen
+            held.pop(name, None)
+    if not held:
+        raise CalibrationError(
+            f"no distortion model ({', '.join(params.distortion_models)}) could be fitted to "
+            f"{len(detections)} views; add views of the board in varied, tilted poses"
+        )
     means = {name: float(np.mean(errors)) for name, errors in held.items()}
     best = min(means, key=means.__getitem__)
     standard_error = {}
@@ -318,20 +339,22 @@ def select_model(
         standard_error[name] = (
             float(np.std(difference, ddof=1) / math.sqrt(len(difference))) if len(difference) > 1 else 0.0
         )
-    chosen = next(m.name for m in models if means[m.name] - means[best] <= standard_error[m.name])
+    chosen = next(name for name in held if means[name] - means[best] <= standard_error[name])
     held_rms = {name: math.sqrt(float(np.sum(e * weights) / np.sum(weights))) for name, e in held.items()}
     folds_text = "leave-one-view-out" if len(folds) == len(detections) else f"{len(folds)}-fold over views"
     if chosen == best:
-        reason = f"lowest held-out error ({folds_text}) of {', '.join(params.distortion_models)}"
+        reason = f"lowest held-out error ({folds_text}) of {', '.join(held)}"
     else:
         reason = (
             f"within one standard error of {best}'s held-out error ({folds_text}) with fewer coefficients"
         )
+    if failed:
+        reason += f"; {', '.join(failed)} could not be fitted"
     return ModelSelection(
         chosen=chosen,
         held_out_rms_px=held_rms,
         training_rms_px=training,
-        standard_error_px=standard_error,
+        standard_error_px2=standard_error,
         folds=len(folds),
         reason=reason,
     )

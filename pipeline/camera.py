@@ -163,8 +163,8 @@ class ModelSelection:
         Each candidate's reprojection RMS on views it was not fitted to, pixels.
     training_rms_px : dict of str to float
         Each candidate's RMS fitted to all views, pixels.
-    standard_error_px : dict of str to float
-        Standard error of each candidate's held-out mean square minus the best's, px^2.
+    standard_error_px2 : dict of str to float
+        Standard error of each candidate's held-out mean square minus the best's, over views, px^2.
     folds : int
         Folds over views (as many as views: leave-one-view-out).
     reason : str
@@ -174,7 +174,7 @@ class ModelSelection:
     chosen: str
     held_out_rms_px: dict[str, float]
     training_rms_px: dict[str, float]
-    standard_error_px: dict[str, float]
+    standard_error_px2: dict[str, float]
     folds: int
     reason: str
 
@@ -566,7 +566,7 @@ def _selection_to_json(selection: ModelSelection | None) -> dict[str, Any] | Non
         "chosen": selection.chosen,
         "held_out_rms_px": dict(selection.held_out_rms_px),
         "training_rms_px": dict(selection.training_rms_px),
-        "standard_error_px": dict(selection.standard_error_px),
+        "standard_error_px2": dict(selection.standard_error_px2),
         "folds": selection.folds,
         "reason": selection.reason,
     }
@@ -701,7 +701,7 @@ def _selection_from_json(doc: dict | None) -> ModelSelection | None:
         chosen=_get(doc, "chosen", str, "model_selection."),
         held_out_rms_px={str(k): float(v) for k, v in _get(doc, "held_out_rms_px", dict).items()},
         training_rms_px={str(k): float(v) for k, v in _get(doc, "training_rms_px", dict).items()},
-        standard_error_px={str(k): float(v) for k, v in _get(doc, "standard_error_px", dict).items()},
+        standard_error_px2={str(k): float(v) for k, v in _get(doc, "standard_error_px2", dict).items()},
         folds=int(_get(doc, "folds", int, "model_selection.")),
         reason=str(doc.get("reason", "")),
     )

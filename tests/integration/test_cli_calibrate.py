@@ -11,6 +11,7 @@ from pipeline.jobs.calibrate import load_camera
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
 BOARD_TOML = 'pattern = "chessboard"\ncolumns = 9\nrows = 6\nsquare_mm = 25.0\n'
+CHARUCO_TOML = BOARD_TOML.replace('"chessboard"', '"charuco"')
 
 
 def make_folder(
@@ -122,12 +123,7 @@ def _no_board(folder: Path) -> None:
         (13, BOARD_TOML.replace("columns = 9\nrows = 6", "columns = 6\nrows = 9"), _level_plane, "swapped"),
         (13, BOARD_TOML.replace("25.0", "2500.0"), _level_plane, "give square_mm in millimetres"),
         (13, BOARD_TOML.replace('"chessboard"', '"charuco"'), None, "missing key 'dictionary'"),
-        (
-            13,
-            'pattern = "charuco"\ncolumns = 9\nrows = 6\nsquare_mm = 25\nmarker_mm = 30\ndictionary = "DICT_4X4_50"\n',
-            None,
-            "marker size",
-        ),
+        (13, CHARUCO_TOML + 'marker_mm = 30\ndictionary = "DICT_4X4_50"\n', None, "marker size"),
     ],
 )
 def test_bad_calibration_folders(tmp_path, capsys, views, board, mutate, fragment):

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.boards import BoardSpec, Detection, detect_board
+from pipeline.boards import BoardError, BoardSpec, Detection, board_from_toml, board_to_toml, detect_board
 from pipeline.calibrate import (
     CalibrationError,
     _fit,
@@ -32,7 +32,7 @@ from pipeline.camera import (
     pixel_to_world,
     world_to_pixel,
 )
-from pipeline.config import DISTORTION_MODELS, CalibrationParams
+from pipeline.config import DISTORTION_MODELS, CalibrationParams, ConfigError, config_from_toml
 from pipeline.synthetic import board_view_poses, random_board_poses, render_boards, rotation_from_euler
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
@@ -313,7 +313,7 @@ def test_corner_order_is_the_same_in_every_view():
 
 
 def test_a_symmetric_board_is_labelled_by_the_image():
-    """A board that looks the same turned half round: its first row runs to the image's right, never mirrored."""
+    """A board that looks the same turned half round: its rows run to the image's right, never mirrored."""
     rng = np.random.default_rng(CALIBRATION_SEED + 2)
     board = BoardSpec("chessboard", 9, 7, 0.03)  # 9 + 7 even: colour-symmetric under a half turn
     truth = random_lens_camera(rng, board)
@@ -446,7 +446,7 @@ def _monte_carlo_sigma_mm(camera, board, detection, pixels, noise_px, covariance
         best = min(
             (
                 cv2.solvePnPRefineLM(object_points, noisy, matrix, theta[4:], r, t)
-                for r, t in zip(rvecs, tvecs)
+                for r, t in zip(rvecs, tvecs, strict=True)
             ),
             key=lambda pose: np.sum(
                 (cv2.projectPoints(object_points, *pose, matrix, theta[4:])[0].reshape(-1, 2) - noisy) ** 2
@@ -495,3 +495,57 @@ def test_plane_uncertainty_agrees_with_monte_carlo(rng):
     np.testing.assert_allclose(predicted, simulated, rtol=MONTE_CARLO_REL_TOL)
     region = plane_uncertainty(camera, board, detection, noise_px=noise_px, radius_m=1.0)
     assert region.max_mm >= predicted.max() * (1 - MONTE_CARLO_REL_TOL)  # the maximum is over the area
+
+
+# ------------------------------------------------------------- board.toml, options, the report's figure
+
+
+def test_charuco_board_toml_round_trips():
+    board = BoardSpec(
+        "charuco", 11, 8, 0.03, pivot_board_m=(0.15, -0.05), dictionary="DICT_5X5_100", marker_m=0.022
+    )
+    assert board_from_toml(board_to_toml(board)) == board
+
+
+CHARUCO_TOML = 'pattern = "charuco"\nrows = 6\nsquare_mm = 30\n'
+
+
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        (CHARUCO_TOML + "columns = 9\nmarker_mm = 22\n", "missing key 'dictionary'"),
+        (CHARUCO_TOML + 'columns = 9\nmarker_mm = 31\ndictionary = "DICT_5X5_100"\n', "marker size"),
+        (CHARUCO_TOML + 'columns = 15\nmarker_mm = 22\ndictionary = "DICT_4X4_50"\n', "has 50 markers"),
+        (
+            CHARUCO_TOML + 'columns = 9\nmarker_mm = 22\ndictionary = "DICT_9X9"\n',
+            "dictionary: expected one of",
+        ),
+        (
+            CHARUCO_TOML.replace("charuco", "chessboard") + "columns = 9\nmarker_mm = 22\n",
+            "for ChArUco boards",
+        ),
+    ],
+)
+def test_bad_charuco_descriptions_are_named(text, fragment):
+    with pytest.raises(BoardError, match=fragment):
+        board_from_toml(text)
+
+
+def test_unknown_distortion_model_is_named():
+    with pytest.raises(ConfigError, match=r"calibrate\.distortion_models: expected each one of"):
+        config_from_toml('[calibrate]\ndistortion_models = ["k1k2p1p2", "fisheye"]\n')
+
+
+def test_calibration_figure_draws_a_calibrated_and_a_given_camera(opencv_default):
+    from pipeline.report import figure_calibration
+
+    given = CameraModel(
+        image_size=(640, 480),
+        camera_matrix=TRUTH_MATRIX,
+        distortion=TRUTH_DISTORTION,
+        rms_px=0.0,
+        board=OPENCV_BOARD,
+    )
+    for camera in (opencv_default.camera, given):
+        image = cv2.imdecode(np.frombuffer(figure_calibration(camera), np.uint8), cv2.IMREAD_GRAYSCALE)
+        assert image is not None and image.shape[1] > 1000 and image.std() > 10

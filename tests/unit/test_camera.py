@@ -203,7 +203,7 @@ def _rational_camera() -> CameraModel:
             chosen="rational",
             held_out_rms_px={"k1k2p1p2": 0.4, "rational": 0.2},
             training_rms_px={"k1k2p1p2": 0.39, "rational": 0.18},
-            standard_error_px={"k1k2p1p2": 0.01, "rational": 0.0},
+            standard_error_px2={"k1k2p1p2": 0.01, "rational": 0.0},
             folds=5,
             reason="lowest held-out error",
         ),
