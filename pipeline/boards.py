@@ -42,11 +42,13 @@ from pipeline.errors import PipelineError
 # cornerSubPix stops when a corner moves less than 1e-3 px: the sample's own recipe (0.1 px) stops
 # before the corners have converged to what the image can give (about 0.02 px).
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-3)
+SB_FAST_FLAGS = cv2.CALIB_CB_EXHAUSTIVE
 SB_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
 CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 MIN_PARTIAL_POINTS = 6  # fewest ChArUco corners a view must show: 6 points fix a homography with slack
 
 Orientation = Literal["pattern", "image"]
+Tries = Literal["all", "first", "fallback"]
 
 
 class BoardError(PipelineError):
@@ -96,7 +98,7 @@ class BoardPattern:
         ``(columns, rows) -> (rows * columns, 2)`` board points in OpenCV's
         detection order, in units of the square size.
     detect : callable
-        ``(gray, board, params, orientation) -> Detection or None``.
+        ``(gray, board, params, orientation, tries) -> Detection or None`` (see :func:`detect_board`).
     quick_check : callable
         ``(gray, board) -> bool``: a fast "is this board (of this size) in the photo".
     extent_squares : callable
@@ -326,18 +328,36 @@ def _chessboard_points(columns: int, rows: int) -> np.ndarray:
     return np.c_[column.ravel(), row.ravel()].astype(float)
 
 
-def _find_chessboard(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray | None:
-    """The sector-based detector first (robust to strong distortion and small squares), then the classic."""
-    found, corners = cv2.findChessboardCornersSB(gray, size, flags=SB_FLAGS)
-    if not found:
-        found, corners = cv2.findChessboardCorners(gray, size, flags=CLASSIC_FLAGS)
-    return corners.reshape(-1, 2).astype(np.float64) if found else None
+def _find_chessboard(gray: np.ndarray, size: tuple[int, int], tries: Tries = "all") -> np.ndarray | None:
+    """The sector-based detector first (robust to strong distortion and small squares), then the classic.
+
+    The sector-based detector runs exhaustive first, then exhaustive and
+    accurate: the corners are refined by ``cornerSubPix`` afterwards either
+    way, and the accurate pass (three times slower) only adds detections in
+    hard views (one of OpenCV's 13). ``tries``: "first" runs only the first
+    detector, "fallback" only the others.
+    """
+    attempts = [
+        lambda: cv2.findChessboardCornersSB(gray, size, flags=SB_FAST_FLAGS),
+        lambda: cv2.findChessboardCornersSB(gray, size, flags=SB_FLAGS),
+        lambda: cv2.findChessboardCorners(gray, size, flags=CLASSIC_FLAGS),
+    ]
+    chosen = {"all": attempts, "first": attempts[:1], "fallback": attempts[1:]}[tries]
+    for attempt in chosen:
+        found, corners = attempt()
+        if found:
+            return corners.reshape(-1, 2).astype(np.float64)
+    return None
 
 
 def _detect_chessboard(
-    gray: np.ndarray, board: BoardSpec, params: CalibrationParams, orientation: Orientation = "pattern"
+    gray: np.ndarray,
+    board: BoardSpec,
+    params: CalibrationParams,
+    orientation: Orientation = "pattern",
+    tries: Tries = "all",
 ) -> Detection | None:
-    corners = _find_chessboard(gray, board.pattern_size)
+    corners = _find_chessboard(gray, board.pattern_size, tries)
     if corners is None:
         return None
     ids = np.arange(len(corners))
@@ -372,9 +392,15 @@ def _circles_points(columns: int, rows: int) -> np.ndarray:
 
 
 def _detect_circles(
-    gray: np.ndarray, board: BoardSpec, params: CalibrationParams, orientation: Orientation = "pattern"
+    gray: np.ndarray,
+    board: BoardSpec,
+    params: CalibrationParams,
+    orientation: Orientation = "pattern",
+    tries: Tries = "all",
 ) -> Detection | None:
     # Blob centres need no sub-pixel refinement; every circle looks alike, so the image orders them.
+    if tries == "fallback":
+        return None  # one detector: nothing to fall back on
     found, centres = cv2.findCirclesGrid(gray, board.pattern_size, flags=cv2.CALIB_CB_ASYMMETRIC_GRID)
     if not found:
         return None
@@ -420,9 +446,15 @@ def charuco_board(board: BoardSpec) -> cv2.aruco.CharucoBoard:
 
 
 def _detect_charuco(
-    gray: np.ndarray, board: BoardSpec, params: CalibrationParams, orientation: Orientation = "pattern"
+    gray: np.ndarray,
+    board: BoardSpec,
+    params: CalibrationParams,
+    orientation: Orientation = "pattern",
+    tries: Tries = "all",
 ) -> Detection | None:
     # The markers number the corners: no orientation to choose, and part of the board may be out of view.
+    if tries == "fallback":
+        return None  # one detector: nothing to fall back on
     printed = charuco_board(board)
     corners, ids, marker_corners, _ = cv2.aruco.CharucoDetector(printed).detectBoard(gray)
     if ids is None or len(ids) < MIN_PARTIAL_POINTS:
@@ -634,6 +666,7 @@ def detect_board(
     params: CalibrationParams | None = None,
     *,
     orientation: Orientation = "pattern",
+    tries: Tries = "all",
 ) -> Detection | None:
     """Find the board's points in one grey image.
 
@@ -645,6 +678,9 @@ def detect_board(
     orientation : {"pattern", "image"}
         How the first point is chosen when the board allows more than one
         labelling (see the module's docstring): "image" for ``plane.png``.
+    tries : {"all", "first", "fallback"}
+        Every detector of the pattern in turn, only the first (fast) one, or
+        only the others (for a second pass over the views the first missed).
 
     Returns
     -------
@@ -652,7 +688,7 @@ def detect_board(
         None if the board is not found.
     """
     params = CalibrationParams() if params is None else params
-    return board.kind.detect(gray, board, params, orientation)
+    return board.kind.detect(gray, board, params, orientation, tries)
 
 
 # ---------------------------------------------------------------- board.toml

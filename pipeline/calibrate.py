@@ -678,17 +678,34 @@ def _check_scale(camera: CameraModel, board: BoardSpec, radius_m: float) -> None
 # ---------------------------------------------------------------- the stage
 
 
+FALLBACK_PROBES = 3  # views the slower detectors try when the fast one found the board in none
+
+
 def _detect_views(
     views: Mapping[str, np.ndarray], board: BoardSpec, params: CalibrationParams
 ) -> tuple[dict[str, Detection], list[tuple[str, str]]]:
-    detections: dict[str, Detection] = {}
-    rejected: list[tuple[str, str]] = []
-    for name in sorted(views, key=natural_key):
-        detection = detect_board(views[name], board, params)
-        if detection is None:
-            rejected.append((name, f"{board.describe()} not found"))
-        else:
-            detections[name] = detection
+    """Every view's points: the fast detector on all, then the slower fallbacks on those it missed.
+
+    When the fast detector finds the board in no view at all, the fallbacks
+    try a few views first: a board described with the wrong size is found by
+    none of them, and trying every detector on every view would take seconds
+    per view before saying so.
+    """
+    names = sorted(views, key=natural_key)
+    found: dict[str, Detection] = {}
+    for name in names:
+        detection = detect_board(views[name], board, params, tries="first")
+        if detection is not None:
+            found[name] = detection
+    missed = [name for name in names if name not in found]
+    for index, name in enumerate(missed):
+        if not found and index >= FALLBACK_PROBES:
+            break
+        detection = detect_board(views[name], board, params, tries="fallback")
+        if detection is not None:
+            found[name] = detection
+    detections = {name: found[name] for name in names if name in found}
+    rejected = [(name, f"{board.describe()} not found") for name in names if name not in found]
     return detections, rejected
 
 
