@@ -77,7 +77,7 @@ def _calibrate_stage(
     folder = CalibrationFolder(calibration)
     if calibration.is_dir() and folder.views_dir.is_dir():
         files = calibration_hashes(calibration)
-        key = content_key("calibrate", files, config.results_key_parts()["calibrate"])
+        key = content_key("calibrate", files, config.results_key_parts()["calibrate"], config.whip.length_m)
         cache.stage(
             "calibrate",
             key,

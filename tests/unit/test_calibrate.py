@@ -52,6 +52,8 @@ MONTE_CARLO_REL_TOL = (
 ORDER_TOL_PX = 0.5  # a correctly labelled corner lies within half a pixel of its true projection
 
 OPENCV_BOARD = BoardSpec("chessboard", 9, 6, 1.0)
+# Tests of what happens around the fit need no choice of model: one candidate keeps them quick.
+ONE_MODEL = CalibrationParams(distortion_models=("k1k2p1p2k3",))
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +142,8 @@ def test_coverage_counts_every_corner(opencv_default):
 
 
 def test_high_rms_warns_naming_worst_views(opencv_views):
-    calibration = calibrate_camera(opencv_views, OPENCV_BOARD, params=CalibrationParams(rms_warning_px=0.1))
+    params = replace(ONE_MODEL, rms_warning_px=0.1)
+    calibration = calibrate_camera(opencv_views, OPENCV_BOARD, params=params)
     (warning,) = calibration.warnings
     worst = max(calibration.camera.per_view_rms_px, key=calibration.camera.per_view_rms_px.get)
     assert "worst views" in warning and worst in warning
@@ -157,7 +160,7 @@ def _warped(image: np.ndarray, amplitude_px: float) -> np.ndarray:
 def test_a_view_far_worse_than_the_rest_is_dropped_with_its_reason(opencv_views):
     views = dict(opencv_views)
     views["warped.png"] = _warped(opencv_views["left03.jpg"], 2.5)
-    calibration = calibrate_camera(views, OPENCV_BOARD)
+    calibration = calibrate_camera(views, OPENCV_BOARD, params=ONE_MODEL)
     reasons = dict(calibration.camera.views_rejected)
     assert "warped.png" in reasons and "median view" in reasons["warped.png"]
     assert "warped.png" not in calibration.camera.views_used
@@ -168,7 +171,7 @@ def test_too_few_good_views_after_dropping(opencv_views):
     names = sorted(opencv_views)[:7]
     views = {n: opencv_views[n] for n in names} | {"warped.png": _warped(opencv_views["left03.jpg"], 2.5)}
     with pytest.raises(CalibrationError, match=r"only 7 of 8 views are usable \(need 8\): 1 had errors"):
-        calibrate_camera(views, OPENCV_BOARD)
+        calibrate_camera(views, OPENCV_BOARD, params=ONE_MODEL)
 
 
 def test_wrong_pattern_size_suggests_the_right_one(opencv_views):
@@ -193,14 +196,14 @@ def test_views_of_different_sizes(opencv_views):
 def test_plane_view_without_board(opencv_views):
     blank = np.full((480, 640), 128, np.uint8)
     with pytest.raises(CalibrationError, match=r"plane\.png does not show"):
-        calibrate_camera(opencv_views, OPENCV_BOARD, plane_view=blank)
+        calibrate_camera(opencv_views, OPENCV_BOARD, plane_view=blank, params=ONE_MODEL)
 
 
 def test_swapped_columns_and_rows_are_caught_at_the_plane(opencv_views):
     # left01 shows the board with its 9-corner rows horizontal; described as 6 x 9, its "rows" run up.
     swapped = BoardSpec("chessboard", 6, 9, 0.025)
     with pytest.raises(CalibrationError, match=r"swapped in board\.toml \(columns = 9, rows = 6\)"):
-        calibrate_camera(opencv_views, swapped, plane_view=opencv_views["left01.jpg"])
+        calibrate_camera(opencv_views, swapped, plane_view=opencv_views["left01.jpg"], params=ONE_MODEL)
 
 
 @pytest.mark.parametrize(
@@ -210,7 +213,9 @@ def test_a_square_in_the_wrong_unit_is_caught_by_the_whip_against_the_image(open
     # 25 mm squares given 100 times too large or too small: the plane lands 35 m or 3.5 mm away.
     board = BoardSpec("chessboard", 9, 6, square_m)
     with pytest.raises(CalibrationError, match=fragment + r".*give square_mm in millimetres"):
-        calibrate_camera(opencv_views, board, plane_view=opencv_views["left01.jpg"], swing_radius_m=0.3)
+        calibrate_camera(
+            opencv_views, board, plane_view=opencv_views["left01.jpg"], swing_radius_m=0.3, params=ONE_MODEL
+        )
 
 
 # ------------------------------------------------------------- rendered truth
@@ -280,6 +285,7 @@ def bouguet_like():
     return truth, poses, views, calibrate_camera(views, board)
 
 
+@pytest.mark.slow
 def test_rendered_chessboard_recovers_the_camera(bouguet_like):
     truth, _, views, calibration = bouguet_like
     assert truth.distortion[0] <= -0.25
@@ -292,6 +298,7 @@ def _true_pixels(truth: CameraModel, pose, board: BoardSpec, ids: np.ndarray) ->
     return board_to_pixel(camera, board.object_points_m()[ids, :2].astype(float))
 
 
+@pytest.mark.slow
 def test_corner_order_is_the_same_in_every_view():
     """A board whose colouring tells its orientation is labelled as printed however it is turned."""
     rng = np.random.default_rng(CALIBRATION_SEED + 1)
@@ -312,6 +319,7 @@ def test_corner_order_is_the_same_in_every_view():
     assert labelled >= 6
 
 
+@pytest.mark.slow
 def test_a_symmetric_board_is_labelled_by_the_image():
     """A board that looks the same turned half round: its rows run to the image's right, never mirrored."""
     rng = np.random.default_rng(CALIBRATION_SEED + 2)
@@ -331,6 +339,7 @@ def test_a_symmetric_board_is_labelled_by_the_image():
         assert error < ORDER_TOL_PX
 
 
+@pytest.mark.slow
 def test_rendered_circle_grid_recovers_the_camera():
     rng = np.random.default_rng(CALIBRATION_SEED + 3)
     columns = int(rng.integers(4, 7))
@@ -345,6 +354,7 @@ def test_rendered_circle_grid_recovers_the_camera():
     assert_recovers(truth, camera)
 
 
+@pytest.mark.slow
 def test_rendered_charuco_partly_out_of_view_recovers_the_camera():
     rng = np.random.default_rng(CALIBRATION_SEED + 4)
     board = BoardSpec(
@@ -403,6 +413,7 @@ def synthetic_setup():
     return replace(truth, plane=truth_plane), calibration
 
 
+@pytest.mark.slow
 def test_synthetic_views_recover_the_focal_lengths(synthetic_setup):
     truth, calibration = synthetic_setup
     camera = calibration.camera
@@ -412,6 +423,7 @@ def test_synthetic_views_recover_the_focal_lengths(synthetic_setup):
     assert abs(camera.camera_matrix[1, 1] - truth.camera_matrix[1, 1]) <= three_sigma[1]
 
 
+@pytest.mark.slow
 def test_synthetic_pixel_to_plane_over_the_whip_region(synthetic_setup):
     truth, calibration = synthetic_setup
     camera = calibration.camera
