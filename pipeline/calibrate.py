@@ -548,7 +548,7 @@ def _swing_region(
     pixels = in_image(board_to_pixel(camera, to_board(world)))
     tip = in_image(board_to_pixel(camera, to_board(outline_world[:-1])))
     outline = board_to_pixel(camera, to_board(outline_world))
-    return "swing area", pixels, tip, outline
+    return "swing area", pixels, tip, outline[np.all(np.isfinite(outline), axis=1)]
 
 
 def _mapping_jacobian(

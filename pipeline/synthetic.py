@@ -46,15 +46,20 @@ BACKGROUND_GREY = 0.45
 BOARD_MARGIN_SQUARES = 1.0  # white border around the pattern, in squares
 
 
-def _board_intensity(board: BoardSpec, xy_m: np.ndarray) -> np.ndarray:
-    """Reflectance (0 black .. 1 white) of the board at board points (M, 2); NaN off the plane."""
+def _board_intensity(
+    board: BoardSpec, xy_m: np.ndarray, background: np.ndarray | float = BACKGROUND_GREY
+) -> np.ndarray:
+    """Reflectance (0 black .. 1 white) at board points (M, 2) (NaN: off the plane).
+
+    ``background`` (a value, or one per point) is what lies off the board.
+    """
     x, y = xy_m[:, 0] / board.square_m, xy_m[:, 1] / board.square_m
     (x0, x1), (y0, y1) = board.kind.extent_squares(board.columns, board.rows)
     margin = BOARD_MARGIN_SQUARES
     on_board = (x > x0 - margin) & (x < x1 + margin) & (y > y0 - margin) & (y < y1 + margin)
-    value = np.where(on_board, 0.92, BACKGROUND_GREY)
+    value = np.where(on_board, 0.92, background)
     value = np.where(board.kind.dark(board, x, y), 0.08, value)
-    return np.where(np.isnan(x), BACKGROUND_GREY, value)
+    return np.where(np.isnan(x), background, value)
 
 
 def render_boards(
@@ -67,6 +72,7 @@ def render_boards(
     blur_sigma_px: float = 0.0,
     shading: float = 0.0,
     jitter: bool = False,
+    background: np.ndarray | None = None,
     rng: np.random.Generator,
 ) -> list[np.ndarray]:
     """Render grey photos of ``board`` at each pose (R, t) through ``camera``.
@@ -95,6 +101,10 @@ def render_boards(
         1/``supersample`` px, which biases sub-pixel corners by up to a
         tenth of a pixel on a frontal board; jittered samples make that an
         unbiased noise.
+    background : (H, W) float, optional
+        Reflectance (0..1) of what is behind the board, e.g. a photograph
+        (scikit-image's ``brick()``) for a wall that is not smooth noise;
+        a uniform grey by default.
     rng : numpy.random.Generator
 
     Returns
@@ -119,7 +129,8 @@ def render_boards(
     images = []
     for rotation, translation in poses:
         pose = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.0)
-        total = sum(_board_intensity(board, rays_to_board(pose, sample)) for sample in rays)
+        behind = BACKGROUND_GREY if background is None else np.asarray(background, float).reshape(-1)
+        total = sum(_board_intensity(board, rays_to_board(pose, sample), behind) for sample in rays)
         image = 255.0 * np.asarray(total).reshape(height, width) / len(rays)
         if shading > 0:
             angle = rng.uniform(0.0, 2.0 * np.pi)

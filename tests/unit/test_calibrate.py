@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import skimage.data
 
 from pipeline.boards import BoardError, BoardSpec, Detection, board_from_toml, board_to_toml, detect_board
 from pipeline.calibrate import (
@@ -246,6 +247,13 @@ def random_lens_camera(rng: np.random.Generator, board: BoardSpec, size=(640, 48
     return CameraModel(image_size=size, camera_matrix=matrix, distortion=distortion, rms_px=0.0, board=board)
 
 
+def wall(size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """A real photograph behind the board (a brick wall or gravel), dimmed to 0.2-0.7 reflectance."""
+    photo = [skimage.data.brick, skimage.data.gravel][int(rng.integers(0, 2))]()
+    photo = cv2.resize(photo.astype(np.float64) / 255.0, size, interpolation=cv2.INTER_AREA)
+    return 0.2 + 0.5 * photo
+
+
 def render_views(truth: CameraModel, board: BoardSpec, count: int, rng, **pose_options):
     poses = list(random_board_poses(truth, board, count, rng=rng, tilt_max_rad=1.0, **pose_options))
     images = render_boards(
@@ -257,6 +265,7 @@ def render_views(truth: CameraModel, board: BoardSpec, count: int, rng, **pose_o
         blur_sigma_px=0.7,
         shading=0.2,
         jitter=True,
+        background=wall(truth.image_size, rng),
         rng=rng,
     )
     return poses, {f"view{i:02d}.png": image for i, image in enumerate(images)}
