@@ -116,9 +116,12 @@ def check_options(record: Any, section: str) -> None:
             continue
         key = f"{section}.{item.name}" if section else item.name
         choices = choices_of(metadata)
-        if choices is not None and value not in choices:
-            raise ConfigError(f"{key}: expected one of {', '.join(repr(c) for c in choices)}, got {value!r}")
         items = value if isinstance(value, tuple) else (value,)
+        if choices is not None and any(v not in choices for v in items):
+            each = " each" if isinstance(value, tuple) else ""
+            raise ConfigError(
+                f"{key}: expected{each} one of {', '.join(repr(c) for c in choices)}, got {_show(value)}"
+            )
         numeric = [v for v in items if isinstance(v, int | float) and not isinstance(v, bool)]
         integer = all(isinstance(v, int) for v in numeric)
         bad = [v for v in numeric if not _within(v, metadata)]
