@@ -164,7 +164,9 @@ def footage_checks(info: VideoInfo, spec: WhipSpec, params: GateParams, *, fps: 
                 agree,
                 info.timestamp_fps,
                 f"within {100 * FPS_AGREEMENT:g} % of the container's {info.fps:g} fps",
-                f"the container says {info.fps:g} fps but the frames' timestamps say "
+                f"the frames' timestamps agree with the container's {info.fps:g} fps"
+                if agree
+                else f"the container says {info.fps:g} fps but the frames' timestamps say "
                 f"{info.timestamp_fps:.4g} fps (variable frame rate?); times come from the frame count at "
                 "the container's rate: re-encode at a constant rate, or set [video] fps",
                 advisory=True,
