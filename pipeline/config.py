@@ -442,6 +442,29 @@ class GateParams:
         )
 
 
+# ---------------------------------------------------------------- the recording
+
+
+@dataclass(frozen=True)
+class RecordingParams:
+    """What the rerun recording shows beyond the video, the stations, the models and the errors.
+
+    Attributes
+    ----------
+    mask : bool
+        Overlay the tracker's segmentation mask on the video. Tracking does not
+        store it, so the recording job segments every frame again (about as
+        long as tracking in one process); the recording grows by a few kB a frame.
+    """
+
+    SECTION: ClassVar[str] = "recording"
+
+    mask: bool = False
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+
+
 # ---------------------------------------------------------------- execution
 
 
@@ -483,6 +506,7 @@ class Config:
     fit: FitParams = field(default_factory=FitParams)
     video: VideoParams = field(default_factory=VideoParams)
     gates: GateParams = field(default_factory=GateParams)
+    recording: RecordingParams = field(default_factory=RecordingParams)
     execution: ExecutionParams = field(default_factory=ExecutionParams)
 
     def results_key_parts(self) -> dict[str, Any]:

@@ -170,7 +170,7 @@ def _process(
     )
     done("fit")
 
-    report_key = content_key("report", fit_key, job.recording)
+    report_key = content_key("report", fit_key, job.recording and parts["recording"])
     cache.stage(
         "report",
         report_key,

@@ -6,23 +6,28 @@ import os
 import platform
 import shlex
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
-from pipeline import report, storage
-from pipeline.camera import anchor_from_json
-from pipeline.config import Config
+from pipeline import __version__, report, storage
+from pipeline.camera import Anchor, CameraModel, anchor_from_json
+from pipeline.config import Config, config_to_mapping
 from pipeline.gates import Check, Verdict, verdict
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import load_camera
-from pipeline.jobs.common import read_json
+from pipeline.jobs.common import git_revision, read_json
 from pipeline.jobs.fit import FitJob, load_fits, read_tracks, run_fit
+from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
 from pipeline.jobs.layout import ResultsDir, move_aside, truth_files
 from pipeline.jobs.lock import results_lock
 from pipeline.records import StationTracks
+from pipeline.segment import segment_frame
 from pipeline.tables import station_tracks
+from pipeline.track import FrameTrack, prepare, search_window
 from pipeline.video import FrameReader, probe_video, write_video
 
 
@@ -74,7 +79,8 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
     camera = load_camera(results.camera)
     anchor = anchor_from_json(read_json(results.anchor, "re-run whip track"))
     fits, models = load_fits(results, length_m)
-    video_path = track_info.get("video", {}).get("path")
+    video = track_info.get("video", {})
+    video_path = video.get("path")
     fit_checks = read_json(results.fits_index, "re-run whip fit").get("checks", []) if fits else []
     judged = verdict(
         [Check.from_json(c) for c in track_info.get("checks", [])],
@@ -92,6 +98,26 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
         truth=truth_beside(video_path, length_m),
         length_m=length_m,
         verdict=judged,
+        provenance=provenance(results, config, video, [fit.order for fit in fits]),
+    )
+
+
+def provenance(results: ResultsDir, config: Config, video: dict, orders: list[int]) -> report.Provenance:
+    """The configuration, version, git revision and the hashes of the files the report is made from.
+
+    The manifest records the same, but it is written after the report; the
+    video's hash is the one tracking recorded in track.json.
+    """
+    hashes = {str(video.get("path", "video")): str(video.get("sha256", "?"))}
+    files = [results.camera, results.anchor, results.tracks, *[results.fit(order) for order in orders]]
+    for path in files:
+        if path.is_file():
+            hashes[path.relative_to(results.root).as_posix()] = storage.file_sha256(path)
+    return report.Provenance(
+        version=__version__,
+        git_revision=git_revision(),
+        config=config_to_mapping(config),
+        inputs_sha256=hashes,
     )
 
 
@@ -109,8 +135,8 @@ def _report(job: ReportJob, config: Config, results: ResultsDir) -> ReportOutcom
     inputs = report_inputs(results, config)
     built = report.build_report(inputs)
     figures = []
-    for name, data in built.figures.items():
-        storage.write_bytes(results.figure(name), data)
+    for name, figure in built.figures.items():
+        storage.write_bytes(results.figure(name), figure.png)
         figures.append(results.figure(name))
     for path in sorted(results.figures_dir.glob("*")):
         if path.name not in built.figures:
@@ -122,7 +148,9 @@ def _report(job: ReportJob, config: Config, results: ResultsDir) -> ReportOutcom
     storage.write_bytes(results.report_html, built.html.encode())
     recording_path = None
     if job.recording:
-        recording_path = run_recording(results, inputs=inputs, errors=built.errors, markdown=built.markdown)
+        recording_path = run_recording(
+            results, config, inputs=inputs, errors=built.errors, markdown=built.markdown
+        )
     return ReportOutcome(
         markdown=results.report_markdown,
         html=results.report_html,
@@ -155,9 +183,13 @@ def playable_video(video: Path, results: ResultsDir, *, complete: bool) -> Path:
 
 
 def run_recording(
-    results: ResultsDir, *, inputs: report.ReportInputs, errors: pd.DataFrame, markdown: str
+    results: ResultsDir, config: Config, *, inputs: report.ReportInputs, errors: pd.DataFrame, markdown: str
 ) -> Path:
-    """Write recording.rrd: video, tracked stations, fitted models, errors and the report."""
+    """Write recording.rrd: video, tracked stations, fitted models, truth, errors and the report.
+
+    With ``[recording] mask``, the tracker's segmentation of every frame is
+    recomputed from the video (tracking does not store it) and overlaid.
+    """
     from pipeline.rerun_log import RecordingInputs, write_recording
 
     video_info = inputs.track_info.get("video", {})
@@ -168,6 +200,14 @@ def run_recording(
         )
     declared = video_info.get("frame_count") or 0
     complete = inputs.track_info.get("decoded_frames", declared) >= declared
+    colours = report.order_colours(inputs.models or [1])
+    masks = (
+        tracker_masks(
+            video, inputs.camera, inputs.anchor, inputs.tracks, config, frame_count=declared or None
+        )
+        if config.recording.mask
+        else None
+    )
     with storage.atomic_path(results.recording) as temporary:
         write_recording(
             RecordingInputs(
@@ -178,10 +218,63 @@ def run_recording(
                 models=inputs.models,
                 errors=errors,
                 report_markdown=markdown,
+                truth=inputs.truth,
+                order_colours={order: report.rgb(colour) for order, colour in colours.items()},
+                preferred_order=inputs.verdict.preferred_order,
+                masks=masks,
             ),
             temporary,
         )
     return results.recording
+
+
+def tracker_masks(
+    video: Path,
+    camera: CameraModel,
+    anchor: Anchor,
+    tracks: StationTracks,
+    config: Config,
+    *,
+    frame_count: int | None,
+) -> Iterator[tuple[int, np.ndarray]]:
+    """The tracker's segmentation of each tracked frame, recomputed: (frame index, (H, W) bool mask).
+
+    The background is sampled and each frame searched as tracking does (near
+    the previous frame's tracked stations), so the mask is the one the
+    stations were placed on, up to the background's sampling (tracking with
+    several workers samples it in halves). Frames are decoded one at a time.
+    """
+    params = config.track
+    samples = sample_frames(video, params.segment.background_frames, frame_count)
+    context = prepare(camera, config.whip, samples, params, anchor=anchor)
+    del samples
+    height, width = context.background.shape[:2]
+    assert tracks.frame is not None and tracks.stations_px is not None and tracks.quality is not None
+    rows = {int(frame): row for row, frame in enumerate(tracks.frame)}
+    previous: FrameTrack | None = None
+    for index, frame in enumerate(FrameReader(video, pixel_format=TRACKING_PIXELS)):
+        row = rows.get(index)
+        if row is None:
+            break  # past the tracked frames (a file that decodes further now than when tracked)
+        found = segment_frame(
+            frame,
+            context.background,
+            context.pivot_px,
+            context.whip_width_px,
+            params.segment,
+            roi=search_window(previous, context),
+        )
+        mask = np.zeros((height, width), bool)
+        if found is not None:
+            x0, y0 = (int(v) for v in found.offset_px)
+            mask[y0 : y0 + found.mask.shape[0], x0 : x0 + found.mask.shape[1]] = found.mask
+        previous = FrameTrack(
+            stations_px=tracks.stations_px[row],
+            stations_m=tracks.stations_m[row],
+            length_m=float("nan"),
+            quality=str(tracks.quality[row]),
+        )
+        yield index, mask
 
 
 def view_command(path: Path) -> tuple[list[str] | None, str]:
