@@ -127,14 +127,20 @@ def _pyplot():
 
 def order_colours(orders: Iterable[int]) -> dict[int, str]:
     """One colour (``#rrggbb``) per order: the paper's orders a fixed one each, others the next free."""
-    colours: dict[int, str] = {}
-    others = iter(_OTHER_ORDER_COLOURS * (1 + len(list(orders))))
-    for order in sorted(set(orders)):
-        if order in PAPER_ORDERS:
-            colours[order] = _PAPER_ORDER_COLOURS[PAPER_ORDERS.index(order)]
-        else:
-            colours[order] = next(others)
-    return colours
+    unique = sorted(set(orders))
+    others = iter([*_OTHER_ORDER_COLOURS, *_more_colours(len(unique))])
+    return {
+        order: _PAPER_ORDER_COLOURS[PAPER_ORDERS.index(order)] if order in PAPER_ORDERS else next(others)
+        for order in unique
+    }
+
+
+def _more_colours(count: int) -> list[str]:
+    """``count`` further distinct colours: hues a golden angle apart, mid saturation and value."""
+    import colorsys
+
+    hues = [(0.11 + k * 0.618034) % 1.0 for k in range(count)]
+    return ["#" + "".join(f"{round(255 * c):02x}" for c in colorsys.hsv_to_rgb(h, 0.7, 0.7)) for h in hues]
 
 
 def rgb(colour: str) -> tuple[int, int, int]:
@@ -166,6 +172,8 @@ class Figure:
         What the figure shows and what to look for, with its numbers.
     drawn : dict of str to int
         Finite data points drawn, per series (e.g. ``"observed 0.5 s": 11``).
+    colours : dict of str to str
+        Each series' colour, ``#rrggbb``.
     """
 
     name: str
@@ -174,6 +182,7 @@ class Figure:
     title: str
     caption: str
     drawn: dict[str, int] = field(default_factory=dict)
+    colours: dict[str, str] = field(default_factory=dict)
 
     @property
     def empty(self) -> bool:
@@ -192,8 +201,12 @@ def _plot(axes, x, y, series: str, *args, **kwargs):
     return axes.plot(x, y, *args, gid=f"data:{series}", label="_nolegend_", **kwargs)
 
 
-def _drawn(figure) -> dict[str, int]:
+def _drawn(figure) -> tuple[dict[str, int], dict[str, str]]:
+    """The finite points and the colour of every data series, as matplotlib holds them."""
+    from matplotlib.colors import to_hex
+
     counts: dict[str, int] = {}
+    colours: dict[str, str] = {}
     for axes in figure.axes:
         for line in axes.get_lines():
             gid = line.get_gid() or ""
@@ -203,18 +216,19 @@ def _drawn(figure) -> dict[str, int]:
                 if axes.get_yscale() == "log":
                     finite &= xy[:, 1] > 0
                 counts[gid[5:]] = counts.get(gid[5:], 0) + int(finite.sum())
-    return counts
+                colours[gid[5:]] = to_hex(line.get_color())
+    return counts, colours
 
 
 def _finish(figure, name: str, title: str, caption: str) -> Figure:
     plt = _pyplot()
-    drawn = _drawn(figure)
+    drawn, colours = _drawn(figure)
     with plt.rc_context({"svg.hashsalt": SVG_SALT}):
         png, svg = io.BytesIO(), io.BytesIO()
         figure.savefig(png, format="png", dpi=PNG_DPI)
         figure.savefig(svg, format="svg", metadata={"Date": None})
     plt.close(figure)
-    return Figure(name, png.getvalue(), svg.getvalue(), title, caption, drawn)
+    return Figure(name, png.getvalue(), svg.getvalue(), title, caption, drawn, colours)
 
 
 def _legend_outside(axes, handles=None, title: str | None = None) -> None:
@@ -439,7 +453,7 @@ def figure_orders(errors: pd.DataFrame, colours: dict[int, str]) -> Figure:
     means = {}
     for order in sorted(errors.order.unique()):
         _, matrix = _errors_matrix(errors, order)
-        mean = np.nanmean(np.where(np.isfinite(matrix), matrix, np.nan), axis=0)
+        mean = average_error_percent(matrix.T)  # per station, over time (NaN for a station never seen)
         means[order] = mean
         _plot(axes, np.arange(mean.size), mean, f"{order}R", "-o", color=colours[order], markersize=3)
         handles.append(_key(colours[order], f"{order}R", marker="o", markersize=3))
@@ -838,6 +852,12 @@ def _printed(value: float) -> str:
     return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
 
 
+def _from_log10(value: float) -> float:
+    """10 ** value, inf beyond the float range (an unconstrained interval can span hundreds of decades)."""
+    with np.errstate(over="ignore"):
+        return float(np.power(10.0, value))
+
+
 def _fixed(value: float, decimals: int = 2) -> str:
     return "-" if value is None or not np.isfinite(value) else f"{value:.{decimals}f}"
 
@@ -967,12 +987,17 @@ def _model(inputs: ReportInputs, fit: FitResult) -> str:
     length_m = inputs.length_m
     links = fit.order + 1
     rigidity = fit.k_n_m_per_rad * length_m / links  # Eq. 3: K = K_theta E I / (gamma L), gamma = 1/(N+1)
-    low, high = (10.0**v for v in fit.interval_log10)
+    low, high = (_from_log10(v) for v in fit.interval_log10)
     others = sorted((f for f in inputs.fits if f.order != fit.order), key=lambda f: f.order)
     rest = " (" + ", ".join(f"{f.order}R {1000 * f.rms_m:.1f} mm" for f in others) + ")" if others else ""
     damping = _damping_phrase(inputs)
+    which = (
+        "the converged order with the smallest RMS station error"
+        if fit.success
+        else "the order with the smallest RMS station error, FLAGGED: IPOPT did not converge for any order"
+    )
     return (
-        f"{fit.order}R, the converged order with the smallest RMS station error, "
+        f"{fit.order}R, {which}, "
         f"{1000 * fit.rms_m:.1f} mm ({100 * fit.rms_m / length_m:.2f} % of L){rest}: "
         f"K_theta = {_sci(fit.k_theta)} (95 % interval {_sci(low)} to {_sci(high)}), a joint stiffness "
         f"K = {_sci(fit.k_n_m_per_rad)} N m/rad (Eq. 3) and an effective bending stiffness "
@@ -1071,7 +1096,7 @@ def _fits_blocks(inputs: ReportInputs, errors: pd.DataFrame, preferred: int | No
     ]
     rows = []
     for fit in sorted(inputs.fits, key=lambda f: f.order):
-        low, high = (10.0**v for v in fit.interval_log10)
+        low, high = (_from_log10(v) for v in fit.interval_log10)
         rows.append(
             (
                 f"{fit.order}R" + (" (preferred)" if fit.order == preferred else ""),

@@ -16,6 +16,7 @@ rendered truth and the segmentation mask are classes of the same context.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -361,7 +362,8 @@ def _log_errors(
         t_s = table.index.to_numpy()
         indexes = _indexes(_frames_at(tracks, t_s)[0], t_s)
         values = table.to_numpy()
-        with np.errstate(all="ignore"):
+        with warnings.catch_warnings():  # a frame without any observed station has no average: NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
             summaries = {"average": np.nanmean(values, axis=1), "maximum": np.nanmax(values, axis=1)}
         colour = colours.get(int(order), DEFAULT_MODEL_COLOUR)
         for name, series in summaries.items():

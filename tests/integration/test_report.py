@@ -123,6 +123,33 @@ def test_every_figure_draws_its_data(results, built):
     assert html.count("<figcaption>") == len(outcome.figures)
 
 
+def test_each_order_has_one_colour_in_every_figure(built):
+    _, rebuilt = built
+    figures = rebuilt.figures
+    for order in ORDERS:
+        colours = {
+            figures["fig8_orders.png"].colours[f"{order}R"],
+            figures["fig9_error_over_time.png"].colours[f"{order}R maximum"],
+            figures["fig9_error_over_time.png"].colours[f"{order}R average"],
+            figures["objective.png"].colours[f"{order}R grid"],
+            figures["objective.png"].colours[f"{order}R optimum"],
+        }
+        assert colours == {report.order_colours(ORDERS)[order]}, order
+    assert report.order_colours(ORDERS)[1] != report.order_colours(ORDERS)[4]
+    # The paper's orders keep their colour whatever else is fitted; others take free ones.
+    assert report.order_colours([4, 7, 9])[4] == report.order_colours(ORDERS)[4]
+    assert len(set(report.order_colours(range(1, 200)).values())) == 199  # every order its own
+
+
+def test_the_pivots_uncertainty_is_said_when_tracking_gives_it(built):
+    inputs, rebuilt = built
+    assert inputs.anchor.pivot_sigma_px is None and " px, " not in rebuilt.summary[0]
+    sigma = replace(inputs, anchor=replace(inputs.anchor, pivot_sigma_px=0.4))
+    filmed = report.build_report(sigma).summary[0]
+    pixel_mm = float(re.search(r"where a pixel spans ([\d.]+) mm", filmed)[1])
+    assert f"(to 0.40 px, {0.4 * pixel_mm:.2f} mm)" in filmed
+
+
 def test_a_figure_with_nothing_to_draw_is_left_out_and_said(built):
     """Models that stop before the paper's first instant: Figs. 4 and 5 have nothing to draw."""
     inputs, _ = built

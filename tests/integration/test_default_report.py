@@ -1,0 +1,136 @@
+"""The report of the README's default run, as a reader meets it: in a real browser, and in the README."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import Config
+from tests.browser import check_page, chromium
+from tests.report_html import summary_items
+
+REPO = Path(__file__).resolve().parents[2]
+README_FIGURE = REPO / "videos" / "sample.fig4.png"
+# The committed figure against one regenerated here: the same picture gives 0; a different fit (4R with
+# damping off, lines a few pixels away) gives a mean difference of 7.4 grey levels and 3.9 % of the pixels
+# changed by more than a quarter of the range. A matplotlib or FreeType release that renders text a little
+# differently changes far less than that.
+MAX_MEAN_GREY_DIFFERENCE = 2.0
+MAX_CHANGED_SHARE = 0.01
+CHANGED_GREY = 64
+THREE_FIGURES = 5e-3  # relative rounding of a number printed to three significant figures
+ONE_DECIMAL = 0.05 + 1e-9
+TWO_DECIMALS = 0.005 + 1e-9
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    """``whip process`` with no options (the README's first command), into a temporary results folder."""
+    out = tmp_path_factory.mktemp("default") / "sample"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
+        assert main(["process", "--out", str(out)]) == 0
+    return out
+
+
+def _preferred_fit(out: Path) -> dict:
+    verdict = json.loads((out / "verdict.json").read_text())
+    return json.loads((out / "fits" / f"N{verdict['preferred_order']}.json").read_text())
+
+
+@pytest.mark.slow
+def test_the_first_screen_says_what_was_measured_how_well_and_against_the_paper(default_run):
+    items = summary_items((default_run / "report.html").read_text())
+    leads = [item.split(":")[0] for item in items]
+    assert leads == ["Filmed", "Found", "Model", "Against the paper", "Against the truth", "Gates"]
+    against = items[leads.index("Against the paper")]
+    assert "11.08 %" in against and "5.25 %" in against
+    if chromium() is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install chromium); .ci/run installs it")
+    # On a laptop's screen, the verdict and the whole summary are there without scrolling.
+    problems = check_page(default_run / "report.html", first_screen=("h1", "div.verdict", "ul.summary"))
+    assert problems == []
+
+
+@pytest.mark.slow
+def test_report_html_in_a_real_browser(default_run, tmp_path):
+    """Every image loads, no table is wider than the page, no number wraps, nothing logged as an error."""
+    if chromium() is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install chromium); .ci/run installs it")
+    first, whole = tmp_path / "first_screen.png", tmp_path / "whole_page.png"
+    for width_px in (1280, 800):  # a laptop, and half a wide screen
+        assert (
+            check_page(default_run / "report.html", width_px=width_px, screenshot=first, full_page=whole)
+            == []
+        )
+    shot = cv2.imread(str(first))
+    assert shot.shape[:2] == (800, 800)
+    assert shot.std() > 10  # the page drew something (a blank screenshot has no spread)
+    assert cv2.imread(str(whole)).shape[0] > 5 * 800  # the whole report, its figures included
+
+
+def test_the_browser_check_finds_what_is_broken(tmp_path):
+    """The check itself: a broken image, a table wider than the page and a console error are all reported."""
+    if chromium() is None:
+        pytest.skip("chromium is not installed (Debian: apt-get install chromium); .ci/run installs it")
+    page = tmp_path / "broken.html"
+    cells = "".join(f"<td class=num>{'1234567890' * 3}</td>" for _ in range(8))
+    page.write_text(
+        "<!DOCTYPE html><html><head><meta charset='utf-8'></head><body style='max-width:600px'>"
+        "<img alt='missing figure' src='nowhere.png'>"
+        f"<table id='wide'><tr>{cells}</tr></table>"
+        "<table id='narrow'><tr><td class=num style='width:3em;white-space:normal'>12 345 678</td></tr>"
+        "</table>"
+        "<script>console.error('something failed')</script></body></html>"
+    )
+    problems = check_page(page, first_screen=("#absent",))
+    assert any("image not loaded: missing figure" in p for p in problems), problems
+    assert any("table #wide overflows the page" in p for p in problems), problems
+    assert any('a number wraps onto two lines in #narrow: "12 345 678"' in p for p in problems), problems
+    assert any("console error" in p and "something failed" in p for p in problems), problems
+    assert any("'#absent'" in p for p in problems), problems
+
+
+@pytest.mark.slow
+def test_the_readme_headline_is_the_default_run(default_run):
+    """The README's caption names the default run and states its numbers; its figure is that run's Fig. 4."""
+    readme = (REPO / "README.md").read_text()
+    caption = re.search(r"!\[[^\]]*\]\(videos/sample\.fig4\.png\)\s*\n\s*\n\*(.*?)\*\n", readme, re.S)
+    assert caption is not None
+    text = " ".join(caption[1].split())
+    defaults = Config()
+    orders = ", ".join(str(o) for o in defaults.fit.orders[:-1]) + f" and {defaults.fit.orders[-1]}"
+    assert "`whip process` with no options" in text and f"orders {orders}" in text
+    assert defaults.simulation.damping == "eq12" and "Eq. 12 damping" in text
+    fit = _preferred_fit(default_run)
+    numbers = re.search(
+        rf"preferred {fit['order']}R model .*?K_theta = (\S+), RMS ([\d.]+) mm \(([\d.]+) % of L\)", text
+    )
+    assert numbers is not None, text
+    assert float(numbers[1]) == pytest.approx(fit["k_theta"], rel=THREE_FIGURES)
+    assert float(numbers[2]) == pytest.approx(1000 * fit["rms_m"], abs=ONE_DECIMAL)
+    assert float(numbers[3]) == pytest.approx(100 * fit["rms_m"] / defaults.whip.length_m, abs=TWO_DECIMALS)
+    committed = cv2.imread(str(README_FIGURE), cv2.IMREAD_GRAYSCALE)
+    regenerated = cv2.imread(
+        str(default_run / "figures" / "fig4_observed_vs_model.png"), cv2.IMREAD_GRAYSCALE
+    )
+    refresh = "refresh it as the README's caption says"
+    assert committed.shape == regenerated.shape, refresh
+    difference = np.abs(committed.astype(float) - regenerated.astype(float))
+    assert difference.mean() <= MAX_MEAN_GREY_DIFFERENCE, refresh
+    assert np.mean(difference > CHANGED_GREY) <= MAX_CHANGED_SHARE, refresh
+
+
+@pytest.mark.slow
+def test_the_default_recording_has_no_mask(default_run):
+    """``[recording] mask`` is off by default: no segmentation is recomputed or stored."""
+    from rerun.chunk import RrdReader
+
+    entities = {chunk.entity_path for chunk in RrdReader(default_run / "recording.rrd").stream()}
+    assert "/video/mask" not in entities and "/video/tracked" in entities
