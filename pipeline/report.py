@@ -1381,7 +1381,10 @@ def _figure_blocks(
 
 def _board_phrase(camera: CameraModel) -> str:
     board = camera.board
-    return f"{board.columns}x{board.rows} {board.pattern} board ({1000 * board.square_m:g} mm pitch)"
+    size, unit_mm = f"{board.columns}x{board.rows}", 1000 * board.square_m
+    if board.pattern == "chessboard":
+        return f"chessboard ({size} inner corners, {unit_mm:g} mm squares)"
+    return f"{board.pattern} board ({size} points, {unit_mm:g} mm spacing unit)"
 
 
 def _calibration_blocks(inputs: ReportInputs) -> list[tuple]:
