@@ -567,6 +567,9 @@ def test_calibration_figure_draws_a_calibrated_and_a_given_camera(opencv_default
         rms_px=0.0,
         board=OPENCV_BOARD,
     )
-    for camera in (opencv_default.camera, given):
-        image = cv2.imdecode(np.frombuffer(figure_calibration(camera), np.uint8), cv2.IMREAD_GRAYSCALE)
-        assert image is not None and image.shape[1] > 1000 and image.std() > 10
+    calibrated = figure_calibration(opencv_default.camera)
+    assert calibrated.drawn == {"per-view RMS": len(opencv_default.camera.views_used)}
+    image = cv2.imdecode(np.frombuffer(calibrated.png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert image is not None and image.shape[1] > 1000 and image.std() > 10
+    assert "views covering" not in calibrated.caption and "coverage panel" in calibrated.caption
+    assert figure_calibration(given).empty  # a camera given, not calibrated here: nothing to draw

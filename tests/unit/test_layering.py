@@ -41,7 +41,17 @@ LAYERS = {
     "reference": 7,
     "fit": 8,
     "gates": 8.5,  # footage checks and result gates, over tracks and fits
-    "report": 9,
+    # the report: a package over matplotlib, its modules in the order they build on one another
+    "report.paper": 9,
+    "report.words": 9,
+    "report.style": 9.05,
+    "report.inputs": 9.1,
+    "report.figures": 9.2,
+    "report.render": 9.2,
+    "report.comparison": 9.3,
+    "report.text": 9.4,
+    "report.sections": 9.5,
+    "report": 9.6,
     "rerun_log": 9,
     "synthetic": 9,
     "jobs": 10,
@@ -61,7 +71,7 @@ LAYERS = {
     "cli": 20,
 }
 ONLY_IMPORTED_BY = {
-    "matplotlib": {"report"},
+    "matplotlib": {"report.style", "report.figures"},
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit"},
     "dask": {"jobs.batch"},
