@@ -11,15 +11,8 @@ import numpy as np
 from pipeline import storage
 from pipeline.boards import BoardError, BoardSpec, board_from_toml
 from pipeline.calibrate import CalibrationError, calibrate_camera
-from pipeline.camera import (
-    CameraError,
-    CameraModel,
-    anchor_at,
-    camera_from_json,
-    camera_to_json,
-    pivot_pixel,
-    pixel_size_m,
-)
+from pipeline.camera import CameraError, CameraModel, anchor_at, pivot_pixel, pixel_size_m
+from pipeline.camera_json import camera_from_json, camera_to_json
 from pipeline.config import Config
 from pipeline.jobs.common import read_json
 from pipeline.jobs.layout import CalibrationFolder

@@ -14,7 +14,8 @@ import numpy as np
 import pandas as pd
 
 from pipeline import __version__, report, storage
-from pipeline.camera import Anchor, CameraModel, anchor_from_json
+from pipeline.camera import Anchor, CameraModel
+from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config, config_to_mapping
 from pipeline.gates import Check, Verdict, verdict
 from pipeline.jobs.cache import StageCache

@@ -11,7 +11,8 @@ import numpy as np
 
 from pipeline import __version__, storage, synthetic
 from pipeline.boards import board_to_toml
-from pipeline.camera import CameraModel, anchor_to_json, camera_to_json
+from pipeline.camera import CameraModel
+from pipeline.camera_json import anchor_to_json, camera_to_json
 from pipeline.config import Config, ConfigError, WhipSpec
 from pipeline.jobs.layout import REFERENCE_CACHE, CalibrationFolder, truth_files
 from pipeline.reference import (

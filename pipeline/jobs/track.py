@@ -7,7 +7,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from pipeline import __version__, storage
-from pipeline.camera import CameraError, CameraModel, anchor_to_json, board_anchor, camera_to_json
+from pipeline.camera import CameraError, CameraModel, board_anchor
+from pipeline.camera_json import anchor_to_json, camera_to_json
 from pipeline.config import Config
 from pipeline.gates import Check, FootageError, footage_checks, tracking_checks
 from pipeline.jobs.cache import StageCache

@@ -21,7 +21,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from pipeline import storage
-from pipeline.camera import camera_to_json
+from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
 from pipeline.config import WhipSpec
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera, truth_table

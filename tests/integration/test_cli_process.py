@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from pipeline import storage
-from pipeline.camera import camera_to_json
+from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera
 from pipeline.video import write_video

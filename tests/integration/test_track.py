@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from pipeline import storage
-from pipeline.camera import board_anchor, camera_to_json
+from pipeline.camera import board_anchor
+from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
 from pipeline.config import Config, ExecutionParams, TrackParams
 from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames

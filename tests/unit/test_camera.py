@@ -16,16 +16,13 @@ from pipeline.camera import (
     ModelSelection,
     PlanePose,
     anchor_at,
-    anchor_from_json,
-    anchor_to_json,
     board_anchor,
     board_to_pixel,
-    camera_from_json,
-    camera_to_json,
     pixel_to_board,
     pixel_to_world,
     world_to_pixel,
 )
+from pipeline.camera_json import anchor_from_json, anchor_to_json, camera_from_json, camera_to_json
 from pipeline.synthetic import rotation_from_euler
 
 ROUND_TRIP_M = 1e-9  # plane -> pixel -> plane: far below any camera's resolution

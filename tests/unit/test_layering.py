@@ -26,6 +26,7 @@ LAYERS = {
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
     "boards": 3,  # the board pattern registry and board.toml
     "camera": 4,
+    "camera_json": 4.5,  # camera.json and anchor.json
     "video": 4,
     "storage": 4,
     "tables": 4,
