@@ -1,93 +1,207 @@
-"""Simulator benchmark: build time and wall time per simulated second.
+"""Simulator benchmark: build time and wall time per simulated second, beside two baselines.
 
-For N in 1, 4, 9, 19, 29, 49, 99, K_theta in 1e-4, 1e-2, 1, with and without
-damping, times the CasADi model (articulated-body ODE, CVODES BDF) beside the
-same model written with numpy and ``scipy.integrate.solve_ivp`` (BDF, same
-tolerances; tests/numpy_prbm.py) in the same run. The scipy baseline gets a
-wall-clock budget per case; a case that runs out of it is reported as
-"> budget". Run from the repository root:
+For each order and damping law (K_theta = 1 by default; 1 s simulated, 100
+outputs/s, the default tolerances) it times, in the same run and with the
+repeats interleaved:
 
-    python benchmarks/bench_simulate.py [--budget 60] [--orders 1,4,9]
+* before: the simulator as it was (``benchmarks/legacy_simulator.py``:
+  articulated-body ODE in relative angles built scalar by scalar, CVODES BDF
+  with a dense Newton matrix, CasADi's virtual machine);
+* after: ``pipeline.simulate`` (compiled when large enough; the build is
+  timed with the compiled library already cached, and the one-off compile
+  is reported apart);
+* independent: a second CasADi formulation sharing no code with
+  ``pipeline.prbm`` (``tests/casadi_prbm.py``: absolute angles, O(N)
+  Newton-Euler recursion, CVODES with its default options).
+
+Each figure is the fastest of ``--repeats`` runs; the spread column is the
+largest (slowest - fastest) / fastest among the row's run times, a measure of
+the machine's noise. The agreement column is the largest distance between
+the stations of "after" and "independent". ``--sensitivities`` also times one
+forward-sensitivity integration (d stations / d log10 K_theta, as the fit
+uses) before and after. Run from the repository root:
+
+    python benchmarks/bench_simulate.py [--orders 19,49,99] [--repeats 5] [--sensitivities]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import sys
+import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.legacy_simulator import legacy_integrator, legacy_model
 from pipeline.config import SimulationParams, WhipSpec
-from pipeline.prbm import build_model
-from pipeline.simulate import make_simulator, run
-from tests.numpy_prbm import NumpyPrbm
+from pipeline.prbm import build_model, state_from_absolute
+from pipeline.simulate import make_simulator, parameter_vector, run
+from tests.casadi_prbm import CasadiPrbm
 
 DURATION_S = 1.0
 FPS = 100
+SLOW_RUN_S = 3.0  # runs slower than this are repeated only twice
 
 
-class OutOfBudgetError(Exception):
-    pass
+def fastest(function: Callable[[], object], repeats: int) -> tuple[float, float, object]:
+    """(fastest wall time, relative spread, last result) of ``repeats`` calls."""
+    times, result = [], None
+    for _ in range(repeats):
+        started = time.perf_counter()
+        result = function()
+        times.append(time.perf_counter() - started)
+        if times[0] > SLOW_RUN_S and len(times) >= 2:
+            break
+    return min(times), (max(times) - min(times)) / min(times), result
 
 
-def time_scipy(order: int, k_theta: float, damping_scale: float, params: SimulationParams, budget_s: float):
-    reference = NumpyPrbm(order, k_theta, damping_scale=damping_scale)
-    deadline = time.perf_counter() + budget_s
-    rhs = reference.rhs
-
-    def guarded(t, y):
-        if time.perf_counter() > deadline:
-            raise OutOfBudgetError
-        return rhs(t, y)
-
-    reference.rhs = guarded
-    t_s = np.arange(int(DURATION_S * FPS) + 1) / FPS
+def timed(function: Callable[[], object]) -> tuple[float, object]:
     started = time.perf_counter()
-    try:
-        reference.simulate(t_s, rtol=params.rtol, atol=params.atol, method="BDF")
-    except OutOfBudgetError:
-        return None
-    return time.perf_counter() - started
+    result = function()
+    return time.perf_counter() - started, result
+
+
+class Case:
+    """The three simulators of one order and damping law, built and ready to run."""
+
+    def __init__(self, spec: WhipSpec, order: int, damping: str, t_s: np.ndarray, params: SimulationParams):
+        self.order, self.damping, self.t_s = order, damping, t_s
+        self.compile_s, _ = timed(
+            lambda: make_simulator(build_model(spec, order, damping=damping), t_s, params)
+        )
+        self.build_after_s, self.simulator = timed(
+            lambda: make_simulator(build_model(spec, order, damping=damping), t_s, params)
+        )
+        self.build_before_s, legacy = timed(lambda: self._legacy(spec, order, damping, t_s, params))
+        self.legacy_ode, self.legacy_stations, self.legacy = legacy
+        independent = CasadiPrbm(
+            order,
+            damping=damping,
+            length_m=spec.length_m,
+            radius_m=spec.radius_m,
+            mass_kg=spec.mass_kg,
+            youngs_modulus_pa=spec.youngs_modulus_pa,
+            gravity_m_s2=spec.gravity_m_s2,
+        )
+        self.build_independent_s, self.independent = timed(
+            lambda: independent.integrator(t_s, rtol=params.rtol, atol=params.atol)
+        )
+        self.reference = independent
+
+    @staticmethod
+    def _legacy(spec, order, damping, t_s, params):
+        ode, stations, _ = legacy_model(spec, order, damping)
+        return ode, stations, legacy_integrator(ode, t_s, params)
+
+    def runners(self, k_theta: float) -> dict[str, Callable[[], object]]:
+        scale = 0.0 if self.damping == "off" else 1.0
+        n = self.order + 1
+        p = parameter_vector(k_theta, scale)
+        x0 = state_from_absolute(np.zeros(n), np.zeros(n))
+        return {
+            "before": lambda: np.asarray(self.legacy(x0=x0, p=p)["xf"]),
+            "after": lambda: run(self.simulator, k_theta, damping_scale=scale).stations_m,
+            "independent": lambda: np.asarray(self.independent(x0=np.zeros(2 * n), p=p)["xf"]),
+        }
+
+    def agreement_m(self, after_stations: np.ndarray, independent_states: np.ndarray) -> float:
+        n = self.order + 1
+        station_s = self.simulator.model.station_s_m
+        expected = np.array([self.reference.stations(q, station_s) for q in independent_states[:n].T])
+        return float(np.linalg.norm(after_stations - expected, axis=-1).max())
+
+    def sensitivity_runners(self, k_theta: float) -> dict[str, Callable[[], object]]:
+        """One forward-sensitivity integration, d stations / d log10 K_theta, before and after."""
+        scale = 0.0 if self.damping == "off" else 1.0
+        n = self.order + 1
+        z = ca.MX.sym("z")
+        x0 = np.zeros(2 * n)
+        after = self.simulator.trajectory(x0, ca.vertcat(z, scale))
+        before = self.legacy_stations.map(self.t_s.size)(self.legacy(x0=x0, p=ca.vertcat(z, scale))["xf"])
+        functions = {
+            name: ca.Function(f"sens_{name}", [z], [ca.jtimes(expr, z, ca.DM.ones(1))])
+            for name, expr in (("before", before), ("after", after))
+        }
+        value = np.log10(k_theta)
+        return {name: (lambda f=f: f(value)) for name, f in functions.items()}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--budget", type=float, default=60.0, help="scipy wall-clock budget per case, s")
-    parser.add_argument("--orders", default="1,4,9,19,29,49,99")
-    parser.add_argument("--k-thetas", default="1e-4,1e-2,1")
+    parser.add_argument("--orders", default="1,4,9,19,49,99")
+    parser.add_argument("--dampings", default="eq12,off")
+    parser.add_argument("--k-thetas", default="1")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--sensitivities", action="store_true", help="also time forward sensitivities")
+    parser.add_argument(
+        "--cold", action="store_true", help="compile into a fresh cache (default: the user cache)"
+    )
     args = parser.parse_args()
-    params = SimulationParams()
-    spec = WhipSpec()
+    if args.cold:
+        os.environ["WHIP_CACHE_DIR"] = tempfile.mkdtemp(prefix="whip-bench-cache-")
+    params, spec = SimulationParams(), WhipSpec()
     t_s = np.arange(int(DURATION_S * FPS) + 1) / FPS
     print(f"rtol = {params.rtol:g}, atol = {params.atol:g}; {DURATION_S:g} s simulated, {FPS} outputs/s")
-    columns = [("N", 3), ("K_theta", 7), ("damping", 7), ("build s", 8), ("casadi s", 9), ("scipy s", 9)]
-    header = " ".join(f"{name:>{width}}" for name, width in columns) + f" {'speed-up':>8}"
+    print(f"fastest of {args.repeats} interleaved runs; times in seconds; x = how many times faster")
+    header = (
+        f"{'N':>3} {'damping':>7} {'K_th':>5} | {'build before':>12} {'after':>6} {'indep':>6} | "
+        f"{'run before':>10} {'after':>7} {'indep':>7} | {'vs before':>9} {'vs indep':>8} | "
+        f"{'spread':>6} {'agree m':>8} {'method':>10} {'compile':>7}"
+    )
     print(header)
     print("-" * len(header))
+    spreads, sensitivity_rows = [], []
     for order in (int(n) for n in args.orders.split(",")):
-        for damping in ("eq12", "off"):
-            started = time.perf_counter()
-            model = build_model(spec, order, damping=damping)
-            simulator = make_simulator(model, t_s, params)
-            build_s = time.perf_counter() - started
+        for damping in args.dampings.split(","):
+            case = Case(spec, order, damping, t_s, params)
             for k_theta in (float(k) for k in args.k_thetas.split(",")):
-                scale = 1.0 if damping == "eq12" else 0.0
-                started = time.perf_counter()
-                run(simulator, k_theta, damping_scale=scale)
-                casadi_s = time.perf_counter() - started
-                scipy_s = time_scipy(order, k_theta, scale, params, args.budget)
-                scipy_text = f"> {args.budget:.0f}" if scipy_s is None else f"{scipy_s:.3f}"
-                ratio = args.budget / casadi_s if scipy_s is None else scipy_s / casadi_s
-                ratio_text = f"{'>' if scipy_s is None else ''}{ratio:.0f}x"
+                runners = case.runners(k_theta)
+                results = {name: [np.inf, 0.0, None] for name in runners}
+                for _ in range(args.repeats):
+                    for name, runner in runners.items():
+                        best, spread, value = fastest(runner, 1)
+                        if best < results[name][0]:
+                            results[name][0] = best
+                        results[name][1] = max(results[name][1], best)
+                        results[name][2] = value
+                    if min(r[0] for r in results.values()) > SLOW_RUN_S:
+                        break
+                spread = max((r[1] - r[0]) / r[0] for r in results.values())
+                spreads.append(spread)
+                before, after, indep = (results[name][0] for name in ("before", "after", "independent"))
+                agree = case.agreement_m(results["after"][2], results["independent"][2])
+                method = case.simulator.method + ("/C" if case.simulator.compiled else "/VM")
                 print(
-                    f"{order:>3} {k_theta:>7g} {damping:>7} {build_s:>8.3f} {casadi_s:>9.3f} "
-                    f"{scipy_text:>9} {ratio_text:>8}",
+                    f"{order:>3} {damping:>7} {k_theta:>5g} | {case.build_before_s:>12.3f} "
+                    f"{case.build_after_s:>6.3f} {case.build_independent_s:>6.3f} | {before:>10.4f} "
+                    f"{after:>7.4f} {indep:>7.4f} | {before / after:>8.1f}x {indep / after:>7.1f}x | "
+                    f"{spread:>5.0%} {agree:>8.1e} {method:>10} {case.compile_s:>7.2f}",
                     flush=True,
                 )
+                if args.sensitivities:
+                    sens = {
+                        name: fastest(f, max(2, args.repeats // 2))[0]
+                        for name, f in case.sensitivity_runners(k_theta).items()
+                    }
+                    sensitivity_rows.append((order, damping, k_theta, sens["before"], sens["after"]))
+    print(f"\nspread of repeats: median {statistics.median(spreads):.0%}, worst {max(spreads):.0%}")
+    print("compile: first build of the model in this process (includes compiling when not cached)")
+    if sensitivity_rows:
+        print("\nforward sensitivities, d stations / d log10 K_theta (one integration)")
+        print(f"{'N':>3} {'damping':>7} {'K_th':>5} | {'before s':>9} {'after s':>8} {'x':>6}")
+        for order, damping, k_theta, before, after in sensitivity_rows:
+            print(
+                f"{order:>3} {damping:>7} {k_theta:>5g} | {before:>9.3f} {after:>8.3f} "
+                f"{before / after:>5.1f}x"
+            )
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """The N-R pseudo-rigid-body model (PRBM) of the whip, built as CasADi Functions.
 
-Model (Kwok, Zhong & Du, CAD'18, with the choices of NOTES.md 1-6)
-------------------------------------------------------------------
+Model (Kwok, Zhong & Du, CAD'18)
+--------------------------------
 * N + 1 equal rigid links of length l = gamma L, gamma = 1 / (N + 1); link 0
   turns freely about the pivot O (no spring, no friction).
 * Each link has mass m_i = m / (N + 1) and, about its centre, the inertia of
@@ -16,25 +16,37 @@ Model (Kwok, Zhong & Du, CAD'18, with the choices of NOTES.md 1-6)
 
 State and parameters
 --------------------
-The CasADi state is ``x = [theta (n), theta_dot (n)]`` with n = N + 1 and
+The public state is ``x = [theta (n), theta_dot (n)]`` with n = N + 1 and
 *relative* joint angles: theta_0 is the absolute angle of link 0 from the x
 axis, theta_j = q_j - q_{j-1} the bend at joint j, so spring j acts on
 theta_j alone. :func:`state_from_absolute` and :func:`absolute_from_state`
 convert to and from the absolute link angles q (DESIGN.md convention).
 The parameter vector is ``p = [log10 K_theta, damping_scale]``.
 
-Equations of motion
--------------------
-The forward dynamics are the articulated-body algorithm specialised to a
-planar chain of revolute joints: one pass out for kinematics, one pass in
-for articulated inertias, one pass out for accelerations. Every pass does a
-fixed amount of work per link, so the expression graph grows linearly in N
-(a symbolic Lagrangian, or an explicit mass-matrix inverse, grows like N^2 to
-N^3 and takes over a minute to build at N = 99).
+Two formulations of the same equations of motion
+------------------------------------------------
+``ode``
+    Explicit ODE in the public state: the articulated-body algorithm
+    specialised to a planar chain of revolute joints (one pass out for
+    kinematics, one pass in for articulated inertias, one pass out for
+    accelerations). Every pass does a fixed amount of work per link, so the
+    expression graph grows linearly in N, but every acceleration depends on
+    every state: its Jacobian is dense (2n x 2n).
+``dae``
+    Semi-explicit index-1 DAE in *absolute* angles and rates with the link
+    accelerations, joint forces and joint accelerations as algebraic
+    variables: the Newton-Euler equations of each link, which only couple
+    neighbouring links. Its Jacobian is banded, so an implicit integrator's
+    Newton step costs O(N) instead of a dense O(N^3) factorisation.
 
-Accelerations are "conventional": A_i = (alpha_i, a_x, a_y) is the angular
-acceleration of link i and the linear acceleration of its proximal joint
-P_i, in world axes; wrenches W = (moment about P_i, f_x, f_y).
+Accelerations in ``ode`` are "conventional": A_i = (alpha_i, a_x, a_y) is the
+angular acceleration of link i and the linear acceleration of its proximal
+joint P_i, in world axes; wrenches W = (moment about P_i, f_x, f_y).
+
+The expressions are assembled from small per-link CasADi Functions and
+whole-vector operations: each Python-level CasADi operation costs tens of
+microseconds, so building a 99R model scalar by scalar would take most of a
+second.
 """
 
 from __future__ import annotations
@@ -50,6 +62,9 @@ from pipeline.records import default_station_s_m
 
 MAX_ORDER = 199
 """Largest PRBM order accepted (orders are 1..MAX_ORDER)."""
+
+ALGEBRAIC_PER_LINK = 5
+"""Algebraic variables of each link in :attr:`PrbmModel.dae` (link 0 has 2 fewer)."""
 
 
 class ModelError(PipelineError, ValueError):
@@ -71,13 +86,22 @@ class PrbmModel:
     station_s_m : (S,) float64
         Arc lengths of the stations that :attr:`stations` returns, metres.
     ode : casadi.Function
-        ``(x[2n], p[2]) -> xdot[2n]``.
+        ``(x[2n], p[2]) -> xdot[2n]`` in the public (relative-angle) state.
     stations : casadi.Function
         ``(x[2n]) -> xy[2S]`` station positions, interleaved (x_0, y_0, x_1, ...),
         metres, world frame.
     energy : casadi.Function
         ``(x[2n], p[2]) -> [kinetic, gravity, spring]``, joules; gravity
         potential is zero at y = 0.
+    dae : casadi.Function
+        ``(x[2n], z[5n - 2], p[2]) -> (ode[2n], alg[5n - 2])``, the Newton-Euler
+        DAE. ``x = [q (n), w (n)]`` holds *absolute* link angles (rad) and
+        rates (rad/s); ``ode = [w, alpha]``. Per link i, z holds
+        ``[a_x, a_y, alpha, f_x, f_y]`` (link 0 without ``a_x, a_y``): the
+        acceleration of its proximal joint (m/s^2, zero at the pivot), its
+        angular acceleration (rad/s^2) and the force its parent exerts on it
+        at that joint divided by the link mass (m/s^2). ``alg`` is linear in
+        z, one equation per variable in the same order, in m/s^2.
     """
 
     spec: WhipSpec
@@ -87,6 +111,7 @@ class PrbmModel:
     ode: ca.Function
     stations: ca.Function
     energy: ca.Function
+    dae: ca.Function
 
     @property
     def n_links(self) -> int:
@@ -94,19 +119,30 @@ class PrbmModel:
         return self.order + 1
 
     @property
+    def n_algebraic(self) -> int:
+        """Number of algebraic variables of :attr:`dae`, 5 (N + 1) - 2."""
+        return ALGEBRAIC_PER_LINK * self.n_links - 2
+
+    @property
     def link_length_m(self) -> float:
-        """Length of each link, gamma L with gamma = 1 / (N + 1) (NOTES.md 1)."""
+        """Length of each link, gamma L with gamma = 1 / (N + 1)."""
         return self.spec.length_m / self.n_links
 
     @property
     def link_mass_kg(self) -> float:
-        """Mass of each link, m / (N + 1) (NOTES.md 3)."""
+        """Mass of each link, m / (N + 1): the whip's mass shared equally."""
         return self.spec.mass_kg / self.n_links
 
     @property
     def link_inertia_kg_m2(self) -> float:
         """Link inertia about its centre, Eq. 10: m_i r^2 / 4 + m_i (gamma L)^2 / 12."""
         return link_inertia_kg_m2(self.spec, self.order)
+
+    @property
+    def is_undamped(self) -> bool:
+        """Whether the damping law gives no joint damping for any parameters."""
+        probe = _damping_coefficient(self.spec, self.order, self.damping, ca.SX.sym("k"), ca.SX.sym("s"))
+        return bool(probe.is_zero())
 
     def spring_stiffness_n_m(self, k_theta: float) -> float:
         """Joint stiffness K = K_theta E I / (gamma L) (Eq. 3), N m/rad."""
@@ -170,7 +206,13 @@ def absolute_from_state(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _damping_coefficient(
     spec: WhipSpec, order: int, damping: DampingModel, stiffness: ca.SX, scale: ca.SX
 ) -> ca.SX:
-    """Equivalent viscous damping c_eq of each joint, N m s/rad (NOTES.md 5)."""
+    """Equivalent viscous damping c_eq of each joint, N m s/rad.
+
+    Eq. 12 gives the hysteresis loss of a flexure as an equivalent viscous
+    damping; it is applied at every spring joint with the link's mass
+    (``"eq12"``, as printed) or, so that c_eq has the units of a rotational
+    damping, the link's inertia (``"consistent"``).
+    """
     mass_kg = spec.mass_kg / (order + 1)
     if damping == "off":
         return ca.SX(0.0)
@@ -179,20 +221,77 @@ def _damping_coefficient(
     return scale * spec.loss_coefficient * ca.sqrt(stiffness * link_inertia_kg_m2(spec, order))
 
 
-def _absolute_angles(theta: list, theta_dot: list) -> tuple[list, list]:
-    """Absolute link angles and rates from relative joint angles and rates (running sums)."""
-    angles, rates = [], []
-    angle, rate = ca.SX(0.0), ca.SX(0.0)
-    for bend, bend_rate in zip(theta, theta_dot, strict=True):
-        angle, rate = angle + bend, rate + bend_rate
-        angles.append(angle)
-        rates.append(rate)
-    return angles, rates
+def _shift_down(vector: ca.SX) -> ca.SX:
+    """``[0, v_0, ..., v_{n-2}]``: the value of the previous link (zero before link 0)."""
+    return ca.vertcat(ca.SX.zeros(1), vector[:-1])
+
+
+def _shift_up(vector: ca.SX) -> ca.SX:
+    """``[v_1, ..., v_{n-1}, 0]``: the value of the next link (zero past the tip)."""
+    return ca.vertcat(vector[1:], ca.SX.zeros(1))
+
+
+def _joint_torques(theta: ca.SX, theta_dot: ca.SX, stiffness: ca.SX, damping_c: ca.SX) -> ca.SX:
+    """(n,) torque of joint j on link j, N m: zero at the free pivot, spring and damper elsewhere."""
+    return ca.vertcat(ca.SX.zeros(1), -stiffness * theta[1:] - damping_c * theta_dot[1:])
+
+
+def _inward_step() -> ca.Function:
+    """One link of the articulated-body inward pass, as a Function inlined into the ODE.
+
+    ``(ia[6], pa[3], torque, r[2], w2_parent, parent_ia[6], parent_pa[3])
+    -> (parent_ia[6], parent_pa[3], coefficients[5])``: ``ia, pa`` are the
+    articulated inertia (entries 00, 01, 02, 11, 12, 22) and bias of link j,
+    ``r = l u_{j-1}`` the lever of joint j from the parent's joint, and the
+    coefficients ``[U (3), 1 / D, u]`` what the outward pass needs.
+    """
+    ia, pa = ca.SX.sym("ia", 6), ca.SX.sym("pa", 3)
+    torque, r, w2p = ca.SX.sym("torque"), ca.SX.sym("r", 2), ca.SX.sym("w2p")
+    parent_ia, parent_pa = ca.SX.sym("parent_ia", 6), ca.SX.sym("parent_pa", 3)
+    c_x, c_y = -w2p * r[0], -w2p * r[1]
+    inv_d = 1.0 / ia[0]
+    u_term = torque - pa[0]
+    # Ia = IA - U U^T / D has a zero first row and column; B is its 2x2 force block.
+    b11 = ia[3] - ia[1] * ia[1] * inv_d
+    b12 = ia[4] - ia[1] * ia[2] * inv_d
+    b22 = ia[5] - ia[2] * ia[2] * inv_d
+    # pa' = pA + Ia c + U u / D; its moment is exactly the joint's own torque.
+    scale_u = u_term * inv_d
+    pa_x = pa[1] + b11 * c_x + b12 * c_y + ia[1] * scale_u
+    pa_y = pa[2] + b12 * c_x + b22 * c_y + ia[2] * scale_u
+    # X^T Ia X = [[rho^T B rho, rho^T B], [B rho, B]] with rho = (-r_y, r_x).
+    rho_x, rho_y = -r[1], r[0]
+    brho_x = b11 * rho_x + b12 * rho_y
+    brho_y = b12 * rho_x + b22 * rho_y
+    new_ia = parent_ia + ca.vertcat(rho_x * brho_x + rho_y * brho_y, brho_x, brho_y, b11, b12, b22)
+    new_pa = parent_pa + ca.vertcat(torque + rho_x * pa_x + rho_y * pa_y, pa_x, pa_y)
+    coefficients = ca.vertcat(ia[0], ia[1], ia[2], inv_d, u_term)
+    return ca.Function(
+        "aba_inward", [ia, pa, torque, r, w2p, parent_ia, parent_pa], [new_ia, new_pa, coefficients]
+    )
+
+
+def _outward_step() -> ca.Function:
+    """One link of the articulated-body outward pass.
+
+    ``(acc[3], r[2], w2_parent, coefficients[5]) -> (joint_acc, acc[3])``:
+    from the parent's acceleration (alpha, a_x, a_y at its joint) to joint
+    j's relative acceleration and link j's acceleration.
+    """
+    acc, r, w2p, coefficients = ca.SX.sym("acc", 3), ca.SX.sym("r", 2), ca.SX.sym("w2p"), ca.SX.sym("k", 5)
+    alpha_p = acc[0]
+    acc_x = acc[1] - alpha_p * r[1] - w2p * r[0]
+    acc_y = acc[2] + alpha_p * r[0] - w2p * r[1]
+    u0, u1, u2, inv_d, u_term = (coefficients[i] for i in range(5))
+    joint_acc = (u_term - (u0 * alpha_p + u1 * acc_x + u2 * acc_y)) * inv_d
+    return ca.Function(
+        "aba_outward", [acc, r, w2p, coefficients], [joint_acc, ca.vertcat(alpha_p + joint_acc, acc_x, acc_y)]
+    )
 
 
 def _forward_dynamics(
-    theta: list,
-    theta_dot: list,
+    theta: ca.SX,
+    theta_dot: ca.SX,
     stiffness: ca.SX,
     damping_c: ca.SX,
     *,
@@ -200,124 +299,134 @@ def _forward_dynamics(
     mass_kg: float,
     inertia_kg_m2: float,
     gravity_m_s2: float,
-) -> list:
+) -> ca.SX:
     """Articulated-body algorithm for a planar chain pinned at the origin.
 
-    Returns the relative joint accelerations theta_ddot as a list of SX.
+    Returns the (n,) relative joint accelerations theta_ddot, rad/s^2.
     Per link: M = [[I_P, -m d_y, m d_x], [-m d_y, m, 0], [m d_x, 0, m]] about
     the proximal joint with d = (l/2) u, bias p = (m g d_x, -m w^2 d_x,
     -m w^2 d_y + m g) (velocity terms less gravity). Joint j's transform uses
     r = l u_{j-1}: X = [[1, 0, 0], [-r_y, 1, 0], [r_x, 0, 1]].
     """
-    n_links = len(theta)
+    n_links = theta.numel()
     half = 0.5 * length_m
-    inertia_about_joint = inertia_kg_m2 + mass_kg * half**2
-
     # Pass 1, outward: absolute angles and rates, link axes.
-    angles, omega = _absolute_angles(theta, theta_dot)
-    cos_q = [ca.cos(a) for a in angles]
-    sin_q = [ca.sin(a) for a in angles]
-    torque = [ca.SX(0.0)] + [-stiffness * theta[j] - damping_c * theta_dot[j] for j in range(1, n_links)]
-
-    # Rigid-body inertia (6 unique entries of a symmetric 3x3) and bias per link.
-    def rigid(j: int) -> tuple[list, list]:
-        d_x, d_y = half * cos_q[j], half * sin_q[j]
-        w2 = omega[j] ** 2
-        inertia = [inertia_about_joint, -mass_kg * d_y, mass_kg * d_x, mass_kg, 0.0, mass_kg]
-        bias = [
-            mass_kg * gravity_m_s2 * d_x,
-            -mass_kg * w2 * d_x,
-            -mass_kg * w2 * d_y + mass_kg * gravity_m_s2,
-        ]
-        return inertia, bias
-
-    # Pass 2, inward. IA entries: [00, 01, 02, 11, 12, 22].
-    art_inertia: list = [None] * n_links
-    art_bias: list = [None] * n_links
-    column: list = [None] * n_links  # U_j = IA_j[:, 0]
-    inv_d: list = [None] * n_links
-    u_term: list = [None] * n_links
-    lever: list = [None] * n_links  # r = l u_{j-1}
-    velocity_acc: list = [None] * n_links  # c_j (linear part)
-    for j in range(n_links):
-        art_inertia[j], art_bias[j] = rigid(j)
+    angles, omega = ca.cumsum(theta), ca.cumsum(theta_dot)
+    cos_q, sin_q = ca.cos(angles), ca.sin(angles)
+    w2 = omega**2
+    torque = _joint_torques(theta, theta_dot, stiffness, damping_c)
+    d_x, d_y = half * cos_q, half * sin_q
+    ones = ca.SX.ones(n_links)
+    rigid_ia = ca.horzcat(
+        (inertia_kg_m2 + mass_kg * half**2) * ones,
+        -mass_kg * d_y,
+        mass_kg * d_x,
+        mass_kg * ones,
+        ca.SX.zeros(n_links),
+        mass_kg * ones,
+    ).T
+    rigid_pa = ca.horzcat(
+        mass_kg * gravity_m_s2 * d_x, -mass_kg * w2 * d_x, -mass_kg * w2 * d_y + mass_kg * gravity_m_s2
+    ).T
+    lever = ca.horzcat(length_m * cos_q, length_m * sin_q).T  # column j: l u_j, the lever of joint j + 1
+    # Pass 2, inward.
+    inward = _inward_step()
+    art_ia, art_pa = rigid_ia[:, n_links - 1], rigid_pa[:, n_links - 1]
+    coefficients: list = [None] * n_links
     for j in range(n_links - 1, 0, -1):
-        ia, pa = art_inertia[j], art_bias[j]
-        r_x, r_y = length_m * cos_q[j - 1], length_m * sin_q[j - 1]
-        w2p = omega[j - 1] ** 2
-        c_x, c_y = -w2p * r_x, -w2p * r_y
-        lever[j], velocity_acc[j] = (r_x, r_y), (c_x, c_y)
-        column[j] = (ia[0], ia[1], ia[2])
-        inv_d[j] = 1.0 / ia[0]
-        u_term[j] = torque[j] - pa[0]
-        # Ia = IA - U U^T / D has a zero first row and column; B is its 2x2 force block.
-        b11 = ia[3] - ia[1] * ia[1] * inv_d[j]
-        b12 = ia[4] - ia[1] * ia[2] * inv_d[j]
-        b22 = ia[5] - ia[2] * ia[2] * inv_d[j]
-        # pa' = pA + Ia c + U u / D, force part only needed beyond the moment.
-        scale_u = u_term[j] * inv_d[j]
-        pa_n = torque[j]  # pA_0 + D u / D: the joint passes on exactly its own torque
-        pa_x = pa[1] + b11 * c_x + b12 * c_y + ia[1] * scale_u
-        pa_y = pa[2] + b12 * c_x + b22 * c_y + ia[2] * scale_u
-        # X^T Ia X = [[rho^T B rho, rho^T B], [B rho, B]] with rho = (-r_y, r_x).
-        rho_x, rho_y = -r_y, r_x
-        brho_x = b11 * rho_x + b12 * rho_y
-        brho_y = b12 * rho_x + b22 * rho_y
-        parent_ia, parent_pa = art_inertia[j - 1], art_bias[j - 1]
-        art_inertia[j - 1] = [
-            parent_ia[0] + rho_x * brho_x + rho_y * brho_y,
-            parent_ia[1] + brho_x,
-            parent_ia[2] + brho_y,
-            parent_ia[3] + b11,
-            parent_ia[4] + b12,
-            parent_ia[5] + b22,
-        ]
-        art_bias[j - 1] = [
-            parent_pa[0] + pa_n + rho_x * pa_x + rho_y * pa_y,
-            parent_pa[1] + pa_x,
-            parent_pa[2] + pa_y,
-        ]
-
+        art_ia, art_pa, coefficients[j] = inward(
+            art_ia, art_pa, torque[j], lever[:, j - 1], w2[j - 1], rigid_ia[:, j - 1], rigid_pa[:, j - 1]
+        )
     # Pass 3, outward. The pivot is fixed, so link 0 has no parent acceleration.
-    theta_ddot = [(torque[0] - art_bias[0][0]) / art_inertia[0][0]]
-    acc = (theta_ddot[0], ca.SX(0.0), ca.SX(0.0))
+    outward = _outward_step()
+    theta_ddot = [(torque[0] - art_pa[0]) / art_ia[0]]
+    acc = ca.vertcat(theta_ddot[0], 0.0, 0.0)
     for j in range(1, n_links):
-        (r_x, r_y), (c_x, c_y) = lever[j], velocity_acc[j]
-        alpha_p = acc[0]
-        acc_x = acc[1] - alpha_p * r_y + c_x
-        acc_y = acc[2] + alpha_p * r_x + c_y
-        u0, u1, u2 = column[j]
-        joint_acc = (u_term[j] - (u0 * alpha_p + u1 * acc_x + u2 * acc_y)) * inv_d[j]
+        joint_acc, acc = outward(acc, lever[:, j - 1], w2[j - 1], coefficients[j])
         theta_ddot.append(joint_acc)
-        acc = (alpha_p + joint_acc, acc_x, acc_y)
-    return theta_ddot
+    return ca.vertcat(*theta_ddot)
 
 
-def _station_expressions(angles: list, station_s_m: np.ndarray, length_m: float) -> list:
-    """Positions of arc-length stations along the rigid chain, interleaved x, y.
+def _newton_euler_residual(
+    q: ca.SX,
+    w: ca.SX,
+    z: ca.SX,
+    stiffness: ca.SX,
+    damping_c: ca.SX,
+    *,
+    length_m: float,
+    mass_kg: float,
+    inertia_kg_m2: float,
+    gravity_m_s2: float,
+) -> tuple[ca.SX, ca.SX]:
+    """Newton-Euler equations of every link, in absolute angles (layout of :attr:`PrbmModel.dae`).
+
+    Link i with axis e = (cos q, sin q), normal n = (-sin q, cos q), proximal
+    joint acceleration a_i (a_0 = 0), angular acceleration alpha_i and
+    tangential term t_i = alpha_i n_i - w_i^2 e_i; f_i is the force of link
+    i - 1 on link i over m_i (f_{N+1} = 0 at the free tip):
+
+    * joint kinematics  a_{i+1} = a_i + l t_i
+    * Newton            a_i + (l/2) t_i = f_i - f_{i+1} - g y
+    * Euler, over m l   (I_C / (m l)) alpha_i = (tau_i - tau_{i+1}) / (m l)
+                        - (1/2) e_i x (f_i + f_{i+1})
+
+    Returns
+    -------
+    alpha : (n,) SX
+        Angular accelerations (the algebraic variables that are w's derivatives).
+    residual : (5n - 2,) SX
+        Zero on the solution, m/s^2.
+    """
+    padded = ca.vertcat(ca.SX.zeros(2), z)  # a_0 = 0 at the pivot
+    a_x, a_y, alpha, f_x, f_y = (padded[k::ALGEBRAIC_PER_LINK] for k in range(ALGEBRAIC_PER_LINK))
+    cos_q, sin_q = ca.cos(q), ca.sin(q)
+    w2 = w**2
+    t_x, t_y = -alpha * sin_q - w2 * cos_q, alpha * cos_q - w2 * sin_q
+    next_f_x, next_f_y = _shift_up(f_x), _shift_up(f_y)
+    bend, bend_rate = q - _shift_down(q), w - _shift_down(w)
+    torque = _joint_torques(bend, bend_rate, stiffness, damping_c)
+    moment_l = mass_kg * length_m
+    half = 0.5 * length_m
+    kinematics_x = a_x - _shift_down(a_x) - length_m * _shift_down(t_x)
+    kinematics_y = a_y - _shift_down(a_y) - length_m * _shift_down(t_y)
+    euler = (
+        (inertia_kg_m2 / moment_l) * alpha
+        - (torque - _shift_up(torque)) / moment_l
+        + 0.5 * (cos_q * (f_y + next_f_y) - sin_q * (f_x + next_f_x))
+    )
+    newton_x = a_x + half * t_x - f_x + next_f_x
+    newton_y = a_y + half * t_y - f_y + next_f_y + gravity_m_s2
+    rows = ca.horzcat(kinematics_x, kinematics_y, euler, newton_x, newton_y).T
+    return alpha, ca.vec(rows)[2:]  # link 0 has no joint kinematics
+
+
+def _joint_positions(cos_q: ca.SX, sin_q: ca.SX, length_m: float) -> tuple[ca.SX, ca.SX]:
+    """(n,) x and y of each link's proximal joint, metres (the pivot first)."""
+    return _shift_down(ca.cumsum(length_m * cos_q)), _shift_down(ca.cumsum(length_m * sin_q))
+
+
+def _station_expressions(angles: ca.SX, station_s_m: np.ndarray, length_m: float) -> ca.SX:
+    """(2S,) positions of arc-length stations along the rigid chain, interleaved x, y.
 
     Station s lies on link j = min(floor(s / l), N) at distance s - j l from
-    that link's proximal joint (NOTES.md 7).
+    that link's proximal joint; the tip (s = L) is the end of the last link.
     """
-    n_links = len(angles)
-    cos_q = [ca.cos(a) for a in angles]
-    sin_q = [ca.sin(a) for a in angles]
-    joint_x, joint_y = [ca.SX(0.0)], [ca.SX(0.0)]
-    for j in range(n_links - 1):
-        joint_x.append(joint_x[-1] + length_m * cos_q[j])
-        joint_y.append(joint_y[-1] + length_m * sin_q[j])
-    out = []
-    for s_m in station_s_m:
-        j = min(int(np.floor(s_m / length_m + 1e-12)), n_links - 1)
-        along = float(s_m - j * length_m)
-        out += [joint_x[j] + along * cos_q[j], joint_y[j] + along * sin_q[j]]
-    return out
+    n_links = angles.numel()
+    cos_q, sin_q = ca.cos(angles), ca.sin(angles)
+    joint_x, joint_y = _joint_positions(cos_q, sin_q, length_m)
+    links = np.minimum(np.floor(station_s_m / length_m + 1e-12).astype(int), n_links - 1)
+    along = ca.DM(station_s_m - links * length_m)
+    index = [int(j) for j in links]
+    station_x = joint_x[index] + along * cos_q[index]
+    station_y = joint_y[index] + along * sin_q[index]
+    return ca.vec(ca.horzcat(station_x, station_y).T)
 
 
 def _energy_expressions(
-    angles: list,
-    rates: list,
-    theta: list,
+    angles: ca.SX,
+    rates: ca.SX,
+    theta: ca.SX,
     stiffness: ca.SX,
     *,
     length_m: float,
@@ -326,20 +435,48 @@ def _energy_expressions(
     gravity_m_s2: float,
 ) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Kinetic, gravitational and spring energy of the chain, joules."""
-    kinetic, gravity = ca.SX(0.0), ca.SX(0.0)
-    joint_x, joint_y = ca.SX(0.0), ca.SX(0.0)
-    joint_vx, joint_vy = ca.SX(0.0), ca.SX(0.0)
     half = 0.5 * length_m
-    for angle, rate in zip(angles, rates, strict=True):
-        cos_q, sin_q = ca.cos(angle), ca.sin(angle)
-        centre_vx = joint_vx - half * rate * sin_q
-        centre_vy = joint_vy + half * rate * cos_q
-        kinetic += 0.5 * mass_kg * (centre_vx**2 + centre_vy**2) + 0.5 * inertia_kg_m2 * rate**2
-        gravity += mass_kg * gravity_m_s2 * (joint_y + half * sin_q)
-        joint_x, joint_y = joint_x + length_m * cos_q, joint_y + length_m * sin_q
-        joint_vx, joint_vy = joint_vx - length_m * rate * sin_q, joint_vy + length_m * rate * cos_q
-    spring = 0.5 * stiffness * sum(t**2 for t in theta[1:])
+    cos_q, sin_q = ca.cos(angles), ca.sin(angles)
+    _, joint_y = _joint_positions(cos_q, sin_q, length_m)
+    # A joint moves with the rates of all links before it.
+    joint_vx = _shift_down(ca.cumsum(-length_m * rates * sin_q))
+    joint_vy = _shift_down(ca.cumsum(length_m * rates * cos_q))
+    centre_vx, centre_vy = joint_vx - half * rates * sin_q, joint_vy + half * rates * cos_q
+    kinetic = 0.5 * mass_kg * ca.sumsqr(ca.vertcat(centre_vx, centre_vy)) + 0.5 * inertia_kg_m2 * ca.sumsqr(
+        rates
+    )
+    gravity = mass_kg * gravity_m_s2 * ca.sum1(joint_y + half * sin_q)
+    spring = 0.5 * stiffness * ca.sumsqr(theta[1:])
     return kinetic, gravity, spring
+
+
+def _dae_function(n_links: int, stiffness: ca.SX, damping_c: ca.SX, p: ca.SX, geometry: dict) -> ca.Function:
+    """The Newton-Euler DAE as a Function of absolute states (:attr:`PrbmModel.dae`)."""
+    x = ca.SX.sym("x", 2 * n_links)
+    z = ca.SX.sym("z", ALGEBRAIC_PER_LINK * n_links - 2)
+    q, w = x[:n_links], x[n_links:]
+    alpha, residual = _newton_euler_residual(q, w, z, stiffness, damping_c, **geometry)
+    return ca.Function(
+        "prbm_dae",
+        [x, z, p],
+        [ca.densify(ca.vertcat(w, alpha)), ca.densify(residual)],
+        ["x", "z", "p"],
+        ["ode", "alg"],
+    )
+
+
+def _checked_stations(spec: WhipSpec, station_s_m: np.ndarray | None) -> np.ndarray:
+    stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
+    if (
+        stations.ndim != 1
+        or stations.size == 0
+        or stations.min() < 0
+        or stations.max() > spec.length_m * (1 + 1e-12)
+    ):
+        raise ModelError(f"station_s_m: expected arc lengths in [0, {spec.length_m}] m, got {stations!r}")
+    stations = stations.copy()
+    stations.flags.writeable = False
+    return stations
 
 
 def build_model(
@@ -358,7 +495,7 @@ def build_model(
     order : int
         N in 1..MAX_ORDER: N springs and N + 1 links.
     damping : {"eq12", "consistent", "off"}
-        Damping law (NOTES.md 5); the damping scale is a runtime parameter.
+        Damping law; the damping scale is a runtime parameter.
     station_s_m : (S,) array_like, optional
         Arc lengths, metres, of the stations to output; default the 11
         stations s_k = k L / 10.
@@ -376,17 +513,7 @@ def build_model(
     _check_order(order)
     if damping not in ("eq12", "consistent", "off"):
         raise ModelError(f"damping: expected 'eq12', 'consistent' or 'off', got {damping!r}")
-    stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
-    if (
-        stations.ndim != 1
-        or stations.size == 0
-        or stations.min() < 0
-        or stations.max() > spec.length_m * (1 + 1e-12)
-    ):
-        raise ModelError(f"station_s_m: expected arc lengths in [0, {spec.length_m}] m, got {stations!r}")
-    stations = stations.copy()
-    stations.flags.writeable = False
-
+    stations = _checked_stations(spec, station_s_m)
     n_links = order + 1
     geometry = {
         "length_m": spec.length_m / n_links,
@@ -396,18 +523,19 @@ def build_model(
     }
     x = ca.SX.sym("x", 2 * n_links)
     p = ca.SX.sym("p", 2)
-    theta = [x[j] for j in range(n_links)]
-    theta_dot = [x[n_links + j] for j in range(n_links)]
+    theta, theta_dot = x[:n_links], x[n_links:]
     stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0)
     damping_c = _damping_coefficient(spec, order, damping, stiffness, p[1])
     theta_ddot = _forward_dynamics(theta, theta_dot, stiffness, damping_c, **geometry)
-    ode = ca.Function("prbm_ode", [x, p], [ca.vertcat(*theta_dot, *theta_ddot)], ["x", "p"], ["xdot"])
+    ode = ca.Function("prbm_ode", [x, p], [ca.vertcat(theta_dot, theta_ddot)], ["x", "p"], ["xdot"])
 
-    angles, rates = _absolute_angles(theta, theta_dot)
+    angles, rates = ca.cumsum(theta), ca.cumsum(theta_dot)
     station_xy = _station_expressions(angles, stations, geometry["length_m"])
-    stations_fn = ca.Function("prbm_stations", [x], [ca.vertcat(*station_xy)], ["x"], ["xy"])
+    stations_fn = ca.Function("prbm_stations", [x], [station_xy], ["x"], ["xy"])
     energy_terms = _energy_expressions(angles, rates, theta, stiffness, **geometry)
     energy = ca.Function("prbm_energy", [x, p], [ca.vertcat(*energy_terms)], ["x", "p"], ["energy"])
+
+    dae = _dae_function(n_links, stiffness, damping_c, p, geometry)
     return PrbmModel(
         spec=spec,
         order=order,
@@ -416,4 +544,5 @@ def build_model(
         ode=ode,
         stations=stations_fn,
         energy=energy,
+        dae=dae,
     )

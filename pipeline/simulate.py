@@ -1,25 +1,70 @@
 """Integrate a built PRBM and sample its stations.
 
-The integrator is SUNDIALS CVODES (variable-order BDF, Newton iteration with
-a dense direct linear solver on the AD Jacobian) through CasADi. The state is
-link angles (rad) and rates (rad/s). The default tolerances, rtol = atol =
-1e-6, keep station positions within about 1e-7 m of a converged solution over
-1 s at N = 99, K_theta = 1 (far below what a camera resolves); the tests that
-compare with an independent scipy implementation tighten both to 1e-10.
-Stiffness grows like N^2 K_theta; BDF copes at N = 99, K_theta = 1. Without
-damping the highest chain modes stay excited and must be resolved, so
-undamped high orders take many more steps than damped ones.
+Three SUNDIALS integrators through CasADi, chosen by :func:`default_method`
+from the damping law and the size of the chain:
+
+``"adams"`` (undamped models)
+    CVODES Adams-Moulton with functional iteration on the explicit ODE
+    (:attr:`pipeline.prbm.PrbmModel.ode`). Without damping the highest chain
+    modes persist and every method must step at their time scale; Adams then
+    costs about two right-hand sides per step, with no Jacobian and no linear
+    solve.
+``"bdf-dae"`` (damped models of 20 links or more)
+    IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
+    (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
+    modes the more the higher their frequency, so BDF steps over the fastest
+    ones; each Newton step factorises a banded sparse Jacobian in O(N)
+    instead of the explicit ODE's dense 2n x 2n one. Algebraic variables are
+    excluded from the error test; their initial values are solved for.
+``"bdf-ode"`` (damped models of fewer than 20 links)
+    CVODES BDF on the explicit ODE with a dense Newton matrix: for small
+    chains the dense matrix is cheaper than the DAE's three-and-a-half times
+    larger sparse one.
+
+All three control the error in the angles (rad) and rates (rad/s) with the
+same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
+positions stay within about 1e-5 m of a converged solution over 1 s at
+N = 99, K_theta = 1 (far below what a camera resolves); the tests that
+compare with an independent scipy implementation tighten both to 1e-11.
+
+Compiled right-hand sides
+-------------------------
+For the Adams and DAE integrators of models of :data:`COMPILE_MIN_LINKS`
+links or more, the right-hand side, its Jacobian (DAE) and its first and
+second forward derivatives (for sensitivities) are generated as C by
+CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
+``cc``) and loaded as CasADi external functions: several times faster than
+CasADi's virtual machine. Libraries are cached in ``$WHIP_CACHE_DIR``
+(default ``$XDG_CACHE_HOME/whip-pipeline``, else ``~/.cache/whip-pipeline``),
+in ``casadi/``, named by a hash of the serialised model equations and the
+CasADi version, so a model is compiled once per machine. A library is
+compiled in a scratch directory and renamed into place, so concurrent
+processes never load a partial file (two that miss together both compile
+and the second rename wins, with identical content). Without a working
+compiler the virtual machine evaluates the model and a
+:class:`RuntimeWarning` says so.
 
 A :class:`Simulator` is built once per model and output grid and can be
-re-run for any parameters; its :attr:`Simulator.trajectory` is a CasADi
-Function, so the fit can differentiate station positions with respect to
-log10 K_theta and the damping scale (CVODES forward sensitivities).
+re-run for any parameters; its :attr:`Simulator.integrator` and
+:attr:`Simulator.trajectory` are CasADi Functions, so the fit can
+differentiate station positions with respect to log10 K_theta and the
+damping scale (forward sensitivities of the integrator).
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -29,6 +74,23 @@ from pipeline.errors import PipelineError
 from pipeline.prbm import PrbmModel, absolute_from_state, state_from_absolute
 from pipeline.records import InitialState, RecordError, SimResult, frozen_array
 
+Method = Literal["adams", "bdf-dae", "bdf-ode"]
+"""Integration method (module docstring)."""
+
+DAE_MIN_LINKS = 20
+"""Smallest damped chain integrated as the banded DAE rather than the dense ODE."""
+
+COMPILE_MIN_LINKS = 10
+"""Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
+
+COMPILER_FLAGS = ("-O1", "-fPIC")
+"""Flags for the generated C: -O2 and above compile 3x slower and run no faster on this code."""
+
+_CODEGEN_FORMAT = "prbm-codegen-1"  # part of the cache key: bump when the generated functions change
+_DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
+_DYN_OUT = ["ode", "alg", "quad", "zero"]
+_JACOBIAN_OUT = ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"]  # what IDAS asks its oracle for
+
 
 class SimulationError(PipelineError, RuntimeError):
     """The integrator failed or was given unusable inputs."""
@@ -36,7 +98,7 @@ class SimulationError(PipelineError, RuntimeError):
 
 @dataclass(frozen=True, eq=False)
 class Simulator:
-    """A CVODES integrator for one model and one output grid.
+    """An integrator for one model and one output grid.
 
     Attributes
     ----------
@@ -45,10 +107,15 @@ class Simulator:
         Output times, seconds from release (t = 0 is the initial state).
     params : SimulationParams
     integrator : casadi.Function
-        ``(x0[2n], p[2]) -> xf[2n, T]``.
+        ``(x0[2n], p[2]) -> xf[2n, T]`` in the model's public (relative-angle)
+        state.
     trajectory : casadi.Function
         ``(x0[2n], p[2]) -> xy[2S, T]``: station positions at every output
         time, differentiable with respect to ``p`` and ``x0``.
+    method : {"adams", "bdf-dae", "bdf-ode"}
+        Which integrator runs (module docstring).
+    compiled : bool
+        Whether the model's equations run as compiled C.
     """
 
     model: PrbmModel
@@ -56,6 +123,8 @@ class Simulator:
     params: SimulationParams
     integrator: ca.Function
     trajectory: ca.Function
+    method: Method = "bdf-ode"
+    compiled: bool = False
 
 
 def _check_times(t_s: np.ndarray) -> np.ndarray:
@@ -70,8 +139,245 @@ def _check_times(t_s: np.ndarray) -> np.ndarray:
     return times
 
 
-def make_simulator(model: PrbmModel, t_s: np.ndarray, params: SimulationParams | None = None) -> Simulator:
-    """Build the CVODES integrator of ``model`` with outputs at ``t_s``.
+def default_method(model: PrbmModel) -> Method:
+    """Adams without damping, else BDF on the DAE for long chains and on the ODE for short ones."""
+    if model.is_undamped:
+        return "adams"
+    return "bdf-dae" if model.n_links >= DAE_MIN_LINKS else "bdf-ode"
+
+
+# ------------------------------------------------------------ oracles
+
+
+def _oracle(name: str, x: ca.SX, z: ca.SX, p: ca.SX, ode: ca.SX, alg: ca.SX) -> ca.Function:
+    """A DAE in CasADi's integrator oracle scheme (t, x, z, p, u) -> (ode, alg, quad, zero)."""
+    empty = ca.SX(0, 1)
+    return ca.Function(
+        name, [ca.SX.sym("t"), x, z, p, ca.SX.sym("u", 0, 1)], [ode, alg, empty, empty], _DYN_IN, _DYN_OUT
+    )
+
+
+def _ode_oracle(model: PrbmModel) -> ca.Function:
+    """The explicit ODE in the public state, for CVODES."""
+    x, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("p", 2)
+    return _oracle("prbm_ode_oracle", x, ca.SX.sym("z", 0, 1), p, model.ode(x, p), ca.SX(0, 1))
+
+
+def _dae_oracle(model: PrbmModel) -> ca.Function:
+    """The Newton-Euler DAE in absolute angles, for IDAS."""
+    x, z, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic), ca.SX.sym("p", 2)
+    ode, alg = model.dae(x, z, p)
+    return _oracle("prbm_dae_oracle", x, z, p, ode, alg)
+
+
+def _jacobian_function(oracle: ca.Function) -> ca.Function:
+    """The Jacobian blocks IDAS factorises, named as IDAS looks them up in a compiled library."""
+    blocks = oracle.factory("prbm_jacobian", _DYN_IN, [name.replace("_", ":") for name in _JACOBIAN_OUT])
+    inputs = blocks.sx_in()
+    return ca.Function("jacF", inputs, blocks.call(inputs), _DYN_IN, _JACOBIAN_OUT)
+
+
+# ------------------------------------------------------------ compiled libraries
+
+
+def cache_dir() -> Path:
+    """Where compiled model libraries are kept (module docstring)."""
+    if os.environ.get("WHIP_CACHE_DIR"):
+        return Path(os.environ["WHIP_CACHE_DIR"]) / "casadi"
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "whip-pipeline" / "casadi"
+
+
+def _compiler() -> list[str] | None:
+    """The C compiler command (``$CC``, else gcc or cc on the PATH), or None when there is none."""
+    command = shlex.split(os.environ.get("CC", "")) or [shutil.which("gcc") or shutil.which("cc") or "gcc"]
+    executable = shutil.which(command[0])
+    return None if executable is None else [executable, *command[1:]]
+
+
+def _library_key(oracle: ca.Function, implicit: bool) -> str:
+    """Hash of everything the generated code depends on: the equations and the code generator.
+
+    The compiler is left out: any working compiler gives a library that computes the same.
+    """
+    digest = hashlib.sha256()
+    for part in (_CODEGEN_FORMAT, str(implicit), ca.CasadiMeta.version(), sys.platform, *COMPILER_FLAGS):
+        digest.update(part.encode() + b"\0")
+    digest.update(oracle.serialize().encode())
+    return digest.hexdigest()[:40]
+
+
+def _generate_sources(oracle: ca.Function, implicit: bool, directory: Path) -> list[Path]:
+    """C sources of the functions the integrator evaluates, one translation unit each.
+
+    The oracle and, for an implicit integrator, its Jacobian; its forward
+    derivative (sensitivities); for an implicit integrator its second forward
+    derivative too (the coupling of the sensitivity equations' Newton
+    matrix). Separate units compile in parallel.
+    """
+    derivative = oracle.forward(1)
+    groups = [[oracle, _jacobian_function(oracle)] if implicit else [oracle], [derivative]]
+    if implicit:
+        groups.append([derivative.forward(1)])
+    sources = []
+    for index, functions in enumerate(groups):
+        generator = ca.CodeGenerator(f"unit{index}.c", {"with_header": False, "avoid_stack": True})
+        for function in functions:
+            generator.add(function)
+        sources.append(Path(generator.generate(str(directory) + os.sep)))
+    return sources
+
+
+def _compile(sources: list[Path], library: Path, compiler: list[str]) -> None:
+    """Compile ``sources`` in parallel and link them into the shared library ``library``."""
+    objects = [source.with_suffix(".o") for source in sources]
+    jobs = [
+        subprocess.Popen(
+            [*compiler, *COMPILER_FLAGS, "-c", str(source), "-o", str(obj)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        for source, obj in zip(sources, objects, strict=True)
+    ]
+    failures = [job.communicate()[1] for job in jobs]
+    for job, failure in zip(jobs, failures, strict=True):
+        if job.returncode != 0:
+            raise OSError(f"{compiler[0]} failed: {failure.decode(errors='replace').strip()[:300]}")
+    linked = subprocess.run(
+        [*compiler, "-shared", *map(str, objects), "-o", str(library), "-lm"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        check=False,
+    )
+    if linked.returncode != 0:
+        raise OSError(f"{compiler[0]} could not link: {linked.stderr.decode(errors='replace').strip()[:300]}")
+
+
+def _build_library(oracle: ca.Function, implicit: bool, library: Path, compiler: list[str]) -> None:
+    """Generate and compile the library in a scratch directory, then rename it into the cache."""
+    library.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=library.parent, prefix="build-") as scratch:
+        built = Path(scratch) / library.name
+        _compile(_generate_sources(oracle, implicit, Path(scratch)), built, compiler)
+        os.replace(built, library)
+
+
+def compiled_oracle(oracle: ca.Function, *, implicit: bool) -> ca.Function | None:
+    """The oracle as a CasADi external function from a cached compiled library.
+
+    Parameters
+    ----------
+    oracle : casadi.Function
+        A DAE in CasADi's integrator oracle scheme.
+    implicit : bool
+        Whether an implicit (Newton) integrator will use it: the library
+        then also holds the Jacobian and second derivatives that needs.
+
+    Returns
+    -------
+    casadi.Function or None
+        None, with a :class:`RuntimeWarning`, when no library could be
+        compiled or loaded: the caller then uses ``oracle`` itself.
+    """
+    library = cache_dir() / f"prbm-{_library_key(oracle, implicit)}.so"
+    try:
+        if not library.exists():
+            compiler = _compiler()
+            if compiler is None:
+                _warn_virtual_machine(f"no C compiler found (CC={os.environ.get('CC', '')!r})")
+                return None
+            _build_library(oracle, implicit, library, compiler)
+        return ca.external(oracle.name(), str(library))
+    except (OSError, RuntimeError) as error:
+        _warn_virtual_machine(str(error).splitlines()[0])
+        return None
+
+
+def _warn_virtual_machine(reason: str) -> None:
+    warnings.warn(
+        f"{reason}; the PRBM's equations run in CasADi's virtual machine instead of compiled C "
+        "(several times slower). Install a C compiler or set CC to use one.",
+        RuntimeWarning,
+        stacklevel=5,
+    )
+
+
+# ------------------------------------------------------------ integrators
+
+
+def _integrator_options(params: SimulationParams, method: Method) -> dict:
+    options = {
+        "abstol": params.atol,
+        "reltol": params.rtol,
+        "max_num_steps": params.max_num_steps,
+        "disable_internal_warnings": True,
+    }
+    if method == "adams":
+        # Functional iteration solves no linear system, so the sensitivity systems need no
+        # Newton-matrix coupling (whose second derivatives the compiled library lacks).
+        return options | {
+            "linear_multistep_method": "adams",
+            "nonlinear_solver_iteration": "functional",
+            "second_order_correction": False,
+        }
+    if method == "bdf-dae":
+        return options | {"linear_solver": "csparse", "suppress_algebraic": True, "calc_ic": True}
+    return options
+
+
+def _cumulative(n_links: int) -> ca.DM:
+    """(2n, 2n) map from relative to absolute angles and rates (running sums)."""
+    return ca.sparsify(ca.DM(np.kron(np.eye(2), np.tril(np.ones((n_links, n_links))))))
+
+
+def _differences(n_links: int) -> ca.DM:
+    """(2n, 2n) map from absolute to relative angles and rates (first differences)."""
+    return ca.sparsify(ca.DM(np.kron(np.eye(2), np.eye(n_links) - np.eye(n_links, k=-1))))
+
+
+def _consistent_algebraic(model: PrbmModel, x_abs: ca.MX, p: ca.MX) -> ca.MX:
+    """The algebraic variables that solve the DAE's (linear) algebraic equations at (x, p)."""
+    x, z, ps = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic), ca.SX.sym("p", 2)
+    residual = model.dae(x, z, ps)[1]
+    linear = ca.Function(
+        "prbm_dae_alg_linear",
+        [x, ps],
+        [ca.jacobian(residual, z), ca.substitute(residual, z, ca.DM.zeros(z.shape))],
+    )
+    matrix, offset = linear(x_abs, p)
+    return ca.solve(matrix, -offset, "csparse")
+
+
+def _integrator(
+    model: PrbmModel, times: np.ndarray, params: SimulationParams, method: Method, compiled: bool
+) -> tuple[ca.Function, bool]:
+    """``(x0[2n], p[2]) -> xf[2n, T]`` in the public state, and whether it runs compiled C."""
+    x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
+    options = _integrator_options(params, method)
+    if method == "bdf-dae":
+        oracle = _dae_oracle(model)
+        external = compiled_oracle(oracle, implicit=True) if compiled else None
+        solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
+        x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
+        states = solver(x0=x0_abs, z0=_consistent_algebraic(model, x0_abs, p), p=p)["xf"]
+        xf = ca.mtimes(_differences(model.n_links), states)
+    else:
+        oracle = _ode_oracle(model)
+        external = compiled_oracle(oracle, implicit=False) if compiled and method == "adams" else None
+        solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
+        xf = solver(x0=x0, p=p)["xf"]
+    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), external is not None
+
+
+def make_simulator(
+    model: PrbmModel,
+    t_s: np.ndarray,
+    params: SimulationParams | None = None,
+    *,
+    method: Method | None = None,
+    compiled: bool | None = None,
+) -> Simulator:
+    """Build the integrator of ``model`` with outputs at ``t_s``.
 
     Parameters
     ----------
@@ -81,6 +387,12 @@ def make_simulator(model: PrbmModel, t_s: np.ndarray, params: SimulationParams |
         at t = 0.
     params : SimulationParams, optional
         Tolerances and step budget; defaults as in :class:`SimulationParams`.
+    method : {"adams", "bdf-dae", "bdf-ode"}, optional
+        Integrator; default :func:`default_method`.
+    compiled : bool, optional
+        Run the equations of the Adams and DAE integrators as compiled C;
+        default for models of :data:`COMPILE_MIN_LINKS` links or more. The
+        dense ODE integrator always runs in CasADi's virtual machine.
 
     Returns
     -------
@@ -88,22 +400,23 @@ def make_simulator(model: PrbmModel, t_s: np.ndarray, params: SimulationParams |
     """
     params = SimulationParams() if params is None else params
     times = _check_times(t_s)
-    x = ca.SX.sym("x", 2 * model.n_links)
-    p = ca.SX.sym("p", 2)
-    dae = {"x": x, "p": p, "ode": model.ode(x, p)}
-    options = {
-        "abstol": params.atol,
-        "reltol": params.rtol,
-        "max_num_steps": params.max_num_steps,
-        "disable_internal_warnings": True,
-    }
-    integrator = ca.integrator("prbm_cvodes", "cvodes", dae, 0.0, list(times), options)
-    x0 = ca.MX.sym("x0", 2 * model.n_links)
-    p_mx = ca.MX.sym("p", 2)
-    states = integrator(x0=x0, p=p_mx)["xf"]
-    positions = model.stations.map(times.size)(states)
-    trajectory = ca.Function("prbm_trajectory", [x0, p_mx], [positions], ["x0", "p"], ["xy"])
-    return Simulator(model=model, t_s=times, params=params, integrator=integrator, trajectory=trajectory)
+    method = default_method(model) if method is None else method
+    if method not in get_args(Method):
+        raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
+    compiled = model.n_links >= COMPILE_MIN_LINKS if compiled is None else compiled
+    integrator, is_compiled = _integrator(model, times, params, method, compiled)
+    x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
+    positions = model.stations.map(times.size)(integrator(x0, p))
+    trajectory = ca.Function("prbm_trajectory", [x0, p], [positions], ["x0", "p"], ["xy"])
+    return Simulator(
+        model=model,
+        t_s=times,
+        params=params,
+        integrator=integrator,
+        trajectory=trajectory,
+        method=method,
+        compiled=is_compiled,
+    )
 
 
 def parameter_vector(k_theta: float, damping_scale: float) -> np.ndarray:
@@ -116,7 +429,7 @@ def parameter_vector(k_theta: float, damping_scale: float) -> np.ndarray:
 
 
 def initial_state_vector(model: PrbmModel, initial: InitialState | None) -> np.ndarray:
-    """The CasADi state for ``initial`` (default: horizontal at rest, NOTES.md 6)."""
+    """The CasADi state for ``initial`` (default: straight along +x at rest, the paper's release)."""
     initial = InitialState.at_rest_horizontal(model.n_links) if initial is None else initial
     if initial.angles_rad.size != model.n_links:
         raise SimulationError(
@@ -124,6 +437,9 @@ def initial_state_vector(model: PrbmModel, initial: InitialState | None) -> np.n
             f"got {initial.angles_rad.size}"
         )
     return state_from_absolute(initial.angles_rad, initial.rates_rad_s)
+
+
+_SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES"}
 
 
 def run(
@@ -138,21 +454,22 @@ def run(
     Raises
     ------
     SimulationError
-        If CVODES fails (the message says which settings to change).
+        If the integrator fails (the message says which settings to change).
     """
     model = simulator.model
     p = parameter_vector(k_theta, damping_scale)
     x0 = initial_state_vector(model, initial)
+    solver = _SOLVER_NAMES[simulator.method]
     try:
         states = np.asarray(simulator.integrator(x0=x0, p=p)["xf"]).T
     except RuntimeError as error:
         raise SimulationError(
-            f"CVODES failed for order {model.order}, K_theta={k_theta:g}: {str(error).splitlines()[0]}; "
+            f"{solver} failed for order {model.order}, K_theta={k_theta:g}: {_first_line(error)}; "
             "try looser tolerances or a larger simulation.max_num_steps"
         ) from error
     if not np.all(np.isfinite(states)):
         raise SimulationError(
-            f"CVODES returned non-finite states for order {model.order}, K_theta={k_theta:g}"
+            f"{solver} returned non-finite states for order {model.order}, K_theta={k_theta:g}"
         )
     angles, rates = absolute_from_state(states)
     positions = np.asarray(model.stations.map(states.shape[0])(states.T))
@@ -167,6 +484,12 @@ def run(
         k_theta=float(k_theta),
         damping_scale=float(damping_scale),
     )
+
+
+def _first_line(error: Exception) -> str:
+    """The most specific line of a CasADi error (its last non-empty line names the solver's complaint)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[-1] if lines else type(error).__name__
 
 
 def simulate(

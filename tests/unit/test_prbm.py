@@ -1,5 +1,6 @@
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -7,6 +8,7 @@ from hypothesis import strategies as st
 
 from pipeline.config import WhipSpec
 from pipeline.prbm import (
+    ALGEBRAIC_PER_LINK,
     MAX_ORDER,
     ModelError,
     absolute_from_state,
@@ -15,6 +17,7 @@ from pipeline.prbm import (
     spring_stiffness_n_m,
     state_from_absolute,
 )
+from tests.numpy_prbm import NumpyPrbm
 
 # Tab. 2 of the paper: order, optimal K_theta, printed K (N m/rad), and the
 # resolution of the printed K (half a unit in its last printed digit).
@@ -108,3 +111,57 @@ def test_energy_function_of_a_hanging_whip(spec):
     assert kinetic == pytest.approx(0.0, abs=1e-15)
     assert spring == pytest.approx(0.0, abs=1e-15)
     assert gravity == pytest.approx(-spec.mass_kg * spec.gravity_m_s2 * spec.length_m / 2)
+
+
+def _solve_dae(model, angles, rates, p):
+    """Absolute link accelerations from the Newton-Euler DAE (its algebraic equations are linear in z)."""
+    x = np.concatenate([angles, rates])
+    z = ca.SX.sym("z", model.n_algebraic)
+    residual = model.dae(x, z, p)[1]
+    linear = ca.Function("linear", [z], [ca.jacobian(residual, z), residual])
+    matrix, offset = (np.asarray(ca.densify(value), float) for value in linear(np.zeros(model.n_algebraic)))
+    solution = np.linalg.solve(matrix, -offset.ravel())
+    return np.asarray(model.dae(x, solution, p)[0]).ravel()[model.n_links :]
+
+
+@pytest.mark.parametrize("order", [1, 4, 19])
+@pytest.mark.parametrize("damping", ["eq12", "consistent", "off"])
+def test_dae_and_ode_give_the_same_accelerations(spec, rng, order, damping):
+    model = build_model(spec, order, damping=damping)
+    angles, rates = rng.uniform(-1, 1, order + 1), rng.uniform(-3, 3, order + 1)
+    p = [math.log10(0.05), 1.7]
+    relative = np.asarray(model.ode(state_from_absolute(angles, rates), p)).ravel()[order + 1 :]
+    absolute = _solve_dae(model, angles, rates, p)
+    scale = np.abs(absolute).max()
+    np.testing.assert_allclose(absolute, np.cumsum(relative), atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("order", [1, 4])
+def test_dae_accelerations_match_the_independent_numpy_model(spec, rng, order):
+    model = build_model(spec, order, damping="eq12")
+    k_theta, damping_scale = 3e-2, 2.0
+    ref = NumpyPrbm(order, k_theta, damping_scale=damping_scale)
+    angles, rates = rng.uniform(-1, 1, order + 1), rng.uniform(-3, 3, order + 1)
+    expected = ref.rhs(0.0, np.concatenate([angles, rates]))[order + 1 :]
+    got = _solve_dae(model, angles, rates, [math.log10(k_theta), damping_scale])
+    np.testing.assert_allclose(got, expected, atol=1e-10 * np.abs(expected).max())
+
+
+def test_dae_jacobian_is_banded(spec):
+    # Each link's equations involve only its neighbours: the Jacobian's nonzeros grow like N
+    # and sit within a fixed distance of the diagonal.
+    counts = []
+    for order in (49, 99):
+        model = build_model(spec, order)
+        x, z, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic), ca.SX.sym("p", 2)
+        pattern = ca.jacobian(model.dae(x, z, p)[1], z).sparsity()
+        rows, cols = np.array(pattern.get_triplet())
+        assert np.abs(rows - cols).max() <= 2 * ALGEBRAIC_PER_LINK
+        counts.append(pattern.nnz())
+    assert 1.9 < counts[1] / counts[0] < 2.1
+
+
+def test_undamped_is_a_property_of_the_law(spec):
+    assert build_model(spec, 3, damping="off").is_undamped
+    assert not build_model(spec, 3, damping="eq12").is_undamped
+    assert not build_model(spec, 3, damping="consistent").is_undamped

@@ -1,4 +1,8 @@
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -10,6 +14,7 @@ from pipeline.config import SimulationParams, WhipSpec
 from pipeline.prbm import build_model, state_from_absolute
 from pipeline.records import InitialState
 from pipeline.simulate import SimulationError, make_simulator, parameter_vector, run, simulate
+from tests.casadi_prbm import CasadiPrbm
 from tests.numpy_prbm import NumpyPrbm
 
 TIGHT = SimulationParams(rtol=1e-11, atol=1e-11)  # for comparisons at 1e-6 m and 1e-6 relative energy
@@ -227,3 +232,190 @@ def test_state_vector_conversion_used_by_simulate(spec):
     q = np.array([0.1, -0.2, 0.3])
     state = state_from_absolute(q, np.zeros(3))
     np.testing.assert_allclose(state[:3], [0.1, -0.3, 0.5])
+
+
+# ---------------------------------------------------------------- integrators and compiled libraries
+
+FD_STEP_DAE = 1e-3  # IDAS' step choices make its solution rougher in p than CVODES': a wider central step
+# keeps finite-difference noise (1e-11 / step) well below the tolerance while truncation (step^2) stays
+# smaller still.
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    """An empty compiled-library cache for this test."""
+    monkeypatch.setenv("WHIP_CACHE_DIR", str(tmp_path))
+    return tmp_path / "casadi"
+
+
+def test_default_method_follows_damping_and_size(spec):
+    assert make_simulator(build_model(spec, 4, damping="off"), np.array([0.1])).method == "adams"
+    assert make_simulator(build_model(spec, 4), np.array([0.1])).method == "bdf-ode"
+    assert make_simulator(build_model(spec, 19), np.array([0.1])).method == "bdf-dae"
+    assert make_simulator(build_model(spec, 19, damping="consistent"), np.array([0.1])).method == "bdf-dae"
+
+
+@pytest.mark.parametrize("method", ["adams", "bdf-dae", "bdf-ode"])
+@pytest.mark.parametrize(
+    ("order", "k_theta", "damping_scale"), [(1, 1e-3, 0.0), (2, 1.0, 1.0), (4, 1e-4, 3.0)]
+)
+def test_every_method_agrees_with_independent_numpy_model(spec, method, order, k_theta, damping_scale):
+    t_s = np.linspace(0, 1, 41)
+    model = build_model(spec, order)
+    simulator = make_simulator(model, t_s, TIGHT, method=method)
+    result = run(simulator, k_theta, damping_scale=damping_scale)
+    ref = NumpyPrbm(order, k_theta, damping_scale=damping_scale, **_spec_kwargs(spec))
+    expected = numpy_stations(ref, ref.simulate(t_s), model.station_s_m)
+    assert np.linalg.norm(result.stations_m - expected, axis=-1).max() < AGREEMENT_M
+
+
+@pytest.mark.parametrize("method", ["adams", "bdf-dae"])
+def test_compiled_and_virtual_machine_agree(spec, cache, method):
+    model = build_model(spec, 4)
+    t_s = np.linspace(0, 0.5, 11)
+    compiled = make_simulator(model, t_s, TIGHT, method=method, compiled=True)
+    interpreted = make_simulator(model, t_s, TIGHT, method=method, compiled=False)
+    assert compiled.compiled and not interpreted.compiled
+    a, b = run(compiled, 1e-2).stations_m, run(interpreted, 1e-2).stations_m
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
+    model = build_model(spec, 19)
+    t_s = np.linspace(0, 1, 21)
+    sparse = run(make_simulator(model, t_s, TIGHT), 1.0).stations_m
+    dense = run(make_simulator(model, t_s, TIGHT, method="bdf-ode"), 1.0).stations_m
+    assert np.linalg.norm(sparse - dense, axis=-1).max() < AGREEMENT_M
+
+
+def test_bdf_dae_energy_never_rises(spec):
+    model = build_model(spec, 19, damping="consistent")
+    result = run(make_simulator(model, np.linspace(0, 1, 201), TIGHT), 1e-2, damping_scale=5.0)
+    ref = NumpyPrbm(19, 1e-2, **_spec_kwargs(spec))
+    total = numpy_total_energy(ref, result.angles_rad, result.rates_rad_s)
+    assert np.diff(total).max() < 1e-9
+    assert total[-1] < total[0] - 1e-4
+
+
+def _station_jacobian(simulator, x0, p):
+    p_sym = ca.MX.sym("p", 2)
+    jacobian = ca.Function("station_jacobian", [p_sym], [ca.jacobian(simulator.trajectory(x0, p_sym), p_sym)])
+    return np.asarray(jacobian(p))
+
+
+def _finite_differences(simulator, x0, p, step):
+    columns = []
+    for column in range(2):
+        dp = np.zeros(2)
+        dp[column] = step
+        plus = np.asarray(simulator.trajectory(x0, p + dp)).ravel(order="F")
+        minus = np.asarray(simulator.trajectory(x0, p - dp)).ravel(order="F")
+        columns.append((plus - minus) / (2 * step))
+    return np.array(columns).T
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_bdf_dae_sensitivities_match_finite_differences_and_the_dense_ode(spec, cache, compiled):
+    model = build_model(spec, 19)
+    t_s = np.linspace(0, 0.5, 11)
+    x0 = np.zeros(2 * model.n_links)
+    p = parameter_vector(1e-2, 1.0)
+    simulator = make_simulator(model, t_s, TIGHT, compiled=compiled)
+    assert simulator.method == "bdf-dae" and simulator.compiled == compiled
+    analytic = _station_jacobian(simulator, x0, p)
+    numeric = _finite_differences(simulator, x0, p, FD_STEP_DAE)
+    for column in range(2):
+        assert np.abs(numeric[:, column]).max() > 1e-3
+        np.testing.assert_allclose(
+            analytic[:, column], numeric[:, column], atol=1e-5 * np.abs(numeric[:, column]).max()
+        )
+    dense = _station_jacobian(make_simulator(model, t_s, TIGHT, method="bdf-ode"), x0, p)
+    np.testing.assert_allclose(analytic, dense, atol=1e-7 * np.abs(dense).max())
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_adams_sensitivities_match_finite_differences(spec, cache, compiled):
+    model = build_model(spec, 4, damping="off")
+    simulator = make_simulator(model, np.linspace(0, 0.5, 11), TIGHT, compiled=compiled)
+    assert simulator.method == "adams" and simulator.compiled == compiled
+    x0 = state_from_absolute(np.full(5, -0.3), np.zeros(5))
+    p = parameter_vector(1e-2, 0.0)
+    analytic = _station_jacobian(simulator, x0, p)[:, 0]
+    numeric = _finite_differences(simulator, x0, p, 1e-5)[:, 0]
+    assert np.abs(numeric).max() > 1e-3
+    np.testing.assert_allclose(analytic, numeric, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_compiled_library_is_cached_and_reused(spec, cache, monkeypatch):
+    model = build_model(spec, 9, damping="off")
+    first = make_simulator(model, np.array([0.1, 0.2]))
+    libraries = sorted(cache.glob("*.so"))
+    assert first.compiled and len(libraries) == 1
+    assert not [path for path in cache.iterdir() if path.suffix != ".so"]  # no scratch left behind
+    stamp = libraries[0].stat().st_mtime_ns
+    # The same equations in another model object hit the cache: no compiler needed.
+    monkeypatch.setenv("CC", str(cache / "no-such-compiler"))
+    second = make_simulator(build_model(spec, 9, damping="off"), np.array([0.5]))
+    assert second.compiled
+    assert sorted(cache.glob("*.so")) == libraries and libraries[0].stat().st_mtime_ns == stamp
+    # Different equations (another whip) get their own library.
+    monkeypatch.delenv("CC")
+    make_simulator(build_model(WhipSpec(length_m=2.0), 9, damping="off"), np.array([0.1]))
+    assert len(list(cache.glob("*.so"))) == 2
+
+
+def test_without_a_compiler_the_virtual_machine_runs(spec, cache, monkeypatch):
+    monkeypatch.setenv("CC", str(cache / "no-such-compiler"))
+    model = build_model(spec, 19)
+    t_s = np.linspace(0, 0.3, 4)
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        simulator = make_simulator(model, t_s)
+    assert not simulator.compiled and not list(cache.glob("*.so"))
+    monkeypatch.delenv("CC")
+    expected = run(make_simulator(model, t_s, compiled=True), 1.0).stations_m
+    np.testing.assert_allclose(run(simulator, 1.0).stations_m, expected, atol=1e-12)
+
+
+def test_a_failing_compiler_falls_back_to_the_virtual_machine(spec, cache, monkeypatch, tmp_path):
+    failing = tmp_path / "failing-cc"
+    failing.write_text("#!/bin/sh\necho 'broken compiler' >&2\nexit 1\n")
+    failing.chmod(0o755)
+    monkeypatch.setenv("CC", str(failing))
+    with pytest.warns(RuntimeWarning, match="broken compiler"):
+        simulator = make_simulator(build_model(spec, 9, damping="off"), np.array([0.1]))
+    assert not simulator.compiled and not list(cache.glob("*.so"))
+    assert not list(cache.glob("build-*"))  # the scratch directory is cleaned up
+
+
+@pytest.mark.slow
+def test_concurrent_processes_share_one_library(spec, cache, tmp_path):
+    script = (
+        "import numpy as np\n"
+        "from pipeline.config import WhipSpec\n"
+        "from pipeline.prbm import build_model\n"
+        "from pipeline.simulate import make_simulator, run\n"
+        "s = make_simulator(build_model(WhipSpec(), 14, damping='off'), np.array([0.2]))\n"
+        "assert s.compiled\n"
+        "print(repr(run(s, 1.0).stations_m[-1, -1].tolist()))\n"
+    )
+    root = str(Path(__file__).resolve().parents[2])
+    environment = {**os.environ, "PYTHONPATH": root, "WHIP_CACHE_DIR": str(cache.parent)}
+    jobs = [
+        subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, env=environment, cwd=root)
+        for _ in range(2)
+    ]
+    outputs = [job.communicate(timeout=300)[0] for job in jobs]
+    assert [job.returncode for job in jobs] == [0, 0]
+    assert outputs[0] == outputs[1]
+    assert len(list(cache.glob("*.so"))) == 1 and not list(cache.glob("build-*"))
+
+
+def test_independent_casadi_baseline_agrees_with_numpy_model(spec):
+    order, k_theta = 4, 1e-2
+    t_s = np.linspace(0, 1, 21)
+    baseline = CasadiPrbm(order, damping="off")
+    states = np.asarray(
+        baseline.integrator(t_s, rtol=1e-11, atol=1e-11)(x0=np.zeros(10), p=[-2.0, 0.0])["xf"]
+    )
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    np.testing.assert_allclose(states.T, ref.simulate(t_s), atol=1e-6)
