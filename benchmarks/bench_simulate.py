@@ -8,13 +8,15 @@ repeats interleaved:
   articulated-body ODE in relative angles built scalar by scalar, CVODES BDF
   with a dense Newton matrix, CasADi's virtual machine);
 * after: ``pipeline.simulate`` (compiled when large enough; the build is
-  timed with the compiled library already cached, and the one-off compile
-  is reported apart);
+  timed with the compiled library already cached, and the first build, which
+  compiles when the library is not cached yet, is reported apart);
 * independent: a second CasADi formulation sharing no code with
   ``pipeline.prbm`` (``tests/casadi_prbm.py``: absolute angles, O(N)
   Newton-Euler recursion, CVODES with its default options).
 
-Each figure is the fastest of ``--repeats`` runs; the spread column is the
+Run times are those of the integrator call alone (the same work for all
+three: states at every output time). Each figure is the fastest of
+``--repeats`` runs; the spread column is the
 largest (slowest - fastest) / fastest among the row's run times, a measure of
 the machine's noise. The agreement column is the largest distance between
 the stations of "after" and "independent". ``--sensitivities`` also times one
@@ -43,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.legacy_simulator import legacy_integrator, legacy_model
 from pipeline.config import SimulationParams, WhipSpec
 from pipeline.prbm import build_model, state_from_absolute
-from pipeline.simulate import make_simulator, parameter_vector, run
+from pipeline.simulate import make_simulator, parameter_vector
 from tests.casadi_prbm import CasadiPrbm
 
 DURATION_S = 1.0
@@ -108,15 +110,19 @@ class Case:
         x0 = state_from_absolute(np.zeros(n), np.zeros(n))
         return {
             "before": lambda: np.asarray(self.legacy(x0=x0, p=p)["xf"]),
-            "after": lambda: run(self.simulator, k_theta, damping_scale=scale).stations_m,
+            "after": lambda: np.asarray(self.simulator.integrator(x0=x0, p=p)["xf"]),
             "independent": lambda: np.asarray(self.independent(x0=np.zeros(2 * n), p=p)["xf"]),
         }
 
-    def agreement_m(self, after_stations: np.ndarray, independent_states: np.ndarray) -> float:
+    def agreement_m(self, after_states: np.ndarray, independent_states: np.ndarray) -> float:
+        """Largest distance between the stations of "after" and "independent", metres."""
         n = self.order + 1
-        station_s = self.simulator.model.station_s_m
-        expected = np.array([self.reference.stations(q, station_s) for q in independent_states[:n].T])
-        return float(np.linalg.norm(after_stations - expected, axis=-1).max())
+        model = self.simulator.model
+        after = np.asarray(model.stations.map(after_states.shape[1])(after_states)).T.reshape(-1, 2)
+        expected = np.vstack(
+            [self.reference.stations(q, model.station_s_m) for q in independent_states[:n].T]
+        )
+        return float(np.linalg.norm(after - expected, axis=-1).max())
 
     def sensitivity_runners(self, k_theta: float) -> dict[str, Callable[[], object]]:
         """One forward-sensitivity integration, d stations / d log10 K_theta, before and after."""

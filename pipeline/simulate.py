@@ -5,10 +5,10 @@ from the damping law and the size of the chain:
 
 ``"adams"`` (undamped models)
     CVODES Adams-Moulton with functional iteration on the explicit ODE
-    (:attr:`pipeline.prbm.PrbmModel.ode`). Without damping the highest chain
-    modes persist and every method must step at their time scale; Adams then
-    costs about two right-hand sides per step, with no Jacobian and no linear
-    solve.
+    (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
+    Without damping the highest chain modes persist and every method must
+    step at their time scale; Adams then costs about two right-hand sides
+    per step, with no Jacobian and no linear solve.
 ``"bdf-dae"`` (damped models of 20 links or more)
     IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
     (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
@@ -158,9 +158,25 @@ def _oracle(name: str, x: ca.SX, z: ca.SX, p: ca.SX, ode: ca.SX, alg: ca.SX) -> 
 
 
 def _ode_oracle(model: PrbmModel) -> ca.Function:
-    """The explicit ODE in the public state, for CVODES."""
+    """The explicit ODE in the public (relative-angle) state, for dense BDF."""
     x, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("p", 2)
     return _oracle("prbm_ode_oracle", x, ca.SX.sym("z", 0, 1), p, model.ode(x, p), ca.SX(0, 1))
+
+
+def _absolute_ode_oracle(model: PrbmModel) -> ca.Function:
+    """The explicit ODE in absolute angles and rates, for Adams.
+
+    Same equations; but where a chain's fastest (zigzag) mode bends
+    neighbouring joints by opposite amounts, its absolute angles and rates
+    swing about half as far, so the error test on them admits steps about a
+    quarter longer (99R undamped: 35k Adams steps instead of 46k).
+    """
+    n_links = model.n_links
+    x, p = ca.SX.sym("x", 2 * n_links), ca.SX.sym("p", 2)
+    relative = ca.mtimes(_differences(n_links), x)
+    acceleration = ca.cumsum(model.ode(relative, p)[n_links:])
+    ode = ca.vertcat(x[n_links:], acceleration)
+    return _oracle("prbm_absolute_ode_oracle", x, ca.SX.sym("z", 0, 1), p, ode, ca.SX(0, 1))
 
 
 def _dae_oracle(model: PrbmModel) -> ca.Function:
@@ -354,18 +370,21 @@ def _integrator(
     """``(x0[2n], p[2]) -> xf[2n, T]`` in the public state, and whether it runs compiled C."""
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     options = _integrator_options(params, method)
+    x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
+    if method == "bdf-ode":
+        solver = ca.integrator("prbm_cvodes", "cvodes", _ode_oracle(model), 0.0, list(times), options)
+        return ca.Function("prbm_integrator", [x0, p], [solver(x0=x0, p=p)["xf"]], ["x0", "p"], ["xf"]), False
     if method == "bdf-dae":
         oracle = _dae_oracle(model)
         external = compiled_oracle(oracle, implicit=True) if compiled else None
         solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
-        x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
         states = solver(x0=x0_abs, z0=_consistent_algebraic(model, x0_abs, p), p=p)["xf"]
-        xf = ca.mtimes(_differences(model.n_links), states)
     else:
-        oracle = _ode_oracle(model)
-        external = compiled_oracle(oracle, implicit=False) if compiled and method == "adams" else None
+        oracle = _absolute_ode_oracle(model)
+        external = compiled_oracle(oracle, implicit=False) if compiled else None
         solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
-        xf = solver(x0=x0, p=p)["xf"]
+        states = solver(x0=x0_abs, p=p)["xf"]
+    xf = ca.mtimes(_differences(model.n_links), states)
     return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), external is not None
 
 
