@@ -84,7 +84,7 @@ COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
 
 COMPILER_FLAGS = ("-O1", "-fPIC")
-"""Flags for the generated C: -O2 and above compile 3x slower and run no faster on this code."""
+"""Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
 _CODEGEN_FORMAT = "prbm-codegen-1"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
@@ -305,7 +305,7 @@ def compiled_oracle(oracle: ca.Function, *, implicit: bool) -> ca.Function | Non
             _build_library(oracle, implicit, library, compiler)
         return ca.external(oracle.name(), str(library))
     except (OSError, RuntimeError) as error:
-        _warn_virtual_machine(str(error).splitlines()[0])
+        _warn_virtual_machine(_error_summary(error))
         return None
 
 
@@ -314,7 +314,7 @@ def _warn_virtual_machine(reason: str) -> None:
         f"{reason}; the PRBM's equations run in CasADi's virtual machine instead of compiled C "
         "(several times slower). Install a C compiler or set CC to use one.",
         RuntimeWarning,
-        stacklevel=5,
+        stacklevel=6,  # the caller of make_simulator
     )
 
 
@@ -364,28 +364,48 @@ def _consistent_algebraic(model: PrbmModel, x_abs: ca.MX, p: ca.MX) -> ca.MX:
     return ca.solve(matrix, -offset, "csparse")
 
 
+def _dense_ode_states(model: PrbmModel, times: np.ndarray, options: dict, x0: ca.MX, p: ca.MX) -> ca.MX:
+    """States (2n, T) in the public state from CVODES BDF on the relative-angle ODE."""
+    solver = ca.integrator("prbm_cvodes", "cvodes", _ode_oracle(model), 0.0, list(times), options)
+    return solver(x0=x0, p=p)["xf"]
+
+
+def _dae_states(
+    model: PrbmModel, times: np.ndarray, options: dict, x0_abs: ca.MX, p: ca.MX, compiled: bool
+) -> tuple[ca.MX, bool]:
+    """Absolute states (2n, T) from IDAS on the Newton-Euler DAE, and whether it runs compiled C."""
+    oracle = _dae_oracle(model)
+    external = compiled_oracle(oracle, implicit=True) if compiled else None
+    solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
+    z0 = _consistent_algebraic(model, x0_abs, p)
+    return solver(x0=x0_abs, z0=z0, p=p)["xf"], external is not None
+
+
+def _adams_states(
+    model: PrbmModel, times: np.ndarray, options: dict, x0_abs: ca.MX, p: ca.MX, compiled: bool
+) -> tuple[ca.MX, bool]:
+    """Absolute states (2n, T) from CVODES Adams on the absolute-angle ODE, and whether it runs compiled C."""
+    oracle = _absolute_ode_oracle(model)
+    external = compiled_oracle(oracle, implicit=False) if compiled else None
+    solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
+    return solver(x0=x0_abs, p=p)["xf"], external is not None
+
+
 def _integrator(
     model: PrbmModel, times: np.ndarray, params: SimulationParams, method: Method, compiled: bool
 ) -> tuple[ca.Function, bool]:
     """``(x0[2n], p[2]) -> xf[2n, T]`` in the public state, and whether it runs compiled C."""
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     options = _integrator_options(params, method)
-    x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
     if method == "bdf-ode":
-        solver = ca.integrator("prbm_cvodes", "cvodes", _ode_oracle(model), 0.0, list(times), options)
-        return ca.Function("prbm_integrator", [x0, p], [solver(x0=x0, p=p)["xf"]], ["x0", "p"], ["xf"]), False
-    if method == "bdf-dae":
-        oracle = _dae_oracle(model)
-        external = compiled_oracle(oracle, implicit=True) if compiled else None
-        solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
-        states = solver(x0=x0_abs, z0=_consistent_algebraic(model, x0_abs, p), p=p)["xf"]
+        xf, is_compiled = _dense_ode_states(model, times, options, x0, p), False
     else:
-        oracle = _absolute_ode_oracle(model)
-        external = compiled_oracle(oracle, implicit=False) if compiled else None
-        solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
-        states = solver(x0=x0_abs, p=p)["xf"]
-    xf = ca.mtimes(_differences(model.n_links), states)
-    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), external is not None
+        # The DAE and the Adams ODE integrate absolute angles and rates.
+        x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
+        states_of = _dae_states if method == "bdf-dae" else _adams_states
+        states, is_compiled = states_of(model, times, options, x0_abs, p, compiled)
+        xf = ca.mtimes(_differences(model.n_links), states)
+    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
 
 
 def make_simulator(
@@ -483,7 +503,7 @@ def run(
         states = np.asarray(simulator.integrator(x0=x0, p=p)["xf"]).T
     except RuntimeError as error:
         raise SimulationError(
-            f"{solver} failed for order {model.order}, K_theta={k_theta:g}: {_first_line(error)}; "
+            f"{solver} failed for order {model.order}, K_theta={k_theta:g}: {_error_summary(error)}; "
             "try looser tolerances or a larger simulation.max_num_steps"
         ) from error
     if not np.all(np.isfinite(states)):
@@ -505,8 +525,8 @@ def run(
     )
 
 
-def _first_line(error: Exception) -> str:
-    """The most specific line of a CasADi error (its last non-empty line names the solver's complaint)."""
+def _error_summary(error: Exception) -> str:
+    """The most specific line of an error: CasADi's last line names the solver's complaint."""
     lines = [line.strip() for line in str(error).splitlines() if line.strip()]
     return lines[-1] if lines else type(error).__name__
 
