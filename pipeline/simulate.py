@@ -86,6 +86,7 @@ COMPILE_MIN_LINKS = 10
 COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
+_CONSISTENCY_TRIAL_S = 1e-9  # "first_time" of IDAS (see _integrator_options)
 _CODEGEN_FORMAT = "prbm-codegen-1"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
 _DYN_OUT = ["ode", "alg", "quad", "zero"]
@@ -337,7 +338,15 @@ def _integrator_options(params: SimulationParams, method: Method) -> dict:
             "second_order_correction": False,
         }
     if method == "bdf-dae":
-        return options | {"linear_solver": "csparse", "suppress_algebraic": True, "calc_ic": True}
+        # IDAS makes the initial values consistent by Newton iterations with its step matrix at a
+        # trial step of 1/1000 of "first_time" (default: the whole interval); the spring terms of
+        # that matrix grow like K_theta N^2 and stall the iteration unless the trial step is tiny.
+        return options | {
+            "linear_solver": "csparse",
+            "suppress_algebraic": True,
+            "calc_ic": True,
+            "first_time": _CONSISTENCY_TRIAL_S,
+        }
     return options
 
 

@@ -288,6 +288,16 @@ def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
     assert np.linalg.norm(sparse - dense, axis=-1).max() < AGREEMENT_M
 
 
+@pytest.mark.parametrize("k_theta", [10.0, 100.0])
+def test_bdf_dae_starts_stiff_long_chains(spec, k_theta):
+    # The fit's grid and bounds reach K_theta = 100, where the springs dominate IDAS's first matrix.
+    model = build_model(spec, 99)
+    t_s = np.array([0.005, 0.01])
+    sparse = run(make_simulator(model, t_s), k_theta).stations_m
+    dense = run(make_simulator(model, t_s, method="bdf-ode"), k_theta).stations_m
+    assert np.linalg.norm(sparse - dense, axis=-1).max() < 1e-5
+
+
 def test_bdf_dae_energy_never_rises(spec):
     model = build_model(spec, 19, damping="consistent")
     result = run(make_simulator(model, np.linspace(0, 1, 201), TIGHT), 1e-2, damping_scale=5.0)
