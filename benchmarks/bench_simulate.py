@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
@@ -140,6 +141,80 @@ class Case:
         return {name: (lambda f=f: f(value)) for name, f in functions.items()}
 
 
+@dataclass
+class Row:
+    """One order, damping law and K_theta: fastest times (s) and what else the table shows."""
+
+    order: int
+    damping: str
+    k_theta: float
+    case: Case
+    run_s: dict[str, float]
+    spread: float
+    agreement_m: float
+
+
+def measure(case: Case, k_theta: float, repeats: int) -> Row:
+    """Interleave the three implementations' runs; keep each one's fastest."""
+    runners = case.runners(k_theta)
+    times: dict[str, list[float]] = {name: [] for name in runners}
+    last: dict[str, np.ndarray] = {}
+    for _ in range(repeats):
+        for name, runner in runners.items():
+            elapsed, last[name] = timed(runner)
+            times[name].append(elapsed)
+        if min(min(values) for values in times.values()) > SLOW_RUN_S:
+            break
+    spread = max((max(values) - min(values)) / min(values) for values in times.values())
+    agreement = case.agreement_m(last["after"], last["independent"])
+    best = {name: min(values) for name, values in times.items()}
+    return Row(case.order, case.damping, k_theta, case, best, spread, agreement)
+
+
+HEADER = (
+    f"{'N':>3} {'damping':>7} {'K_th':>5} | {'build before':>12} {'after':>6} {'indep':>6} | "
+    f"{'run before':>10} {'after':>7} {'indep':>7} | {'vs before':>9} {'vs indep':>8} | "
+    f"{'spread':>6} {'agree m':>8} {'method':>10} {'1st build':>9}"
+)
+
+
+def print_row(row: Row) -> None:
+    case, run_s = row.case, row.run_s
+    method = case.simulator.method + ("/C" if case.simulator.compiled else "/VM")
+    print(
+        f"{row.order:>3} {row.damping:>7} {row.k_theta:>5g} | {case.build_before_s:>12.3f} "
+        f"{case.build_after_s:>6.3f} {case.build_independent_s:>6.3f} | {run_s['before']:>10.4f} "
+        f"{run_s['after']:>7.4f} {run_s['independent']:>7.4f} | "
+        f"{run_s['before'] / run_s['after']:>8.1f}x {run_s['independent'] / run_s['after']:>7.1f}x | "
+        f"{row.spread:>5.0%} {row.agreement_m:>8.1e} {method:>10} {case.compile_s:>9.2f}",
+        flush=True,
+    )
+
+
+def print_targets(rows: list[Row]) -> None:
+    """The measures the simulator's performance targets name, from the rows above."""
+    by_key = {(row.order, row.damping, row.k_theta): row for row in rows}
+    print("\ntargets (K_theta = 1), before -> after:")
+    for damping, target in (("eq12", 0.08), ("off", 0.4)):
+        row = by_key.get((99, damping, 1.0))
+        if row:
+            print(
+                f"  simulate 1 s, 99R, {damping:>4}: {row.run_s['before']:.3f} -> {row.run_s['after']:.3f} s "
+                f"(target <= {target} s)"
+            )
+    for damping in ("eq12", "off"):
+        row = by_key.get((99, damping, 1.0))
+        if row:
+            case = row.case
+            print(
+                f"  build 99R {damping:>4}: {case.build_before_s:.3f} -> {case.build_after_s:.3f} s with the "
+                f"library cached ({case.compile_s:.2f} s the first time) (target <= 0.3 s)"
+            )
+    ratios = [row.run_s["independent"] / row.run_s["after"] for row in rows if row.order >= 19]
+    if ratios:
+        print(f"  vs independent at N >= 19: {min(ratios):.1f}x to {max(ratios):.1f}x faster (target >= 3x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--orders", default="1,4,9,19,49,99")
@@ -157,49 +232,25 @@ def main() -> None:
     t_s = np.arange(int(DURATION_S * FPS) + 1) / FPS
     print(f"rtol = {params.rtol:g}, atol = {params.atol:g}; {DURATION_S:g} s simulated, {FPS} outputs/s")
     print(f"fastest of {args.repeats} interleaved runs; times in seconds; x = how many times faster")
-    header = (
-        f"{'N':>3} {'damping':>7} {'K_th':>5} | {'build before':>12} {'after':>6} {'indep':>6} | "
-        f"{'run before':>10} {'after':>7} {'indep':>7} | {'vs before':>9} {'vs indep':>8} | "
-        f"{'spread':>6} {'agree m':>8} {'method':>10} {'compile':>7}"
-    )
-    print(header)
-    print("-" * len(header))
-    spreads, sensitivity_rows = [], []
+    print(HEADER)
+    print("-" * len(HEADER))
+    rows, sensitivity_rows = [], []
     for order in (int(n) for n in args.orders.split(",")):
         for damping in args.dampings.split(","):
             case = Case(spec, order, damping, t_s, params)
             for k_theta in (float(k) for k in args.k_thetas.split(",")):
-                runners = case.runners(k_theta)
-                results = {name: [np.inf, 0.0, None] for name in runners}
-                for _ in range(args.repeats):
-                    for name, runner in runners.items():
-                        best, spread, value = fastest(runner, 1)
-                        if best < results[name][0]:
-                            results[name][0] = best
-                        results[name][1] = max(results[name][1], best)
-                        results[name][2] = value
-                    if min(r[0] for r in results.values()) > SLOW_RUN_S:
-                        break
-                spread = max((r[1] - r[0]) / r[0] for r in results.values())
-                spreads.append(spread)
-                before, after, indep = (results[name][0] for name in ("before", "after", "independent"))
-                agree = case.agreement_m(results["after"][2], results["independent"][2])
-                method = case.simulator.method + ("/C" if case.simulator.compiled else "/VM")
-                print(
-                    f"{order:>3} {damping:>7} {k_theta:>5g} | {case.build_before_s:>12.3f} "
-                    f"{case.build_after_s:>6.3f} {case.build_independent_s:>6.3f} | {before:>10.4f} "
-                    f"{after:>7.4f} {indep:>7.4f} | {before / after:>8.1f}x {indep / after:>7.1f}x | "
-                    f"{spread:>5.0%} {agree:>8.1e} {method:>10} {case.compile_s:>7.2f}",
-                    flush=True,
-                )
+                rows.append(measure(case, k_theta, args.repeats))
+                print_row(rows[-1])
                 if args.sensitivities:
                     sens = {
                         name: fastest(f, max(2, args.repeats // 2))[0]
                         for name, f in case.sensitivity_runners(k_theta).items()
                     }
                     sensitivity_rows.append((order, damping, k_theta, sens["before"], sens["after"]))
+    spreads = [row.spread for row in rows]
     print(f"\nspread of repeats: median {statistics.median(spreads):.0%}, worst {max(spreads):.0%}")
-    print("compile: first build of the model in this process (includes compiling when not cached)")
+    print("1st build: the first build of the model in this process (compiles when not cached)")
+    print_targets(rows)
     if sensitivity_rows:
         print("\nforward sensitivities, d stations / d log10 K_theta (one integration)")
         print(f"{'N':>3} {'damping':>7} {'K_th':>5} | {'before s':>9} {'after s':>8} {'x':>6}")

@@ -23,9 +23,10 @@ from the damping law and the size of the chain:
 
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
-positions stay within about 1e-5 m of a converged solution over 1 s at
-N = 99, K_theta = 1 (far below what a camera resolves); the tests that
-compare with an independent scipy implementation tighten both to 1e-11.
+positions stay within about 1e-5 m of a converged solution over 1 s (N = 19
+to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 1e-6 m with
+Adams; far below what a camera resolves); the tests that compare with an
+independent scipy implementation tighten both to 1e-11.
 
 Compiled right-hand sides
 -------------------------
