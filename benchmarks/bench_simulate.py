@@ -51,19 +51,15 @@ from tests.casadi_prbm import CasadiPrbm
 
 DURATION_S = 1.0
 FPS = 100
-SLOW_RUN_S = 3.0  # runs slower than this are repeated only twice
+SLOW_RUN_S = 3.0  # an implementation slower than this is run only twice
 
 
-def fastest(function: Callable[[], object], repeats: int) -> tuple[float, float, object]:
-    """(fastest wall time, relative spread, last result) of ``repeats`` calls."""
-    times, result = [], None
-    for _ in range(repeats):
-        started = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - started)
-        if times[0] > SLOW_RUN_S and len(times) >= 2:
-            break
-    return min(times), (max(times) - min(times)) / min(times), result
+def fastest(function: Callable[[], object], repeats: int) -> float:
+    """Fastest wall time of ``repeats`` calls (two when a call takes longer than SLOW_RUN_S)."""
+    times: list[float] = []
+    while len(times) < repeats and not (len(times) >= 2 and min(times) > SLOW_RUN_S):
+        times.append(timed(function)[0])
+    return min(times)
 
 
 def timed(function: Callable[[], object]) -> tuple[float, object]:
@@ -161,10 +157,10 @@ def measure(case: Case, k_theta: float, repeats: int) -> Row:
     last: dict[str, np.ndarray] = {}
     for _ in range(repeats):
         for name, runner in runners.items():
+            if len(times[name]) >= 2 and min(times[name]) > SLOW_RUN_S:
+                continue  # slow runs vary less than they cost
             elapsed, last[name] = timed(runner)
             times[name].append(elapsed)
-        if min(min(values) for values in times.values()) > SLOW_RUN_S:
-            break
     spread = max((max(values) - min(values)) / min(values) for values in times.values())
     agreement = case.agreement_m(last["after"], last["independent"])
     best = {name: min(values) for name, values in times.items()}
@@ -243,7 +239,7 @@ def main() -> None:
                 print_row(rows[-1])
                 if args.sensitivities:
                     sens = {
-                        name: fastest(f, max(2, args.repeats // 2))[0]
+                        name: fastest(f, max(2, args.repeats // 2))
                         for name, f in case.sensitivity_runners(k_theta).items()
                     }
                     sensitivity_rows.append((order, damping, k_theta, sens["before"], sens["after"]))
