@@ -88,7 +88,7 @@ COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
 _CONSISTENCY_TRIAL_S = 1e-9  # "first_time" of IDAS (see _integrator_options)
-_CODEGEN_FORMAT = "prbm-codegen-1"  # part of the cache key: bump when the generated functions change
+_CODEGEN_FORMAT = "prbm-codegen-2"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
 _DYN_OUT = ["ode", "alg", "quad", "zero"]
 _JACOBIAN_OUT = ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"]  # what IDAS asks its oracle for
@@ -243,7 +243,30 @@ def _generate_sources(oracle: ca.Function, implicit: bool, directory: Path) -> l
         for function in functions:
             generator.add(function)
         sources.append(Path(generator.generate(str(directory) + os.sep)))
-    return sources
+    sparsity = directory / "jacobian_sparsity.c"
+    sparsity.write_text(_jacobian_sparsity_source(oracle))
+    return [*sources, sparsity]
+
+
+def _jacobian_sparsity_source(oracle: ca.Function) -> str:
+    """C for ``jac_<oracle>_sparsity_out``: the Jacobian's block patterns, for CasADi's loader.
+
+    Without it CasADi takes a compiled oracle's Jacobian to be dense and spends
+    a tenth of a second (99R) analysing that when it builds an integrator.
+    """
+    blocks = []
+    for out in range(oracle.n_out()):
+        for inp in range(oracle.n_in()):
+            blocks.append(", ".join(str(v) for v in oracle.jac_sparsity(out, inp).compress()))
+    arrays = "".join(f"static const casadi_int sp{k}[] = {{{b}}};\n" for k, b in enumerate(blocks))
+    cases = "".join(f"    case {k}: return sp{k};\n" for k in range(len(blocks)))
+    return (
+        "typedef long long int casadi_int;\n"
+        "#if defined(_WIN32) || defined(__CYGWIN__)\n#define EXPORT __declspec(dllexport)\n"
+        '#else\n#define EXPORT __attribute__((visibility("default")))\n#endif\n'
+        f"{arrays}EXPORT const casadi_int* jac_{oracle.name()}_sparsity_out(casadi_int i) {{\n"
+        f"  switch (i) {{\n{cases}    default: return 0;\n  }}\n}}\n"
+    )
 
 
 def _compile(sources: list[Path], library: Path, compiler: list[str]) -> None:
