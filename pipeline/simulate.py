@@ -8,7 +8,12 @@ from the damping law and the size of the chain:
     (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
     Without damping the highest chain modes persist and every method must
     step at their time scale; Adams then costs about two right-hand sides
-    per step, with no Jacobian and no linear solve.
+    per step, with no Jacobian and no linear solve. (A fixed-step velocity
+    Verlet at its stability limit needs six times fewer right-hand sides at
+    99R, K_theta = 1, for a station error of 3e-6 m; but with its step capped
+    at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
+    and its step would have to follow K_theta, which the fit varies inside
+    one integrator Function.)
 ``"bdf-dae"`` (damped models of 20 links or more)
     IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
     (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
