@@ -142,10 +142,11 @@ class SimulationParams:
     damping : str
         A key of :data:`DAMPING_LAWS` (``eq12``, ``consistent``, ``off``).
     rtol, atol : float
-        Relative and absolute tolerances of CVODES (BDF). The state is link
-        angles (rad) and rates (rad/s); ``atol`` applies to both.
+        Relative and absolute tolerances of the integrator (SUNDIALS IDAS or
+        CVODES, chosen by :func:`pipeline.simulate.default_method`). The state
+        is link angles (rad) and rates (rad/s); ``atol`` applies to both.
     max_num_steps : int
-        CVODES step budget between two output times.
+        The integrator's step budget between two output times.
     """
 
     SECTION: ClassVar[str] = "simulation"
