@@ -399,6 +399,9 @@ def refine(
             "error_on_fail": False,
             # f is a callback without derivatives: no nlp_grad (it only serves multipliers we do not use).
             "no_nlp_grad": True,
+            # A NaN answer is deliberate (a step the integrator could not take, or the solver being
+            # stopped after Ctrl-C): IPOPT backtracks or stops; CasADi need not print each one.
+            "show_eval_warnings": False,
         },
     )
     try:
