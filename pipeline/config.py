@@ -205,6 +205,9 @@ def _require(condition: bool, key: str, message: str) -> None:
 
 # ---------------------------------------------------------------- the whip and the model
 
+TIP_SHAPES = ("flat", "rounded")
+"""How a whip's end may be shaped (``[whip] tip_shape``)."""
+
 
 @dataclass(frozen=True)
 class WhipSpec:
@@ -222,6 +225,10 @@ class WhipSpec:
         Elastic modulus E, pascals (Tab. 1: 0.0229 GPa).
     gravity_m_s2 : float
         Gravitational acceleration g, m/s^2.
+    tip_shape : {"flat", "rounded"}
+        How the whip ends at s = L: cut flat (the visible end is at s = L), or
+        with a hemispherical cap of radius r beyond it (the visible end is r
+        further out, at s = L + r along the end tangent).
     """
 
     SECTION: ClassVar[str] = "whip"
@@ -231,6 +238,7 @@ class WhipSpec:
     mass_kg: float = option(0.15, low=0.0, low_open=True)
     youngs_modulus_pa: float = option(0.0229e9, low=0.0, low_open=True)
     gravity_m_s2: float = option(9.81, low=0.0, low_open=True)
+    tip_shape: str = option("flat", choices=TIP_SHAPES)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
@@ -239,6 +247,11 @@ class WhipSpec:
             "whip.radius_m",
             f"expected a radius below half the length ({self.length_m:g} m), got {self.radius_m!r}",
         )
+
+    @property
+    def tip_cap_m(self) -> float:
+        """How far the visible end lies beyond s = L along the end tangent, metres (r if rounded, else 0)."""
+        return self.radius_m if self.tip_shape == "rounded" else 0.0
 
     @property
     def second_moment_m4(self) -> float:
@@ -308,6 +321,29 @@ class CalibrationParams:
     subpix_window_fraction: float = option(0.15, low=0.0, high=0.5, low_open=True)
     subpix_window_px: int = option(0, low=0, high=50)
     rms_warning_px: float = option(1.0, low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+
+
+# ---------------------------------------------------------------- the footage
+
+
+@dataclass(frozen=True)
+class VideoParams:
+    """What the user knows about how the video was shot (nothing here is needed to track it).
+
+    Attributes
+    ----------
+    exposure_s : float
+        Shutter time of each frame, seconds; 0 when unknown. With it, tracking
+        reports how far the tip moves during one exposure (the motion blur)
+        beside the smear it measures; phone slow motion is often 1/fps.
+    """
+
+    SECTION: ClassVar[str] = "video"
+
+    exposure_s: float = option(0.0, low=0.0, high=1.0)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
@@ -531,6 +567,7 @@ class Config:
     whip: WhipSpec = field(default_factory=WhipSpec)
     simulation: SimulationParams = field(default_factory=SimulationParams)
     calibrate: CalibrationParams = field(default_factory=CalibrationParams)
+    video: VideoParams = field(default_factory=VideoParams)
     track: TrackParams = field(default_factory=TrackParams)
     fit: FitParams = field(default_factory=FitParams)
     execution: ExecutionParams = field(default_factory=ExecutionParams)

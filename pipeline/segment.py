@@ -3,15 +3,18 @@
 A thin rod covers under 1 % of the pixels, so global thresholds (Otsu) fail;
 instead each frame is compared with a temporal median background, after
 dividing out the frame's overall brightness (lighting flickers). Thresholds
-scale with the frame's own noise level. Regions much wider than the whip
-(a hand, a pole passing in front, the tip support) are cut away, and the
-connected component that reaches the pivot is the whip.
+scale with the noise: where a :class:`NoiseMap` is given, with each pixel's
+own (a textured wall, compressed, is noisier than a smooth one, and its
+compression noise would otherwise pass for foreground), else with the
+frame's. Regions much wider than the whip (a hand, a pole passing in front,
+the tip support) are cut away, and the connected component that reaches the
+pivot is the whip.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -27,7 +30,7 @@ class SegmentError(PipelineError):
 
 
 def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
-    """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8), (H, W, 3) uint8.
+    """Per-pixel temporal median of ``frames`` (each (H, W, 3) uint8, or all (H, W)), same shape, uint8.
 
     The median is the middle value (the upper of the two middle ones for an
     even count), found bit by bit from the top: for each bit, count the frames
@@ -37,6 +40,7 @@ def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
     """
     if len(frames) == 0:
         raise SegmentError("no frames to build a background from")
+    # Any shape: (H, W, 3) frames, or (H, W) contrast images for the noise map.
     shapes = {frame.shape for frame in frames}
     if len(shapes) != 1:
         raise SegmentError(f"frames of different sizes: {sorted(shapes)}")
@@ -54,21 +58,84 @@ def background_model(frames: Sequence[np.ndarray]) -> np.ndarray:
     return median
 
 
+@dataclass(frozen=True, eq=False)
+class NoiseMap:
+    """How much each pixel's contrast to the background varies when the whip is not there.
+
+    Attributes
+    ----------
+    level : (H, W) float32
+        Per-pixel temporal median of the contrast (:func:`contrast_image`) over
+        frames sampled through the video, smoothed over a few pixels, grey levels.
+    median : float
+        Its median over the image: the noise level of a typical pixel.
+    """
+
+    level: np.ndarray
+    median: float
+
+
+# The noise map is smoothed over this many pixels: the compression noise of a textured wall varies over
+# the size of a macroblock (16 px), and one noisy sample must not make a pixel look quiet or noisy.
+NOISE_SMOOTHING_PX = 9
+
+
+def noise_map(frames: Sequence[np.ndarray], background: np.ndarray) -> NoiseMap:
+    """The per-pixel noise level of the video from frames sampled through it (as for the background).
+
+    The whip covers any one pixel in few of the samples, so the temporal
+    median of the contrast is that pixel's noise: sensor noise, and the
+    compression noise that a textured wall adds.
+    """
+    contrasts = [contrast_image(frame, background) for frame in frames]
+    level = background_model(contrasts).astype(np.float32)
+    level = cv2.blur(level, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX))
+    return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5))
+
+
 def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
     """Largest per-channel difference to the gain-matched background, (H, W) uint8.
 
     The frame's gain relative to the background (median ratio over a sparse
     grid) is divided out first, so a global brightness flicker is not motion.
     """
+    return _contrast(frame, cv2.convertScaleAbs(background, alpha=_gain(frame, background)))
+
+
+def _gain(frame: np.ndarray, background: np.ndarray) -> float:
+    """The frame's brightness relative to the background: median ratio over a sparse grid."""
     sample_frame = frame[::8, ::8].astype(np.float32)
     sample_back = background[::8, ::8].astype(np.float32)
     bright = sample_back > 20
-    gain = quantile(sample_frame[bright] / sample_back[bright], 0.5) if bright.any() else 1.0
-    difference = cv2.absdiff(frame, cv2.convertScaleAbs(background, alpha=gain))
+    return quantile(sample_frame[bright] / sample_back[bright], 0.5) if bright.any() else 1.0
+
+
+def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
+    difference = cv2.absdiff(frame, matched)
     if difference.ndim == 2:
         return difference
     blue, green, red = cv2.split(difference)
     return cv2.max(cv2.max(blue, green), red)
+
+
+def _not_whip(
+    frame: np.ndarray, matched: np.ndarray, whip_bgr: np.ndarray, low: np.ndarray | float
+) -> np.ndarray:
+    """Pixels (H, W) bool that are neither the wall nor the whip over it, by their colour.
+
+    A pixel the whip covers for a share a of the exposure (its edge, or its
+    smear in motion blur) is the wall's colour B mixed with the whip's C:
+    B + a (C - B). What lies off that segment by more than ``low`` (the
+    foreground threshold, in the same grey levels), or along it beyond half
+    the whip (a solid thing of the whip's colour), is something else in front.
+    """
+    wall = matched.astype(np.float32)
+    towards = np.asarray(whip_bgr, np.float32) - wall
+    difference = frame.astype(np.float32) - wall
+    norm2 = np.maximum(np.einsum("...c,...c->...", towards, towards), 1.0)
+    share = np.einsum("...c,...c->...", difference, towards) / norm2
+    off = difference - np.clip(share, 0.0, 1.0)[..., None] * towards
+    return (share > 0.5) | (np.abs(off).max(axis=-1) > low)
 
 
 def segment_frame(
@@ -79,6 +146,9 @@ def segment_frame(
     params: SegmentParams,
     *,
     roi: tuple[int, int, int, int] | None = None,
+    noise: NoiseMap | None = None,
+    seed_radius_px: float | None = None,
+    whip_bgr: np.ndarray | None = None,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -95,6 +165,17 @@ def segment_frame(
     roi : (x0, y0, x1, y1), optional
         Search only this window (e.g. around the whip of the previous frame);
         if the whip reaches the window's edge, the whole frame is searched.
+    noise : NoiseMap, optional
+        Per-pixel noise levels; without them the thresholds follow the
+        searched window's median contrast.
+    seed_radius_px : float, optional
+        How close to the pivot the whip's component must come (default
+        ``params.pivot_radius_px``): farther where a hub hides its base.
+    whip_bgr : (3,) float, optional
+        The whip's colour. With it, only what is not the whip by its colour
+        (see :func:`_not_whip`) can be cut away as wide: a whip smeared by
+        motion over several widths is a faint mix of its colour and the
+        wall's, and no occluder. Without it, anything wide is cut.
 
     Returns
     -------
@@ -103,6 +184,8 @@ def segment_frame(
     if frame.shape != background.shape:
         raise SegmentError(f"frame is {frame.shape}, background {background.shape}; sizes must match")
     height, width = frame.shape[:2]
+    if seed_radius_px is not None:
+        params = replace(params, pivot_radius_px=max(params.pivot_radius_px, float(seed_radius_px)))
     if roi is not None:
         x0, y0, x1, y1 = roi
         found = _segment(
@@ -111,13 +194,22 @@ def segment_frame(
             np.subtract(pivot_px, (x0, y0)),
             whip_width_px,
             params,
+            _noise_window(noise, roi),
+            whip_bgr,
         )
         if found is not None:
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
             inner = [x0 > 0, y0 > 0, x1 < width, y1 < height]
             if not any(touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)):
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
-    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params)
+    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr)
+
+
+def _noise_window(noise: NoiseMap | None, roi: tuple[int, int, int, int]) -> NoiseMap | None:
+    if noise is None:
+        return None
+    x0, y0, x1, y1 = roi
+    return NoiseMap(level=noise.level[y0:y1, x0:x1], median=noise.median)
 
 
 def _touched_edges(found: Segmentation, size: tuple[int, int]) -> list[bool]:
@@ -139,29 +231,37 @@ def _segment(
     pivot_px: np.ndarray,
     whip_width_px: float,
     params: SegmentParams,
+    noise: NoiseMap | None = None,
+    whip_bgr: np.ndarray | None = None,
 ) -> Segmentation | None:
-    contrast = contrast_image(frame, background)
-    noise = quantile(contrast[::4, ::4], 0.5)
-    low = max(params.min_contrast, params.low_factor * noise)
-    high = max(2.0 * params.min_contrast, params.high_factor * noise)
-    _, foreground = cv2.threshold(contrast, low, 1, cv2.THRESH_BINARY)
-    wide = _wide_regions(foreground, pivot_px, whip_width_px, params)
+    matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
+    contrast = _contrast(frame, matched)
+    low_image, low, high = _thresholds(contrast, noise, params)
+    foreground = (contrast > low_image).astype(np.uint8)
+
+    def solid() -> np.ndarray:
+        if whip_bgr is None or frame.ndim != 3:
+            return foreground
+        return foreground & _not_whip(frame, matched, whip_bgr, low_image).astype(np.uint8)
+
+    wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
     candidates = cv2.subtract(foreground, wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
     mask, (x0, y0, x1, y1) = chosen
     crop = contrast[y0:y1, x0:x1].astype(np.float32)
-    core = quantile(crop[mask], 0.9)
-    if params.relative_low * core > low:
-        low = params.relative_low * core
-        strong = (mask & (crop > low)).astype(np.uint8)
+    low_crop = low_image[y0:y1, x0:x1] if isinstance(low_image, np.ndarray) else low_image
+    strong = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low)
+    if strong is not None:
         refined = _pivot_component(
             strong, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, crop_to_box=False
         )
         if refined is None:
             return None
         mask = refined[0]
+    if whip_bgr is not None and frame.ndim == 3:
+        crop = _coverage_contrast(frame[y0:y1, x0:x1], matched[y0:y1, x0:x1], whip_bgr, low_crop, mask)
     wide_crop = wide[y0:y1, x0:x1].astype(bool)
     near = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     crop[wide_crop] = 0.0
@@ -176,6 +276,76 @@ def _segment(
     )
 
 
+def _coverage_contrast(
+    frame: np.ndarray, matched: np.ndarray, whip_bgr: np.ndarray, low: np.ndarray | float, mask: np.ndarray
+) -> np.ndarray:
+    """How much of each pixel the whip covers, scaled to its typical contrast, (h, w) float32 grey levels.
+
+    A pixel the whip covers for a share a (of its area, or of the exposure)
+    is B + a (C - B) for the wall's colour B and the whip's C, so
+    a = (F - B).(C - B) / |C - B|^2. Its profile across the whip centres on
+    the whip whatever the wall does under it (the colour difference itself
+    weighs the whip's two edges by the wall behind each, which a textured
+    wall makes unequal), and a smear's is the time the whip spent there.
+    Where the whip's colour is within the foreground threshold ``low`` of
+    the wall's, the share is divided by that threshold instead, so noise is
+    not magnified. Scaled by the median colour difference under the mask,
+    the result reads like the contrast it replaces.
+    """
+    wall = matched.astype(np.float32)
+    towards = np.asarray(whip_bgr, np.float32) - wall
+    norm2 = np.einsum("...c,...c->...", towards, towards)
+    share = np.einsum("...c,...c->...", frame.astype(np.float32) - wall, towards)
+    share /= np.maximum(norm2, np.square(np.asarray(low, np.float32)))
+    full = np.abs(towards).max(axis=-1)
+    scale = np.float32(np.median(full[mask])) if mask.any() else np.float32(1.0)
+    return np.clip(share, 0.0, 1.5) * scale
+
+
+def _thresholds(
+    contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
+) -> tuple[np.ndarray | float, float, float]:
+    """The low threshold (per pixel with a noise map, else one value), its typical value, and the high one.
+
+    With a map, a frame noisier than the samples the map came from (a
+    keyframe coded otherwise, a darker spell) scales it up, never down.
+    """
+    observed = quantile(contrast[::4, ::4], 0.5)
+    if noise is None:
+        low = max(params.min_contrast, params.low_factor * observed)
+        return low, low, max(2.0 * params.min_contrast, params.high_factor * observed)
+    expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
+    scale = max(1.0, observed / expected)
+    low_image = np.maximum(noise.level * np.float32(params.low_factor * scale), np.float32(params.min_contrast))
+    low = max(params.min_contrast, params.low_factor * scale * noise.median)
+    return low_image, low, max(2.0 * params.min_contrast, params.high_factor * scale * noise.median)
+
+
+def _without_halo(
+    mask: np.ndarray,
+    crop: np.ndarray,
+    low: np.ndarray | float,
+    whip_width_px: float,
+    relative_low: float,
+) -> np.ndarray | None:
+    """The mask without its faint edge: pixels on its boundary below ``relative_low`` of the whip's
+    contrast nearby (uint8), or None if that drops nothing.
+
+    The whip's contrast is its core's within a whip width: halos and
+    compression ringing at its edges are faint beside it. Only boundary
+    pixels go, so where the whip's own contrast drops many times along it (a
+    textured wall of nearly its colour) it thins there but stays whole.
+    """
+    side = 2 * int(np.ceil(whip_width_px)) + 1
+    core = cv2.dilate(np.where(mask, crop, np.float32(0.0)), np.ones((side, side), np.uint8))
+    level = np.maximum(core * np.float32(relative_low), low)
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    strong = mask & (inner | (crop > level))
+    if np.array_equal(strong, mask):
+        return None
+    return strong.astype(np.uint8)
+
+
 def uncut_radius_px(whip_width_px: float, params: SegmentParams) -> int:
     """Radius around the pivot inside which wide foreground is never cut away, pixels.
 
@@ -186,19 +356,24 @@ def uncut_radius_px(whip_width_px: float, params: SegmentParams) -> int:
 
 
 def _wide_regions(
-    foreground: np.ndarray, pivot_px: np.ndarray, whip_width_px: float, params: SegmentParams
+    foreground: np.ndarray,
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    params: SegmentParams,
+    solid: Callable[[], np.ndarray] | None = None,
 ) -> np.ndarray:
     """Foreground wider than the whip, grown by 2 px, outside the uncut disc at the pivot, (H, W) uint8 0/1.
 
     A cheap erosion first rules out (as usual) that anything wide is in view;
-    only then does the exact opening run.
+    only then does the exact opening run, on the ``solid()`` part of the
+    foreground (what is not a smear of the whip) if given.
     """
     diameter = _wide_diameter_px(whip_width_px, params.wide_factor)
     exempt_px = uncut_radius_px(whip_width_px, params)
     centre = (round(float(pivot_px[0])), round(float(pivot_px[1])))
     if not _could_be_wide(foreground, centre, diameter, exempt_px):
         return np.zeros_like(foreground)
-    wide = _opened(foreground, diameter)
+    wide = _opened(foreground if solid is None else solid(), diameter)
     cv2.circle(wide, centre, exempt_px, 0, -1)
     return wide
 

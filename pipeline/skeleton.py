@@ -1,11 +1,13 @@
-"""From the whip's mask to a sub-pixel centreline from the pivot to the tip.
+"""From the whip's mask to a sub-pixel centreline of its visible part, from its base to the tip.
 
-Skeletonise (scikit-image), take the path from the pivot to the farthest
-skeleton pixel (spurs ignored), trim the forked end, extend along the end
-tangent to where the whip's contrast falls to half (raw skeletons stop half
-a width short of the tip), then fit a smoothing spline and pull it onto the
-contrast ridge across the whip, which is where the centreline is to a
-fraction of a pixel.
+Skeletonise (scikit-image), take the path from the skeleton pixel nearest
+the pivot to the farthest one (spurs ignored), trim its forked ends, fit a
+smoothing spline and pull it onto the contrast ridge across the whip, which
+is where the centreline is to a fraction of a pixel, then extend it along the
+end tangent to where the whip's contrast falls to half (raw skeletons stop
+half a width short of the tip). The centreline does not pass through the
+pivot: a hub, a clamp or the background's own share of the whip may hide
+the base, and the tracker joins the two.
 """
 
 from __future__ import annotations
@@ -35,6 +37,14 @@ OUTPUT_SPACING_PX = 2.0
 POOLED_WIDTH_PX = 2.0
 # Cross profiles are sampled (bilinearly) this densely: their centroid moves by under 0.01 px from 4 a pixel.
 PROFILE_SAMPLES_PER_PX = 2
+# A profile still above half its peak at both ends of the usual window crosses a smear (motion blur over
+# more than the whip's width): it is sampled again this many whip widths either side, which holds the
+# smear of a tip moving at 7.5 m/s over 1/120 s (6 widths of a 10 mm whip) with room to spare.
+SMEAR_HALF_WIDTHS = 8.0
+# Across a smear, the centroid is taken over the run of the profile above this share of its peak: the
+# smear of a whip moving steadily is a symmetric trapezoid, whose centre is its centroid above any level,
+# and the level keeps the noise of a wide window (and whatever lies beside the smear) out.
+SMEAR_LEVEL = 0.25
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -46,13 +56,18 @@ class Centreline:
     Attributes
     ----------
     points_px : (P, 2) float64
-        Points OUTPUT_SPACING_PX apart from the pivot to the tip, (x, y) pixels.
+        Points OUTPUT_SPACING_PX apart from the visible part's base end to the tip, (x, y) pixels.
     tip_at_border : bool
         The centreline ends at the image border (the tip may be out of view).
+    tip_width_px : float
+        Width of the whip across itself near the tip (the full width at half
+        its contrast): the whip's own width when sharp, the smear's when
+        motion blurs it; NaN where not measured.
     """
 
     points_px: np.ndarray
     tip_at_border: bool
+    tip_width_px: float = float("nan")
 
 
 def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.ndarray | None:
@@ -124,9 +139,13 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarray:
-    """The skeleton path without its forked last ``trim_widths`` whip widths."""
+    """The skeleton path without its forked first and last ``trim_widths`` whip widths.
+
+    Never more than a quarter of the path from either end.
+    """
     length = arc_length(path)
-    return path[length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])]
+    cut = min(params.trim_widths * width_px, 0.25 * length[-1])
+    return path[(length >= cut) & (length <= length[-1] - cut)]
 
 
 def _extend_to_tip(
@@ -172,12 +191,12 @@ def _extend_to_tip(
     return end, at_border
 
 
-def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
+def _spline(points: np.ndarray, spacing_px: float, *, hold_end: bool = False):
     """Least-squares cubic spline through ``points`` with knots every ``spacing_px`` of arc length.
 
     Fixed knots make this one linear solve (FITPACK's smoothing splines
-    search for knots and cost ten times more). The first point (the pivot)
-    is held; the last too when ``fixed_ends``.
+    search for knots and cost ten times more). The last point is held when
+    ``hold_end`` (a tip found on the ridge).
 
     Returns
     -------
@@ -191,8 +210,7 @@ def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
     points, length = points[unique], length[unique]
     total = float(length[-1])
     weights = np.ones(len(points))
-    weights[0] = 100.0  # the pivot
-    if fixed_ends:
+    if hold_end:
         weights[-1] = 100.0
     degree = 3 if len(points) >= 8 else 1
     inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
@@ -213,7 +231,7 @@ def _lsq_spline(length, points, knots, degree, weights):
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
     """Points moved across the whip onto the contrast-weighted centre of each cross profile."""
-    u = np.arange(0.0, total_px, params.sample_step_px)[1:]
+    u = np.arange(0.0, total_px, params.sample_step_px)
     if u.size < 2:
         return None
     centre = spline(u).T
@@ -226,14 +244,84 @@ def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, 
 def _ridge_shift(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
 ) -> np.ndarray:
-    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid."""
+    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid.
+
+    Where the whip is smeared wider than the profile (motion blur), the
+    profile is taken again SMEAR_HALF_WIDTHS either side and centred on its
+    run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure.
+    """
     half = params.ridge_half_widths * width_px
-    offsets = np.linspace(-half, half, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half)) + 1)
-    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
-    profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
+    offsets, profile = _profiles(centre, normal, contrast, half)
+    raw_peak = profile.max(axis=1)
+    smeared = (np.minimum(profile[:, 0], profile[:, -1]) > 0.5 * raw_peak) & (raw_peak > 0)
     profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
     weight = profile.sum(axis=1)
-    return np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    if smeared.any():
+        shift[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)
+    return shift
+
+
+def _profiles(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, half_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (K,) and contrast profiles (M, K) along the normals through each point, +-``half_px``."""
+    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
+    return offsets, _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
+
+
+def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each profile's (M, K) contiguous run above ``level`` (M,) around its peak, as a (M, K) bool mask,
+    and the peak's index (M,)."""
+    peak = profile.argmax(axis=1)
+    above = profile > level[:, None]
+    index = np.arange(profile.shape[1])[None, :]
+    # The run is bounded by the nearest sample below the level on either side of the peak.
+    below = ~above
+    left = np.where(below & (index < peak[:, None]), index, -1).max(axis=1)
+    right = np.where(below & (index > peak[:, None]), index, profile.shape[1]).min(axis=1)
+    return (index > left[:, None]) & (index < right[:, None]), peak
+
+
+def _smear_centres(centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float) -> np.ndarray:
+    """Signed offsets (M,) along the normals to the centre of a smear across the whip."""
+    offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
+    level = SMEAR_LEVEL * profile.max(axis=1)
+    run, _ = _runs(profile, level)
+    weight = np.where(run, profile - level[:, None], 0.0)
+    total = weight.sum(axis=1)
+    return np.where(total > 0, (weight * offsets).sum(axis=1) / np.maximum(total, 1e-9), 0.0)
+
+
+def profile_width_px(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float
+) -> np.ndarray:
+    """Full width at half the peak (M,) of the contrast across the whip through points (M, 2), pixels.
+
+    Sampled SMEAR_HALF_WIDTHS either side, with the half-level crossings
+    interpolated; NaN where the profile has no peak or reaches the window's ends.
+    """
+    offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
+    peak_value = profile.max(axis=1)
+    level = 0.5 * peak_value
+    run, _ = _runs(profile, level)
+    step = offsets[1] - offsets[0]
+    first = run.argmax(axis=1)
+    last = profile.shape[1] - 1 - run[:, ::-1].argmax(axis=1)
+    rows = np.arange(len(profile))
+    inside = (first > 0) & (last < profile.shape[1] - 1) & (peak_value > 0)
+    before, after = np.maximum(first - 1, 0), np.minimum(last + 1, profile.shape[1] - 1)
+    # Where the profile crosses the level between the run's end samples and their outer neighbours.
+    rise = (profile[rows, first] - level) / np.maximum(profile[rows, first] - profile[rows, before], 1e-9)
+    fall = (profile[rows, last] - level) / np.maximum(profile[rows, last] - profile[rows, after], 1e-9)
+    width = (last - first + np.clip(rise, 0, 1) + np.clip(fall, 0, 1)) * step
+    return np.where(inside, width, np.nan)
+
+
+def contrast_along(segmentation: Segmentation, points_px: np.ndarray) -> np.ndarray:
+    """The segmentation's contrast (M,) at image points (M, 2), bilinear; 0 outside its crop."""
+    return _sample(segmentation.contrast, np.asarray(points_px, float) - segmentation.offset_px)
 
 
 def _extension_on_ridge(
@@ -266,13 +354,11 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
 
     Returns (spline, total, tip, at_border), or None when no ridge is left.
     """
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, hold_end=True)
     ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
     if ridge is None:
         return None
-    spline, total = _spline(
-        np.vstack([points[0], ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
-    )
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
     return spline, total, tip, at_border
 
@@ -280,14 +366,14 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
 def centreline(
     segmentation: Segmentation, pivot_px: np.ndarray, width_px: float, params: SkeletonParams
 ) -> Centreline | None:
-    """Sub-pixel centreline of the whip from the pivot to the tip.
+    """Sub-pixel centreline of the whip's visible part, from its end nearest the pivot to the tip.
 
     Parameters
     ----------
     segmentation : Segmentation
         The whip's component and contrast, cropped (:func:`pipeline.segment.segment_frame`).
     pivot_px : (2,) float64
-        Image pixels (x, y).
+        Image pixels (x, y): which end of the whip is its base.
     width_px : float
         Apparent whip diameter, pixels.
     params : SkeletonParams
@@ -302,23 +388,34 @@ def centreline(
     path = pivot_path(segmentation.mask, pivot_px, pool=max(1, int(width_px // POOLED_WIDTH_PX)))
     if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
-    points = np.vstack([pivot_px, _trim(path, width_px, params)])
-    spline, total = _spline(points, 2.0 * params.knot_spacing_widths * width_px, fixed_ends=False)
+    spline, total = _spline(_trim(path, width_px, params), 2.0 * params.knot_spacing_widths * width_px)
     ridge = _onto_ridge(spline, total, contrast, width_px, params)
     if ridge is None:
         return None
-    points = np.vstack([pivot_px, ridge])
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=False)
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
     if not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
-        second = _second_pass(np.vstack([pivot_px, ridge, tip]), segmentation, width_px, params)
+        second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:
             return None
         spline, total, tip, at_border = second
     # The tip lies on the curve's end tangent, so the straight extension continues it smoothly.
     curve = spline(np.linspace(0.0, total, max(int(np.ceil(total / OUTPUT_SPACING_PX)), 2) + 1)).T
-    curve[0] = pivot_px
     extension = tip - curve[-1]
     steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
     tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
-    return Centreline(points_px=np.vstack([curve, tail]) + offset, tip_at_border=at_border)
+    return Centreline(
+        points_px=np.vstack([curve, tail]) + offset,
+        tip_at_border=at_border,
+        tip_width_px=_tip_width_px(spline, total, contrast, width_px),
+    )
+
+
+def _tip_width_px(spline, total_px: float, contrast: np.ndarray, width_px: float) -> float:
+    """Median width across the whip one to two whip widths before the spline's end, pixels (NaN if none)."""
+    u = np.clip(total_px - width_px * np.array([1.0, 1.5, 2.0]), 0.0, total_px)
+    tangent = spline(u, 1).T
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    widths = profile_width_px(spline(u).T, normal, contrast, width_px)
+    return float(np.nanmedian(widths)) if np.isfinite(widths).any() else float("nan")

@@ -21,35 +21,41 @@ QUALITY_BAD_LENGTH = "bad_length"
 QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED, QUALITY_NOT_FOUND, QUALITY_BAD_LENGTH)
 
 
-def place_stations(
-    points_m: np.ndarray, station_s_m: np.ndarray, length_m: float, *, whole: bool
-) -> np.ndarray:
-    """Points at the stations' arc lengths along a centreline.
+def place_stations(points_m: np.ndarray, station_s_m: np.ndarray, *, reach_m: float) -> np.ndarray:
+    """Points at the stations' arc lengths from the pivot along a centreline, up to ``reach_m``.
 
     Parameters
     ----------
     points_m : (P, 2) float64
-        Dense centreline in the plane, from the pivot, metres.
+        Dense centreline in the plane from the pivot (its first point), metres.
     station_s_m : (S,) float64
-        Nominal arc lengths 0..L.
-    length_m : float
-        Nominal whip length L.
-    whole : bool
-        The whole whip is seen: stations sit at the same fractions of the
-        measured length (the whip does not stretch; the length error is the
-        tracker's). Otherwise stations sit at the nominal arc lengths and
-        those beyond the seen part are NaN, never extrapolated.
+        Arc lengths of the stations from the pivot, metres (s_k = k L / 10).
+    reach_m : float
+        Arc length up to which the whip is seen, metres. Beyond the
+        centreline's end (a whole whip measured a little short, within the
+        length tolerance) the stations continue straight along its end tangent.
 
     Returns
     -------
-    (S, 2) float64, NaN where not seen.
+    (S, 2) float64, NaN beyond ``reach_m``: never extrapolated past what is seen.
     """
-    s = arc_length(points_m)
-    targets = station_s_m * (s[-1] / length_m) if whole else station_s_m
     out = np.full((station_s_m.size, 2), np.nan)
-    seen = targets <= s[-1] + 1e-12
-    out[seen, 0] = np.interp(targets[seen], s, points_m[:, 0])
-    out[seen, 1] = np.interp(targets[seen], s, points_m[:, 1])
+    seen = station_s_m <= reach_m + 1e-12
+    out[seen] = along_polyline(points_m, station_s_m[seen])
+    return out
+
+
+def along_polyline(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Points (M, 2) at arc lengths ``targets`` (M,) along a polyline (P, 2), linear between vertices
+    and continued straight along the last segment beyond the end (same unit as the points)."""
+    s = arc_length(points)
+    out = np.column_stack([np.interp(targets, s, points[:, axis]) for axis in range(2)])
+    beyond = targets > s[-1]
+    if beyond.any() and len(points) >= 2:
+        step = points[-1] - points[-2]
+        length = float(np.hypot(*step))
+        if length > 0:
+            out[beyond] = points[-1] + (targets[beyond] - s[-1])[:, None] * (step / length)
     return out
 
 
@@ -120,12 +126,24 @@ def find_release(
         return None
     still = y[: max(3, min(8, t.size // 10))]
     y0 = np.median(still, axis=0)
-    drop = np.mean(y0 - y, axis=1)
     noise = 1.4826 * float(np.median(np.abs(np.mean(still - y0, axis=1))))
     threshold = max(6.0 * noise, min_drop_m)
+    drop = np.mean(y0 - y, axis=1)
     dropped = np.flatnonzero(drop > threshold)
     if dropped.size == 0:
         return None
+    # Released from rest, every point of the whip starts to fall: a station that rises before the whip
+    # has fallen by fit_drop_m was resting on something taken away (or was mis-found), so it is left out.
+    early = y[: max(int(np.flatnonzero(drop > fit_drop_m)[0]) if (drop > fit_drop_m).any() else t.size, 1)]
+    falling = ~np.any(early - y0 > threshold, axis=0)
+    if not falling.any():
+        return None
+    if not falling.all():
+        y, y0 = y[:, falling], y0[falling]
+        drop = np.mean(y0 - y, axis=1)
+        dropped = np.flatnonzero(drop > threshold)
+        if dropped.size == 0:
+            return None
     first = int(dropped[0])
     reach = np.flatnonzero(drop > fit_drop_m)
     last = max(int(reach[0]) if reach.size else t.size - 1, first + 3)
@@ -143,3 +161,133 @@ def find_release(
             best_time, best_residual = float(t0), residual
     frame_index = int(np.searchsorted(frame_time_s, best_time - 1e-12))
     return Release(time_s=best_time, frame=frame_index, drop_threshold_m=threshold)
+
+
+@dataclass(frozen=True)
+class PivotFit:
+    """The whip's centre of rotation, from the lines its base lies on over many frames.
+
+    Attributes
+    ----------
+    pivot_px : (2,) float64
+        Image (x, y), pixels.
+    sigma_px : float
+        Standard uncertainty along its least-determined direction, pixels:
+        from the scatter of the lines about it, so it omits errors common to
+        every frame (a whip not mounted radially, the camera model).
+    swing_rad : float
+        Angle the base turns through over the frames that agree with the fit.
+    frames : int
+        Frames that agree with the fit (robust weight above one half).
+    rms_px : float
+        Weighted RMS distance from the pivot to those frames' lines, pixels.
+    """
+
+    pivot_px: np.ndarray
+    sigma_px: float
+    swing_rad: float
+    frames: int
+    rms_px: float
+
+
+# Tukey's biweight constant: 95 % efficiency for Gaussian scatter of the lines.
+_TUKEY = 4.685
+# Fewest points of a base (2 px apart) that fix its line, its slope and the bend of a pinned rod.
+_MIN_BASE_POINTS = 6
+
+
+def fit_pivot(
+    bases_px: list[np.ndarray], start_px: np.ndarray, *, scale_floor_px: float, iterations: int = 20
+) -> PivotFit | None:
+    """The point the whip's base lines all pass through: robust least squares over frames.
+
+    The whip is pinned at the pivot and free to turn there, so its bending
+    moment, and with it its curvature, vanish at the pivot: near it the
+    centreline is y = a + b x + c x^3 in a frame at the pivot with x along the
+    whip (no x^2 term), and its tangent at x = 0 passes through the pivot
+    even where a hub hides the base. Each frame's base is fitted so, in the
+    frame of the current estimate; the estimate moves to the point nearest
+    (in least squares, Tukey-weighted so that frames whose whip was mis-found
+    do not count) to every tangent, and so on until it stays put.
+
+    Parameters
+    ----------
+    bases_px : list of (Q, 2) float64
+        Each frame's visible centreline near the base, ordered from the base
+        outward, image pixels.
+    start_px : (2,) float64
+        A first estimate (within a few whip widths).
+    scale_floor_px : float
+        Least scatter assumed for the lines, pixels (the ridge's precision):
+        many frames of a whip at rest lie on one line, which must not make
+        every moving frame look like an outlier.
+
+    Returns
+    -------
+    PivotFit, or None with fewer than three usable frames.
+    """
+    bases = [np.asarray(b, float) for b in bases_px if len(b) >= _MIN_BASE_POINTS]
+    if len(bases) < 3:
+        return None
+    pivot = np.asarray(start_px, float).copy()
+    weights = np.ones(len(bases))
+    for _ in range(iterations):
+        points, normals = _tangents_at(bases, pivot)
+        residual = np.einsum("ij,ij->i", normals, pivot - points)
+        scale = max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), scale_floor_px)
+        weights = np.clip(1.0 - (residual / (_TUKEY * scale)) ** 2, 0.0, None) ** 2
+        normal_matrix = np.einsum("i,ij,ik->jk", weights, normals, normals)
+        if np.linalg.cond(normal_matrix) > 1e12:
+            return None
+        target = np.einsum("i,ij,ik,ik->j", weights, normals, normals, points)
+        moved = np.linalg.solve(normal_matrix, target)
+        done = np.hypot(*(moved - pivot)) < 1e-4
+        pivot = moved
+        if done:
+            break
+    points, normals = _tangents_at(bases, pivot)
+    residual = np.einsum("ij,ij->i", normals, pivot - points)
+    used = weights > 0.5
+    dof = max(float(weights.sum()) - 2.0, 1.0)
+    variance = float(np.sum(weights * residual**2)) / dof
+    normal_matrix = np.einsum("i,ij,ik->jk", weights, normals, normals)
+    covariance = variance * np.linalg.inv(normal_matrix)
+    directions = np.stack([-normals[:, 1], normals[:, 0]], axis=1)[used]
+    return PivotFit(
+        pivot_px=pivot,
+        sigma_px=float(np.sqrt(np.linalg.eigvalsh(covariance)[-1])),
+        swing_rad=_angular_range(directions),
+        frames=int(used.sum()),
+        rms_px=float(np.sqrt(np.sum(weights * residual**2) / max(float(weights.sum()), 1e-12))),
+    )
+
+
+def _tangents_at(bases: list[np.ndarray], pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each base's tangent at the pivot's foot: a point on it and its unit normal, (F, 2) each."""
+    points, normals = np.empty((len(bases), 2)), np.empty((len(bases), 2))
+    for index, base in enumerate(bases):
+        along = base[-1] - pivot
+        along = along / max(float(np.hypot(*along)), 1e-12)
+        across = np.array([-along[1], along[0]])
+        x, y = (base - pivot) @ along, (base - pivot) @ across
+        # Scale x to about 1, so that the cubic's column is as well conditioned as the others.
+        reach = max(float(np.abs(x).max()), 1e-12)
+        design = np.column_stack([np.ones_like(x), x / reach, (x / reach) ** 3])
+        (a, b, _), *_ = np.linalg.lstsq(design, y, rcond=None)
+        slope = b / reach
+        direction = (along + slope * across) / np.hypot(1.0, slope)
+        points[index] = pivot + a * across
+        normals[index] = (-direction[1], direction[0])
+    return points, normals
+
+
+def _angular_range(directions: np.ndarray) -> float:
+    """Angle (rad) spanned by unit directions (F, 2) about their mean direction."""
+    if len(directions) == 0:
+        return 0.0
+    mean = directions.sum(axis=0)
+    if np.hypot(*mean) < 1e-9:
+        return float(np.pi)
+    reference = np.arctan2(mean[1], mean[0])
+    angles = np.angle(np.exp(1j * (np.arctan2(directions[:, 1], directions[:, 0]) - reference)))
+    return float(angles.max() - angles.min())

@@ -198,6 +198,16 @@ def scene_anchor(camera: CameraModel) -> Anchor:
     return anchor
 
 
+WALL_PHOTOS = ("brick", "grass", "gravel", "coffee", "astronaut", "rocket", "chelsea", "camera")
+"""Photographs shipped with scikit-image that can be the wall behind the whip (``SceneParams.wall``)."""
+WALLS = ("smooth", *WALL_PHOTOS)
+# The smear of a long exposure is sampled at most this far apart at the fastest node: coverage ramps one
+# pixel wide (the box filter of the rod's edge) shifted by one pixel sum to a constant, so the smear has
+# no ripple between sub-samples.
+SMEAR_STEP_PX = 1.0
+MAX_BLUR_SAMPLES = 256
+
+
 @dataclass(frozen=True)
 class SceneParams:
     """How a whip video looks.
@@ -212,9 +222,11 @@ class SceneParams:
         Release instant after the start of frame ``still_frames``'s interval,
         as a fraction of a frame (0..1): truth is not frame-aligned.
     exposure_s : float
-        Shutter time; motion blur integrates over it.
+        Shutter time; motion blur integrates over it (centred on each frame's time).
     blur_samples : int
-        Whip positions averaged over the exposure.
+        Fewest whip positions averaged over the exposure; more are taken
+        where the whip moves farther than SMEAR_STEP_PX between them, so a
+        long exposure gives a continuous smear.
     noise_sigma : float
         Gaussian sensor noise, grey levels (0..255).
     flicker : float
@@ -223,6 +235,19 @@ class SceneParams:
         Colour of the whip, BGR 0..255.
     occluder_s : (start, end) or None
         Seconds after release during which a pole sweeps across the image.
+    hub_radius_m : float
+        Radius of a disc (a bearing housing or clamp) in front of the pivot
+        that hides the whip's base, metres; 0 for none (the bare bolt, behind the whip).
+    hub_bgr : (3,) int
+        Colour of the hub, BGR.
+    wall : str
+        "smooth" (lit noise with shelves, boxes and cables) or one of
+        :data:`WALL_PHOTOS`: a scikit-image photograph tiled over the wall.
+    wall_range : (low, high)
+        Grey levels the photograph is mapped into (so the whip contrasts with
+        it, lighter or darker); the smooth wall ignores it.
+    wall_scale : float
+        Magnification of the photograph before it is tiled.
     seed : int
     """
 
@@ -235,6 +260,11 @@ class SceneParams:
     flicker: float = 0.015
     whip_bgr: tuple[int, int, int] = (40, 70, 205)
     occluder_s: tuple[float, float] | None = None
+    hub_radius_m: float = 0.0
+    hub_bgr: tuple[int, int, int] = (150, 150, 155)
+    wall: str = "smooth"
+    wall_range: tuple[float, float] = (90.0, 235.0)
+    wall_scale: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -242,6 +272,11 @@ class SceneParams:
             raise SceneError("scene: expected fps > 0, still_frames >= 1 and 0 <= release_phase < 1")
         if not (0.0 < self.exposure_s <= 1.0 / self.fps and self.blur_samples >= 1):
             raise SceneError("scene: expected 0 < exposure_s <= 1/fps and blur_samples >= 1")
+        if self.wall not in WALLS:
+            raise SceneError(f"scene: wall must be one of {', '.join(WALLS)}, got {self.wall!r}")
+        low, high = self.wall_range
+        if not (0.0 <= low < high <= 255.0 and self.wall_scale > 0 and self.hub_radius_m >= 0):
+            raise SceneError("scene: expected 0 <= wall_range low < high <= 255, wall_scale > 0, hub_radius_m >= 0")
 
 
 def frame_times_s(params: SceneParams, duration_s: float) -> np.ndarray:
@@ -256,7 +291,7 @@ def release_frame(params: SceneParams) -> int:
 
 
 class _Scene:
-    """Per-pixel plane coordinates and the static background, computed once."""
+    """Per-pixel plane coordinates, the static background and the hub, computed once."""
 
     def __init__(
         self,
@@ -274,8 +309,19 @@ class _Scene:
         step = np.linalg.norm(np.diff(self.world_m, axis=1), axis=-1)
         self.pixel_m = float(np.nanmedian(step))
         self.camera, self.spec, self.params = camera, spec, params
-        self.background = _background(self.world_m, spec, rng)
+        self.background = _background(self.world_m, spec, params, rng)
         self.support = _support_mask(self.world_m, spec)
+        self.hub = _hub_coverage(self.world_m, params.hub_radius_m, self.pixel_m)
+
+    def blur_offsets_s(self, motion: ReferenceMotion, t_s: float) -> np.ndarray:
+        """Sub-sample times (B,) about ``t_s``, seconds: at least ``blur_samples``, and dense enough
+        that no node moves more than SMEAR_STEP_PX between two of them."""
+        params = self.params
+        coarse = (np.linspace(-0.5, 0.5, 2 * params.blur_samples + 1)) * params.exposure_s
+        nodes = whip_positions(motion, t_s + coarse)
+        travel_px = np.linalg.norm(np.diff(nodes, axis=0), axis=-1).sum(axis=0).max() / self.pixel_m
+        count = int(np.clip(np.ceil(travel_px / SMEAR_STEP_PX), params.blur_samples, MAX_BLUR_SAMPLES))
+        return ((np.arange(count) + 0.5) / count - 0.5) * params.exposure_s
 
     def whip_coverage(self, nodes_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pixels the whip covers, averaged over blur samples ``nodes_m`` (B, M, 2).
@@ -287,36 +333,41 @@ class _Scene:
         """
         height, width = self.world_m.shape[:2]
         radius_px = self.spec.radius_m / self.pixel_m
-        candidates = np.zeros((height, width), np.uint8)
-        for nodes in nodes_m:
-            pixels = world_to_pixel(self.camera, self.anchor, nodes)
-            finite = np.all(np.isfinite(pixels), axis=1)
-            cv2.polylines(
-                candidates,
-                [np.round(pixels[finite] * 4).astype(np.int32)],
-                False,
-                1,
-                thickness=int(2 * radius_px + 8),
-                shift=2,
-            )
-        rows, columns = np.nonzero(candidates)
-        points = self.world_m[rows, columns]
-        keep = np.all(np.isfinite(points), axis=1)
-        rows, columns, points = rows[keep], columns[keep], points[keep]
-        total = np.zeros(rows.size)
-        for nodes in nodes_m:
-            distance = _distance_to_polyline(points, nodes)
+        rounded = self.spec.tip_shape == "rounded"
+        thickness = int(2 * radius_px + 8)
+        pixels = [world_to_pixel(self.camera, self.anchor, nodes) for nodes in nodes_m]
+        finite = np.concatenate([p[np.all(np.isfinite(p), axis=1)] for p in pixels])
+        if finite.size == 0:
+            return np.zeros(0, int), np.zeros(0, int), np.zeros(0, np.float32)
+        # Work in the box around every sub-sample's whip, one band of candidate pixels per sub-sample.
+        x0, y0 = np.maximum(np.floor(finite.min(axis=0)).astype(int) - thickness, 0)
+        x1, y1 = np.minimum(np.ceil(finite.max(axis=0)).astype(int) + thickness + 1, (width, height))
+        total = np.zeros((y1 - y0, x1 - x0), np.float32)
+        band = np.zeros_like(total, dtype=np.uint8)
+        for nodes, nodes_px in zip(nodes_m, pixels, strict=True):
+            band[:] = 0
+            keep = np.all(np.isfinite(nodes_px), axis=1)
+            shifted = np.round((nodes_px[keep] - (x0, y0)) * 4).astype(np.int32)
+            cv2.polylines(band, [shifted], False, 1, thickness=thickness, shift=2)
+            rows, columns = np.nonzero(band)
+            points = self.world_m[rows + y0, columns + x0]
+            inside = np.all(np.isfinite(points), axis=1)
+            rows, columns, points = rows[inside], columns[inside], points[inside]
+            distance = _distance_to_polyline(points, nodes, rounded_end=rounded)
             # Box-filter coverage of a pixel by the rod's edge, to first order.
-            total += np.clip((self.spec.radius_m - distance) / self.pixel_m + 0.5, 0.0, 1.0)
-        return rows, columns, (total / len(nodes_m)).astype(np.float32)
+            total[rows, columns] += np.clip((self.spec.radius_m - distance) / self.pixel_m + 0.5, 0.0, 1.0)
+        rows, columns = np.nonzero(total)
+        return rows + y0, columns + x0, (total[rows, columns] / len(nodes_m)).astype(np.float32)
 
 
-def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray, *, rounded_end: bool = False) -> np.ndarray:
     """Distance (P,) from points (P, 2) to the polyline through nodes (M, 2).
 
     Exact: the nearest point of the polyline lies on a segment next to one of
     the few nodes nearest the point, so only those segments are measured.
-    The ends are flat: points beyond the end nodes are at infinite distance.
+    The base is cut flat: nothing lies beyond the first node; so is the tip
+    unless ``rounded_end``, where beyond the last node the distance is to
+    that node (a hemispherical cap).
     """
     nearest = min(4, len(nodes))
     _, node_index = cKDTree(nodes).query(points, k=nearest)
@@ -330,8 +381,9 @@ def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     along = np.clip(along_raw, 0.0, 1.0)
     offset = relative - along[..., None] * direction
     squared = np.sum(offset**2, axis=-1)
-    # The rod's ends are cut flat: nothing lies beyond the first or last node.
-    beyond = ((segment == 0) & (along_raw < 0.0)) | ((segment == len(nodes) - 2) & (along_raw > 1.0))
+    beyond = (segment == 0) & (along_raw < 0.0)
+    if not rounded_end:
+        beyond |= (segment == len(nodes) - 2) & (along_raw > 1.0)
     squared[beyond] = np.inf
     return np.sqrt(np.min(squared, axis=1))
 
@@ -341,24 +393,15 @@ def _smooth_noise(shape: tuple[int, int], sigma_px: float, rng: np.random.Genera
     return (field - field.mean()) / (field.std() + 1e-12)
 
 
-def _background(world_m: np.ndarray, spec: WhipSpec, rng: np.random.Generator) -> np.ndarray:
-    """Textured, unevenly lit wall with clutter and the pivot bracket, (H, W, 3) float 0..255."""
+def _background(
+    world_m: np.ndarray, spec: WhipSpec, params: SceneParams, rng: np.random.Generator
+) -> np.ndarray:
+    """The wall (smooth or a photograph) with the pivot bracket, unevenly lit, (H, W, 3) float 0..255."""
     height, width = world_m.shape[:2]
-    wall = (
-        175.0
-        + 12.0 * _smooth_noise((height, width), 30.0, rng)
-        + 5.0 * _smooth_noise((height, width), 1.5, rng)
-    )
-    image = np.repeat(wall[..., None], 3, axis=2) * np.array([1.0, 0.97, 0.93])
-    # Clutter: shelves, boxes and a cable, in random muted colours, kept off the pivot.
-    for _ in range(7):
-        x0, y0 = rng.uniform(0, width), rng.uniform(0, height)
-        w, h = rng.uniform(30, 160), rng.uniform(20, 120)
-        colour = rng.uniform(60, 220, 3)
-        cv2.rectangle(image, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), colour.tolist(), -1)
-    for _ in range(3):
-        points = np.cumsum(rng.normal(0, 25, (12, 2)), axis=0) + rng.uniform([0, 0], [width, height])
-        cv2.polylines(image, [points.astype(np.int32)], False, rng.uniform(40, 120, 3).tolist(), 2)
+    if params.wall == "smooth":
+        image = _smooth_wall((height, width), rng)
+    else:
+        image = _photo_wall(params.wall, (height, width), params.wall_range, params.wall_scale, rng)
     x_m, y_m = world_m[..., 0], world_m[..., 1]
     with np.errstate(invalid="ignore"):
         bracket = (np.abs(x_m) < 0.04) & (y_m > -0.05) & (y_m < 0.12)
@@ -370,6 +413,63 @@ def _background(world_m: np.ndarray, spec: WhipSpec, rng: np.random.Generator) -
     gradient = 0.75 + 0.35 * (columns / width) * (1.0 - 0.5 * rows / height)
     vignette = 1.0 - 0.25 * (((columns - width / 2) / width) ** 2 + ((rows - height / 2) / height) ** 2)
     return (image * (gradient * vignette)[..., None]).astype(np.float32)
+
+
+def _smooth_wall(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Textured wall with clutter: shelves, boxes and cables in muted colours, (H, W, 3) float."""
+    height, width = shape
+    wall = 175.0 + 12.0 * _smooth_noise(shape, 30.0, rng) + 5.0 * _smooth_noise(shape, 1.5, rng)
+    image = np.repeat(wall[..., None], 3, axis=2) * np.array([1.0, 0.97, 0.93])
+    for _ in range(7):
+        x0, y0 = rng.uniform(0, width), rng.uniform(0, height)
+        w, h = rng.uniform(30, 160), rng.uniform(20, 120)
+        colour = rng.uniform(60, 220, 3)
+        cv2.rectangle(image, (int(x0), int(y0)), (int(x0 + w), int(y0 + h)), colour.tolist(), -1)
+    for _ in range(3):
+        points = np.cumsum(rng.normal(0, 25, (12, 2)), axis=0) + rng.uniform([0, 0], [width, height])
+        cv2.polylines(image, [points.astype(np.int32)], False, rng.uniform(40, 120, 3).tolist(), 2)
+    return image
+
+
+def _photo_wall(
+    name: str, shape: tuple[int, int], grey_range: tuple[float, float], scale: float, rng: np.random.Generator
+) -> np.ndarray:
+    """A scikit-image photograph, magnified by ``scale``, tinted if grey, its levels mapped into
+    ``grey_range`` and tiled (mirrored, from a random offset) over the image, (H, W, 3) float."""
+    import skimage.data
+
+    photo = np.asarray(getattr(skimage.data, name)(), np.float32)
+    if photo.ndim == 2:
+        photo = photo[..., None] * rng.uniform(0.85, 1.0, 3).astype(np.float32)
+    photo = photo[..., :3][..., ::-1]  # RGB -> BGR
+    photo = cv2.resize(photo, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+    low, high = grey_range
+    span = max(float(photo.max() - photo.min()), 1.0)
+    photo = low + (high - low) * (photo - photo.min()) / span
+    height, width = shape
+    rows = int(np.ceil((height + photo.shape[0]) / photo.shape[0]))
+    columns = int(np.ceil((width + photo.shape[1]) / photo.shape[1]))
+    flipped = [[photo[:: (-1) ** r, :: (-1) ** c] for c in range(columns)] for r in range(rows)]
+    tiled = np.vstack([np.hstack(row) for row in flipped])
+    y, x = rng.integers(0, photo.shape[0]), rng.integers(0, photo.shape[1])
+    return np.ascontiguousarray(tiled[y : y + height, x : x + width], dtype=np.float64)
+
+
+def _hub_coverage(
+    world_m: np.ndarray, radius_m: float, pixel_m: float
+) -> tuple[tuple[slice, slice], np.ndarray] | None:
+    """Where a disc of ``radius_m`` centred on the pivot covers the image: the (rows, columns) box
+    and its coverage there, (h, w, 1) float32 0..1; None without a hub."""
+    if radius_m <= 0:
+        return None
+    with np.errstate(invalid="ignore"):
+        distance = np.nan_to_num(np.hypot(world_m[..., 0], world_m[..., 1]), nan=np.inf)
+    coverage = np.clip((radius_m - distance) / pixel_m + 0.5, 0.0, 1.0).astype(np.float32)
+    rows, columns = np.nonzero(coverage)
+    if rows.size == 0:
+        return None
+    box = (slice(rows.min(), rows.max() + 1), slice(columns.min(), columns.max() + 1))
+    return box, coverage[box][..., None]
 
 
 def _support_mask(world_m: np.ndarray, spec: WhipSpec) -> np.ndarray:
@@ -419,14 +519,18 @@ def render_whip_video(
     rng = np.random.default_rng(params.seed)
     scene = _Scene(camera, anchor or scene_anchor(camera), spec, params, rng)
     whip_colour = np.array(params.whip_bgr, np.float32)
-    offsets = ((np.arange(params.blur_samples) + 0.5) / params.blur_samples - 0.5) * params.exposure_s
+    hub_colour = np.array(params.hub_bgr, np.float32)
     for t_s in frame_times_s(params, duration_s):
+        offsets = scene.blur_offsets_s(motion, t_s)
         rows, columns, coverage = scene.whip_coverage(whip_positions(motion, t_s + offsets))
         image = scene.background.copy()
         if t_s < 0:
             image[scene.support] = (120.0, 135.0, 150.0)
         alpha = coverage[:, None]
         image[rows, columns] = image[rows, columns] * (1 - alpha) + whip_colour * alpha
+        if scene.hub is not None:  # in front of the whip: it hides the base
+            box, hub = scene.hub
+            image[box] += hub * (hub_colour - image[box])
         occluded = _occluder_at(params, t_s, image.shape[:2])
         if occluded is not None:
             image[occluded] = (70.0, 60.0, 55.0)

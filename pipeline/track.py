@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from pipeline.camera import (
@@ -26,20 +27,41 @@ from pipeline.config import TrackParams, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.numerics import arc_length
 from pipeline.records import PlanarFrame, StationTracks, bgr_pixels, default_station_s_m
-from pipeline.segment import background_model, segment_frame, uncut_radius_px
+from pipeline.segment import NoiseMap, background_model, noise_map, segment_frame, uncut_radius_px
 from pipeline.skeleton import centreline, pivot_path
 from pipeline.stations import (
     QUALITY_NOT_FOUND,
     QUALITY_OCCLUDED,
     QUALITY_OK,
     QUALITY_TRUNCATED,
+    PivotFit,
     Release,
+    along_polyline,
     find_release,
+    fit_pivot,
     frame_quality,
     place_stations,
 )
 
 USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
+
+# The visible base fitted for the pivot, in whip widths of arc from where the whip comes out from behind
+# what hides its base: long enough to fix its slope to a few milliradians, short enough that a pinned
+# rod's centreline is still y = a + b x + c x^3 there (the next term is below a hundredth of a pixel).
+BASE_WIDTHS = 20.0
+# Below this swing, a displacement common to every frame's base line (a whip not quite mounted
+# radially, the ridge's own bias) moves their intersection by over 2.6 times itself (1 / sin(swing / 2)).
+MIN_SWING_RAD = np.radians(45.0)
+# The pivot from the motion counts as fixed when its standard uncertainty is under a quarter of the whip's
+# width: the stations' own error on sharp footage.
+MAX_PIVOT_SIGMA_WIDTHS = 0.25
+# Least scatter assumed for the base lines, in whip widths: the ridge finds a sharp whip's centre to
+# about a twentieth of its width.
+BASE_LINE_FLOOR_WIDTHS = 0.05
+# The whip's colour is the median over every this-many-th sampled frame (a few frames suffice).
+COLOUR_STRIDE = 5
+# A hub, clamp or bearing may hide the whip's base up to this many whip widths from the axis.
+MAX_HIDDEN_WIDTHS = 8.0
 
 
 class TrackError(PipelineError):
@@ -47,27 +69,99 @@ class TrackError(PipelineError):
 
 
 @dataclass(frozen=True)
+class PivotReport:
+    """Where the pivot came from, how well it is known, and how the estimates agree.
+
+    Attributes
+    ----------
+    source : {"board", "motion"}
+        ``pivot_mm`` in board.toml (which overrides), or the whip's centre of rotation.
+    pivot_px : (2,) float64
+        The pivot used, image pixels.
+    sigma_px, sigma_mm : float or None
+        Its standard uncertainty (from the motion; None for the board's).
+    motion : PivotFit or None
+        The centre of rotation from the motion, when it could be fixed.
+    motion_note : str or None
+        Why it could not, when it could not.
+    board_offset_px, board_offset_mm : float or None
+        Distance between the board's pivot and the motion's, when both exist.
+    hidden_px : float
+        How far from the pivot the whip comes into view (a hub's radius), pixels.
+    warning : str or None
+        When the board's and the motion's pivots disagree.
+    """
+
+    source: str
+    pivot_px: np.ndarray
+    sigma_px: float | None
+    sigma_mm: float | None
+    motion: PivotFit | None
+    motion_note: str | None
+    board_offset_px: float | None
+    board_offset_mm: float | None
+    hidden_px: float
+    warning: str | None
+
+    def to_json(self) -> dict:
+        """The ``pivot`` section of track.json."""
+        motion = None
+        if self.motion is not None:
+            motion = {
+                "pivot_px": self.motion.pivot_px.tolist(),
+                "sigma_px": self.motion.sigma_px,
+                "swing_deg": float(np.degrees(self.motion.swing_rad)),
+                "frames": self.motion.frames,
+                "line_rms_px": self.motion.rms_px,
+            }
+        return {
+            "source": self.source,
+            "pivot_px": self.pivot_px.tolist(),
+            "sigma_px": self.sigma_px,
+            "sigma_mm": self.sigma_mm,
+            "from_motion": motion,
+            "from_motion_note": self.motion_note,
+            "board_vs_motion_px": self.board_offset_px,
+            "board_vs_motion_mm": self.board_offset_mm,
+            "hidden_base_px": self.hidden_px,
+            "warning": self.warning,
+        }
+
+
+@dataclass(frozen=True)
 class TrackContext:
-    """What every frame's tracking needs: background, pivot, scale.
+    """What every frame's tracking needs: background, noise, pivot, scale.
 
     Attributes
     ----------
     camera : CameraModel
     anchor : Anchor
-        The whip's world frame (pivot from the board or found here).
+        The whip's world frame (pivot from the board or from the motion).
     background : (H, W, 3) uint8
+    noise : NoiseMap
+        Per-pixel noise of the video (for the thresholds).
     pivot_px : (2,) float64
     whip_width_px : float
         Apparent whip diameter at the pivot, pixels.
+    seed_radius_px : float
+        The whip's component must come this close to the pivot (beyond what hides its base).
+    whip_bgr : (3,) float64 or None
+        The whip's colour (BGR): a smear of it over the wall is not an occluder
+        (None if the samples never showed it).
     spec : WhipSpec
+    pivot : PivotReport
     """
 
     camera: CameraModel
     anchor: Anchor
     background: np.ndarray
+    noise: NoiseMap
     pivot_px: np.ndarray
     whip_width_px: float
+    seed_radius_px: float
+    whip_bgr: np.ndarray | None
     spec: WhipSpec
+    pivot: PivotReport
 
 
 @dataclass(frozen=True)
@@ -79,15 +173,20 @@ class FrameTrack:
     stations_px, stations_m : (11, 2) float64
         Image (x, y) pixels and world metres; NaN where not seen.
     length_m : float
-        Measured length of the seen centreline (NaN if not found).
+        Measured visible length: arc length from the pivot to the whip's
+        visible end, metres (NaN if not found); L, plus the cap of a rounded tip.
     quality : str
         One of :data:`pipeline.stations.QUALITIES`.
+    tip_smear_px : float
+        Width across the whip near its tip (the motion blur's smear, or the
+        whip's width when sharp), pixels; NaN if not measured.
     """
 
     stations_px: np.ndarray
     stations_m: np.ndarray
     length_m: float
     quality: str
+    tip_smear_px: float = float("nan")
 
 
 def prepare(
@@ -98,17 +197,19 @@ def prepare(
     *,
     anchor: Anchor | None = None,
 ) -> TrackContext:
-    """Background, pivot and whip width from frames sampled through the video.
+    """Background, noise, pivot and whip width from frames sampled through the video.
 
     The frames are arrays or PlanarFrames, read as the tracked frames will be
-    (the background must be converted to BGR the same way as they are).
-    Without an ``anchor`` (board.toml gave no pivot), the pivot is found from
-    the frames.
+    (the background must be converted to BGR the same way as they are). The
+    pivot is found as the whip's centre of rotation from its motion over the
+    frames; an ``anchor`` (``pivot_mm`` in board.toml) overrides it, and the
+    two are compared.
 
     Raises
     ------
     TrackError
-        If the frames' size differs from the camera's, or the pivot cannot be found.
+        If the frames' size differs from the camera's, the pivot is outside the
+        image, or (with no ``anchor``) the motion cannot fix it.
     """
     if not sample_frames:
         raise TrackError("the video has no frames to track")
@@ -121,59 +222,279 @@ def prepare(
         )
     camera.require_plane()
     background = background_model(frames)
-    if anchor is None:
+    noise = noise_map(frames, background)
+    if anchor is not None:
+        start_px = pivot_pixel(camera, anchor)
+        _require_in_image(start_px, (width, height), "the pivot of board.toml (pivot_mm)", "check pivot_mm")
+        width_px = 2.0 * spec.radius_m / pixel_size_m(camera, start_px)
+        hidden_px = MAX_HIDDEN_WIDTHS * width_px
+    else:
         centre = np.array([width / 2.0, height / 2.0])
         width_px = 2.0 * spec.radius_m / pixel_size_m(camera, centre)
-        pivot_px = _find_pivot(frames, background, width_px, params)
-        anchor = anchor_at(camera, pixel_to_board(camera, pivot_px[None])[0], "silhouette")
+        start_px, hidden_px = _fixed_end(frames, background, noise, width_px, params)
+    # The whip's colour first (from a few frames), so that the bases are found on its coverage.
+    _, _, whip_bgr = _bases(frames[::COLOUR_STRIDE], background, noise, start_px, width_px, hidden_px, params)
+    bases, hidden_px, _ = _bases(
+        frames, background, noise, start_px, width_px, hidden_px, params, whip_bgr=_finite_or_none_array(whip_bgr)
+    )
+    motion, note = _motion_pivot(bases, start_px, width_px)
+    if anchor is None:
+        if motion is None:
+            raise TrackError(f"{note}; give pivot_mm in board.toml")
+        _require_in_image(
+            motion.pivot_px, (width, height), "the whip's centre of rotation", "film with the pivot in view"
+        )
+        board_m = pixel_to_board(camera, motion.pivot_px[None])[0]
+        anchor = anchor_at(camera, board_m, "motion", pivot_sigma_px=motion.sigma_px)
     pivot_px = pivot_pixel(camera, anchor)
     if not np.all(np.isfinite(pivot_px)):
         raise TrackError("the pivot does not project into the image; check the calibration")
     width_px = 2.0 * spec.radius_m / pixel_size_m(camera, pivot_px)
+    report = _pivot_report(camera, anchor, pivot_px, motion, note, hidden_px, width_px)
     return TrackContext(
         camera=camera,
         anchor=anchor,
         background=background,
+        noise=noise,
         pivot_px=pivot_px,
         whip_width_px=width_px,
+        # The whip comes into view hidden_px from the pivot; two widths more for where that varies.
+        seed_radius_px=hidden_px + 2.0 * width_px,
+        whip_bgr=_finite_or_none_array(whip_bgr),
         spec=spec,
+        pivot=report,
     )
 
 
-def _find_pivot(
-    frames: Sequence[np.ndarray], background: np.ndarray, width_px: float, params: TrackParams
-) -> np.ndarray:
-    """The whip's fixed end: the skeleton end that stays put across sampled frames, pixels."""
+def _require_in_image(point_px: np.ndarray, size: tuple[int, int], what: str, fix: str) -> None:
+    width, height = size
+    x, y = (float(v) for v in point_px)
+    if not (np.isfinite(x) and np.isfinite(y) and 0 <= x <= width - 1 and 0 <= y <= height - 1):
+        raise TrackError(f"{what} is at ({x:.0f}, {y:.0f}) px, outside the {width}x{height} image; {fix}")
+
+
+def _pivot_report(
+    camera: CameraModel,
+    anchor: Anchor,
+    pivot_px: np.ndarray,
+    motion: PivotFit | None,
+    note: str | None,
+    hidden_px: float,
+    width_px: float,
+) -> PivotReport:
+    """How the pivot used compares with the motion's, and a warning when the board's disagrees."""
+    pixel_mm = 1000.0 * pixel_size_m(camera, pivot_px)
+    sigma_px = anchor.pivot_sigma_px
+    offset_px = warning = None
+    if anchor.source == "board" and motion is not None:
+        offset_px = float(np.hypot(*(motion.pivot_px - pivot_px)))
+        # The two disagree when they are farther apart than three combined standard uncertainties
+        # (the motion's, and the plane pose's reprojection RMS for the board's) can explain, and by
+        # more than half the whip's width: a pivot marked by hand on a board is no closer than that.
+        plane_px = camera.plane.plane_rms_px if camera.plane is not None else 0.0
+        threshold_px = max(3.0 * float(np.hypot(motion.sigma_px, plane_px)), 0.5 * width_px)
+        if offset_px > threshold_px:
+            warning = (
+                f"the pivot of board.toml (pivot_mm) is {offset_px:.1f} px ({offset_px * pixel_mm:.1f} mm) "
+                f"from the whip's centre of rotation (+-{motion.sigma_px:.2f} px), more than the "
+                f"{threshold_px:.1f} px they can differ by; check pivot_mm, or leave it out to use the motion's"
+            )
+    return PivotReport(
+        source=anchor.source,
+        pivot_px=pivot_px,
+        sigma_px=sigma_px,
+        sigma_mm=None if sigma_px is None else sigma_px * pixel_mm,
+        motion=motion,
+        motion_note=note,
+        board_offset_px=offset_px,
+        board_offset_mm=None if offset_px is None else offset_px * pixel_mm,
+        hidden_px=hidden_px,
+        warning=warning,
+    )
+
+
+def _whole_frame_whip(
+    frame: np.ndarray, background: np.ndarray, noise: NoiseMap, width_px: float, params: TrackParams
+) -> np.ndarray | None:
+    """With the pivot unknown: the skeleton path (P, 2) image px from end to end of the largest thin
+    foreground component, or None."""
+    height, width = frame.shape[:2]
+    seg = segment_frame(
+        frame,
+        background,
+        np.array([width / 2, height / 2]),
+        width_px,
+        replace(params.segment, pivot_radius_px=float(max(height, width))),
+        noise=noise,
+    )
+    if seg is None:
+        return None
+    path = pivot_path(seg.mask, np.array([0.0, 0.0]))
+    if path is None or arc_length(path)[-1] < BASE_WIDTHS * width_px:
+        return None
+    far = pivot_path(seg.mask, path[-1])
+    if far is None or arc_length(far)[-1] < BASE_WIDTHS * width_px:
+        return None
+    return far + seg.offset_px
+
+
+def _end_lines(path: np.ndarray, width_px: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Both ends of a path: each end point and the unit direction pointing out of the whip there."""
+    s = arc_length(path)
     ends = []
-    for frame in frames:
-        # With the pivot unknown, take the largest thin component and both of its path ends.
-        height, width = frame.shape[:2]
-        seg = segment_frame(
-            frame,
-            background,
-            np.array([width / 2, height / 2]),
-            width_px,
-            replace(params.segment, pivot_radius_px=float(max(height, width))),
-        )
-        if seg is None:
-            continue
-        path = pivot_path(seg.mask, np.array([0.0, 0.0]))
-        if path is None or len(path) < 10:
-            continue
-        far = pivot_path(seg.mask, path[-1])
-        if far is not None:
-            ends.extend([far[0] + seg.offset_px, far[-1] + seg.offset_px])
-    if len(ends) < 4:
+    for points, length in ((path, s), (path[::-1], s[-1] - s[::-1])):
+        inner = along_polyline(points, np.array([min(6.0 * width_px, 0.5 * length[-1])]))[0]
+        direction = points[0] - inner
+        ends.append((points[0], direction / max(float(np.hypot(*direction)), 1e-12)))
+    return ends
+
+
+def _fixed_end(
+    frames: Sequence[np.ndarray],
+    background: np.ndarray,
+    noise: NoiseMap,
+    width_px: float,
+    params: TrackParams,
+) -> tuple[np.ndarray, float]:
+    """A first pivot with none given: the point that one end line of the whip passes through, close
+    beyond that end, in the most frames (a hub may hide the base, so the end itself need not stay put).
+
+    Returns the point (image px) and how far from it the whip's ends are (median, px).
+    """
+    lines = []
+    for index, frame in enumerate(frames):
+        path = _whole_frame_whip(frame, background, noise, width_px, params)
+        if path is not None:
+            lines.extend((index, end, direction) for end, direction in _end_lines(path, width_px))
+    if len(lines) < 6:
         raise TrackError(
             "no whip found to locate the pivot; give pivot_mm in board.toml or check the video shows the whip"
         )
-    points = np.array(ends)
-    tolerance = max(3.0, 1.5 * width_px)
-    counts = (np.linalg.norm(points[:, None] - points[None], axis=-1) < tolerance).sum(axis=1)
-    best = points[np.linalg.norm(points - points[np.argmax(counts)], axis=1) < tolerance]
-    if counts.max() < max(3, len(frames) // 3):
+    frame_of = np.array([line[0] for line in lines])
+    ends = np.array([line[1] for line in lines])
+    directions = np.array([line[2] for line in lines])
+    candidates = _intersections(ends, directions, frame_of, width_px)
+    if len(candidates) == 0:
+        raise TrackError("the whip has no fixed end in this video (it never turns); give pivot_mm in board.toml")
+    tolerance_px = max(2.0, 0.5 * width_px)  # a line's ends wander by less than half a width
+    fits = _line_fits(candidates, ends, directions, width_px, tolerance_px)
+    support = np.array([len(np.unique(frame_of[fit])) for fit in fits])
+    best = int(np.argmax(support))
+    if support[best] < max(3, len(frames) // 3):
         raise TrackError("the whip has no fixed end in this video; give pivot_mm in board.toml")
-    return best.mean(axis=0)
+    inliers = fits[best]
+    point = _nearest_to_lines(ends[inliers], directions[inliers])
+    return point, float(np.median(np.hypot(*(ends[inliers] - point).T)))
+
+
+def _intersections(
+    ends: np.ndarray, directions: np.ndarray, frame_of: np.ndarray, width_px: float
+) -> np.ndarray:
+    """Points (C, 2) where two end lines of different frames, at least 15 degrees apart, meet beyond
+    both ends (within MAX_HIDDEN_WIDTHS)."""
+    first, second = np.triu_indices(len(ends), k=1)
+    keep = frame_of[first] != frame_of[second]
+    first, second = first[keep], second[keep]
+    cross = directions[first, 0] * directions[second, 1] - directions[first, 1] * directions[second, 0]
+    keep = np.abs(cross) > np.sin(np.radians(15.0))
+    first, second, cross = first[keep], second[keep], cross[keep]
+    gap = ends[second] - ends[first]
+    t = (gap[:, 0] * directions[second, 1] - gap[:, 1] * directions[second, 0]) / cross
+    u = (gap[:, 0] * directions[first, 1] - gap[:, 1] * directions[first, 0]) / cross
+    reach = MAX_HIDDEN_WIDTHS * width_px
+    ahead = (t > -width_px) & (t < reach) & (u > -width_px) & (u < reach)
+    return ends[first[ahead]] + t[ahead, None] * directions[first[ahead]]
+
+
+def _line_fits(
+    candidates: np.ndarray, ends: np.ndarray, directions: np.ndarray, width_px: float, tolerance_px: float
+) -> list[np.ndarray]:
+    """For each candidate point, the end lines that pass within ``tolerance_px`` of it, ahead of their end."""
+    relative = candidates[:, None, :] - ends[None]
+    along = np.einsum("cij,ij->ci", relative, directions)
+    across = np.abs(relative[..., 0] * directions[None, :, 1] - relative[..., 1] * directions[None, :, 0])
+    agree = (across < tolerance_px) & (along > -width_px) & (along < MAX_HIDDEN_WIDTHS * width_px)
+    return [np.flatnonzero(row) for row in agree]
+
+
+def _nearest_to_lines(points: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """The point (2,) nearest in least squares to lines through ``points`` along ``directions`` (L, 2)."""
+    normals = np.stack([-directions[:, 1], directions[:, 0]], axis=1)
+    matrix = normals.T @ normals
+    return np.linalg.solve(matrix, normals.T @ np.einsum("ij,ij->i", normals, points)[:, None]).ravel()
+
+
+def _bases(
+    frames: Sequence[np.ndarray],
+    background: np.ndarray,
+    noise: NoiseMap,
+    pivot_px: np.ndarray,
+    width_px: float,
+    hidden_px: float,
+    params: TrackParams,
+    *,
+    whip_bgr: np.ndarray | None = None,
+) -> tuple[list[np.ndarray], float, np.ndarray]:
+    """Each frame's visible centreline near the base (px, from the base outward), how far from
+    ``pivot_px`` the whip comes into view (median, px), and the whip's colour: the median BGR of
+    the frames along its inner half (sharp there), where it covers the pixels whole (NaN if never found)."""
+    bases, starts, colours = [], [], []
+    reach_px = hidden_px + 2.0 * width_px
+    for frame in frames:
+        seg = segment_frame(
+            frame,
+            background,
+            pivot_px,
+            width_px,
+            params.segment,
+            noise=noise,
+            seed_radius_px=reach_px,
+            whip_bgr=whip_bgr,
+        )
+        line = None if seg is None else centreline(seg, pivot_px, width_px, params.skeleton)
+        if line is None:
+            continue
+        start = float(np.hypot(*(line.points_px[0] - pivot_px)))
+        if start > reach_px + width_px:
+            continue  # not the whip's base: something else near the pivot
+        s = arc_length(line.points_px)
+        bases.append(line.points_px[s <= BASE_WIDTHS * width_px])
+        starts.append(start)
+        colours.append(_colours_at(frame, line.points_px[s <= 0.5 * s[-1]]))
+    if not starts:
+        return bases, hidden_px, np.full(3, np.nan)
+    return bases, float(np.median(starts)), np.median(np.concatenate(colours), axis=0)
+
+
+def _finite_or_none_array(values: np.ndarray) -> np.ndarray | None:
+    return values if np.all(np.isfinite(values)) else None
+
+
+def _colours_at(frame: np.ndarray, points_px: np.ndarray) -> np.ndarray:
+    """Bilinear BGR colours (M, 3) of ``frame`` at image points (M, 2)."""
+    map_x = points_px[:, 0:1].astype(np.float32)
+    map_y = points_px[:, 1:2].astype(np.float32)
+    return cv2.remap(frame, map_x, map_y, cv2.INTER_LINEAR).reshape(-1, 3).astype(np.float64)
+
+
+def _motion_pivot(
+    bases: list[np.ndarray], start_px: np.ndarray, width_px: float
+) -> tuple[PivotFit | None, str | None]:
+    """The centre of rotation, or None and a one-line reason it cannot be fixed."""
+    fit = fit_pivot(bases, start_px, scale_floor_px=BASE_LINE_FLOOR_WIDTHS * width_px)
+    if fit is None:
+        return None, f"the whip's base was found in only {len(bases)} of the frames sampled, too few to fix the pivot from its motion"
+    if fit.swing_rad < MIN_SWING_RAD:
+        return None, (
+            f"the whip's base turns through only {np.degrees(fit.swing_rad):.0f} degrees in this video, "
+            f"too little to fix the pivot from its motion (it needs {np.degrees(MIN_SWING_RAD):.0f})"
+        )
+    if fit.sigma_px > MAX_PIVOT_SIGMA_WIDTHS * width_px:
+        return None, (
+            f"the whip's base lines meet only to +-{fit.sigma_px:.1f} px, too loosely to fix the pivot "
+            "from its motion"
+        )
+    return fit, None
 
 
 def search_window(previous: FrameTrack | None, context: TrackContext) -> tuple[int, int, int, int] | None:
@@ -199,8 +520,17 @@ def track_frame(
     params: TrackParams,
     previous: FrameTrack | None = None,
 ) -> FrameTrack:
-    """The 11 stations of the whip in one frame (searching near ``previous`` first, if given)."""
-    station_s_m = default_station_s_m(context.spec.length_m)
+    """The 11 stations of the whip in one frame (searching near ``previous`` first, if given).
+
+    The stations sit at their arc lengths s_k = k L / 10 from the pivot along
+    the centreline: straight from the pivot to where the whip comes into view
+    (through a hub, a clamp, or the background's own share of the whip at the
+    pivot), then along the visible centreline. In a frame where the whole
+    whip is seen (quality ok), all of them are placed, the tip at s = L; in
+    others only those up to the end of what is seen.
+    """
+    spec = context.spec
+    station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
     not_found = FrameTrack(missing, missing, float("nan"), QUALITY_NOT_FOUND)
     seg = segment_frame(
@@ -210,37 +540,54 @@ def track_frame(
         context.whip_width_px,
         params.segment,
         roi=search_window(previous, context),
+        noise=context.noise,
+        seed_radius_px=context.seed_radius_px,
+        whip_bgr=context.whip_bgr,
     )
     if seg is None:
         return not_found
     line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton)
     if line is None:
         return not_found
-    points_px = line.points_px
-    if seg.touches_wide and not _leaves_uncut_disc(points_px, context, params):
+    visible_px = line.points_px
+    if seg.touches_wide and not _leaves_uncut_disc(visible_px, context, params):
         # Nothing is cut for being wide near the pivot, so a whip confined there that touches a cut-away
         # occluder may be the occluder's own piece: only the pivot counts as seen.
-        points_px = points_px[:1]
+        visible_px = visible_px[:0]
+    points_px = np.vstack([context.pivot_px, visible_px])
     points_m = pixel_to_world(context.camera, context.anchor, points_px)
-    points_m[0] = 0.0  # the centreline starts at the pivot by construction
+    points_m[0] = 0.0  # the pivot is the world origin
     finite = np.all(np.isfinite(points_m), axis=1)
     points_m, points_px = points_m[finite], points_px[finite]
     s_m = arc_length(points_m)
     length_m = float(s_m[-1])
     quality = frame_quality(
-        length_m / context.spec.length_m,
+        (length_m - spec.tip_cap_m) / spec.length_m,
         tip_at_border=line.tip_at_border,
         touches_wide=seg.touches_wide,
         params=params.stations,
     )
-    stations_m = place_stations(points_m, station_s_m, context.spec.length_m, whole=quality == QUALITY_OK)
+    # A whole whip reaches s = L even when measured a little short; a part of one reaches what is seen
+    # (a rounded tip's cap is the whip's end only when the whole whip is seen).
+    reach_m = spec.length_m if quality == QUALITY_OK else length_m
+    stations_m = place_stations(points_m, station_s_m, reach_m=reach_m)
     stations_px = np.full_like(stations_m, np.nan)
     seen = np.all(np.isfinite(stations_m), axis=1)
-    if seen.any():
-        target = station_s_m * (length_m / context.spec.length_m) if quality == QUALITY_OK else station_s_m
-        for axis in range(2):
-            stations_px[seen, axis] = np.interp(target[seen], s_m, points_px[:, axis])
-    return FrameTrack(stations_px, stations_m, length_m, quality)
+    if seen.any() and len(points_px) >= 2:
+        stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
+    return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px)
+
+
+def _pixels_at(points_px: np.ndarray, s_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
+    """Image points (M, 2) at arc lengths ``targets_m`` measured in the plane along ``points_px`` (P, 2),
+    continued straight along the last segment beyond its end."""
+    out = np.column_stack([np.interp(targets_m, s_m, points_px[:, axis]) for axis in range(2)])
+    beyond = targets_m > s_m[-1]
+    step_m = s_m[-1] - s_m[-2]
+    if beyond.any() and step_m > 0:
+        rate = (points_px[-1] - points_px[-2]) / step_m
+        out[beyond] = points_px[-1] + (targets_m[beyond] - s_m[-1])[:, None] * rate
+    return out
 
 
 def _leaves_uncut_disc(points_px: np.ndarray, context: TrackContext, params: TrackParams) -> bool:
@@ -261,6 +608,69 @@ def track_chunk(
 
 
 @dataclass(frozen=True)
+class BlurReport:
+    """How far motion blur smears the tip.
+
+    Attributes
+    ----------
+    exposure_s : float or None
+        The shutter time given (``[video] exposure_s``), or None when unknown.
+    whip_width_px : float
+        The whip's apparent width at the pivot, pixels.
+    sharp_width_px : float
+        Its width measured across the tip while at rest before release (NaN if
+        never at rest in view): what a smear is compared with.
+    tip_speed_px_s : float
+        95th percentile of the tip's speed over the frames where it is seen, px/s.
+    tip_blur_px : float or None
+        That speed times the exposure: how far the tip moves in one exposure.
+    tip_smear_px : float
+        95th percentile of the measured width across the tip, pixels (NaN if never measured).
+    exceeds_width : bool
+        The blur at the tip exceeds the whip's width: from ``tip_blur_px``
+        when the exposure is known, else from the measured smear.
+    """
+
+    exposure_s: float | None
+    whip_width_px: float
+    sharp_width_px: float
+    tip_speed_px_s: float
+    tip_blur_px: float | None
+    tip_smear_px: float
+    exceeds_width: bool
+
+    def note(self) -> str | None:
+        """One line saying that the tip is smeared, when it is."""
+        if not self.exceeds_width:
+            return None
+        if self.tip_blur_px is not None:
+            size = f"moves up to {self.tip_blur_px:.1f} px in one exposure of {self.exposure_s:g} s"
+        else:
+            size = f"is smeared up to {self.tip_smear_px:.1f} px wide"
+        return (
+            f"motion blur: the tip {size}, more than the whip's width ({self.whip_width_px:.1f} px); "
+            "its stations are the smear's centre (the whip at mid-exposure), less precise than sharp ones"
+        )
+
+    def to_json(self) -> dict:
+        """The ``blur`` section of track.json."""
+        return {
+            "exposure_s": self.exposure_s,
+            "whip_width_px": self.whip_width_px,
+            "sharp_width_px": _finite_or_none(self.sharp_width_px),
+            "tip_speed_px_s": _finite_or_none(self.tip_speed_px_s),
+            "tip_blur_px": self.tip_blur_px,
+            "tip_smear_px": _finite_or_none(self.tip_smear_px),
+            "exceeds_whip_width": self.exceeds_width,
+            "note": self.note(),
+        }
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+@dataclass(frozen=True)
 class Tracks:
     """The tracking result.
 
@@ -274,16 +684,26 @@ class Tracks:
     anchor : Anchor
         The world frame used (x towards the side the whip starts on).
     fps : float
+    pivot : PivotReport
+        Where the pivot came from and how well it is known.
+    blur : BlurReport
+        How far motion blur smears the tip.
     """
 
     stations: StationTracks
     release: Release
     anchor: Anchor
     fps: float
+    pivot: PivotReport
+    blur: BlurReport
 
 
-def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> Tracks:
-    """Release instant, world x towards the starting side, and the stations of every frame.
+def finish(
+    frames: Sequence[FrameTrack], context: TrackContext, fps: float, *, exposure_s: float = 0.0
+) -> Tracks:
+    """Release instant, world x towards the starting side, the stations of every frame, and the blur.
+
+    ``exposure_s`` is the shutter time if known (0: unknown).
 
     Raises
     ------
@@ -311,17 +731,58 @@ def finish(frames: Sequence[FrameTrack], context: TrackContext, fps: float) -> T
         raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
     # A frame whose length is off cannot say which station is wrong: keep it for inspection only.
     usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
+    stations_px = np.stack([f.stations_px for f in frames])
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),
         stations_m=stations_m,
         valid=np.all(np.isfinite(stations_m), axis=2) & usable[:, None],
         frame=np.arange(len(frames)),
-        stations_px=np.stack([f.stations_px for f in frames]),
+        stations_px=stations_px,
         quality=np.array([f.quality for f in frames], dtype=object),
         length_m=np.array([f.length_m for f in frames]),
     )
-    return Tracks(stations=tracks, release=release, anchor=anchor, fps=fps)
+    blur = _blur(frames, stations_px[:, -1], release.frame, context.whip_width_px, fps, exposure_s)
+    return Tracks(stations=tracks, release=release, anchor=anchor, fps=fps, pivot=context.pivot, blur=blur)
+
+
+def _blur(
+    frames: Sequence[FrameTrack],
+    tip_px: np.ndarray,
+    release_frame: int,
+    whip_width_px: float,
+    fps: float,
+    exposure_s: float,
+) -> BlurReport:
+    """The tip's speed and smear over the video, and whether the blur exceeds the whip's width."""
+    ok = np.array([f.quality == QUALITY_OK for f in frames])
+    widths = np.array([f.tip_smear_px if ok[i] else np.nan for i, f in enumerate(frames)])
+    step = np.hypot(*np.diff(tip_px, axis=0).T) * fps  # speed between consecutive frames, px/s
+    speed = np.nanpercentile(step, 95) if np.isfinite(step).any() else float("nan")
+    still = widths[:release_frame]
+    moving = widths[release_frame:]
+    sharp = float(np.nanmedian(still)) if np.isfinite(still).any() else float("nan")
+    smear = float(np.nanpercentile(moving, 95)) if np.isfinite(moving).any() else float("nan")
+    blur_px = None if exposure_s <= 0 or not np.isfinite(speed) else float(speed * exposure_s)
+    if blur_px is not None:
+        exceeds = blur_px > whip_width_px
+    else:
+        # A smear's width at half its contrast is the larger of the blur and the whip's width, in theory;
+        # compression and the tip's own shape widen it by up to a third at a blur of two thirds of a width
+        # (measured on rendered footage), so without the exposure only a smear wider than the sharp whip by
+        # half counts, and by more than the sharp whip's own scatter.
+        reference = sharp if np.isfinite(sharp) else whip_width_px
+        spread = 1.4826 * float(np.nanmedian(np.abs(still - sharp))) if np.isfinite(sharp) else 0.0
+        exceeds = bool(np.isfinite(smear) and smear > reference + max(3.0 * spread, 0.5 * reference))
+    return BlurReport(
+        exposure_s=exposure_s if exposure_s > 0 else None,
+        whip_width_px=whip_width_px,
+        sharp_width_px=sharp,
+        tip_speed_px_s=float(speed),
+        tip_blur_px=blur_px,
+        tip_smear_px=smear,
+        exceeds_width=bool(exceeds),
+    )
 
 
 def _release_station(stations_m: np.ndarray) -> int:

@@ -97,7 +97,16 @@ def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None
             f"{video}: decoding stopped after {tracked.decoded} frames ({why}); "
             f"tracked the {tracked.decoded} frames that decode"
         )
-    tracks = finish(tracked.frames, tracked.context, info.fps)
+    exposure_s = config.video.exposure_s
+    if exposure_s > 1.0 / info.fps:
+        warnings.append(
+            f"[video] exposure_s = {exposure_s:g} s is longer than one frame at {info.fps:g} fps; "
+            "check it (phone slow motion exposes at most 1/fps)"
+        )
+    tracks = finish(tracked.frames, tracked.context, info.fps, exposure_s=exposure_s)
+    for note in (tracks.pivot.warning, tracks.blur.note()):
+        if note is not None:
+            warnings.append(note)
     numbers = summary(tracks, config.whip)
     table = station_table(tracks.stations)
     storage.write_table(results.tracks, table)
@@ -109,6 +118,8 @@ def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None
         "camera_source": camera_source,
         "summary": numbers,
         "release": asdict(tracks.release),
+        "pivot": tracks.pivot.to_json(),
+        "blur": tracks.blur.to_json(),
         "quality_counts": quality_counts(tracks),
         "decoded_frames": tracked.decoded,
         "warnings": warnings,
