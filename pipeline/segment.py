@@ -119,9 +119,14 @@ def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
 
 
 def _not_whip(
-    frame: np.ndarray, matched: np.ndarray, whip_bgr: np.ndarray, low: np.ndarray | float
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    low: np.ndarray | float,
+    candidates: np.ndarray,
 ) -> np.ndarray:
-    """Pixels (H, W) bool that are neither the wall nor the whip over it, by their colour.
+    """Of the ``candidates`` (H, W) bool, the pixels that are neither the wall nor the whip over it, by
+    their colour, (H, W) bool.
 
     A pixel the whip covers for a share a of the exposure (its edge, or its
     smear in motion blur) is the wall's colour B mixed with the whip's C:
@@ -129,13 +134,31 @@ def _not_whip(
     foreground threshold, in the same grey levels), or along it beyond half
     the whip (a solid thing of the whip's colour), is something else in front.
     """
-    wall = matched.astype(np.float32)
+    share, towards, difference, rows, columns = _shares(frame, matched, whip_bgr, candidates, 1.0)
+    off = difference - np.clip(share, 0.0, 1.0)[:, None] * towards
+    low_there = low[rows, columns] if isinstance(low, np.ndarray) else low
+    out = np.zeros(frame.shape[:2], bool)
+    out[rows, columns] = (share > 0.5) | (np.abs(off).max(axis=1) > low_there)
+    return out
+
+
+def _shares(
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    where: np.ndarray,
+    least_norm2: np.ndarray | float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The whip's share a = (F - B).(C - B) / max(|C - B|^2, ``least_norm2``) of the pixels ``where``
+    (H, W) bool: (N,) shares, (N, 3) C - B, (N, 3) F - B, and the pixels' rows and columns (N,)."""
+    rows, columns = np.nonzero(where)
+    wall = matched[rows, columns].astype(np.float32)
     towards = np.asarray(whip_bgr, np.float32) - wall
-    difference = frame.astype(np.float32) - wall
-    norm2 = np.maximum(np.einsum("...c,...c->...", towards, towards), 1.0)
-    share = np.einsum("...c,...c->...", difference, towards) / norm2
-    off = difference - np.clip(share, 0.0, 1.0)[..., None] * towards
-    return (share > 0.5) | (np.abs(off).max(axis=-1) > low)
+    difference = frame[rows, columns].astype(np.float32) - wall
+    norm2 = np.einsum("ij,ij->i", towards, towards)
+    floor = least_norm2[rows, columns] if isinstance(least_norm2, np.ndarray) else least_norm2
+    share = np.einsum("ij,ij->i", difference, towards) / np.maximum(norm2, floor)
+    return share, towards, difference, rows, columns
 
 
 def segment_frame(
@@ -242,7 +265,7 @@ def _segment(
     def solid() -> np.ndarray:
         if whip_bgr is None or frame.ndim != 3:
             return foreground
-        return foreground & _not_whip(frame, matched, whip_bgr, low_image).astype(np.uint8)
+        return _not_whip(frame, matched, whip_bgr, low_image, foreground.astype(bool)).astype(np.uint8)
 
     wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
     candidates = cv2.subtract(foreground, wide)
@@ -261,7 +284,9 @@ def _segment(
             return None
         mask = refined[0]
     if whip_bgr is not None and frame.ndim == 3:
-        crop = _coverage_contrast(frame[y0:y1, x0:x1], matched[y0:y1, x0:x1], whip_bgr, low_crop, mask)
+        crop = _coverage_contrast(
+            frame[y0:y1, x0:x1], matched[y0:y1, x0:x1], whip_bgr, low_crop, mask, whip_width_px
+        )
     wide_crop = wide[y0:y1, x0:x1].astype(bool)
     near = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     crop[wide_crop] = 0.0
@@ -277,7 +302,12 @@ def _segment(
 
 
 def _coverage_contrast(
-    frame: np.ndarray, matched: np.ndarray, whip_bgr: np.ndarray, low: np.ndarray | float, mask: np.ndarray
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    low: np.ndarray | float,
+    mask: np.ndarray,
+    whip_width_px: float,
 ) -> np.ndarray:
     """How much of each pixel the whip covers, scaled to its typical contrast, (h, w) float32 grey levels.
 
@@ -290,16 +320,18 @@ def _coverage_contrast(
     Where the whip's colour is within the foreground threshold ``low`` of
     the wall's, the share is divided by that threshold instead, so noise is
     not magnified. Scaled by the median colour difference under the mask,
-    the result reads like the contrast it replaces.
+    the result reads like the contrast it replaces. It is computed within a
+    whip width of the mask only (zero farther out, where the whip is not).
     """
-    wall = matched.astype(np.float32)
-    towards = np.asarray(whip_bgr, np.float32) - wall
-    norm2 = np.einsum("...c,...c->...", towards, towards)
-    share = np.einsum("...c,...c->...", frame.astype(np.float32) - wall, towards)
-    share /= np.maximum(norm2, np.square(np.asarray(low, np.float32)))
-    full = np.abs(towards).max(axis=-1)
-    scale = np.float32(np.median(full[mask])) if mask.any() else np.float32(1.0)
-    return np.clip(share, 0.0, 1.5) * scale
+    side = 2 * int(np.ceil(whip_width_px)) + 1
+    near = cv2.dilate(mask.astype(np.uint8), np.ones((side, side), np.uint8)).astype(bool)
+    low2 = np.square(low) if isinstance(low, np.ndarray) else float(low) ** 2
+    share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low2)
+    inside = mask[rows, columns]
+    scale = float(np.median(np.abs(towards[inside]).max(axis=1))) if inside.any() else 1.0
+    out = np.zeros(mask.shape, np.float32)
+    out[rows, columns] = np.clip(share, 0.0, 1.5) * scale
+    return out
 
 
 def _thresholds(

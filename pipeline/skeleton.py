@@ -45,6 +45,9 @@ SMEAR_HALF_WIDTHS = 8.0
 # smear of a whip moving steadily is a symmetric trapezoid, whose centre is its centroid above any level,
 # and the level keeps the noise of a wide window (and whatever lies beside the smear) out.
 SMEAR_LEVEL = 0.25
+# A tip smeared wider than this many whip widths is not followed round a curl: the smear's centre is
+# too uncertain across it to tell a curl from compression blocks, and the straight extension is kept.
+SMEAR_NO_CURL_WIDTHS = 2.0
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -394,7 +397,8 @@ def centreline(
         return None
     spline, total = _spline(ridge, params.knot_spacing_widths * width_px)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    if not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
+    smeared = _tip_width_px(spline, total, contrast, width_px) > SMEAR_NO_CURL_WIDTHS * width_px
+    if not smeared and not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
         second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:
             return None

@@ -129,7 +129,7 @@ def find_release(
     noise = 1.4826 * float(np.median(np.abs(np.mean(still - y0, axis=1))))
     threshold = max(6.0 * noise, min_drop_m)
     drop = np.mean(y0 - y, axis=1)
-    dropped = np.flatnonzero(drop > threshold)
+    dropped = _sustained(drop > threshold)
     if dropped.size == 0:
         return None
     # Released from rest, every point of the whip starts to fall: a station that rises before the whip
@@ -141,7 +141,7 @@ def find_release(
     if not falling.all():
         y, y0 = y[:, falling], y0[falling]
         drop = np.mean(y0 - y, axis=1)
-        dropped = np.flatnonzero(drop > threshold)
+        dropped = _sustained(drop > threshold)
         if dropped.size == 0:
             return None
     first = int(dropped[0])
@@ -161,6 +161,13 @@ def find_release(
             best_time, best_residual = float(t0), residual
     frame_index = int(np.searchsorted(frame_time_s, best_time - 1e-12))
     return Release(time_s=best_time, frame=frame_index, drop_threshold_m=threshold)
+
+
+def _sustained(above: np.ndarray, frames: int = 3) -> np.ndarray:
+    """Indices where ``above`` (F,) bool starts a run of at least ``frames`` True values: a whip that
+    has been let go keeps falling, while a glitch in one frame does not last."""
+    runs = np.convolve(above.astype(int), np.ones(frames, int), mode="valid") == frames
+    return np.flatnonzero(runs)
 
 
 @dataclass(frozen=True)
@@ -193,7 +200,7 @@ class PivotFit:
 # Tukey's biweight constant: 95 % efficiency for Gaussian scatter of the lines.
 _TUKEY = 4.685
 # Fewest points of a base (2 px apart) that fix its line, its slope and the bend of a pinned rod.
-_MIN_BASE_POINTS = 6
+_MIN_BASE_POINTS = 8
 
 
 def fit_pivot(
@@ -202,13 +209,15 @@ def fit_pivot(
     """The point the whip's base lines all pass through: robust least squares over frames.
 
     The whip is pinned at the pivot and free to turn there, so its bending
-    moment, and with it its curvature, vanish at the pivot: near it the
-    centreline is y = a + b x + c x^3 in a frame at the pivot with x along the
-    whip (no x^2 term), and its tangent at x = 0 passes through the pivot
-    even where a hub hides the base. Each frame's base is fitted so, in the
-    frame of the current estimate; the estimate moves to the point nearest
-    (in least squares, Tukey-weighted so that frames whose whip was mis-found
-    do not count) to every tangent, and so on until it stays put.
+    moment, and with it its curvature, vanish at the pivot. The moment then
+    grows as M'(0) x + q x^2 / 2 under the load q spread along the whip (its
+    weight, its inertia), so near the pivot the centreline is
+    y = a + b x + c x^3 + d x^4 in a frame at the pivot with x along the whip
+    (no x^2 term), and its tangent at x = 0 passes through the pivot even
+    where a hub hides the base. Each frame's base is fitted so, in the frame
+    of the current estimate; the estimate moves to the point nearest (in
+    least squares, Tukey-weighted so that frames whose whip was mis-found do
+    not count) to every tangent, and so on until it stays put.
 
     Parameters
     ----------
@@ -230,12 +239,9 @@ def fit_pivot(
     if len(bases) < 3:
         return None
     pivot = np.asarray(start_px, float).copy()
-    weights = np.ones(len(bases))
+    weights = np.ones(len(bases))  # the first solve is plain least squares, from wherever it starts
     for _ in range(iterations):
         points, normals = _tangents_at(bases, pivot)
-        residual = np.einsum("ij,ij->i", normals, pivot - points)
-        scale = max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), scale_floor_px)
-        weights = np.clip(1.0 - (residual / (_TUKEY * scale)) ** 2, 0.0, None) ** 2
         normal_matrix = np.einsum("i,ij,ik->jk", weights, normals, normals)
         if np.linalg.cond(normal_matrix) > 1e12:
             return None
@@ -243,6 +249,9 @@ def fit_pivot(
         moved = np.linalg.solve(normal_matrix, target)
         done = np.hypot(*(moved - pivot)) < 1e-4
         pivot = moved
+        residual = np.einsum("ij,ij->i", normals, pivot - points)
+        scale = max(1.4826 * float(np.median(np.abs(residual))), scale_floor_px)
+        weights = np.clip(1.0 - (residual / (_TUKEY * scale)) ** 2, 0.0, None) ** 2
         if done:
             break
     points, normals = _tangents_at(bases, pivot)
@@ -270,10 +279,11 @@ def _tangents_at(bases: list[np.ndarray], pivot: np.ndarray) -> tuple[np.ndarray
         along = along / max(float(np.hypot(*along)), 1e-12)
         across = np.array([-along[1], along[0]])
         x, y = (base - pivot) @ along, (base - pivot) @ across
-        # Scale x to about 1, so that the cubic's column is as well conditioned as the others.
+        # Scale x to about 1, so that the bend's columns are as well conditioned as the others.
         reach = max(float(np.abs(x).max()), 1e-12)
-        design = np.column_stack([np.ones_like(x), x / reach, (x / reach) ** 3])
-        (a, b, _), *_ = np.linalg.lstsq(design, y, rcond=None)
+        scaled = x / reach
+        design = np.column_stack([np.ones_like(x), scaled, scaled**3, scaled**4])
+        (a, b, _, _), *_ = np.linalg.lstsq(design, y, rcond=None)
         slope = b / reach
         direction = (along + slope * across) / np.hypot(1.0, slope)
         points[index] = pivot + a * across

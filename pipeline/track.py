@@ -45,10 +45,11 @@ from pipeline.stations import (
 
 USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
 
-# The visible base fitted for the pivot, in whip widths of arc from where the whip comes out from behind
-# what hides its base: long enough to fix its slope to a few milliradians, short enough that a pinned
-# rod's centreline is still y = a + b x + c x^3 there (the next term is below a hundredth of a pixel).
-BASE_WIDTHS = 20.0
+# The visible base fitted for the pivot, in whip widths of arc from where the whip comes into view: long
+# enough to fix its slope and bend, short enough that a pinned rod's centreline is still
+# y = a + b x + c x^3 + d x^4 there (on the rendered Cosserat rod, the pivot from the exact centrelines of
+# 31 frames of its fall is then within 0.09 px; without the x^4 term, 0.7 px).
+BASE_WIDTHS = 30.0
 # Below this swing, a displacement common to every frame's base line (a whip not quite mounted
 # radially, the ridge's own bias) moves their intersection by over 2.6 times itself (1 / sin(swing / 2)).
 MIN_SWING_RAD = np.radians(45.0)
@@ -726,11 +727,13 @@ def finish(
         anchor = anchor.mirrored()
         stations_m = stations_m * np.array([-1.0, 1.0])
     frame_time_s = np.arange(len(frames)) / fps
-    release = find_release(frame_time_s, stations_m[:, 2 : _release_station(stations_m) + 1, 1])
+    # A frame whose length is off cannot say which station is wrong: keep it for inspection only (and out
+    # of the release, where a tip bent down a support it rests on would pass for a fall).
+    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
+    heights_m = np.where(usable[:, None], stations_m[:, :, 1], np.nan)
+    release = find_release(frame_time_s, heights_m[:, 2 : _release_station(heights_m) + 1])
     if release is None:
         raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
-    # A frame whose length is off cannot say which station is wrong: keep it for inspection only.
-    usable = np.array([f.quality in USABLE_QUALITIES for f in frames])
     stations_px = np.stack([f.stations_px for f in frames])
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
@@ -785,13 +788,15 @@ def _blur(
     )
 
 
-def _release_station(stations_m: np.ndarray) -> int:
-    """The outermost station seen in most early frames (the tip may rest on a hidden support)."""
-    early = np.isfinite(stations_m[: max(10, len(stations_m) // 5), :, 1])
-    for station in range(stations_m.shape[1] - 1, 0, -1):
-        if early[:, station].mean() >= 0.8:
+def _release_station(heights_m: np.ndarray) -> int:
+    """The outermost station seen in most early frames that show the whip (its tip may rest on a
+    hidden support), from heights (F, S)."""
+    early = np.isfinite(heights_m[: max(10, len(heights_m) // 5)])
+    early = early[early.any(axis=1)]
+    for station in range(heights_m.shape[1] - 1, 0, -1):
+        if early.size and early[:, station].mean() >= 0.8:
             return station
-    return stations_m.shape[1] - 1
+    return heights_m.shape[1] - 1
 
 
 def quality_counts(tracks: Tracks) -> dict[str, int]:
