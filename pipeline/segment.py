@@ -268,7 +268,7 @@ def _segment(
         return _not_whip(frame, matched, whip_bgr, low_image, foreground.astype(bool)).astype(np.uint8)
 
     wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
-    candidates = cv2.subtract(foreground, wide)
+    candidates = cv2.subtract(_bridged(foreground, whip_width_px), wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
@@ -299,6 +299,19 @@ def _segment(
         threshold=low,
         image_size=(width, height),
     )
+
+
+def _bridged(foreground: np.ndarray, whip_width_px: float) -> np.ndarray:
+    """The foreground closed by a disc of the whip's width, (H, W) uint8 0/1.
+
+    Where the whip crosses something of its own colour (a cable, a mortar
+    line, a poster's edge) its contrast vanishes over that thing's width, and
+    a gap splits it in two; closing bridges gaps narrower than the whip, which
+    leaves it whole without joining it to what lies farther off.
+    """
+    side = max(3, int(round(whip_width_px)) | 1)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
+    return cv2.morphologyEx(foreground, cv2.MORPH_CLOSE, kernel)
 
 
 def _coverage_contrast(

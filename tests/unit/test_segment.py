@@ -17,6 +17,7 @@ from pipeline.segment import (
     _wide_diameter_px,
     background_model,
     contrast_image,
+    noise_map,
     segment_frame,
     uncut_radius_px,
 )
@@ -129,3 +130,114 @@ def test_the_cheap_wide_check_passes_a_rod_with_a_fat_pivot_and_stops_at_a_pole(
     assert not _could_be_wide(foreground, (20, 60), diameter, exempt_px)
     cv2.rectangle(foreground, (120, 30), (150, 100), 1, -1)
     assert _could_be_wide(foreground, (20, 60), diameter, exempt_px)
+
+
+def _noisy_frames(rng, background, sigma_map, count):
+    return [
+        np.clip(background + rng.normal(0.0, 1.0, background.shape) * sigma_map[..., None], 0, 255).astype(np.uint8)
+        for _ in range(count)
+    ]
+
+
+def test_noise_map_follows_each_pixels_own_noise(rng):
+    """A wall three times noisier on its right quarter (a textured, compressed wall) has a map three times
+    higher there; its median is the quiet part's level."""
+    background = np.full((60, 160, 3), 150.0)
+    sigma = np.where(np.arange(160)[None, :] < 120, 2.0, 6.0) * np.ones((60, 1))
+    frames = _noisy_frames(rng, background, sigma, 31)
+    noise = noise_map(frames, background_model(frames))
+    quiet, loud = noise.level[10:50, 10:100].mean(), noise.level[10:50, 130:150].mean()
+    assert loud / quiet == pytest.approx(3.0, rel=0.2)
+    assert noise.median == pytest.approx(quiet, rel=0.25)
+
+
+def test_thresholds_follow_the_local_noise_and_the_rod_stays_thin(rng):
+    """A rod across a quiet wall and a noisy quarter: with the noise map nothing of the noisy part joins
+    it; with one threshold for the frame (from its median, the quiet part's), noise blobs do."""
+    nodes = np.array([PIVOT, TIP])
+    image, background = rod_image(nodes, width_px=5.0, rod=40.0)
+    sigma = np.where(np.arange(200)[None, :] < 150, 1.0, 12.0) * np.ones((120, 1))
+    samples = _noisy_frames(rng, background.astype(float), sigma, 31)
+    noise = noise_map(samples, background_model(samples))
+    frame = _noisy_frames(rng, image.astype(float), sigma, 1)[0]
+    mapped = segment_frame(frame, background, PIVOT, 5.0, PARAMS, noise=noise)
+    plain = segment_frame(frame, background, PIVOT, 5.0, PARAMS)
+    assert mapped is not None and plain is not None
+
+    def columns(seg):
+        mask = np.zeros((120, 200), bool)
+        x0, y0 = seg.offset_px
+        mask[y0 : y0 + seg.mask.shape[0], x0 : x0 + seg.mask.shape[1]] = seg.mask
+        return mask
+
+    mapped_mask, plain_mask = columns(mapped), columns(plain)
+    assert mapped_mask[:, 30:175].any(axis=0).all()  # the whole rod
+    assert mapped_mask[:, 155:175].sum(axis=0).max() <= 7  # and nothing beside it
+    assert plain_mask[:, 155:175].sum(axis=0).max() > 30  # the frame's one threshold lets the noise in
+
+
+def test_a_rod_whose_contrast_drops_along_it_stays_whole():
+    """The wall behind the rod darkens to near the rod's own grey half-way: the rod is faint there but one
+    piece (its edge's halo goes; its core, however faint beside the bright part, does not)."""
+    image, background = rod_image(np.array([PIVOT, TIP]), width_px=5.0, background=200.0, rod=60.0)
+    dark = (slice(None), slice(100, None))
+    image[dark] = np.clip(image[dark].astype(int) - 110, 0, 255).astype(np.uint8)
+    background[dark] = background[dark] - 110  # the rod's contrast there: 30 instead of 140
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS)
+    assert seg is not None
+    x0 = seg.offset_px[0]
+    assert x0 + np.flatnonzero(seg.mask.any(axis=0)).max() >= 175
+
+
+def test_a_smear_of_the_whip_is_no_occluder_but_a_pole_is():
+    """A tip smeared by motion across four whip widths (a quarter of the whip's colour over the wall) is
+    kept; a solid grey block of its size is cut away as wide."""
+    whip = np.array([40.0, 70.0, 205.0])
+    wall = np.array([175.0, 170.0, 163.0])
+    background = np.tile(wall, (120, 200, 1)).astype(np.uint8)
+    image = background.astype(float).copy()
+    image[58:63, 20:150] = whip  # the sharp part of the whip
+    image[52:70, 150:185] = wall + 0.25 * (whip - wall)  # its smear, 18 px wide
+    smeared = segment_frame(image.astype(np.uint8), background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert smeared is not None and not smeared.touches_wide
+    assert smeared.offset_px[0] + smeared.mask.shape[1] > 180
+    image[52:70, 150:185] = (120.0, 135.0, 150.0)  # a grey support instead
+    blocked = segment_frame(image.astype(np.uint8), background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert blocked is not None and blocked.touches_wide
+
+
+# On a wall with an edge under the rod, the coverage's centroid stays on the rod: within 0.05 px (the
+# interpolation of the profiles), where the colour difference's moves by over a tenth of a pixel.
+COVERAGE_CENTRE_TOL_PX = 0.05
+
+
+def test_coverage_centres_on_the_rod_over_a_wall_edge():
+    whip = np.array([40.0, 40.0, 40.0])
+    height, width = 120, 200
+    rows = np.arange(height)[:, None, None]
+    wall = np.where(rows < 60.3, 230.0, 120.0) * np.ones((height, width, 3))  # an edge under the rod
+    distance = np.abs(np.arange(height) - 60.0)[:, None]
+    coverage = np.clip(2.5 - distance + 0.5, 0.0, 1.0)[..., None] * (np.arange(width) > 15)[None, :, None]
+    image = wall * (1 - coverage) + whip * coverage
+    seg = segment_frame(image.round().astype(np.uint8), wall.round().astype(np.uint8), PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    plain = segment_frame(image.round().astype(np.uint8), wall.round().astype(np.uint8), PIVOT, 5.0, PARAMS)
+    assert seg is not None and plain is not None
+
+    def centroid(found):
+        y0 = found.offset_px[1]
+        column = found.contrast[:, 100 - found.offset_px[0]].astype(float)
+        return float((column * (np.arange(column.size) + y0)).sum() / column.sum())
+
+    assert abs(centroid(seg) - 60.0) < COVERAGE_CENTRE_TOL_PX
+    assert abs(centroid(plain) - 60.0) > 2 * COVERAGE_CENTRE_TOL_PX
+
+
+def test_a_rod_crossing_a_cable_of_its_own_colour_stays_whole():
+    """The wall has a 3 px cable of the rod's grey across it: where the rod crosses it the rod has no
+    contrast, but the gap is narrower than the rod and is bridged."""
+    image, background = rod_image(np.array([PIVOT, TIP]), width_px=5.0, rod=60.0)
+    for picture in (image, background):
+        cv2.line(picture, (110, 0), (100, 119), (60, 60, 60), 3)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS)
+    assert seg is not None
+    assert seg.offset_px[0] + np.flatnonzero(seg.mask.any(axis=0)).max() >= 175

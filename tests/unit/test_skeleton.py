@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path
+from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path, profile_width_px
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
@@ -121,3 +121,67 @@ def test_extension_on_the_ridge_only_when_the_rod_goes_straight_on():
     start = np.array([100.0, 60.0]) - offset
     assert _extension_on_ridge(start, np.array([118.0, 60.0]) - offset, contrast, 5.0, PARAMS)
     assert not _extension_on_ridge(start, np.array([150.0, 60.0]) - offset, contrast, 5.0, PARAMS)
+
+
+def test_centreline_starts_where_the_rod_comes_into_view_not_at_the_pivot():
+    """A hub hides the rod's first 12 px: the centreline starts on the rod's axis beyond it (the tracker,
+    not the skeleton, joins it to the pivot)."""
+    pivot = np.array([15.0, 60.0])
+    image, background = rod_image(np.array([pivot + (12.0, 0.0), [180.0, 60.0]]))
+    seg = segment_frame(image, background, pivot, 5.0, SegmentParams(pivot_radius_px=20.0))
+    line = centreline(seg, pivot, 5.0, PARAMS)
+    assert line is not None
+    assert 12.0 <= line.points_px[0, 0] - pivot[0] <= 12.0 + 2 * 5.0
+    assert np.abs(line.points_px[:-3, 1] - 60.0).max() < CENTRE_TOL_PX
+
+
+def _smeared_rod(width_px: float, smear_px: float, size=(220, 160)):
+    """A rod along y = 80 from x = 15 to 200, smeared across by motion over ``smear_px`` beyond x = 120
+    (the box blur of its coverage along y), and its background."""
+    width, height = size
+    rows = np.arange(height)[:, None].astype(float)
+    coverage = np.zeros((height, width))
+    steps = np.linspace(-0.5, 0.5, 64)
+    for column in range(15, 200):
+        spread = smear_px * min(max((column - 120) / 40.0, 0.0), 1.0)  # the smear grows towards the tip
+        centre = 80.0 + steps * spread
+        coverage[:, column] = np.mean(np.clip(width_px / 2 - np.abs(rows - centre) + 0.5, 0, 1), axis=1)
+    image = 180.0 * (1 - coverage) + 50.0 * coverage
+    to_bgr = lambda grey: np.repeat(np.round(grey).astype(np.uint8)[..., None], 3, axis=2)  # noqa: E731
+    return to_bgr(image), to_bgr(np.full((height, width), 180.0))
+
+
+# Across a smear of several widths the centre is found to a tenth of the whip's width.
+SMEAR_CENTRE_TOL_PX = 0.5
+
+
+@pytest.mark.parametrize("smear_px", [15.0, 25.0])
+def test_a_smeared_rod_is_followed_at_the_smears_centre(smear_px):
+    """Motion blur over three to five whip widths at the tip, the base sharp: the centreline stays on
+    the smear's centre (the rod at mid-exposure) to the tip."""
+    image, background = _smeared_rod(5.0, smear_px)
+    pivot = np.array([15.0, 80.0])
+    seg = segment_frame(image, background, pivot, 5.0, SegmentParams(), whip_bgr=np.full(3, 50.0))
+    line = centreline(seg, pivot, 5.0, PARAMS)
+    assert line is not None and line.points_px[-1, 0] > 190
+    assert np.abs(line.points_px[:, 1] - 80.0).max() < SMEAR_CENTRE_TOL_PX
+    assert line.tip_width_px == pytest.approx(smear_px, rel=0.15)
+
+
+# Where the blur is close to the width the profile is nearly a triangle, whose peak the pixels' own box
+# flattens: its width at half height then grows by up to half a pixel.
+PROFILE_WIDTH_TOL_PX = 0.6
+
+
+@settings(max_examples=12, deadline=None)
+@given(width=st.floats(3.0, 8.0), blur=st.floats(0.0, 30.0))
+def test_profile_width_is_the_larger_of_the_blur_and_the_width(width, blur):
+    """A box of width w smeared by a box of length b is a trapezoid whose width at half height is max(w, b)."""
+    fine = 20  # samples per pixel, averaged to each pixel's box
+    y = (np.arange(160 * fine) + 0.5) / fine - 80.0
+    steps = np.linspace(-0.5, 0.5, 201) * blur
+    profile = np.mean(np.abs(y[None, :] - steps[:, None]) <= width / 2, axis=0)
+    pixels = profile.reshape(160, fine).mean(axis=1).astype(np.float32) * 100
+    contrast = np.ascontiguousarray(np.repeat(pixels[:, None], 5, axis=1))
+    measured = profile_width_px(np.array([[2.0, 79.5]]), np.array([[0.0, 1.0]]), contrast, width)
+    assert measured[0] == pytest.approx(max(width, blur), abs=PROFILE_WIDTH_TOL_PX + 0.02 * max(width, blur))

@@ -144,3 +144,100 @@ def test_rendered_calibration_recovers_the_camera(tmp_path):
     assert fitted[0, 0] == pytest.approx(camera.camera_matrix[0, 0], rel=FOCAL_REL_TOL)
     assert fitted[1, 1] == pytest.approx(camera.camera_matrix[1, 1], rel=FOCAL_REL_TOL)
     assert Path(tmp_path / "cal" / "plane.png").is_file()
+
+
+def _frame_at(camera, spec, reference, params, frame: int) -> np.ndarray:
+    frames = render_whip_video(camera, spec, reference, params, 0.05)
+    for index, image in enumerate(frames):
+        if index == frame:
+            return image.astype(np.float32)
+    raise AssertionError("no such frame")
+
+
+SMALL = scene_camera(image_size=(640, 360))
+QUIET = SceneParams(noise_sigma=0.0, flicker=0.0, still_frames=2)
+
+
+def test_a_hub_hides_the_base_and_nothing_else(rod_reference, spec):
+    """Every pixel within the hub's radius of the pivot is the hub's colour; a whip width beyond it the
+    whip shows again."""
+    hub = replace(QUIET, hub_radius_m=0.02, hub_bgr=(10, 200, 30))
+    image = _frame_at(SMALL, spec, rod_reference, hub, 0)
+    anchor = scene_anchor(SMALL)
+    inside = world_to_pixel(SMALL, anchor, np.array([[0.005, 0.0], [0.015, 0.0], [0.0, 0.012]]))
+    for x, y in inside.round().astype(int):
+        np.testing.assert_allclose(image[y, x], (10, 200, 30), atol=1.0)
+    beyond = world_to_pixel(SMALL, anchor, np.array([[0.045, 0.0]]))[0].round().astype(int)
+    np.testing.assert_allclose(image[beyond[1], beyond[0]], QUIET.whip_bgr, atol=25.0)
+
+
+@pytest.mark.parametrize("shape", ["flat", "rounded"])
+def test_the_tip_ends_at_l_or_a_cap_beyond_it(rod_reference, shape):
+    """At rest the whip lies along +x to x = L: a flat tip ends there, a rounded one r further on."""
+    from pipeline.config import WhipSpec
+
+    spec = WhipSpec(tip_shape=shape)
+    camera = scene_camera()
+    image = _frame_at(camera, spec, rod_reference, QUIET, 0)
+    background = _frame_at(camera, spec, rod_reference, replace(QUIET, whip_bgr=(0, 0, 0)), 0)
+    anchor = scene_anchor(camera)
+    probes = np.array([[1.0 - 0.5 * spec.radius_m, 0.0], [1.0 + 0.5 * spec.radius_m, 0.0]])
+    inside, past = world_to_pixel(camera, anchor, probes).round().astype(int)
+    whip = np.array(QUIET.whip_bgr, np.float32)
+    assert np.abs(image[inside[1], inside[0]] - whip).max() < 20
+    at_cap = np.abs(image[past[1], past[0]] - whip).max() < 40
+    assert at_cap == (shape == "rounded")
+    assert np.abs(background[past[1], past[0]] - image[past[1], past[0]]).max() > 20 or shape == "flat"
+
+
+def test_a_photo_wall_is_textured_and_a_smooth_one_is_not(rod_reference, spec):
+    def local_texture(image):
+        """Share of the pixels on an edge (over 10 grey levels a pixel): the mortar of a brick wall is
+        everywhere, the smooth wall's clutter edges are few."""
+        grey = image.mean(axis=2)
+        gradient = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1)) / 8
+        return float(np.mean(gradient > 10))
+
+    smooth = _frame_at(SMALL, spec, rod_reference, QUIET, 0)
+    brick = _frame_at(SMALL, spec, rod_reference, replace(QUIET, wall="brick"), 0)
+    assert local_texture(brick) > 4 * local_texture(smooth)
+    low, high = QUIET.wall_range
+    assert np.percentile(brick, 1) >= 0.6 * low and np.percentile(brick, 99) <= 1.1 * high
+
+
+def test_a_long_exposure_smears_the_tip_continuously(rod_reference, spec):
+    """At 1/120 s the tip, at its fastest, moves several whip widths: across its path the smear has no gaps
+    between sub-samples (its coverage rises and falls once, without dips)."""
+    camera = scene_camera()
+    params = SceneParams(fps=120.0, exposure_s=1 / 120, noise_sigma=0.0, flicker=0.0, still_frames=1)
+    times = frame_times_s(params, 0.45)
+    frame = int(np.argmin(np.abs(times - 0.41)))  # the tip at its fastest in the reference
+    frames = list(render_whip_video(camera, spec, rod_reference, params, 0.45))
+    blank = list(render_whip_video(camera, spec, rod_reference, replace(params, whip_bgr=(175, 170, 163)), 0.45))
+    difference = np.abs(frames[frame].astype(np.float32) - blank[frame].astype(np.float32)).max(axis=2)
+    truth = truth_table(camera, spec, rod_reference, params, 0.45)
+    before, tip = truth[(truth.frame == frame) & truth.station.isin([9, 10])][["x_px", "y_px"]].to_numpy()
+    along = (tip - before) / np.linalg.norm(tip - before)
+    normal = np.array([-along[1], along[0]])
+    centre = tip - 6.0 * along  # across the whip a little before its end
+    offsets = np.arange(-40.0, 40.5, 0.5)
+    points = (centre + offsets[:, None] * normal).astype(np.float32)
+    profile = cv2.remap(difference, points[:, 0:1], points[:, 1:2], cv2.INTER_LINEAR).ravel()
+    above = profile > 0.5 * profile.max()
+    width_px = above.sum() * 0.5
+    assert width_px > 3 * 2 * spec.radius_m / 0.0022  # several whip widths (2.2 mm a pixel)
+    run = np.flatnonzero(above)
+    assert run[-1] - run[0] + 1 == run.size  # one piece
+    inner = profile[run[0] + 4 : run[-1] - 3]
+    assert inner.min() > 0.8 * inner.max()  # a plateau without the ripple of separate sub-samples
+
+
+def test_more_sub_samples_where_the_whip_moves_faster(rod_reference, spec):
+    from pipeline.synthetic import _Scene
+
+    params = SceneParams(exposure_s=1 / 240)
+    scene = _Scene(SMALL, scene_anchor(SMALL), spec, params, np.random.default_rng(0))
+    at_rest = scene.blur_offsets_s(rod_reference, -0.01)
+    fast = scene.blur_offsets_s(rod_reference, 0.41)
+    assert at_rest.size == params.blur_samples < fast.size
+    assert np.ptp(fast) < params.exposure_s and np.mean(fast) == pytest.approx(0.0, abs=1e-12)
