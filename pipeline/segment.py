@@ -275,7 +275,8 @@ def _segment(
     mask, (x0, y0, x1, y1) = chosen
     crop = contrast[y0:y1, x0:x1].astype(np.float32)
     low_crop = low_image[y0:y1, x0:x1] if isinstance(low_image, np.ndarray) else low_image
-    strong = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low)
+    bridge = mask & (foreground[y0:y1, x0:x1] == 0)
+    strong = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low, keep=bridge)
     if strong is not None:
         refined = _pivot_component(
             strong, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, crop_to_box=False
@@ -306,10 +307,11 @@ def _bridged(foreground: np.ndarray, whip_width_px: float) -> np.ndarray:
 
     Where the whip crosses something of its own colour (a cable, a mortar
     line, a poster's edge) its contrast vanishes over that thing's width, and
-    a gap splits it in two; closing bridges gaps narrower than the whip, which
-    leaves it whole without joining it to what lies farther off.
+    a gap splits it in two; closing by a disc a pixel wider than the whip
+    bridges gaps up to the whip's width, which leaves it whole without
+    joining it to what lies farther off.
     """
-    side = max(3, int(round(whip_width_px)) | 1)
+    side = (int(np.ceil(whip_width_px)) + 1) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
     return cv2.morphologyEx(foreground, cv2.MORPH_CLOSE, kernel)
 
@@ -372,9 +374,12 @@ def _without_halo(
     low: np.ndarray | float,
     whip_width_px: float,
     relative_low: float,
+    *,
+    keep: np.ndarray,
 ) -> np.ndarray | None:
     """The mask without its faint edge: pixels on its boundary below ``relative_low`` of the whip's
-    contrast nearby (uint8), or None if that drops nothing.
+    contrast nearby, except those in ``keep`` (bridges over gaps), (h, w) uint8; None if that drops
+    nothing.
 
     The whip's contrast is its core's within a whip width: halos and
     compression ringing at its edges are faint beside it. Only boundary
@@ -385,7 +390,7 @@ def _without_halo(
     core = cv2.dilate(np.where(mask, crop, np.float32(0.0)), np.ones((side, side), np.uint8))
     level = np.maximum(core * np.float32(relative_low), low)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    strong = mask & (inner | (crop > level))
+    strong = mask & (inner | keep | (crop > level))
     if np.array_equal(strong, mask):
         return None
     return strong.astype(np.uint8)

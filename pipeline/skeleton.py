@@ -152,11 +152,19 @@ def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarr
 
 
 def _extend_to_tip(
-    spline, total_px: float, segmentation: Segmentation, width_px: float, params: SkeletonParams
+    spline,
+    total_px: float,
+    segmentation: Segmentation,
+    width_px: float,
+    params: SkeletonParams,
+    *,
+    beyond_px: float = 0.0,
 ) -> tuple[np.ndarray, bool]:
     """From the spline's end, march along its end tangent to where the contrast falls to half.
 
-    Returns the tip (crop pixels) and whether it is at the image border.
+    ``beyond_px`` more than ``max_extension_widths`` may be marched (the
+    spline was cut back by that much). Returns the tip (crop pixels) and
+    whether it is at the image border.
     """
     contrast, offset = segmentation.contrast, segmentation.offset_px.astype(np.float64)
     start = spline(total_px)
@@ -167,7 +175,7 @@ def _extend_to_tip(
     # Half the whip's contrast near the tip (not along the whole whip: the
     # background behind the tip may differ from that behind the rest).
     level = 0.5 * quantile(_sample(contrast, spline(tail_u).T), 0.5)
-    steps = np.arange(0.0, params.max_extension_widths * width_px, 0.25)
+    steps = np.arange(0.0, params.max_extension_widths * width_px + beyond_px, 0.25)
     ray = start + steps[:, None] * direction
     width, height = segmentation.image_size
     image_ray = ray + offset
@@ -194,12 +202,17 @@ def _extend_to_tip(
     return end, at_border
 
 
-def _spline(points: np.ndarray, spacing_px: float, *, hold_end: bool = False):
+def _spline(
+    points: np.ndarray, spacing_px: float, *, hold_end: bool = False, spread_px: np.ndarray | None = None
+):
     """Least-squares cubic spline through ``points`` with knots every ``spacing_px`` of arc length.
 
     Fixed knots make this one linear solve (FITPACK's smoothing splines
     search for knots and cost ten times more). The last point is held when
-    ``hold_end`` (a tip found on the ridge).
+    ``hold_end`` (a tip found on the ridge). With ``spread_px`` (P,), the
+    whip's width across at each point, knots are no closer than that width:
+    motion blur smears the whip over it, so no finer detail of its shape is
+    in the image, and the knots average the smear's noisier centres over it.
 
     Returns
     -------
@@ -216,7 +229,10 @@ def _spline(points: np.ndarray, spacing_px: float, *, hold_end: bool = False):
     if hold_end:
         weights[-1] = 100.0
     degree = 3 if len(points) >= 8 else 1
-    inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    if spread_px is None:
+        inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    else:
+        inner = _spread_knots(length, np.asarray(spread_px, float)[unique], spacing_px, total)
     knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
     try:
         spline = _lsq_spline(length, points, knots, degree, weights)
@@ -226,6 +242,17 @@ def _spline(points: np.ndarray, spacing_px: float, *, hold_end: bool = False):
     return (lambda u, nu=0: spline(u, nu).T), total
 
 
+def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, total: float) -> np.ndarray:
+    """Inner knots from 0 to ``total``, each at least ``spacing_px`` and the local spread past the last."""
+    knots, at = [], 0.0
+    while True:
+        at += max(spacing_px, float(np.interp(at, length, spread_px)))
+        if at >= total - 0.5 * spacing_px:
+            break
+        knots.append(at)
+    return np.asarray(knots)
+
+
 def _lsq_spline(length, points, knots, degree, weights):
     # The banded normal equations: about three times faster than the default QR and, with knots a
     # few pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px).
@@ -233,7 +260,8 @@ def _lsq_spline(length, points, knots, degree, weights):
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
-    """Points moved across the whip onto the contrast-weighted centre of each cross profile."""
+    """Points (M, 2) moved across the whip onto the contrast-weighted centre of each cross profile, and
+    the whip's width across each (M,), or None."""
     u = np.arange(0.0, total_px, params.sample_step_px)
     if u.size < 2:
         return None
@@ -241,17 +269,20 @@ def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, 
     tangent = spline(u, 1).T
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    return centre + _ridge_shift(centre, normal, contrast, width_px, params)[:, None] * normal
+    shift, spread = _ridge_shift(centre, normal, contrast, width_px, params)
+    return centre + shift[:, None] * normal, spread
 
 
 def _ridge_shift(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
 ) -> np.ndarray:
-    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid.
+    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid,
+    and how wide (M,) the whip is across there, pixels.
 
     Where the whip is smeared wider than the profile (motion blur), the
     profile is taken again SMEAR_HALF_WIDTHS either side and centred on its
-    run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure.
+    run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure;
+    its width is then that run's, else the whip's own.
     """
     half = params.ridge_half_widths * width_px
     offsets, profile = _profiles(centre, normal, contrast, half)
@@ -260,9 +291,10 @@ def _ridge_shift(
     profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
     weight = profile.sum(axis=1)
     shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    spread = np.full(len(centre), float(width_px))
     if smeared.any():
-        shift[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)
-    return shift
+        shift[smeared], spread[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)
+    return shift, spread
 
 
 def _profiles(
@@ -287,14 +319,17 @@ def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return (index > left[:, None]) & (index < right[:, None]), peak
 
 
-def _smear_centres(centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float) -> np.ndarray:
-    """Signed offsets (M,) along the normals to the centre of a smear across the whip."""
+def _smear_centres(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Signed offsets (M,) along the normals to the centre of a smear across the whip, and its width (M,)."""
     offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
     level = SMEAR_LEVEL * profile.max(axis=1)
     run, _ = _runs(profile, level)
     weight = np.where(run, profile - level[:, None], 0.0)
     total = weight.sum(axis=1)
-    return np.where(total > 0, (weight * offsets).sum(axis=1) / np.maximum(total, 1e-9), 0.0)
+    shift = np.where(total > 0, (weight * offsets).sum(axis=1) / np.maximum(total, 1e-9), 0.0)
+    return shift, np.maximum(run.sum(axis=1) * (offsets[1] - offsets[0]), width_px)
 
 
 def profile_width_px(
@@ -345,7 +380,7 @@ def _extension_on_ridge(
     along = np.arange(0.0, usable, params.sample_step_px)
     centre = start + along[:, None] * direction
     normal = np.broadcast_to(np.array([-direction[1], direction[0]]), centre.shape)
-    return bool(np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)) <= STRAIGHT_TIP_PX))
+    return bool(np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)[0]) <= STRAIGHT_TIP_PX))
 
 
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
@@ -358,10 +393,11 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
     Returns (spline, total, tip, at_border), or None when no ridge is left.
     """
     spline, total = _spline(points, params.knot_spacing_widths * width_px, hold_end=True)
-    ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
-    if ridge is None:
+    found = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
+    if found is None:
         return None
-    spline, total = _spline(ridge, params.knot_spacing_widths * width_px)
+    ridge, spread = found
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
     return spline, total, tip, at_border
 
@@ -392,12 +428,19 @@ def centreline(
     if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
     spline, total = _spline(_trim(path, width_px, params), 2.0 * params.knot_spacing_widths * width_px)
-    ridge = _onto_ridge(spline, total, contrast, width_px, params)
-    if ridge is None:
+    found = _onto_ridge(spline, total, contrast, width_px, params)
+    if found is None:
         return None
-    spline, total = _spline(ridge, params.knot_spacing_widths * width_px)
+    ridge, spread = found
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    smeared = _tip_width_px(spline, total, contrast, width_px) > SMEAR_NO_CURL_WIDTHS * width_px
+    tip_spread_px = _tip_width_px(spline, total, contrast, width_px)
+    smeared = tip_spread_px > SMEAR_NO_CURL_WIDTHS * width_px
+    if smeared:
+        # A free end has no bending moment, so the whip is straight near its tip; smeared, the shape of
+        # its last smear width is the least certain of all: extend straight over it instead.
+        total = max(total - tip_spread_px, 0.5 * total)
+        tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params, beyond_px=tip_spread_px)
     if not smeared and not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
         second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:

@@ -59,6 +59,9 @@ MAX_PIVOT_SIGMA_WIDTHS = 0.25
 # Least scatter assumed for the base lines, in whip widths: the ridge finds a sharp whip's centre to
 # about a twentieth of its width.
 BASE_LINE_FLOOR_WIDTHS = 0.05
+# Two lines closer in direction than this meet too far from where they cross to seed the pivot (an end
+# wandering by half a width moves their intersection by more than two widths).
+PAIR_MIN_ANGLE_DEG = 15.0
 # The whip's colour is the median over every this-many-th sampled frame (a few frames suffice).
 COLOUR_STRIDE = 5
 # A hub, clamp or bearing may hide the whip's base up to this many whip widths from the axis.
@@ -376,7 +379,10 @@ def _fixed_end(
     directions = np.array([line[2] for line in lines])
     candidates = _intersections(ends, directions, frame_of, width_px)
     if len(candidates) == 0:
-        raise TrackError("the whip has no fixed end in this video (it never turns); give pivot_mm in board.toml")
+        raise TrackError(
+            f"the whip's base turns through less than {PAIR_MIN_ANGLE_DEG:.0f} degrees in this video, too little "
+            f"to fix the pivot from its motion (it needs {np.degrees(MIN_SWING_RAD):.0f}); give pivot_mm in board.toml"
+        )
     tolerance_px = max(2.0, 0.5 * width_px)  # a line's ends wander by less than half a width
     fits = _line_fits(candidates, ends, directions, width_px, tolerance_px)
     support = np.array([len(np.unique(frame_of[fit])) for fit in fits])
@@ -391,13 +397,13 @@ def _fixed_end(
 def _intersections(
     ends: np.ndarray, directions: np.ndarray, frame_of: np.ndarray, width_px: float
 ) -> np.ndarray:
-    """Points (C, 2) where two end lines of different frames, at least 15 degrees apart, meet beyond
-    both ends (within MAX_HIDDEN_WIDTHS)."""
+    """Points (C, 2) where two end lines of different frames, at least PAIR_MIN_ANGLE_DEG apart, meet
+    beyond both ends (within MAX_HIDDEN_WIDTHS)."""
     first, second = np.triu_indices(len(ends), k=1)
     keep = frame_of[first] != frame_of[second]
     first, second = first[keep], second[keep]
     cross = directions[first, 0] * directions[second, 1] - directions[first, 1] * directions[second, 0]
-    keep = np.abs(cross) > np.sin(np.radians(15.0))
+    keep = np.abs(cross) > np.sin(np.radians(PAIR_MIN_ANGLE_DEG))
     first, second, cross = first[keep], second[keep], cross[keep]
     gap = ends[second] - ends[first]
     t = (gap[:, 0] * directions[second, 1] - gap[:, 1] * directions[second, 0]) / cross

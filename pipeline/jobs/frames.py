@@ -33,6 +33,15 @@ def _read_samples(path: Path, start: int, stop: int, stride: int, *, threads: in
     return [bgr_pixels(frame) for frame in frames]
 
 
+def sample_stride(frame_count: int, count: int) -> int:
+    """Spacing of about ``count`` samples spread over the whole of ``frame_count`` frames.
+
+    Rounded up, so that the samples reach the end of a short video too (rounded
+    down, 31 samples of a 60-frame video would be its first half).
+    """
+    return max(1, -(-frame_count // count))
+
+
 def keyframes_or_none(video: Path) -> list[int] | None:
     """The video's keyframe indices, or None when its packets carry no timestamps."""
     try:
@@ -53,7 +62,7 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
         return samples
     if frame_count is None:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
-    stride = max(1, frame_count // count)
+    stride = sample_stride(frame_count, count)
     try:
         samples = _read_samples(path, 0, frame_count, stride)[:count]
         if len(samples) == min(count, len(range(0, frame_count, stride))):
@@ -200,7 +209,7 @@ def _track_with(
     count = params.segment.background_frames
     samples = seek_samples(video, count, total, keyframes)
     if samples is None:
-        stride = max(1, total // count)
+        stride = sample_stride(total, count)
         halves = ranges(total, execution.workers, stride, keyframes)
         parts = [executor.submit(_sample_range, video, start, stop, stride) for start, stop in halves]
         samples = [frame for part in parts for frame in part.result()[1]][:count]

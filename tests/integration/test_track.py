@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,14 +10,21 @@ import pandas as pd
 import pytest
 
 from pipeline import storage
-from pipeline.camera import board_anchor, camera_to_json
+from pipeline.camera import board_anchor, camera_to_json, pivot_pixel
 from pipeline.cli import main
-from pipeline.config import Config, ExecutionParams, TrackParams
+from pipeline.config import Config, ExecutionParams, TrackParams, VideoParams, WhipSpec
 from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
 from pipeline.jobs.track import TrackJob, run_track
 from pipeline.records import PlanarFrame
 from pipeline.stations import QUALITY_OCCLUDED, QUALITY_OK, QUALITY_TRUNCATED
-from pipeline.synthetic import SceneParams, render_whip_video, scene_anchor, scene_camera, truth_table
+from pipeline.synthetic import (
+    WALL_PHOTOS,
+    SceneParams,
+    render_whip_video,
+    scene_anchor,
+    scene_camera,
+    truth_table,
+)
 from pipeline.tables import station_table
 from pipeline.track import TrackError, prepare, track_chunk
 from pipeline.video import read_range, write_video
@@ -26,16 +34,22 @@ MEAN_PX = 0.5
 P95_PX = 1.5
 TIP_P95_PX = 2.0
 RELEASE_FRAMES = 1.0
+# The bundled sample, tracked as it was before this tracker placed its stations at known arc lengths.
+SAMPLE_MEAN_PX = 0.25
+SAMPLE_P95_PX = 0.74
+SAMPLE_TIP_P95_PX = 1.18
 SAME_PX = 0.05  # one process vs the worker pool: far below the tracking error
 REPO = Path(__file__).resolve().parents[2]
 
 
-def render(tmp_path: Path, reference, spec, *, name: str, duration_s: float = 0.5, size=(1280, 720), **scene):
+def render(
+    tmp_path: Path, reference, spec, *, name: str, duration_s: float = 0.5, size=(1280, 720), crf: int = 20, **scene
+):
     """Render a clip and its camera.json; returns (video path, camera path, truth table, params)."""
     camera = scene_camera(image_size=size, distance_m=scene.pop("distance_m", 2.1))
     params = SceneParams(**scene)
     video = tmp_path / f"{name}.mp4"
-    write_video(video, render_whip_video(camera, spec, reference, params, duration_s), params.fps)
+    write_video(video, render_whip_video(camera, spec, reference, params, duration_s), params.fps, crf=crf)
     camera_path = tmp_path / f"{name}.camera.json"
     storage.write_json(camera_path, camera_to_json(camera))
     return video, camera_path, truth_table(camera, spec, reference, params, duration_s), params
@@ -198,7 +212,11 @@ def test_cli_tracks_the_bundled_sample(tmp_path, capsys):
         pd.read_parquet(REPO / "videos" / "sample.truth.parquet"),
     )
     seen = both[both.valid]
-    assert seen.error_px.mean() <= MEAN_PX  # with the calibrated, not the true, camera
+    # At least as well as before stations were placed at their arc length (0.254, 0.737 and 1.178 px),
+    # with the calibrated, not the true, camera.
+    assert seen.error_px.mean() <= SAMPLE_MEAN_PX
+    assert np.percentile(seen.error_px, 95) <= SAMPLE_P95_PX
+    assert np.percentile(seen[seen.station == 10].error_px, 95) <= SAMPLE_TIP_P95_PX
 
 
 def test_whip_starting_on_the_left_is_mirrored_to_positive_x(tmp_path, rod_reference, spec):
@@ -218,3 +236,192 @@ def test_whip_starting_on_the_left_is_mirrored_to_positive_x(tmp_path, rod_refer
     assert len(ok) > 0.5 * len(both)
     assert np.hypot(ok.x_m - ok.x_m_true, ok.y_m - ok.y_m_true).mean() < 0.003
     assert ok[ok.station == 10].x_m.iloc[0] > 0.9  # the tip starts at +L
+
+
+# ---------------------------------------------------------------- footage the sample is not
+
+# The two kinds of scene the tracker is held to, each drawn at random (this seed) from wide ranges:
+# a 1 ms exposure with a hub twice the whip's width hiding its base and a rounded tip, over a smooth or
+# a photographed wall; and phone slow motion (1/240 s at 240 fps) over a photographed wall at CRF 28.
+SCENE_SEED = 20_150
+HUB_TARGETS = {"mean": 0.5, "p95": 1.5, "tip_p95": 2.0, "ok": 0.95}
+BLUR_TARGETS = {"mean": 0.8, "p95": 2.0, "tip_p95": 3.0, "ok": 0.90}
+PIVOT_PX = 0.5  # the centre of rotation from the motion, with a hub twice the whip's width
+
+
+def draw_scene(rng: np.random.Generator, *, photo_only: bool) -> dict:
+    """Wall, whip colour (lighter or darker than the wall), wall texture scale and seed, at random."""
+    dark = rng.random() < 0.5
+    whip = rng.uniform(20, 80, 3) if dark else rng.uniform(200, 245, 3)
+    if dark and rng.random() < 0.5:
+        whip[2] = rng.uniform(150, 220)  # a coloured whip
+    walls = list(WALL_PHOTOS) if photo_only else ["smooth", *WALL_PHOTOS]
+    return {
+        "wall": str(rng.choice(walls)),
+        "whip_bgr": tuple(int(v) for v in whip),
+        # The wall's levels contrast with the whip, as the README asks of a filming set-up.
+        "wall_range": (rng.uniform(95, 120), rng.uniform(210, 240)) if dark else (rng.uniform(15, 40), rng.uniform(130, 160)),
+        "wall_scale": float(rng.uniform(1.0, 2.5)),
+        "seed": int(rng.integers(0, 1_000_000)),
+    }
+
+
+def scene_accuracy(both: pd.DataFrame) -> dict[str, float]:
+    """The targets' numbers: post-release frames flagged ok, stations 0-10."""
+    post = both[both.t_s_true >= 0]
+    ok = post[post.quality == QUALITY_OK]
+    return {
+        "mean": float(ok.error_px.mean()),
+        "p95": float(np.percentile(ok.error_px, 95)),
+        "tip_p95": float(np.percentile(ok[ok.station == 10].error_px, 95)),
+        "ok": float((post.drop_duplicates("frame").quality == QUALITY_OK).mean()),
+    }
+
+
+def meets(accuracy: dict[str, float], targets: dict[str, float]) -> None:
+    for key, bound in targets.items():
+        if key == "ok":
+            assert accuracy[key] >= bound, (key, accuracy)
+        else:
+            assert accuracy[key] <= bound, (key, accuracy)
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def without_pivot(camera_path: Path) -> None:
+    """Rewrite a camera.json as if board.toml gave no pivot_mm."""
+    document = read_json(camera_path)
+    document["board"]["pivot_board_m"] = None
+    storage.write_json(camera_path, document)
+
+
+@pytest.fixture(scope="module")
+def hub_clip(tmp_path_factory, rod_reference):
+    rng = np.random.default_rng([SCENE_SEED, 1])
+    spec = WhipSpec(tip_shape="rounded")
+    scene = draw_scene(rng, photo_only=False)
+    crf = int(rng.integers(18, 24))
+    tmp_path = tmp_path_factory.mktemp("hub")
+    hub = {"hub_radius_m": 2 * spec.radius_m, "hub_bgr": tuple(int(v) for v in rng.uniform(60, 200, 3))}
+    video, camera_path, truth, params = render(
+        tmp_path, rod_reference, spec, name="hub", duration_s=0.45, crf=crf, **hub, **scene
+    )
+    without_pivot(camera_path)
+    config = Config(whip=spec)
+    outcome = track(video, camera_path, tmp_path / "out", config)
+    return outcome, truth, params, scene, (video, camera_path, spec)
+
+
+def test_hub_rounded_tip_any_wall_meets_the_targets_with_the_pivot_from_the_motion(hub_clip):
+    outcome, truth, _, scene, _ = hub_clip
+    accuracy = scene_accuracy(joined(table(outcome), truth))
+    meets(accuracy, HUB_TARGETS)
+    assert outcome.tracks.anchor.source == "motion", scene
+
+
+def test_pivot_from_the_motion_is_within_half_a_pixel_and_says_how_well(hub_clip):
+    outcome, _, _, scene, _ = hub_clip
+    camera = scene_camera()
+    pivot = outcome.tracks.pivot
+    assert pivot.motion is not None
+    assert np.hypot(*(pivot.motion.pivot_px - pivot_pixel(camera, scene_anchor(camera)))) <= PIVOT_PX, scene
+    info = read_json(outcome.tracks_path.parent / "track.json")["pivot"]
+    anchor = read_json(outcome.tracks_path.parent / "anchor.json")
+    assert info["source"] == anchor["source"] == "motion"
+    assert 0 < info["sigma_px"] == anchor["pivot_sigma_px"] < PIVOT_PX
+    assert info["sigma_mm"] == pytest.approx(anchor["pivot_sigma_mm"])
+    assert info["from_motion"]["swing_deg"] > 45
+
+
+def test_release_within_a_frame_with_a_hub(hub_clip):
+    outcome, truth, params, _, _ = hub_clip
+    per_frame = table(outcome).drop_duplicates("frame").set_index("frame").t_s
+    truth_t = truth.drop_duplicates("frame").set_index("frame").t_s
+    assert abs(np.median(per_frame - truth_t) * params.fps) <= RELEASE_FRAMES
+
+
+def test_pivot_mm_far_from_the_centre_of_rotation_is_warned(hub_clip, tmp_path):
+    """board.toml's pivot 15 mm off the axis: tracked from it (it overrides), with a warning that says
+    how far apart the two are."""
+    _, _, _, _, (video, camera_path, spec) = hub_clip
+    document = read_json(camera_path)
+    document["board"]["pivot_board_m"] = [0.515, -0.1]  # 15 mm along the board's rows
+    moved = tmp_path / "camera.json"
+    storage.write_json(moved, document)
+    outcome = track(video, moved, tmp_path / "out", Config(whip=spec))
+    assert outcome.tracks.anchor.source == "board"
+    assert any("pivot_mm" in warning and "centre of rotation" in warning for warning in outcome.warnings)
+    info = read_json(tmp_path / "out" / "track.json")
+    assert info["pivot"]["board_vs_motion_mm"] == pytest.approx(15.0, abs=1.0)
+    assert info["pivot"]["warning"] in info["warnings"]
+
+
+@pytest.fixture(scope="module")
+def blur_clip(tmp_path_factory, rod_reference):
+    rng = np.random.default_rng([SCENE_SEED, 2])
+    spec = WhipSpec(tip_shape=str(rng.choice(["flat", "rounded"])))
+    scene = draw_scene(rng, photo_only=True)
+    tmp_path = tmp_path_factory.mktemp("blur")
+    video, camera_path, truth, params = render(
+        tmp_path, rod_reference, spec, name="blur", duration_s=0.5, crf=28, exposure_s=1 / 240, **scene
+    )
+    config = Config(whip=spec, video=VideoParams(exposure_s=1 / 240))
+    return track(video, camera_path, tmp_path / "out", config), truth, params, scene
+
+
+def test_phone_slow_motion_over_a_photo_wall_meets_the_targets(blur_clip):
+    outcome, truth, _, scene = blur_clip
+    meets(scene_accuracy(joined(table(outcome), truth)), BLUR_TARGETS)
+
+
+def test_the_tip_blur_is_said_when_it_exceeds_the_whips_width(blur_clip):
+    """The tip moves several whip widths in one exposure: track.json says so, and its blur per exposure
+    is the tip's speed times the exposure (from the truth: its 95th percentile, within 15 %)."""
+    outcome, truth, params, _ = blur_clip
+    blur = read_json(outcome.tracks_path.parent / "track.json")["blur"]
+    assert blur["exposure_s"] == pytest.approx(1 / 240)
+    assert blur["exceeds_whip_width"] and blur["note"] in outcome.warnings
+    tip = truth[truth.station == 10].sort_values("frame")[["x_px", "y_px"]].to_numpy()
+    speed = np.percentile(np.hypot(*np.diff(tip, axis=0).T), 95) * params.fps
+    assert blur["tip_blur_px"] == pytest.approx(speed * params.exposure_s, rel=0.15)
+    assert blur["tip_smear_px"] > 2 * blur["whip_width_px"]
+
+
+# ---------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def short_clip(tmp_path_factory, rod_reference, spec):
+    """0.2 s of a small video: the whip has only begun to fall (its base turns through about 35 degrees)."""
+    tmp_path = tmp_path_factory.mktemp("short")
+    return render(tmp_path, rod_reference, spec, name="short", duration_s=0.2, size=(640, 360), seed=7)
+
+
+def test_a_whip_that_never_swings_far_enough_is_a_one_line_error_suggesting_pivot_mm(short_clip, tmp_path):
+    video, camera_path, _, _ = short_clip
+    bare = tmp_path / "camera.json"
+    bare.write_bytes(camera_path.read_bytes())
+    without_pivot(bare)
+    with pytest.raises(TrackError, match=r"turns through (only|less than) \d+ degrees.*give pivot_mm in board.toml") as caught:
+        track(video, bare, tmp_path / "out")
+    assert "\n" not in str(caught.value)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_a_whip_that_never_swings_far_enough_is_tracked_from_pivot_mm(short_clip, tmp_path):
+    video, camera_path, _, _ = short_clip
+    outcome = track(video, camera_path, tmp_path / "out")
+    assert outcome.tracks.anchor.source == "board"
+    assert "turns through only" in read_json(tmp_path / "out" / "track.json")["pivot"]["from_motion_note"]
+
+
+def test_a_pivot_outside_the_image_is_said(short_clip, tmp_path):
+    video, camera_path, _, _ = short_clip
+    document = read_json(camera_path)
+    document["board"]["pivot_board_m"] = [-2.0, -3.0]  # metres off the board: far outside the view
+    storage.write_json(tmp_path / "camera.json", document)
+    with pytest.raises(TrackError, match="outside the 640x360 image"):
+        track(video, tmp_path / "camera.json", tmp_path / "out")
+    assert not (tmp_path / "out" / "tracks.parquet").exists()
