@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.interpolate import make_lsq_spline
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, diags
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
@@ -48,6 +48,15 @@ SMEAR_LEVEL = 0.25
 # A tip smeared wider than this many whip widths is not followed round a curl: the smear's centre is
 # too uncertain across it to tell a curl from compression blocks, and the straight extension is kept.
 SMEAR_NO_CURL_WIDTHS = 2.0
+# A skeleton path turning by more than this within two whip widths has left the whip for a spur: the
+# rendered Cosserat rod never turns by more than 7 degrees over that length, and a rod bent so tightly
+# would be strained by a quarter of its radius over its width.
+SPUR_TURN_RAD = np.radians(60.0)
+SPUR_TURN_WIDTHS = 2.0
+SPUR_ATTEMPTS = 4
+# The way round a spur must reach this share of the way into it (the whip beyond the spur's root is at
+# least as long as the spur, less the few widths by which a skeleton falls short of the whip's end).
+SPUR_ALTERNATIVE_SHARE = 0.9
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -73,7 +82,9 @@ class Centreline:
     tip_width_px: float = float("nan")
 
 
-def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.ndarray | None:
+def pivot_path(
+    mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1, turn_px: float | None = None
+) -> np.ndarray | None:
     """Skeleton path from the pixel nearest the pivot to the farthest skeleton pixel.
 
     Parameters
@@ -85,6 +96,11 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
         Skeletonise the mask max-pooled over ``pool`` x ``pool`` blocks (a
         connected mask stays connected); the path is mapped back to the
         blocks' centres, so it is on a grid ``pool`` pixels apart.
+    turn_px : float, optional
+        A path that turns by more than SPUR_TURN_RAD within this arc length
+        (pixels) has run into a spur (a blob of noise or clutter beside the
+        whip: no whip bends so tightly); the farthest path that does not is
+        taken instead, if there is one.
 
     Returns
     -------
@@ -92,7 +108,10 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
     """
     if pool > 1:
         block_centre = (pool - 1) / 2.0
-        path = pivot_path(_max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool)
+        pooled_turn = None if turn_px is None else turn_px / pool
+        path = pivot_path(
+            _max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool, turn_px=pooled_turn
+        )
         return None if path is None else path * pool + block_centre
     skeleton = skeletonize(mask)
     rows, columns = np.nonzero(skeleton)
@@ -112,6 +131,29 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
         (np.concatenate(weights), (np.concatenate(sources), np.concatenate(targets))), shape=(rows.size,) * 2
     ).tocsr()
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
+    points = np.column_stack([columns, rows]).astype(np.float64)
+    nodes = _farthest(graph, start)
+    farthest = points[nodes]
+    if turn_px is None:
+        return farthest
+    length = arc_length(farthest)[-1]
+    for _ in range(SPUR_ATTEMPTS):
+        path = points[nodes]
+        sharp = _sharp_turn(path, turn_px)
+        if sharp is None:
+            # A spur is short beside the whip: the way round it reaches about as far as the way into it
+            # did; a way much shorter means the turn was the whip's own (or a smear's fork).
+            return path if arc_length(path)[-1] >= SPUR_ALTERNATIVE_SHARE * length else farthest
+        # The turn is detected up to turn_px before the fork: cut the spur off that far past it.
+        s = arc_length(path)
+        cut = int(np.searchsorted(s, s[sharp] + turn_px))
+        graph = _without(graph, nodes[cut:])
+        nodes = _farthest(graph, start)
+    return farthest
+
+
+def _farthest(graph, start: int) -> np.ndarray:
+    """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph."""
     distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
@@ -119,8 +161,32 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
     while node >= 0:
         nodes.append(node)
         node = int(predecessors[node])
-    nodes.reverse()
-    return np.column_stack([columns[nodes], rows[nodes]]).astype(np.float64)
+    return np.asarray(nodes[::-1], dtype=np.int64)
+
+
+def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
+    """Index of the first point where the path (P, 2) turns by more than SPUR_TURN_RAD between the
+    ``turn_px`` before and after it, away from its ends (their forks), or None."""
+    s = arc_length(path)
+    if s[-1] < 3 * turn_px:
+        return None
+    inner = np.flatnonzero((s > turn_px) & (s < s[-1] - turn_px))
+    before = path[np.searchsorted(s, s[inner] - turn_px)]
+    after = path[np.minimum(np.searchsorted(s, s[inner] + turn_px), len(path) - 1)]
+    incoming, outgoing = path[inner] - before, after - path[inner]
+    cosine = np.einsum("ij,ij->i", incoming, outgoing) / np.maximum(
+        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1), 1e-12
+    )
+    sharp = np.flatnonzero(cosine < np.cos(SPUR_TURN_RAD))
+    return int(inner[sharp[0]]) if sharp.size else None
+
+
+def _without(graph, nodes: np.ndarray):
+    """The graph with every edge of ``nodes`` removed."""
+    keep = np.ones(graph.shape[0])
+    keep[nodes] = 0.0
+    scale = diags(keep)
+    return (scale @ graph @ scale).tocsr()
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:
@@ -424,7 +490,12 @@ def centreline(
     offset = segmentation.offset_px.astype(np.float64)
     contrast = segmentation.contrast
     pivot_px = np.asarray(pivot_px, float) - offset
-    path = pivot_path(segmentation.mask, pivot_px, pool=max(1, int(width_px // POOLED_WIDTH_PX)))
+    path = pivot_path(
+        segmentation.mask,
+        pivot_px,
+        pool=max(1, int(width_px // POOLED_WIDTH_PX)),
+        turn_px=SPUR_TURN_WIDTHS * width_px,
+    )
     if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
     spline, total = _spline(_trim(path, width_px, params), 2.0 * params.knot_spacing_widths * width_px)
@@ -438,9 +509,15 @@ def centreline(
     smeared = tip_spread_px > SMEAR_NO_CURL_WIDTHS * width_px
     if smeared:
         # A free end has no bending moment, so the whip is straight near its tip; smeared, the shape of
-        # its last smear width is the least certain of all: extend straight over it instead.
-        total = max(total - tip_spread_px, 0.5 * total)
-        tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params, beyond_px=tip_spread_px)
+        # its last smear width is the least certain of all: extend straight over it instead, unless that
+        # moves the tip by more than half the smear (the straight line left the whip: it curls there).
+        shorter = total - tip_spread_px
+        if shorter > 0.5 * total:
+            straight, straight_at_border = _extend_to_tip(
+                spline, shorter, segmentation, width_px, params, beyond_px=tip_spread_px
+            )
+            if np.hypot(*(straight - tip)) <= 0.5 * tip_spread_px:
+                total, tip, at_border = shorter, straight, straight_at_border
     if not smeared and not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
         second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:
@@ -454,7 +531,7 @@ def centreline(
     return Centreline(
         points_px=np.vstack([curve, tail]) + offset,
         tip_at_border=at_border,
-        tip_width_px=_tip_width_px(spline, total, contrast, width_px),
+        tip_width_px=tip_spread_px if smeared else _tip_width_px(spline, total, contrast, width_px),
     )
 
 
