@@ -88,8 +88,8 @@ def noise_map(frames: Sequence[np.ndarray], background: np.ndarray) -> NoiseMap:
     compression noise that a textured wall adds.
     """
     contrasts = [contrast_image(frame, background) for frame in frames]
-    level = background_model(contrasts).astype(np.float32)
-    level = cv2.blur(level, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX))
+    median = background_model(contrasts).astype(np.float32)
+    level = np.asarray(cv2.blur(median, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX)), np.float32)
     return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5))
 
 
@@ -259,7 +259,7 @@ def _segment(
 ) -> Segmentation | None:
     matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
     contrast = _contrast(frame, matched)
-    low_image, low, high = _thresholds(contrast, noise, params)
+    low_image, low, high_image, high = _thresholds(contrast, noise, params)
     foreground = (contrast > low_image).astype(np.uint8)
 
     def solid() -> np.ndarray:
@@ -268,7 +268,8 @@ def _segment(
         return _not_whip(frame, matched, whip_bgr, low_image, foreground.astype(bool)).astype(np.uint8)
 
     wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
-    candidates = cv2.subtract(_bridged(foreground, whip_width_px), wide)
+    strong = (contrast > high_image).astype(np.uint8)
+    candidates = cv2.subtract(cv2.max(foreground, _bridged(strong, whip_width_px)), wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
@@ -302,18 +303,21 @@ def _segment(
     )
 
 
-def _bridged(foreground: np.ndarray, whip_width_px: float) -> np.ndarray:
-    """The foreground closed by a disc of the whip's width, (H, W) uint8 0/1.
+def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
+    """The strong foreground (above the high threshold) closed by a disc a pixel wider than the whip,
+    (H, W) uint8 0/1.
 
     Where the whip crosses something of its own colour (a cable, a mortar
     line, a poster's edge) its contrast vanishes over that thing's width, and
-    a gap splits it in two; closing by a disc a pixel wider than the whip
-    bridges gaps up to the whip's width, which leaves it whole without
-    joining it to what lies farther off.
+    a gap splits it in two; closing bridges gaps up to the whip's width,
+    which leaves it whole without joining it to what lies farther off. Only
+    strong pixels are closed: the whip is strong on either side of such a
+    gap, while the specks that compression leaves on a textured wall are
+    faint, and closing them would knit them into a carpet around the whip.
     """
     side = (int(np.ceil(whip_width_px)) + 1) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
-    return cv2.morphologyEx(foreground, cv2.MORPH_CLOSE, kernel)
+    return cv2.morphologyEx(strong, cv2.MORPH_CLOSE, kernel)
 
 
 def _coverage_contrast(
@@ -351,8 +355,8 @@ def _coverage_contrast(
 
 def _thresholds(
     contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
-) -> tuple[np.ndarray | float, float, float]:
-    """The low threshold (per pixel with a noise map, else one value), its typical value, and the high one.
+) -> tuple[np.ndarray | float, float, np.ndarray | float, float]:
+    """The low and high thresholds, each per pixel with a noise map (else one value) and its typical value.
 
     With a map, a frame noisier than the samples the map came from (a
     keyframe coded otherwise, a darker spell) scales it up, never down.
@@ -360,12 +364,19 @@ def _thresholds(
     observed = quantile(contrast[::4, ::4], 0.5)
     if noise is None:
         low = max(params.min_contrast, params.low_factor * observed)
-        return low, low, max(2.0 * params.min_contrast, params.high_factor * observed)
+        high = max(2.0 * params.min_contrast, params.high_factor * observed)
+        return low, low, high, high
     expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
     scale = max(1.0, observed / expected)
-    low_image = np.maximum(noise.level * np.float32(params.low_factor * scale), np.float32(params.min_contrast))
+    low_image = np.maximum(
+        noise.level * np.float32(params.low_factor * scale), np.float32(params.min_contrast)
+    )
+    high_image = np.maximum(
+        noise.level * np.float32(params.high_factor * scale), np.float32(2.0 * params.min_contrast)
+    )
     low = max(params.min_contrast, params.low_factor * scale * noise.median)
-    return low_image, low, max(2.0 * params.min_contrast, params.high_factor * scale * noise.median)
+    high = max(2.0 * params.min_contrast, params.high_factor * scale * noise.median)
+    return low_image, low, high_image, high
 
 
 def _without_halo(

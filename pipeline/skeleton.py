@@ -341,7 +341,7 @@ def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, 
 
 def _ridge_shift(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid,
     and how wide (M,) the whip is across there, pixels.
 
@@ -446,7 +446,9 @@ def _extension_on_ridge(
     along = np.arange(0.0, usable, params.sample_step_px)
     centre = start + along[:, None] * direction
     normal = np.broadcast_to(np.array([-direction[1], direction[0]]), centre.shape)
-    return bool(np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)[0]) <= STRAIGHT_TIP_PX))
+    return bool(
+        np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)[0]) <= STRAIGHT_TIP_PX)
+    )
 
 
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):

@@ -276,7 +276,9 @@ class SceneParams:
             raise SceneError(f"scene: wall must be one of {', '.join(WALLS)}, got {self.wall!r}")
         low, high = self.wall_range
         if not (0.0 <= low < high <= 255.0 and self.wall_scale > 0 and self.hub_radius_m >= 0):
-            raise SceneError("scene: expected 0 <= wall_range low < high <= 255, wall_scale > 0, hub_radius_m >= 0")
+            raise SceneError(
+                "scene: expected 0 <= wall_range low < high <= 255, wall_scale > 0, hub_radius_m >= 0"
+            )
 
 
 def frame_times_s(params: SceneParams, duration_s: float) -> np.ndarray:
@@ -442,7 +444,7 @@ def _photo_wall(
     if photo.ndim == 2:
         photo = photo[..., None] * rng.uniform(0.85, 1.0, 3).astype(np.float32)
     photo = photo[..., :3][..., ::-1]  # RGB -> BGR
-    photo = cv2.resize(photo, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+    photo = np.asarray(cv2.resize(photo, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC), np.float32)
     low, high = grey_range
     span = max(float(photo.max() - photo.min()), 1.0)
     photo = low + (high - low) * (photo - photo.min()) / span

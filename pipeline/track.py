@@ -239,7 +239,14 @@ def prepare(
     # The whip's colour first (from a few frames), so that the bases are found on its coverage.
     _, _, whip_bgr = _bases(frames[::COLOUR_STRIDE], background, noise, start_px, width_px, hidden_px, params)
     bases, hidden_px, _ = _bases(
-        frames, background, noise, start_px, width_px, hidden_px, params, whip_bgr=_finite_or_none_array(whip_bgr)
+        frames,
+        background,
+        noise,
+        start_px,
+        width_px,
+        hidden_px,
+        params,
+        whip_bgr=_finite_or_none_array(whip_bgr),
     )
     motion, note = _motion_pivot(bases, start_px, width_px)
     if anchor is None:
@@ -301,7 +308,8 @@ def _pivot_report(
             warning = (
                 f"the pivot of board.toml (pivot_mm) is {offset_px:.1f} px ({offset_px * pixel_mm:.1f} mm) "
                 f"from the whip's centre of rotation (+-{motion.sigma_px:.2f} px), more than the "
-                f"{threshold_px:.1f} px they can differ by; check pivot_mm, or leave it out to use the motion's"
+                f"{threshold_px:.1f} px they can differ by; check pivot_mm, "
+                "or leave it out to use the motion's"
             )
     return PivotReport(
         source=anchor.source,
@@ -365,7 +373,7 @@ def _fixed_end(
 
     Returns the point (image px) and how far from it the whip's ends are (median, px).
     """
-    lines = []
+    lines: list[tuple[int, np.ndarray, np.ndarray]] = []
     for index, frame in enumerate(frames):
         path = _whole_frame_whip(frame, background, noise, width_px, params)
         if path is not None:
@@ -380,8 +388,9 @@ def _fixed_end(
     candidates = _intersections(ends, directions, frame_of, width_px)
     if len(candidates) == 0:
         raise TrackError(
-            f"the whip's base turns through less than {PAIR_MIN_ANGLE_DEG:.0f} degrees in this video, too little "
-            f"to fix the pivot from its motion (it needs {np.degrees(MIN_SWING_RAD):.0f}); give pivot_mm in board.toml"
+            f"the whip's base turns through less than {PAIR_MIN_ANGLE_DEG:.0f} degrees in this video, "
+            f"too little to fix the pivot from its motion (it needs {np.degrees(MIN_SWING_RAD):.0f}); "
+            "give pivot_mm in board.toml"
         )
     tolerance_px = max(2.0, 0.5 * width_px)  # a line's ends wander by less than half a width
     fits = _line_fits(candidates, ends, directions, width_px, tolerance_px)
@@ -490,7 +499,11 @@ def _motion_pivot(
     """The centre of rotation, or None and a one-line reason it cannot be fixed."""
     fit = fit_pivot(bases, start_px, scale_floor_px=BASE_LINE_FLOOR_WIDTHS * width_px)
     if fit is None:
-        return None, f"the whip's base was found in only {len(bases)} of the frames sampled, too few to fix the pivot from its motion"
+        return (
+            None,
+            f"the whip's base was found in only {len(bases)} of the frames sampled, "
+            "too few to fix the pivot from its motion",
+        )
     if fit.swing_rad < MIN_SWING_RAD:
         return None, (
             f"the whip's base turns through only {np.degrees(fit.swing_rad):.0f} degrees in this video, "

@@ -43,7 +43,15 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def render(
-    tmp_path: Path, reference, spec, *, name: str, duration_s: float = 0.5, size=(1280, 720), crf: int = 20, **scene
+    tmp_path: Path,
+    reference,
+    spec,
+    *,
+    name: str,
+    duration_s: float = 0.5,
+    size=(1280, 720),
+    crf: int = 20,
+    **scene,
 ):
     """Render a clip and its camera.json; returns (video path, camera path, truth table, params)."""
     camera = scene_camera(image_size=size, distance_m=scene.pop("distance_m", 2.1))
@@ -260,7 +268,9 @@ def draw_scene(rng: np.random.Generator, *, photo_only: bool) -> dict:
         "wall": str(rng.choice(walls)),
         "whip_bgr": tuple(int(v) for v in whip),
         # The wall's levels contrast with the whip, as the README asks of a filming set-up.
-        "wall_range": (rng.uniform(95, 120), rng.uniform(210, 240)) if dark else (rng.uniform(15, 40), rng.uniform(130, 160)),
+        "wall_range": (rng.uniform(95, 120), rng.uniform(210, 240))
+        if dark
+        else (rng.uniform(15, 40), rng.uniform(130, 160)),
         "wall_scale": float(rng.uniform(1.0, 2.5)),
         "seed": int(rng.integers(0, 1_000_000)),
     }
@@ -373,7 +383,9 @@ def blur_clip(tmp_path_factory, rod_reference):
 
 def test_phone_slow_motion_over_a_photo_wall_meets_the_targets(blur_clip):
     outcome, truth, _, scene = blur_clip
-    meets(scene_accuracy(joined(table(outcome), truth)), BLUR_TARGETS)
+    accuracy = scene_accuracy(joined(table(outcome), truth))
+    meets(accuracy, BLUR_TARGETS)
+    assert scene["wall"] in WALL_PHOTOS
 
 
 def test_the_tip_blur_is_said_when_it_exceeds_the_whips_width(blur_clip):
@@ -404,7 +416,9 @@ def test_a_whip_that_never_swings_far_enough_is_a_one_line_error_suggesting_pivo
     bare = tmp_path / "camera.json"
     bare.write_bytes(camera_path.read_bytes())
     without_pivot(bare)
-    with pytest.raises(TrackError, match=r"turns through (only|less than) \d+ degrees.*give pivot_mm in board.toml") as caught:
+    with pytest.raises(
+        TrackError, match=r"turns through (only|less than) \d+ degrees.*give pivot_mm in board.toml"
+    ) as caught:
         track(video, bare, tmp_path / "out")
     assert "\n" not in str(caught.value)
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

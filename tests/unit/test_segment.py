@@ -134,7 +134,9 @@ def test_the_cheap_wide_check_passes_a_rod_with_a_fat_pivot_and_stops_at_a_pole(
 
 def _noisy_frames(rng, background, sigma_map, count):
     return [
-        np.clip(background + rng.normal(0.0, 1.0, background.shape) * sigma_map[..., None], 0, 255).astype(np.uint8)
+        np.clip(background + rng.normal(0.0, 1.0, background.shape) * sigma_map[..., None], 0, 255).astype(
+            np.uint8
+        )
         for _ in range(count)
     ]
 
@@ -219,7 +221,9 @@ def test_coverage_centres_on_the_rod_over_a_wall_edge():
     distance = np.abs(np.arange(height) - 60.0)[:, None]
     coverage = np.clip(2.5 - distance + 0.5, 0.0, 1.0)[..., None] * (np.arange(width) > 15)[None, :, None]
     image = wall * (1 - coverage) + whip * coverage
-    seg = segment_frame(image.round().astype(np.uint8), wall.round().astype(np.uint8), PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    seg = segment_frame(
+        image.round().astype(np.uint8), wall.round().astype(np.uint8), PIVOT, 5.0, PARAMS, whip_bgr=whip
+    )
     plain = segment_frame(image.round().astype(np.uint8), wall.round().astype(np.uint8), PIVOT, 5.0, PARAMS)
     assert seg is not None and plain is not None
 

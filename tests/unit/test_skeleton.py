@@ -127,7 +127,7 @@ def test_centreline_starts_where_the_rod_comes_into_view_not_at_the_pivot():
     """A hub hides the rod's first 12 px: the centreline starts on the rod's axis beyond it (the tracker,
     not the skeleton, joins it to the pivot)."""
     pivot = np.array([15.0, 60.0])
-    image, background = rod_image(np.array([pivot + (12.0, 0.0), [180.0, 60.0]]))
+    image, background = rod_image(np.array([[pivot[0] + 12.0, pivot[1]], [180.0, 60.0]]))
     seg = segment_frame(image, background, pivot, 5.0, SegmentParams(pivot_radius_px=20.0))
     line = centreline(seg, pivot, 5.0, PARAMS)
     assert line is not None
@@ -176,7 +176,7 @@ PROFILE_WIDTH_TOL_PX = 0.6
 @settings(max_examples=12, deadline=None)
 @given(width=st.floats(3.0, 8.0), blur=st.floats(0.0, 30.0))
 def test_profile_width_is_the_larger_of_the_blur_and_the_width(width, blur):
-    """A box of width w smeared by a box of length b is a trapezoid whose width at half height is max(w, b)."""
+    """A box of width w smeared by a box of length b is a trapezoid, max(w, b) wide at half its height."""
     fine = 20  # samples per pixel, averaged to each pixel's box
     y = (np.arange(160 * fine) + 0.5) / fine - 80.0
     steps = np.linspace(-0.5, 0.5, 201) * blur

@@ -138,13 +138,21 @@ def _pinned_bases(rng, count, *, swing_rad, noise_px, hidden_px=12.0, length_px=
         along = np.array([np.cos(angle), np.sin(angle)])
         across = np.array([-along[1], along[0]])
         x = np.arange(hidden_px, hidden_px + length_px, 2.0)
-        y = rng.uniform(-4e-6, 4e-6) * x**3 + rng.uniform(-2e-8, 2e-8) * x**4 + rng.normal(0.0, noise_px, x.size)
+        y = (
+            rng.uniform(-4e-6, 4e-6) * x**3
+            + rng.uniform(-2e-8, 2e-8) * x**4
+            + rng.normal(0.0, noise_px, x.size)
+        )
         bases.append(PIVOT_PX + x[:, None] * along + y[:, None] * across)
     return bases
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 10_000), swing=st.floats(1.0, 3.0), start=st.tuples(st.floats(-6, 6), st.floats(-6, 6)))
+@given(
+    seed=st.integers(0, 10_000),
+    swing=st.floats(1.0, 3.0),
+    start=st.tuples(st.floats(-6, 6), st.floats(-6, 6)),
+)
 def test_pivot_is_where_the_bent_bases_meet(seed, swing, start):
     rng = np.random.default_rng(seed)
     bases = _pinned_bases(rng, 40, swing_rad=swing, noise_px=0.1)
@@ -165,4 +173,6 @@ def test_frames_whose_base_was_misfound_do_not_move_the_pivot(rng):
 
 
 def test_too_few_bases_fix_no_pivot(rng):
-    assert fit_pivot(_pinned_bases(rng, 2, swing_rad=1.5, noise_px=0.1), PIVOT_PX, scale_floor_px=0.05) is None
+    assert (
+        fit_pivot(_pinned_bases(rng, 2, swing_rad=1.5, noise_px=0.1), PIVOT_PX, scale_floor_px=0.05) is None
+    )

@@ -213,7 +213,9 @@ def test_a_long_exposure_smears_the_tip_continuously(rod_reference, spec):
     times = frame_times_s(params, 0.45)
     frame = int(np.argmin(np.abs(times - 0.41)))  # the tip at its fastest in the reference
     frames = list(render_whip_video(camera, spec, rod_reference, params, 0.45))
-    blank = list(render_whip_video(camera, spec, rod_reference, replace(params, whip_bgr=(175, 170, 163)), 0.45))
+    blank = list(
+        render_whip_video(camera, spec, rod_reference, replace(params, whip_bgr=(175, 170, 163)), 0.45)
+    )
     difference = np.abs(frames[frame].astype(np.float32) - blank[frame].astype(np.float32)).max(axis=2)
     truth = truth_table(camera, spec, rod_reference, params, 0.45)
     before, tip = truth[(truth.frame == frame) & truth.station.isin([9, 10])][["x_px", "y_px"]].to_numpy()
