@@ -268,8 +268,8 @@ def _segment(
         return _not_whip(frame, matched, whip_bgr, low_image, foreground.astype(bool)).astype(np.uint8)
 
     wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
-    strong = (contrast > high_image).astype(np.uint8)
-    candidates = cv2.subtract(cv2.max(foreground, _bridged(strong, whip_width_px)), wide)
+    bridged = _bridged((contrast > high_image).astype(np.uint8), whip_width_px)
+    candidates = cv2.subtract(cv2.max(foreground, bridged), wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
@@ -277,10 +277,10 @@ def _segment(
     crop = contrast[y0:y1, x0:x1].astype(np.float32)
     low_crop = low_image[y0:y1, x0:x1] if isinstance(low_image, np.ndarray) else low_image
     bridge = mask & (foreground[y0:y1, x0:x1] == 0)
-    strong = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low, keep=bridge)
-    if strong is not None:
+    cored = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low, keep=bridge)
+    if cored is not None:
         refined = _pivot_component(
-            strong, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, crop_to_box=False
+            cored, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, crop_to_box=False
         )
         if refined is None:
             return None
@@ -368,12 +368,8 @@ def _thresholds(
         return low, low, high, high
     expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
     scale = max(1.0, observed / expected)
-    low_image = np.maximum(
-        noise.level * np.float32(params.low_factor * scale), np.float32(params.min_contrast)
-    )
-    high_image = np.maximum(
-        noise.level * np.float32(params.high_factor * scale), np.float32(2.0 * params.min_contrast)
-    )
+    low_image = cv2.max(cv2.multiply(noise.level, params.low_factor * scale), params.min_contrast)
+    high_image = cv2.max(cv2.multiply(noise.level, params.high_factor * scale), 2.0 * params.min_contrast)
     low = max(params.min_contrast, params.low_factor * scale * noise.median)
     high = max(2.0 * params.min_contrast, params.high_factor * scale * noise.median)
     return low_image, low, high_image, high
