@@ -236,17 +236,8 @@ def prepare(
         centre = np.array([width / 2.0, height / 2.0])
         width_px = 2.0 * spec.radius_m / pixel_size_m(camera, centre)
         start_px, hidden_px = _fixed_end(frames, background, noise, width_px, params)
-    # The whip's colour first (from a few frames), so that the bases are found on its coverage.
-    _, _, whip_bgr = _bases(frames[::COLOUR_STRIDE], background, noise, start_px, width_px, hidden_px, params)
-    bases, hidden_px, _ = _bases(
-        frames,
-        background,
-        noise,
-        start_px,
-        width_px,
-        hidden_px,
-        params,
-        whip_bgr=_finite_or_none_array(whip_bgr),
+    bases, hidden_px, whip_bgr = _bases_and_colour(
+        frames, background, noise, start_px, width_px, hidden_px, params
     )
     motion, note = _motion_pivot(bases, start_px, width_px)
     if anchor is None:
@@ -271,7 +262,7 @@ def prepare(
         whip_width_px=width_px,
         # The whip comes into view hidden_px from the pivot; two widths more for where that varies.
         seed_radius_px=hidden_px + 2.0 * width_px,
-        whip_bgr=_finite_or_none_array(whip_bgr),
+        whip_bgr=whip_bgr,
         spec=spec,
         pivot=report,
     )
@@ -484,6 +475,24 @@ def _bases(
 
 def _finite_or_none_array(values: np.ndarray) -> np.ndarray | None:
     return values if np.all(np.isfinite(values)) else None
+
+
+def _bases_and_colour(
+    frames: Sequence[np.ndarray],
+    background: np.ndarray,
+    noise: NoiseMap,
+    pivot_px: np.ndarray,
+    width_px: float,
+    hidden_px: float,
+    params: TrackParams,
+) -> tuple[list[np.ndarray], float, np.ndarray | None]:
+    """:func:`_bases` of every frame, found on the whip's coverage: its colour comes first, from a few."""
+    _, _, colour = _bases(frames[::COLOUR_STRIDE], background, noise, pivot_px, width_px, hidden_px, params)
+    whip_bgr = _finite_or_none_array(colour)
+    bases, hidden_px, _ = _bases(
+        frames, background, noise, pivot_px, width_px, hidden_px, params, whip_bgr=whip_bgr
+    )
+    return bases, hidden_px, whip_bgr
 
 
 def _colours_at(frame: np.ndarray, points_px: np.ndarray) -> np.ndarray:

@@ -207,27 +207,29 @@ def test_a_photo_wall_is_textured_and_a_smooth_one_is_not(rod_reference, spec):
 
 def test_a_long_exposure_smears_the_tip_continuously(rod_reference, spec):
     """At 1/120 s the tip, at its fastest, moves several whip widths: across its path the smear has no gaps
-    between sub-samples (its coverage rises and falls once, without dips)."""
+    between sub-samples (its coverage rises and falls once, a plateau between, without dips)."""
+    from pipeline.synthetic import _Scene, whip_positions
+
     camera = scene_camera()
-    params = SceneParams(fps=120.0, exposure_s=1 / 120, noise_sigma=0.0, flicker=0.0, still_frames=1)
-    times = frame_times_s(params, 0.45)
-    frame = int(np.argmin(np.abs(times - 0.41)))  # the tip at its fastest in the reference
-    frames = list(render_whip_video(camera, spec, rod_reference, params, 0.45))
-    blank = list(
-        render_whip_video(camera, spec, rod_reference, replace(params, whip_bgr=(175, 170, 163)), 0.45)
+    params = SceneParams(fps=120.0, exposure_s=1 / 120)
+    scene = _Scene(camera, scene_anchor(camera), spec, params, np.random.default_rng(0))
+    t_s = 0.41  # the tip at its fastest in the reference
+    rows, columns, coverage = scene.whip_coverage(
+        whip_positions(rod_reference, t_s + scene.blur_offsets_s(rod_reference, t_s))
     )
-    difference = np.abs(frames[frame].astype(np.float32) - blank[frame].astype(np.float32)).max(axis=2)
-    truth = truth_table(camera, spec, rod_reference, params, 0.45)
+    image = np.zeros(camera.image_size[::-1], np.float32)
+    image[rows, columns] = coverage
+    truth = truth_table(camera, spec, rod_reference, replace(params, still_frames=1, release_phase=0.0), 0.45)
+    frame = int(np.argmin(np.abs(truth.drop_duplicates("frame").t_s.to_numpy() - t_s)))
     before, tip = truth[(truth.frame == frame) & truth.station.isin([9, 10])][["x_px", "y_px"]].to_numpy()
     along = (tip - before) / np.linalg.norm(tip - before)
     normal = np.array([-along[1], along[0]])
     centre = tip - 6.0 * along  # across the whip a little before its end
     offsets = np.arange(-40.0, 40.5, 0.5)
     points = (centre + offsets[:, None] * normal).astype(np.float32)
-    profile = cv2.remap(difference, points[:, 0:1], points[:, 1:2], cv2.INTER_LINEAR).ravel()
+    profile = cv2.remap(image, points[:, 0:1], points[:, 1:2], cv2.INTER_LINEAR).ravel()
     above = profile > 0.5 * profile.max()
-    width_px = above.sum() * 0.5
-    assert width_px > 3 * 2 * spec.radius_m / 0.0022  # several whip widths (2.2 mm a pixel)
+    assert above.sum() * 0.5 > 3 * 2 * spec.radius_m / scene.pixel_m  # several whip widths
     run = np.flatnonzero(above)
     assert run[-1] - run[0] + 1 == run.size  # one piece
     inner = profile[run[0] + 4 : run[-1] - 3]
