@@ -151,12 +151,15 @@ def _shares(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The whip's share a = (F - B).(C - B) / max(|C - B|^2, ``least_norm2``) of the pixels ``where``
     (H, W) bool: (N,) shares, (N, 3) C - B, (N, 3) F - B, and the pixels' rows and columns (N,)."""
-    rows, columns = np.nonzero(where)
-    wall = matched[rows, columns].astype(np.float32)
+    found = cv2.findNonZero(where.astype(np.uint8))  # several times faster than np.nonzero
+    points = np.zeros((0, 2), np.intp) if found is None else found.reshape(-1, 2)
+    columns, rows = points[:, 0], points[:, 1]
+    flat = rows * where.shape[1] + columns
+    wall = matched.reshape(-1, 3)[flat].astype(np.float32)
     towards = np.asarray(whip_bgr, np.float32) - wall
-    difference = frame[rows, columns].astype(np.float32) - wall
+    difference = frame.reshape(-1, 3)[flat].astype(np.float32) - wall
     norm2 = np.einsum("ij,ij->i", towards, towards)
-    floor = least_norm2[rows, columns] if isinstance(least_norm2, np.ndarray) else least_norm2
+    floor = least_norm2.reshape(-1)[flat] if isinstance(least_norm2, np.ndarray) else least_norm2
     share = np.einsum("ij,ij->i", difference, towards) / np.maximum(norm2, floor)
     return share, towards, difference, rows, columns
 
@@ -172,6 +175,7 @@ def segment_frame(
     noise: NoiseMap | None = None,
     seed_radius_px: float | None = None,
     whip_bgr: np.ndarray | None = None,
+    within_roi: bool = False,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -199,6 +203,9 @@ def segment_frame(
         (see :func:`_not_whip`) can be cut away as wide: a whip smeared by
         motion over several widths is a faint mix of its colour and the
         wall's, and no occluder. Without it, anything wide is cut.
+    within_roi : bool
+        Keep to ``roi`` even where the whip leaves it (only the part of the
+        whip inside is wanted, e.g. its base near the pivot).
 
     Returns
     -------
@@ -223,8 +230,12 @@ def segment_frame(
         if found is not None:
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
             inner = [x0 > 0, y0 > 0, x1 < width, y1 < height]
-            if not any(touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)):
+            if within_roi or not any(
+                touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)
+            ):
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
+        elif within_roi:
+            return None
     return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr)
 
 
@@ -394,7 +405,7 @@ def _without_halo(
     textured wall of nearly its colour) it thins there but stays whole.
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
-    core = cv2.dilate(np.where(mask, crop, np.float32(0.0)), np.ones((side, side), np.uint8))
+    core = cv2.dilate(crop * mask.astype(np.float32), np.ones((side, side), np.uint8))
     level = np.maximum(core * np.float32(relative_low), low)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     strong = mask & (inner | keep | (crop > level))

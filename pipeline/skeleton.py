@@ -310,6 +310,8 @@ def _spline(
 
 def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, total: float) -> np.ndarray:
     """Inner knots from 0 to ``total``, each at least ``spacing_px`` and the local spread past the last."""
+    if float(spread_px.max()) <= spacing_px:  # sharp throughout: evenly spaced, as without a spread
+        return np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
     knots, at = [], 0.0
     while True:
         at += max(spacing_px, float(np.interp(at, length, spread_px)))
@@ -399,14 +401,21 @@ def _smear_centres(
 
 
 def profile_width_px(
-    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float
+    centre: np.ndarray,
+    normal: np.ndarray,
+    contrast: np.ndarray,
+    width_px: float,
+    *,
+    half_px: float | None = None,
 ) -> np.ndarray:
     """Full width at half the peak (M,) of the contrast across the whip through points (M, 2), pixels.
 
-    Sampled SMEAR_HALF_WIDTHS either side, with the half-level crossings
-    interpolated; NaN where the profile has no peak or reaches the window's ends.
+    Sampled ``half_px`` (default SMEAR_HALF_WIDTHS whip widths) either side,
+    with the half-level crossings interpolated; NaN where the profile has no
+    peak or reaches the window's ends.
     """
-    offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
+    half = SMEAR_HALF_WIDTHS * width_px if half_px is None else half_px
+    offsets, profile = _profiles(centre, normal, contrast, half)
     peak_value = profile.max(axis=1)
     level = 0.5 * peak_value
     run, _ = _runs(profile, level)
@@ -525,6 +534,7 @@ def centreline(
         if second is None:
             return None
         spline, total, tip, at_border = second
+        tip_spread_px = _tip_width_px(spline, total, contrast, width_px)
     # The tip lies on the curve's end tangent, so the straight extension continues it smoothly.
     curve = spline(np.linspace(0.0, total, max(int(np.ceil(total / OUTPUT_SPACING_PX)), 2) + 1)).T
     extension = tip - curve[-1]
@@ -533,7 +543,7 @@ def centreline(
     return Centreline(
         points_px=np.vstack([curve, tail]) + offset,
         tip_at_border=at_border,
-        tip_width_px=tip_spread_px if smeared else _tip_width_px(spline, total, contrast, width_px),
+        tip_width_px=tip_spread_px,
     )
 
 
@@ -543,5 +553,10 @@ def _tip_width_px(spline, total_px: float, contrast: np.ndarray, width_px: float
     tangent = spline(u, 1).T
     tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    widths = profile_width_px(spline(u).T, normal, contrast, width_px)
+    centre = spline(u).T
+    # A sharp whip's profile fits in two widths either side; only a smear needs the wide window.
+    widths = profile_width_px(centre, normal, contrast, width_px, half_px=2.0 * width_px)
+    wider = ~np.isfinite(widths)
+    if wider.any():
+        widths[wider] = profile_width_px(centre[wider], normal[wider], contrast, width_px)
     return float(np.nanmedian(widths)) if np.isfinite(widths).any() else float("nan")

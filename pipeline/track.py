@@ -454,9 +454,11 @@ def _bases(
             pivot_px,
             width_px,
             params.segment,
+            roi=_around(pivot_px, reach_px + (BASE_WIDTHS + 4.0) * width_px, frame.shape),
             noise=noise,
             seed_radius_px=reach_px,
             whip_bgr=whip_bgr,
+            within_roi=True,
         )
         line = None if seg is None else centreline(seg, pivot_px, width_px, params.skeleton)
         if line is None:
@@ -475,6 +477,18 @@ def _bases(
 
 def _finite_or_none_array(values: np.ndarray) -> np.ndarray | None:
     return values if np.all(np.isfinite(values)) else None
+
+
+def _around(point_px: np.ndarray, radius_px: float, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+    """The window (x0, y0, x1, y1) of the image ``shape`` within ``radius_px`` of a point."""
+    height, width = shape[:2]
+    x, y = (float(v) for v in point_px)
+    return (
+        max(0, int(x - radius_px)),
+        max(0, int(y - radius_px)),
+        min(width, int(np.ceil(x + radius_px)) + 1),
+        min(height, int(np.ceil(y + radius_px)) + 1),
+    )
 
 
 def _bases_and_colour(
