@@ -69,10 +69,16 @@ class NoiseMap:
         frames sampled through the video, smoothed over a few pixels, grey levels.
     median : float
         Its median over the image: the noise level of a typical pixel.
+    low_px, high_px : (H, W) uint8
+        The hysteresis thresholds for that noise (``SegmentParams``' factors
+        and floors), grey levels, rounded: used as they are in a frame no
+        noisier than the samples.
     """
 
     level: np.ndarray
     median: float
+    low_px: np.ndarray
+    high_px: np.ndarray
 
 
 # The noise map is smoothed over this many pixels: the compression noise of a textured wall varies over
@@ -80,7 +86,7 @@ class NoiseMap:
 NOISE_SMOOTHING_PX = 9
 
 
-def noise_map(frames: Sequence[np.ndarray], background: np.ndarray) -> NoiseMap:
+def noise_map(frames: Sequence[np.ndarray], background: np.ndarray, params: SegmentParams) -> NoiseMap:
     """The per-pixel noise level of the video from frames sampled through it (as for the background).
 
     The whip covers any one pixel in few of the samples, so the temporal
@@ -90,7 +96,18 @@ def noise_map(frames: Sequence[np.ndarray], background: np.ndarray) -> NoiseMap:
     contrasts = [contrast_image(frame, background) for frame in frames]
     median = background_model(contrasts).astype(np.float32)
     level = np.asarray(cv2.blur(median, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX)), np.float32)
-    return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5))
+    low_px, high_px = _scaled_thresholds(level, params, 1.0)
+    return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5), low_px=low_px, high_px=high_px)
+
+
+def _scaled_thresholds(
+    level: np.ndarray, params: SegmentParams, scale: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Low and high thresholds (H, W) uint8 for noise ``level`` (H, W) times ``scale``, in whole grey
+    levels (the contrast is one): comparisons of uint8 images are the cheapest."""
+    low = cv2.max(cv2.convertScaleAbs(level, alpha=params.low_factor * scale), params.min_contrast)
+    high = cv2.max(cv2.convertScaleAbs(level, alpha=params.high_factor * scale), 2.0 * params.min_contrast)
+    return low, high
 
 
 def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -147,19 +164,27 @@ def _shares(
     matched: np.ndarray,
     whip_bgr: np.ndarray,
     where: np.ndarray,
-    least_norm2: np.ndarray | float,
+    least: np.ndarray | float,
+    origin: tuple[int, int] = (0, 0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The whip's share a = (F - B).(C - B) / max(|C - B|^2, ``least_norm2``) of the pixels ``where``
-    (H, W) bool: (N,) shares, (N, 3) C - B, (N, 3) F - B, and the pixels' rows and columns (N,)."""
+    """The whip's share a = (F - B).(C - B) / max(|C - B|^2, ``least``^2) of the pixels ``where``.
+
+    ``frame``, ``matched`` (H, W, 3) and ``least`` (H, W, or a number) are
+    whole (contiguous) images and ``where`` (h, w) bool a box of them whose
+    top-left pixel is ``origin`` (x, y). Returns (N,) shares, (N, 3) C - B,
+    (N, 3) F - B, and the pixels' rows and columns in the box (N,).
+    """
     found = cv2.findNonZero(where.astype(np.uint8))  # several times faster than np.nonzero
     points = np.zeros((0, 2), np.intp) if found is None else found.reshape(-1, 2)
     columns, rows = points[:, 0], points[:, 1]
-    flat = rows * where.shape[1] + columns
+    flat = (rows + origin[1]) * frame.shape[1] + (columns + origin[0])
     wall = matched.reshape(-1, 3)[flat].astype(np.float32)
     towards = np.asarray(whip_bgr, np.float32) - wall
     difference = frame.reshape(-1, 3)[flat].astype(np.float32) - wall
     norm2 = np.einsum("ij,ij->i", towards, towards)
-    floor = least_norm2.reshape(-1)[flat] if isinstance(least_norm2, np.ndarray) else least_norm2
+    floor = (
+        np.square(least.reshape(-1)[flat].astype(np.float32)) if isinstance(least, np.ndarray) else least**2
+    )
     share = np.einsum("ij,ij->i", difference, towards) / np.maximum(norm2, floor)
     return share, towards, difference, rows, columns
 
@@ -243,7 +268,13 @@ def _noise_window(noise: NoiseMap | None, roi: tuple[int, int, int, int]) -> Noi
     if noise is None:
         return None
     x0, y0, x1, y1 = roi
-    return NoiseMap(level=noise.level[y0:y1, x0:x1], median=noise.median)
+    window = (slice(y0, y1), slice(x0, x1))
+    return NoiseMap(
+        level=noise.level[window],
+        median=noise.median,
+        low_px=noise.low_px[window],
+        high_px=noise.high_px[window],
+    )
 
 
 def _touched_edges(found: Segmentation, size: tuple[int, int]) -> list[bool]:
@@ -271,7 +302,7 @@ def _segment(
     matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
     contrast = _contrast(frame, matched)
     low_image, low, high_image, high = _thresholds(contrast, noise, params)
-    foreground = (contrast > low_image).astype(np.uint8)
+    foreground = _above(contrast, low_image)
 
     def solid() -> np.ndarray:
         if whip_bgr is None or frame.ndim != 3:
@@ -279,7 +310,7 @@ def _segment(
         return _not_whip(frame, matched, whip_bgr, low_image, foreground.astype(bool)).astype(np.uint8)
 
     wide = _wide_regions(foreground, pivot_px, whip_width_px, params, solid)
-    bridged = _bridged((contrast > high_image).astype(np.uint8), whip_width_px)
+    bridged = _bridged(_above(contrast, high_image), whip_width_px)
     candidates = cv2.subtract(cv2.max(foreground, bridged), wide)
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
@@ -297,9 +328,7 @@ def _segment(
             return None
         mask = refined[0]
     if whip_bgr is not None and frame.ndim == 3:
-        crop = _coverage_contrast(
-            frame[y0:y1, x0:x1], matched[y0:y1, x0:x1], whip_bgr, low_crop, mask, whip_width_px
-        )
+        crop = _coverage_contrast(frame, matched, whip_bgr, low_image, mask, (x0, y0))
     wide_crop = wide[y0:y1, x0:x1].astype(bool)
     near = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     crop[wide_crop] = 0.0
@@ -337,9 +366,10 @@ def _coverage_contrast(
     whip_bgr: np.ndarray,
     low: np.ndarray | float,
     mask: np.ndarray,
-    whip_width_px: float,
+    origin: tuple[int, int],
 ) -> np.ndarray:
-    """How much of each pixel the whip covers, scaled to its typical contrast, (h, w) float32 grey levels.
+    """How much of each pixel of the crop ``mask`` (h, w) bool, at ``origin`` (x, y) in the searched
+    ``frame``, the whip covers, scaled to its typical contrast, (h, w) float32 grey levels.
 
     A pixel the whip covers for a share a (of its area, or of the exposure)
     is B + a (C - B) for the wall's colour B and the whip's C, so
@@ -350,18 +380,25 @@ def _coverage_contrast(
     Where the whip's colour is within the foreground threshold ``low`` of
     the wall's, the share is divided by that threshold instead, so noise is
     not magnified. Scaled by the median colour difference under the mask,
-    the result reads like the contrast it replaces. It is computed within a
-    whip width of the mask only (zero farther out, where the whip is not).
+    the result reads like the contrast it replaces. It is computed on the
+    mask and a pixel round it only: farther out the whip covers less than
+    the foreground threshold, alike on both of its sides, and it is zero.
     """
-    side = 2 * int(np.ceil(whip_width_px)) + 1
-    near = cv2.dilate(mask.astype(np.uint8), np.ones((side, side), np.uint8)).astype(bool)
-    low2 = np.square(low) if isinstance(low, np.ndarray) else float(low) ** 2
-    share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low2)
+    near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low, origin)
     inside = mask[rows, columns]
-    scale = float(np.median(np.abs(towards[inside]).max(axis=1))) if inside.any() else 1.0
+    # The unit only: a sparse sample of the whip's pixels gives the median to well under a grey level.
+    scale = float(np.median(np.abs(towards[inside][::4]).max(axis=1))) if inside.any() else 1.0
     out = np.zeros(mask.shape, np.float32)
     out[rows, columns] = np.clip(share, 0.0, 1.5) * scale
     return out
+
+
+def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
+    """(H, W) uint8 0/1: where ``contrast`` (uint8) exceeds ``level`` (a uint8 image or a number)."""
+    if isinstance(level, np.ndarray):
+        return cv2.compare(contrast, level, cv2.CMP_GT) // 255
+    return (contrast > level).astype(np.uint8)
 
 
 def _thresholds(
@@ -379,8 +416,10 @@ def _thresholds(
         return low, low, high, high
     expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
     scale = max(1.0, observed / expected)
-    low_image = cv2.max(cv2.multiply(noise.level, params.low_factor * scale), params.min_contrast)
-    high_image = cv2.max(cv2.multiply(noise.level, params.high_factor * scale), 2.0 * params.min_contrast)
+    if scale > 1.0:
+        low_image, high_image = _scaled_thresholds(noise.level, params, scale)
+    else:
+        low_image, high_image = noise.low_px, noise.high_px
     low = max(params.min_contrast, params.low_factor * scale * noise.median)
     high = max(2.0 * params.min_contrast, params.high_factor * scale * noise.median)
     return low_image, low, high_image, high
@@ -406,7 +445,11 @@ def _without_halo(
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
     core = cv2.dilate(crop * mask.astype(np.float32), np.ones((side, side), np.uint8))
-    level = np.maximum(core * np.float32(relative_low), low)
+    level = (
+        cv2.max(core * np.float32(relative_low), low)
+        if isinstance(low, float)
+        else np.maximum(core * np.float32(relative_low), low)
+    )
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     strong = mask & (inner | keep | (crop > level))
     if np.array_equal(strong, mask):

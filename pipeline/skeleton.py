@@ -72,14 +72,15 @@ class Centreline:
     tip_at_border : bool
         The centreline ends at the image border (the tip may be out of view).
     tip_width_px : float
-        Width of the whip across itself near the tip (the full width at half
-        its contrast): the whip's own width when sharp, the smear's when
-        motion blurs it; NaN where not measured.
+        Width of the whip across itself over its last two widths: the whip's
+        own (nominal) width when sharp, and where motion blurs it over more
+        than about two widths, the smear's, measured above a quarter of its
+        peak (b + w / 2 for a blur b of a whip w wide).
     """
 
     points_px: np.ndarray
     tip_at_border: bool
-    tip_width_px: float = float("nan")
+    tip_width_px: float
 
 
 def pivot_path(
@@ -400,38 +401,6 @@ def _smear_centres(
     return shift, np.maximum(run.sum(axis=1) * (offsets[1] - offsets[0]), width_px)
 
 
-def profile_width_px(
-    centre: np.ndarray,
-    normal: np.ndarray,
-    contrast: np.ndarray,
-    width_px: float,
-    *,
-    half_px: float | None = None,
-) -> np.ndarray:
-    """Full width at half the peak (M,) of the contrast across the whip through points (M, 2), pixels.
-
-    Sampled ``half_px`` (default SMEAR_HALF_WIDTHS whip widths) either side,
-    with the half-level crossings interpolated; NaN where the profile has no
-    peak or reaches the window's ends.
-    """
-    half = SMEAR_HALF_WIDTHS * width_px if half_px is None else half_px
-    offsets, profile = _profiles(centre, normal, contrast, half)
-    peak_value = profile.max(axis=1)
-    level = 0.5 * peak_value
-    run, _ = _runs(profile, level)
-    step = offsets[1] - offsets[0]
-    first = run.argmax(axis=1)
-    last = profile.shape[1] - 1 - run[:, ::-1].argmax(axis=1)
-    rows = np.arange(len(profile))
-    inside = (first > 0) & (last < profile.shape[1] - 1) & (peak_value > 0)
-    before, after = np.maximum(first - 1, 0), np.minimum(last + 1, profile.shape[1] - 1)
-    # Where the profile crosses the level between the run's end samples and their outer neighbours.
-    rise = (profile[rows, first] - level) / np.maximum(profile[rows, first] - profile[rows, before], 1e-9)
-    fall = (profile[rows, last] - level) / np.maximum(profile[rows, last] - profile[rows, after], 1e-9)
-    width = (last - first + np.clip(rise, 0, 1) + np.clip(fall, 0, 1)) * step
-    return np.where(inside, width, np.nan)
-
-
 def contrast_along(segmentation: Segmentation, points_px: np.ndarray) -> np.ndarray:
     """The segmentation's contrast (M,) at image points (M, 2), bilinear; 0 outside its crop."""
     return _sample(segmentation.contrast, np.asarray(points_px, float) - segmentation.offset_px)
@@ -467,7 +436,8 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
     curled tip leaves that line, so the whole path (with the tip) is pulled
     onto the ridge again and extended from half a width before the tip.
 
-    Returns (spline, total, tip, at_border), or None when no ridge is left.
+    Returns (spline, total, tip, at_border, the whip's width across at each ridge point), or None
+    when no ridge is left.
     """
     spline, total = _spline(points, params.knot_spacing_widths * width_px, hold_end=True)
     found = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
@@ -476,7 +446,13 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
     ridge, spread = found
     spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    return spline, total, tip, at_border
+    return spline, total, tip, at_border, spread
+
+
+def _end_spread(spread_px: np.ndarray, step_px: float, width_px: float) -> float:
+    """The whip's width across over its last two widths of ridge points (median), pixels."""
+    last = max(1, int(np.ceil(2.0 * width_px / step_px)))
+    return float(np.median(spread_px[-last:]))
 
 
 def centreline(
@@ -516,7 +492,7 @@ def centreline(
     ridge, spread = found
     spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    tip_spread_px = _tip_width_px(spline, total, contrast, width_px)
+    tip_spread_px = _end_spread(spread, params.sample_step_px, width_px)
     smeared = tip_spread_px > SMEAR_NO_CURL_WIDTHS * width_px
     if smeared:
         # A free end has no bending moment, so the whip is straight near its tip; smeared, the shape of
@@ -533,8 +509,8 @@ def centreline(
         second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:
             return None
-        spline, total, tip, at_border = second
-        tip_spread_px = _tip_width_px(spline, total, contrast, width_px)
+        spline, total, tip, at_border, spread = second
+        tip_spread_px = _end_spread(spread, params.sample_step_px, width_px)
     # The tip lies on the curve's end tangent, so the straight extension continues it smoothly.
     curve = spline(np.linspace(0.0, total, max(int(np.ceil(total / OUTPUT_SPACING_PX)), 2) + 1)).T
     extension = tip - curve[-1]
@@ -545,18 +521,3 @@ def centreline(
         tip_at_border=at_border,
         tip_width_px=tip_spread_px,
     )
-
-
-def _tip_width_px(spline, total_px: float, contrast: np.ndarray, width_px: float) -> float:
-    """Median width across the whip one to two whip widths before the spline's end, pixels (NaN if none)."""
-    u = np.clip(total_px - width_px * np.array([1.0, 1.5, 2.0]), 0.0, total_px)
-    tangent = spline(u, 1).T
-    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    centre = spline(u).T
-    # A sharp whip's profile fits in two widths either side; only a smear needs the wide window.
-    widths = profile_width_px(centre, normal, contrast, width_px, half_px=2.0 * width_px)
-    wider = ~np.isfinite(widths)
-    if wider.any():
-        widths[wider] = profile_width_px(centre[wider], normal[wider], contrast, width_px)
-    return float(np.nanmedian(widths)) if np.isfinite(widths).any() else float("nan")

@@ -182,8 +182,9 @@ class FrameTrack:
     quality : str
         One of :data:`pipeline.stations.QUALITIES`.
     tip_smear_px : float
-        Width across the whip near its tip (the motion blur's smear, or the
-        whip's width when sharp), pixels; NaN if not measured.
+        Width across the whip over its last two widths (the whip's width when
+        sharp; the smear's, above a quarter of its peak, when motion blurs it),
+        pixels; NaN if not measured.
     """
 
     stations_px: np.ndarray
@@ -226,7 +227,7 @@ def prepare(
         )
     camera.require_plane()
     background = background_model(frames)
-    noise = noise_map(frames, background)
+    noise = noise_map(frames, background, params.segment)
     if anchor is not None:
         start_px = pivot_pixel(camera, anchor)
         _require_in_image(start_px, (width, height), "the pivot of board.toml (pivot_mm)", "check pivot_mm")
@@ -660,23 +661,22 @@ class BlurReport:
         The shutter time given (``[video] exposure_s``), or None when unknown.
     whip_width_px : float
         The whip's apparent width at the pivot, pixels.
-    sharp_width_px : float
-        Its width measured across the tip while at rest before release (NaN if
-        never at rest in view): what a smear is compared with.
     tip_speed_px_s : float
         95th percentile of the tip's speed over the frames where it is seen, px/s.
     tip_blur_px : float or None
         That speed times the exposure: how far the tip moves in one exposure.
     tip_smear_px : float
-        95th percentile of the measured width across the tip, pixels (NaN if never measured).
+        95th percentile of the tip's measured width across over the frames
+        tracked whole, pixels: the whip's width while sharp, b + w / 2 for a
+        blur b over more than about two widths (NaN if never measured).
     exceeds_width : bool
         The blur at the tip exceeds the whip's width: from ``tip_blur_px``
-        when the exposure is known, else from the measured smear.
+        when the exposure is known, else from the measured smear (wider than
+        1.5 whip widths, so b > w).
     """
 
     exposure_s: float | None
     whip_width_px: float
-    sharp_width_px: float
     tip_speed_px_s: float
     tip_blur_px: float | None
     tip_smear_px: float
@@ -700,7 +700,6 @@ class BlurReport:
         return {
             "exposure_s": self.exposure_s,
             "whip_width_px": self.whip_width_px,
-            "sharp_width_px": _finite_or_none(self.sharp_width_px),
             "tip_speed_px_s": _finite_or_none(self.tip_speed_px_s),
             "tip_blur_px": self.tip_blur_px,
             "tip_smear_px": _finite_or_none(self.tip_smear_px),
@@ -800,30 +799,20 @@ def _blur(
     exposure_s: float,
 ) -> BlurReport:
     """The tip's speed and smear over the video, and whether the blur exceeds the whip's width."""
-    ok = np.array([f.quality == QUALITY_OK for f in frames])
-    widths = np.array([f.tip_smear_px if ok[i] else np.nan for i, f in enumerate(frames)])
+    widths = np.array([f.tip_smear_px if f.quality == QUALITY_OK else np.nan for f in frames])[release_frame:]
     step = np.hypot(*np.diff(tip_px, axis=0).T) * fps  # speed between consecutive frames, px/s
-    speed = np.nanpercentile(step, 95) if np.isfinite(step).any() else float("nan")
-    still = widths[:release_frame]
-    moving = widths[release_frame:]
-    sharp = float(np.nanmedian(still)) if np.isfinite(still).any() else float("nan")
-    smear = float(np.nanpercentile(moving, 95)) if np.isfinite(moving).any() else float("nan")
-    blur_px = None if exposure_s <= 0 or not np.isfinite(speed) else float(speed * exposure_s)
+    speed = float(np.nanpercentile(step, 95)) if np.isfinite(step).any() else float("nan")
+    smear = float(np.nanpercentile(widths, 95)) if np.isfinite(widths).any() else float("nan")
+    blur_px = None if exposure_s <= 0 or not np.isfinite(speed) else speed * exposure_s
     if blur_px is not None:
         exceeds = blur_px > whip_width_px
     else:
-        # A smear's width at half its contrast is the larger of the blur and the whip's width, in theory;
-        # compression and the tip's own shape widen it by up to a third at a blur of two thirds of a width
-        # (measured on rendered footage), so without the exposure only a smear wider than the sharp whip by
-        # half counts, and by more than the sharp whip's own scatter.
-        reference = sharp if np.isfinite(sharp) else whip_width_px
-        spread = 1.4826 * float(np.nanmedian(np.abs(still - sharp))) if np.isfinite(sharp) else 0.0
-        exceeds = bool(np.isfinite(smear) and smear > reference + max(3.0 * spread, 0.5 * reference))
+        # Above a quarter of its peak, a smear b wide of a whip w wide spans b + w / 2.
+        exceeds = bool(np.isfinite(smear) and smear > 1.5 * whip_width_px)
     return BlurReport(
         exposure_s=exposure_s if exposure_s > 0 else None,
         whip_width_px=whip_width_px,
-        sharp_width_px=sharp,
-        tip_speed_px_s=float(speed),
+        tip_speed_px_s=speed,
         tip_blur_px=blur_px,
         tip_smear_px=smear,
         exceeds_width=bool(exceeds),

@@ -147,7 +147,7 @@ def test_noise_map_follows_each_pixels_own_noise(rng):
     background = np.full((60, 160, 3), 150.0)
     sigma = np.where(np.arange(160)[None, :] < 120, 2.0, 6.0) * np.ones((60, 1))
     frames = _noisy_frames(rng, background, sigma, 31)
-    noise = noise_map(frames, background_model(frames))
+    noise = noise_map(frames, background_model(frames), PARAMS)
     quiet, loud = noise.level[10:50, 10:100].mean(), noise.level[10:50, 130:150].mean()
     assert loud / quiet == pytest.approx(3.0, rel=0.2)
     assert noise.median == pytest.approx(quiet, rel=0.25)
@@ -160,7 +160,7 @@ def test_thresholds_follow_the_local_noise_and_the_rod_stays_thin(rng):
     image, background = rod_image(nodes, width_px=5.0, rod=40.0)
     sigma = np.where(np.arange(200)[None, :] < 150, 1.0, 12.0) * np.ones((120, 1))
     samples = _noisy_frames(rng, background.astype(float), sigma, 31)
-    noise = noise_map(samples, background_model(samples))
+    noise = noise_map(samples, background_model(samples), PARAMS)
     frame = _noisy_frames(rng, image.astype(float), sigma, 1)[0]
     mapped = segment_frame(frame, background, PIVOT, 5.0, PARAMS, noise=noise)
     plain = segment_frame(frame, background, PIVOT, 5.0, PARAMS)

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path, profile_width_px
+from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
@@ -165,23 +165,5 @@ def test_a_smeared_rod_is_followed_at_the_smears_centre(smear_px):
     line = centreline(seg, pivot, 5.0, PARAMS)
     assert line is not None and line.points_px[-1, 0] > 190
     assert np.abs(line.points_px[:, 1] - 80.0).max() < SMEAR_CENTRE_TOL_PX
-    assert line.tip_width_px == pytest.approx(smear_px, rel=0.15)
-
-
-# Where the blur is close to the width the profile is nearly a triangle, whose peak the pixels' own box
-# flattens: its width at half height then grows by up to half a pixel.
-PROFILE_WIDTH_TOL_PX = 0.6
-
-
-@settings(max_examples=12, deadline=None)
-@given(width=st.floats(3.0, 8.0), blur=st.floats(0.0, 30.0))
-def test_profile_width_is_the_larger_of_the_blur_and_the_width(width, blur):
-    """A box of width w smeared by a box of length b is a trapezoid, max(w, b) wide at half its height."""
-    fine = 20  # samples per pixel, averaged to each pixel's box
-    y = (np.arange(160 * fine) + 0.5) / fine - 80.0
-    steps = np.linspace(-0.5, 0.5, 201) * blur
-    profile = np.mean(np.abs(y[None, :] - steps[:, None]) <= width / 2, axis=0)
-    pixels = profile.reshape(160, fine).mean(axis=1).astype(np.float32) * 100
-    contrast = np.ascontiguousarray(np.repeat(pixels[:, None], 5, axis=1))
-    measured = profile_width_px(np.array([[2.0, 79.5]]), np.array([[0.0, 1.0]]), contrast, width)
-    assert measured[0] == pytest.approx(max(width, blur), abs=PROFILE_WIDTH_TOL_PX + 0.02 * max(width, blur))
+    # Above a quarter of its peak a smear b wide of a whip w wide spans b + w / 2.
+    assert line.tip_width_px == pytest.approx(smear_px + 2.5, rel=0.15)
