@@ -445,11 +445,7 @@ def _without_halo(
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
     core = cv2.dilate(crop * mask.astype(np.float32), np.ones((side, side), np.uint8))
-    level = (
-        cv2.max(core * np.float32(relative_low), low)
-        if isinstance(low, float)
-        else np.maximum(core * np.float32(relative_low), low)
-    )
+    level = np.maximum(core * np.float32(relative_low), low)
     inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     strong = mask & (inner | keep | (crop > level))
     if np.array_equal(strong, mask):
