@@ -12,6 +12,7 @@ from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline.camera import Anchor, CameraModel
@@ -120,6 +121,9 @@ def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int,
 
 def _track_range(video: Path, start: int, stop: int, context: TrackContext, params: TrackParams) -> list:
     """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
+    # One thread per worker: the pool already keeps every core busy, and OpenCV's own threads on the
+    # small windows tracked would only contend with the other workers for them.
+    cv2.setNumThreads(1)
     return track_chunk(
         read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS), context, params
     )
