@@ -2,9 +2,10 @@
 
 Every option of every stage lives in one of these records, one record per
 ``whip.toml`` section. Each option's bounds are declared beside it (see
-:func:`option`) and checked when the record is built, so a value out of range
-fails at load time with a message naming the key, never later in a stage.
-:func:`config_from_mapping` also rejects unknown keys and wrong types.
+:func:`pipeline.options.option`) and checked when the record is built, so a
+value out of range fails at load time with a message naming the key, never
+later in a stage. :func:`config_from_mapping` also rejects unknown keys and
+wrong types.
 
 Choices that can be extended are registries: a damping law is one entry of
 :data:`DAMPING_LAWS`; the CLI and the error messages list the registry.
@@ -13,26 +14,20 @@ Choices that can be extended are registries: a damping law is one entry of
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import tomllib
-import types
 import typing
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, get_args, get_origin
+from typing import Any, ClassVar
 
-from pipeline.errors import PipelineError
+from pipeline.options import ConfigError, check_options, option, record_from_mapping, require
 
 MAX_ORDER = 199
 """Largest PRBM order accepted (orders are 1..MAX_ORDER)."""
 
 PAPER_ORDERS = (1, 4, 9, 19, 29, 39, 49, 59, 69, 79, 89, 99)
 """The twelve orders of the paper's Tab. 2."""
-
-
-class ConfigError(PipelineError, ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
 
 
 # ---------------------------------------------------------------- registries
@@ -85,124 +80,6 @@ DAMPING_LAWS: dict[str, DampingLaw] = {
 """Damping laws by name; adding a law is adding an entry here."""
 
 
-# ---------------------------------------------------------------- declared bounds
-
-
-def option(
-    default: Any = dataclasses.MISSING,
-    *,
-    default_factory: Any = dataclasses.MISSING,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-    choices: Callable[[], Mapping[str, Any]] | tuple[str, ...] | None = None,
-    increasing: bool = False,
-    unique: bool = False,
-) -> Any:
-    """A dataclass field with its bounds, checked by :func:`check_options` when the record is built.
-
-    Parameters
-    ----------
-    low, high : float, optional
-        Bounds of the value (of each item, for a tuple).
-    low_open, high_open : bool
-        Exclude the bound itself.
-    choices : tuple of str, or a callable returning a registry
-        The allowed values (a registry's keys).
-    increasing : bool
-        A tuple's items must increase strictly.
-    unique : bool
-        A tuple's items must be distinct.
-    """
-    metadata = {
-        "low": low,
-        "high": high,
-        "low_open": low_open,
-        "high_open": high_open,
-        "choices": choices,
-        "increasing": increasing,
-        "unique": unique,
-    }
-    if default_factory is not dataclasses.MISSING:
-        return field(default_factory=default_factory, metadata=metadata)
-    return field(default=default, metadata=metadata)
-
-
-def choices_of(metadata: Mapping[str, Any]) -> tuple[str, ...] | None:
-    """The allowed values an option declares, or None."""
-    choices = metadata.get("choices")
-    if choices is None:
-        return None
-    return tuple(choices()) if callable(choices) else tuple(choices)
-
-
-def describe_bounds(metadata: Mapping[str, Any], *, integer: bool) -> str:
-    """What an option accepts, in words, e.g. "a number > 0" or "an integer in [1, 199]"."""
-    noun = "an integer" if integer else "a finite number"
-    low, high = metadata.get("low"), metadata.get("high")
-    if low is not None and high is not None:
-        left = "(" if metadata["low_open"] else "["
-        right = ")" if metadata["high_open"] else "]"
-        return f"{noun} in {left}{low:g}, {high:g}{right}"
-    if low is not None:
-        return f"{noun} {'>' if metadata['low_open'] else '>='} {low:g}"
-    if high is not None:
-        return f"{noun} {'<' if metadata['high_open'] else '<='} {high:g}"
-    return noun
-
-
-def _within(value: float, metadata: Mapping[str, Any]) -> bool:
-    if isinstance(value, float) and not math.isfinite(value):
-        return False
-    low, high = metadata.get("low"), metadata.get("high")
-    if low is not None and (value <= low if metadata["low_open"] else value < low):
-        return False
-    return not (high is not None and (value >= high if metadata["high_open"] else value > high))
-
-
-def check_options(record: Any, section: str) -> None:
-    """Check every declared bound of a record's fields; raise naming ``section.key`` on the first failure.
-
-    Raises
-    ------
-    ConfigError
-        ``"<section>.<key>: expected <what it accepts>, got <value>"``.
-    """
-    for item in dataclasses.fields(record):
-        metadata = item.metadata
-        if not metadata:
-            continue
-        value = getattr(record, item.name)
-        if value is None:
-            continue
-        key = f"{section}.{item.name}" if section else item.name
-        choices = choices_of(metadata)
-        if choices is not None and value not in choices:
-            raise ConfigError(f"{key}: expected one of {', '.join(repr(c) for c in choices)}, got {value!r}")
-        items = value if isinstance(value, tuple) else (value,)
-        numeric = [v for v in items if isinstance(v, int | float) and not isinstance(v, bool)]
-        integer = all(isinstance(v, int) for v in numeric)
-        bad = [v for v in numeric if not _within(v, metadata)]
-        if bad:
-            what = describe_bounds(metadata, integer=integer)
-            each = " each" if isinstance(value, tuple) else ""
-            raise ConfigError(f"{key}: expected{each} {what}, got {_show(value)}")
-        if metadata["increasing"] and any(b <= a for a, b in itertools.pairwise(items)):
-            raise ConfigError(f"{key}: expected increasing values, got {_show(value)}")
-        if metadata["unique"] and len(set(items)) != len(items):
-            raise ConfigError(f"{key}: expected distinct values, got {_show(value)}")
-
-
-def _show(value: Any) -> str:
-    return repr(list(value)) if isinstance(value, tuple) else repr(value)
-
-
-def _require(condition: bool, key: str, message: str) -> None:
-    if not condition:
-        raise ConfigError(f"{key}: {message}")
-
-
 # ---------------------------------------------------------------- the whip and the model
 
 TIP_SHAPES = ("flat", "rounded")
@@ -242,7 +119,7 @@ class WhipSpec:
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
-        _require(
+        require(
             self.radius_m < 0.5 * self.length_m,
             "whip.radius_m",
             f"expected a radius below half the length ({self.length_m:g} m), got {self.radius_m!r}",
@@ -299,54 +176,130 @@ class SimulationParams:
 
 
 @dataclass(frozen=True)
+class DistortionModel:
+    """A lens distortion model OpenCV can fit.
+
+    Attributes
+    ----------
+    name : str
+        The value in ``[calibrate] distortion_models`` and in camera.json.
+    summary : str
+        One line for the CLI and the report.
+    coefficients : tuple of str
+        The coefficients the model stores, in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6 ...).
+    opencv_flags : tuple of str
+        The ``cv2.CALIB_*`` flags that make ``calibrateCamera`` fit exactly those.
+    """
+
+    name: str
+    summary: str
+    coefficients: tuple[str, ...]
+    opencv_flags: tuple[str, ...]
+
+
+DISTORTION_COEFFICIENTS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tx", "ty")
+"""OpenCV's distortion coefficients, in its order."""
+
+DISTORTION_MODELS: dict[str, DistortionModel] = {
+    model.name: model
+    for model in (
+        DistortionModel(
+            "k1k2p1p2",
+            "radial k1 k2, tangential p1 p2 (the Matlab toolbox's default)",
+            DISTORTION_COEFFICIENTS[:4],
+            ("CALIB_FIX_K3",),
+        ),
+        DistortionModel(
+            "k1k2p1p2k3",
+            "radial k1 k2 k3, tangential p1 p2 (OpenCV's default)",
+            DISTORTION_COEFFICIENTS[:5],
+            (),
+        ),
+        DistortionModel(
+            "rational",
+            "rational radial (k1 k2 k3) / (k4 k5 k6), tangential p1 p2 (wide-angle lenses)",
+            DISTORTION_COEFFICIENTS[:8],
+            ("CALIB_RATIONAL_MODEL",),
+        ),
+        DistortionModel(
+            "thin-prism",
+            "rational with thin-prism s1..s4 (decentred or tilted elements)",
+            DISTORTION_COEFFICIENTS[:12],
+            ("CALIB_RATIONAL_MODEL", "CALIB_THIN_PRISM_MODEL"),
+        ),
+    )
+}
+"""Distortion models by name; adding a model is adding an entry here."""
+
+
+def distortion_model_for(count: int) -> DistortionModel:
+    """The model that stores ``count`` coefficients.
+
+    Raises
+    ------
+    ConfigError
+        If no model stores that many.
+    """
+    for model in DISTORTION_MODELS.values():
+        if len(model.coefficients) == count:
+            return model
+    counts = ", ".join(str(len(m.coefficients)) for m in DISTORTION_MODELS.values())
+    raise ConfigError(f"distortion: expected {counts} coefficients, got {count}")
+
+
+@dataclass(frozen=True)
 class CalibrationParams:
     """Options of the calibration stage.
 
     Attributes
     ----------
     min_views : int
-        Fewest usable board views accepted for the intrinsics.
+        Fewest usable board views accepted for the intrinsics (after views
+        whose error is far above the rest are dropped).
     subpix_window_fraction : float
-        cornerSubPix half-window as a fraction of the square size in pixels.
+        cornerSubPix half-window as a fraction of the view's median square
+        side in pixels (capped so the window stays within one square).
     subpix_window_px : int
         A fixed half-window instead (OpenCV's own sample uses 5); 0 chooses it
         from the square size.
     rms_warning_px : float
         Above this overall RMS, the result carries a warning naming the worst views.
+    distortion_models : tuple of str
+        Candidate distortion models (keys of :data:`DISTORTION_MODELS`),
+        simplest first; the one with the lowest held-out error is kept, or a
+        simpler one within a standard error of it.
+    holdout_folds : int
+        Folds over views for the held-out error (views are dealt round-robin;
+        as many folds as views is leave-one-view-out).
+    outlier_factor : float
+        A view whose reprojection RMS exceeds this multiple of the median
+        view's is dropped, with the reason.
+    coverage_cells : int
+        Cells across the image width of the coverage map (square cells).
+    plane_error_warning_mm : float
+        Warn when the pixel -> plane mapping's standard uncertainty exceeds
+        this anywhere in the swing area, millimetres.
     """
 
     SECTION: ClassVar[str] = "calibrate"
 
-    min_views: int = option(6, low=3)
-    subpix_window_fraction: float = option(0.15, low=0.0, high=0.5, low_open=True)
+    min_views: int = option(8, low=3)
+    subpix_window_fraction: float = option(0.2, low=0.0, high=0.5, low_open=True)
     subpix_window_px: int = option(0, low=0, high=50)
     rms_warning_px: float = option(1.0, low=0.0, low_open=True)
+    distortion_models: tuple[str, ...] = option(
+        ("k1k2p1p2", "k1k2p1p2k3", "rational"), choices=lambda: DISTORTION_MODELS, unique=True
+    )
+    holdout_folds: int = option(5, low=2, high=1000)
+    outlier_factor: float = option(3.0, low=1.0, low_open=True)
+    coverage_cells: int = option(16, low=2, high=200)
+    plane_error_warning_mm: float = option(1.0, low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
-
-
-# ---------------------------------------------------------------- the footage
-
-
-@dataclass(frozen=True)
-class VideoParams:
-    """What the user knows about how the video was shot (nothing here is needed to track it).
-
-    Attributes
-    ----------
-    exposure_s : float
-        Shutter time of each frame, seconds; 0 when unknown. With it, tracking
-        reports how far the tip moves during one exposure (the motion blur)
-        beside the smear it measures; phone slow motion is often 1/fps.
-    """
-
-    SECTION: ClassVar[str] = "video"
-
-    exposure_s: float = option(0.0, low=0.0, high=1.0)
-
-    def __post_init__(self) -> None:
-        check_options(self, self.SECTION)
+        require(
+            bool(self.distortion_models), f"{self.SECTION}.distortion_models", "expected at least one model"
+        )
 
 
 # ---------------------------------------------------------------- tracking
@@ -388,7 +341,7 @@ class SegmentParams:
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
-        _require(
+        require(
             self.low_factor <= self.high_factor,
             f"{self.SECTION}.high_factor",
             f"expected at least low_factor ({self.low_factor:g}), got {self.high_factor!r}",
@@ -448,7 +401,7 @@ class StationParams:
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
         low, high = self.length_tolerance
-        _require(
+        require(
             low <= 1.0 <= high,
             f"{self.SECTION}.length_tolerance",
             f"expected [low, high] with low <= 1 <= high, got {[low, high]!r}",
@@ -514,20 +467,119 @@ class FitParams:
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
-        _require(bool(self.orders), "fit.orders", "expected at least one order")
-        _require(bool(self.grid_log10), "fit.grid_log10", "expected at least one grid value")
-        _require(
+        require(bool(self.orders), "fit.orders", "expected at least one order")
+        require(bool(self.grid_log10), "fit.grid_log10", "expected at least one grid value")
+        require(
             self.lower_log10 < self.upper_log10,
             "fit.lower_log10",
             f"expected less than fit.upper_log10 ({self.upper_log10:g}), got {self.lower_log10!r}",
         )
         outside = [v for v in self.grid_log10 if not self.lower_log10 <= v <= self.upper_log10]
-        _require(
+        require(
             not outside,
             "fit.grid_log10",
             f"expected values within [fit.lower_log10, fit.upper_log10] = "
             f"[{self.lower_log10:g}, {self.upper_log10:g}], got {list(self.grid_log10)!r}",
         )
+
+
+# ---------------------------------------------------------------- footage and result gates
+
+
+@dataclass(frozen=True)
+class VideoParams:
+    """What the user knows about the footage that its file may not say.
+
+    Attributes
+    ----------
+    fps : float
+        The frame rate the video was filmed at, frames per second; 0 takes the
+        container's. Phone slow motion often declares its playback rate
+        (e.g. 30 fps for 240 fps footage), which puts every time off by that factor.
+    exposure_s : float
+        Shutter time of each frame, seconds; 0 when unknown. With it, tracking
+        reports how far the tip moves during one exposure (the motion blur)
+        beside the smear it measures; phone slow motion is often 1/fps.
+    """
+
+    SECTION: ClassVar[str] = "video"
+
+    fps: float = option(0.0, low=0.0, high=100_000.0)
+    exposure_s: float = option(0.0, low=0.0, high=1.0)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+
+
+@dataclass(frozen=True)
+class GateParams:
+    """Thresholds of the footage checks and result gates (their reasons are in the README).
+
+    Attributes
+    ----------
+    min_fall_frames : float
+        Footage with fewer frames than this in the whip's first 2 cm of fall
+        (the drop the release is fitted on) is refused: the release cannot be found.
+    comfortable_fall_frames : float
+        Below this many, a warning: the release is found to only a fraction of the fall.
+    max_tip_step_of_length : float
+        Footage in which the tip, at a rigid whip's peak speed sqrt(3 g L),
+        moves more than this share of L between frames is refused.
+    min_share_ok : float
+        Share of the frames after release tracked whole (quality ok).
+    gravity_ratio : (low, high)
+        The whip's initial fall acceleration over g on the video's clock; outside
+        it, the clock (frame rate) is wrong.
+    max_rms_of_length : float
+        Fitted RMS station error over L (the paper's best model averages 5.25 % of L).
+    max_phase_rms_of_length : float
+        RMS over L in any tenth of the fit window: above it, the model misses that part of the swing.
+    max_interval_log10 : float
+        Full width of the 95 % interval of log10 K_theta, decades.
+    """
+
+    SECTION: ClassVar[str] = "gates"
+
+    min_fall_frames: float = option(4.0, low=3.0, high=1000.0)
+    comfortable_fall_frames: float = option(12.0, low=3.0, high=1000.0)
+    max_tip_step_of_length: float = option(0.1, low=0.0, high=1.0, low_open=True)
+    min_share_ok: float = option(0.8, low=0.0, high=1.0)
+    gravity_ratio: tuple[float, float] = option((0.4, 2.5), low=0.01, high=100.0, increasing=True)
+    max_rms_of_length: float = option(0.05, low=0.0, high=1.0, low_open=True)
+    max_phase_rms_of_length: float = option(0.1, low=0.0, high=1.0, low_open=True)
+    max_interval_log10: float = option(1.0, low=0.0, low_open=True)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+        require(
+            self.min_fall_frames <= self.comfortable_fall_frames,
+            f"{self.SECTION}.comfortable_fall_frames",
+            f"expected at least min_fall_frames ({self.min_fall_frames:g}), "
+            f"got {self.comfortable_fall_frames!r}",
+        )
+
+
+# ---------------------------------------------------------------- the recording
+
+
+@dataclass(frozen=True)
+class RecordingParams:
+    """What the rerun recording shows beyond the video, the stations, the models and the errors.
+
+    Attributes
+    ----------
+    mask : bool
+        Overlay the tracker's segmentation mask on the video. Tracking does not
+        store it, so the recording job segments every frame again (about as
+        long as tracking in one process); the recording grows by a few kB a frame.
+    """
+
+    SECTION: ClassVar[str] = "recording"
+
+    mask: bool = False
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
 
 
 # ---------------------------------------------------------------- execution
@@ -567,9 +619,11 @@ class Config:
     whip: WhipSpec = field(default_factory=WhipSpec)
     simulation: SimulationParams = field(default_factory=SimulationParams)
     calibrate: CalibrationParams = field(default_factory=CalibrationParams)
-    video: VideoParams = field(default_factory=VideoParams)
     track: TrackParams = field(default_factory=TrackParams)
     fit: FitParams = field(default_factory=FitParams)
+    video: VideoParams = field(default_factory=VideoParams)
+    gates: GateParams = field(default_factory=GateParams)
+    recording: RecordingParams = field(default_factory=RecordingParams)
     execution: ExecutionParams = field(default_factory=ExecutionParams)
 
     def results_key_parts(self) -> dict[str, Any]:
@@ -577,101 +631,6 @@ class Config:
         mapping = config_to_mapping(self)
         mapping.pop("execution")
         return mapping
-
-
-# ---------------------------------------------------------------- loading
-
-
-def _type_matches(value: Any, annotation: Any) -> bool:
-    origin = get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        return any(_type_matches(value, arg) for arg in get_args(annotation))
-    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
-        item = get_args(annotation)[0]
-        return isinstance(value, list | tuple) and all(_type_matches(v, item) for v in value)
-    if origin is tuple:
-        items = get_args(annotation)
-        return (
-            isinstance(value, list | tuple)
-            and len(value) == len(items)
-            and all(_type_matches(v, a) for v, a in zip(value, items, strict=True))
-        )
-    if annotation is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if annotation is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if annotation is type(None):
-        return value is None
-    if isinstance(annotation, type):
-        return isinstance(value, annotation)
-    raise TypeError(f"unsupported annotation {annotation!r}")  # a programming error
-
-
-def _type_name(annotation: Any) -> str:
-    origin = get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_type_name(a) for a in get_args(annotation) if a is not type(None))
-    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
-        return f"a list of {_type_name(get_args(annotation)[0])}"
-    if origin is tuple:
-        return f"a list of {len(get_args(annotation))} {_type_name(get_args(annotation)[0])}"
-    names = {float: "number", int: "integer", bool: "boolean (true or false)", str: "string"}
-    return names.get(annotation, getattr(annotation, "__name__", str(annotation)))
-
-
-def record_from_mapping(cls: type, mapping: Any, section: str) -> Any:
-    """Build the frozen record ``cls`` from a parsed TOML table, checking names, types and bounds.
-
-    Parameters
-    ----------
-    cls : dataclass type
-        Its fields' annotations say the accepted types; nested dataclasses are sub-tables.
-    mapping : dict
-        The parsed table; missing keys take their defaults.
-    section : str
-        Dotted name of the table, used in error messages.
-
-    Raises
-    ------
-    ConfigError
-        On an unknown key, a value of the wrong type, or out of range; the message names the key.
-    """
-    if not isinstance(mapping, dict):
-        raise ConfigError(f"{section}: expected a table, got {type(mapping).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {item.name: item for item in dataclasses.fields(cls)}
-    unknown = sorted(set(mapping) - set(fields))
-    if unknown:
-        prefix = f"{section}." if section else ""
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown key; valid keys are {', '.join(sorted(fields))}")
-    values = {}
-    for name, value in mapping.items():
-        annotation = hints[name]
-        key = f"{section}.{name}" if section else name
-        if dataclasses.is_dataclass(annotation):
-            values[name] = record_from_mapping(annotation, value, key)  # type: ignore[arg-type]
-            continue
-        if not _type_matches(value, annotation):
-            choices = choices_of(fields[name].metadata)
-            expected = f"one of {', '.join(repr(c) for c in choices)}" if choices else _type_name(annotation)
-            raise ConfigError(f"{key}: expected {expected}, got {value!r} ({type(value).__name__})")
-        values[name] = _coerce(value, annotation)
-    return cls(**values)
-
-
-def _coerce(value: Any, annotation: Any) -> Any:
-    """TOML integers where floats are meant become floats; TOML arrays become tuples."""
-    origin = get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        matching = [a for a in get_args(annotation) if a is not type(None) and _type_matches(value, a)]
-        return _coerce(value, matching[0]) if matching else value
-    if annotation is float:
-        return float(value)
-    if origin is tuple and get_args(annotation)[-1] is Ellipsis:
-        return tuple(_coerce(v, get_args(annotation)[0]) for v in value)
-    if origin is tuple:
-        return tuple(_coerce(v, a) for v, a in zip(value, get_args(annotation), strict=True))
-    return value
 
 
 def config_from_mapping(mapping: dict[str, Any]) -> Config:

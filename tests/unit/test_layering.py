@@ -21,6 +21,7 @@ LAYERS = {
     "": -1,
     "errors": 0,
     "records": 1,
+    "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
     "boards": 3,  # the board pattern registry and board.toml
@@ -39,12 +40,14 @@ LAYERS = {
     "track": 7,
     "reference": 7,
     "fit": 8,
+    "gates": 8.5,  # footage checks and result gates, over tracks and fits
     "report": 9,
     "rerun_log": 9,
     "synthetic": 9,
     "jobs": 10,
     "jobs.common": 10,
     "jobs.layout": 10,
+    "jobs.lock": 10.5,
     "jobs.cache": 11,
     "jobs.frames": 11,
     "jobs.calibrate": 12,
