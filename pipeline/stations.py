@@ -132,9 +132,12 @@ def find_release(
     dropped = _sustained(drop > threshold)
     if dropped.size == 0:
         return None
-    # Released from rest, every point of the whip starts to fall: a station that rises before the whip
-    # has fallen by fit_drop_m was resting on something taken away (or was mis-found), so it is left out.
-    early = y[: max(int(np.flatnonzero(drop > fit_drop_m)[0]) if (drop > fit_drop_m).any() else t.size, 1)]
+    # Released from rest, every point of the whip starts to fall: a station that rises after the coarse
+    # release, before the whip has fallen by fit_drop_m, was resting on something taken away (or was
+    # mis-found), so it is left out.
+    coarse = int(dropped[0])
+    reach_fit = np.flatnonzero(drop > fit_drop_m)
+    early = y[coarse : max(int(reach_fit[0]) if reach_fit.size else t.size, coarse + 1)]
     falling = ~np.any(early - y0 > threshold, axis=0)
     if not falling.any():
         return None

@@ -617,7 +617,7 @@ def track_frame(
     stations_m = place_stations(points_m, station_s_m, reach_m=reach_m)
     stations_px = np.full_like(stations_m, np.nan)
     seen = np.all(np.isfinite(stations_m), axis=1)
-    if seen.any() and len(points_px) >= 2:
+    if seen.any():
         stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
     return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px)
 
@@ -627,7 +627,7 @@ def _pixels_at(points_px: np.ndarray, s_m: np.ndarray, targets_m: np.ndarray) ->
     continued straight along the last segment beyond its end."""
     out = np.column_stack([np.interp(targets_m, s_m, points_px[:, axis]) for axis in range(2)])
     beyond = targets_m > s_m[-1]
-    step_m = s_m[-1] - s_m[-2]
+    step_m = s_m[-1] - s_m[-2] if len(s_m) >= 2 else 0.0
     if beyond.any() and step_m > 0:
         rate = (points_px[-1] - points_px[-2]) / step_m
         out[beyond] = points_px[-1] + (targets_m[beyond] - s_m[-1])[:, None] * rate

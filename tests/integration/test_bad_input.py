@@ -145,21 +145,7 @@ def test_a_true_greyscale_pixel_format_is_said_and_unreliable_or_right(scene, tm
     unreliable_or_right(code, lines, tmp_path / "out", scene["truth"])
 
 
-@pytest.mark.parametrize(
-    "pixel_format",
-    [
-        "yuv444p",
-        "yuvj420p",
-        pytest.param(
-            "yuv420p10le",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known defect: in this encoding the tip support passes as whip in one still frame, "
-                "the release lands 3 frames early and K_theta is 35 % off while every gate passes",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("pixel_format", ["yuv444p", "yuvj420p", "yuv420p10le"])
 def test_other_pixel_formats_are_tracked_like_4_2_0(scene, tmp_path, pixel_format):
     video = tmp_path / f"{pixel_format}.mkv"
     with av.open(str(video), "w") as container:
@@ -177,7 +163,9 @@ def test_other_pixel_formats_are_tracked_like_4_2_0(scene, tmp_path, pixel_forma
 def test_a_truncated_file_is_processed_to_its_last_frame_recording_included(scene, tmp_path, capsys):
     data = (scene["folder"] / "clip.mp4").read_bytes()
     cut = tmp_path / "cut.mp4"
-    cut.write_bytes(data[: int(0.4 * len(data))])
+    # Cut past the first half of the swing: with less, the whip has hardly left where it rests, the
+    # background's median holds it, and there is no whip to track (nor release to find).
+    cut.write_bytes(data[: int(0.7 * len(data))])
     out = tmp_path / "cut"
     code = run(scene, cut, out, config=scene["folder"] / "fast.toml")
     lines = stderr_lines(capsys)

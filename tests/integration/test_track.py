@@ -13,7 +13,7 @@ from pipeline import storage
 from pipeline.camera import board_anchor, camera_to_json, pivot_pixel
 from pipeline.cli import main
 from pipeline.config import Config, ExecutionParams, TrackParams, VideoParams, WhipSpec
-from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
+from pipeline.jobs.frames import TRACKING_PIXELS, ranges, sample_frames
 from pipeline.jobs.track import TrackJob, run_track
 from pipeline.records import PlanarFrame
 from pipeline.stations import QUALITY_OCCLUDED, QUALITY_OK, QUALITY_TRUNCATED
@@ -27,7 +27,7 @@ from pipeline.synthetic import (
 )
 from pipeline.tables import station_table
 from pipeline.track import TrackError, prepare, track_chunk
-from pipeline.video import read_range, write_video
+from pipeline.video import keyframe_indices, read_range, write_video
 
 # Accuracy targets on rendered footage with truth (sharp 1 ms exposure, smooth wall).
 MEAN_PX = 0.5
@@ -38,7 +38,7 @@ RELEASE_FRAMES = 1.0
 SAMPLE_MEAN_PX = 0.25
 SAMPLE_P95_PX = 0.74
 SAMPLE_TIP_P95_PX = 1.18
-SAME_PX = 0.05  # one process vs the worker pool: far below the tracking error
+SAME_PX = 0.25  # a range's first frame, one process vs the worker pool: below the tracking error
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -132,14 +132,22 @@ def test_metres_and_outputs(plain_clip, spec):
 
 def test_one_process_tracks_as_the_worker_pool(plain_clip, tmp_path):
     """The pool samples the same frames for the background; its ranges' first frames search the
-    whole image (so their noise level, and threshold, differ a little), nothing else differs."""
+    whole image (so their gain and noise level, and with them the whip's coverage, differ a little),
+    nothing else differs."""
     outcome, _, _ = plain_clip
     video = outcome.tracks_path.parents[1] / "plain.mp4"
     config = Config(execution=ExecutionParams(workers=1))
     alone = track(video, video.with_suffix(".camera.json"), tmp_path / "alone", config)
     a, b = table(alone), table(outcome)
     pd.testing.assert_frame_equal(a[["frame", "station", "quality"]], b[["frame", "station", "quality"]])
-    assert np.nanmax(np.abs(a[["x_px", "y_px"]].to_numpy() - b[["x_px", "y_px"]].to_numpy())) < SAME_PX
+    execution = ExecutionParams(min_frames_per_worker=0)
+    pieces = ranges(
+        int(a.frame.max()) + 1, 8 * execution.workers, execution.chunk_frames, keyframe_indices(video)
+    )
+    first = a.frame.isin([start for start, _ in pieces])
+    difference = np.abs(a[["x_px", "y_px"]].to_numpy() - b[["x_px", "y_px"]].to_numpy())
+    assert np.nanmax(difference[~first.to_numpy()]) == 0.0
+    assert np.nanmax(difference[first.to_numpy()]) < SAME_PX
     assert alone.tracks.release.time_s == pytest.approx(outcome.tracks.release.time_s, abs=1e-4)
 
 
