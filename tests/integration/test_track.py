@@ -10,7 +10,8 @@ import pandas as pd
 import pytest
 
 from pipeline import storage
-from pipeline.camera import board_anchor, camera_to_json, pivot_pixel
+from pipeline.camera import board_anchor, pivot_pixel
+from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
 from pipeline.config import Config, ExecutionParams, TrackParams, VideoParams, WhipSpec
 from pipeline.jobs.frames import TRACKING_PIXELS, ranges, sample_frames
