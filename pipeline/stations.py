@@ -126,7 +126,10 @@ def find_release(
         return None
     still = y[: max(3, min(8, t.size // 10))]
     y0 = np.median(still, axis=0)
-    noise = 1.4826 * float(np.median(np.abs(np.mean(still - y0, axis=1))))
+    # From the differences between consecutive frames (robust median, over sqrt 2 for the difference of
+    # two): the still frames may already include the slow start of the fall, or a frame whose tip was
+    # mis-found, and neither then passes for noise.
+    noise = 1.4826 * float(np.median(np.abs(np.diff(np.mean(still, axis=1))))) / np.sqrt(2.0)
     threshold = max(6.0 * noise, min_drop_m)
     drop = np.mean(y0 - y, axis=1)
     dropped = _sustained(drop > threshold)

@@ -131,10 +131,12 @@ PIVOT_TOL_SIGMAS = 4.0
 
 
 def _pinned_bases(rng, count, *, swing_rad, noise_px, hidden_px=12.0, length_px=90.0):
-    """Bases of a whip pinned at PIVOT_PX, turning through ``swing_rad``, bent as y = c x^3, seen
-    from ``hidden_px`` out (a hub hides the rest)."""
+    """Bases of a whip pinned at PIVOT_PX, turning through ``swing_rad`` (the first and last frames at
+    its ends, the others between), bent as y = c x^3 + d x^4, seen from ``hidden_px`` out (a hub hides
+    the rest)."""
     bases = []
-    for angle in rng.uniform(-0.5, 0.5, count) * swing_rad - 0.3:
+    inner = rng.uniform(-0.5, 0.5, max(count - 2, 0))
+    for angle in np.concatenate(([-0.5, 0.5], inner))[:count] * swing_rad - 0.3:
         along = np.array([np.cos(angle), np.sin(angle)])
         across = np.array([-along[1], along[0]])
         x = np.arange(hidden_px, hidden_px + length_px, 2.0)
