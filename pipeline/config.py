@@ -82,6 +82,9 @@ DAMPING_LAWS: dict[str, DampingLaw] = {
 
 # ---------------------------------------------------------------- the whip and the model
 
+TIP_SHAPES = ("flat", "rounded")
+"""How a whip's end may be shaped (``[whip] tip_shape``)."""
+
 
 @dataclass(frozen=True)
 class WhipSpec:
@@ -99,6 +102,10 @@ class WhipSpec:
         Elastic modulus E, pascals (Tab. 1: 0.0229 GPa).
     gravity_m_s2 : float
         Gravitational acceleration g, m/s^2.
+    tip_shape : {"flat", "rounded"}
+        How the whip ends at s = L: cut flat (the visible end is at s = L), or
+        with a hemispherical cap of radius r beyond it (the visible end is r
+        further out, at s = L + r along the end tangent).
     """
 
     SECTION: ClassVar[str] = "whip"
@@ -108,6 +115,7 @@ class WhipSpec:
     mass_kg: float = option(0.15, low=0.0, low_open=True)
     youngs_modulus_pa: float = option(0.0229e9, low=0.0, low_open=True)
     gravity_m_s2: float = option(9.81, low=0.0, low_open=True)
+    tip_shape: str = option("flat", choices=TIP_SHAPES)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
@@ -116,6 +124,11 @@ class WhipSpec:
             "whip.radius_m",
             f"expected a radius below half the length ({self.length_m:g} m), got {self.radius_m!r}",
         )
+
+    @property
+    def tip_cap_m(self) -> float:
+        """How far the visible end lies beyond s = L along the end tangent, metres (r if rounded, else 0)."""
+        return self.radius_m if self.tip_shape == "rounded" else 0.0
 
     @property
     def second_moment_m4(self) -> float:
@@ -484,11 +497,16 @@ class VideoParams:
         The frame rate the video was filmed at, frames per second; 0 takes the
         container's. Phone slow motion often declares its playback rate
         (e.g. 30 fps for 240 fps footage), which puts every time off by that factor.
+    exposure_s : float
+        Shutter time of each frame, seconds; 0 when unknown. With it, tracking
+        reports how far the tip moves during one exposure (the motion blur)
+        beside the smear it measures; phone slow motion is often 1/fps.
     """
 
     SECTION: ClassVar[str] = "video"
 
     fps: float = option(0.0, low=0.0, high=100_000.0)
+    exposure_s: float = option(0.0, low=0.0, high=1.0)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)

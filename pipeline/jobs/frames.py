@@ -12,6 +12,7 @@ from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline.camera import Anchor, CameraModel
@@ -31,6 +32,15 @@ def _read_samples(path: Path, start: int, stop: int, stride: int, *, threads: in
     """
     frames = read_range(path, start, stop, stride=stride, threads=threads, pixel_format=TRACKING_PIXELS)
     return [bgr_pixels(frame) for frame in frames]
+
+
+def sample_stride(frame_count: int, count: int) -> int:
+    """Spacing of about ``count`` samples spread over the whole of ``frame_count`` frames.
+
+    Rounded up, so that the samples reach the end of a short video too (rounded
+    down, 31 samples of a 60-frame video would be its first half).
+    """
+    return max(1, -(-frame_count // count))
 
 
 def keyframes_or_none(video: Path) -> list[int] | None:
@@ -53,7 +63,7 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
         return samples
     if frame_count is None:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
-    stride = max(1, frame_count // count)
+    stride = sample_stride(frame_count, count)
     try:
         samples = _read_samples(path, 0, frame_count, stride)[:count]
         if len(samples) == min(count, len(range(0, frame_count, stride))):
@@ -111,6 +121,9 @@ def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int,
 
 def _track_range(video: Path, start: int, stop: int, context: TrackContext, params: TrackParams) -> list:
     """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
+    # One thread per worker: the pool already keeps every core busy, and OpenCV's own threads on the
+    # small windows tracked would only contend with the other workers for them.
+    cv2.setNumThreads(1)
     return track_chunk(
         read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS), context, params
     )
@@ -200,7 +213,7 @@ def _track_with(
     count = params.segment.background_frames
     samples = seek_samples(video, count, total, keyframes)
     if samples is None:
-        stride = max(1, total // count)
+        stride = sample_stride(total, count)
         halves = ranges(total, execution.workers, stride, keyframes)
         parts = [executor.submit(_sample_range, video, start, stop, stride) for start, stop in halves]
         samples = [frame for part in parts for frame in part.result()[1]][:count]

@@ -142,7 +142,16 @@ def _track(
             f"{video}: decoding stopped after {tracked.decoded} frames ({why}); "
             f"tracked the {tracked.decoded} frames that decode"
         )
-    tracks = finish(tracked.frames, tracked.context, fps)
+    exposure_s = config.video.exposure_s
+    if exposure_s > 1.0 / fps:
+        warnings.append(
+            f"[video] exposure_s = {exposure_s:g} s is longer than one frame at {fps:g} fps; "
+            "check it (phone slow motion exposes at most 1/fps)"
+        )
+    tracks = finish(tracked.frames, tracked.context, fps, exposure_s=exposure_s)
+    for note in (tracks.pivot.warning, tracks.blur.note()):
+        if note is not None:
+            warnings.append(note)
     numbers = summary(tracks, config.whip)
     gates = tracking_checks(
         tracks.stations, config.whip, config.gates, release_time_s=tracks.release.time_s, fps=fps
@@ -157,6 +166,8 @@ def _track(
         "camera_source": camera_source,
         "summary": numbers,
         "release": asdict(tracks.release),
+        "pivot": tracks.pivot.to_json(),
+        "blur": tracks.blur.to_json(),
         "quality_counts": quality_counts(tracks),
         "decoded_frames": tracked.decoded,
         "fps_used": fps,
