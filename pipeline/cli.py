@@ -502,6 +502,172 @@ def _process(args: argparse.Namespace) -> int:
     return EXIT_ERROR if outcome.failed_orders or not outcome.verdict.reliable else EXIT_OK
 
 
+# ---------------------------------------------------------------- batch
+
+
+def _add_batch(subparsers, common: argparse.ArgumentParser) -> None:
+    parser = subparsers.add_parser(
+        "batch",
+        parents=[common],
+        help="a study of many videos through whip process, on this machine or a Dask cluster",
+        description="Run every video of a study through whip process (the same stages and per-stage cache) "
+        "on a Dask cluster, into results/<study>/<video>/, then write study.csv, study.parquet and "
+        "study.html across the videos. STUDY is a folder of videos, a folder with videos.csv or videos.toml, "
+        "or such a table (one row per video: video, calibration, optional config and name, free label "
+        "columns). A bad video gets an error row and the rest go on. Exits 0 when every video is reliable, "
+        "1 when one is not (or failed on its input), 3 when one hit a bug. With --synth, renders a small "
+        "synthetic study with known truth into STUDY instead (default studies/synthetic).",
+    )
+    parser.add_argument("study", type=Path, nargs="?", default=None, help="study folder or table")
+    parser.add_argument("--synth", action="store_true", help="render a synthetic study into STUDY and stop")
+    parser.add_argument("--calibration", type=Path, default=None, help="calibration of rows that give none")
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="the study's whip.toml (default: whip.toml beside the table)",
+    )
+    parser.add_argument(
+        "--orders", type=_orders, default=None, help="e.g. 4,9,19 or 'paper', for every video"
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="the study's results folder (default results/<study>)"
+    )
+    parser.add_argument("--no-recording", action="store_true", help="skip each video's rerun recording")
+    parser.add_argument(
+        "--scheduler", default=None, metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://head:8786"
+    )
+    parser.add_argument(
+        "--workers", type=_integer, default=None, help="local cluster's worker processes (default: the cores)"
+    )
+    parser.set_defaults(handler=_batch, batch_parser=parser)
+
+
+class _BatchDisplay:
+    """The progress of a study: a bar of videos with each running video's stage on a terminal, and a
+    plain line per finished video either way."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.bar: Any = None
+        self.running: dict[str, str] = {}
+        self.lock = threading.Lock()  # stages arrive on Dask's event thread, videos on the main one
+
+    def start(self, study, cluster) -> None:
+        print(
+            f"whip: study {study.name}: {len(study.videos)} videos on {cluster.description}", file=sys.stderr
+        )
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(study.videos), desc="videos", unit="video", leave=False)
+
+    def stage(self, event) -> None:
+        with self.lock:
+            self.running[event.video] = event.text
+            if self.bar is not None:
+                self.bar.set_postfix_str(", ".join(f"{v}: {t}" for v, t in list(self.running.items())[-3:]))
+
+    def video(self, result, done: int, total: int) -> None:
+        line = f"whip: [{done}/{total}] {result.name:<16} {result.status:<10} {_video_summary(result)}"
+        with self.lock:
+            self.running.pop(result.name, None)
+            if self.bar is not None:
+                self.bar.write(line, file=sys.stderr)
+                self.bar.update(1)
+            else:
+                print(line, file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _video_summary(result) -> str:
+    fit = result.preferred
+    cached = " (cached)" if result.cached else ""
+    if fit is None:
+        return result.message
+    low, high = (10.0**v for v in fit.interval_log10)
+    return (
+        f"{fit.order}R K_theta {fit.k_theta:.4g} [{low:.4g}, {high:.4g}], RMS {1000 * fit.rms_m:.2f} mm, "
+        f"{result.wall_s:.1f} s{cached}"
+    )
+
+
+def _print_study(outcome) -> None:
+    print("video             status      order  K_theta     95% interval           E equiv [GPa]  avg err %")
+    for result in outcome.videos.values():
+        fit = result.preferred
+        if fit is None:
+            print(f"{result.name:<17} {result.status:<10}  -")
+            continue
+        low, high = (10.0**v for v in fit.interval_log10)
+        modulus = fit.k_theta * result.youngs_modulus_pa / 1e9
+        print(
+            f"{result.name:<17} {result.status:<10} {fit.order:>6}  {fit.k_theta:<10.4g}  "
+            f"[{low:<8.4g}, {high:<8.4g}]   {modulus:<13.4g}  {fit.mean_average_percent:.2f}"
+        )
+    print(f"table           {outcome.table_csv} (and {outcome.table_parquet.name})")
+    print(f"report          {outcome.report_html}")
+    print(f"manifest        {outcome.manifest}")
+
+
+def _batch(args: argparse.Namespace) -> int:
+    from pipeline.jobs.batch import BatchJob, load_study_config, run_batch, run_batch_synth
+    from pipeline.jobs.layout import SYNTH_STUDY
+    from pipeline.jobs.synth import SynthStudyJob
+
+    if args.synth:
+        job = SynthStudyJob(folder=args.study or SYNTH_STUDY)
+        synthetic, cluster = run_batch_synth(
+            job, _config(args), scheduler=args.scheduler, workers=args.workers
+        )
+        print(f"study           {synthetic.table}: {len(synthetic.videos)} videos")
+        print(f"rendered on     {cluster.description}")
+        print(f"config          {synthetic.config}")
+        print(f"wall time       {synthetic.wall_s:.1f} s")
+        print(f"next            whip batch {shlex.quote(str(args.study or SYNTH_STUDY))}")
+        return EXIT_OK
+    if args.study is None:
+        args.batch_parser.error("give the study (a folder of videos or a table), or --synth to render one")
+    config, config_file = load_study_config(args.study, args.config)
+    display = _BatchDisplay()
+    try:
+        outcome = run_batch(
+            BatchJob(
+                study=args.study,
+                calibration=args.calibration,
+                config_file=config_file,
+                orders=args.orders,
+                out=args.out,
+                recording=not args.no_recording,
+                scheduler=args.scheduler,
+                workers=args.workers,
+            ),
+            config,
+            on_start=display.start,
+            on_stage=display.stage,
+            on_video=display.video,
+        )
+    finally:
+        display.close()
+    _print_study(outcome)
+    for result in outcome.videos.values():
+        for warning in result.warnings:
+            _warn(f"{result.name}: {warning}")
+        if result.status != "reliable":
+            print(f"whip: {result.name}: {result.status}: {result.message}", file=sys.stderr)
+    counts = outcome.counts
+    if counts["reliable"] < len(outcome.videos):
+        said = ", ".join(f"{n} {status}" for status, n in counts.items() if n and status != "reliable")
+        print(f"whip: {counts['reliable']} of {len(outcome.videos)} videos reliable; {said}", file=sys.stderr)
+    if counts["bug"]:
+        return EXIT_BUG
+    return EXIT_OK if counts["reliable"] == len(outcome.videos) else EXIT_ERROR
+
+
 # ---------------------------------------------------------------- main
 
 
@@ -529,6 +695,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_report,
         _add_view,
         _add_process,
+        _add_batch,
     ):
         add(subparsers, common)
     return parser

@@ -11,6 +11,12 @@ SAMPLE_CALIBRATION = Path("calibration") / "sample"
 RESULTS_ROOT = Path("results")
 REFERENCE_CACHE = RESULTS_ROOT / ".cache"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".webm")
+STUDY_TABLES = ("videos.csv", "videos.toml")
+"""The study table a study folder may hold (else every video file in it is a row)."""
+STUDY_CONFIG = "whip.toml"
+"""The study's own config, beside its table (or in its folder), used when no --config is given."""
+SYNTH_STUDY = Path("studies") / "synthetic"
 
 
 @dataclass(frozen=True)
@@ -133,6 +139,90 @@ class ResultsDir:
     def playable_video(self) -> Path:
         """An H.264 copy of the video, when the original is not playable by rerun."""
         return self.root / "video.mp4"
+
+
+@dataclass(frozen=True)
+class StudyDir:
+    """The study-level files of ``results/<study>/``; each video's results folder is inside it."""
+
+    root: Path
+
+    @classmethod
+    def for_study(cls, name: str, out: Path = RESULTS_ROOT) -> StudyDir:
+        """``out/<study name>``."""
+        return cls(Path(out) / name)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    def video(self, name: str) -> ResultsDir:
+        """One video's results folder."""
+        return ResultsDir(self.root / name)
+
+    @property
+    def table_csv(self) -> Path:
+        """Video x order: labels, K_theta, equivalent E, errors, status, failed gates."""
+        return self.root / "study.csv"
+
+    @property
+    def table_parquet(self) -> Path:
+        """The same table as Parquet (types kept)."""
+        return self.root / "study.parquet"
+
+    @property
+    def report_html(self) -> Path:
+        """Figures across the videos and the table, self-contained."""
+        return self.root / "study.html"
+
+    @property
+    def manifest(self) -> Path:
+        """Version, config, the cluster, every video's outcome (tracebacks of bugs), timings."""
+        return self.root / "study.json"
+
+    @property
+    def locked_folder(self) -> ResultsDir:
+        """The study's folder as a results folder: its ``whip.lock`` is held by the study's run."""
+        return ResultsDir(self.root)
+
+
+@dataclass(frozen=True)
+class SynthStudyFolder:
+    """A rendered synthetic study: videos with their truth, one calibration, configs and the table."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def table(self) -> Path:
+        """The study table (one row per video, with its labels)."""
+        return self.root / STUDY_TABLES[0]
+
+    @property
+    def config(self) -> Path:
+        """The study's whip.toml (fit settings shared by every video)."""
+        return self.root / STUDY_CONFIG
+
+    @property
+    def calibration(self) -> Path:
+        """The calibration folder every video was filmed with."""
+        return self.root / "calibration"
+
+    @property
+    def videos_dir(self) -> Path:
+        return self.root / "videos"
+
+    def video(self, name: str) -> Path:
+        return self.videos_dir / f"{name}.mp4"
+
+    @property
+    def configs_dir(self) -> Path:
+        return self.root / "configs"
+
+    def whip_config(self, length_m: float) -> Path:
+        """The whip.toml of the whips of one length (its [whip] section)."""
+        return self.configs_dir / f"length-{length_m:.2f}m.toml"
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -101,11 +102,14 @@ def run_process(
     *,
     progress_for: Callable[[str], Progress | None] | None = None,
     stage_done: StageDone | None = None,
+    executor_for: Callable[[int], Executor] | None = None,
 ) -> ProcessOutcome:
     """Calibrate -> track -> fit -> report -> recording, each stage cached by its inputs' hashes.
 
     The results folder is locked for the run; the verdict (result gates) is in
-    the outcome, the manifest and the report.
+    the outcome, the manifest and the report. ``executor_for(workers)`` gives
+    the executor of the tracking ranges and of the orders of a sweep (default
+    :func:`pipeline.jobs.common.process_pool`; ``whip batch`` gives a Dask one).
     """
     video = Path(job.video) if job.video is not None else SAMPLE_VIDEO
     probe_video(video)  # a missing or unreadable video is said before anything about its calibration
@@ -117,7 +121,9 @@ def run_process(
     check_footage(video, config)  # footage too slow to track is refused before anything is written
     results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
     with results_lock(results) as took_over:
-        return _process(job, config, video, calibration, results, took_over, progress_for, stage_done)
+        return _process(
+            job, config, video, calibration, results, took_over, progress_for, stage_done, executor_for
+        )
 
 
 def _process(
@@ -129,6 +135,7 @@ def _process(
     took_over: str | None,
     progress_for: Callable[[str], Progress | None] | None,
     stage_done: StageDone | None,
+    executor_for: Callable[[int], Executor] | None = None,
 ) -> ProcessOutcome:
     started = time.perf_counter()
     cache = StageCache(results)
@@ -153,7 +160,10 @@ def _process(
 
     def track() -> None:
         outcome = run_track(
-            TrackJob(video, calibration, results.root, camera), config, progress=progress_for("track")
+            TrackJob(video, calibration, results.root, camera),
+            config,
+            progress=progress_for("track"),
+            executor_for=executor_for,
         )
         warnings.extend(outcome.warnings)
 
@@ -166,7 +176,9 @@ def _process(
         "fit",
         fit_key,
         fit_outputs(results, config.fit.orders),
-        lambda: run_fit(FitJob(results.root), config, progress=progress_for("fit")),
+        lambda: run_fit(
+            FitJob(results.root), config, executor_for=executor_for, progress=progress_for("fit")
+        ),
     )
     done("fit")
 

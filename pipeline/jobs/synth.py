@@ -3,17 +3,27 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from pipeline import __version__, storage, synthetic
 from pipeline.boards import board_to_toml
 from pipeline.camera import CameraModel, anchor_to_json, camera_to_json
 from pipeline.config import Config, ConfigError, WhipSpec
-from pipeline.jobs.layout import REFERENCE_CACHE, CalibrationFolder, truth_files
+from pipeline.jobs.layout import (
+    REFERENCE_CACHE,
+    SYNTH_STUDY,
+    CalibrationFolder,
+    SynthStudyFolder,
+    truth_files,
+)
 from pipeline.reference import (
     ReferenceMotion,
     ReferenceParams,
@@ -167,3 +177,172 @@ def write_synthetic_calibration(camera: CameraModel, folder: Path, count: int, *
     storage.write_bytes(layout.plane, encoded.tobytes())
     comment = "Synthetic board written by whip synth: the truth camera is in ../../videos/*.truth.json"
     storage.write_bytes(layout.board, board_to_toml(board, comment=comment).encode())
+
+
+# ---------------------------------------------------------------- a synthetic study
+
+
+@dataclass(frozen=True)
+class SynthStudyJob:
+    """What ``whip batch --synth`` was asked to render: whips of several lengths, each filmed a few times.
+
+    Attributes
+    ----------
+    folder : Path
+        Where the study goes: videos/ (with each video's truth), calibration/, configs/, whip.toml and
+        videos.csv.
+    lengths_m : tuple of float
+        The whips' lengths; each is the study whip ([whip] of the config) cut to that length (its mass
+        scales with it), filmed from one camera position, so one calibration serves every video.
+    repeats : int
+        Videos per length; each repeat has its own noise, flicker and release instant (within a frame).
+    duration_s : float
+        Seconds filmed after release.
+    orders : tuple of int
+        The study's ``[fit] orders``.
+    window_s : float
+        The study's ``[fit] window_s`` (at most ``duration_s``).
+    seed : int
+        Scene parameters are drawn from a generator with this seed.
+    """
+
+    folder: Path = SYNTH_STUDY
+    lengths_m: tuple[float, ...] = (0.6, 0.8, 1.0)
+    repeats: int = 2
+    duration_s: float = 0.5
+    fps: float = 240.0
+    image_size: tuple[int, int] = (640, 360)
+    orders: tuple[int, ...] = (4, 9)
+    window_s: float = 0.45
+    seed: int = 0
+    reference_backend: str = "auto"
+    distance_m: float = 2.1
+    calibration_views: int = 12
+    cache_dir: Path = REFERENCE_CACHE
+
+    def __post_init__(self) -> None:
+        if not self.lengths_m or any(not 0.05 <= length <= 5.0 for length in self.lengths_m):
+            raise ConfigError(f"synthetic study: lengths must be 0.05 to 5 m, got {self.lengths_m}")
+        if self.repeats < 1 or not 0 < self.window_s <= self.duration_s:
+            raise ConfigError(
+                "synthetic study: expected at least one repeat and 0 < window_s <= duration_s, got "
+                f"{self.repeats} repeats, window {self.window_s} s, duration {self.duration_s} s"
+            )
+
+
+@dataclass(frozen=True)
+class SynthStudyOutcome:
+    """What ``whip batch --synth`` wrote."""
+
+    folder: Path
+    table: Path
+    config: Path
+    videos: tuple[SynthOutcome, ...]
+    wall_s: float
+
+
+def study_video_name(length_m: float, repeat: int) -> str:
+    """``L0.60-r1``: the video of the ``repeat``-th take (from 1) of the whip of ``length_m``."""
+    return f"L{length_m:.2f}-r{repeat}"
+
+
+def _study_config_text(job: SynthStudyJob) -> str:
+    orders = ", ".join(str(order) for order in job.orders)
+    return (
+        "# The synthetic study's settings (written by whip batch --synth). Its whips are undamped\n"
+        "# Cosserat rods, so the PRBM is fitted undamped; configs/ holds each whip's [whip] section.\n"
+        "[simulation]\n"
+        'damping = "off"\n\n'
+        "[fit]\n"
+        f"orders = [{orders}]\n"
+        f"window_s = {job.window_s:g}\n"
+    )
+
+
+def _whip_config_text(spec: WhipSpec) -> str:
+    return (
+        "# This whip: the study's whip cut to length, so its mass scales with the length.\n"
+        "[whip]\n"
+        f"length_m = {spec.length_m:g}\n"
+        f"mass_kg = {spec.mass_kg:.6g}\n"
+    )
+
+
+def _reference_task(spec: WhipSpec, params: ReferenceParams, cache_dir: Path) -> bool:
+    """Compute (or find) one whip's reference motion in the cache; whether it was cached."""
+    return reference_motion(spec, params, cache_dir)[1]
+
+
+def _run(executor: Executor | None, fn: Callable[..., Any], *args: Any) -> Future:
+    """``fn(*args)`` on the executor, or here (as a finished future) without one."""
+    if executor is not None:
+        return executor.submit(fn, *args)
+    future: Future = Future()
+    future.set_result(fn(*args))
+    return future
+
+
+def run_synth_study(
+    job: SynthStudyJob, config: Config, *, executor: Executor | None = None
+) -> SynthStudyOutcome:
+    """Render a synthetic study: each length's reference motion, then every video with its truth.
+
+    The references (one per length) and then the videos are tasks of
+    ``executor`` when one is given (``whip batch --synth`` gives its
+    cluster's), else they run here in turn. The study's calibration folder,
+    configs and table are written here.
+    """
+    started = time.perf_counter()
+    folder = SynthStudyFolder(Path(job.folder).absolute())
+    cache_dir = Path(job.cache_dir).absolute()  # workers may run elsewhere than here
+    reference = ReferenceParams(backend=job.reference_backend, duration_s=job.duration_s + 0.01)
+    specs = {
+        length: replace(
+            config.whip, length_m=length, mass_kg=config.whip.mass_kg * length / config.whip.length_m
+        )
+        for length in job.lengths_m
+    }
+    for future in [_run(executor, _reference_task, spec, reference, cache_dir) for spec in specs.values()]:
+        future.result()
+    rng = np.random.default_rng(job.seed)
+    renders, rows = [], []
+    for length, spec in specs.items():
+        for repeat in range(1, job.repeats + 1):
+            name = study_video_name(length, repeat)
+            scene = SceneParams(
+                fps=job.fps, seed=int(rng.integers(2**31)), release_phase=float(rng.uniform(0.05, 0.95))
+            )
+            video_job = SynthJob(
+                video=folder.video(name),
+                calibration=None,
+                duration_s=job.duration_s,
+                scene=scene,
+                reference=reference,
+                image_size=job.image_size,
+                distance_m=job.distance_m,
+                cache_dir=cache_dir,
+            )
+            renders.append(_run(executor, run_synth, video_job, replace(config, whip=spec)))
+            rows.append(
+                {
+                    "video": str(folder.video(name).relative_to(folder.root)),
+                    "calibration": str(folder.calibration.relative_to(folder.root)),
+                    "config": str(folder.whip_config(length).relative_to(folder.root)),
+                    "length_m": length,
+                    "repeat": repeat,
+                }
+            )
+    camera = synthetic.scene_camera(image_size=job.image_size, distance_m=job.distance_m)
+    write_synthetic_calibration(camera, folder.calibration, job.calibration_views, seed=job.seed)
+    for length, spec in specs.items():
+        storage.write_bytes(folder.whip_config(length), _whip_config_text(spec).encode())
+    storage.write_bytes(folder.config, _study_config_text(job).encode())
+    videos = tuple(future.result() for future in renders)
+    storage.write_table(folder.table, pd.DataFrame(rows))  # last: a study table only names videos that exist
+    return SynthStudyOutcome(
+        folder=folder.root,
+        table=folder.table,
+        config=folder.config,
+        videos=videos,
+        wall_s=time.perf_counter() - started,
+    )

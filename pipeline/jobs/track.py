@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -98,13 +100,23 @@ def check_footage(video: Path, config: Config) -> tuple[VideoInfo, float, list[C
     return info, fps, footage
 
 
-def run_track(job: TrackJob, config: Config, *, progress: Progress | None = None) -> TrackOutcome:
-    """Track the whip in the video; write tracks.parquet/.csv, camera.json, anchor.json and track.json."""
+def run_track(
+    job: TrackJob,
+    config: Config,
+    *,
+    progress: Progress | None = None,
+    executor_for: Callable[[int], Executor] | None = None,
+) -> TrackOutcome:
+    """Track the whip in the video; write tracks.parquet/.csv, camera.json, anchor.json and track.json.
+
+    ``executor_for(workers)`` gives the executor that tracks ranges of a video
+    long enough to split (default :func:`pipeline.jobs.common.process_pool`).
+    """
     video = Path(job.video)
     info, fps, footage = check_footage(video, config)
     results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
     with results_lock(results):
-        return _track(job, config, results, info, fps, footage, progress)
+        return _track(job, config, results, info, fps, footage, progress, executor_for)
 
 
 def _track(
@@ -115,6 +127,7 @@ def _track(
     fps: float,
     footage: list[Check],
     progress: Progress | None,
+    executor_for: Callable[[int], Executor] | None = None,
 ) -> TrackOutcome:
     started = time.perf_counter()
     video = Path(job.video)
@@ -129,7 +142,7 @@ def _track(
     log.debug("tracking %s: %s", video, f"{execution.workers} workers" if split else "one process")
     arguments = (video, camera, board_anchor(camera), config.whip, config.track, execution)
     if split:
-        with process_pool(execution.workers) as pool:
+        with (executor_for or process_pool)(execution.workers) as pool:
             tracked = track_video(*arguments, total=info.frame_count, executor=pool, progress=progress)
     else:
         tracked = track_video(*arguments, total=info.frame_count, progress=progress)

@@ -41,9 +41,11 @@ LAYERS = {
     "reference": 7,
     "fit": 8,
     "gates": 8.5,  # footage checks and result gates, over tracks and fits
+    "study": 8.7,  # a study's table of videos and its results table across them, over fits and gates
     "report": 9,
     "rerun_log": 9,
     "synthetic": 9,
+    "study_report": 9,  # study.html: figures across a study's videos, over the study's table
     "jobs": 10,
     "jobs.common": 10,
     "jobs.layout": 10,
@@ -61,7 +63,8 @@ LAYERS = {
     "cli": 20,
 }
 ONLY_IMPORTED_BY = {
-    "matplotlib": {"report"},
+    # study_report draws the figures across a study's videos: report stays one video's, owned apart.
+    "matplotlib": {"report", "study_report"},
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit"},
     "dask": {"jobs.batch"},

@@ -1,0 +1,1072 @@
+"""``whip batch``: a study of many videos through Dask distributed, on this machine or a cluster.
+
+Every video goes through ``whip process`` (:func:`pipeline.jobs.process.run_process`:
+the same stages, the same per-stage cache, the same lock on its results
+folder) as one Dask task, into ``results/<study>/<video name>/``. Inside a
+video, the tracking ranges of a long video and the orders of a sweep are
+Dask tasks too (through the executor seam of :func:`run_process`), so one
+large sweep spreads over the cluster as well. While its small tasks run, a
+video's task secedes from its worker's thread pool, so they can run on the
+slot it held; the small tasks have a higher priority than videos, and the
+client keeps at most two videos per worker thread in flight, so a worker
+holds a bounded number of videos and its memory stays flat.
+
+Results are written by the worker holding the video's lock, with atomic
+writes; the study's own files (study.csv, study.parquet, study.html,
+study.json) are written here, by the client. A video that fails gets an
+error row with its one-line message and the rest go on; a worker that dies
+has its task retried by Dask (``distributed.scheduler.allowed-failures``
+times); Ctrl-C cancels every task, and a re-run resumes from each video's
+stage cache. This is the only module that imports Dask.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+import math
+import os
+import pickle
+import signal
+import socket
+import threading
+import time
+import tomllib
+import traceback
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping
+from concurrent import futures as cf
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from pipeline import __version__, storage
+from pipeline.config import Config, ConfigError, config_from_mapping, config_to_mapping
+from pipeline.errors import PipelineError
+from pipeline.jobs.common import load_config, manifest, read_json
+from pipeline.jobs.layout import (
+    RESULTS_ROOT,
+    STUDY_CONFIG,
+    STUDY_TABLES,
+    VIDEO_SUFFIXES,
+    ResultsDir,
+    StudyDir,
+)
+from pipeline.jobs.lock import LockError, results_lock
+from pipeline.jobs.process import ProcessJob, run_process
+from pipeline.jobs.synth import SynthStudyJob, SynthStudyOutcome, run_synth_study
+from pipeline.study import (
+    BUG,
+    CRASHED,
+    ERROR,
+    RELIABLE,
+    STATUSES,
+    Study,
+    StudyError,
+    VideoResult,
+    merge_mappings,
+    outcome_status,
+    study_from_rows,
+    study_table,
+)
+from pipeline.study_report import build_study_html
+
+log = logging.getLogger("whip")
+
+VIDEO_PRIORITY = 0
+SUBTASK_PRIORITY = 10  # a video's tracking ranges and orders run before more videos start
+VIDEOS_PER_THREAD = 2  # videos in flight per worker thread: one running, one seceded or waiting
+SCATTER_BYTES = 256 * 1024  # larger task arguments (a tracking context's background) are sent once
+CANCEL_POLL_S = 1.0  # how often a video's task asks whether the study was cancelled
+PROGRESS_EVERY_S = 1.0  # how often a video's task reports a long stage's progress
+CONNECT_TIMEOUT_S = 20.0
+PARTIAL_MARK = ".part."  # in the temporary names of pipeline.storage's atomic writes
+
+
+class BatchError(PipelineError):
+    """The study cannot be run as asked (no cluster there, workers without the package, ...)."""
+
+
+class BatchCancelledError(Exception):
+    """Raised inside a video's task when the study was cancelled (Ctrl-C on the client)."""
+
+
+# ---------------------------------------------------------------- the study table
+
+
+def _csv_rows(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    try:
+        table = pd.read_csv(path, skipinitialspace=True)
+    except (OSError, ValueError, UnicodeDecodeError) as error:
+        raise StudyError(f"{path}: cannot read the study table ({error})") from None
+    table.columns = [str(c).strip() for c in table.columns]
+    if "video" not in table.columns:
+        raise StudyError(
+            f"{path}: no 'video' column; a study table has one row per video with at least a "
+            "'video' column (and 'calibration', 'config', 'name' and labels as needed)"
+        )
+    records = table.to_dict("records")
+    return [
+        (f"{path.name} line {index + 2}", {str(k): v for k, v in row.items()})
+        for index, row in enumerate(records)
+    ]
+
+
+def _toml_rows(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], dict[str, Any]]:
+    """The ``[[video]]`` rows of a TOML study table and its optional ``[study]`` table."""
+    try:
+        document = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise StudyError(f"{path}: cannot read the study table ({error})") from None
+    unknown = sorted(set(document) - {"study", "video"})
+    if unknown:
+        raise StudyError(
+            f"{path}: unknown table {unknown[0]!r}; a TOML study has [[video]] rows and an optional [study]"
+        )
+    study = document.get("study", {})
+    if not isinstance(study, dict) or set(study) - {"name", "calibration"}:
+        raise StudyError(f"{path}: [study] takes name and calibration only")
+    rows = document.get("video", [])
+    if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
+        raise StudyError(f"{path}: write the videos as [[video]] tables, one per video")
+    return [(f"{path.name} [[video]] {index + 1}", row) for index, row in enumerate(rows)], study
+
+
+def _folder_rows(folder: Path) -> list[tuple[str, dict[str, Any]]]:
+    videos = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES)
+    if not videos:
+        raise StudyError(
+            f"{folder}: no videos ({', '.join(VIDEO_SUFFIXES)}) and no {' or '.join(STUDY_TABLES)}; "
+            "give a folder of videos or a study table"
+        )
+    return [(p.name, {"video": p.name}) for p in videos]
+
+
+def _study_table_in(folder: Path) -> Path | None:
+    found = [folder / name for name in STUDY_TABLES if (folder / name).is_file()]
+    if len(found) > 1:
+        raise StudyError(f"{folder}: holds both {found[0].name} and {found[1].name}; keep one")
+    return found[0] if found else None
+
+
+def _default_calibration(base: Path) -> Path | None:
+    """The calibration beside a study table: a calibration/ folder, else a camera.json."""
+    for candidate in (base / "calibration", base / "camera.json"):
+        if candidate.exists():
+            return candidate
+    return None
+
+
+def read_study(path: Path, *, calibration: Path | None = None) -> Study:
+    """A study from a folder of videos, a folder with videos.csv/.toml, or a CSV or TOML table.
+
+    The study's name (its results folder) is the folder's name, or the
+    table's stem (a table named videos.csv/.toml takes its folder's name),
+    or ``[study] name`` in a TOML table. Paths in a table are relative to
+    the table's folder. A row without a calibration takes ``calibration``,
+    else the table's ``[study] calibration``, else a calibration/ folder or
+    camera.json beside the table.
+
+    Raises
+    ------
+    StudyError
+        Naming the table, the row and what to change.
+    """
+    path = Path(path).absolute()
+    if not path.exists():
+        raise StudyError(f"{path}: no such study; give a folder of videos or a study table (.csv or .toml)")
+    table = _study_table_in(path) if path.is_dir() else path
+    study: dict[str, Any] = {}
+    if table is None:
+        rows, base, name = _folder_rows(path), path, path.name
+    elif table.suffix.lower() == ".csv":
+        rows, base = _csv_rows(table), table.parent
+    elif table.suffix.lower() == ".toml":
+        (rows, study), base = _toml_rows(table), table.parent
+    else:
+        raise StudyError(f"{table}: a study table is a .csv or .toml file, got {table.suffix or 'no suffix'}")
+    if table is not None:
+        name = str(study.get("name") or (base.name if table.name in STUDY_TABLES else table.stem))
+    default = calibration or (base / study["calibration"] if "calibration" in study else None)
+    return study_from_rows(
+        rows,
+        name=name,
+        source=table or path,
+        base=base,
+        calibration=Path(default).absolute() if default else _default_calibration(base),
+    )
+
+
+def study_config_file(study: Path, given: Path | None) -> Path | None:
+    """The study's whip.toml: ``given`` (--config), else a whip.toml beside the table or in the folder."""
+    if given is not None:
+        return Path(given)
+    path = Path(study)
+    candidate = (path if path.is_dir() else path.parent) / STUDY_CONFIG
+    return candidate if candidate.is_file() else None
+
+
+def video_config(config: Config, video_config_file: Path | None) -> Config:
+    """The study's config with a video's own whip.toml (if any) applied over it, key by key.
+
+    Raises
+    ------
+    ConfigError
+        Naming the video's file and the key.
+    """
+    if video_config_file is None:
+        return config
+    path = Path(video_config_file)
+    try:
+        override = tomllib.loads(path.read_text(encoding="utf-8"))
+        return config_from_mapping(merge_mappings(config_to_mapping(config), override))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found; fix the study table's config column") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ConfigError) as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+# ---------------------------------------------------------------- an Executor over Dask
+
+
+def _relay(future: Any) -> cf.Future:
+    """A concurrent.futures Future that follows a Dask future (and cancels it when cancelled)."""
+    relay: cf.Future = cf.Future()
+
+    def follow(finished: Any) -> None:
+        with contextlib.suppress(cf.InvalidStateError):
+            if finished.status == "finished":
+                try:
+                    relay.set_result(finished.result())
+                except BaseException as error:  # the result could not be fetched
+                    relay.set_exception(error)
+            elif finished.status == "cancelled":
+                relay.cancel()
+                relay.set_running_or_notify_cancel()  # wakes wait() and as_completed()
+            else:
+                relay.set_exception(finished.exception())
+
+    future.add_done_callback(follow)
+    relay.add_done_callback(lambda done: future.cancel() if done.cancelled() else None)
+    return relay
+
+
+class DaskExecutor(cf.Executor):
+    """A :class:`concurrent.futures.Executor` whose calls are tasks of a Dask cluster.
+
+    Parameters
+    ----------
+    client : distributed.Client, optional
+        The cluster's client; None with ``seceding`` (the worker's own is used).
+    priority : int
+        Dask priority of the tasks (higher runs first).
+    seceding : bool
+        Used inside a Dask task: entering the executor secedes the task's
+        thread from its worker's pool (its slot runs other tasks while this
+        one only waits for its own) and leaving it rejoins.
+    scatter_bytes : int
+        Arguments larger than this, pickled, are sent to the cluster once per
+        executor and passed by reference (a tracking context goes to every range).
+
+    Calls take positional arguments; keyword arguments are bound first.
+    Leaving the executor by an exception cancels its pending tasks.
+    """
+
+    def __init__(
+        self,
+        client: Any = None,
+        *,
+        priority: int = VIDEO_PRIORITY,
+        seceding: bool = False,
+        scatter_bytes: int = SCATTER_BYTES,
+    ) -> None:
+        self._client = client
+        self._priority = priority
+        self._seceding = seceding
+        self._scatter_bytes = scatter_bytes
+        self._stack = contextlib.ExitStack()
+        self._futures: list[Any] = []
+        self._shipped: dict[int, tuple[Any, Any]] = {}  # id -> (the value, kept alive; its Dask future)
+
+    def __enter__(self) -> DaskExecutor:
+        if self._seceding:
+            from distributed import worker_client
+
+            self._client = self._stack.enter_context(worker_client())
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.shutdown(wait=exc_type is None, cancel_futures=exc_type is not None)
+        finally:
+            self._stack.close()
+
+    def _ship(self, value: Any) -> Any:
+        if value is None or isinstance(value, str | bytes | int | float | bool | Path):
+            return value
+        key = id(value)
+        if key not in self._shipped:
+            try:
+                size = len(pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL))
+            except (pickle.PicklingError, TypeError, AttributeError):
+                size = 0  # left to Dask's own serialisation (cloudpickle)
+            scattered = self._client.scatter(value, hash=False) if size > self._scatter_bytes else None
+            self._shipped[key] = (value, scattered)
+        return self._shipped[key][1] if self._shipped[key][1] is not None else value
+
+    def submit(self, fn, /, *args, **kwargs) -> cf.Future:
+        if self._client is None:
+            raise RuntimeError(
+                "DaskExecutor: use it as a context manager inside a Dask task, or give a client"
+            )
+        if kwargs:
+            fn = functools.partial(fn, **kwargs)
+        future = self._client.submit(fn, *(self._ship(a) for a in args), pure=False, priority=self._priority)
+        self._futures.append(future)
+        return _relay(future)
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        if self._client is None:
+            return
+        from distributed import wait as wait_for
+
+        pending = [f for f in self._futures if not f.done()]
+        if pending and cancel_futures:
+            self._client.cancel(pending)
+        elif pending and wait:
+            wait_for(pending)
+        self._futures.clear()
+        self._shipped.clear()
+
+
+def _subtask_executor(workers: int) -> cf.Executor:
+    """The executor a video's task hands to ``whip process``: its small tasks, on the whole cluster."""
+    return DaskExecutor(priority=SUBTASK_PRIORITY, seceding=True)
+
+
+# ---------------------------------------------------------------- a video, on a worker
+
+
+@dataclass(frozen=True)
+class StageEvent:
+    """A video's stage finished (``seconds`` and ``cached`` set) or advanced (``done`` of ``total``)."""
+
+    video: str
+    stage: str
+    cached: bool | None = None
+    seconds: float | None = None
+    done: int | None = None
+    total: int | None = None
+
+    @property
+    def text(self) -> str:
+        if self.cached:
+            return f"{self.stage} cached"
+        if self.seconds is not None:
+            return f"{self.stage} done in {self.seconds:.1f} s"
+        return f"{self.stage} {self.done}/{self.total or '?'}"
+
+
+@dataclass(frozen=True)
+class VideoTask:
+    """One video's ``whip process`` as a Dask task."""
+
+    name: str
+    job: ProcessJob
+    config: Config
+    topic: str
+    results_dir: Path
+
+
+class _Reporter:
+    """Inside a video's task: sends its stages to the client and stops when the study is cancelled."""
+
+    def __init__(self, task: VideoTask) -> None:
+        self.task = task
+        self.checked_s = time.monotonic()
+        self.reported_s = 0.0
+
+    def _send(self, **message: Any) -> None:
+        from distributed import get_worker
+
+        with contextlib.suppress(Exception):  # progress is a courtesy, never a failure
+            get_worker().log_event(self.task.topic, {"video": self.task.name, **message})
+
+    def check(self, *, now: bool = False) -> None:
+        """Raise :class:`BatchCancelledError` when the client cancelled the study (polled, cheaply)."""
+        if not now and time.monotonic() - self.checked_s < CANCEL_POLL_S:
+            return
+        from distributed import Event
+
+        self.checked_s = time.monotonic()
+        try:
+            cancelled = Event(_cancel_name(self.task.topic)).is_set()
+        except Exception:  # the scheduler is busy or gone: Dask itself stops the task then
+            cancelled = False
+        if cancelled:
+            raise BatchCancelledError(self.task.name)
+
+    def stage_done(self, stage: str, cached: bool, seconds: float) -> None:
+        self._send(stage=stage, cached=cached, seconds=seconds)
+        self.check()
+
+    def progress_for(self, stage: str) -> Callable[[int, int | None], None]:
+        def progress(done: int, total: int | None) -> None:
+            if time.monotonic() - self.reported_s >= PROGRESS_EVERY_S:
+                self.reported_s = time.monotonic()
+                self._send(stage=stage, done=done, total=total)
+            self.check()
+
+        return progress
+
+
+def _cancel_name(topic: str) -> str:
+    return f"{topic}-cancel"
+
+
+def _one_line(error: BaseException) -> str:
+    return " ".join(str(error).split()) or type(error).__name__
+
+
+def _remove_partial_files(results: ResultsDir) -> list[Path]:
+    """Temporary files of atomic writes left by a process that was killed; only with the lock held."""
+    removed = [p for p in results.root.rglob(f"*{PARTIAL_MARK}*") if p.is_file()]
+    for path in removed:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+    return removed
+
+
+def _live_workers() -> set[tuple[str, int]]:
+    """(host name, pid) of every worker of the cluster this task runs on."""
+    from distributed import get_client
+
+    return set(get_client().run(_whoami).values())
+
+
+def _whoami() -> tuple[str, int]:
+    return socket.gethostname(), os.getpid()
+
+
+def _held_by_lost_worker(results: ResultsDir, live: Callable[[], set[tuple[str, int]]]) -> bool:
+    """Whether the folder's lock was left by a batch worker on another host that is no longer a worker.
+
+    :func:`results_lock` takes over a lock whose process is gone on the same
+    host; across hosts it cannot tell, but the study's own lock makes the
+    study's run the only batch writing here, so a lock of a batch worker
+    (``whip batch`` or ``dask worker`` in its command) that the cluster no
+    longer has is one a dead worker left.
+    """
+    try:
+        holder = read_json(results.lock, "a lock file")
+    except PipelineError:
+        return False
+    if not isinstance(holder, dict):
+        return False
+    command = str(holder.get("command", ""))
+    if holder.get("host") == socket.gethostname() or not ("batch" in command or "dask" in command):
+        return False
+    return (str(holder.get("host")), int(holder.get("pid", -1))) not in live()
+
+
+def _clear_folder(results: ResultsDir) -> str | None:
+    """Before a video runs again: take over a lock a dead worker left and remove its temporary files.
+
+    Returns the take-over message, if any (nothing to do for a new folder).
+    """
+    if not results.root.is_dir():
+        return None
+    for attempt in range(2):
+        try:
+            with results_lock(results) as took_over:
+                removed = _remove_partial_files(results)
+            if removed:
+                log.debug("%s: removed %d temporary files of an interrupted run", results.root, len(removed))
+            return took_over
+        except LockError:
+            if attempt or not _held_by_lost_worker(results, _live_workers):
+                raise
+            results.lock.unlink(missing_ok=True)
+    return None
+
+
+def _worker_name() -> str:
+    from distributed import get_worker
+
+    try:
+        return str(get_worker().address)
+    except ValueError:
+        return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def process_video(task: VideoTask) -> VideoResult:
+    """On a worker: ``whip process`` one video of the study; its failure becomes its result, never raised.
+
+    A :class:`PipelineError` (an input to fix) gives status ``error``, any
+    other exception status ``bug`` with the traceback. Only a cancelled
+    study raises (:class:`BatchCancelledError`).
+    """
+    started = time.perf_counter()
+    reporter = _Reporter(task)
+    common: dict[str, Any] = {
+        "name": task.name,
+        "youngs_modulus_pa": task.config.whip.youngs_modulus_pa,
+        "worker": _worker_name(),
+    }
+    try:
+        reporter.check(now=True)
+        took_over = _clear_folder(ResultsDir(task.results_dir))
+        outcome = run_process(
+            task.job,
+            task.config,
+            progress_for=reporter.progress_for,
+            stage_done=reporter.stage_done,
+            executor_for=_subtask_executor,
+        )
+    except BatchCancelledError:
+        raise
+    except PipelineError as error:
+        return VideoResult(
+            status=ERROR, message=_one_line(error), wall_s=time.perf_counter() - started, **common
+        )
+    except Exception as error:
+        return VideoResult(
+            status=BUG,
+            message=f"internal error: {type(error).__name__}: {_one_line(error)} (a bug; see study.json)",
+            traceback=traceback.format_exc(),
+            wall_s=time.perf_counter() - started,
+            **common,
+        )
+    status, message = outcome_status(outcome.verdict, outcome.failed_orders)
+    warnings = ((f"{outcome.results_dir}: {took_over}",) if took_over else ()) + outcome.warnings
+    return VideoResult(
+        status=status,
+        message=message,
+        fits=tuple(replace(fit, model_stations_m=None) for fit in outcome.fits),
+        verdict=outcome.verdict,
+        cache_hits=dict(outcome.cache_hits),
+        warnings=warnings,
+        wall_s=time.perf_counter() - started,
+        **common,
+    )
+
+
+# ---------------------------------------------------------------- the cluster
+
+
+def _ignore_interrupts() -> None:
+    """Ctrl-C reaches every process of the terminal: local workers ignore it and the client stops them."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _worker_version() -> str:
+    return __version__
+
+
+def _prepare_worker(*, local: bool) -> None:
+    """A worker's set-up: one OpenCV thread (a worker is one core), the heavy imports paid once."""
+    import cv2
+
+    import pipeline.jobs.process  # noqa: F401  (casadi, OpenCV, PyAV: imported at start, not by the first video)
+
+    cv2.setNumThreads(1)
+    if local:
+        _ignore_interrupts()
+
+
+def _worker_plugin(*, local: bool):
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class WhipWorker(WorkerPlugin):
+        """Run on every worker, those that join or restart later included."""
+
+        idempotent = True
+        name = "whip-pipeline"
+
+        def setup(self, worker) -> None:
+            _prepare_worker(local=local)
+
+    return WhipWorker()
+
+
+def machine_workers() -> int:
+    """Worker processes of a local cluster sized to the machine: its usable cores."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class ClusterInfo:
+    """Where a study runs."""
+
+    description: str
+    scheduler: str
+    workers: int
+    threads: int
+
+
+def _check_workers(client: Any, scheduler: str) -> None:
+    """Every current worker runs this version of the package (a worker without it fails every video)."""
+    try:
+        versions = client.run(_worker_version)
+    except Exception as error:
+        raise BatchError(
+            f"{scheduler}: a worker cannot run whip-pipeline ({type(error).__name__}: {_one_line(error)}); "
+            f"install whip-pipeline {__version__} on every worker"
+        ) from None
+    wrong = {address: version for address, version in versions.items() if version != __version__}
+    if wrong:
+        address, version = next(iter(wrong.items()))
+        raise BatchError(
+            f"{scheduler}: worker {address} has whip-pipeline {version}, this client {__version__}; install "
+            "the same version on every worker"
+        )
+
+
+def _describe(client: Any, scheduler: str, local: bool) -> ClusterInfo:
+    threads = client.nthreads()
+    total = sum(threads.values())
+    where = f"a local cluster of {len(threads)} worker processes" if local else f"the cluster at {scheduler}"
+    return ClusterInfo(f"{where} ({total} threads)", scheduler, len(threads), total)
+
+
+@contextlib.contextmanager
+def dask_cluster(
+    *, scheduler: str | None = None, workers: int | None = None
+) -> Iterator[tuple[Any, ClusterInfo]]:
+    """A Dask client: connected to ``scheduler``, or to a new local cluster of ``workers`` processes.
+
+    The local cluster has one thread per process (tracking and CasADi are
+    single-threaded here, and processes keep one video's memory apart from
+    another's), its workers ignore Ctrl-C, and it is closed on leaving.
+
+    Raises
+    ------
+    BatchError
+        When the scheduler cannot be reached, or its workers lack the package.
+    """
+    with _dask_logging():
+        yield from _open_cluster(scheduler, workers)
+
+
+def _open_cluster(scheduler: str | None, workers: int | None) -> Iterator[tuple[Any, ClusterInfo]]:
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        if workers is not None:
+            raise BatchError(
+                "--workers sizes a local cluster; with --scheduler, size the cluster where it runs"
+            )
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as error:
+            raise BatchError(
+                f"--scheduler {scheduler}: cannot connect ({_one_line(error)}); start one with "
+                "`dask scheduler` and workers with `dask worker ADDRESS` (see the README)"
+            ) from None
+        try:
+            _check_workers(client, scheduler)
+            client.register_plugin(_worker_plugin(local=False))
+            yield client, _describe(client, scheduler, local=False)
+        finally:
+            with _quiet_dask():
+                client.close()
+        return
+    count = workers or machine_workers()
+    if count < 1:
+        raise BatchError(f"--workers: expected at least 1, got {count}")
+    # Workers start with Ctrl-C ignored (a disposition a new process inherits): the client stops them.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        cluster = LocalCluster(
+            n_workers=count,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    try:
+        client = Client(cluster)
+        client.register_plugin(_worker_plugin(local=True))
+        yield client, _describe(client, cluster.scheduler_address, local=True)
+    finally:
+        with _quiet_dask():
+            with contextlib.suppress(Exception):
+                client.close()
+            cluster.close()
+
+
+@contextlib.contextmanager
+def _dask_logging() -> Iterator[None]:
+    """While a study runs, Dask's own log says only errors (warnings too with --debug): its information
+    lines (workers starting, connections) would bury the study's progress."""
+    logger = logging.getLogger("distributed")
+    level = logger.level
+    logger.setLevel(logging.WARNING if log.isEnabledFor(logging.DEBUG) else logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+@contextlib.contextmanager
+def _quiet_dask() -> Iterator[None]:
+    """While a cluster closes (after Ctrl-C too): Dask's own logging says nothing below an error."""
+    loggers = [logging.getLogger(name) for name in ("distributed", "tornado", "asyncio")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
+# ---------------------------------------------------------------- the study, from the client
+
+
+@dataclass(frozen=True)
+class BatchJob:
+    """What ``whip batch`` was asked to do.
+
+    Attributes
+    ----------
+    study : Path
+        A folder of videos, a folder with videos.csv/videos.toml, or a study table.
+    calibration : Path, optional
+        The calibration of rows that give none.
+    config_file : Path, optional
+        The study's whip.toml the config came from (each video's own is applied over it).
+    orders : tuple of int, optional
+        Overrides ``[fit] orders`` for every video.
+    out : Path, optional
+        The study's results folder (default ``results/<study name>``).
+    recording : bool
+        Write each video's rerun recording.
+    scheduler : str, optional
+        Address of a running Dask scheduler; None starts a local cluster.
+    workers : int, optional
+        Worker processes of the local cluster (default: the machine's cores).
+    """
+
+    study: Path
+    calibration: Path | None = None
+    config_file: Path | None = None
+    orders: tuple[int, ...] | None = None
+    out: Path | None = None
+    recording: bool = True
+    scheduler: str | None = None
+    workers: int | None = None
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What ``whip batch`` did and wrote."""
+
+    study: Study
+    results_dir: Path
+    table_csv: Path
+    table_parquet: Path
+    report_html: Path
+    manifest: Path
+    videos: dict[str, VideoResult]
+    cluster: ClusterInfo
+    wall_s: float
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Videos per status."""
+        counts = dict.fromkeys(STATUSES, 0)
+        for result in self.videos.values():
+            counts[result.status] += 1
+        return counts
+
+
+StageCallback = Callable[[StageEvent], None]
+VideoCallback = Callable[[VideoResult, int, int], None]
+"""``on_video(result, done, total)``: called as each video finishes."""
+
+
+def _tasks(
+    study: Study, job: BatchJob, config: Config, root: StudyDir, topic: str
+) -> tuple[list[VideoTask], dict[str, VideoResult]]:
+    """Each video's task, and the results of videos whose config cannot be read (their error rows)."""
+    tasks, refused = [], {}
+    for video in study.videos:
+        try:
+            own = video_config(config, video.config)
+        except ConfigError as error:
+            refused[video.name] = VideoResult(name=video.name, status=ERROR, message=_one_line(error))
+            continue
+        results_dir = root.video(video.name).root
+        process_job = ProcessJob(
+            video=video.video,
+            calibration=video.calibration,
+            orders=job.orders,
+            results_dir=results_dir,
+            recording=job.recording,
+            config_file=video.config or (Path(job.config_file).absolute() if job.config_file else None),
+        )
+        tasks.append(VideoTask(video.name, process_job, own, topic, results_dir))
+    return tasks, refused
+
+
+def _collect(task: VideoTask, future: Any) -> VideoResult:
+    """A finished video's result; a task Dask could not finish becomes its error row."""
+    from distributed import KilledWorker
+
+    try:
+        result = future.result()
+    except KilledWorker:
+        import dask
+
+        tries = int(dask.config.get("distributed.scheduler.allowed-failures")) + 1
+        return VideoResult(
+            name=task.name,
+            status=CRASHED,
+            message=f"the worker running it died {tries} times (out of memory, or a crash in a library); "
+            "see the workers' logs, and re-run to try it again",
+            youngs_modulus_pa=task.config.whip.youngs_modulus_pa,
+        )
+    except Exception as error:
+        return VideoResult(
+            name=task.name,
+            status=BUG,
+            message=f"internal error: {type(error).__name__}: {_one_line(error)} (a bug; see study.json)",
+            traceback="".join(traceback.format_exception(error)),
+            youngs_modulus_pa=task.config.whip.youngs_modulus_pa,
+        )
+    return result if isinstance(result, VideoResult) else _collect_unexpected(task, result)
+
+
+def _collect_unexpected(task: VideoTask, result: object) -> VideoResult:
+    return VideoResult(
+        name=task.name, status=BUG, message=f"internal error: a video returned {type(result).__name__}"
+    )
+
+
+def _window(client: Any) -> int:
+    """Videos in flight: two per worker thread (at least two while workers are still joining)."""
+    return max(2, VIDEOS_PER_THREAD * sum(client.nthreads().values()))
+
+
+def _run_videos(
+    client: Any, tasks: list[VideoTask], *, on_result: Callable[[VideoResult], None]
+) -> dict[str, VideoResult]:
+    """Submit the videos a window at a time; their results as they finish. Ctrl-C cancels them all."""
+    from distributed import Event, as_completed
+
+    queue = deque(tasks)
+    running: dict[Any, VideoTask] = {}
+    completed = as_completed()
+    results: dict[str, VideoResult] = {}
+
+    def submit_more() -> None:
+        while queue and len(running) < _window(client):
+            task = queue.popleft()
+            future = client.submit(
+                process_video, task, pure=False, priority=VIDEO_PRIORITY, key=f"whip-video-{uuid.uuid4().hex}"
+            )
+            running[future] = task
+            completed.add(future)
+
+    try:
+        submit_more()
+        for future in completed:
+            task = running.pop(future)
+            results[task.name] = _collect(task, future)
+            on_result(results[task.name])
+            submit_more()
+    except BaseException:
+        with _quiet_dask(), contextlib.suppress(Exception):
+            Event(_cancel_name(tasks[0].topic), client=client).set()  # running videos stop at their next step
+            client.cancel(list(running))
+        raise
+    return results
+
+
+def _stage_handler(on_stage: StageCallback | None) -> Callable[[Any], None]:
+    def handle(event: Any) -> None:
+        _, message = event
+        if on_stage is None or not isinstance(message, dict):
+            return
+        with contextlib.suppress(Exception):  # a display must not break the study
+            on_stage(
+                StageEvent(
+                    video=str(message.get("video")),
+                    stage=str(message.get("stage")),
+                    cached=message.get("cached"),
+                    seconds=message.get("seconds"),
+                    done=message.get("done"),
+                    total=message.get("total"),
+                )
+            )
+
+    return handle
+
+
+def run_batch(
+    job: BatchJob,
+    config: Config,
+    *,
+    on_start: Callable[[Study, ClusterInfo], None] | None = None,
+    on_stage: StageCallback | None = None,
+    on_video: VideoCallback | None = None,
+) -> BatchOutcome:
+    """Run every video of a study through ``whip process`` on a Dask cluster; write the study's tables.
+
+    Parameters
+    ----------
+    config : Config
+        The study's configuration; a video's own whip.toml is applied over it.
+    on_start, on_stage, on_video : callable, optional
+        Progress: the study and its cluster; a video's stage advanced or
+        finished (called from Dask's event thread); a video finished.
+
+    Raises
+    ------
+    StudyError, BatchError, ConfigError
+        Before any video runs: the table, the cluster or the config is unusable.
+    KeyboardInterrupt
+        After cancelling every video (their finished stages are kept).
+    """
+    started = time.perf_counter()
+    study = read_study(job.study, calibration=job.calibration)
+    root = StudyDir(
+        Path(job.out).absolute() if job.out else StudyDir.for_study(study.name, RESULTS_ROOT.absolute()).root
+    )
+    topic = f"whip-batch-{uuid.uuid4().hex[:12]}"
+    tasks, results = _tasks(study, job, config, root, topic)
+    with (
+        results_lock(root.locked_folder) as took_over,
+        dask_cluster(scheduler=job.scheduler, workers=job.workers) as (
+            client,
+            cluster,
+        ),
+    ):
+        if took_over:
+            log.warning("%s: %s", root.root, took_over)
+        if on_start is not None:
+            on_start(study, cluster)
+        total = len(study.videos)
+
+        def finished(result: VideoResult) -> None:
+            if on_video is not None:
+                on_video(result, len(results), total)
+
+        for result in list(results.values()):
+            finished(result)
+        client.subscribe_topic(topic, _stage_handler(on_stage))
+
+        def record(result: VideoResult) -> None:
+            results[result.name] = result
+            finished(result)
+
+        if tasks:
+            _run_videos(client, tasks, on_result=record)
+        with contextlib.suppress(Exception):
+            client.unsubscribe_topic(topic)
+        outcome = _write_study(study, job, config, root, results, cluster, time.perf_counter() - started)
+    return outcome
+
+
+def _summary_lines(study: Study, results: Mapping[str, VideoResult], cluster: ClusterInfo) -> list[str]:
+    counts = {status: sum(r.status == status for r in results.values()) for status in STATUSES}
+    said = ", ".join(f"{count} {status}" for status, count in counts.items() if count)
+    lines = [
+        f"{len(study.videos)} videos from {study.source}: {said}.",
+        f"Run on {cluster.description} with whip-pipeline {__version__}.",
+    ]
+    if counts[RELIABLE] < len(study.videos):
+        lines.append(
+            "Only reliable videos' numbers should be cited; the table's message column says why not."
+        )
+    return lines
+
+
+def _write_study(
+    study: Study,
+    job: BatchJob,
+    config: Config,
+    root: StudyDir,
+    results: Mapping[str, VideoResult],
+    cluster: ClusterInfo,
+    wall_s: float,
+) -> BatchOutcome:
+    table = study_table(study, results, root.root)
+    storage.write_table(root.table_csv, table)
+    storage.write_table(root.table_parquet, table)
+    html = build_study_html(
+        table, name=study.name, label_names=study.label_names, lines=_summary_lines(study, results, cluster)
+    )
+    storage.write_bytes(root.report_html, html.encode())
+    inputs = {str(study.source): storage.file_sha256(study.source)} if Path(study.source).is_file() else {}
+    if job.config_file is not None:
+        inputs[str(job.config_file)] = storage.file_sha256(job.config_file)
+    extra = {
+        "job": "batch",
+        "study": {"name": study.name, "source": str(study.source), "labels": list(study.label_names)},
+        "cluster": {
+            "description": cluster.description,
+            "scheduler": cluster.scheduler,
+            "workers": cluster.workers,
+            "threads": cluster.threads,
+        },
+        "videos": [
+            {
+                "name": r.name,
+                "status": r.status,
+                "message": r.message,
+                "warnings": list(r.warnings),
+                "cache_hits": r.cache_hits,
+                "wall_s": None if math.isnan(r.wall_s) else r.wall_s,
+                "worker": r.worker,
+                "traceback": r.traceback or None,
+            }
+            for r in (results[v.name] for v in study.videos if v.name in results)
+        ],
+    }
+    storage.write_json(
+        root.manifest, manifest(config, inputs=inputs, timings_s={"total_s": wall_s}, extra=extra)
+    )
+    return BatchOutcome(
+        study=study,
+        results_dir=root.root,
+        table_csv=root.table_csv,
+        table_parquet=root.table_parquet,
+        report_html=root.report_html,
+        manifest=root.manifest,
+        videos={v.name: results[v.name] for v in study.videos if v.name in results},
+        cluster=cluster,
+        wall_s=wall_s,
+    )
+
+
+def run_batch_synth(
+    job: SynthStudyJob, config: Config, *, scheduler: str | None = None, workers: int | None = None
+) -> tuple[SynthStudyOutcome, ClusterInfo]:
+    """``whip batch --synth``: render the synthetic study with the cluster's workers."""
+    with (
+        dask_cluster(scheduler=scheduler, workers=workers) as (client, cluster),
+        DaskExecutor(client) as pool,
+    ):
+        outcome = run_synth_study(job, config, executor=pool)
+    return outcome, cluster
+
+
+def load_study_config(study: Path, given: Path | None) -> tuple[Config, Path | None]:
+    """The study's config and the file it came from (see :func:`study_config_file`)."""
+    path = study_config_file(study, given)
+    return load_config(path), path
