@@ -540,6 +540,12 @@ def _add_batch(subparsers, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=_integer, default=None, help="local cluster's worker processes (default: the cores)"
     )
+    parser.add_argument(
+        "--dashboard",
+        default=None,
+        metavar="ADDRESS",
+        help="serve the local cluster's Dask dashboard, e.g. :8787 (needs bokeh)",
+    )
     parser.set_defaults(handler=_batch, batch_parser=parser)
 
 
@@ -645,6 +651,7 @@ def _batch(args: argparse.Namespace) -> int:
                 recording=not args.no_recording,
                 scheduler=args.scheduler,
                 workers=args.workers,
+                dashboard=args.dashboard,
             ),
             config,
             on_start=display.start,

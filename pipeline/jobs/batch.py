@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import importlib.util
 import logging
 import math
 import os
@@ -610,6 +611,7 @@ class ClusterInfo:
     scheduler: str
     workers: int
     threads: int
+    dashboard: str | None = None
 
 
 def _check_workers(client: Any, scheduler: str) -> None:
@@ -630,22 +632,24 @@ def _check_workers(client: Any, scheduler: str) -> None:
         )
 
 
-def _describe(client: Any, scheduler: str, local: bool) -> ClusterInfo:
+def _describe(client: Any, scheduler: str, *, local: bool, dashboard: str | None) -> ClusterInfo:
     threads = client.nthreads()
     total = sum(threads.values())
     where = f"a local cluster of {len(threads)} worker processes" if local else f"the cluster at {scheduler}"
-    return ClusterInfo(f"{where} ({total} threads)", scheduler, len(threads), total)
+    return ClusterInfo(f"{where} ({total} threads)", scheduler, len(threads), total, dashboard)
 
 
 @contextlib.contextmanager
 def dask_cluster(
-    *, scheduler: str | None = None, workers: int | None = None
+    *, scheduler: str | None = None, workers: int | None = None, dashboard: str | None = None
 ) -> Iterator[tuple[Any, ClusterInfo]]:
     """A Dask client: connected to ``scheduler``, or to a new local cluster of ``workers`` processes.
 
     The local cluster has one thread per process (tracking and CasADi are
     single-threaded here, and processes keep one video's memory apart from
-    another's), its workers ignore Ctrl-C, and it is closed on leaving.
+    another's), its workers ignore Ctrl-C, it serves Dask's dashboard at
+    ``dashboard`` (an address such as ":8787"; needs bokeh) when asked, and it
+    is closed on leaving.
 
     Raises
     ------
@@ -653,35 +657,43 @@ def dask_cluster(
         When the scheduler cannot be reached, or its workers lack the package.
     """
     with _dask_logging():
-        yield from _open_cluster(scheduler, workers)
+        if scheduler is not None:
+            if workers is not None or dashboard is not None:
+                raise BatchError(
+                    "--workers and --dashboard are for a local cluster; with --scheduler, the cluster is "
+                    "sized where it runs and its dashboard is the scheduler's"
+                )
+            yield from _remote_cluster(scheduler)
+        else:
+            yield from _local_cluster(workers or machine_workers(), dashboard)
 
 
-def _open_cluster(scheduler: str | None, workers: int | None) -> Iterator[tuple[Any, ClusterInfo]]:
+def _remote_cluster(scheduler: str) -> Iterator[tuple[Any, ClusterInfo]]:
+    from distributed import Client
+
+    try:
+        client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as error:
+        raise BatchError(
+            f"--scheduler {scheduler}: cannot connect ({_one_line(error)}); start one with "
+            "`dask scheduler` and workers with `dask worker ADDRESS` (see the README)"
+        ) from None
+    try:
+        _check_workers(client, scheduler)
+        client.register_plugin(_worker_plugin(local=False))
+        yield client, _describe(client, scheduler, local=False, dashboard=client.dashboard_link)
+    finally:
+        with _quiet_dask():
+            client.close()
+
+
+def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, ClusterInfo]]:
     from distributed import Client, LocalCluster
 
-    if scheduler is not None:
-        if workers is not None:
-            raise BatchError(
-                "--workers sizes a local cluster; with --scheduler, size the cluster where it runs"
-            )
-        try:
-            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError, ValueError) as error:
-            raise BatchError(
-                f"--scheduler {scheduler}: cannot connect ({_one_line(error)}); start one with "
-                "`dask scheduler` and workers with `dask worker ADDRESS` (see the README)"
-            ) from None
-        try:
-            _check_workers(client, scheduler)
-            client.register_plugin(_worker_plugin(local=False))
-            yield client, _describe(client, scheduler, local=False)
-        finally:
-            with _quiet_dask():
-                client.close()
-        return
-    count = workers or machine_workers()
     if count < 1:
         raise BatchError(f"--workers: expected at least 1, got {count}")
+    if dashboard is not None and importlib.util.find_spec("bokeh") is None:
+        raise BatchError("--dashboard needs bokeh: pip install bokeh, or leave --dashboard out")
     # Workers start with Ctrl-C ignored (a disposition a new process inherits): the client stops them.
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
@@ -690,7 +702,9 @@ def _open_cluster(scheduler: str | None, workers: int | None) -> Iterator[tuple[
             n_workers=count,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            # The scheduler always serves HTTP; on a free port, unless a dashboard was asked for.
+            dashboard_address=dashboard or ":0",
+            scheduler_kwargs={"dashboard": dashboard is not None},
             silence_logs=logging.ERROR,
         )
     finally:
@@ -699,7 +713,8 @@ def _open_cluster(scheduler: str | None, workers: int | None) -> Iterator[tuple[
     try:
         client = Client(cluster)
         client.register_plugin(_worker_plugin(local=True))
-        yield client, _describe(client, cluster.scheduler_address, local=True)
+        link = client.dashboard_link if dashboard is not None else None
+        yield client, _describe(client, cluster.scheduler_address, local=True, dashboard=link)
     finally:
         with _quiet_dask():
             with contextlib.suppress(Exception):
@@ -759,6 +774,8 @@ class BatchJob:
         Address of a running Dask scheduler; None starts a local cluster.
     workers : int, optional
         Worker processes of the local cluster (default: the machine's cores).
+    dashboard : str, optional
+        Serve the local cluster's Dask dashboard at this address (":8787"; needs bokeh).
     """
 
     study: Path
@@ -769,6 +786,7 @@ class BatchJob:
     recording: bool = True
     scheduler: str | None = None
     workers: int | None = None
+    dashboard: str | None = None
 
 
 @dataclass(frozen=True)
@@ -876,9 +894,9 @@ def _run_videos(
     def submit_more() -> None:
         while queue and len(running) < _window(client):
             task = queue.popleft()
-            future = client.submit(
-                process_video, task, pure=False, priority=VIDEO_PRIORITY, key=f"whip-video-{uuid.uuid4().hex}"
-            )
+            # The video's name in its key shows it in Dask's dashboard; the suffix keeps runs apart.
+            key = f"whip-video-{task.name}-{uuid.uuid4().hex[:8]}"
+            future = client.submit(process_video, task, pure=False, priority=VIDEO_PRIORITY, key=key)
             running[future] = task
             completed.add(future)
 
@@ -951,7 +969,7 @@ def run_batch(
     tasks, results = _tasks(study, job, config, root, topic)
     with (
         results_lock(root.locked_folder) as took_over,
-        dask_cluster(scheduler=job.scheduler, workers=job.workers) as (
+        dask_cluster(scheduler=job.scheduler, workers=job.workers, dashboard=job.dashboard) as (
             client,
             cluster,
         ),
@@ -1023,6 +1041,7 @@ def _write_study(
             "scheduler": cluster.scheduler,
             "workers": cluster.workers,
             "threads": cluster.threads,
+            "dashboard": cluster.dashboard,
         },
         "videos": [
             {

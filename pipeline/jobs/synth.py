@@ -204,6 +204,9 @@ class SynthStudyJob:
         The study's ``[fit] window_s`` (at most ``duration_s``).
     seed : int
         Scene parameters are drawn from a generator with this seed.
+    reference : ReferenceParams
+        The reference motion of every length (its duration is extended to the clip's); recorded at
+        2.4 kHz, which the 1 ms exposure's blur still resolves, to keep it quick.
     """
 
     folder: Path = SYNTH_STUDY
@@ -215,7 +218,9 @@ class SynthStudyJob:
     orders: tuple[int, ...] = (4, 9)
     window_s: float = 0.45
     seed: int = 0
-    reference_backend: str = "auto"
+    reference: ReferenceParams = field(
+        default_factory=lambda: ReferenceParams(duration_s=0.6, output_rate_hz=2400.0)
+    )
     distance_m: float = 2.1
     calibration_views: int = 12
     cache_dir: Path = REFERENCE_CACHE
@@ -295,7 +300,7 @@ def run_synth_study(
     started = time.perf_counter()
     folder = SynthStudyFolder(Path(job.folder).absolute())
     cache_dir = Path(job.cache_dir).absolute()  # workers may run elsewhere than here
-    reference = ReferenceParams(backend=job.reference_backend, duration_s=job.duration_s + 0.01)
+    reference = replace(job.reference, duration_s=max(job.reference.duration_s, job.duration_s + 0.01))
     specs = {
         length: replace(
             config.whip, length_m=length, mass_kg=config.whip.mass_kg * length / config.whip.length_m

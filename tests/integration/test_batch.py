@@ -1,0 +1,283 @@
+"""whip batch on a real LocalCluster of two worker processes: a synthetic study with a corrupt video and a
+missing one, the numbers against whip process alone, a worker killed mid-video, a re-run from the cache,
+the CLI on its own cluster, Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.cli import main
+from pipeline.config import Config, WhipSpec
+from pipeline.jobs.batch import BatchJob, DaskExecutor, load_study_config, run_batch
+from pipeline.jobs.synth import SynthStudyJob, run_synth_study
+from pipeline.reference import reference_key, resolve_backend
+from pipeline.study import ERROR, RELIABLE
+
+distributed = pytest.importorskip("distributed")
+
+REPO = Path(__file__).resolve().parents[2]
+REFERENCE_NPZ = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
+# The same code on the same frames: only the order of floating-point sums could differ between processes.
+SAME_NUMBERS_RTOL = 1e-9
+GOOD = ("L1.00-r1", "L1.00-r2", "L1.00-r3")
+
+
+def all_files_whole(folder: Path) -> bool:
+    """No temporary names, no lock left, every JSON parses and every table reads: nothing half-written."""
+    for path in folder.rglob("*"):
+        if ".part." in path.name or path.name == "whip.lock":
+            return False
+        if path.suffix == ".json":
+            json.loads(path.read_text())
+        elif path.suffix == ".parquet":
+            pd.read_parquet(path)
+    return True
+
+
+def seeded_cache(folder: Path, job: SynthStudyJob) -> Path:
+    """A reference cache holding the committed rod motion under the key the study's 1 m whip asks for."""
+    reference = replace(job.reference, duration_s=max(job.reference.duration_s, job.duration_s + 0.01))
+    key = reference_key(WhipSpec(), reference, resolve_backend(reference))
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(REFERENCE_NPZ, folder / f"reference-{key}.npz")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """Two worker processes of one thread each: tasks and their arguments cross process boundaries."""
+    # The scheduler serves HTTP even without a dashboard: on a free port, not 8787, which may be taken.
+    with distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=":0",
+        scheduler_kwargs={"dashboard": False},
+    ) as local:
+        yield local
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory, cluster) -> Path:
+    """Three short videos of the 1 m whip rendered on the cluster, one corrupt file and one missing file.
+
+    The order 4 alone, damping off (the rod is undamped) and a 0.3 s window keep each video a few seconds;
+    0.4 s of footage keeps the whip off most pixels for most of the clip, as the background needs.
+    """
+    folder = tmp_path_factory.mktemp("study")
+    job = SynthStudyJob(
+        folder=folder,
+        lengths_m=(1.0,),
+        repeats=3,
+        duration_s=0.4,
+        orders=(4,),
+        window_s=0.3,
+        seed=0,
+        calibration_views=8,
+    )
+    job = replace(job, cache_dir=seeded_cache(folder / "cache", job))
+    with distributed.Client(cluster) as client, DaskExecutor(client) as executor:
+        outcome = run_synth_study(job, Config(), executor=executor)
+    assert [v.video.stem for v in outcome.videos] == list(GOOD)
+    (folder / "videos" / "corrupt.mp4").write_bytes(np.random.default_rng(5).bytes(20_000))
+    table = pd.read_csv(outcome.table)
+    extra = pd.DataFrame(
+        {
+            "video": ["videos/corrupt.mp4", "videos/missing.mp4"],
+            "calibration": ["calibration"] * 2,
+            "config": [table.config[0]] * 2,
+            "length_m": [1.0, 1.0],
+            "repeat": [4, 5],
+        }
+    )
+    table = pd.concat([table, extra], ignore_index=True)
+    table["material"] = ["silicone", "silicone", "rubber", "rubber", "rubber"]
+    table.to_csv(outcome.table, index=False)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def first_run(study, cluster, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results") / "study"
+    config, config_file = load_study_config(study, None)
+    job = BatchJob(
+        study=study, config_file=config_file, out=out, recording=False, scheduler=cluster.scheduler_address
+    )
+    seen: list[str] = []
+    outcome = run_batch(job, config, on_video=lambda result, done, total: seen.append(result.name))
+    return outcome, out, seen
+
+
+def numbers(results_dir: Path) -> dict[str, float]:
+    fit = json.loads((results_dir / "fits" / "N4.json").read_text())
+    return {"k_theta": fit["k_theta"], "rms_m": fit["rms_m"], "objective": fit["objective"]}
+
+
+def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run, study, cluster):
+    outcome, out, seen = first_run
+    assert sorted(seen) == sorted([*GOOD, "corrupt", "missing"])  # a progress call per video
+    statuses = {name: result.status for name, result in outcome.videos.items()}
+    assert statuses == {**dict.fromkeys(GOOD, RELIABLE), "corrupt": ERROR, "missing": ERROR}
+    assert "not a video" in outcome.videos["corrupt"].message
+    assert "no such video file" in outcome.videos["missing"].message
+    workers = set(cluster.scheduler_info["workers"])
+    assert {outcome.videos[name].worker for name in GOOD} <= workers  # run by the worker processes
+
+    table = pd.read_csv(out / "study.csv")
+    assert list(table.video) == [*GOOD, "corrupt", "missing"]  # the study table's order, one order each
+    assert list(table.columns[:4]) == ["video", "length_m", "repeat", "material"]  # labels after the name
+    good = table[table.status == RELIABLE]
+    assert (good.order == 4).all() and good.preferred.all() and good.success.all()
+    csv_digits = 1e-8  # study.csv keeps 9 significant digits
+    assert np.allclose(good.e_equivalent_pa, good.k_theta * WhipSpec().youngs_modulus_pa, rtol=csv_digits)
+    assert (good.k_theta_low95 < good.k_theta).all() and (good.k_theta < good.k_theta_high95).all()
+    bad = table[table.status == ERROR]
+    assert bad.order.isna().all() and bad.k_theta.isna().all() and bad.message.str.len().gt(0).all()
+    parquet = pd.read_parquet(out / "study.parquet")
+    assert list(parquet.columns) == list(table.columns) and str(parquet.order.dtype) == "Int64"
+    html = (out / "study.html").read_text()
+    assert html.count("data:image/png;base64,") >= 3 and "src='http" not in html  # self-contained
+    manifest = json.loads((out / "study.json").read_text())
+    assert [v["status"] for v in manifest["videos"]] == [RELIABLE] * 3 + [ERROR] * 2
+    assert all_files_whole(out)
+    assert not (out / "corrupt").exists()  # a video refused on its input leaves no folder
+
+
+def test_each_video_equals_whip_process_on_it_alone(first_run, study, tmp_path, capsys):
+    _, out, _ = first_run
+    for name in GOOD:
+        alone = tmp_path / name
+        arguments = [
+            "process",
+            str(study / "videos" / f"{name}.mp4"),
+            "--calibration",
+            str(study / "calibration"),
+        ]
+        assert (
+            main([*arguments, "--config", str(study / "whip.toml"), "--out", str(alone), "--no-recording"])
+            == 0
+        )
+        batch, single = numbers(out / name), numbers(alone)
+        for key, value in single.items():
+            assert batch[key] == pytest.approx(value, rel=SAME_NUMBERS_RTOL), (name, key)
+        tracks = pd.read_parquet(out / name / "tracks.parquet")
+        assert tracks.equals(pd.read_parquet(alone / "tracks.parquet"))
+    capsys.readouterr()
+
+
+def executing_video(client) -> tuple[str, str] | None:
+    """(worker address, key) of a video task that a worker is running now, if any."""
+
+    def running(dask_worker):
+        return [key for key, task in dask_worker.state.tasks.items() if task.state == "executing"]
+
+    for address, keys in client.run(running).items():
+        videos = [k for k in keys if str(k).startswith("whip-video-")]
+        if videos:
+            return address, videos[0]
+    return None
+
+
+@pytest.mark.slow
+def test_a_worker_killed_while_it_runs_a_video_is_retried_and_the_study_completes(
+    first_run, study, cluster, tmp_path
+):
+    reference, _, _ = first_run
+    killed: dict[str, str] = {}
+
+    def kill_one_worker() -> None:
+        with distributed.Client(cluster.scheduler_address) as client:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and not killed:
+                found = executing_video(client)
+                if found is None:
+                    time.sleep(0.05)
+                    continue
+                time.sleep(1.0)  # well inside the video: its lock taken, a stage under way
+                address, key = found
+                if executing_video(client) == found:
+                    pid = client.run(os.getpid, workers=[address])[address]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.update(address=address, key=str(key))
+
+    killer = threading.Thread(target=kill_one_worker)
+    killer.start()
+    config, config_file = load_study_config(study, None)
+    out = tmp_path / "study"
+    job = BatchJob(
+        study=study, config_file=config_file, out=out, recording=False, scheduler=cluster.scheduler_address
+    )
+    outcome = run_batch(job, config)
+    killer.join()
+    assert killed, "no worker was seen running a video"
+    name = next(n for n in GOOD if f"whip-video-{n}-" in killed["key"])
+    assert {n: outcome.videos[n].status for n in GOOD} == dict.fromkeys(GOOD, RELIABLE)
+    for video in GOOD:
+        assert numbers(out / video) == pytest.approx(
+            numbers(reference.results_dir / video), rel=SAME_NUMBERS_RTOL
+        )
+    assert any("took over the lock" in warning for warning in outcome.videos[name].warnings)
+    assert all_files_whole(out)  # the killed worker's temporary files were cleared by its retry
+
+
+def test_a_rerun_on_its_own_local_cluster_is_all_cache_hits(first_run, study, capsys):
+    _, out, _ = first_run
+    before = pd.read_csv(out / "study.csv")
+    code = main(["batch", str(study), "--out", str(out), "--no-recording", "--workers", "2"])
+    assert code == 1  # the corrupt and the missing video are not reliable
+    captured = capsys.readouterr()
+    assert "a local cluster of 2 worker processes" in captured.err
+    assert "whip: corrupt: error:" in captured.err and "3 of 5 videos reliable; 2 error" in captured.err
+    after = pd.read_csv(out / "study.csv")
+    assert after[after.status == RELIABLE].cached.all()
+    for name in GOOD:
+        hits = json.loads((out / name / "manifest.json").read_text())["cache_hits"]
+        assert all(hits.values()), (name, hits)
+    changing = ["cached", "wall_s"]
+    pd.testing.assert_frame_equal(before.drop(columns=changing), after.drop(columns=changing))
+
+
+@pytest.mark.slow
+def test_ctrl_c_cancels_the_study_in_one_line_and_a_rerun_resumes(study, tmp_path):
+    out = tmp_path / "study"
+    command = [sys.executable, "-m", "pipeline.cli", "batch", str(study), "--out", str(out), "--no-recording"]
+    command += ["--workers", "2"]
+    child = subprocess.Popen(
+        command,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own group, so the signal reaches its workers too, as a terminal's does
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any((out / name / "cache.json").is_file() for name in GOOD):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    os.killpg(child.pid, signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert [line for line in err.splitlines() if not line.startswith("whip: ")] == [], err  # no tracebacks
+    assert err.count("whip: interrupted") == 1
+    assert not (out / "study.csv").exists()  # no study table from half a study
+    assert all_files_whole(out)
+    again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 1, again.stderr  # finished: only the two bad videos are not reliable
+    table = pd.read_csv(out / "study.csv")
+    assert (table[table.video.isin(GOOD)].status == RELIABLE).all()
+    resumed = [json.loads((out / n / "manifest.json").read_text())["cache_hits"]["calibrate"] for n in GOOD]
+    assert any(resumed)  # at least the video that had started resumed from its cache
