@@ -621,8 +621,9 @@ def _print_study(outcome) -> None:
 
 
 def _batch(args: argparse.Namespace) -> int:
-    from pipeline.jobs.batch import BatchJob, load_study_config, run_batch, run_batch_synth
+    from pipeline.jobs.batch import BatchJob, run_batch, run_batch_synth
     from pipeline.jobs.layout import SYNTH_STUDY
+    from pipeline.jobs.study import load_study_config
     from pipeline.jobs.synth import SynthStudyJob
 
     if args.synth:

@@ -418,7 +418,20 @@ def study_table(study: Study, results: Mapping[str, VideoResult], results_root: 
         table[column.name] = table[column.name].astype(_NULLABLE[column.kind])  # type: ignore[call-overload]
     for name in ("failed_gates", "message"):
         table[name] = table[name].fillna("")
+    for name in study.label_names:
+        table[name] = _one_kind(table[name])
     return table
+
+
+def _one_kind(values: pd.Series) -> pd.Series:
+    """A label column as one kind (numbers, text or flags), so Parquet can hold it: mixed kinds as text."""
+    present = values.dropna()
+    kinds = {
+        "flag" if isinstance(v, bool) else "number" if isinstance(v, int | float) else "text" for v in present
+    }
+    if len(kinds) <= 1:
+        return values
+    return values.map(lambda v: None if v is None or (isinstance(v, float) and math.isnan(v)) else str(v))
 
 
 def numeric_labels(table: pd.DataFrame, label_names: Sequence[str]) -> list[str]:

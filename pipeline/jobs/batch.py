@@ -17,7 +17,9 @@ study.json) are written here, by the client. A video that fails gets an
 error row with its one-line message and the rest go on; a worker that dies
 has its task retried by Dask (``distributed.scheduler.allowed-failures``
 times); Ctrl-C cancels every task, and a re-run resumes from each video's
-stage cache. This is the only module that imports Dask.
+stage cache. This is the only module that imports Dask (lazily: importing it
+costs nothing until a cluster is used); reading and writing the study's own
+files is :mod:`pipeline.jobs.study`'s.
 """
 
 from __future__ import annotations
@@ -26,14 +28,12 @@ import contextlib
 import functools
 import importlib.util
 import logging
-import math
 import os
 import pickle
 import signal
 import socket
 import threading
 import time
-import tomllib
 import traceback
 import uuid
 from collections import deque
@@ -43,38 +43,28 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
-
-from pipeline import __version__, storage
-from pipeline.config import Config, ConfigError, config_from_mapping, config_to_mapping
+from pipeline import __version__
+from pipeline.config import Config, ConfigError
 from pipeline.errors import PipelineError
-from pipeline.jobs.common import load_config, manifest, read_json
+from pipeline.jobs.common import read_json
 from pipeline.jobs.layout import (
     RESULTS_ROOT,
-    STUDY_CONFIG,
-    STUDY_TABLES,
-    VIDEO_SUFFIXES,
     ResultsDir,
     StudyDir,
 )
 from pipeline.jobs.lock import LockError, results_lock
 from pipeline.jobs.process import ProcessJob, run_process
+from pipeline.jobs.study import read_study, video_config, write_study_files
 from pipeline.jobs.synth import SynthStudyJob, SynthStudyOutcome, run_synth_study
 from pipeline.study import (
     BUG,
     CRASHED,
     ERROR,
-    RELIABLE,
     STATUSES,
     Study,
-    StudyError,
     VideoResult,
-    merge_mappings,
     outcome_status,
-    study_from_rows,
-    study_table,
 )
-from pipeline.study_report import build_study_html
 
 log = logging.getLogger("whip")
 
@@ -94,141 +84,6 @@ class BatchError(PipelineError):
 
 class BatchCancelledError(Exception):
     """Raised inside a video's task when the study was cancelled (Ctrl-C on the client)."""
-
-
-# ---------------------------------------------------------------- the study table
-
-
-def _csv_rows(path: Path) -> list[tuple[str, dict[str, Any]]]:
-    try:
-        table = pd.read_csv(path, skipinitialspace=True)
-    except (OSError, ValueError, UnicodeDecodeError) as error:
-        raise StudyError(f"{path}: cannot read the study table ({error})") from None
-    table.columns = [str(c).strip() for c in table.columns]
-    if "video" not in table.columns:
-        raise StudyError(
-            f"{path}: no 'video' column; a study table has one row per video with at least a "
-            "'video' column (and 'calibration', 'config', 'name' and labels as needed)"
-        )
-    records = table.to_dict("records")
-    return [
-        (f"{path.name} line {index + 2}", {str(k): v for k, v in row.items()})
-        for index, row in enumerate(records)
-    ]
-
-
-def _toml_rows(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], dict[str, Any]]:
-    """The ``[[video]]`` rows of a TOML study table and its optional ``[study]`` table."""
-    try:
-        document = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        raise StudyError(f"{path}: cannot read the study table ({error})") from None
-    unknown = sorted(set(document) - {"study", "video"})
-    if unknown:
-        raise StudyError(
-            f"{path}: unknown table {unknown[0]!r}; a TOML study has [[video]] rows and an optional [study]"
-        )
-    study = document.get("study", {})
-    if not isinstance(study, dict) or set(study) - {"name", "calibration"}:
-        raise StudyError(f"{path}: [study] takes name and calibration only")
-    rows = document.get("video", [])
-    if not isinstance(rows, list) or not all(isinstance(row, dict) for row in rows):
-        raise StudyError(f"{path}: write the videos as [[video]] tables, one per video")
-    return [(f"{path.name} [[video]] {index + 1}", row) for index, row in enumerate(rows)], study
-
-
-def _folder_rows(folder: Path) -> list[tuple[str, dict[str, Any]]]:
-    videos = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES)
-    if not videos:
-        raise StudyError(
-            f"{folder}: no videos ({', '.join(VIDEO_SUFFIXES)}) and no {' or '.join(STUDY_TABLES)}; "
-            "give a folder of videos or a study table"
-        )
-    return [(p.name, {"video": p.name}) for p in videos]
-
-
-def _study_table_in(folder: Path) -> Path | None:
-    found = [folder / name for name in STUDY_TABLES if (folder / name).is_file()]
-    if len(found) > 1:
-        raise StudyError(f"{folder}: holds both {found[0].name} and {found[1].name}; keep one")
-    return found[0] if found else None
-
-
-def _default_calibration(base: Path) -> Path | None:
-    """The calibration beside a study table: a calibration/ folder, else a camera.json."""
-    for candidate in (base / "calibration", base / "camera.json"):
-        if candidate.exists():
-            return candidate
-    return None
-
-
-def read_study(path: Path, *, calibration: Path | None = None) -> Study:
-    """A study from a folder of videos, a folder with videos.csv/.toml, or a CSV or TOML table.
-
-    The study's name (its results folder) is the folder's name, or the
-    table's stem (a table named videos.csv/.toml takes its folder's name),
-    or ``[study] name`` in a TOML table. Paths in a table are relative to
-    the table's folder. A row without a calibration takes ``calibration``,
-    else the table's ``[study] calibration``, else a calibration/ folder or
-    camera.json beside the table.
-
-    Raises
-    ------
-    StudyError
-        Naming the table, the row and what to change.
-    """
-    path = Path(path).absolute()
-    if not path.exists():
-        raise StudyError(f"{path}: no such study; give a folder of videos or a study table (.csv or .toml)")
-    table = _study_table_in(path) if path.is_dir() else path
-    study: dict[str, Any] = {}
-    if table is None:
-        rows, base, name = _folder_rows(path), path, path.name
-    elif table.suffix.lower() == ".csv":
-        rows, base = _csv_rows(table), table.parent
-    elif table.suffix.lower() == ".toml":
-        (rows, study), base = _toml_rows(table), table.parent
-    else:
-        raise StudyError(f"{table}: a study table is a .csv or .toml file, got {table.suffix or 'no suffix'}")
-    if table is not None:
-        name = str(study.get("name") or (base.name if table.name in STUDY_TABLES else table.stem))
-    default = calibration or (base / study["calibration"] if "calibration" in study else None)
-    return study_from_rows(
-        rows,
-        name=name,
-        source=table or path,
-        base=base,
-        calibration=Path(default).absolute() if default else _default_calibration(base),
-    )
-
-
-def study_config_file(study: Path, given: Path | None) -> Path | None:
-    """The study's whip.toml: ``given`` (--config), else a whip.toml beside the table or in the folder."""
-    if given is not None:
-        return Path(given)
-    path = Path(study)
-    candidate = (path if path.is_dir() else path.parent) / STUDY_CONFIG
-    return candidate if candidate.is_file() else None
-
-
-def video_config(config: Config, video_config_file: Path | None) -> Config:
-    """The study's config with a video's own whip.toml (if any) applied over it, key by key.
-
-    Raises
-    ------
-    ConfigError
-        Naming the video's file and the key.
-    """
-    if video_config_file is None:
-        return config
-    path = Path(video_config_file)
-    try:
-        override = tomllib.loads(path.read_text(encoding="utf-8"))
-        return config_from_mapping(merge_mappings(config_to_mapping(config), override))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found; fix the study table's config column") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, ConfigError) as error:
-        raise ConfigError(f"{path}: {error}") from None
 
 
 # ---------------------------------------------------------------- an Executor over Dask
@@ -967,51 +822,64 @@ def run_batch(
     )
     topic = f"whip-batch-{uuid.uuid4().hex[:12]}"
     tasks, results = _tasks(study, job, config, root, topic)
-    with (
-        results_lock(root.locked_folder) as took_over,
-        dask_cluster(scheduler=job.scheduler, workers=job.workers, dashboard=job.dashboard) as (
-            client,
-            cluster,
-        ),
-    ):
-        if took_over:
-            log.warning("%s: %s", root.root, took_over)
-        if on_start is not None:
-            on_start(study, cluster)
-        total = len(study.videos)
+    try:
+        with (
+            results_lock(root.locked_folder) as took_over,
+            dask_cluster(scheduler=job.scheduler, workers=job.workers, dashboard=job.dashboard) as (
+                client,
+                cluster,
+            ),
+        ):
+            if took_over:
+                log.warning("%s: %s", root.root, took_over)
+            if on_start is not None:
+                on_start(study, cluster)
+            _run_study(client, tasks, results, len(study.videos), on_stage=on_stage, on_video=on_video)
+            return _write_study(study, job, config, root, results, cluster, time.perf_counter() - started)
+    except KeyboardInterrupt:
+        if job.scheduler is None:
+            _tidy_after_interrupt(root, study)
+        raise
 
-        def finished(result: VideoResult) -> None:
-            if on_video is not None:
-                on_video(result, len(results), total)
 
-        for result in list(results.values()):
-            finished(result)
-        client.subscribe_topic(topic, _stage_handler(on_stage))
+def _run_study(
+    client: Any,
+    tasks: list[VideoTask],
+    results: dict[str, VideoResult],
+    total: int,
+    *,
+    on_stage: StageCallback | None,
+    on_video: VideoCallback | None,
+) -> None:
+    """Run the tasks into ``results`` (which holds the videos refused before running), saying progress."""
 
-        def record(result: VideoResult) -> None:
-            results[result.name] = result
-            finished(result)
+    def record(result: VideoResult) -> None:
+        results[result.name] = result
+        if on_video is not None:
+            on_video(result, len(results), total)
 
-        if tasks:
-            _run_videos(client, tasks, on_result=record)
+    for result in list(results.values()):
+        results.pop(result.name)
+        record(result)
+    if not tasks:
+        return
+    client.subscribe_topic(tasks[0].topic, _stage_handler(on_stage))
+    try:
+        _run_videos(client, tasks, on_result=record)
+    finally:
         with contextlib.suppress(Exception):
-            client.unsubscribe_topic(topic)
-        outcome = _write_study(study, job, config, root, results, cluster, time.perf_counter() - started)
-    return outcome
+            client.unsubscribe_topic(tasks[0].topic)
 
 
-def _summary_lines(study: Study, results: Mapping[str, VideoResult], cluster: ClusterInfo) -> list[str]:
-    counts = {status: sum(r.status == status for r in results.values()) for status in STATUSES}
-    said = ", ".join(f"{count} {status}" for status, count in counts.items() if count)
-    lines = [
-        f"{len(study.videos)} videos from {study.source}: {said}.",
-        f"Run on {cluster.description} with whip-pipeline {__version__}.",
-    ]
-    if counts[RELIABLE] < len(study.videos):
-        lines.append(
-            "Only reliable videos' numbers should be cited; the table's message column says why not."
-        )
-    return lines
+def _tidy_after_interrupt(root: StudyDir, study: Study) -> None:
+    """After Ctrl-C stopped the local workers: release the locks they held and drop their temporary files.
+
+    The workers are gone, so nothing writes there any more; this leaves each
+    folder as a finished stage left it, and the re-run needs no take-over.
+    """
+    for video in study.videos:
+        with contextlib.suppress(PipelineError, OSError):
+            _clear_folder(root.video(video.name))
 
 
 def _write_study(
@@ -1023,42 +891,21 @@ def _write_study(
     cluster: ClusterInfo,
     wall_s: float,
 ) -> BatchOutcome:
-    table = study_table(study, results, root.root)
-    storage.write_table(root.table_csv, table)
-    storage.write_table(root.table_parquet, table)
-    html = build_study_html(
-        table, name=study.name, label_names=study.label_names, lines=_summary_lines(study, results, cluster)
-    )
-    storage.write_bytes(root.report_html, html.encode())
-    inputs = {str(study.source): storage.file_sha256(study.source)} if Path(study.source).is_file() else {}
-    if job.config_file is not None:
-        inputs[str(job.config_file)] = storage.file_sha256(job.config_file)
-    extra = {
-        "job": "batch",
-        "study": {"name": study.name, "source": str(study.source), "labels": list(study.label_names)},
-        "cluster": {
-            "description": cluster.description,
-            "scheduler": cluster.scheduler,
-            "workers": cluster.workers,
-            "threads": cluster.threads,
-            "dashboard": cluster.dashboard,
-        },
-        "videos": [
-            {
-                "name": r.name,
-                "status": r.status,
-                "message": r.message,
-                "warnings": list(r.warnings),
-                "cache_hits": r.cache_hits,
-                "wall_s": None if math.isnan(r.wall_s) else r.wall_s,
-                "worker": r.worker,
-                "traceback": r.traceback or None,
-            }
-            for r in (results[v.name] for v in study.videos if v.name in results)
-        ],
+    cluster_record = {
+        "description": cluster.description,
+        "scheduler": cluster.scheduler,
+        "workers": cluster.workers,
+        "threads": cluster.threads,
+        "dashboard": cluster.dashboard,
     }
-    storage.write_json(
-        root.manifest, manifest(config, inputs=inputs, timings_s={"total_s": wall_s}, extra=extra)
+    write_study_files(
+        study,
+        root,
+        results,
+        config=config,
+        config_file=job.config_file,
+        cluster=cluster_record,
+        wall_s=wall_s,
     )
     return BatchOutcome(
         study=study,
@@ -1083,9 +930,3 @@ def run_batch_synth(
     ):
         outcome = run_synth_study(job, config, executor=pool)
     return outcome, cluster
-
-
-def load_study_config(study: Path, given: Path | None) -> tuple[Config, Path | None]:
-    """The study's config and the file it came from (see :func:`study_config_file`)."""
-    path = study_config_file(study, given)
-    return load_config(path), path

@@ -21,7 +21,8 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import Config, WhipSpec
-from pipeline.jobs.batch import BatchJob, DaskExecutor, load_study_config, run_batch
+from pipeline.jobs.batch import BatchJob, DaskExecutor, run_batch
+from pipeline.jobs.study import load_study_config
 from pipeline.jobs.synth import SynthStudyJob, run_synth_study
 from pipeline.reference import reference_key, resolve_backend
 from pipeline.study import ERROR, RELIABLE

@@ -59,6 +59,7 @@ LAYERS = {
     "jobs.fit": 13,
     "jobs.report": 14,
     "jobs.process": 15,
+    "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
     "jobs.batch": 16,
     "cli": 20,
 }
