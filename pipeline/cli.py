@@ -667,6 +667,8 @@ def _batch(args: argparse.Namespace) -> int:
             _warn(f"{result.name}: {warning}")
         if result.status != "reliable":
             print(f"whip: {result.name}: {result.status}: {result.message}", file=sys.stderr)
+        if result.traceback and args.debug:
+            print(result.traceback, file=sys.stderr, end="")
     counts = outcome.counts
     if counts["reliable"] < len(outcome.videos):
         said = ", ".join(f"{n} {status}" for status, n in counts.items() if n and status != "reliable")

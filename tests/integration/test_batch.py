@@ -282,3 +282,44 @@ def test_ctrl_c_cancels_the_study_in_one_line_and_a_rerun_resumes(study, tmp_pat
     assert (table[table.video.isin(GOOD)].status == RELIABLE).all()
     resumed = [json.loads((out / n / "manifest.json").read_text())["cache_hits"]["calibrate"] for n in GOOD]
     assert any(resumed)  # at least the video that had started resumed from its cache
+
+
+# ---------------------------------------------------------------- the command line, before any cluster
+
+
+def test_batch_without_a_study_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["batch"])
+    assert exit_info.value.code == 2
+    assert "give the study" in capsys.readouterr().err
+
+
+def test_a_missing_study_is_one_line(tmp_path, capsys):
+    assert main(["batch", str(tmp_path / "none")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("whip: error:") == 1 and "no such study" in err and "Traceback" not in err
+
+
+@pytest.fixture
+def takes(tmp_path) -> list[str]:
+    """A folder of one (unread) video and its calibration, as arguments."""
+    (tmp_path / "takes").mkdir()
+    (tmp_path / "takes" / "a.mp4").write_bytes(b"")
+    return [str(tmp_path / "takes"), "--calibration", str(tmp_path / "camera.json")]
+
+
+def test_a_scheduler_that_is_not_there_is_one_line(takes, tmp_path, capsys, monkeypatch):
+    from pipeline.jobs import batch
+
+    monkeypatch.setattr(batch, "CONNECT_TIMEOUT_S", 2.0)
+    arguments = ["batch", *takes, "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"]
+    assert main(arguments) == 1
+    err = capsys.readouterr().err
+    assert "whip: error: --scheduler tcp://127.0.0.1:9: cannot connect" in err and "dask scheduler" in err
+    assert not (tmp_path / "out" / "whip.lock").exists()
+
+
+def test_local_cluster_options_with_a_scheduler_are_refused(takes, tmp_path, capsys):
+    arguments = ["batch", *takes, "--scheduler", "tcp://127.0.0.1:9", "--workers", "4"]
+    assert main([*arguments, "--out", str(tmp_path / "out")]) == 1
+    assert "--workers and --dashboard are for a local cluster" in capsys.readouterr().err
