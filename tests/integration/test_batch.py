@@ -4,6 +4,7 @@ the CLI on its own cluster, Ctrl-C."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -20,10 +21,11 @@ import pandas as pd
 import pytest
 
 from pipeline.cli import main
-from pipeline.config import Config, WhipSpec
-from pipeline.jobs.batch import BatchJob, DaskExecutor, run_batch
+from pipeline.config import WhipSpec
+from pipeline.jobs import synth as synth_module
+from pipeline.jobs.batch import BatchJob, run_batch
 from pipeline.jobs.study import load_study_config
-from pipeline.jobs.synth import SynthStudyJob, run_synth_study
+from pipeline.jobs.synth import SynthStudyJob
 from pipeline.reference import reference_key, resolve_backend
 from pipeline.study import ERROR, RELIABLE
 
@@ -72,15 +74,16 @@ def cluster():
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory, cluster) -> Path:
-    """Three short videos of the 1 m whip rendered on the cluster, one corrupt file and one missing file.
+def study(tmp_path_factory) -> Path:
+    """``whip batch --synth`` (on its own local cluster) made small: three short videos of the 1 m whip;
+    then a corrupt file and a missing one added to its table.
 
     The order 4 alone, damping off (the rod is undamped) and a 0.3 s window keep each video a few seconds;
     0.4 s of footage keeps the whip off most pixels for most of the clip, as the background needs.
     """
     folder = tmp_path_factory.mktemp("study")
-    job = SynthStudyJob(
-        folder=folder,
+    small = functools.partial(
+        SynthStudyJob,
         lengths_m=(1.0,),
         repeats=3,
         duration_s=0.4,
@@ -89,12 +92,13 @@ def study(tmp_path_factory, cluster) -> Path:
         seed=0,
         calibration_views=8,
     )
-    job = replace(job, cache_dir=seeded_cache(folder / "cache", job))
-    with distributed.Client(cluster) as client, DaskExecutor(client) as executor:
-        outcome = run_synth_study(job, Config(), executor=executor)
-    assert [v.video.stem for v in outcome.videos] == list(GOOD)
+    small = functools.partial(small, cache_dir=seeded_cache(folder / "cache", small(folder=folder)))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(synth_module, "SynthStudyJob", small)  # the CLI builds its job from this name
+        assert main(["batch", "--synth", str(folder), "--workers", "2"]) == 0
+    assert sorted(p.stem for p in (folder / "videos").glob("*.mp4")) == list(GOOD)
     (folder / "videos" / "corrupt.mp4").write_bytes(np.random.default_rng(5).bytes(20_000))
-    table = pd.read_csv(outcome.table)
+    table = pd.read_csv(folder / "videos.csv")
     extra = pd.DataFrame(
         {
             "video": ["videos/corrupt.mp4", "videos/missing.mp4"],
@@ -106,7 +110,7 @@ def study(tmp_path_factory, cluster) -> Path:
     )
     table = pd.concat([table, extra], ignore_index=True)
     table["material"] = ["silicone", "silicone", "rubber", "rubber", "rubber"]
-    table.to_csv(outcome.table, index=False)
+    table.to_csv(folder / "videos.csv", index=False)
     return folder
 
 
@@ -145,6 +149,11 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     csv_digits = 1e-8  # study.csv keeps 9 significant digits
     assert np.allclose(good.e_equivalent_pa, good.k_theta * WhipSpec().youngs_modulus_pa, rtol=csv_digits)
     assert (good.k_theta_low95 < good.k_theta).all() and (good.k_theta < good.k_theta_high95).all()
+    # Known truth: the rod's E. A 4R PRBM stands in for the continuous rod with K_theta about 0.9 (0.90 on
+    # the README's sample); a wrong scale or clock would put it far off, and the repeats agree closely.
+    truth_4r = 0.12
+    assert np.all(np.abs(good.e_equivalent_pa / WhipSpec().youngs_modulus_pa - 1) < truth_4r)
+    assert good.k_theta.max() / good.k_theta.min() < 1.06
     bad = table[table.status == ERROR]
     assert bad.order.isna().all() and bad.k_theta.isna().all() and bad.message.str.len().gt(0).all()
     parquet = pd.read_parquet(out / "study.parquet")
