@@ -78,6 +78,11 @@ CONNECT_TIMEOUT_S = 20.0
 PARTIAL_MARK = ".part."  # in the temporary names of pipeline.storage's atomic writes
 
 
+# Matplotlib's pyplot and rerun's recording keep process-wide state: in a worker with several threads
+# (``dask worker`` gives one per core by default), one video at a time writes its report and recording.
+_REPORT_LOCK = threading.Lock()
+
+
 class BatchError(PipelineError):
     """The study cannot be run as asked (no cluster there, workers without the package, ...)."""
 
@@ -245,6 +250,13 @@ class _Reporter:
         self.task = task
         self.checked_s = time.monotonic()
         self.reported_s = 0.0
+        self.reporting = False
+
+    def release(self) -> None:
+        """Let another video of this worker write its report (see ``_REPORT_LOCK``)."""
+        if self.reporting:
+            self.reporting = False
+            _REPORT_LOCK.release()
 
     def _send(self, **message: Any) -> None:
         from distributed import get_worker
@@ -268,6 +280,11 @@ class _Reporter:
 
     def stage_done(self, stage: str, cached: bool, seconds: float) -> None:
         self._send(stage=stage, cached=cached, seconds=seconds)
+        if stage == "fit":  # the report and the recording come next
+            _REPORT_LOCK.acquire()
+            self.reporting = True
+        elif stage == "report":
+            self.release()
         self.check()
 
     def progress_for(self, stage: str) -> Callable[[int, int | None], None]:
@@ -397,6 +414,8 @@ def process_video(task: VideoTask) -> VideoResult:
             wall_s=time.perf_counter() - started,
             **common,
         )
+    finally:
+        reporter.release()
     status, message = outcome_status(outcome.verdict, outcome.failed_orders)
     warnings = ((f"{outcome.results_dir}: {took_over}",) if took_over else ()) + outcome.warnings
     return VideoResult(
@@ -747,7 +766,8 @@ def _run_videos(
     results: dict[str, VideoResult] = {}
 
     def submit_more() -> None:
-        while queue and len(running) < _window(client):
+        window = _window(client)
+        while queue and len(running) < window:
             task = queue.popleft()
             # The video's name in its key shows it in Dask's dashboard; the suffix keeps runs apart.
             key = f"whip-video-{task.name}-{uuid.uuid4().hex[:8]}"
