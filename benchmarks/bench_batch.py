@@ -12,10 +12,10 @@ a 2.5 s video for tracking in ranges, then measures, in this order:
    ``--repeat`` times (default 2) and the fastest of each counts, with its
    CPU time (user + system, its worker processes included);
 3. the study twice more in this process, on one cluster it instruments
-   (16 videos): Dask's task stream (each task's compute and transfer time),
-   the round trip of an empty task (client to worker and from inside a task,
-   as a video's own small tasks go), and each worker's resident memory after
-   every video;
+   (16 videos, the second time without rerun recordings): Dask's task
+   stream (each task's compute and transfer time), the round trip of an
+   empty task (client to worker and from inside a task, as a video's own
+   small tasks go), and each worker's resident memory after every video;
 4. the 2.5 s video tracked in ranges on that cluster (tasks of about 40
    frames): the tracking ranges' compute time against Dask's overhead.
 
@@ -56,7 +56,8 @@ def render() -> None:
     from pipeline.jobs.synth import SynthStudyJob, run_synth_study
 
     if not (STUDY / "videos.csv").is_file():
-        job = SynthStudyJob(folder=STUDY, lengths_m=(1.0,), repeats=VIDEOS, duration_s=0.5, seed=0)
+        # Seed 1: every video tracks whole (seed 0 puts a whip-coloured block behind one video's pivot).
+        job = SynthStudyJob(folder=STUDY, lengths_m=(1.0,), repeats=VIDEOS, duration_s=0.5, seed=1)
         with process_pool(WORKERS) as pool:
             run_synth_study(job, Config(), executor=pool)
     if not (LONG / "videos.csv").is_file():
@@ -192,9 +193,12 @@ def instrumented() -> tuple[float, dict, dict, list[float], list[float]]:
                     STUDY,
                     config_file=config_file,
                     out=fresh(ROOT / f"instrumented{run}"),
+                    recording=run == 1,  # the second time without: what the recordings keep shows apart
                     scheduler=cluster.scheduler_address,
                 )
-                run_batch(job, config, on_video=sample)
+                outcome = run_batch(job, config, on_video=sample)
+                reliable = outcome.counts["reliable"]
+                print(f"instrumented run {run}: {reliable} of {len(outcome.videos)} videos reliable")
                 if run == 1:
                     wall = time.perf_counter() - started
         kinds = task_table(stream.data)
@@ -275,6 +279,7 @@ def main() -> None:
             f"| {overhead / row['compute_s']:.1%} |"
         )
     print()
+    print("Videos 9 to 16 are made without a rerun recording.")
     print("| worker | RSS after video 1 | after 4 | after 8 | after 12 | after 16 | largest |")
     print("|---|---|---|---|---|---|---|")
     for address, samples in memory.items():

@@ -261,12 +261,11 @@ def test_a_rerun_on_its_own_local_cluster_is_all_cache_hits(first_run, study, ca
 
 
 @pytest.mark.slow
-def test_ctrl_c_cancels_the_study_in_one_line_and_a_rerun_resumes(study, tmp_path):
+def test_ctrl_c_cancels_the_study_in_one_line_and_a_rerun_resumes(study, cluster, tmp_path):
     out = tmp_path / "study"
     command = [sys.executable, "-m", "pipeline.cli", "batch", str(study), "--out", str(out), "--no-recording"]
-    command += ["--workers", "2"]
     child = subprocess.Popen(
-        command,
+        [*command, "--workers", "2"],
         cwd=REPO,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -284,13 +283,17 @@ def test_ctrl_c_cancels_the_study_in_one_line_and_a_rerun_resumes(study, tmp_pat
     assert [line for line in err.splitlines() if not line.startswith("whip: ")] == [], err  # no tracebacks
     assert err.count("whip: interrupted") == 1
     assert not (out / "study.csv").exists()  # no study table from half a study
-    assert all_files_whole(out)
-    again = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 1, again.stderr  # finished: only the two bad videos are not reliable
-    table = pd.read_csv(out / "study.csv")
-    assert (table[table.video.isin(GOOD)].status == RELIABLE).all()
-    resumed = [json.loads((out / n / "manifest.json").read_text())["cache_hits"]["calibrate"] for n in GOOD]
-    assert any(resumed)  # at least the video that had started resumed from its cache
+    assert all_files_whole(out)  # the stopped workers' locks released, their temporary files gone
+    started = [name for name in GOOD if (out / name / "cache.json").is_file()]
+    config, config_file = load_study_config(study, None)
+    job = BatchJob(
+        study, config_file=config_file, out=out, recording=False, scheduler=cluster.scheduler_address
+    )
+    again = run_batch(job, config)
+    assert {name: again.videos[name].status for name in GOOD} == dict.fromkeys(GOOD, RELIABLE)
+    for name in started:  # what the interrupted run finished is not redone
+        assert again.videos[name].cache_hits["calibrate"], name
+        assert not any("took over the lock" in warning for warning in again.videos[name].warnings)
 
 
 # ---------------------------------------------------------------- the command line, before any cluster
