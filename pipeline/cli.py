@@ -595,7 +595,7 @@ def _video_summary(result) -> str:
     cached = " (cached)" if result.cached else ""
     if fit is None:
         return result.message
-    low, high = (10.0**v for v in fit.interval_log10)
+    low, high = result.preferred_interval
     return (
         f"{fit.order}R K_theta {fit.k_theta:.4g} [{low:.4g}, {high:.4g}], RMS {1000 * fit.rms_m:.2f} mm, "
         f"{result.wall_s:.1f} s{cached}"
@@ -609,7 +609,7 @@ def _print_study(outcome) -> None:
         if fit is None:
             print(f"{result.name:<17} {result.status:<10}  -")
             continue
-        low, high = (10.0**v for v in fit.interval_log10)
+        low, high = result.preferred_interval
         modulus = fit.k_theta * result.youngs_modulus_pa / 1e9
         print(
             f"{result.name:<17} {result.status:<10} {fit.order:>6}  {fit.k_theta:<10.4g}  "

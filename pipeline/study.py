@@ -319,6 +319,12 @@ class VideoResult:
         order = self.verdict.preferred_order if self.verdict is not None else None
         return next((fit for fit in self.fits if fit.order == order), None)
 
+    @property
+    def preferred_interval(self) -> tuple[float, float]:
+        """The 95 % interval of the preferred order's K_theta (NaN without one)."""
+        fit = self.preferred
+        return (math.nan, math.nan) if fit is None else k_theta_interval(fit)
+
 
 def failed_gates(verdict: Verdict, order: int | None) -> tuple[Check, ...]:
     """The deciding gates of the tracking and of ``order``'s fit that failed."""
@@ -335,8 +341,23 @@ def outcome_status(verdict: Verdict, failed_orders: Sequence[int]) -> tuple[str,
     return UNRELIABLE, "; ".join(messages)
 
 
+def power10(exponent: float) -> float:
+    """10 ** exponent, infinite (or 0) beyond floating point: an order the data do not pin down has an
+    interval of log10 K_theta thousands of decades wide."""
+    try:
+        return 10.0**exponent
+    except OverflowError:
+        return math.inf
+
+
+def k_theta_interval(fit: FitResult) -> tuple[float, float]:
+    """The 95 % interval of K_theta (from that of log10 K_theta)."""
+    low, high = fit.interval_log10
+    return power10(low), power10(high)
+
+
 def _fit_columns(fit: FitResult, modulus_pa: float) -> dict[str, Any]:
-    low, high = (10.0**v for v in fit.interval_log10)
+    low, high = k_theta_interval(fit)
     return {
         "order": fit.order,
         "k_theta": fit.k_theta,

@@ -27,6 +27,7 @@ STATUS_COLOURS = {
     CRASHED: "#6c3483",
 }
 FIGURE_SIZE_IN = (7.5, 4.0)
+MAX_BAR_DECADES = 3.0  # intervals of K_theta wider than this are left out of the plots (the table has them)
 
 
 def _figure(size_in: tuple[float, float] = FIGURE_SIZE_IN):
@@ -61,8 +62,11 @@ def figure_k_theta_against(table: pd.DataFrame, label: str) -> bytes:
         rows = fitted[fitted["order"] == order]
         x = pd.to_numeric(rows[label], errors="coerce").astype(float) + offset * 0.1 * (spread or 1.0)
         k = rows["k_theta"].astype(float)
-        low = (k - rows["k_theta_low95"].astype(float)).clip(lower=0)
-        high = (rows["k_theta_high95"].astype(float) - k).clip(lower=0)
+        low_k, high_k = rows["k_theta_low95"].astype(float), rows["k_theta_high95"].astype(float)
+        # An interval many decades wide (the data do not pin K_theta down) would flatten the plot: no bar.
+        drawn = np.isfinite(low_k) & np.isfinite(high_k) & (high_k < k * 10**MAX_BAR_DECADES)
+        low = (k - low_k).where(drawn, 0.0).clip(lower=0)
+        high = (high_k - k).where(drawn, 0.0).clip(lower=0)
         preferred = rows["preferred"].fillna(False).astype(bool)
         line = axes.errorbar(x, k, yerr=[low, high], fmt="o", capsize=3, label=f"{order}R", alpha=0.85)
         axes.scatter(x[preferred], k[preferred], s=90, facecolors="none", edgecolors=line[0].get_color())

@@ -78,8 +78,9 @@ def study(tmp_path_factory) -> Path:
     """``whip batch --synth`` (on its own local cluster) made small: three short videos of the 1 m whip;
     then a corrupt file and a missing one added to its table.
 
-    The order 4 alone, damping off (the rod is undamped) and a 0.3 s window keep each video a few seconds;
-    0.4 s of footage keeps the whip off most pixels for most of the clip, as the background needs.
+    Orders 1 and 4 (two orders: the sweep's orders are tasks of their own), damping off (the rod is
+    undamped) and a 0.3 s window keep each video a few seconds; 0.4 s of footage keeps the whip off most
+    pixels for most of the clip, as the background needs.
     """
     folder = tmp_path_factory.mktemp("study")
     small = functools.partial(
@@ -87,7 +88,7 @@ def study(tmp_path_factory) -> Path:
         lengths_m=(1.0,),
         repeats=3,
         duration_s=0.4,
-        orders=(4,),
+        orders=(1, 4),
         window_s=0.3,
         seed=0,
         calibration_views=8,
@@ -127,8 +128,12 @@ def first_run(study, cluster, tmp_path_factory):
 
 
 def numbers(results_dir: Path) -> dict[str, float]:
-    fit = json.loads((results_dir / "fits" / "N4.json").read_text())
-    return {"k_theta": fit["k_theta"], "rms_m": fit["rms_m"], "objective": fit["objective"]}
+    """Each order's fitted K_theta, RMS and objective."""
+    found = {}
+    for order in (1, 4):
+        fit = json.loads((results_dir / "fits" / f"N{order}.json").read_text())
+        found.update({f"{key}_{order}": fit[key] for key in ("k_theta", "rms_m", "objective")})
+    return found
 
 
 def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run, study, cluster):
@@ -142,10 +147,13 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     assert {outcome.videos[name].worker for name in GOOD} <= workers  # run by the worker processes
 
     table = pd.read_csv(out / "study.csv")
-    assert list(table.video) == [*GOOD, "corrupt", "missing"]  # the study table's order, one order each
+    two_orders = [name for name in GOOD for _ in (1, 4)]
+    assert list(table.video) == [*two_orders, "corrupt", "missing"]  # the study table's order
     assert list(table.columns[:4]) == ["video", "length_m", "repeat", "material"]  # labels after the name
-    good = table[table.status == RELIABLE]
-    assert (good.order == 4).all() and good.preferred.all() and good.success.all()
+    fitted = table[table.status == RELIABLE]
+    assert fitted.order.tolist() == [1, 4] * 3 and fitted.success.all()
+    good = fitted[fitted.order == 4]
+    assert good.preferred.all() and not fitted[fitted.order == 1].preferred.any()  # 4R: the smaller RMS
     csv_digits = 1e-8  # study.csv keeps 9 significant digits
     assert np.allclose(good.e_equivalent_pa, good.k_theta * WhipSpec().youngs_modulus_pa, rtol=csv_digits)
     assert (good.k_theta_low95 < good.k_theta).all() and (good.k_theta < good.k_theta_high95).all()
@@ -189,13 +197,13 @@ def test_each_video_equals_whip_process_on_it_alone(first_run, study, tmp_path, 
 
 
 def executing_video(client) -> tuple[str, str] | None:
-    """(worker address, key) of a video task that a worker is running now, if any."""
+    """(worker address, key) of a good video's task that a worker is running now, if any."""
 
     def running(dask_worker):
-        return [key for key, task in dask_worker.state.tasks.items() if task.state == "executing"]
+        return [str(key) for key, task in dask_worker.state.tasks.items() if task.state == "executing"]
 
     for address, keys in client.run(running).items():
-        videos = [k for k in keys if str(k).startswith("whip-video-")]
+        videos = [k for k in keys if any(k.startswith(f"whip-video-{name}-") for name in GOOD)]
         if videos:
             return address, videos[0]
     return None
@@ -233,7 +241,7 @@ def test_a_worker_killed_while_it_runs_a_video_is_retried_and_the_study_complete
     outcome = run_batch(job, config)
     killer.join()
     assert killed, "no worker was seen running a video"
-    name = next(n for n in GOOD if f"whip-video-{n}-" in killed["key"])
+    name = next(n for n in GOOD if killed["key"].startswith(f"whip-video-{n}-"))
     assert {n: outcome.videos[n].status for n in GOOD} == dict.fromkeys(GOOD, RELIABLE)
     for video in GOOD:
         assert numbers(out / video) == pytest.approx(

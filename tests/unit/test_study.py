@@ -353,3 +353,26 @@ def test_seeded_numbers_are_plain_python(rng):
         base=Path("."),
     )
     assert [type(v.labels["x"]) for v in study.videos] == [float] * 3
+
+
+def test_an_interval_thousands_of_decades_wide_is_infinite_and_plotted_without_a_bar(tmp_path):
+    loose = fit(1, 2.5e-7)
+    loose = FitResult(**{**loose.__dict__, "interval_log10": (-128510.2, 128496.9)})  # as a 1R fit gave
+    study = study_from_rows(
+        rows({"video": "a.mp4", "length_m": 0.6}, {"video": "b.mp4", "length_m": 0.8}),
+        name="s",
+        source=tmp_path / "videos.csv",
+        base=tmp_path,
+        calibration=tmp_path,
+    )
+    judged = Verdict(True, 4, ())
+    results = {
+        name: VideoResult(name, RELIABLE, fits=(loose, fit(4, 0.9)), verdict=judged, youngs_modulus_pa=E_PA)
+        for name in ("a", "b")
+    }
+    table = study_table(study, results, tmp_path)
+    first = table.iloc[0]
+    assert first.k_theta_low95 == 0.0 and first.k_theta_high95 == math.inf
+    assert first.e_equivalent_high95_pa == math.inf
+    html = build_study_html(table, name="s", label_names=study.label_names)  # warnings are errors here
+    assert html.count("data:image/png;base64,") == 3
