@@ -600,13 +600,19 @@ def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, Clu
 def _dask_logging() -> Iterator[None]:
     """While a study runs, Dask's own log says only errors (warnings too with --debug): its information
     lines (workers starting, connections) would bury the study's progress."""
-    logger = logging.getLogger("distributed")
-    level = logger.level
-    logger.setLevel(logging.WARNING if log.isEnabledFor(logging.DEBUG) else logging.ERROR)
+    import distributed  # noqa: F401  (its loggers exist, with their configured levels, from its import)
+
+    level = logging.WARNING if log.isEnabledFor(logging.DEBUG) else logging.ERROR
+    names = ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]
+    loggers = [logging.getLogger(name) for name in names]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(max(level, logger.level))
     try:
         yield
     finally:
-        logger.setLevel(level)
+        for logger, previous in zip(loggers, levels, strict=True):
+            logger.setLevel(previous)
 
 
 @contextlib.contextmanager
