@@ -79,7 +79,7 @@ def _calibrate_stage(
     folder = CalibrationFolder(calibration)
     if calibration.is_dir() and folder.views_dir.is_dir():
         files = calibration_hashes(calibration)
-        key = content_key("calibrate", files, config.results_key_parts()["calibrate"])
+        key = content_key("calibrate", files, config.results_key_parts()["calibrate"], config.whip.length_m)
         cache.stage(
             "calibrate",
             key,
@@ -182,7 +182,7 @@ def _process(
     )
     done("fit")
 
-    report_key = content_key("report", fit_key, job.recording)
+    report_key = content_key("report", fit_key, job.recording and parts["recording"])
     cache.stage(
         "report",
         report_key,
