@@ -115,16 +115,52 @@ def study(tmp_path_factory) -> Path:
     return folder
 
 
+def executing_video(client) -> tuple[str, str] | None:
+    """(worker address, key) of a good video's task that a worker is running now, if any."""
+
+    def running(dask_worker):
+        return [str(key) for key, task in dask_worker.state.tasks.items() if task.state == "executing"]
+
+    for address, keys in client.run(running).items():
+        videos = [k for k in keys if any(k.startswith(f"whip-video-{name}-") for name in GOOD)]
+        if videos:
+            return address, videos[0]
+    return None
+
+
+def kill_a_worker_running_a_video(address: str, killed: dict[str, str]) -> None:
+    """SIGKILL the process of a worker once it has run a good video's task for a second (its lock taken,
+    a stage under way); says which in ``killed``."""
+    with distributed.Client(address) as client:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            found = executing_video(client)
+            if found is None:
+                time.sleep(0.05)
+                continue
+            time.sleep(1.0)
+            worker, key = found
+            if executing_video(client) == found:
+                pid = client.run(os.getpid, workers=[worker])[worker]
+                os.kill(pid, signal.SIGKILL)
+                killed.update(worker=worker, key=key)
+
+
 @pytest.fixture(scope="module")
 def first_run(study, cluster, tmp_path_factory):
+    """The study on the two-worker cluster, one of whose workers is killed while it runs a video."""
     out = tmp_path_factory.mktemp("results") / "study"
     config, config_file = load_study_config(study, None)
     job = BatchJob(
         study=study, config_file=config_file, out=out, recording=False, scheduler=cluster.scheduler_address
     )
     seen: list[str] = []
+    killed: dict[str, str] = {}
+    killer = threading.Thread(target=kill_a_worker_running_a_video, args=(cluster.scheduler_address, killed))
+    killer.start()
     outcome = run_batch(job, config, on_video=lambda result, done, total: seen.append(result.name))
-    return outcome, out, seen
+    killer.join()
+    return outcome, out, seen, killed
 
 
 def numbers(results_dir: Path) -> dict[str, float]:
@@ -137,7 +173,7 @@ def numbers(results_dir: Path) -> dict[str, float]:
 
 
 def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run, study, cluster):
-    outcome, out, seen = first_run
+    outcome, out, seen, _ = first_run
     assert sorted(seen) == sorted([*GOOD, "corrupt", "missing"])  # a progress call per video
     statuses = {name: result.status for name, result in outcome.videos.items()}
     assert statuses == {**dict.fromkeys(GOOD, RELIABLE), "corrupt": ERROR, "missing": ERROR}
@@ -175,7 +211,7 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
 
 
 def test_each_video_equals_whip_process_on_it_alone(first_run, study, tmp_path, capsys):
-    _, out, _ = first_run
+    _, out, _, _ = first_run
     for name in GOOD:
         alone = tmp_path / name
         arguments = [
@@ -196,63 +232,18 @@ def test_each_video_equals_whip_process_on_it_alone(first_run, study, tmp_path, 
     capsys.readouterr()
 
 
-def executing_video(client) -> tuple[str, str] | None:
-    """(worker address, key) of a good video's task that a worker is running now, if any."""
-
-    def running(dask_worker):
-        return [str(key) for key, task in dask_worker.state.tasks.items() if task.state == "executing"]
-
-    for address, keys in client.run(running).items():
-        videos = [k for k in keys if any(k.startswith(f"whip-video-{name}-") for name in GOOD)]
-        if videos:
-            return address, videos[0]
-    return None
-
-
-@pytest.mark.slow
-def test_a_worker_killed_while_it_runs_a_video_is_retried_and_the_study_completes(
-    first_run, study, cluster, tmp_path
-):
-    reference, _, _ = first_run
-    killed: dict[str, str] = {}
-
-    def kill_one_worker() -> None:
-        with distributed.Client(cluster.scheduler_address) as client:
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline and not killed:
-                found = executing_video(client)
-                if found is None:
-                    time.sleep(0.05)
-                    continue
-                time.sleep(1.0)  # well inside the video: its lock taken, a stage under way
-                address, key = found
-                if executing_video(client) == found:
-                    pid = client.run(os.getpid, workers=[address])[address]
-                    os.kill(pid, signal.SIGKILL)
-                    killed.update(address=address, key=str(key))
-
-    killer = threading.Thread(target=kill_one_worker)
-    killer.start()
-    config, config_file = load_study_config(study, None)
-    out = tmp_path / "study"
-    job = BatchJob(
-        study=study, config_file=config_file, out=out, recording=False, scheduler=cluster.scheduler_address
-    )
-    outcome = run_batch(job, config)
-    killer.join()
+def test_a_worker_killed_while_it_runs_a_video_is_retried_and_the_study_completes(first_run):
+    # The numbers after the kill are those of whip process alone: test_each_video_equals_whip_process...
+    outcome, out, _, killed = first_run
     assert killed, "no worker was seen running a video"
     name = next(n for n in GOOD if killed["key"].startswith(f"whip-video-{n}-"))
-    assert {n: outcome.videos[n].status for n in GOOD} == dict.fromkeys(GOOD, RELIABLE)
-    for video in GOOD:
-        assert numbers(out / video) == pytest.approx(
-            numbers(reference.results_dir / video), rel=SAME_NUMBERS_RTOL
-        )
+    assert outcome.videos[name].status == RELIABLE
     assert any("took over the lock" in warning for warning in outcome.videos[name].warnings)
-    assert all_files_whole(out)  # the killed worker's temporary files were cleared by its retry
+    assert all_files_whole(out / name)  # the killed worker's temporary files were cleared by the retry
 
 
 def test_a_rerun_on_its_own_local_cluster_is_all_cache_hits(first_run, study, capsys):
-    _, out, _ = first_run
+    _, out, _, _ = first_run
     before = pd.read_csv(out / "study.csv")
     code = main(["batch", str(study), "--out", str(out), "--no-recording", "--workers", "2"])
     assert code == 1  # the corrupt and the missing video are not reliable
