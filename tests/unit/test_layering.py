@@ -42,6 +42,7 @@ LAYERS = {
     "reference": 7,
     "fit": 8,
     "gates": 8.5,  # footage checks and result gates, over tracks and fits
+    "study": 8.7,  # a study's table of videos and its results table across them, over fits and gates
     # the report: a package over matplotlib, its modules in the order they build on one another
     "report.paper": 9,
     "report.words": 9,
@@ -55,6 +56,7 @@ LAYERS = {
     "report": 9.6,
     "rerun_log": 9,
     "synthetic": 9,
+    "study_report": 9,  # study.html: figures across a study's videos, over the study's table
     "jobs": 10,
     "jobs.common": 10,
     "jobs.layout": 10,
@@ -68,11 +70,13 @@ LAYERS = {
     "jobs.fit": 13,
     "jobs.report": 14,
     "jobs.process": 15,
+    "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
     "jobs.batch": 16,
     "cli": 20,
 }
 ONLY_IMPORTED_BY = {
-    "matplotlib": {"report.style", "report.figures"},
+    # study_report draws the figures across a study's videos: the report package stays one video's.
+    "matplotlib": {"report.style", "report.figures", "study_report"},
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit"},
     "dask": {"jobs.batch"},
