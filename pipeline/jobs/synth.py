@@ -262,6 +262,10 @@ def _study_config_text(job: SynthStudyJob) -> str:
         "[fit]\n"
         f"orders = [{orders}]\n"
         f"window_s = {job.window_s:g}\n"
+        "# Each take is released at a random instant within a frame, and the release found in the\n"
+        "# footage is within about a frame of it: at 240 fps that shifts a fixed-release 4R K_theta by\n"
+        "# a few per cent between repeats, more than its interval, so the release shift is fitted.\n"
+        "fit_release_offset = true\n"
     )
 
 

@@ -198,6 +198,9 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     truth_4r = 0.12
     assert np.all(np.abs(good.e_equivalent_pa / WhipSpec().youngs_modulus_pa - 1) < truth_4r)
     assert good.k_theta.max() / good.k_theta.min() < 1.06
+    # Repeats of one whip are one K_theta: their 95 % intervals must share it (an interval narrower
+    # than the take-to-take spread would be a confident wrong number).
+    assert good.k_theta_low95.max() < good.k_theta_high95.min()
     bad = table[table.status == ERROR]
     assert bad.order.isna().all() and bad.k_theta.isna().all() and bad.message.str.len().gt(0).all()
     parquet = pd.read_parquet(out / "study.parquet")
