@@ -121,7 +121,7 @@ def noop() -> None:
 
 def round_trips_inside(count: int) -> list[float]:
     """In a task: ``count`` empty tasks one after the other through the executor a video's task uses."""
-    from pipeline.jobs.batch import DaskExecutor
+    from pipeline.jobs.cluster import DaskExecutor
 
     times = []
     with DaskExecutor(priority=10, seceding=True) as pool:
@@ -167,7 +167,8 @@ def instrumented() -> tuple[float, dict, dict, list[float], list[float]]:
     """The batch on a cluster made here: wall time, task kinds, RSS per worker per video, round trips."""
     from distributed import Client, LocalCluster, get_task_stream
 
-    from pipeline.jobs.batch import BatchJob, DaskExecutor, run_batch
+    from pipeline.jobs.batch import BatchJob, run_batch
+    from pipeline.jobs.cluster import DaskExecutor
     from pipeline.jobs.study import load_study_config
 
     started = time.perf_counter()
@@ -217,7 +218,7 @@ def tracked_in_ranges(client) -> dict[str, dict[str, float]]:
     """The long video tracked in ranges through the cluster (as a long video of a study is)."""
     from distributed import get_task_stream
 
-    from pipeline.jobs.batch import DaskExecutor
+    from pipeline.jobs.cluster import DaskExecutor
     from pipeline.jobs.study import load_study_config
     from pipeline.jobs.track import TrackJob, run_track
 

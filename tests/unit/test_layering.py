@@ -71,6 +71,7 @@ LAYERS = {
     "jobs.report": 14,
     "jobs.process": 15,
     "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
+    "jobs.cluster": 15.5,  # Dask: a cluster and an Executor over it
     "jobs.batch": 16,
     "cli": 20,
 }
@@ -79,8 +80,8 @@ ONLY_IMPORTED_BY = {
     "matplotlib": {"report.style", "report.figures", "study_report"},
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit"},
-    "dask": {"jobs.batch"},
-    "distributed": {"jobs.batch"},
+    "dask": {"jobs.cluster", "jobs.batch"},
+    "distributed": {"jobs.cluster", "jobs.batch"},
     "elastica": {"reference"},
 }
 CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs

@@ -18,9 +18,9 @@ from tests.casadi_prbm import CasadiPrbm
 from tests.numpy_prbm import NumpyPrbm
 
 TIGHT = SimulationParams(rtol=1e-11, atol=1e-11)  # for comparisons at 1e-6 m and 1e-6 relative energy
-FREQUENCY_REL_TOL = 0.005  # small swings: the linearised eigenvalues predict the frequencies to well within 0.5 %
+FREQUENCY_REL_TOL = 0.005  # small swings: the linearised eigenvalues predict the frequencies well within this
 ENERGY_REL_TOL = 1e-6  # damping off: integrated at TIGHT tolerances, the energy drifts far less than this
-AGREEMENT_M = 1e-6  # CasADi model vs the independent numpy model: both integrated at TIGHT tolerances, far below this
+AGREEMENT_M = 1e-6  # CasADi model vs the independent numpy model, both at TIGHT tolerances
 CONVERGENCE_OF_L = 0.005  # 19R and 99R within 0.5 % of L at K_theta = 1: the PRBM converges with N
 
 
