@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 
 from pipeline import storage
-from pipeline.boards import BoardError, BoardSpec, board_from_toml
+from pipeline.board_toml import board_from_toml
+from pipeline.boards import BoardError, BoardSpec
 from pipeline.calibrate import CalibrationError, calibrate_camera
 from pipeline.camera import CameraError, CameraModel, anchor_at, pivot_pixel, pixel_size_m
 from pipeline.camera_json import camera_from_json, camera_to_json

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import __version__, storage, synthetic
-from pipeline.boards import board_to_toml
+from pipeline.board_toml import board_to_toml
 from pipeline.camera import CameraModel
 from pipeline.camera_json import anchor_to_json, camera_to_json
 from pipeline.config import Config, ConfigError, WhipSpec

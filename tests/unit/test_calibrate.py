@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import skimage.data
 
-from pipeline.boards import BoardError, BoardSpec, Detection, board_from_toml, board_to_toml, detect_board
+from pipeline.board_toml import board_from_toml, board_to_toml
+from pipeline.boards import BoardError, BoardSpec, Detection, detect_board
 from pipeline.calibrate import (
     CalibrationError,
     _fit,

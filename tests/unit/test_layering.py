@@ -24,7 +24,8 @@ LAYERS = {
     "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
-    "boards": 3,  # the board pattern registry and board.toml
+    "boards": 3,  # the board pattern registry and detection
+    "board_toml": 3.5,  # board.toml, over the registry
     "camera": 4,
     "camera_json": 4.5,  # camera.json and anchor.json
     "video": 4,
