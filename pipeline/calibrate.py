@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import cv2
@@ -682,7 +682,10 @@ FALLBACK_PROBES = 3  # views the slower detectors try when the fast one found th
 
 
 def _detect_views(
-    views: Mapping[str, np.ndarray], board: BoardSpec, params: CalibrationParams
+    views: Mapping[str, np.ndarray],
+    board: BoardSpec,
+    params: CalibrationParams,
+    progress: Callable[[int, int | None], None] | None = None,
 ) -> tuple[dict[str, Detection], list[tuple[str, str]]]:
     """Every view's points: the fast detector on all, then the slower fallbacks on those it missed.
 
@@ -693,17 +696,23 @@ def _detect_views(
     """
     names = sorted(views, key=natural_key)
     found: dict[str, Detection] = {}
-    for name in names:
+    for index, name in enumerate(names):
         detection = detect_board(views[name], board, params, tries="first")
         if detection is not None:
             found[name] = detection
+        if progress is not None:
+            progress(index + 1, len(names))
     missed = [name for name in names if name not in found]
     for index, name in enumerate(missed):
         if not found and index >= FALLBACK_PROBES:
             break
+        if progress is not None:  # the slower detectors on the views the fast one missed
+            progress(len(names) + index, len(names) + len(missed))
         detection = detect_board(views[name], board, params, tries="fallback")
         if detection is not None:
             found[name] = detection
+    if progress is not None and missed:
+        progress(len(names) + len(missed), len(names) + len(missed))
     detections = {name: found[name] for name in names if name in found}
     rejected = [(name, f"{board.describe()} not found") for name in names if name not in found]
     return detections, rejected
@@ -749,6 +758,7 @@ def calibrate_camera(
     plane_view: np.ndarray | None = None,
     params: CalibrationParams | None = None,
     swing_radius_m: float | None = None,
+    progress: Callable[[int, int | None], None] | None = None,
 ) -> Calibration:
     """Calibrate intrinsics from board views and, optionally, the swing plane.
 
@@ -763,6 +773,8 @@ def calibrate_camera(
     swing_radius_m : float, optional
         The whip's length: the swing area (for the plane's error and the
         coverage warning) and the check of the board's unit against the image.
+    progress : callable (done, total), optional
+        Called as the views are searched for the board (the stage's long part).
 
     Returns
     -------
@@ -781,7 +793,7 @@ def calibrate_camera(
             f"no calibration views: put {params.min_views} or more photos of the board in views/"
         )
     image_size = _check_sizes(views)
-    detections, rejected = _detect_views(views, board, params)
+    detections, rejected = _detect_views(views, board, params, progress)
     if len(detections) < params.min_views:
         raise CalibrationError(_too_few_message(views, len(detections), rejected, board, params))
     kept, dropped = _drop_outlier_views(board, detections, image_size, params)

@@ -73,6 +73,9 @@ def _config(args: argparse.Namespace):
 # ---------------------------------------------------------------- progress
 
 
+PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "fit": "order", "report": "step"}
+
+
 def _progress(label: str) -> Callable[[int, int | None], None] | None:
     """A progress bar on stderr for a long stage (tqdm), on a terminal only."""
     if not sys.stderr.isatty():
@@ -83,9 +86,9 @@ def _progress(label: str) -> Callable[[int, int | None], None] | None:
 
     def show(done: int, total: int | None) -> None:
         if "bar" not in bar:
-            bar["bar"] = tqdm(
-                total=total, desc=label, unit="frame" if label == "track" else "order", leave=False
-            )
+            bar["bar"] = tqdm(total=total, desc=label, unit=PROGRESS_UNITS.get(label, "step"), leave=False)
+        if total is not None and bar["bar"].total != total:  # a stage that found more work on the way
+            bar["bar"].total = total
         bar["bar"].update(done - bar["bar"].n)
         if total and done >= total:
             bar["bar"].close()
@@ -189,7 +192,9 @@ def _add_calibrate(subparsers, common: argparse.ArgumentParser) -> None:
 def _calibrate(args: argparse.Namespace) -> int:
     from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
 
-    outcome = run_calibrate(CalibrateJob(args.folder, out=args.camera), _config(args))
+    outcome = run_calibrate(
+        CalibrateJob(args.folder, out=args.camera), _config(args), progress=_progress("calibrate")
+    )
     camera = outcome.camera
     k = camera.camera_matrix
     total = len(camera.views_used) + len(camera.views_rejected)
@@ -469,7 +474,11 @@ def _print_verdict(verdict) -> None:
 def _report(args: argparse.Namespace) -> int:
     from pipeline.jobs.report import ReportJob, run_report
 
-    outcome = run_report(ReportJob(args.results, refit=args.refit, recording=args.recording), _config(args))
+    outcome = run_report(
+        ReportJob(args.results, refit=args.refit, recording=args.recording),
+        _config(args),
+        progress=_progress("report"),
+    )
     print(f"errors          {outcome.errors}")
     print(f"figures         {len(outcome.figures)} in {outcome.markdown.parent / 'figures'}")
     if outcome.recording is not None:

@@ -15,7 +15,7 @@ from pipeline.calibrate import CalibrationError, calibrate_camera
 from pipeline.camera import CameraError, CameraModel, anchor_at, pivot_pixel, pixel_size_m
 from pipeline.camera_json import camera_from_json, camera_to_json
 from pipeline.config import Config
-from pipeline.jobs.common import read_json
+from pipeline.jobs.common import Progress, read_json
 from pipeline.jobs.layout import CalibrationFolder
 
 
@@ -69,8 +69,11 @@ def read_gray(path: Path) -> np.ndarray:
     return image
 
 
-def run_calibrate(job: CalibrateJob, config: Config) -> CalibrateOutcome:
-    """Calibrate from the folder's photos with ``config.calibrate``; write camera.json."""
+def run_calibrate(job: CalibrateJob, config: Config, *, progress: Progress | None = None) -> CalibrateOutcome:
+    """Calibrate from the folder's photos with ``config.calibrate``; write camera.json.
+
+    ``progress(done, total)`` is called as the views are searched for the board.
+    """
     folder = CalibrationFolder(job.folder)
     if not folder.root.is_dir():
         raise CalibrationError(f"{folder.root}: calibration folder not found")
@@ -84,7 +87,12 @@ def run_calibrate(job: CalibrateJob, config: Config) -> CalibrateOutcome:
     views = {p.name: read_gray(p) for p in files}
     plane = read_gray(folder.plane) if folder.plane.is_file() else None
     calibration = calibrate_camera(
-        views, board, plane_view=plane, params=config.calibrate, swing_radius_m=config.whip.length_m
+        views,
+        board,
+        plane_view=plane,
+        params=config.calibrate,
+        swing_radius_m=config.whip.length_m,
+        progress=progress,
     )
     camera_path = Path(job.out) if job.out is not None else folder.camera
     storage.write_json(camera_path, camera_to_json(calibration.camera))

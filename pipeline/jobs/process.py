@@ -72,7 +72,11 @@ StageDone = Callable[[str, bool, float], None]
 
 
 def _calibrate_stage(
-    calibration: Path, results: ResultsDir, cache: StageCache, config: Config
+    calibration: Path,
+    results: ResultsDir,
+    cache: StageCache,
+    config: Config,
+    progress: Progress | None = None,
 ) -> tuple[CameraModel, str, dict[str, str]]:
     """The camera: calibrated from a folder of views (cached), or read from a camera.json."""
     calibration = Path(calibration)
@@ -84,7 +88,9 @@ def _calibrate_stage(
             "calibrate",
             key,
             [results.calibration],
-            lambda: run_calibrate(CalibrateJob(calibration, out=results.calibration), config),
+            lambda: run_calibrate(
+                CalibrateJob(calibration, out=results.calibration), config, progress=progress
+            ),
         )
         inputs = {str(calibration / name): digest for name, digest in files.items()}
         return load_camera(results.calibration), key, inputs
@@ -150,7 +156,9 @@ def _process(
         if stage_done is not None:
             stage_done(stage, cache.hits[stage], cache.timings_s.get(f"{stage}_s", 0.0))
 
-    camera, camera_key, camera_inputs = _calibrate_stage(calibration, results, cache, config)
+    camera, camera_key, camera_inputs = _calibrate_stage(
+        calibration, results, cache, config, progress_for("calibrate")
+    )
     inputs.update(camera_inputs)
     done("calibrate")
 
@@ -187,7 +195,9 @@ def _process(
         "report",
         report_key,
         report_outputs(results, job.recording),
-        lambda: run_report(ReportJob(results.root, recording=job.recording), config),
+        lambda: run_report(
+            ReportJob(results.root, recording=job.recording), config, progress=progress_for("report")
+        ),
     )
     if not job.recording and results.recording.exists():
         move_aside(results, results.recording)  # a recording of an earlier run would not match this one

@@ -20,7 +20,7 @@ from pipeline.config import Config, config_to_mapping
 from pipeline.gates import Check, Verdict, verdict
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import load_camera
-from pipeline.jobs.common import git_revision, read_json
+from pipeline.jobs.common import Progress, git_revision, read_json
 from pipeline.jobs.fit import FitJob, load_fits, read_tracks, run_fit
 from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
 from pipeline.jobs.layout import ResultsDir, move_aside, truth_files
@@ -122,19 +122,27 @@ def provenance(results: ResultsDir, config: Config, video: dict, orders: list[in
     )
 
 
-def run_report(job: ReportJob, config: Config) -> ReportOutcome:
-    """Rebuild errors.csv, sweep.csv, figures/, report.md and report.html from the saved results."""
+def run_report(job: ReportJob, config: Config, *, progress: Progress | None = None) -> ReportOutcome:
+    """Rebuild errors.csv, sweep.csv, figures/, report.md and report.html from the saved results.
+
+    ``progress(done, total)`` counts the report's steps: the results read, the
+    figures and text built, the files written, and the recording (when asked).
+    """
     results = ResultsDir(job.results_dir)
     with results_lock(results):
-        return _report(job, config, results)
+        return _report(job, config, results, progress or (lambda done, total: None))
 
 
-def _report(job: ReportJob, config: Config, results: ResultsDir) -> ReportOutcome:
+def _report(job: ReportJob, config: Config, results: ResultsDir, progress: Progress) -> ReportOutcome:
+    steps = 4 if job.recording else 3
     if job.refit:
         run_fit(FitJob(results.root), config)
     StageCache(results).invalidate_from("report")
+    progress(0, steps)
     inputs = report_inputs(results, config)
+    progress(1, steps)
     built = report.build_report(inputs)
+    progress(2, steps)
     figures = []
     for name, figure in built.figures.items():
         storage.write_bytes(results.figure(name), figure.png)
@@ -147,11 +155,13 @@ def _report(job: ReportJob, config: Config, results: ResultsDir) -> ReportOutcom
     storage.write_table(results.sweep, built.sweep)
     storage.write_bytes(results.report_markdown, built.markdown.encode())
     storage.write_bytes(results.report_html, built.html.encode())
+    progress(3, steps)
     recording_path = None
     if job.recording:
         recording_path = run_recording(
             results, config, inputs=inputs, errors=built.errors, markdown=built.markdown
         )
+        progress(4, steps)
     return ReportOutcome(
         markdown=results.report_markdown,
         html=results.report_html,

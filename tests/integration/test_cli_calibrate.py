@@ -140,3 +140,19 @@ def test_bad_calibration_folders(tmp_path, capsys, views, board, mutate, fragmen
 def test_missing_folder(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "nowhere")]) == EXIT_ERROR
     assert "calibration folder not found" in capsys.readouterr().err
+
+
+def test_calibration_says_its_progress_view_by_view_to_the_end(tmp_path):
+    from pipeline.config import Config
+    from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
+
+    folder = make_folder(tmp_path, views=13)
+    first = sorted((folder / "views").glob("*.jpg"))[0]
+    cv2.imwrite(str(folder / "views" / "zz-no-board.png"), np.full_like(cv2.imread(str(first)), 128))
+    calls: list[tuple[int, int | None]] = []
+    run_calibrate(CalibrateJob(folder), Config(), progress=lambda done, total: calls.append((done, total)))
+    # The fast detector on all 14 views, one by one; then the slower ones on the views it missed (the
+    # blank one at least), one by one, to the end.
+    assert calls[:14] == [(done, 14) for done in range(1, 15)]
+    missed = calls[-1][0] - 14
+    assert missed >= 1 and calls[14:] == [(done, 14 + missed) for done in range(14, 15 + missed)]

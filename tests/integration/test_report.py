@@ -57,14 +57,23 @@ def results(tmp_path_factory):
         TrackJob(REPO / "videos" / "sample.mp4", REPO / "calibration" / "sample", results_dir=out), config
     )
     run_fit(FitJob(out, orders=ORDERS), config)
-    outcome = run_report(ReportJob(out, recording=True), config)
-    return out, outcome
+    steps: list[tuple[int, int | None]] = []
+    outcome = run_report(
+        ReportJob(out, recording=True), config, progress=lambda done, total: steps.append((done, total))
+    )
+    return out, outcome, steps
+
+
+def test_the_report_says_its_progress_step_by_step_to_the_end(results):
+    *_, steps = results
+    # Read, built, written, recorded: four steps in order, the last the total.
+    assert [done for done, _ in steps] == [0, 1, 2, 3, 4] and {total for _, total in steps} == {4}
 
 
 @pytest.fixture(scope="module")
 def built(results):
     """The report built again in memory, to see what each figure drew."""
-    out, _ = results
+    out, _, _ = results
     config = load_config(out.parent / "fast.toml")
     inputs = report_inputs(ResultsDir(out), config)
     return inputs, report.build_report(inputs)
@@ -84,7 +93,7 @@ def _nearest(times: np.ndarray, time: float) -> float:
 
 def test_every_figure_draws_its_data(results, built):
     """Each figure drew the points its data has: counted from what matplotlib drew, against the files."""
-    out, outcome = results
+    out, outcome, _ = results
     _, rebuilt = built
     tracks, errors, fits, models = _tables(out)
     best = min(fits.values(), key=lambda f: f["rms_m"])["order"]
@@ -182,7 +191,7 @@ def test_a_figure_with_nothing_to_draw_is_left_out_and_said(built):
 
 def test_numbers_are_in_their_cells(results):
     """Each number looked up in its own table cell (by table, row and column), HTML and markdown alike."""
-    out, outcome = results
+    out, outcome, _ = results
     _, errors, fits, _ = _tables(out)
     tables = html_tables(outcome.html.read_text())
     for order, fit in fits.items():
@@ -223,7 +232,7 @@ def test_numbers_are_in_their_cells(results):
 
 def test_the_summary_says_what_the_numbers_say(results):
     """The summary's sentences, read back, state the numbers of the files they summarise."""
-    out, outcome = results
+    out, outcome, _ = results
     tracks, errors, fits, _ = _tables(out)
     track_info = json.loads((out / "track.json").read_text())
     items = {item.split(":")[0]: item for item in summary_items(outcome.html.read_text())}
@@ -259,7 +268,7 @@ def test_the_summary_says_what_the_numbers_say(results):
 
 def test_the_readmes_damping_off_number_is_this_fit(results):
     """The README's caption says what 4R gives with damping off and nothing else changed: this run."""
-    out, _ = results
+    out, _, _ = results
     readme = (REPO / "README.md").read_text()
     claim = re.search(
         r'damping = "off"` and nothing else changed, the 4R model fits\s+to RMS ([\d.]+) mm', readme
@@ -270,7 +279,7 @@ def test_the_readmes_damping_off_number_is_this_fit(results):
 
 
 def test_the_report_states_its_configuration_and_provenance(results):
-    out, outcome = results
+    out, outcome, _ = results
     tables = html_tables(outcome.html.read_text())
     config = {r["option"]: r["value"] for r in tables["config"]}
     assert config["simulation.damping"] == '"off"' and config["fit.window_s"] == "1"
@@ -284,7 +293,7 @@ def test_the_report_states_its_configuration_and_provenance(results):
 
 
 def test_regenerating_gives_the_same_tables(results, tmp_path):
-    out, _ = results
+    out, _, _ = results
     copy = tmp_path / "again"
     shutil.copytree(out, copy)
     (copy / "errors.csv").unlink()
@@ -294,7 +303,7 @@ def test_regenerating_gives_the_same_tables(results, tmp_path):
 
 
 def test_sweep_csv_has_one_layout_whichever_command_wrote_it_last(results, tmp_path):
-    out, _ = results
+    out, _, _ = results
     copy = tmp_path / "layout"
     shutil.copytree(out, copy)
     config = str(out.parent / "fast.toml")
@@ -344,7 +353,7 @@ def _component_type(chunks: list, name: str) -> str:
 
 
 def test_recording_annotation_context_describes_every_class(results):
-    _, outcome = results
+    _, outcome, _ = results
     chunks = _entities(outcome.recording)
     ((context,),), _ = _column(chunks["/"], "AnnotationContext:context", static=True)
     classes = {c["class_id"]: c for c in context}
@@ -361,7 +370,7 @@ def test_recording_annotation_context_describes_every_class(results):
 
 
 def test_recording_holds_the_video_tracks_models_truth_and_errors(results):
-    out, outcome = results
+    out, outcome, _ = results
     tracks, errors, _, models = _tables(out)
     chunks = _entities(outcome.recording)
     frames = tracks.frame.nunique()
@@ -408,7 +417,7 @@ def test_recording_holds_the_video_tracks_models_truth_and_errors(results):
 
 def test_recording_overlays_the_trackers_mask(results):
     """With [recording] mask, each frame's segmentation is a class image in which the whip's stations lie."""
-    out, outcome = results
+    out, outcome, _ = results
     tracks = pd.read_parquet(out / "tracks.parquet")
     chunks = _entities(outcome.recording)
     assert (
@@ -430,7 +439,7 @@ def test_recording_overlays_the_trackers_mask(results):
 
 
 def test_recording_blueprint_opens_on_the_video_and_the_error_plot(results):
-    _, outcome = results
+    _, outcome, _ = results
     reader = RrdReader(outcome.recording)
     (store,) = reader.blueprints()
     chunks = _entities(outcome.recording, store)
@@ -467,7 +476,7 @@ def test_recording_blueprint_opens_on_the_video_and_the_error_plot(results):
 
 
 def test_missing_input_names_the_file(results, tmp_path, capsys):
-    out, _ = results
+    out, _, _ = results
     copy = tmp_path / "broken"
     shutil.copytree(out, copy)
     (copy / "fits" / "N4.model.parquet").unlink()
@@ -477,7 +486,7 @@ def test_missing_input_names_the_file(results, tmp_path, capsys):
 
 
 def test_view_without_a_display_says_how(results, monkeypatch, capsys):
-    out, _ = results
+    out, _, _ = results
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     assert main(["view", str(out)]) == 0
