@@ -28,6 +28,7 @@ from pipeline.jobs.study import load_study_config
 from pipeline.jobs.synth import SynthStudyJob
 from pipeline.reference import reference_key, resolve_backend
 from pipeline.study import ERROR, RELIABLE
+from tests.files import all_files_whole
 
 distributed = pytest.importorskip("distributed")
 
@@ -36,18 +37,6 @@ REFERENCE_NPZ = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
 # The same code on the same frames: only the order of floating-point sums could differ between processes.
 SAME_NUMBERS_RTOL = 1e-9
 GOOD = ("L1.00-r1", "L1.00-r2", "L1.00-r3")
-
-
-def all_files_whole(folder: Path) -> bool:
-    """No temporary names, no lock left, every JSON parses and every table reads: nothing half-written."""
-    for path in folder.rglob("*"):
-        if ".part." in path.name or path.name == "whip.lock":
-            return False
-        if path.suffix == ".json":
-            json.loads(path.read_text())
-        elif path.suffix == ".parquet":
-            pd.read_parquet(path)
-    return True
 
 
 def seeded_cache(folder: Path, job: SynthStudyJob) -> Path:

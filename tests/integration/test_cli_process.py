@@ -21,6 +21,7 @@ from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera
 from pipeline.video import write_video
+from tests.files import all_files_whole
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "videos" / "sample.mp4"
@@ -31,18 +32,6 @@ FAST = '[fit]\nwindow_s = 0.3\norders = [4]\n[simulation]\ndamping = "off"\n[exe
 def snapshot(folder: Path) -> dict[str, bytes]:
     """Every file under ``folder`` (relative path -> bytes)."""
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def all_files_whole(folder: Path) -> bool:
-    """No temporary names, every JSON parses and every table reads: nothing half-written."""
-    for path in folder.rglob("*"):
-        if ".part" in path.name or path.name == "whip.lock":
-            return False
-        if path.suffix == ".json":
-            json.loads(path.read_text())
-        elif path.suffix == ".parquet":
-            pd.read_parquet(path)
-    return True
 
 
 def process(video: Path, calibration: Path, out: Path, *options: str) -> int:
