@@ -283,6 +283,7 @@ def _remote_cluster(scheduler: str) -> Iterator[tuple[Any, ClusterInfo]]:
 
 
 def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, ClusterInfo]]:
+    import dask
     from distributed import Client, LocalCluster
 
     if count < 1:
@@ -292,16 +293,21 @@ def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, Clu
     # Workers start with Ctrl-C ignored (a disposition a new process inherits): the client stops them.
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    # Dask's statistical profiler keeps a call tree per second of work for the last hour (tens of
+    # thousands of dicts per video of this pipeline's deep stacks), so a worker's memory would grow by
+    # about 20 MB a video; it stays on only with the dashboard, which shows it.
+    profiling = {"distributed.worker.profile.enabled": dashboard is not None}
     try:
-        cluster = LocalCluster(
-            n_workers=count,
-            threads_per_worker=1,
-            processes=True,
-            # The scheduler always serves HTTP; on a free port, unless a dashboard was asked for.
-            dashboard_address=dashboard or ":0",
-            scheduler_kwargs={"dashboard": dashboard is not None},
-            silence_logs=logging.ERROR,
-        )
+        with dask.config.set(profiling):
+            cluster = LocalCluster(
+                n_workers=count,
+                threads_per_worker=1,
+                processes=True,
+                # The scheduler always serves HTTP; on a free port, unless a dashboard was asked for.
+                dashboard_address=dashboard or ":0",
+                scheduler_kwargs={"dashboard": dashboard is not None},
+                silence_logs=logging.ERROR,
+            )
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)

@@ -326,3 +326,15 @@ def test_local_cluster_options_with_a_scheduler_are_refused(takes, tmp_path, cap
     arguments = ["batch", *takes, "--scheduler", "tcp://127.0.0.1:9", "--workers", "4"]
     assert main([*arguments, "--out", str(tmp_path / "out")]) == 1
     assert "--workers and --dashboard are for a local cluster" in capsys.readouterr().err
+
+
+def test_the_local_clusters_workers_do_not_keep_a_profile():
+    """Dask's profiler keeps a call tree per second of work for an hour: a worker's memory would grow
+    with every video (about 20 MB each here, measured). The study's local cluster runs without it."""
+    from pipeline.jobs.cluster import dask_cluster
+
+    def profiling(dask_worker) -> bool:
+        return "profile" in dask_worker.periodic_callbacks or bool(dask_worker.profile_history)
+
+    with dask_cluster(workers=1) as (client, _):
+        assert list(client.run(profiling).values()) == [False]
