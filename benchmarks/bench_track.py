@@ -26,6 +26,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "videos" / "sample.mp4"
 CALIBRATION = REPO / "calibration" / "sample"
+# This checkout's pipeline, as in the child processes (run from REPO), not an installed copy.
+sys.path.insert(0, str(REPO))
 
 CHILD = r"""
 import json, sys, time
