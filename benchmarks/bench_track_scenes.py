@@ -99,6 +99,7 @@ class Row:
     errors_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tip_errors_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ok_frames: tuple[int, int] = (0, 0)
+    flags: str = ""  # how the post-release frames not flagged ok are flagged, with their counts
 
 
 def load_reference() -> ReferenceMotion:
@@ -125,6 +126,8 @@ def measure(row: Row, outcome: TrackOutcome, truth: pd.DataFrame, fps: float) ->
     row.tip_errors_px = ok[ok.station == 10].error_px.to_numpy()
     frames = post.drop_duplicates("frame")
     row.ok_frames = (int((frames.quality == QUALITY_OK).sum()), len(frames))
+    flagged = frames[frames.quality != QUALITY_OK].quality.value_counts()
+    row.flags = ", ".join(f"{flag} {count}" for flag, count in flagged.items())
     per_frame = both.drop_duplicates("frame")
     row.numbers["release"] = float(np.median(per_frame.t_s - per_frame.t_s_true) * fps)
     true_pivot_px = truth[truth.station == 0][["x_px", "y_px"]].to_numpy()[0]  # s = 0 is the pivot
@@ -271,7 +274,8 @@ def print_scenes(rows: list[Row]) -> None:
             pivot += f" ({row.pivot_sigma_px:.2f})"
         print(
             f"| {row.label} | {row.wall} | {row.whip} | {row.tip} | {row.crf} "
-            + "".join(f"| {cell(key, n[key])} " for key in ("mean", "p95", "tip_p95", "ok"))
+            + "".join(f"| {cell(key, n[key])} " for key in ("mean", "p95", "tip_p95"))
+            + f"| {cell('ok', n['ok'])}{f' ({row.flags})' if row.flags else ''} "
             + f"| {pivot} | {row.pivot_source} | {cell('release', n['release'])} | {row.seconds:.0f} "
             f"| {'pass' if not missed else 'FAIL: ' + ', '.join(missed)} |"
         )
