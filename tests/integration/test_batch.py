@@ -312,9 +312,9 @@ def takes(tmp_path) -> list[str]:
 
 
 def test_a_scheduler_that_is_not_there_is_one_line(takes, tmp_path, capsys, monkeypatch):
-    from pipeline.jobs import batch
+    from pipeline.jobs import cluster
 
-    monkeypatch.setattr(batch, "CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2.0)
     arguments = ["batch", *takes, "--out", str(tmp_path / "out"), "--scheduler", "tcp://127.0.0.1:9"]
     assert main(arguments) == 1
     err = capsys.readouterr().err
