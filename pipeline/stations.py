@@ -51,11 +51,12 @@ def along_polyline(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     s = arc_length(points)
     out = np.column_stack([np.interp(targets, s, points[:, axis]) for axis in range(2)])
     beyond = targets > s[-1]
-    if beyond.any() and len(points) >= 2:
-        step = points[-1] - points[-2]
-        length = float(np.hypot(*step))
-        if length > 0:
-            out[beyond] = points[-1] + (targets[beyond] - s[-1])[:, None] * (step / length)
+    # Along the last segment of non-zero length (a polyline may repeat its last point).
+    before = np.flatnonzero(s < s[-1])
+    if beyond.any() and before.size:
+        last = int(before[-1])
+        step = points[-1] - points[last]
+        out[beyond] = points[-1] + (targets[beyond] - s[-1])[:, None] * (step / (s[-1] - s[last]))
     return out
 
 

@@ -627,9 +627,11 @@ def _pixels_at(points_px: np.ndarray, s_m: np.ndarray, targets_m: np.ndarray) ->
     continued straight along the last segment beyond its end."""
     out = np.column_stack([np.interp(targets_m, s_m, points_px[:, axis]) for axis in range(2)])
     beyond = targets_m > s_m[-1]
-    step_m = s_m[-1] - s_m[-2] if len(s_m) >= 2 else 0.0
-    if beyond.any() and step_m > 0:
-        rate = (points_px[-1] - points_px[-2]) / step_m
+    # The last segment of non-zero length (a tip found where the curve ends repeats its last point).
+    before = np.flatnonzero(s_m < s_m[-1])
+    if beyond.any() and before.size:
+        last = int(before[-1])
+        rate = (points_px[-1] - points_px[last]) / (s_m[-1] - s_m[last])
         out[beyond] = points_px[-1] + (targets_m[beyond] - s_m[-1])[:, None] * rate
     return out
 

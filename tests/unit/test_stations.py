@@ -71,6 +71,19 @@ def test_along_polyline_interpolates_and_continues_straight():
     np.testing.assert_allclose(got, [[0.5, 0.0], [1.0, 1.0], [1.0, 3.0]], atol=1e-12)
 
 
+def test_a_whip_measured_short_whose_last_point_repeats_still_reaches_s_equals_l(rng):
+    """A tip found where the curve ends repeats the curve's last point: the stations beyond must still
+    continue along the last segment of non-zero length, not stop at the end."""
+    for _ in range(20):
+        angle = rng.uniform(-np.pi, np.pi)
+        measured = rng.uniform(0.97, 0.999)  # within the length tolerance
+        unit = np.array([np.cos(angle), np.sin(angle)])
+        points = np.linspace(0, measured, int(rng.integers(20, 200)))[:, None] * unit
+        points = np.vstack([points, points[-1:].repeat(int(rng.integers(1, 3)), axis=0)])
+        stations = place_stations(points, S_M, reach_m=1.0)
+        np.testing.assert_allclose(stations[-1], unit, atol=1e-12)
+
+
 @pytest.mark.parametrize(
     ("ratio", "border", "wide", "expected"),
     [
