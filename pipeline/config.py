@@ -29,6 +29,16 @@ MAX_ORDER = 199
 PAPER_ORDERS = (1, 4, 9, 19, 29, 39, 49, 59, 69, 79, 89, 99)
 """The twelve orders of the paper's Tab. 2."""
 
+BASES = ("free", "driven")
+"""How the whip's base link moves: turning freely about the pivot, or prescribed (a motor)."""
+
+STARTS = ("observed", "ideal", "fitted")
+"""Initial states of a fit: the tracked shape at release, the paper's (straight, horizontal, at
+rest), or straight at rest at a fitted release angle."""
+
+STUDIES = ("damping",)
+"""Studies ``whip process --study`` can add to the report."""
+
 
 # ---------------------------------------------------------------- registries
 
@@ -47,12 +57,23 @@ class DampingLaw:
         ``coefficient(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale)`` -> the
         joint's coefficient c (N m s/rad for a physical law). Written with arithmetic and ``** 0.5``
         only, so it works on floats and on CasADi expressions alike; ``scale`` is the fitted or
-        configured damping multiplier.
+        configured damping multiplier. A law that is off must give an exact zero (the simulator
+        tests for it to choose its integrator), any other law a non-zero expression.
+    scale_meaning : str
+        What the damping scale is under this law, for the report ("multiplier of eta", "beta in ms").
+    always_fitted : bool
+        The law has no coefficient of its own (Kelvin-Voigt's beta): its scale is always fitted.
     """
 
     name: str
     summary: str
     coefficient: Callable[..., Any]
+    scale_meaning: str = "multiplier of the law's coefficient"
+    always_fitted: bool = False
+
+
+KELVIN_VOIGT_UNIT_S = 1e-3
+"""Kelvin-Voigt's damping scale is beta in this unit (milliseconds), so the fitted scale is of order one."""
 
 
 def _eq12(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
@@ -65,6 +86,13 @@ def _consistent(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, s
     return scale * loss_coefficient * (stiffness * link_inertia_kg_m2) ** 0.5
 
 
+def _kelvin_voigt(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
+    # Stiffness-proportional (Kelvin-Voigt) damping c_j = beta K_j: a material whose bending moment
+    # is E I (kappa + beta kappa_dot) gives joints of gamma L this c / K = beta for every N, so the
+    # coefficient converges as N grows (Eq. 12's sqrt(K m_i) goes as N^0 and sqrt(K I_C) as N^-1/2).
+    return scale * KELVIN_VOIGT_UNIT_S * stiffness
+
+
 def _off(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
     return 0.0 * scale
 
@@ -72,9 +100,23 @@ def _off(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
 DAMPING_LAWS: dict[str, DampingLaw] = {
     law.name: law
     for law in (
-        DampingLaw("eq12", "the paper's Eq. 12 as printed: c = eta sqrt(K m_i)", _eq12),
-        DampingLaw("consistent", "dimensionally consistent Eq. 12: c = eta sqrt(K I_C)", _consistent),
-        DampingLaw("off", "no damping", _off),
+        DampingLaw(
+            "eq12", "the paper's Eq. 12 as printed: c = eta sqrt(K m_i)", _eq12, "multiplier of eta"
+        ),
+        DampingLaw(
+            "consistent",
+            "dimensionally consistent Eq. 12: c = eta sqrt(K I_C)",
+            _consistent,
+            "multiplier of eta",
+        ),
+        DampingLaw(
+            "kelvin-voigt",
+            "stiffness-proportional (Kelvin-Voigt): c = beta K, beta fitted",
+            _kelvin_voigt,
+            "beta in ms",
+            always_fitted=True,
+        ),
+        DampingLaw("off", "no damping", _off, "unused"),
     )
 }
 """Damping laws by name; adding a law is adding an entry here."""
@@ -147,6 +189,10 @@ class SimulationParams:
         is link angles (rad) and rates (rad/s); ``atol`` applies to both.
     max_num_steps : int
         The integrator's step budget between two output times.
+    base : {"free", "driven"}
+        ``"free"``: link 0 turns freely about the pivot (the paper's whip). ``"driven"``: its
+        angle over time is prescribed (a motor swings the whip; see ``[fit] encoder_csv``)
+        and the N joints beyond respond.
     """
 
     SECTION: ClassVar[str] = "simulation"
@@ -155,6 +201,7 @@ class SimulationParams:
     rtol: float = option(1e-6, low=0.0, high=0.1, low_open=True)
     atol: float = option(1e-6, low=0.0, high=0.1, low_open=True)
     max_num_steps: int = option(100_000, low=1)
+    base: str = option("free", choices=BASES)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
@@ -426,7 +473,8 @@ class FitParams:
     lower_log10, upper_log10 : float
         Bounds on log10 K_theta; the grid lies within them.
     fit_damping : bool
-        Also fit the damping scale (bounds 0..damping_scale_max).
+        Also fit the damping scale (bounds 0..damping_scale_max). A law without a coefficient of
+        its own (Kelvin-Voigt) always has its scale fitted.
     damping_scale_max : float
     fit_release_offset : bool
         Also fit a shift of the tracked release time, within +-max_release_offset_s.
@@ -435,6 +483,23 @@ class FitParams:
         IPOPT iteration limit.
     tol : float
         IPOPT convergence tolerance.
+    start : {"observed", "ideal", "fitted"}
+        The model's state at t = 0: the link angles fitted to the tracked stations at release
+        (and rates, when the whip was moving), the paper's straight horizontal whip at rest, or
+        a straight whip at rest at a fitted release angle.
+    start_window_s : float
+        The observed start is taken from the frames this long before release.
+    max_release_angle_deg : float
+        Bound of the fitted release angle (start = "fitted"), degrees either side of horizontal.
+    encoder_csv : str
+        With a driven base (``[simulation] base = "driven"``): a CSV of the base angle with columns
+        ``t_s`` (seconds from release) and ``angle_rad`` or ``angle_deg`` (from the world x axis,
+        counter-clockwise); empty: the base angle is measured from the footage.
+    study_laws : tuple of str
+        The damping laws ``whip process --study damping`` compares.
+    study_holdout_s : float
+        The damping study fits each law again without the last ``study_holdout_s`` of the window
+        and scores it on them (the held-out error that says which law the data prefer).
     """
 
     SECTION: ClassVar[str] = "fit"
@@ -452,10 +517,24 @@ class FitParams:
     max_release_offset_s: float = option(0.01, low=0.0, high=1.0, low_open=True)
     max_iter: int = option(50, low=1)
     tol: float = option(1e-6, low=0.0, high=1.0, low_open=True)
+    start: str = option("observed", choices=STARTS)
+    start_window_s: float = option(0.05, low=0.0, high=1.0, low_open=True)
+    max_release_angle_deg: float = option(30.0, low=0.0, high=90.0, low_open=True)
+    encoder_csv: str = ""
+    study_laws: tuple[str, ...] = option(
+        ("eq12", "consistent", "kelvin-voigt", "off"), choices=lambda: DAMPING_LAWS, unique=True
+    )
+    study_holdout_s: float = option(0.3, low=0.0, low_open=True)
 
     def __post_init__(self) -> None:
         check_options(self, self.SECTION)
         require(bool(self.orders), "fit.orders", "expected at least one order")
+        require(bool(self.study_laws), "fit.study_laws", "expected at least one damping law")
+        require(
+            self.study_holdout_s < self.window_s,
+            "fit.study_holdout_s",
+            f"expected less than fit.window_s ({self.window_s:g} s), got {self.study_holdout_s!r}",
+        )
         require(bool(self.grid_log10), "fit.grid_log10", "expected at least one grid value")
         require(
             self.lower_log10 < self.upper_log10,

@@ -11,8 +11,14 @@ Model (Kwok, Zhong & Du, CAD'18)
 * Hysteresis damping generalised from Eq. 12 to every spring joint: a joint
   torque -c_eq (relative rate), with c_eq = eta sqrt(K m_i) (Eq. 12 as
   printed, ``"eq12"``) or eta sqrt(K I_C) (``"consistent"``), times a
-  damping scale; or none (``"off"``).
+  damping scale; stiffness-proportional (Kelvin-Voigt) c = beta K
+  (``"kelvin-voigt"``, the scale is beta in ms); or none (``"off"``).
 * Gravity along -y.
+* The base: link 0 turns freely about the pivot (``base="free"``, the
+  paper's), or its angle is prescribed (``base="driven"``: a motor swings the
+  whip; the N joints beyond respond). A driven model takes the base link's
+  angular acceleration as an input ``u`` (rad/s^2); whatever torque the motor
+  needs is not modelled.
 
 State and parameters
 --------------------
@@ -56,7 +62,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from pipeline.config import DAMPING_LAWS, MAX_ORDER, WhipSpec
+from pipeline.config import BASES, DAMPING_LAWS, MAX_ORDER, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.records import default_station_s_m
 
@@ -78,12 +84,16 @@ class PrbmModel:
         Whip geometry and material.
     order : int
         N, the number of torsional springs; the chain has N + 1 links.
-    damping : {"eq12", "consistent", "off"}
-        Damping law.
+    damping : str
+        Damping law, a key of :data:`pipeline.config.DAMPING_LAWS`.
     station_s_m : (S,) float64
         Arc lengths of the stations that :attr:`stations` returns, metres.
+    base : {"free", "driven"}
+        Whether link 0 turns freely about the pivot or its angle is prescribed.
     ode : casadi.Function
-        ``(x[2n], p[2]) -> xdot[2n]`` in the public (relative-angle) state.
+        ``(x[2n], p[2]) -> xdot[2n]`` in the public (relative-angle) state; a
+        driven model takes ``(x, p, u[1])``, u the base link's angular
+        acceleration, rad/s^2.
     stations : casadi.Function
         ``(x[2n]) -> xy[2S]`` station positions, interleaved (x_0, y_0, x_1, ...),
         metres, world frame.
@@ -92,7 +102,7 @@ class PrbmModel:
         potential is zero at y = 0.
     dae : casadi.Function
         ``(x[2n], z[5n - 2], p[2]) -> (ode[2n], alg[5n - 2])``, the Newton-Euler
-        DAE. ``x = [q (n), w (n)]`` holds *absolute* link angles (rad) and
+        DAE (a driven model: ``(x, z, p, u[1])``, as ``ode``). ``x = [q (n), w (n)]`` holds *absolute* link angles (rad) and
         rates (rad/s); ``ode = [w, alpha]``. Per link i, z holds
         ``[a_x, a_y, alpha, f_x, f_y]`` (link 0 without ``a_x, a_y``): the
         acceleration of its proximal joint (m/s^2, zero at the pivot), its
@@ -109,6 +119,12 @@ class PrbmModel:
     stations: ca.Function
     energy: ca.Function
     dae: ca.Function
+    base: str = "free"
+
+    @property
+    def n_controls(self) -> int:
+        """Inputs ``u`` of :attr:`ode` and :attr:`dae`: 1 for a driven base (its acceleration), else 0."""
+        return 1 if self.base == "driven" else 0
 
     @property
     def n_links(self) -> int:
@@ -300,10 +316,13 @@ def _forward_dynamics(
     mass_kg: float,
     inertia_kg_m2: float,
     gravity_m_s2: float,
+    base_acceleration: ca.SX | None = None,
 ) -> ca.SX:
     """Articulated-body algorithm for a planar chain pinned at the origin.
 
-    Returns the (n,) relative joint accelerations theta_ddot, rad/s^2.
+    Returns the (n,) relative joint accelerations theta_ddot, rad/s^2. With
+    ``base_acceleration`` the base joint is driven: its acceleration is given
+    instead of found from its (zero) torque, and the outward pass starts from it.
     Per link: M = [[I_P, -m d_y, m d_x], [-m d_y, m, 0], [m d_x, 0, m]] about
     the proximal joint with d = (l/2) u, bias p = (m g d_x, -m w^2 d_x,
     -m w^2 d_y + m g) (velocity terms less gravity). Joint j's transform uses
@@ -340,7 +359,8 @@ def _forward_dynamics(
         )
     # Pass 3, outward. The pivot is fixed, so link 0 has no parent acceleration.
     outward = _outward_step()
-    theta_ddot = [(torque[0] - art_pa[0]) / art_ia[0]]
+    free = (torque[0] - art_pa[0]) / art_ia[0]
+    theta_ddot = [free if base_acceleration is None else base_acceleration]
     acc = ca.vertcat(theta_ddot[0], 0.0, 0.0)
     for j in range(1, n_links):
         joint_acc, acc = outward(acc, lever[:, j - 1], w2[j - 1], coefficients[j])
@@ -359,6 +379,7 @@ def _newton_euler_residual(
     mass_kg: float,
     inertia_kg_m2: float,
     gravity_m_s2: float,
+    base_acceleration: ca.SX | None = None,
 ) -> tuple[ca.SX, ca.SX]:
     """Newton-Euler equations of every link, in absolute angles (layout of :attr:`PrbmModel.dae`).
 
@@ -371,6 +392,9 @@ def _newton_euler_residual(
     * Newton            a_i + (l/2) t_i = f_i - f_{i+1} - g y
     * Euler, over m l   (I_C / (m l)) alpha_i = (tau_i - tau_{i+1}) / (m l)
                         - (1/2) e_i x (f_i + f_{i+1})
+
+    With ``base_acceleration`` u (a driven base), link 0's Euler equation,
+    which would give the motor's torque, is replaced by l (alpha_0 - u) = 0.
 
     Returns
     -------
@@ -396,6 +420,8 @@ def _newton_euler_residual(
         - (torque - _shift_up(torque)) / moment_l
         + 0.5 * (cos_q * (f_y + next_f_y) - sin_q * (f_x + next_f_x))
     )
+    if base_acceleration is not None:
+        euler = ca.vertcat(length_m * (alpha[0] - base_acceleration), euler[1:])
     newton_x = a_x + half * t_x - f_x + next_f_x
     newton_y = a_y + half * t_y - f_y + next_f_y + gravity_m_s2
     rows = ca.horzcat(kinematics_x, kinematics_y, euler, newton_x, newton_y).T
@@ -451,18 +477,19 @@ def _energy_expressions(
     return kinetic, gravity, spring
 
 
-def _dae_function(n_links: int, stiffness: ca.SX, damping_c: ca.SX, p: ca.SX, geometry: dict) -> ca.Function:
+def _dae_function(
+    n_links: int, stiffness: ca.SX, damping_c: ca.SX, p: ca.SX, u: ca.SX | None, geometry: dict
+) -> ca.Function:
     """The Newton-Euler DAE as a Function of absolute states (:attr:`PrbmModel.dae`)."""
     x = ca.SX.sym("x", 2 * n_links)
     z = ca.SX.sym("z", ALGEBRAIC_PER_LINK * n_links - 2)
     q, w = x[:n_links], x[n_links:]
-    alpha, residual = _newton_euler_residual(q, w, z, stiffness, damping_c, **geometry)
+    alpha, residual = _newton_euler_residual(
+        q, w, z, stiffness, damping_c, **geometry, base_acceleration=None if u is None else u[0]
+    )
+    inputs, names = ([x, z, p], ["x", "z", "p"]) if u is None else ([x, z, p, u], ["x", "z", "p", "u"])
     return ca.Function(
-        "prbm_dae",
-        [x, z, p],
-        [ca.densify(ca.vertcat(w, alpha)), ca.densify(residual)],
-        ["x", "z", "p"],
-        ["ode", "alg"],
+        "prbm_dae", inputs, [ca.densify(ca.vertcat(w, alpha)), ca.densify(residual)], names, ["ode", "alg"]
     )
 
 
@@ -486,6 +513,7 @@ def build_model(
     *,
     damping: str = "eq12",
     station_s_m: np.ndarray | None = None,
+    base: str = "free",
 ) -> PrbmModel:
     """Build the N-R PRBM's equations of motion as CasADi Functions.
 
@@ -495,11 +523,15 @@ def build_model(
         Whip geometry and material.
     order : int
         N in 1..MAX_ORDER: N springs and N + 1 links.
-    damping : {"eq12", "consistent", "off"}
-        Damping law; the damping scale is a runtime parameter.
+    damping : str
+        Damping law, a key of :data:`pipeline.config.DAMPING_LAWS`; the damping
+        scale is a runtime parameter.
     station_s_m : (S,) array_like, optional
         Arc lengths, metres, of the stations to output; default the 11
         stations s_k = k L / 10.
+    base : {"free", "driven"}
+        A free pivot (the paper's), or a base link whose angular acceleration
+        is the input ``u`` of :attr:`PrbmModel.ode` and :attr:`PrbmModel.dae`.
 
     Returns
     -------
@@ -508,13 +540,15 @@ def build_model(
     Raises
     ------
     ModelError
-        For an order outside 1..MAX_ORDER, an unknown damping law, or stations
-        outside [0, L].
+        For an order outside 1..MAX_ORDER, an unknown damping law or base, or
+        stations outside [0, L].
     """
     _check_order(order)
     if damping not in DAMPING_LAWS:
         laws = ", ".join(repr(name) for name in DAMPING_LAWS)
         raise ModelError(f"damping: expected one of {laws}, got {damping!r}")
+    if base not in BASES:
+        raise ModelError(f"base: expected one of {', '.join(map(repr, BASES))}, got {base!r}")
     stations = _checked_stations(spec, station_s_m)
     n_links = order + 1
     geometry = {
@@ -528,8 +562,12 @@ def build_model(
     theta, theta_dot = x[:n_links], x[n_links:]
     stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0)
     damping_c = _damping_coefficient(spec, order, damping, stiffness, p[1])
-    theta_ddot = _forward_dynamics(theta, theta_dot, stiffness, damping_c, **geometry)
-    ode = ca.Function("prbm_ode", [x, p], [ca.vertcat(theta_dot, theta_ddot)], ["x", "p"], ["xdot"])
+    u = ca.SX.sym("u", 1) if base == "driven" else None
+    theta_ddot = _forward_dynamics(
+        theta, theta_dot, stiffness, damping_c, **geometry, base_acceleration=None if u is None else u[0]
+    )
+    inputs, names = ([x, p], ["x", "p"]) if u is None else ([x, p, u], ["x", "p", "u"])
+    ode = ca.Function("prbm_ode", inputs, [ca.vertcat(theta_dot, theta_ddot)], names, ["xdot"])
 
     angles, rates = ca.cumsum(theta), ca.cumsum(theta_dot)
     station_xy = _station_expressions(angles, stations, geometry["length_m"])
@@ -537,7 +575,7 @@ def build_model(
     energy_terms = _energy_expressions(angles, rates, theta, stiffness, **geometry)
     energy = ca.Function("prbm_energy", [x, p], [ca.vertcat(*energy_terms)], ["x", "p"], ["energy"])
 
-    dae = _dae_function(n_links, stiffness, damping_c, p, geometry)
+    dae = _dae_function(n_links, stiffness, damping_c, p, u, geometry)
     return PrbmModel(
         spec=spec,
         order=order,
@@ -547,4 +585,5 @@ def build_model(
         stations=stations_fn,
         energy=energy,
         dae=dae,
+        base=base,
     )

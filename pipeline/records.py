@@ -14,6 +14,7 @@ Time
 
 from __future__ import annotations
 
+import math
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -283,6 +284,36 @@ class InitialState:
 
 
 @dataclass(frozen=True, eq=False)
+class BaseDrive:
+    """The prescribed angle of a driven whip's base link over time.
+
+    The samples are taken to be smooth (a measured angle is smoothed before it
+    is stored here): the simulator interpolates them with a cubic spline and
+    differentiates it for the base link's rate and acceleration.
+
+    Attributes
+    ----------
+    t_s : (K,) float64
+        Seconds from release, strictly increasing, K >= 4.
+    angle_rad : (K,) float64
+        Absolute angle of the base link from the world x axis, counter-clockwise positive.
+    source : str
+        Where the angle came from ("footage", "encoder <file>", "reference"...).
+    """
+
+    t_s: np.ndarray
+    angle_rad: np.ndarray
+    source: str = "given"
+
+    def __post_init__(self) -> None:
+        t_s = frozen_array("t_s", self.t_s, (None,))
+        if t_s.size < 4 or np.any(np.diff(t_s) <= 0):
+            raise RecordError(f"t_s: expected at least 4 strictly increasing times, got {t_s.size}")
+        object.__setattr__(self, "t_s", t_s)
+        object.__setattr__(self, "angle_rad", frozen_array("angle_rad", self.angle_rad, t_s.shape))
+
+
+@dataclass(frozen=True, eq=False)
 class Segmentation:
     """The whip in one frame, cropped to its bounding box (plus a margin).
 
@@ -315,7 +346,26 @@ class Segmentation:
 # ---------------------------------------------------------------- fits
 
 FIT_SCHEMA = "whip-pipeline/fit"
-FIT_SCHEMA_VERSION = 1
+FIT_SCHEMA_VERSION = 2
+"""Version 2 added the damping law, its interval and correlation, the start, the base, the held-out
+error and notes; version 1 documents are still read (those fields take the values a version-1 fit had)."""
+
+STUDY_SCHEMA = "whip-pipeline/damping-study"
+STUDY_SCHEMA_VERSION = 1
+
+_VERSION_1_DEFAULTS: dict[str, Any] = {
+    # What a version-1 fit was: the damping law was not recorded, its scale never had an interval,
+    # the model started ideally with a free base, and no held-out error was computed.
+    "damping": "",
+    "damping_interval": [math.nan, math.nan],
+    "damping_identifiable": True,
+    "correlation": math.nan,
+    "start": "ideal",
+    "release_angle_rad": 0.0,
+    "base": "free",
+    "holdout_rms_m": math.nan,
+    "notes": [],
+}
 
 
 @dataclass(frozen=True)
@@ -375,6 +425,25 @@ class FitResult:
     grid : tuple of GridPoint
     model_stations_m : (T, S, 2) float64 or None
         The model's stations at the fit window's times; not part of the JSON.
+    damping : str
+        The damping law ("" in a version-1 document, which did not record it).
+    damping_interval : (low, high)
+        95 % interval of the damping scale: (NaN, NaN) when it was not fitted, (-inf, inf) when the
+        data do not inform it.
+    damping_identifiable : bool
+        False when the damping was fitted but the objective is flat along it (then flagged).
+    correlation : float
+        Correlation of log10 K_theta and the damping scale in the fit (NaN when not fitted).
+    start : {"observed", "ideal", "fitted"}
+        The initial state the model had (an observed start that fell back is "ideal", with a note).
+    release_angle_rad : float
+        The base link's angle at t = 0 (fitted for start "fitted", measured for "observed").
+    base : {"free", "driven"}
+    holdout_rms_m : float
+        RMS station distance over the end of the window of the same fit made without it (NaN when
+        not computed: only the damping study does).
+    notes : tuple of str
+        What the user should know about this fit (a fallback, an unidentifiable damping).
     """
 
     order: int
@@ -398,6 +467,15 @@ class FitResult:
     grid_best_log10: float
     grid: tuple[GridPoint, ...] = field(default=())
     model_stations_m: np.ndarray | None = field(default=None, repr=False, compare=False)
+    damping: str = ""
+    damping_interval: tuple[float, float] = (math.nan, math.nan)
+    damping_identifiable: bool = True
+    correlation: float = math.nan
+    start: str = "ideal"
+    release_angle_rad: float = 0.0
+    base: str = "free"
+    holdout_rms_m: float = math.nan
+    notes: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         """Plain data for ``fits/N{N}.json``, with the schema and its version."""
@@ -416,10 +494,13 @@ class FitResult:
         """
         if not isinstance(document, dict) or document.get("schema") != FIT_SCHEMA:
             raise RecordError(f"{source}: not a whip-pipeline fit (expected schema {FIT_SCHEMA!r})")
-        if document.get("version") != FIT_SCHEMA_VERSION:
+        version = document.get("version")
+        if version == 1:
+            document = {**_VERSION_1_DEFAULTS, **document}
+        elif version != FIT_SCHEMA_VERSION:
             raise RecordError(
-                f"{source}: fit schema version {document.get('version')!r} is not supported "
-                f"(expected {FIT_SCHEMA_VERSION}); re-run whip fit"
+                f"{source}: fit schema version {version!r} is not supported "
+                f"(expected 1 or {FIT_SCHEMA_VERSION}); re-run whip fit"
             )
         values = _typed_fields(cls, document, source, skip={"model_stations_m", "grid"})
         grid = document.get("grid", [])
@@ -430,6 +511,83 @@ class FitResult:
             for index, point in enumerate(grid)
         )
         return cls(**values, grid=points)
+
+
+@dataclass(frozen=True)
+class DampingStudy:
+    """Every order fitted under every damping law on the same observations; ``study/damping.json``.
+
+    Attributes
+    ----------
+    laws : tuple of str
+        The damping laws compared, in the order asked for.
+    orders : tuple of int
+    fits : tuple of FitResult
+        One per law and order (``fit.damping`` and ``fit.order`` say which), each with its held-out RMS.
+    window_s : float
+        The fit window.
+    holdout_s : float
+        The end of the window each held-out fit did not see.
+    tracks_sha256 : str
+        The tracks the study was fitted to (a report shows the study only beside the same tracks).
+    """
+
+    laws: tuple[str, ...]
+    orders: tuple[int, ...]
+    fits: tuple[FitResult, ...]
+    window_s: float
+    holdout_s: float
+    tracks_sha256: str = ""
+
+    def of(self, law: str) -> list[FitResult]:
+        """The fits under ``law``, by order."""
+        return sorted((fit for fit in self.fits if fit.damping == law), key=lambda fit: fit.order)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain data for ``study/damping.json``, with the schema and its version."""
+        return {
+            "schema": STUDY_SCHEMA,
+            "version": STUDY_SCHEMA_VERSION,
+            "laws": list(self.laws),
+            "orders": list(self.orders),
+            "window_s": self.window_s,
+            "holdout_s": self.holdout_s,
+            "tracks_sha256": self.tracks_sha256,
+            "fits": [fit.to_json() for fit in self.fits],
+        }
+
+    @classmethod
+    def from_json(cls, document: Any, *, source: str = "study") -> DampingStudy:
+        """Rebuild a study from :meth:`to_json`'s document.
+
+        Raises
+        ------
+        RecordError
+            Naming ``source`` and what is missing or malformed.
+        """
+        if not isinstance(document, dict) or document.get("schema") != STUDY_SCHEMA:
+            raise RecordError(f"{source}: not a whip-pipeline damping study (expected schema {STUDY_SCHEMA!r})")
+        if document.get("version") != STUDY_SCHEMA_VERSION:
+            raise RecordError(
+                f"{source}: study schema version {document.get('version')!r} is not supported "
+                f"(expected {STUDY_SCHEMA_VERSION}); re-run whip process --study damping"
+            )
+        fits = document.get("fits")
+        if not isinstance(fits, list):
+            raise RecordError(f"{source}: fits: expected a list")
+        try:
+            return cls(
+                laws=tuple(str(law) for law in document["laws"]),
+                orders=tuple(int(order) for order in document["orders"]),
+                fits=tuple(
+                    FitResult.from_json(fit, source=f"{source}: fits[{index}]") for index, fit in enumerate(fits)
+                ),
+                window_s=float(document["window_s"]),
+                holdout_s=float(document["holdout_s"]),
+                tracks_sha256=str(document.get("tracks_sha256", "")),
+            )
+        except KeyError as missing:
+            raise RecordError(f"{source}: missing key {missing}") from None
 
 
 def _typed_fields(cls: type, document: Any, source: str, skip: set[str]) -> dict[str, Any]:

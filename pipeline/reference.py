@@ -3,22 +3,40 @@
 The reference is a Cosserat rod integrated with PyElastica (optional extra
 ``reference``): the whip's length, radius, mass and Young's modulus from
 :class:`~pipeline.config.WhipSpec`, shear modulus E/3 (incompressible), the
-base node pinned in position with its rotation free (a frictionless pivot),
-gravity along -y, released straight, horizontal and at rest at t = 0.
+base node pinned in position, gravity along -y.
 
-Optional damping uses PyElastica's ``AnalyticalLinearDamper`` with a
-``uniform_damping_constant`` (1/s) applied to the translational and angular
-velocities of every element: it is drag-like, so unlike the PRBM's joint
-damping it also slows the rigid swing. Default 0 (undamped).
+* **Start.** Released at rest at t = 0 from a shape turned ``release_angle_deg``
+  about the pivot (0: horizontal, negative: below) and, with ``sag_m``, sagging:
+  the small-deflection shape of a beam pinned at both ends under its own weight
+  (a whip resting on a support at its tip), scaled so that its middle hangs
+  ``sag_m`` below the chord, with tangent angle
+  phi(s) = -16 sag / (5 L) (1 - 6 (s/L)^2 + 4 (s/L)^3). The rod's rest shape
+  stays straight, so the sag is stressed, as a sagging whip is.
+* **Base.** Free to rotate (a frictionless pivot), or ``base = "driven"``: the
+  first element's director is turned to theta_b(t) = theta_b(0) +
+  A (1 - cos 2 pi f t) / 2 (``drive_amplitude_deg``, ``drive_frequency_hz``; it
+  starts from rest), a motor's clamp. :func:`base_angle_rad` gives theta_b.
+* **Damping.** ``kelvin_voigt_pa_s`` adds Kelvin-Voigt bending damping: the
+  material's bending moment is E I kappa + eta I kappa_dot, applied as a couple
+  eta I (omega_{i+1} - omega_i) / l_i against the rate of change of curvature
+  between neighbouring elements (exact for planar motion), by the custom
+  forcing :class:`KelvinVoigtBending`. Its relaxation time eta / E is the
+  PRBM's Kelvin-Voigt beta (a joint of length gamma L then has c / K = beta).
+  Optional drag-like damping uses PyElastica's ``AnalyticalLinearDamper``
+  with a ``uniform_damping_constant`` (1/s) on every element's translational
+  and angular velocities; unlike the PRBM's joint damping it also slows the
+  rigid swing. Both default to 0 (undamped).
 
-Without PyElastica the fallback is a PRBM of order 99 at K_theta = 1,
-undamped, which the simulator tests show is converged in N to well under
-1 % L; the record says which source produced it.
+Without PyElastica the fallback is a PRBM of order 99 at K_theta = 1 (with
+the same start, base drive and Kelvin-Voigt damping), which the simulator
+tests show is converged in N to well under 1 % L; the record says which
+source produced it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -27,10 +45,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from pipeline.config import SimulationParams, WhipSpec
+from pipeline.config import KELVIN_VOIGT_UNIT_S, SimulationParams, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.prbm import build_model
-from pipeline.records import default_station_s_m, frozen_array
+from pipeline.records import BaseDrive, InitialState, default_station_s_m, frozen_array
 from pipeline.simulate import simulate
 
 SOURCE_ROD = "pyelastica-cosserat-rod"
@@ -62,6 +80,16 @@ class ReferenceParams:
         ``uniform_damping_constant`` of PyElastica's AnalyticalLinearDamper.
     backend : str
         "pyelastica", "prbm", or "auto" (PyElastica when installed).
+    release_angle_deg : float
+        The start turned about the pivot, degrees (negative: below horizontal).
+    sag_m : float
+        Sag of the starting shape at its middle, metres (module docstring).
+    base : {"free", "driven"}
+        A free pivot, or a base element turned by a motor (module docstring).
+    drive_amplitude_deg, drive_frequency_hz : float
+        The driven base's swing A, degrees (negative: clockwise, downwards), and its frequency f.
+    kelvin_voigt_pa_s : float
+        Kelvin-Voigt bending viscosity eta of the material, Pa s (relaxation time eta / E).
     """
 
     duration_s: float = 1.2
@@ -70,6 +98,12 @@ class ReferenceParams:
     max_time_step_s: float = 2e-5
     damping_per_s: float = 0.0
     backend: str = "auto"
+    release_angle_deg: float = 0.0
+    sag_m: float = 0.0
+    base: str = "free"
+    drive_amplitude_deg: float = 0.0
+    drive_frequency_hz: float = 1.0
+    kelvin_voigt_pa_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.duration_s > 0 and self.output_rate_hz >= 100 and self.elements >= 4):
@@ -81,6 +115,15 @@ class ReferenceParams:
             raise ReferenceError(
                 f"reference backend: expected auto, pyelastica or prbm, got {self.backend!r}"
             )
+        if self.base not in ("free", "driven"):
+            raise ReferenceError(f"reference base: expected free or driven, got {self.base!r}")
+        if not (abs(self.release_angle_deg) < 90 and self.sag_m >= 0 and self.kelvin_voigt_pa_s >= 0):
+            raise ReferenceError(
+                "reference: expected |release_angle_deg| < 90, sag_m >= 0 and kelvin_voigt_pa_s >= 0, got "
+                f"{self.release_angle_deg}, {self.sag_m}, {self.kelvin_voigt_pa_s}"
+            )
+        if not self.drive_frequency_hz > 0:
+            raise ReferenceError(f"reference drive_frequency_hz: expected > 0, got {self.drive_frequency_hz}")
 
 
 @dataclass(frozen=True)
@@ -122,10 +165,55 @@ class ReferenceMotion:
         )
 
 
+# Options added after the first references were cached: they enter the key only when set, so the
+# keys (and cached files) of references that do not use them stay as they were.
+_LATER_OPTIONS = ("release_angle_deg", "sag_m", "base", "drive_amplitude_deg", "drive_frequency_hz",
+                  "kelvin_voigt_pa_s")
+
+
 def reference_key(spec: WhipSpec, params: ReferenceParams, backend: str) -> str:
     """Content key of a reference computation (for the runner's cache), 16 hex digits."""
-    text = json.dumps({"spec": asdict(spec), "params": asdict(params), "backend": backend}, sort_keys=True)
+    options = asdict(params)
+    defaults = asdict(ReferenceParams())
+    for name in _LATER_OPTIONS:
+        if options[name] == defaults[name]:
+            del options[name]
+    if params.base == "free":
+        options.pop("drive_amplitude_deg", None)
+        options.pop("drive_frequency_hz", None)
+    text = json.dumps({"spec": asdict(spec), "params": options, "backend": backend}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def start_angles_rad(spec: WhipSpec, params: ReferenceParams, s_m: np.ndarray) -> np.ndarray:
+    """Tangent angle of the starting shape at arc lengths ``s_m`` (module docstring), radians."""
+    u = np.asarray(s_m, float) / spec.length_m
+    bend = -16.0 * params.sag_m / (5.0 * spec.length_m) * (1.0 - 6.0 * u**2 + 4.0 * u**3)
+    return math.radians(params.release_angle_deg) + bend
+
+
+def base_angle_rad(spec: WhipSpec, params: ReferenceParams, t_s: np.ndarray) -> np.ndarray:
+    """The base's angle over time: the start's tangent at the pivot, plus the drive's swing if driven."""
+    start = float(start_angles_rad(spec, params, np.zeros(1))[0])
+    t = np.maximum(np.asarray(t_s, float), 0.0)
+    if params.base != "driven":
+        return np.full(t.shape, start)
+    swing = math.radians(params.drive_amplitude_deg) * 0.5 * (1.0 - np.cos(2 * math.pi * params.drive_frequency_hz * t))
+    return start + swing
+
+
+def base_rate_rad_s(params: ReferenceParams, t_s: float) -> float:
+    """d theta_b / dt of the driven base (0 for a free one)."""
+    if params.base != "driven":
+        return 0.0
+    omega = 2 * math.pi * params.drive_frequency_hz
+    return math.radians(params.drive_amplitude_deg) * 0.5 * omega * math.sin(omega * max(t_s, 0.0))
+
+
+def reference_drive(spec: WhipSpec, params: ReferenceParams) -> BaseDrive:
+    """The driven base's angle as a :class:`~pipeline.records.BaseDrive`, sampled at 2 kHz."""
+    t_s = np.arange(0.0, params.duration_s + 1e-3, 5e-4)
+    return BaseDrive(t_s, base_angle_rad(spec, params, t_s), "reference")
 
 
 def pyelastica_available() -> bool:
@@ -191,6 +279,7 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
         pass
 
     simulator = Simulator()
+    position, directors = _start_geometry(spec, params)
     rod = ea.CosseratRod.straight_rod(
         params.elements,
         np.zeros(3),
@@ -201,13 +290,27 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
         density,
         youngs_modulus=spec.youngs_modulus_pa,
         shear_modulus=spec.youngs_modulus_pa / 3.0,
+        position=position,
+        directors=directors,
     )
     simulator.append(rod)
-    # Pin the base node in position only: its director (rotation) stays free.
-    simulator.constrain(rod).using(ea.GeneralConstraint, constrained_position_idx=(0,))
+    if params.base == "driven":
+        simulator.constrain(rod).using(
+            driven_base_class(), params=params, spec=spec, constrained_position_idx=(0,), constrained_director_idx=(0,)
+        )
+    else:
+        # Pin the base node in position only: its director (rotation) stays free.
+        simulator.constrain(rod).using(ea.GeneralConstraint, constrained_position_idx=(0,))
     simulator.add_forcing_to(rod).using(
         ea.GravityForces, acc_gravity=np.array([0.0, -spec.gravity_m_s2, 0.0])
     )
+    if params.kelvin_voigt_pa_s > 0:
+        simulator.add_forcing_to(rod).using(
+            kelvin_voigt_bending_class(),
+            relaxation_time_s=params.kelvin_voigt_pa_s / spec.youngs_modulus_pa,
+            time_step_s=dt_s,
+            fixed_first=params.base == "driven",
+        )
     if params.damping_per_s > 0:
         simulator.dampen(rod).using(
             ea.AnalyticalLinearDamper, uniform_damping_constant=params.damping_per_s, time_step=dt_s
@@ -236,6 +339,104 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
     )
 
 
+def _start_geometry(spec: WhipSpec, params: ReferenceParams) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes (3, n + 1) and directors (3, 3, n) of the starting shape, each element its rest length.
+
+    Directors as PyElastica's straight rod has them: d1 the plane's normal z,
+    d3 the element's tangent, d2 = d3 x d1.
+    """
+    count = params.elements
+    segment_m = spec.length_m / count
+    angles = start_angles_rad(spec, params, (np.arange(count) + 0.5) * segment_m)
+    nodes = _positions_of(angles, segment_m)
+    position = np.vstack([nodes.T, np.zeros(count + 1)])
+    tangent = np.vstack([np.cos(angles), np.sin(angles), np.zeros(count)])
+    normal = np.tile(np.array([[0.0], [0.0], [1.0]]), (1, count))
+    directors = np.stack([normal, np.cross(tangent.T, normal.T).T, tangent])
+    return position, directors
+
+
+@functools.cache
+def kelvin_voigt_bending_class() -> type:
+    """PyElastica forcing of Kelvin-Voigt bending damping (a NoForces subclass; needs PyElastica).
+
+    ``using(cls, relaxation_time_s=tau, time_step_s=dt, fixed_first=False)``: between
+    neighbouring elements i and i + 1, a couple tau B_i (omega_{i+1} - omega_i) / l_i about
+    the plane's normal (B the rod's bending stiffness E I at the Voronoi point, l its rest
+    length, omega the elements' rates about the normal), which is tau B kappa_dot for planar
+    bending: the material's bending moment E I (kappa + tau kappa_dot), tau = eta / E. It acts
+    on element i + 1 against the relative rate and on element i with it, so it dissipates
+    sum tau B (omega_{i+1} - omega_i)^2 / l and never moves the centre of mass.
+
+    The couple is evaluated at the rates the step ends with (backward Euler over the step,
+    a tridiagonal solve): explicitly it would be stable only for steps below about
+    2 rho l^2 / (4 E tau) (1e-9 / tau s for this whip at 100 elements), while the rotation of an
+    element against its neighbours it damps is a mode of ~1e4 rad/s that is then simply
+    overdamped, as it is in the material. ``fixed_first`` holds the first element's rate (a
+    driven base, whose rate the constraint sets).
+    """
+    from elastica.external_forces import NoForces
+    from scipy.linalg import solve_banded
+
+    class KelvinVoigtBending(NoForces):
+        def __init__(self, relaxation_time_s: float, time_step_s: float, fixed_first: bool = False) -> None:
+            super().__init__()
+            self.relaxation_time_s = float(relaxation_time_s)
+            self.time_step_s = float(time_step_s)
+            self.fixed_first = bool(fixed_first)
+
+        def apply_torques(self, system, time: np.float64 = np.float64(0.0)) -> None:
+            axis = system.director_collection[:, 2, :]  # the plane's normal z in each element's frame
+            rates = np.einsum("jk,jk->k", axis, system.omega_collection)
+            inertia = np.einsum("jk,jjk,jk->k", axis, system.mass_second_moment_of_inertia, axis)
+            effective = inertia / (self.time_step_s * system.dilatation)
+            coupling = self.relaxation_time_s * system.bend_matrix[0, 0, :] / system.rest_voronoi_lengths
+            banded = np.zeros((3, rates.size))
+            banded[1] = effective + np.pad(coupling, (1, 0)) + np.pad(coupling, (0, 1))
+            banded[0, 1:] = -coupling
+            banded[2, :-1] = -coupling
+            right = effective * rates
+            if self.fixed_first:
+                banded[1, 0], banded[0, 1], right[0] = 1.0, 0.0, rates[0]
+            ended = solve_banded((1, 1), banded, right)
+            couple = coupling * np.diff(ended)
+            torque = np.pad(couple, (0, 1)) - np.pad(couple, (1, 0))
+            if self.fixed_first:
+                torque[0] = 0.0
+            system.external_torques += axis * torque
+
+    return KelvinVoigtBending
+
+
+@functools.cache
+def driven_base_class() -> type:
+    """PyElastica constraint of a driven base (needs PyElastica): the base node pinned, the first
+    element's director turned to :func:`base_angle_rad` and spun at its rate.
+
+    ``using(cls, params=..., spec=..., constrained_position_idx=(0,), constrained_director_idx=(0,))``.
+    """
+    from elastica.boundary_conditions import ConstraintBase
+
+    class DrivenBase(ConstraintBase):
+        def __init__(self, *, params: ReferenceParams, spec: WhipSpec, **kwargs) -> None:
+            super().__init__(**kwargs)
+            self.params, self.spec = params, spec
+
+        def constrain_values(self, system, time: np.float64) -> None:
+            angle = float(base_angle_rad(self.spec, self.params, np.array([time]))[0])
+            tangent = np.array([math.cos(angle), math.sin(angle), 0.0])
+            normal = np.array([0.0, 0.0, 1.0])
+            system.position_collection[..., 0] = 0.0
+            system.director_collection[..., 0] = np.stack([normal, np.cross(tangent, normal), tangent])
+
+        def constrain_rates(self, system, time: np.float64) -> None:
+            system.velocity_collection[..., 0] = 0.0
+            axis = system.director_collection[:, 2, 0]
+            system.omega_collection[..., 0] = axis * base_rate_rad_s(self.params, float(time))
+
+    return DrivenBase
+
+
 def _rod_energy(rod, gravity_m_s2: float) -> float:
     """Kinetic + elastic + gravitational energy of a PyElastica rod, joules."""
     potential = float(np.sum(rod.mass * gravity_m_s2 * rod.position_collection[1]))
@@ -250,22 +451,42 @@ def _rod_energy(rod, gravity_m_s2: float) -> float:
 
 def _prbm_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
     node_s_m = np.linspace(0.0, spec.length_m, params.elements + 1)
-    model = build_model(spec, FALLBACK_ORDER, damping="off", station_s_m=node_s_m)
+    kelvin_voigt = params.kelvin_voigt_pa_s > 0
+    damping = "kelvin-voigt" if kelvin_voigt else "off"
+    model = build_model(spec, FALLBACK_ORDER, damping=damping, station_s_m=node_s_m, base=params.base)
     count = round(params.duration_s * params.output_rate_hz) + 1
     t_s = np.arange(count) / params.output_rate_hz
+    centres = (np.arange(FALLBACK_ORDER + 1) + 0.5) * spec.length_m / (FALLBACK_ORDER + 1)
+    angles = start_angles_rad(spec, params, centres)
+    # beta = eta / E is the relaxation time of the material (module docstring).
+    beta_scale = params.kelvin_voigt_pa_s / spec.youngs_modulus_pa / KELVIN_VOIGT_UNIT_S
     result = simulate(
         model,
         1.0,
-        t_s,
-        params=SimulationParams(damping="off"),
+        t_s[1:],
+        initial=InitialState(angles, np.zeros(angles.size)),
+        damping_scale=beta_scale if kelvin_voigt else 1.0,
+        params=SimulationParams(damping=damping, base=params.base),
+        drive=reference_drive(spec, params) if params.base == "driven" else None,
     )
+    start = _positions_of(angles, spec.length_m / angles.size)
+    start_nodes = np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 0]), np.interp(
+        node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 1]
+    )
+    nodes = np.concatenate([np.column_stack(start_nodes)[None], result.stations_m])
     return ReferenceMotion(
         t_s=t_s,
-        nodes_m=result.stations_m,
+        nodes_m=nodes,
         node_s_m=node_s_m,
         source=SOURCE_PRBM,
         energy_j=np.full(count, np.nan),
     )
+
+
+def _positions_of(angles_rad: np.ndarray, segment_m: float) -> np.ndarray:
+    """(n + 1, 2) nodes of a polyline of equal segments at ``angles_rad`` from the origin."""
+    steps = segment_m * np.column_stack([np.cos(angles_rad), np.sin(angles_rad)])
+    return np.vstack([[0.0, 0.0], np.cumsum(steps, axis=0)])
 
 
 def motion_to_arrays(motion: ReferenceMotion) -> dict[str, np.ndarray]:

@@ -50,6 +50,20 @@ and the second rename wins, with identical content). Without a working
 compiler the virtual machine evaluates the model and a
 :class:`RuntimeWarning` says so.
 
+A driven base
+-------------
+A driven model (``base="driven"``) follows a :class:`~pipeline.records.BaseDrive`:
+its samples are interpolated by a cubic spline, the spline over the simulated
+time 0 .. T is fitted by a Chebyshev series of degree DRIVE_TERMS + 1
+(within DRIVE_FIT_TOLERANCE_RAD of it, or an error says the drive is too fast
+for the window), and the series' second derivative is the base link's angular
+acceleration, a smooth function of time inside the integrator. Its
+coefficients are appended to the oracle's parameters (no sensitivities are
+asked for them), so one compiled library serves every drive. (CasADi's
+piecewise-constant integrator input, one value per frame, would restart the
+multistep methods at every frame and, at rtol = 1e-6, lose 0.3-0.7 degrees of
+base angle over 1 s at 240 fps.)
+
 A :class:`Simulator` is built once per model and output grid and can be
 re-run for any parameters; its :attr:`Simulator.integrator` and
 :attr:`Simulator.trajectory` are CasADi Functions, so the fit can
@@ -74,11 +88,12 @@ from typing import Literal, get_args
 
 import casadi as ca
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
 from pipeline.prbm import PrbmModel, absolute_from_state, state_from_absolute
-from pipeline.records import InitialState, RecordError, SimResult, StationTracks, frozen_array
+from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, StationTracks, frozen_array
 
 Method = Literal["adams", "bdf-dae", "bdf-ode"]
 """Integration method (module docstring)."""
@@ -88,6 +103,15 @@ DAE_MIN_LINKS = 20
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
+
+DRIVE_TERMS = 64
+"""Chebyshev terms of a driven base's acceleration: follows drives up to about 20 Hz over 1 s."""
+
+DRIVE_PARAMETERS = DRIVE_TERMS + 1
+"""Drive coefficients appended to a driven model's oracle parameters (:class:`DriveProfile`)."""
+
+DRIVE_FIT_TOLERANCE_RAD = 1e-4
+"""Largest difference between a drive's series and its spline (0.006 deg, far below what footage resolves)."""
 
 COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
@@ -123,6 +147,8 @@ class Simulator:
         Which integrator runs (module docstring).
     compiled : bool
         Whether the model's equations run as compiled C.
+    drive : DriveProfile or None
+        The base drive a driven model follows, as the integrator takes it (None for a free base).
     """
 
     model: PrbmModel
@@ -132,6 +158,7 @@ class Simulator:
     trajectory: ca.Function
     method: Method = "bdf-ode"
     compiled: bool = False
+    drive: DriveProfile | None = None
 
 
 def _check_times(t_s: np.ndarray) -> np.ndarray:
@@ -156,18 +183,43 @@ def default_method(model: PrbmModel) -> Method:
 # ------------------------------------------------------------ oracles
 
 
-def _oracle(name: str, x: ca.SX, z: ca.SX, p: ca.SX, ode: ca.SX, alg: ca.SX) -> ca.Function:
+def _oracle(name: str, t: ca.SX, x: ca.SX, z: ca.SX, p: ca.SX, ode: ca.SX, alg: ca.SX) -> ca.Function:
     """A DAE in CasADi's integrator oracle scheme (t, x, z, p, u) -> (ode, alg, quad, zero)."""
     empty = ca.SX(0, 1)
     return ca.Function(
-        name, [ca.SX.sym("t"), x, z, p, ca.SX.sym("u", 0, 1)], [ode, alg, empty, empty], _DYN_IN, _DYN_OUT
+        name, [t, x, z, p, ca.SX.sym("u", 0, 1)], [ode, alg, empty, empty], _DYN_IN, _DYN_OUT
     )
+
+
+def _chebyshev(tau: ca.SX, coefficients: ca.SX) -> ca.SX:
+    """sum_k c_k T_k(tau) by Clenshaw's recurrence (tau clamped to [-1, 1])."""
+    tau = ca.fmin(ca.fmax(tau, -1.0), 1.0)
+    b1, b2 = ca.SX(0.0), ca.SX(0.0)
+    for k in range(coefficients.numel() - 1, 0, -1):
+        b1, b2 = coefficients[k] + 2.0 * tau * b1 - b2, b1
+    return coefficients[0] + tau * b1 - b2
+
+
+def _oracle_symbols(model: PrbmModel) -> tuple[ca.SX, ca.SX, ca.SX, list]:
+    """(t, the oracle's parameter vector, the model's p[2], the model's extra arguments).
+
+    A driven model's oracle takes the drive's Chebyshev coefficients after p
+    (:func:`drive_parameters`) and gives the model the base acceleration they
+    make at time t.
+    """
+    t, p = ca.SX.sym("t"), ca.SX.sym("p", 2)
+    if not model.n_controls:
+        return t, p, p, []
+    drive = ca.SX.sym("drive", DRIVE_PARAMETERS)
+    acceleration = _chebyshev(t * drive[0] - 1.0, drive[1:])
+    return t, ca.vertcat(p, drive), p, [acceleration]
 
 
 def _ode_oracle(model: PrbmModel) -> ca.Function:
     """The explicit ODE in the public (relative-angle) state, for dense BDF."""
-    x, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("p", 2)
-    return _oracle("prbm_ode_oracle", x, ca.SX.sym("z", 0, 1), p, model.ode(x, p), ca.SX(0, 1))
+    t, oracle_p, p, extra = _oracle_symbols(model)
+    x = ca.SX.sym("x", 2 * model.n_links)
+    return _oracle("prbm_ode_oracle", t, x, ca.SX.sym("z", 0, 1), oracle_p, model.ode(x, p, *extra), ca.SX(0, 1))
 
 
 def _absolute_ode_oracle(model: PrbmModel) -> ca.Function:
@@ -179,18 +231,20 @@ def _absolute_ode_oracle(model: PrbmModel) -> ca.Function:
     quarter longer (99R undamped: 35k Adams steps instead of 46k).
     """
     n_links = model.n_links
-    x, p = ca.SX.sym("x", 2 * n_links), ca.SX.sym("p", 2)
+    t, oracle_p, p, extra = _oracle_symbols(model)
+    x = ca.SX.sym("x", 2 * n_links)
     relative = ca.mtimes(_differences(n_links), x)
-    acceleration = ca.cumsum(model.ode(relative, p)[n_links:])
+    acceleration = ca.cumsum(model.ode(relative, p, *extra)[n_links:])
     ode = ca.vertcat(x[n_links:], acceleration)
-    return _oracle("prbm_absolute_ode_oracle", x, ca.SX.sym("z", 0, 1), p, ode, ca.SX(0, 1))
+    return _oracle("prbm_absolute_ode_oracle", t, x, ca.SX.sym("z", 0, 1), oracle_p, ode, ca.SX(0, 1))
 
 
 def _dae_oracle(model: PrbmModel) -> ca.Function:
     """The Newton-Euler DAE in absolute angles, for IDAS."""
-    x, z, p = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic), ca.SX.sym("p", 2)
-    ode, alg = model.dae(x, z, p)
-    return _oracle("prbm_dae_oracle", x, z, p, ode, alg)
+    t, oracle_p, p, extra = _oracle_symbols(model)
+    x, z = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic)
+    ode, alg = model.dae(x, z, p, *extra)
+    return _oracle("prbm_dae_oracle", t, x, z, oracle_p, ode, alg)
 
 
 def _jacobian_function(oracle: ca.Function) -> ca.Function:
@@ -389,16 +443,17 @@ def _differences(n_links: int) -> ca.DM:
     return ca.sparsify(ca.DM(np.kron(np.eye(2), np.eye(n_links) - np.eye(n_links, k=-1))))
 
 
-def _consistent_algebraic(model: PrbmModel, x_abs: ca.MX, p: ca.MX) -> ca.MX:
-    """The algebraic variables that solve the DAE's (linear) algebraic equations at (x, p)."""
-    x, z, ps = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic), ca.SX.sym("p", 2)
-    residual = model.dae(x, z, ps)[1]
+def _consistent_algebraic(model: PrbmModel, x_abs: ca.MX, oracle_p: ca.MX) -> ca.MX:
+    """The algebraic variables that solve the DAE's (linear) algebraic equations at t = 0."""
+    t, p_sym, p, extra = _oracle_symbols(model)
+    x, z = ca.SX.sym("x", 2 * model.n_links), ca.SX.sym("z", model.n_algebraic)
+    residual = ca.substitute(model.dae(x, z, p, *extra)[1], t, ca.DM(0.0))
     linear = ca.Function(
         "prbm_dae_alg_linear",
-        [x, ps],
+        [x, p_sym],
         [ca.jacobian(residual, z), ca.substitute(residual, z, ca.DM.zeros(z.shape))],
     )
-    matrix, offset = linear(x_abs, p)
+    matrix, offset = linear(x_abs, oracle_p)
     return ca.solve(matrix, -offset, "csparse")
 
 
@@ -430,20 +485,82 @@ def _adams_states(
 
 
 def _integrator(
-    model: PrbmModel, times: np.ndarray, params: SimulationParams, method: Method, compiled: bool
+    model: PrbmModel,
+    times: np.ndarray,
+    params: SimulationParams,
+    method: Method,
+    compiled: bool,
+    drive_p: np.ndarray | None,
 ) -> tuple[ca.Function, bool]:
-    """``(x0[2n], p[2]) -> xf[2n, T]`` in the public state, and whether it runs compiled C."""
+    """``(x0[2n], p[2]) -> xf[2n, T]`` in the public state, and whether it runs compiled C.
+
+    A driven model's drive coefficients ``drive_p`` are appended to p as constants: no
+    sensitivity is asked for them.
+    """
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
+    oracle_p = p if drive_p is None else ca.vertcat(p, ca.DM(drive_p))
     options = _integrator_options(params, method)
     if method == "bdf-ode":
-        xf, is_compiled = _dense_ode_states(model, times, options, x0, p), False
+        xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p), False
     else:
         # The DAE and the Adams ODE integrate absolute angles and rates.
         x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
         states_of = _dae_states if method == "bdf-dae" else _adams_states
-        states, is_compiled = states_of(model, times, options, x0_abs, p, compiled)
+        states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
         xf = ca.mtimes(_differences(model.n_links), states)
     return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+
+
+@dataclass(frozen=True)
+class DriveProfile:
+    """A base drive as the integrator takes it: a Chebyshev series over the simulated time.
+
+    Attributes
+    ----------
+    angle0_rad, rate0_rad_s : float
+        The base link's angle and rate at t = 0 (of the series).
+    parameters : (DRIVE_PARAMETERS,) float64
+        ``[2 / T, d_0 .. d_{DRIVE_TERMS - 1}]``: the base link's angular acceleration is
+        sum_k d_k T_k(2 t / T - 1), rad/s^2, over 0 <= t <= T.
+    fit_error_rad : float
+        Largest difference between the series and the drive's spline over 0 .. T.
+    """
+
+    angle0_rad: float
+    rate0_rad_s: float
+    parameters: np.ndarray
+    fit_error_rad: float
+
+
+def drive_profile(drive: BaseDrive, end_s: float) -> DriveProfile:
+    """The drive over 0 .. ``end_s`` as a Chebyshev series (module docstring).
+
+    Raises
+    ------
+    SimulationError
+        If the drive does not cover 0 .. end_s, or varies too fast for the series.
+    """
+    slack_s = 1e-9
+    end_s = max(float(end_s), 1e-6)
+    if drive.t_s[0] > slack_s or drive.t_s[-1] < end_s - slack_s:
+        raise SimulationError(
+            f"base drive ({drive.source}): covers {drive.t_s[0]:.3f} .. {drive.t_s[-1]:.3f} s, the "
+            f"simulation needs 0 .. {end_s:.3f} s (seconds from release)"
+        )
+    spline = CubicSpline(drive.t_s, drive.angle_rad)
+    # Least squares on Chebyshev points, several per term: the series follows the spline closely.
+    nodes = 0.5 * end_s * (1.0 - np.cos(np.linspace(0.0, np.pi, 8 * DRIVE_TERMS)))
+    series = np.polynomial.Chebyshev.fit(nodes, spline(nodes), DRIVE_TERMS + 1, domain=[0.0, end_s])
+    dense = np.linspace(0.0, end_s, 16 * DRIVE_TERMS)
+    error = float(np.max(np.abs(series(dense) - spline(dense))))
+    if error > DRIVE_FIT_TOLERANCE_RAD:
+        raise SimulationError(
+            f"base drive ({drive.source}): varies too fast to follow over {end_s:.2f} s (a series of "
+            f"{DRIVE_TERMS} terms misses it by {np.degrees(error):.3f} deg); fit a shorter window"
+        )
+    acceleration = series.deriv(2).coef
+    parameters = np.concatenate([[2.0 / end_s], acceleration, np.zeros(DRIVE_TERMS - acceleration.size)])
+    return DriveProfile(float(series(0.0)), float(series.deriv(1)(0.0)), parameters, error)
 
 
 def make_simulator(
@@ -453,6 +570,7 @@ def make_simulator(
     *,
     method: Method | None = None,
     compiled: bool | None = None,
+    drive: BaseDrive | None = None,
 ) -> Simulator:
     """Build the integrator of ``model`` with outputs at ``t_s``.
 
@@ -470,6 +588,8 @@ def make_simulator(
         Run the equations of the Adams and DAE integrators as compiled C;
         default for models of :data:`COMPILE_MIN_LINKS` links or more. The
         dense ODE integrator always runs in CasADi's virtual machine.
+    drive : BaseDrive, optional
+        The base angle over 0 .. t_s[-1]; required by a driven model, refused by a free one.
 
     Returns
     -------
@@ -480,8 +600,10 @@ def make_simulator(
     method = default_method(model) if method is None else method
     if method not in get_args(Method):
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
+    profile = _drive_profile_for(model, drive, times)
     compiled = model.n_links >= COMPILE_MIN_LINKS if compiled is None else compiled
-    integrator, is_compiled = _integrator(model, times, params, method, compiled)
+    drive_p = None if profile is None else profile.parameters
+    integrator, is_compiled = _integrator(model, times, params, method, compiled, drive_p)
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     positions = model.stations.map(times.size)(integrator(x0, p))
     trajectory = ca.Function("prbm_trajectory", [x0, p], [positions], ["x0", "p"], ["xy"])
@@ -493,7 +615,20 @@ def make_simulator(
         trajectory=trajectory,
         method=method,
         compiled=is_compiled,
+        drive=profile,
     )
+
+
+def _drive_profile_for(model: PrbmModel, drive: BaseDrive | None, times: np.ndarray) -> DriveProfile | None:
+    """A driven model's drive over 0 .. times[-1]; None for a free model."""
+    if model.base == "driven" and drive is None:
+        raise SimulationError("a driven base needs its angle over time (a BaseDrive); none was given")
+    if model.base != "driven":
+        if drive is not None:
+            raise SimulationError("a base drive was given to a model whose base is free")
+        return None
+    assert drive is not None  # for mypy: checked above
+    return drive_profile(drive, float(times[-1]))
 
 
 def parameter_vector(k_theta: float, damping_scale: float) -> np.ndarray:
@@ -505,15 +640,28 @@ def parameter_vector(k_theta: float, damping_scale: float) -> np.ndarray:
     return np.array([math.log10(k_theta), damping_scale])
 
 
-def initial_state_vector(model: PrbmModel, initial: InitialState | None) -> np.ndarray:
-    """The CasADi state for ``initial`` (default: the paper's release, straight along +x at rest)."""
-    initial = InitialState.at_rest_horizontal(model.n_links) if initial is None else initial
+def initial_state_vector(
+    model: PrbmModel, initial: InitialState | None, drive: DriveProfile | None = None
+) -> np.ndarray:
+    """The CasADi state for ``initial`` (default: the paper's release, straight along +x at rest).
+
+    With a driven base's ``drive`` (:attr:`Simulator.drive`), the base link takes
+    the drive's angle and rate at t = 0; the other links keep their absolute
+    angles and rates (a default start is then straight along the drive's
+    angle, at rest beyond the base link).
+    """
+    if initial is None:
+        angle0 = 0.0 if drive is None else drive.angle0_rad
+        initial = InitialState(np.full(model.n_links, angle0), np.zeros(model.n_links))
     if initial.angles_rad.size != model.n_links:
         raise SimulationError(
             f"initial: expected {model.n_links} link angles for order {model.order}, "
             f"got {initial.angles_rad.size}"
         )
-    return state_from_absolute(initial.angles_rad, initial.rates_rad_s)
+    angles, rates = initial.angles_rad.copy(), initial.rates_rad_s.copy()
+    if drive is not None:
+        angles[0], rates[0] = drive.angle0_rad, drive.rate0_rad_s
+    return state_from_absolute(angles, rates)
 
 
 _SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES"}
@@ -535,7 +683,7 @@ def run(
     """
     model = simulator.model
     p = parameter_vector(k_theta, damping_scale)
-    x0 = initial_state_vector(model, initial)
+    x0 = initial_state_vector(model, initial, simulator.drive)
     solver = _SOLVER_NAMES[simulator.method]
     try:
         states = np.asarray(simulator.integrator(x0=x0, p=p)["xf"]).T
@@ -575,6 +723,7 @@ def simulate(
     initial: InitialState | None = None,
     damping_scale: float = 1.0,
     params: SimulationParams | None = None,
+    drive: BaseDrive | None = None,
 ) -> SimResult:
     """Simulate the PRBM from ``initial`` and sample it at ``t_s``.
 
@@ -592,10 +741,13 @@ def simulate(
         Multiplier of the damping law's coefficient (0 turns it off).
     params : SimulationParams, optional
         Tolerances and step budget.
+    drive : BaseDrive, optional
+        The base angle over time, for a driven model (:func:`make_simulator`).
 
     Returns
     -------
     SimResult
         Angles and rates (T, N + 1), stations (T, S, 2) in metres.
     """
-    return run(make_simulator(model, t_s, params), k_theta, initial=initial, damping_scale=damping_scale)
+    simulator = make_simulator(model, t_s, params, drive=drive)
+    return run(simulator, k_theta, initial=initial, damping_scale=damping_scale)
