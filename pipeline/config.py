@@ -100,9 +100,7 @@ def _off(stiffness, link_mass_kg, link_inertia_kg_m2, loss_coefficient, scale):
 DAMPING_LAWS: dict[str, DampingLaw] = {
     law.name: law
     for law in (
-        DampingLaw(
-            "eq12", "the paper's Eq. 12 as printed: c = eta sqrt(K m_i)", _eq12, "multiplier of eta"
-        ),
+        DampingLaw("eq12", "the paper's Eq. 12 as printed: c = eta sqrt(K m_i)", _eq12, "multiplier of eta"),
         DampingLaw(
             "consistent",
             "dimensionally consistent Eq. 12: c = eta sqrt(K I_C)",

@@ -259,7 +259,10 @@ def _as_stations(flat: np.ndarray) -> np.ndarray:
 
 
 def fits_damping(params: FitParams, damping: str) -> bool:
-    """Whether the damping scale is fitted: asked for, or a law with no coefficient of its own; never 'off'."""
+    """Whether the damping scale is fitted: asked for, or a law without a coefficient of its own.
+
+    Never under ``"off"``, which has nothing to scale.
+    """
     law = DAMPING_LAWS[damping]
     return law.name != "off" and (params.fit_damping or law.always_fitted)
 
@@ -412,7 +415,10 @@ class _Converged(_TermsCallback):
     """
 
     SPARSITY_IN = tuple(
-        ca.Sparsity.dense(Z_SIZE, 1) if name in ("x", "lam_x") else ca.Sparsity.dense(1, 1) if name == "f"
+        ca.Sparsity.dense(Z_SIZE, 1)
+        if name in ("x", "lam_x")
+        else ca.Sparsity.dense(1, 1)
+        if name == "f"
         else ca.Sparsity(0, 0)
         for name in ca.nlpsol_out()
     )
@@ -587,6 +593,7 @@ def refine(
     stats = dict(solver.stats())
     if terms.converged and stats.get("return_status") == "User_Requested_Stop":
         stats["return_status"] = "Solved_Step_Below_Resolution"
+        stats["success"] = True  # our own convergence test stopped it, not a failure
     z_best = np.asarray(solution["x"]).ravel()
     r, jacobian_best, positions = terms.at(z_best)
     return Refinement(
@@ -726,7 +733,9 @@ def model_start(spec: WhipSpec, order: int, observations: StationTracks, params:
     try:
         found = observed_start(observations, order + 1, spec.length_m, window_s=params.start_window_s)
     except DriveError as error:
-        note = f"observed start unavailable ({error}); the ideal start (straight, horizontal, at rest) was used"
+        note = (
+            f"observed start unavailable ({error}); the ideal start (straight, horizontal, at rest) was used"
+        )
         return Start(None, "ideal", notes=(note,))
     return Start(found.state, "observed")
 
@@ -750,7 +759,7 @@ def _check_options(simulation: SimulationParams, params: FitParams) -> None:
     if simulation.base == "driven" and params.fit_release_offset:
         raise FitError(
             "fit.fit_release_offset shifts the model against the video's clock, on which a driven "
-            "base's angle is measured: turn it off with simulation.base = \"driven\""
+            'base\'s angle is measured: turn it off with simulation.base = "driven"'
         )
 
 

@@ -91,7 +91,9 @@ def _chain_jacobian(angles: np.ndarray, station_s_m: np.ndarray, length_m: float
     return jacobian
 
 
-def _chord_angles(stations_m: np.ndarray, station_s_m: np.ndarray, n_links: int, length_m: float) -> np.ndarray:
+def _chord_angles(
+    stations_m: np.ndarray, station_s_m: np.ndarray, n_links: int, length_m: float
+) -> np.ndarray:
     """A first guess: the observed polyline's chord angle at each link's middle."""
     chords = np.unwrap(np.arctan2(np.diff(stations_m[:, 1]), np.diff(stations_m[:, 0])))
     middles = 0.5 * (station_s_m[1:] + station_s_m[:-1])

@@ -102,8 +102,9 @@ class PrbmModel:
         potential is zero at y = 0.
     dae : casadi.Function
         ``(x[2n], z[5n - 2], p[2]) -> (ode[2n], alg[5n - 2])``, the Newton-Euler
-        DAE (a driven model: ``(x, z, p, u[1])``, as ``ode``). ``x = [q (n), w (n)]`` holds *absolute* link angles (rad) and
-        rates (rad/s); ``ode = [w, alpha]``. Per link i, z holds
+        DAE (a driven model: ``(x, z, p, u[1])``, as ``ode``). ``x = [q (n),
+        w (n)]`` holds *absolute* link angles (rad) and rates (rad/s); ``ode = [w,
+        alpha]``. Per link i, z holds
         ``[a_x, a_y, alpha, f_x, f_y]`` (link 0 without ``a_x, a_y``): the
         acceleration of its proximal joint (m/s^2, zero at the pivot), its
         angular acceleration (rad/s^2) and the force its parent exerts on it

@@ -566,7 +566,9 @@ class DampingStudy:
             Naming ``source`` and what is missing or malformed.
         """
         if not isinstance(document, dict) or document.get("schema") != STUDY_SCHEMA:
-            raise RecordError(f"{source}: not a whip-pipeline damping study (expected schema {STUDY_SCHEMA!r})")
+            raise RecordError(
+                f"{source}: not a whip-pipeline damping study (expected schema {STUDY_SCHEMA!r})"
+            )
         if document.get("version") != STUDY_SCHEMA_VERSION:
             raise RecordError(
                 f"{source}: study schema version {document.get('version')!r} is not supported "
@@ -580,7 +582,8 @@ class DampingStudy:
                 laws=tuple(str(law) for law in document["laws"]),
                 orders=tuple(int(order) for order in document["orders"]),
                 fits=tuple(
-                    FitResult.from_json(fit, source=f"{source}: fits[{index}]") for index, fit in enumerate(fits)
+                    FitResult.from_json(fit, source=f"{source}: fits[{index}]")
+                    for index, fit in enumerate(fits)
                 ),
                 window_s=float(document["window_s"]),
                 holdout_s=float(document["holdout_s"]),

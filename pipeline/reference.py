@@ -167,8 +167,14 @@ class ReferenceMotion:
 
 # Options added after the first references were cached: they enter the key only when set, so the
 # keys (and cached files) of references that do not use them stay as they were.
-_LATER_OPTIONS = ("release_angle_deg", "sag_m", "base", "drive_amplitude_deg", "drive_frequency_hz",
-                  "kelvin_voigt_pa_s")
+_LATER_OPTIONS = (
+    "release_angle_deg",
+    "sag_m",
+    "base",
+    "drive_amplitude_deg",
+    "drive_frequency_hz",
+    "kelvin_voigt_pa_s",
+)
 
 
 def reference_key(spec: WhipSpec, params: ReferenceParams, backend: str) -> str:
@@ -198,7 +204,11 @@ def base_angle_rad(spec: WhipSpec, params: ReferenceParams, t_s: np.ndarray) -> 
     t = np.maximum(np.asarray(t_s, float), 0.0)
     if params.base != "driven":
         return np.full(t.shape, start)
-    swing = math.radians(params.drive_amplitude_deg) * 0.5 * (1.0 - np.cos(2 * math.pi * params.drive_frequency_hz * t))
+    swing = (
+        math.radians(params.drive_amplitude_deg)
+        * 0.5
+        * (1.0 - np.cos(2 * math.pi * params.drive_frequency_hz * t))
+    )
     return start + swing
 
 
@@ -296,7 +306,11 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
     simulator.append(rod)
     if params.base == "driven":
         simulator.constrain(rod).using(
-            driven_base_class(), params=params, spec=spec, constrained_position_idx=(0,), constrained_director_idx=(0,)
+            driven_base_class(),
+            params=params,
+            spec=spec,
+            constrained_position_idx=(0,),
+            constrained_director_idx=(0,),
         )
     else:
         # Pin the base node in position only: its director (rotation) stays free.
@@ -385,7 +399,7 @@ def kelvin_voigt_bending_class() -> type:
             self.time_step_s = float(time_step_s)
             self.fixed_first = bool(fixed_first)
 
-        def apply_torques(self, system, time: np.float64 = np.float64(0.0)) -> None:
+        def apply_torques(self, system, time: float = 0.0) -> None:
             axis = system.director_collection[:, 2, :]  # the plane's normal z in each element's frame
             rates = np.einsum("jk,jk->k", axis, system.omega_collection)
             inertia = np.einsum("jk,jjk,jk->k", axis, system.mass_second_moment_of_inertia, axis)
@@ -470,8 +484,9 @@ def _prbm_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
         drive=reference_drive(spec, params) if params.base == "driven" else None,
     )
     start = _positions_of(angles, spec.length_m / angles.size)
-    start_nodes = np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 0]), np.interp(
-        node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 1]
+    start_nodes = (
+        np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 0]),
+        np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 1]),
     )
     nodes = np.concatenate([np.column_stack(start_nodes)[None], result.stations_m])
     return ReferenceMotion(

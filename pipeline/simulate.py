@@ -186,9 +186,7 @@ def default_method(model: PrbmModel) -> Method:
 def _oracle(name: str, t: ca.SX, x: ca.SX, z: ca.SX, p: ca.SX, ode: ca.SX, alg: ca.SX) -> ca.Function:
     """A DAE in CasADi's integrator oracle scheme (t, x, z, p, u) -> (ode, alg, quad, zero)."""
     empty = ca.SX(0, 1)
-    return ca.Function(
-        name, [t, x, z, p, ca.SX.sym("u", 0, 1)], [ode, alg, empty, empty], _DYN_IN, _DYN_OUT
-    )
+    return ca.Function(name, [t, x, z, p, ca.SX.sym("u", 0, 1)], [ode, alg, empty, empty], _DYN_IN, _DYN_OUT)
 
 
 def _chebyshev(tau: ca.SX, coefficients: ca.SX) -> ca.SX:
@@ -219,7 +217,9 @@ def _ode_oracle(model: PrbmModel) -> ca.Function:
     """The explicit ODE in the public (relative-angle) state, for dense BDF."""
     t, oracle_p, p, extra = _oracle_symbols(model)
     x = ca.SX.sym("x", 2 * model.n_links)
-    return _oracle("prbm_ode_oracle", t, x, ca.SX.sym("z", 0, 1), oracle_p, model.ode(x, p, *extra), ca.SX(0, 1))
+    return _oracle(
+        "prbm_ode_oracle", t, x, ca.SX.sym("z", 0, 1), oracle_p, model.ode(x, p, *extra), ca.SX(0, 1)
+    )
 
 
 def _absolute_ode_oracle(model: PrbmModel) -> ca.Function:

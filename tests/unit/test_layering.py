@@ -37,6 +37,7 @@ LAYERS = {
     "stations": 5,
     "prbm": 5,
     "metrics": 5,
+    "kinematics": 5,  # the whip's state from its stations: observed start, driven base angle
     "simulate": 6,
     "track": 7,
     "reference": 7,
