@@ -725,13 +725,19 @@ def model_start(spec: WhipSpec, order: int, observations: StationTracks, params:
     if params.start == "ideal":
         return Start(None, "ideal")
     if params.start == "fitted":
-        frames, _ = release_frames(observations, params.start_window_s)
+        frames, _ = release_frames(observations, params.start_window_s, gravity_m_s2=spec.gravity_m_s2)
         if frames.size == 0:
             return Start(None, "fitted")
         tip = observations.stations_m[frames[-1], -1]
         return Start(None, "fitted", float(np.clip(math.degrees(math.atan2(tip[1], tip[0])), -89.0, 89.0)))
     try:
-        found = observed_start(observations, order + 1, spec.length_m, window_s=params.start_window_s)
+        found = observed_start(
+            observations,
+            order + 1,
+            spec.length_m,
+            window_s=params.start_window_s,
+            gravity_m_s2=spec.gravity_m_s2,
+        )
     except DriveError as error:
         note = (
             f"observed start unavailable ({error}); the ideal start (straight, horizontal, at rest) was used"

@@ -20,6 +20,7 @@ positions in metres with the pivot at the origin (DESIGN.md).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,24 +176,56 @@ class ObservedStart:
     rms_m: float
 
 
-def release_frames(tracks: StationTracks, window_s: float) -> tuple[np.ndarray, str]:
-    """Indices of the frames in [-window_s, 0] that show the whole whip, or a reason there are none.
+SETTLED_SHARE_OF_SCATTER = 0.1
+"""A frame just after release still shows the release shape while the tip has fallen less than this
+share of the stations' scatter in the frames before release (their measured noise)."""
 
-    The last frame at or before release must show every station: a start
-    fitted to part of the whip would guess the rest.
+RIGID_TIP_FALL = 1.5
+"""Just after release a rigid rod pinned at one end drops its tip at 3 g / 2, the fastest a whip can."""
+
+
+def _station_scatter_m(tracks: StationTracks, frames: np.ndarray) -> float:
+    """Median over stations of the positions' standard deviation in ``frames`` (0 with fewer than 2)."""
+    if frames.size < 2:
+        return 0.0
+    stations = np.where(tracks.valid[frames][..., None], tracks.stations_m[frames], np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a station never seen has no scatter
+        spread = np.nanstd(stations, axis=0, ddof=1)
+    spread = np.hypot(spread[:, 0], spread[:, 1])
+    spread = spread[np.isfinite(spread)]
+    return float(np.median(spread)) if spread.size else 0.0
+
+
+def release_frames(
+    tracks: StationTracks, window_s: float, *, gravity_m_s2: float = 9.81
+) -> tuple[np.ndarray, str]:
+    """The frames that show the whip's shape at release, or none and the reason.
+
+    The frames in [-window_s, 0], and those just after release in which the
+    whip cannot yet have moved by more than :data:`SETTLED_SHARE_OF_SCATTER` of
+    the measured noise (a camera whose exposure straddles the release sees the
+    release frame a fraction of a frame after it). The last of them, the release
+    frame, must show every station: a start fitted to part of the whip would
+    guess the rest.
     """
-    before = np.flatnonzero((tracks.t_s <= 1e-9) & (tracks.t_s >= -window_s - 1e-9))
-    if before.size == 0:
-        return before, f"no tracked frame in the {window_s:g} s before release"
-    last = before[-1]
+    t_s = tracks.t_s
+    before = np.flatnonzero((t_s <= 1e-9) & (t_s >= -window_s - 1e-9))
+    settled_m = SETTLED_SHARE_OF_SCATTER * _station_scatter_m(tracks, before)
+    # The tip falls RIGID_TIP_FALL g t^2 / 2 at most in the first instants after release.
+    near_s = math.sqrt(2.0 * settled_m / (RIGID_TIP_FALL * gravity_m_s2))
+    frames = np.flatnonzero((t_s <= near_s + 1e-9) & (t_s >= -window_s - 1e-9))
+    if frames.size == 0:
+        return frames, f"no tracked frame in the {window_s:g} s before release"
+    last = frames[-1]
     unseen = np.flatnonzero(~tracks.valid[last])
     if unseen.size:
         listed = ", ".join(str(k) for k in unseen)
-        return before[:0], (
-            f"the release frame (t = {tracks.t_s[last]:+.4f} s) does not show the whole whip "
+        return frames[:0], (
+            f"the release frame (t = {t_s[last]:+.4f} s) does not show the whole whip "
             f"(station{'s' if unseen.size > 1 else ''} {listed} not seen)"
         )
-    return before[np.all(tracks.valid[before], axis=1)], ""
+    return frames, ""
 
 
 def _is_moving(t_s: np.ndarray, stations_m: np.ndarray) -> bool:
@@ -210,26 +243,34 @@ def _is_moving(t_s: np.ndarray, stations_m: np.ndarray) -> bool:
     return bool(np.any((speed > MOVING_SIGMAS * error) & (speed > MOVING_SPEED_M_S)))
 
 
-def observed_start(tracks: StationTracks, n_links: int, length_m: float, *, window_s: float) -> ObservedStart:
-    """The chain's angles (and rates) at t = 0 from the frames in the ``window_s`` before release.
+def observed_start(
+    tracks: StationTracks, n_links: int, length_m: float, *, window_s: float, gravity_m_s2: float = 9.81
+) -> ObservedStart:
+    """The chain's angles (and rates) at t = 0 from the frames around release (:func:`release_frames`).
 
-    A whip at rest (no station's speed clearly non-zero) is fitted once to the
-    frames' mean stations, its rates zero. A moving whip is fitted frame by
-    frame and each link angle extrapolated to t = 0 by a quadratic (a line
-    with fewer than 4 frames), which gives the rates too.
+    A whip at rest (no station's speed clearly non-zero) is fitted once to
+    the mean of each station over the frames that show it, its rates zero. A
+    moving whip is fitted frame by frame (the frames that show it whole) and
+    each link angle extrapolated to t = 0 by a quadratic (a line with fewer
+    than 4 frames), which gives the rates too.
 
     Raises
     ------
     DriveError
-        When no frame before release shows the whole whip (the message says which).
+        When the release frame does not show the whole whip (the message says why).
     """
-    frames, reason = release_frames(tracks, window_s)
+    frames, reason = release_frames(tracks, window_s, gravity_m_s2=gravity_m_s2)
     if frames.size == 0:
         raise DriveError(reason)
-    t_s, stations = tracks.t_s[frames], tracks.stations_m[frames]
-    if not _is_moving(t_s, stations):
-        angles, rms_m = fit_chain_angles(stations.mean(axis=0), tracks.station_s_m, n_links, length_m)
+    seen = tracks.valid[frames]
+    if not _is_moving(tracks.t_s[frames], tracks.stations_m[frames][:, np.all(seen, axis=0)]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # every station is seen in the release frame
+            mean = np.nanmean(np.where(seen[..., None], tracks.stations_m[frames], np.nan), axis=0)
+        angles, rms_m = fit_chain_angles(mean, tracks.station_s_m, n_links, length_m)
         return ObservedStart(InitialState(angles, np.zeros(n_links)), True, int(frames.size), rms_m)
+    whole = frames[np.all(seen, axis=1)]
+    t_s, stations = tracks.t_s[whole], tracks.stations_m[whole]
     fitted, errors = [], []
     guess = None
     for frame in stations:
@@ -239,7 +280,7 @@ def observed_start(tracks: StationTracks, n_links: int, length_m: float, *, wind
     degree = 2 if t_s.size >= 4 else 1
     coefficients = np.polynomial.polynomial.polyfit(t_s, np.unwrap(np.array(fitted), axis=0), degree)
     state = InitialState(coefficients[0], coefficients[1])
-    return ObservedStart(state, False, int(frames.size), float(np.sqrt(np.mean(np.square(errors)))))
+    return ObservedStart(state, False, int(whole.size), float(np.sqrt(np.mean(np.square(errors)))))
 
 
 # ---------------------------------------------------------------- a driven base

@@ -97,3 +97,44 @@ def test_prbm_fallback_says_what_it_is(spec):
     motion = compute_reference(spec, ReferenceParams(duration_s=0.05, output_rate_hz=400.0, backend="prbm"))
     assert "prbm" in motion.source and "99" in motion.source
     assert np.isnan(motion.energy_j).all()
+
+
+# The sag shape is the small-deflection beam's: at a sag of a few centimetres on 1 m the arc-length
+# parametrisation shortens the chord by ~(16/5 sag)^2 / 2 ~ 0.1 %, a fraction of a millimetre.
+SAG_SHAPE_M = 5e-4
+
+
+def test_the_rod_starts_from_the_shape_asked_for(spec, rng):
+    """Turned about the pivot by the release angle, and sagging by sag_m at its middle, tip on its support."""
+    pytest.importorskip("elastica")
+    angle_deg, sag_m = rng.uniform(-20.0, 10.0), rng.uniform(0.005, 0.05)
+    params = ReferenceParams(
+        duration_s=0.01, output_rate_hz=400.0, backend="pyelastica", release_angle_deg=angle_deg, sag_m=sag_m
+    )
+    motion = compute_reference(spec, params)
+    start = motion.nodes_m[0]
+    turn = np.radians(angle_deg)
+    # Into the frame of the chord from the pivot to the tip: along it, and the sag below it.
+    along = start @ np.array([np.cos(turn), np.sin(turn)])
+    below = start @ np.array([np.sin(turn), -np.cos(turn)])
+    assert below[-1] == pytest.approx(0.0, abs=SAG_SHAPE_M)  # the tip on its support
+    middle = np.argmin(np.abs(motion.node_s_m - spec.length_m / 2))
+    assert below[middle] == pytest.approx(sag_m, abs=SAG_SHAPE_M)
+    np.testing.assert_allclose(along, motion.node_s_m, atol=SAG_SHAPE_M + (16 / 5 * sag_m) ** 2)
+    # Each element keeps its rest length (the sag is a bend, not a stretch).
+    segments = np.linalg.norm(np.diff(start, axis=0), axis=1)
+    np.testing.assert_allclose(segments, spec.length_m / params.elements, rtol=1e-9)
+
+
+def test_new_options_leave_old_keys_alone_and_change_the_key_when_set(spec):
+    base = reference_key(spec, ReferenceParams(), "pyelastica")
+    # A reference cached before these options existed keeps its key (the defaults are left out) ...
+    assert reference_key(spec, ReferenceParams(base="free", drive_amplitude_deg=5.0), "pyelastica") == base
+    # ... and each of them, set, makes a new one.
+    for options in (
+        {"release_angle_deg": -5.0},
+        {"sag_m": 0.01},
+        {"kelvin_voigt_pa_s": 1e4},
+        {"base": "driven"},
+    ):
+        assert reference_key(spec, ReferenceParams(**options), "pyelastica") != base
