@@ -424,9 +424,11 @@ def _not_converged(orders: Sequence[int]) -> None:
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from pipeline.jobs.fit import FitJob, run_fit
+    from pipeline.jobs.fit import FitJob, fit_notes, run_fit
 
     outcome = run_fit(FitJob(args.results, orders=args.orders), _config(args), progress=_progress("fit"))
+    for note in fit_notes(outcome.results):
+        _warn(note)
     _print_fits(outcome.results)
     print(f"sweep           {outcome.sweep_path}")
     if outcome.failed:

@@ -130,6 +130,11 @@ def _fit(
     return FitOutcome(tuple(results), results_dir.sweep, failed, tuple(checks))
 
 
+def fit_notes(fits: tuple[FitResult, ...] | list[FitResult]) -> list[str]:
+    """What the user should be told about these fits (a start that fell back...), each note once."""
+    return list(dict.fromkeys(note for fit in fits for note in fit.notes))
+
+
 def _move_other_orders_aside(results: ResultsDir, orders: set[int]) -> None:
     """Fits of orders this run did not fit go to stale/, so the folder holds one run's results."""
     for path in sorted(results.fits_dir.glob("N*.*")):

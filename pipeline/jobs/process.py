@@ -14,7 +14,7 @@ from pipeline.gates import Verdict
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import CalibrateJob, calibration_hashes, load_camera, run_calibrate
 from pipeline.jobs.common import Progress, manifest, read_json
-from pipeline.jobs.fit import FitJob, fit_outputs, load_fits, run_fit
+from pipeline.jobs.fit import FitJob, fit_notes, fit_outputs, load_fits, run_fit
 from pipeline.jobs.layout import SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
 from pipeline.jobs.report import ReportJob, report_outputs, run_report
@@ -182,6 +182,7 @@ def _process(
     done("report")
 
     fits, _ = load_fits(results, config.whip.length_m)
+    warnings.extend(fit_notes(fits))
     judged = Verdict.from_json(read_json(results.verdict, "re-run whip report"))
     timings = {**cache.timings_s, "total_s": time.perf_counter() - started}
     extra = {

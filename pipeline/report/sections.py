@@ -94,6 +94,7 @@ def _fits_blocks(inputs: ReportInputs, errors: pd.DataFrame, preferred: int | No
         "every time in errors.csv."
     )
     blocks = [("h2", "Fitted orders", "fitted-orders"), ("p", text), _table("fits", columns, rows)]
+    blocks += _start_blocks(inputs.fits) + _damping_blocks(inputs.fits)
     if preferred is not None and not errors.empty and preferred in set(errors.order):
         at = instant_errors(errors, preferred).by_time
         stations = at.shape[1]
@@ -121,6 +122,70 @@ def _fits_blocks(inputs: ReportInputs, errors: pd.DataFrame, preferred: int | No
             _table("instants", columns, instant_rows),
         ]
     return blocks
+
+
+_START_WORDS = {
+    "observed": "the shape tracked at release (link angles fitted to the stations, rates when it was moving)",
+    "ideal": "the paper's ideal start (straight, horizontal, at rest)",
+    "fitted": "straight and at rest at a fitted release angle",
+}
+
+
+def _start_blocks(fits: Sequence[FitResult]) -> list[tuple]:
+    """How the models started, the base, and any note the fits carry (a start that fell back)."""
+    starts = sorted({fit.start for fit in fits})
+    angles = ", ".join(f"{fit.order}R {math.degrees(fit.release_angle_rad):+.2f}°" for fit in fits)
+    bases = {fit.base for fit in fits}
+    text = (
+        f"Each model started from {' / '.join(_START_WORDS.get(start, start) for start in starts)}; "
+        f"base link at release: {angles}. Base: "
+        + (
+            "driven (its measured angle prescribed)"
+            if bases == {"driven"}
+            else "free to turn about the pivot"
+        )
+        + "."
+    )
+    notes = list(dict.fromkeys(note for fit in fits for note in fit.notes))
+    return [("p", text)] + ([("items", [("Note:", note) for note in notes])] if notes else [])
+
+
+def _damping_blocks(fits: Sequence[FitResult]) -> list[tuple]:
+    """The fitted damping scale per order, with its interval and correlation (when it was fitted)."""
+    fitted = [fit for fit in sorted(fits, key=lambda f: f.order) if not math.isnan(fit.damping_interval[0])]
+    if not fitted:
+        return []
+    columns = [
+        ("order", False),
+        ("law", False),
+        ("scale", True),
+        ("95 % interval", True),
+        ("corr. with log10 K_theta", True),
+    ]
+    rows = []
+    for fit in fitted:
+        meaning = DAMPING_LAWS[fit.damping].scale_meaning if fit.damping in DAMPING_LAWS else ""
+        low, high = fit.damping_interval
+        interval = (
+            "unbounded (flagged: not identifiable)"
+            if not fit.damping_identifiable
+            else f"{low:.3g} to {high:.3g}"
+        )
+        rows.append(
+            (
+                f"{fit.order}R",
+                f"{fit.damping} ({meaning})",
+                f"{fit.damping_scale:.3g}",
+                interval,
+                _fixed(fit.correlation),
+            )
+        )
+    text = (
+        "The damping scale fitted with K_theta: 95 % Gauss-Newton intervals (lower bounds: the residuals are "
+        "correlated in time) and the correlation of the two estimates. An interval the data cannot bound is "
+        "reported as unbounded, not as a number."
+    )
+    return [("h3", "Damping fitted with K_theta"), ("p", text), _table("damping", columns, rows)]
 
 
 def _paper_blocks(inputs: ReportInputs, errors: pd.DataFrame, preferred: int | None) -> list[tuple]:

@@ -202,7 +202,11 @@ def test_a_value_of_the_wrong_type_names_the_key(section, name, metadata, annota
         ),
         ("[track.segment]\nlow_factor = 9.0\nhigh_factor = 3.0\n", "track.segment.high_factor", "low_factor"),
         ("[track.skeleton]\nsample_step_px = -2.0\n", "track.skeleton.sample_step_px", "> 0"),
-        ('[simulation]\ndamping = "viscous"\n', "simulation.damping", "'eq12', 'consistent', 'kelvin-voigt', 'off'"),
+        (
+            '[simulation]\ndamping = "viscous"\n',
+            "simulation.damping",
+            "'eq12', 'consistent', 'kelvin-voigt', 'off'",
+        ),
         ("[whip]\nradius_m = 0.6\n", "whip.radius_m", "half the length"),
     ],
 )
