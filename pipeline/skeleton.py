@@ -1,11 +1,13 @@
-"""From the whip's mask to a sub-pixel centreline from the pivot to the tip.
+"""From the whip's mask to a sub-pixel centreline of its visible part, from its base to the tip.
 
-Skeletonise (scikit-image), take the path from the pivot to the farthest
-skeleton pixel (spurs ignored), trim the forked end, extend along the end
-tangent to where the whip's contrast falls to half (raw skeletons stop half
-a width short of the tip), then fit a smoothing spline and pull it onto the
-contrast ridge across the whip, which is where the centreline is to a
-fraction of a pixel.
+Skeletonise (scikit-image), take the path from the skeleton pixel nearest
+the pivot to the farthest one (spurs ignored), trim its forked ends, fit a
+smoothing spline and pull it onto the contrast ridge across the whip, which
+is where the centreline is to a fraction of a pixel, then extend it along the
+end tangent to where the whip's contrast falls to half (raw skeletons stop
+half a width short of the tip). The centreline does not pass through the
+pivot: a hub, a clamp or the background's own share of the whip may hide
+the base, and the tracker joins the two.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.interpolate import make_lsq_spline
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, diags
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
@@ -35,6 +37,26 @@ OUTPUT_SPACING_PX = 2.0
 POOLED_WIDTH_PX = 2.0
 # Cross profiles are sampled (bilinearly) this densely: their centroid moves by under 0.01 px from 4 a pixel.
 PROFILE_SAMPLES_PER_PX = 2
+# A profile still above half its peak at both ends of the usual window crosses a smear (motion blur over
+# more than the whip's width): it is sampled again this many whip widths either side, which holds the
+# smear of a tip moving at 7.5 m/s over 1/120 s (6 widths of a 10 mm whip) with room to spare.
+SMEAR_HALF_WIDTHS = 8.0
+# Across a smear, the centroid is taken over the run of the profile above this share of its peak: the
+# smear of a whip moving steadily is a symmetric trapezoid, whose centre is its centroid above any level,
+# and the level keeps the noise of a wide window (and whatever lies beside the smear) out.
+SMEAR_LEVEL = 0.25
+# A tip smeared wider than this many whip widths is not followed round a curl: the smear's centre is
+# too uncertain across it to tell a curl from compression blocks, and the straight extension is kept.
+SMEAR_NO_CURL_WIDTHS = 2.0
+# A skeleton path turning by more than this within two whip widths has left the whip for a spur: the
+# rendered Cosserat rod never turns by more than 7 degrees over that length, and a rod bent so tightly
+# would be strained by a quarter of its radius over its width.
+SPUR_TURN_RAD = np.radians(60.0)
+SPUR_TURN_WIDTHS = 2.0
+SPUR_ATTEMPTS = 4
+# The way round a spur must reach this share of the way into it (the whip beyond the spur's root is at
+# least as long as the spur, less the few widths by which a skeleton falls short of the whip's end).
+SPUR_ALTERNATIVE_SHARE = 0.9
 # Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
 _FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
 
@@ -46,16 +68,24 @@ class Centreline:
     Attributes
     ----------
     points_px : (P, 2) float64
-        Points OUTPUT_SPACING_PX apart from the pivot to the tip, (x, y) pixels.
+        Points OUTPUT_SPACING_PX apart from the visible part's base end to the tip, (x, y) pixels.
     tip_at_border : bool
         The centreline ends at the image border (the tip may be out of view).
+    tip_width_px : float
+        Width of the whip across itself over its last two widths: the whip's
+        own (nominal) width when sharp, and where motion blurs it over more
+        than about two widths, the smear's, measured above a quarter of its
+        peak (b + w / 2 for a blur b of a whip w wide).
     """
 
     points_px: np.ndarray
     tip_at_border: bool
+    tip_width_px: float
 
 
-def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.ndarray | None:
+def pivot_path(
+    mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1, turn_px: float | None = None
+) -> np.ndarray | None:
     """Skeleton path from the pixel nearest the pivot to the farthest skeleton pixel.
 
     Parameters
@@ -67,6 +97,11 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
         Skeletonise the mask max-pooled over ``pool`` x ``pool`` blocks (a
         connected mask stays connected); the path is mapped back to the
         blocks' centres, so it is on a grid ``pool`` pixels apart.
+    turn_px : float, optional
+        A path that turns by more than SPUR_TURN_RAD within this arc length
+        (pixels) has run into a spur (a blob of noise or clutter beside the
+        whip: no whip bends so tightly); the farthest path that does not is
+        taken instead, if there is one.
 
     Returns
     -------
@@ -74,7 +109,10 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
     """
     if pool > 1:
         block_centre = (pool - 1) / 2.0
-        path = pivot_path(_max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool)
+        pooled_turn = None if turn_px is None else turn_px / pool
+        path = pivot_path(
+            _max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool, turn_px=pooled_turn
+        )
         return None if path is None else path * pool + block_centre
     skeleton = skeletonize(mask)
     rows, columns = np.nonzero(skeleton)
@@ -94,6 +132,29 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
         (np.concatenate(weights), (np.concatenate(sources), np.concatenate(targets))), shape=(rows.size,) * 2
     ).tocsr()
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
+    points = np.column_stack([columns, rows]).astype(np.float64)
+    nodes = _farthest(graph, start)
+    farthest = points[nodes]
+    if turn_px is None:
+        return farthest
+    length = arc_length(farthest)[-1]
+    for _ in range(SPUR_ATTEMPTS):
+        path = points[nodes]
+        sharp = _sharp_turn(path, turn_px)
+        if sharp is None:
+            # A spur is short beside the whip: the way round it reaches about as far as the way into it
+            # did; a way much shorter means the turn was the whip's own (or a smear's fork).
+            return path if arc_length(path)[-1] >= SPUR_ALTERNATIVE_SHARE * length else farthest
+        # The turn is detected up to turn_px before the fork: cut the spur off that far past it.
+        s = arc_length(path)
+        cut = int(np.searchsorted(s, s[sharp] + turn_px))
+        graph = _without(graph, nodes[cut:])
+        nodes = _farthest(graph, start)
+    return farthest
+
+
+def _farthest(graph, start: int) -> np.ndarray:
+    """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph."""
     distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
@@ -101,8 +162,32 @@ def pivot_path(mask: np.ndarray, pivot_px: np.ndarray, *, pool: int = 1) -> np.n
     while node >= 0:
         nodes.append(node)
         node = int(predecessors[node])
-    nodes.reverse()
-    return np.column_stack([columns[nodes], rows[nodes]]).astype(np.float64)
+    return np.asarray(nodes[::-1], dtype=np.int64)
+
+
+def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
+    """Index of the first point where the path (P, 2) turns by more than SPUR_TURN_RAD between the
+    ``turn_px`` before and after it, away from its ends (their forks), or None."""
+    s = arc_length(path)
+    if s[-1] < 3 * turn_px:
+        return None
+    inner = np.flatnonzero((s > turn_px) & (s < s[-1] - turn_px))
+    before = path[np.searchsorted(s, s[inner] - turn_px)]
+    after = path[np.minimum(np.searchsorted(s, s[inner] + turn_px), len(path) - 1)]
+    incoming, outgoing = path[inner] - before, after - path[inner]
+    cosine = np.einsum("ij,ij->i", incoming, outgoing) / np.maximum(
+        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1), 1e-12
+    )
+    sharp = np.flatnonzero(cosine < np.cos(SPUR_TURN_RAD))
+    return int(inner[sharp[0]]) if sharp.size else None
+
+
+def _without(graph, nodes: np.ndarray):
+    """The graph with every edge of ``nodes`` removed."""
+    keep = np.ones(graph.shape[0])
+    keep[nodes] = 0.0
+    scale = diags(keep)
+    return (scale @ graph @ scale).tocsr()
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:
@@ -124,17 +209,29 @@ def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarray:
-    """The skeleton path without its forked last ``trim_widths`` whip widths."""
+    """The skeleton path without its forked first and last ``trim_widths`` whip widths.
+
+    Never more than a quarter of the path from either end.
+    """
     length = arc_length(path)
-    return path[length <= max(length[-1] - params.trim_widths * width_px, 0.5 * length[-1])]
+    cut = min(params.trim_widths * width_px, 0.25 * length[-1])
+    return path[(length >= cut) & (length <= length[-1] - cut)]
 
 
 def _extend_to_tip(
-    spline, total_px: float, segmentation: Segmentation, width_px: float, params: SkeletonParams
+    spline,
+    total_px: float,
+    segmentation: Segmentation,
+    width_px: float,
+    params: SkeletonParams,
+    *,
+    beyond_px: float = 0.0,
 ) -> tuple[np.ndarray, bool]:
     """From the spline's end, march along its end tangent to where the contrast falls to half.
 
-    Returns the tip (crop pixels) and whether it is at the image border.
+    ``beyond_px`` more than ``max_extension_widths`` may be marched (the
+    spline was cut back by that much). Returns the tip (crop pixels) and
+    whether it is at the image border.
     """
     contrast, offset = segmentation.contrast, segmentation.offset_px.astype(np.float64)
     start = spline(total_px)
@@ -145,7 +242,7 @@ def _extend_to_tip(
     # Half the whip's contrast near the tip (not along the whole whip: the
     # background behind the tip may differ from that behind the rest).
     level = 0.5 * quantile(_sample(contrast, spline(tail_u).T), 0.5)
-    steps = np.arange(0.0, params.max_extension_widths * width_px, 0.25)
+    steps = np.arange(0.0, params.max_extension_widths * width_px + beyond_px, 0.25)
     ray = start + steps[:, None] * direction
     width, height = segmentation.image_size
     image_ray = ray + offset
@@ -172,12 +269,17 @@ def _extend_to_tip(
     return end, at_border
 
 
-def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
+def _spline(
+    points: np.ndarray, spacing_px: float, *, hold_end: bool = False, spread_px: np.ndarray | None = None
+):
     """Least-squares cubic spline through ``points`` with knots every ``spacing_px`` of arc length.
 
     Fixed knots make this one linear solve (FITPACK's smoothing splines
-    search for knots and cost ten times more). The first point (the pivot)
-    is held; the last too when ``fixed_ends``.
+    search for knots and cost ten times more). The last point is held when
+    ``hold_end`` (a tip found on the ridge). With ``spread_px`` (P,), the
+    whip's width across at each point, knots are no closer than that width:
+    motion blur smears the whip over it, so no finer detail of its shape is
+    in the image, and the knots average the smear's noisier centres over it.
 
     Returns
     -------
@@ -191,11 +293,13 @@ def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
     points, length = points[unique], length[unique]
     total = float(length[-1])
     weights = np.ones(len(points))
-    weights[0] = 100.0  # the pivot
-    if fixed_ends:
+    if hold_end:
         weights[-1] = 100.0
     degree = 3 if len(points) >= 8 else 1
-    inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    if spread_px is None:
+        inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    else:
+        inner = _spread_knots(length, np.asarray(spread_px, float)[unique], spacing_px, total)
     knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
     try:
         spline = _lsq_spline(length, points, knots, degree, weights)
@@ -205,6 +309,19 @@ def _spline(points: np.ndarray, spacing_px: float, fixed_ends: bool):
     return (lambda u, nu=0: spline(u, nu).T), total
 
 
+def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, total: float) -> np.ndarray:
+    """Inner knots from 0 to ``total``, each at least ``spacing_px`` and the local spread past the last."""
+    if float(spread_px.max()) <= spacing_px:  # sharp throughout: evenly spaced, as without a spread
+        return np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    knots, at = [], 0.0
+    while True:
+        at += max(spacing_px, float(np.interp(at, length, spread_px)))
+        if at >= total - 0.5 * spacing_px:
+            break
+        knots.append(at)
+    return np.asarray(knots)
+
+
 def _lsq_spline(length, points, knots, degree, weights):
     # The banded normal equations: about three times faster than the default QR and, with knots a
     # few pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px).
@@ -212,28 +329,81 @@ def _lsq_spline(length, points, knots, degree, weights):
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
-    """Points moved across the whip onto the contrast-weighted centre of each cross profile."""
-    u = np.arange(0.0, total_px, params.sample_step_px)[1:]
+    """Points (M, 2) moved across the whip onto the contrast-weighted centre of each cross profile, and
+    the whip's width across each (M,), or None."""
+    u = np.arange(0.0, total_px, params.sample_step_px)
     if u.size < 2:
         return None
     centre = spline(u).T
     tangent = spline(u, 1).T
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-    return centre + _ridge_shift(centre, normal, contrast, width_px, params)[:, None] * normal
+    shift, spread = _ridge_shift(centre, normal, contrast, width_px, params)
+    return centre + shift[:, None] * normal, spread
 
 
 def _ridge_shift(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float, params: SkeletonParams
-) -> np.ndarray:
-    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (M,) along unit normals (M, 2) from points (M, 2) to their profiles' centroid,
+    and how wide (M,) the whip is across there, pixels.
+
+    Where the whip is smeared wider than the profile (motion blur), the
+    profile is taken again SMEAR_HALF_WIDTHS either side and centred on its
+    run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure;
+    its width is then that run's, else the whip's own.
+    """
     half = params.ridge_half_widths * width_px
-    offsets = np.linspace(-half, half, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half)) + 1)
-    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
-    profile = _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
+    offsets, profile = _profiles(centre, normal, contrast, half)
+    raw_peak = profile.max(axis=1)
+    smeared = (np.minimum(profile[:, 0], profile[:, -1]) > 0.5 * raw_peak) & (raw_peak > 0)
     profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
     weight = profile.sum(axis=1)
-    return np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    spread = np.full(len(centre), float(width_px))
+    if smeared.any():
+        shift[smeared], spread[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)
+    return shift, spread
+
+
+def _profiles(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, half_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (K,) and contrast profiles (M, K) along the normals through each point, +-``half_px``."""
+    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
+    return offsets, _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
+
+
+def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each profile's (M, K) contiguous run above ``level`` (M,) around its peak, as a (M, K) bool mask,
+    and the peak's index (M,)."""
+    peak = profile.argmax(axis=1)
+    above = profile > level[:, None]
+    index = np.arange(profile.shape[1])[None, :]
+    # The run is bounded by the nearest sample below the level on either side of the peak.
+    below = ~above
+    left = np.where(below & (index < peak[:, None]), index, -1).max(axis=1)
+    right = np.where(below & (index > peak[:, None]), index, profile.shape[1]).min(axis=1)
+    return (index > left[:, None]) & (index < right[:, None]), peak
+
+
+def _smear_centres(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, width_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Signed offsets (M,) along the normals to the centre of a smear across the whip, and its width (M,)."""
+    offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
+    level = SMEAR_LEVEL * profile.max(axis=1)
+    run, _ = _runs(profile, level)
+    weight = np.where(run, profile - level[:, None], 0.0)
+    total = weight.sum(axis=1)
+    shift = np.where(total > 0, (weight * offsets).sum(axis=1) / np.maximum(total, 1e-9), 0.0)
+    return shift, np.maximum(run.sum(axis=1) * (offsets[1] - offsets[0]), width_px)
+
+
+def contrast_along(segmentation: Segmentation, points_px: np.ndarray) -> np.ndarray:
+    """The segmentation's contrast (M,) at image points (M, 2), bilinear; 0 outside its crop."""
+    return _sample(segmentation.contrast, np.asarray(points_px, float) - segmentation.offset_px)
 
 
 def _extension_on_ridge(
@@ -254,7 +424,9 @@ def _extension_on_ridge(
     along = np.arange(0.0, usable, params.sample_step_px)
     centre = start + along[:, None] * direction
     normal = np.broadcast_to(np.array([-direction[1], direction[0]]), centre.shape)
-    return bool(np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)) <= STRAIGHT_TIP_PX))
+    return bool(
+        np.all(np.abs(_ridge_shift(centre, normal, contrast, width_px, params)[0]) <= STRAIGHT_TIP_PX)
+    )
 
 
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
@@ -264,30 +436,36 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
     curled tip leaves that line, so the whole path (with the tip) is pulled
     onto the ridge again and extended from half a width before the tip.
 
-    Returns (spline, total, tip, at_border), or None when no ridge is left.
+    Returns (spline, total, tip, at_border, the whip's width across at each ridge point), or None
+    when no ridge is left.
     """
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=True)
-    ridge = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
-    if ridge is None:
+    spline, total = _spline(points, params.knot_spacing_widths * width_px, hold_end=True)
+    found = _onto_ridge(spline, max(total - 0.5 * width_px, 1.0), segmentation.contrast, width_px, params)
+    if found is None:
         return None
-    spline, total = _spline(
-        np.vstack([points[0], ridge]), params.knot_spacing_widths * width_px, fixed_ends=False
-    )
+    ridge, spread = found
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    return spline, total, tip, at_border
+    return spline, total, tip, at_border, spread
+
+
+def _end_spread(spread_px: np.ndarray, step_px: float, width_px: float) -> float:
+    """The whip's width across over its last two widths of ridge points (median), pixels."""
+    last = max(1, int(np.ceil(2.0 * width_px / step_px)))
+    return float(np.median(spread_px[-last:]))
 
 
 def centreline(
     segmentation: Segmentation, pivot_px: np.ndarray, width_px: float, params: SkeletonParams
 ) -> Centreline | None:
-    """Sub-pixel centreline of the whip from the pivot to the tip.
+    """Sub-pixel centreline of the whip's visible part, from its end nearest the pivot to the tip.
 
     Parameters
     ----------
     segmentation : Segmentation
         The whip's component and contrast, cropped (:func:`pipeline.segment.segment_frame`).
     pivot_px : (2,) float64
-        Image pixels (x, y).
+        Image pixels (x, y): which end of the whip is its base.
     width_px : float
         Apparent whip diameter, pixels.
     params : SkeletonParams
@@ -299,26 +477,47 @@ def centreline(
     offset = segmentation.offset_px.astype(np.float64)
     contrast = segmentation.contrast
     pivot_px = np.asarray(pivot_px, float) - offset
-    path = pivot_path(segmentation.mask, pivot_px, pool=max(1, int(width_px // POOLED_WIDTH_PX)))
+    path = pivot_path(
+        segmentation.mask,
+        pivot_px,
+        pool=max(1, int(width_px // POOLED_WIDTH_PX)),
+        turn_px=SPUR_TURN_WIDTHS * width_px,
+    )
     if path is None or arc_length(path)[-1] < 4 * width_px:
         return None
-    points = np.vstack([pivot_px, _trim(path, width_px, params)])
-    spline, total = _spline(points, 2.0 * params.knot_spacing_widths * width_px, fixed_ends=False)
-    ridge = _onto_ridge(spline, total, contrast, width_px, params)
-    if ridge is None:
+    spline, total = _spline(_trim(path, width_px, params), 2.0 * params.knot_spacing_widths * width_px)
+    found = _onto_ridge(spline, total, contrast, width_px, params)
+    if found is None:
         return None
-    points = np.vstack([pivot_px, ridge])
-    spline, total = _spline(points, params.knot_spacing_widths * width_px, fixed_ends=False)
+    ridge, spread = found
+    spline, total = _spline(ridge, params.knot_spacing_widths * width_px, spread_px=spread)
     tip, at_border = _extend_to_tip(spline, total, segmentation, width_px, params)
-    if not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
-        second = _second_pass(np.vstack([pivot_px, ridge, tip]), segmentation, width_px, params)
+    tip_spread_px = _end_spread(spread, params.sample_step_px, width_px)
+    smeared = tip_spread_px > SMEAR_NO_CURL_WIDTHS * width_px
+    if smeared:
+        # A free end has no bending moment, so the whip is straight near its tip; smeared, the shape of
+        # its last smear width is the least certain of all: extend straight over it instead, unless that
+        # moves the tip by more than half the smear (the straight line left the whip: it curls there).
+        shorter = total - tip_spread_px
+        if shorter > 0.5 * total:
+            straight, straight_at_border = _extend_to_tip(
+                spline, shorter, segmentation, width_px, params, beyond_px=tip_spread_px
+            )
+            if np.hypot(*(straight - tip)) <= 0.5 * tip_spread_px:
+                total, tip, at_border = shorter, straight, straight_at_border
+    if not smeared and not _extension_on_ridge(spline(total), tip, contrast, width_px, params):
+        second = _second_pass(np.vstack([ridge, tip]), segmentation, width_px, params)
         if second is None:
             return None
-        spline, total, tip, at_border = second
+        spline, total, tip, at_border, spread = second
+        tip_spread_px = _end_spread(spread, params.sample_step_px, width_px)
     # The tip lies on the curve's end tangent, so the straight extension continues it smoothly.
     curve = spline(np.linspace(0.0, total, max(int(np.ceil(total / OUTPUT_SPACING_PX)), 2) + 1)).T
-    curve[0] = pivot_px
     extension = tip - curve[-1]
     steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
     tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
-    return Centreline(points_px=np.vstack([curve, tail]) + offset, tip_at_border=at_border)
+    return Centreline(
+        points_px=np.vstack([curve, tail]) + offset,
+        tip_at_border=at_border,
+        tip_width_px=tip_spread_px,
+    )
