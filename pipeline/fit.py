@@ -825,6 +825,8 @@ def fit_order(
     if stop_requested is not None and stop_requested():
         raise KeyboardInterrupt
     first = np.array([_bracketed_start(grid, best), *rest])
+    if fits_damping(params, problem.damping):
+        first = _damped_start(problem, params, threads, first, best)
     refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first)
     if not refined.success and strict:
         raise FitError(
@@ -835,6 +837,29 @@ def fit_order(
     if holdout_s is not None:
         holdout = _holdout_rms(spec, order, windowed, simulation, params, start, drive, refined, holdout_s)
     return _result(problem, refined, grid, best, start, simulation, params, started, holdout)
+
+
+def _damped_start(
+    problem: FitProblem, params: FitParams, threads: int, first: np.ndarray, best: GridPoint
+) -> np.ndarray:
+    """Where IPOPT starts a fit of K_theta and the damping: the better of the grid at the law's
+    coefficient (scale 1) and the grid without damping (scale 0).
+
+    Stiffness and damping trade: on a whip that barely damps, Eq. 12's optimum at scale 1 lies
+    a decade or more of K_theta from the joint optimum, and IPOPT's path between them through
+    heavily damped (stiff) models cost 20 iterations and 365 integrations at 19R on the sample,
+    against 8 from the undamped grid's best point. One more grid is far cheaper.
+    """
+    undamped = evaluate_grid(problem, params.grid_log10, threads, rest=(0.0, *first[OFFSET_INDEX:]))
+    finite = [point for point in undamped if math.isfinite(point.objective)]
+    if not finite:
+        return first
+    best_undamped = min(finite, key=lambda point: point.objective)
+    if best_undamped.objective >= best.objective:
+        return first
+    start = first.copy()
+    start[K_INDEX], start[DAMPING_INDEX] = _bracketed_start(undamped, best_undamped), 0.0
+    return start
 
 
 def _result(
