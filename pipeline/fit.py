@@ -575,7 +575,7 @@ def refine(
             "grad_f": gradient,
             "hess_lag": hessian,
             "iteration_callback": converged,
-            "ipopt": _ipopt_options(params, terms.objective(first)),
+            "ipopt": _ipopt_options(params, terms.objective(first), joint=len(free) > 1),
             "print_time": False,
             "error_on_fail": False,
             # f is a callback without derivatives: no nlp_grad (it only serves multipliers we do not use).
@@ -611,7 +611,7 @@ def refine(
     )
 
 
-def _ipopt_options(params: FitParams, start_objective: float) -> dict:
+def _ipopt_options(params: FitParams, start_objective: float, *, joint: bool = False) -> dict:
     """IPOPT's options: the objective scaled to about 1 at the start, so tol is relative to the fit.
 
     Gauss-Newton converges only linearly where the model cannot fit exactly,
@@ -621,13 +621,19 @@ def _ipopt_options(params: FitParams, start_objective: float) -> dict:
     scaled gradient is below ACCEPTABLE_GRADIENT and f changed by less than
     ACCEPTABLE_OBJECTIVE_CHANGE (relative) in the last step, or once the next
     step would be below resolution (:class:`_Converged`).
+
+    A ``joint`` fit (the damping or more with K_theta) relies on the second
+    test alone: along a weakly curved direction (a damping scale) f changes by
+    less than ACCEPTABLE_OBJECTIVE_CHANGE per step while the parameter is
+    still far from its optimum (Kelvin-Voigt's beta stopped 4 % off, 10
+    standard errors, on an exact model with 0.1 mm noise).
     """
     return {
         "max_iter": params.max_iter,
         "tol": params.tol,
         "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
         "acceptable_tol": ACCEPTABLE_GRADIENT,
-        "acceptable_iter": 1,
+        "acceptable_iter": 0 if joint else 1,
         "acceptable_obj_change_tol": ACCEPTABLE_OBJECTIVE_CHANGE,
         "print_level": 0,
         "sb": "yes",
