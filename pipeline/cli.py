@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__
-from pipeline.config import DAMPING_LAWS, MAX_ORDER, PAPER_ORDERS
+from pipeline.config import DAMPING_LAWS, MAX_ORDER, PAPER_ORDERS, STUDIES
 from pipeline.errors import PipelineError
 
 EXIT_OK = 0
@@ -529,6 +529,14 @@ def _add_process(subparsers, common: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="results folder (default results/<video stem>)"
     )
     parser.add_argument("--no-recording", action="store_true", help="skip the rerun recording")
+    parser.add_argument(
+        "--study",
+        action="append",
+        choices=STUDIES,
+        default=[],
+        help="add a study to the report: 'damping' fits --orders (default Tab. 2's twelve) under every "
+        "damping law of [fit] study_laws and compares K_theta against N and the held-out errors",
+    )
     parser.set_defaults(handler=_process)
 
 
@@ -543,6 +551,7 @@ def _process(args: argparse.Namespace) -> int:
             results_dir=args.out,
             recording=not args.no_recording,
             config_file=args.config,
+            studies=tuple(dict.fromkeys(args.study)),
         ),
         _config(args),
         progress_for=_progress,

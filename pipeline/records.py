@@ -543,6 +543,26 @@ class DampingStudy:
         """The fits under ``law``, by order."""
         return sorted((fit for fit in self.fits if fit.damping == law), key=lambda fit: fit.order)
 
+    def holdout_rms_m(self, law: str) -> float:
+        """Mean held-out RMS of ``law``'s converged fits over the orders (NaN when there is none)."""
+        values = [
+            fit.holdout_rms_m for fit in self.of(law) if fit.success and math.isfinite(fit.holdout_rms_m)
+        ]
+        return float(np.mean(values)) if values else math.nan
+
+    @property
+    def preferred_law(self) -> str:
+        """The law whose fits predict the held-out end of the window best ("" when none could be scored).
+
+        Held-out error rather than an information criterion: the residuals of a video are correlated in
+        time, so the number of independent observations AIC or BIC would charge parameters against is
+        unknown, while a prediction of frames the fit did not see needs no such count and charges a law
+        for freedom it does not need (a fitted damping that only fits noise predicts worse).
+        """
+        scored = {law: self.holdout_rms_m(law) for law in self.laws}
+        scored = {law: value for law, value in scored.items() if math.isfinite(value)}
+        return min(scored, key=lambda law: scored[law]) if scored else ""
+
     def to_json(self) -> dict[str, Any]:
         """Plain data for ``study/damping.json``, with the schema and its version."""
         return {

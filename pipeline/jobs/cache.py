@@ -14,8 +14,8 @@ from pipeline import __version__, storage
 from pipeline.jobs.common import log
 from pipeline.jobs.layout import ResultsDir
 
-STAGES = ("calibrate", "track", "fit", "report")
-"""The cached stages of ``whip process``, in order."""
+STAGES = ("calibrate", "track", "fit", "study", "report")
+"""The cached stages of ``whip process``, in order (``study`` only with ``--study``)."""
 
 
 def content_key(*parts: object) -> str:

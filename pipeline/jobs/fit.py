@@ -8,14 +8,14 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from pipeline import storage
-from pipeline.config import Config
-from pipeline.fit import FitError, sweep, window
+from pipeline.config import PAPER_ORDERS, Config
+from pipeline.fit import FitError, damping_study, sweep, window
 from pipeline.gates import Check, fit_checks
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, read_json
 from pipeline.jobs.layout import ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
-from pipeline.records import FitResult, RecordError, StationTracks
+from pipeline.records import DampingStudy, FitResult, RecordError, StationTracks
 from pipeline.tables import TableError, station_table, station_tracks, sweep_table
 
 
@@ -163,3 +163,66 @@ def load_fits(results: ResultsDir, length_m: float) -> tuple[list[FitResult], di
         )
         fits.append(fit)
     return fits, models
+
+
+@dataclass(frozen=True)
+class StudyJob:
+    """``whip process --study damping``: every order under every damping law on the folder's tracks.
+
+    Attributes
+    ----------
+    results_dir : Path
+        A results folder with tracks.parquet.
+    orders : tuple of int, optional
+        The orders to compare (default Tab. 2's twelve).
+    """
+
+    results_dir: Path
+    orders: tuple[int, ...] | None = None
+
+
+def run_damping_study(
+    job: StudyJob,
+    config: Config,
+    *,
+    executor_for: Callable[[int], Executor] | None = None,
+    progress: Progress | None = None,
+) -> DampingStudy:
+    """Fit the study's orders under each of ``[fit] study_laws``; write study/damping.json.
+
+    Each fit also records its held-out RMS (:func:`pipeline.fit.damping_study`),
+    which says which law the data prefer. The study records the hash of the
+    tracks it was fitted to, so a report never shows it beside other tracks.
+    """
+    results_dir = ResultsDir(job.results_dir)
+    with results_lock(results_dir):
+        orders = PAPER_ORDERS if job.orders is None else tuple(dict.fromkeys(job.orders))
+        params = replace(config.fit, orders=orders)
+        observations = read_tracks(results_dir, config.whip.length_m)
+        arguments = (config.whip, observations, config.simulation, params)
+        workers = config.execution.workers
+        if workers > 1:
+            with (executor_for or process_pool)(workers) as executor:
+                study = damping_study(*arguments, executor=executor, progress=progress)
+        else:
+            with deferred_interrupts() as stop_requested:
+                study = damping_study(*arguments, progress=progress, stop_requested=stop_requested)
+        study = replace(study, tracks_sha256=storage.file_sha256(results_dir.tracks))
+        storage.write_json(results_dir.damping_study, study.to_json())
+    return study
+
+
+def load_damping_study(results: ResultsDir) -> DampingStudy | None:
+    """The folder's damping study, if there is one and it was fitted to the folder's current tracks."""
+    path = results.damping_study
+    if not path.is_file():
+        return None
+    try:
+        study = DampingStudy.from_json(
+            read_json(path, "re-run whip process --study damping"), source=str(path)
+        )
+    except RecordError as error:
+        raise storage.StorageError(str(error)) from None
+    if not results.tracks.is_file() or study.tracks_sha256 != storage.file_sha256(results.tracks):
+        return None  # fitted to other tracks: stale
+    return study

@@ -111,6 +111,11 @@ class ResultsDir:
         return self.root / "sweep.csv"
 
     @property
+    def damping_study(self) -> Path:
+        """``whip process --study damping``: every order fitted under every damping law."""
+        return self.root / "study" / "damping.json"
+
+    @property
     def errors(self) -> Path:
         """Order x time x station relative errors."""
         return self.root / "errors.csv"

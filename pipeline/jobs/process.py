@@ -15,7 +15,7 @@ from pipeline.gates import Verdict
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import CalibrateJob, calibration_hashes, load_camera, run_calibrate
 from pipeline.jobs.common import Progress, manifest, read_json
-from pipeline.jobs.fit import FitJob, fit_notes, fit_outputs, load_fits, run_fit
+from pipeline.jobs.fit import FitJob, StudyJob, fit_notes, fit_outputs, load_fits, run_damping_study, run_fit
 from pipeline.jobs.layout import SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
 from pipeline.jobs.report import ReportJob, report_outputs, run_report
@@ -42,6 +42,9 @@ class ProcessJob:
         Also write the rerun recording.
     config_file : Path or None
         The whip.toml the config came from, hashed into the manifest (never re-read).
+    studies : tuple of str
+        Studies to add (:data:`pipeline.config.STUDIES`): ``"damping"`` fits ``orders`` (default
+        Tab. 2's twelve) under every law of ``[fit] study_laws`` and the report shows the comparison.
     """
 
     video: Path | None = None
@@ -50,6 +53,7 @@ class ProcessJob:
     results_dir: Path | None = None
     recording: bool = True
     config_file: Path | None = None
+    studies: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -182,7 +186,25 @@ def _process(
     )
     done("fit")
 
-    report_key = content_key("report", fit_key, job.recording and parts["recording"])
+    study_key = ""
+    if "damping" in job.studies:
+        study_key = content_key(
+            "study", track_key, parts["fit"], parts["simulation"], parts["whip"], job.orders
+        )
+        cache.stage(
+            "study",
+            study_key,
+            [results.damping_study],
+            lambda: run_damping_study(
+                StudyJob(results.root, job.orders), config, progress=progress_for("study")
+            ),
+        )
+        done("study")
+    elif results.damping_study.exists():
+        move_aside(results, results.damping_study)  # a study of an earlier run's settings
+
+    studied = [study_key] if study_key else []
+    report_key = content_key("report", fit_key, *studied, job.recording and parts["recording"])
     cache.stage(
         "report",
         report_key,

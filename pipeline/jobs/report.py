@@ -21,7 +21,7 @@ from pipeline.gates import Check, Verdict, verdict
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import load_camera
 from pipeline.jobs.common import git_revision, read_json
-from pipeline.jobs.fit import FitJob, load_fits, read_tracks, run_fit
+from pipeline.jobs.fit import FitJob, load_damping_study, load_fits, read_tracks, run_fit
 from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
 from pipeline.jobs.layout import ResultsDir, move_aside, truth_files
 from pipeline.jobs.lock import results_lock
@@ -100,6 +100,7 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
         length_m=length_m,
         verdict=judged,
         provenance=provenance(results, config, video, [fit.order for fit in fits]),
+        damping_study=load_damping_study(results),
     )
 
 

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 from pipeline.gates import Verdict
 from pipeline.report.comparison import _figure_blocks, _figures, _truth_comparison
+from pipeline.report.damping import damping_study_blocks
 from pipeline.report.figures import (
     figure_against_truth,
     figure_calibration,
+    figure_damping_study,
     figure_grid,
     figure_objective,
     figure_observed_vs_model,
@@ -95,9 +97,12 @@ def build_report(inputs: ReportInputs) -> Report:
     summary = _summary(inputs, errors, preferred, truth)
     blocks: list[tuple] = [("h1", f"whip-pipeline report: {inputs.name}")]
     blocks += verdict_blocks(inputs.verdict)
-    blocks += [("h2", "Summary", "summary"), ("items", summary), ("nav", _SECTIONS)]
+    sections = _SECTIONS if inputs.damping_study is None else _with_study(_SECTIONS)
+    blocks += [("h2", "Summary", "summary"), ("items", summary), ("nav", sections)]
     blocks += _fits_blocks(inputs, errors, preferred)
     blocks += _paper_blocks(inputs, errors, preferred)
+    study_figure = None if inputs.damping_study is None else figure_damping_study(inputs.damping_study)
+    blocks += damping_study_blocks(inputs.damping_study, study_figure)
     blocks += _gates_blocks(inputs.verdict)
     blocks += _figure_blocks(figures, missing, truth)
     calibration = figure_calibration(inputs.camera)
@@ -106,6 +111,8 @@ def build_report(inputs: ReportInputs) -> Report:
     every_figure = {**figures, **{f.name: f for f in (truth.figures if truth is not None else ())}}
     if not calibration.empty:
         every_figure[calibration.name] = calibration
+    if study_figure is not None and not study_figure.empty:
+        every_figure[study_figure.name] = study_figure
     return Report(
         markdown=_to_markdown(blocks),
         html=_to_html(blocks, inputs.name),
@@ -124,6 +131,12 @@ _SECTIONS = (
     ("calibration", "Calibration"),
     ("configuration-and-provenance", "Configuration and provenance"),
 )
+
+
+def _with_study(sections: tuple) -> tuple:
+    """The navigation with the damping study after "Beside the paper"."""
+    at = [key for key, _ in sections].index("beside-the-paper") + 1
+    return (*sections[:at], ("damping-study", "The damping-law study"), *sections[at:])
 
 
 def verdict_blocks(verdict: Verdict) -> list[tuple]:

@@ -14,7 +14,7 @@ from pipeline.metrics import (
     errors_at_times,
     maximum_error_percent,
 )
-from pipeline.records import FitResult, SimResult
+from pipeline.records import DampingStudy, FitResult, SimResult
 from pipeline.report.inputs import _errors_matrix
 from pipeline.report.paper import PAPER_AVERAGE_ERROR_PERCENT, PAPER_MAX_ERROR_PERCENT, PAPER_PREFERRED_ORDER
 from pipeline.report.style import (
@@ -415,3 +415,42 @@ def figure_calibration(camera: CameraModel) -> Figure:
         axes.set_aspect("equal")
         axes.set_xlabel("x (px)")
     return _finish(figure, "calibration.png", "Calibration: per-view errors, residuals and coverage", caption)
+
+
+_LAW_STYLES = {"eq12": "-o", "consistent": "-s", "kelvin-voigt": "-^", "off": "-v"}
+
+
+def figure_damping_study(study: DampingStudy) -> Figure:
+    """K_theta against N under each damping law (left) and each law's held-out RMS against N (right)."""
+    plt = _pyplot()
+    figure, (left, right) = plt.subplots(1, 2, figsize=(FIGURE_WIDTH_IN, 3.4), layout="constrained")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    handles = []
+    for index, law in enumerate(study.laws):
+        fits = [fit for fit in study.of(law) if fit.success]
+        colour = colours[index % len(colours)]
+        style = _LAW_STYLES.get(law, "-D")
+        orders = [fit.order for fit in fits]
+        _plot(left, orders, [fit.k_theta for fit in fits], f"{law} K_theta", style, color=colour, ms=4)
+        held = [1000 * fit.holdout_rms_m for fit in fits]
+        _plot(right, orders, held, f"{law} held-out", style, color=colour, ms=4)
+        handles.append(_key(colour, law, marker=style[-1], lw=1.0))
+    for axes in (left, right):
+        axes.set_xscale("log")
+        axes.set_yscale("log")
+        axes.set_xlabel("order N")
+        axes.grid(alpha=0.3, which="both")
+    left.set_ylabel("fitted $K_\\theta$")
+    right.set_ylabel(f"RMS on the last {study.holdout_s:g} s, not fitted (mm)")
+    left.set_title("$K_\\theta$ against N", fontsize=10)
+    right.set_title("held-out error against N", fontsize=10)
+    _legend_outside(right, handles, title="damping law")
+    caption = (
+        f"Every order fitted under each damping law to the same tracks (left), and the RMS station error "
+        f"over the window's last {study.holdout_s:g} s of each law's fit made without them (right). Look for "
+        "a law whose K_theta flattens as N grows (a property of the whip, not of the discretisation) and "
+        "for the law with the lowest held-out error: the one the data prefer."
+    )
+    return _finish(
+        figure, "damping_study.png", "The damping-law study: K_theta and held-out error against N", caption
+    )

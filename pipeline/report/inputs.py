@@ -18,7 +18,7 @@ from pipeline.metrics import (
     relative_error_by_arc_percent,
     relative_error_percent,
 )
-from pipeline.records import FitResult, StationTracks
+from pipeline.records import DampingStudy, FitResult, StationTracks
 from pipeline.report.style import Figure
 
 # ---------------------------------------------------------------- the results report
@@ -73,6 +73,8 @@ class ReportInputs:
         Whether the result can be trusted, and every gate.
     provenance : Provenance or None
         Configuration, version and input hashes (None: the report says they were not given).
+    damping_study : DampingStudy or None
+        ``whip process --study damping``'s fits of every order under every law (None: no study).
     """
 
     name: str
@@ -86,6 +88,7 @@ class ReportInputs:
     length_m: float
     verdict: Verdict
     provenance: Provenance | None = None
+    damping_study: DampingStudy | None = None
 
 
 @dataclass(frozen=True)

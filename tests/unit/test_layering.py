@@ -54,6 +54,7 @@ LAYERS = {
     "report.comparison": 9.3,
     "report.text": 9.4,
     "report.sections": 9.5,
+    "report.damping": 9.5,  # the damping-law study's section
     "report": 9.6,
     "rerun_log": 9,
     "synthetic": 9,
