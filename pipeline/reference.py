@@ -432,7 +432,10 @@ def driven_base_class() -> type:
     from elastica.boundary_conditions import ConstraintBase
 
     class DrivenBase(ConstraintBase):
-        def __init__(self, *, params: ReferenceParams, spec: WhipSpec, **kwargs) -> None:
+        def __init__(
+            self, fixed_position, fixed_director, *, params: ReferenceParams, spec: WhipSpec, **kwargs
+        ) -> None:
+            # PyElastica hands the constrained node's position and element's director first.
             super().__init__(**kwargs)
             self.params, self.spec = params, spec
 

@@ -1,4 +1,4 @@
-"""The damping-law study: every order under every law on the same observations, and the law the data prefer."""
+"""The damping-law study: every order under every law on the same tracks, and the law the data prefer."""
 
 from __future__ import annotations
 

@@ -138,3 +138,79 @@ def test_new_options_leave_old_keys_alone_and_change_the_key_when_set(spec):
         {"base": "driven"},
     ):
         assert reference_key(spec, ReferenceParams(**options), "pyelastica") != base
+
+
+# ---------------------------------------------------------------- Kelvin-Voigt bending damping
+
+CANTILEVER_ROOT = 1.8751040687  # first root of cos x cosh x = -1: omega_1 = root^2 sqrt(EI / (rho A L^4))
+# A single mode's energy decays at tau omega^2; the rod's first mode differs from Euler-Bernoulli's by its
+# shear and the discretisation (20 elements), and the regression over the energy's 2 omega ripple costs a
+# few per cent more: measured 1.8 %.
+MODE_DECAY_REL = 0.1
+
+
+@pytest.mark.slow
+def test_kelvin_voigt_bending_damps_a_bending_mode_at_its_predicted_rate(rng):
+    """A short cantilever (its base clamped by a still drive) without gravity, released from a small
+    bend: once the higher modes have died (each decays at tau omega_k^2, 39 times faster for the second),
+    the energy falls as exp(-tau omega_1^2 t), the Kelvin-Voigt law for one mode."""
+    pytest.importorskip("elastica")
+    from pipeline.config import WhipSpec
+
+    short = WhipSpec(length_m=0.2, mass_kg=0.03, gravity_m_s2=1e-9)  # the whip's section, 0.2 m of it
+    omega = CANTILEVER_ROOT**2 * np.sqrt(
+        short.bending_stiffness_n_m2 / (short.mass_kg / short.length_m * short.length_m**4)
+    )
+    tau_s = rng.uniform(3e-3, 6e-3)
+    motion = compute_reference(
+        short,
+        ReferenceParams(
+            duration_s=0.6,
+            output_rate_hz=500.0,
+            elements=20,
+            backend="pyelastica",
+            sag_m=0.002,
+            base="driven",
+            drive_amplitude_deg=0.0,
+            kelvin_voigt_pa_s=tau_s * short.youngs_modulus_pa,
+        ),
+    )
+    late = motion.t_s >= 0.2
+    rate = -np.polyfit(motion.t_s[late], np.log(motion.energy_j[late]), 1)[0]
+    assert rate == pytest.approx(tau_s * omega**2, rel=MODE_DECAY_REL)
+
+
+# The PRBM's beta is the rod's relaxation time eta / E (a joint of length gamma L has c / K = beta). A finite
+# chain also fits a little damping to an undamped rod, standing in for the bending waves it cannot carry
+# (1.4 to 3 ms from 39R to 9R): beside a rod of 25 to 40 ms this is a few per cent at 29R (measured 3.6 %
+# at 25 ms, 2.6 % at 40 ms), within the issue's 10 %.
+KELVIN_VOIGT_BETA_REL = 0.10
+K_THETA_REL = 0.05  # the rod's K_theta is 1; 29R fits it within 2 % (measured 1.6 %)
+
+
+@pytest.mark.slow
+def test_the_kelvin_voigt_law_recovers_the_rods_damping(spec, rng):
+    pytest.importorskip("elastica")
+    from pipeline.config import KELVIN_VOIGT_UNIT_S, FitParams, SimulationParams
+    from pipeline.fit import fit_order
+    from pipeline.records import StationTracks, default_station_s_m
+
+    tau_s = rng.uniform(25e-3, 40e-3)
+    motion = compute_reference(
+        spec,
+        ReferenceParams(
+            duration_s=0.8,
+            output_rate_hz=240.0,
+            backend="pyelastica",
+            kelvin_voigt_pa_s=tau_s * spec.youngs_modulus_pa,
+        ),
+    )
+    stations = stations_from_nodes(motion)[1:]
+    tracks = StationTracks(
+        motion.t_s[1:], default_station_s_m(1.0), stations + rng.normal(0.0, 1e-3, stations.shape)
+    )
+    # beta is in ms and bounded by damping_scale_max: 100 ms here, above any rod of this test.
+    params = FitParams(start="ideal", window_s=0.8, damping_scale_max=100.0)
+    fit = fit_order(spec, 29, tracks, SimulationParams(damping="kelvin-voigt"), params)
+    assert fit.damping_scale * KELVIN_VOIGT_UNIT_S == pytest.approx(tau_s, rel=KELVIN_VOIGT_BETA_REL)
+    assert fit.k_theta == pytest.approx(1.0, rel=K_THETA_REL)
