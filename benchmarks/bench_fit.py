@@ -4,6 +4,12 @@ Run from the repository root: ``python benchmarks/bench_fit.py [--quick]``.
 The observations are the 11 true stations of ``videos/sample.truth.parquet``
 (240 fps, 1 s), so the numbers do not depend on the tracker. Damping is the
 default (Eq. 12). ``--quick`` skips the 12-order sweep.
+
+The second table times the joint fit of K_theta and the damping scale at 19R
+against the one-parameter fit of the same law (its coefficient fixed), both
+measured in the same run: ``fit.fit_damping`` for Eq. 12 and its consistent
+form, and Kelvin-Voigt (whose beta is always fitted) against the consistent
+law's one-parameter fit.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ def main() -> None:
             f"| {order} | {grid_s:.2f} | {best:+.0f} | {fit_s:.2f} | {result.log10_k_theta:+.3f} "
             f"| {result.iterations} |"
         )
+    joint_fit_table(spec, observed, params)
     if "--quick" in sys.argv:
         return
     paper = replace(params, orders=PAPER_ORDERS)
@@ -70,6 +77,36 @@ def main() -> None:
         wall = time.perf_counter() - started
         ok = sum(r.success for r in results)
         print(f"sweep of {len(PAPER_ORDERS)} orders, {workers} worker(s): {wall:.1f} s, {ok} converged")
+
+
+def _timed_fit(spec, order, observed, law, params) -> tuple[float, object]:
+    started = time.perf_counter()
+    result = fit_order(spec, order, observed, SimulationParams(damping=law), params, threads=THREADS)
+    return time.perf_counter() - started, result
+
+
+def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 3) -> None:
+    """Joint (K_theta, damping) fits against one-parameter fits at ``order``: best of ``repeats`` each."""
+    print()
+    print(
+        f"| {order}R | 1 parameter s | 2 parameters s | ratio | K_theta (1 / 2) | damping scale (2) "
+        "| iterations (1 / 2) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    one, joint = replace(params, fit_damping=False), replace(params, fit_damping=True)
+    for law, baseline_law in (("eq12", "eq12"), ("consistent", "consistent"), ("kelvin-voigt", "consistent")):
+        single = min(
+            (_timed_fit(spec, order, observed, baseline_law, one) for _ in range(repeats)), key=lambda r: r[0]
+        )
+        double = min(
+            (_timed_fit(spec, order, observed, law, joint) for _ in range(repeats)), key=lambda r: r[0]
+        )
+        name = law if law == baseline_law else f"{law} (vs {baseline_law})"
+        print(
+            f"| {name} | {single[0]:.2f} | {double[0]:.2f} | {double[0] / single[0]:.1f} "
+            f"| {single[1].k_theta:.4g} / {double[1].k_theta:.4g} | {double[1].damping_scale:.3g} "
+            f"| {single[1].iterations} / {double[1].iterations} |"
+        )
 
 
 if __name__ == "__main__":
