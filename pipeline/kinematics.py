@@ -24,7 +24,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import make_smoothing_spline
+from scipy.interpolate import UnivariateSpline, make_smoothing_spline
 from scipy.optimize import least_squares
 
 from pipeline.errors import PipelineError
@@ -47,6 +47,12 @@ MOVING_SPEED_M_S = 0.02
 
 BASE_STATIONS = 4
 """Stations beyond the pivot that give the whip's tangent there (within 0.4 m for 11 stations on 1 m)."""
+
+MAX_ROOT_BEND_RAD = math.radians(2.0)
+"""The base angle is extrapolated from the stations to the pivot by a curve whose angle is quadratic in s;
+when that curve bends by more than this between the pivot and the first station, the extrapolation
+can miss by more than the half degree a driven fit needs (a soft whip clamped at 30 deg and falling bends
+50 deg within its first 10 cm, and the extrapolated angle missed by 16 deg), so the footage is refused."""
 
 ENCODER_MATCH_RAD = math.radians(2.0)
 """An encoder agrees with the footage when its angles are within this RMS of the tangent measured there."""
@@ -286,11 +292,13 @@ def observed_start(
 # ---------------------------------------------------------------- a driven base
 
 
-def _tangent_at_pivot(stations_m: np.ndarray, s_m: np.ndarray) -> float:
+def _tangent_at_pivot(stations_m: np.ndarray, s_m: np.ndarray) -> tuple[float, float]:
     """Angle of the whip at the pivot: a curve whose tangent angle is quadratic in s, fitted to the stations.
 
     The curve starts at the pivot and has the stations' arc length, so its
-    tangent at s = 0 is that of an inextensible whip through them.
+    tangent at s = 0 is that of an inextensible whip through them. Returns
+    that angle and the bend of the curve between the pivot and the first
+    station (how far the angle at the pivot is extrapolated), radians.
     """
     guess = float(np.arctan2(stations_m[0, 1], stations_m[0, 0]))
     along = np.linspace(0.0, 1.0, 33)[:, None] * s_m[None, :]  # quadrature nodes (33, S), metres
@@ -303,7 +311,8 @@ def _tangent_at_pivot(stations_m: np.ndarray, s_m: np.ndarray) -> float:
         return np.column_stack([weights @ np.cos(angle), weights @ np.sin(angle)]) * s_m[:, None]
 
     solution = least_squares(lambda c: (positions(c) - stations_m).ravel(), [guess, 0.0, 0.0], method="lm")
-    return float(solution.x[0])
+    a, b, c = solution.x
+    return float(a), float(b * s_m[0] + c * s_m[0] ** 2)
 
 
 def base_angle_from_stations(tracks: StationTracks, *, t_from_s: float = -math.inf) -> BaseDrive:
@@ -317,7 +326,9 @@ def base_angle_from_stations(tracks: StationTracks, *, t_from_s: float = -math.i
     Raises
     ------
     DriveError
-        When fewer than 4 frames show those stations.
+        When fewer than 4 frames show those stations, or when the whip bends
+        too much before the first station for its angle at the pivot to be
+        measured (:data:`MAX_ROOT_BEND_RAD`).
     """
     near = slice(1, 1 + BASE_STATIONS)
     s_m = tracks.station_s_m[near]
@@ -327,14 +338,32 @@ def base_angle_from_stations(tracks: StationTracks, *, t_from_s: float = -math.i
             f"only {usable.size} frames show the first {BASE_STATIONS} stations beyond the pivot; "
             "the base angle cannot be measured from the footage (give [fit] encoder_csv)"
         )
-    raw = np.unwrap([_tangent_at_pivot(tracks.stations_m[i, near], s_m) for i in usable])
+    found = np.array([_tangent_at_pivot(tracks.stations_m[i, near], s_m) for i in usable])
+    # The bend, smoothed in time like the angle: the stations' noise bends the curve of one frame too.
+    bend = np.abs(make_smoothing_spline(tracks.t_s[usable], found[:, 1])(tracks.t_s[usable]))
+    if bend.max() > MAX_ROOT_BEND_RAD:
+        worst = int(np.argmax(bend))
+        raise DriveError(
+            f"the whip bends by {math.degrees(bend[worst]):.0f} deg between the pivot and the first station "
+            f"(t = {tracks.t_s[usable[worst]]:+.3f} s): its angle at the pivot cannot be measured from the "
+            "stations; give the encoder's angles ([fit] encoder_csv)"
+        )
+    raw = np.unwrap(found[:, 0])
     t_s = tracks.t_s[usable]
     smooth = make_smoothing_spline(t_s, raw)
     return BaseDrive(t_s, smooth(t_s), "footage")
 
 
 def encoder_drive(t_s: np.ndarray, angle_rad: np.ndarray, *, source: str) -> BaseDrive:
-    """An encoder's base angles as a drive, smoothed (quantisation steps would ring in the acceleration).
+    """An encoder's base angles as a drive, smoothed only to its resolution.
+
+    An encoder is exact to its count, so the angles are smoothed by a cubic
+    spline allowed to miss each sample by the quantisation's standard
+    deviation (step / sqrt 12, the step being the smallest change between
+    samples): enough that the counts' staircase does not ring in the
+    acceleration the model is driven with, far too little to round off the
+    swing (a cross-validated smoothing spline missed a free whip's base by
+    0.4 deg and moved K_theta by a third).
 
     Raises
     ------
@@ -346,7 +375,11 @@ def encoder_drive(t_s: np.ndarray, angle_rad: np.ndarray, *, source: str) -> Bas
         raise DriveError(f"{source}: expected at least 4 finite samples, got {t_s.size}")
     if np.any(np.diff(t_s) <= 0):
         raise DriveError(f"{source}: t_s must increase from row to row")
-    smooth = make_smoothing_spline(t_s, np.unwrap(angle_rad))
+    angle_rad = np.unwrap(angle_rad)
+    steps = np.abs(np.diff(angle_rad))
+    steps = steps[steps > 1e-12]
+    sigma_rad = float(steps.min()) / math.sqrt(12.0) if steps.size else 0.0
+    smooth = UnivariateSpline(t_s, angle_rad, k=3, s=t_s.size * sigma_rad**2)
     return BaseDrive(t_s, smooth(t_s), source)
 
 

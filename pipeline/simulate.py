@@ -110,8 +110,9 @@ DRIVE_TERMS = 64
 DRIVE_PARAMETERS = DRIVE_TERMS + 1
 """Drive coefficients appended to a driven model's oracle parameters (:class:`DriveProfile`)."""
 
-DRIVE_FIT_TOLERANCE_RAD = 1e-4
-"""Largest difference between a drive's series and its spline (0.006 deg, far below what footage resolves)."""
+DRIVE_FIT_TOLERANCE_RAD = math.radians(0.05)
+"""Largest difference between a drive's series and its spline: a tenth of the half degree to which footage
+measures a base angle (the series then misses only the residual wiggle of the spline through noisy angles)."""
 
 COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""

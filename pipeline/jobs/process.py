@@ -175,7 +175,14 @@ def _process(
         warnings.extend(read_json(results.track_info, "re-run whip process").get("warnings", []))
     done("track")
 
-    fit_key = content_key("fit", track_key, parts["fit"], parts["simulation"], parts["whip"], parts["gates"])
+    # An encoder's angles are an input of the fit: their content, not only their path, is in its key.
+    encoder = Path(config.fit.encoder_csv) if config.fit.encoder_csv else None
+    encoded = [storage.file_sha256(encoder)] if encoder is not None and encoder.is_file() else []
+    if encoded and encoder is not None:
+        inputs[str(encoder)] = encoded[0]
+    fit_key = content_key(
+        "fit", track_key, parts["fit"], parts["simulation"], parts["whip"], parts["gates"], *encoded
+    )
     cache.stage(
         "fit",
         fit_key,

@@ -214,3 +214,30 @@ def test_the_kelvin_voigt_law_recovers_the_rods_damping(spec, rng):
     fit = fit_order(spec, 29, tracks, SimulationParams(damping="kelvin-voigt"), params)
     assert fit.damping_scale * KELVIN_VOIGT_UNIT_S == pytest.approx(tau_s, rel=KELVIN_VOIGT_BETA_REL)
     assert fit.k_theta == pytest.approx(1.0, rel=K_THETA_REL)
+
+
+# The clamp sets the first element's director each step; the rod's explicit step lets it lag by a
+# fraction of a degree at the drive's fastest (measured 0.34 deg at 30 deg per half second).
+CLAMP_FOLLOWS_DEG = 0.5
+
+
+@pytest.mark.slow
+def test_a_driven_rod_turns_its_root_as_the_motor_does(spec, rng):
+    pytest.importorskip("elastica")
+    from pipeline.reference import base_angle_rad
+
+    params = ReferenceParams(
+        duration_s=0.4,
+        output_rate_hz=500.0,
+        backend="pyelastica",
+        base="driven",
+        drive_amplitude_deg=rng.uniform(-40.0, -10.0),
+        drive_frequency_hz=rng.uniform(0.5, 1.5),
+        release_angle_deg=rng.uniform(-10.0, 10.0),
+    )
+    motion = compute_reference(spec, params)
+    root = np.degrees(np.unwrap(np.arctan2(*np.diff(motion.nodes_m[:, :2], axis=1)[:, 0, ::-1].T)))
+    np.testing.assert_allclose(
+        root, np.degrees(base_angle_rad(spec, params, motion.t_s)), atol=CLAMP_FOLLOWS_DEG
+    )
+    assert np.abs(motion.nodes_m[:, 0]).max() < 1e-9  # the base node stays on the pivot
