@@ -28,6 +28,7 @@ from pipeline.jobs.study import load_study_config
 from pipeline.jobs.synth import SynthStudyJob
 from pipeline.reference import reference_key, resolve_backend
 from pipeline.study import ERROR, RELIABLE
+from tests.files import all_files_whole
 
 distributed = pytest.importorskip("distributed")
 
@@ -36,18 +37,6 @@ REFERENCE_NPZ = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
 # The same code on the same frames: only the order of floating-point sums could differ between processes.
 SAME_NUMBERS_RTOL = 1e-9
 GOOD = ("L1.00-r1", "L1.00-r2", "L1.00-r3")
-
-
-def all_files_whole(folder: Path) -> bool:
-    """No temporary names, no lock left, every JSON parses and every table reads: nothing half-written."""
-    for path in folder.rglob("*"):
-        if ".part." in path.name or path.name == "whip.lock":
-            return False
-        if path.suffix == ".json":
-            json.loads(path.read_text())
-        elif path.suffix == ".parquet":
-            pd.read_parquet(path)
-    return True
 
 
 def seeded_cache(folder: Path, job: SynthStudyJob) -> Path:
@@ -198,6 +187,9 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     truth_4r = 0.12
     assert np.all(np.abs(good.e_equivalent_pa / WhipSpec().youngs_modulus_pa - 1) < truth_4r)
     assert good.k_theta.max() / good.k_theta.min() < 1.06
+    # Repeats of one whip are one K_theta: their 95 % intervals must share it (an interval narrower
+    # than the take-to-take spread would be a confident wrong number).
+    assert good.k_theta_low95.max() < good.k_theta_high95.min()
     bad = table[table.status == ERROR]
     assert bad.order.isna().all() and bad.k_theta.isna().all() and bad.message.str.len().gt(0).all()
     parquet = pd.read_parquet(out / "study.parquet")

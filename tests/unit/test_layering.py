@@ -24,7 +24,8 @@ LAYERS = {
     "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
-    "boards": 3,  # the board pattern registry and board.toml
+    "boards": 3,  # the board pattern registry and detection
+    "board_toml": 3.5,  # board.toml, over the registry
     "camera": 4,
     "camera_json": 4.5,  # camera.json and anchor.json
     "video": 4,
@@ -73,6 +74,7 @@ LAYERS = {
     "jobs.report": 14,
     "jobs.process": 15,
     "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
+    "jobs.cluster": 15.5,  # Dask: a cluster and an Executor over it
     "jobs.batch": 16,
     "cli": 20,
 }
@@ -81,8 +83,8 @@ ONLY_IMPORTED_BY = {
     "matplotlib": {"report.style", "report.figures", "study_report"},
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit"},
-    "dask": {"jobs.batch"},
-    "distributed": {"jobs.batch"},
+    "dask": {"jobs.cluster", "jobs.batch"},
+    "distributed": {"jobs.cluster", "jobs.batch"},
     "elastica": {"reference"},
 }
 CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs
