@@ -541,11 +541,6 @@ class FitParams:
         check_options(self, self.SECTION)
         require(bool(self.orders), "fit.orders", "expected at least one order")
         require(bool(self.study_laws), "fit.study_laws", "expected at least one damping law")
-        require(
-            self.study_holdout_s < self.window_s,
-            "fit.study_holdout_s",
-            f"expected less than fit.window_s ({self.window_s:g} s), got {self.study_holdout_s!r}",
-        )
         require(bool(self.grid_log10), "fit.grid_log10", "expected at least one grid value")
         require(
             self.lower_log10 < self.upper_log10,

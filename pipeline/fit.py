@@ -1090,6 +1090,12 @@ def damping_study(
     its consistent form) keep it unless ``params.fit_damping``; Kelvin-Voigt's
     beta is always fitted. All (law, order) fits go to ``executor`` at once.
     """
+    if not params.study_holdout_s < params.window_s:
+        # Checked here, not when the config loads: a short window is fine for every other job.
+        raise FitError(
+            f"fit.study_holdout_s: expected less than fit.window_s ({params.window_s:g} s) for the damping "
+            f"study, got {params.study_holdout_s:g}; lower it or lengthen the window"
+        )
     drive = base_drive(observations, simulation) if drive is None else drive
     tasks = [
         _Task(
