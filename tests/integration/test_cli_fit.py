@@ -10,6 +10,7 @@ import pytest
 
 from pipeline import storage
 from pipeline.cli import main
+from pipeline.fit import SUCCESS_STATUSES
 from pipeline.prbm import build_model
 from pipeline.records import default_station_s_m
 from pipeline.simulate import simulate
@@ -48,7 +49,7 @@ def results_dir(tmp_path, spec):
 def test_fit_writes_each_order_and_the_sweep(results_dir, capsys):
     assert main(["fit", str(results_dir), "--orders", "1,4"]) == 0
     out = capsys.readouterr().out
-    assert "Solve_Succeeded" in out or "Solved_To_Acceptable_Level" in out
+    assert any(status in out for status in SUCCESS_STATUSES)
     fit4 = json.loads((results_dir / "fits" / "N4.json").read_text())
     assert fit4["k_theta"] == pytest.approx(K_TRUE, rel=1e-3)
     assert fit4["success"] and len(fit4["grid"]) == 9

@@ -19,6 +19,7 @@ import pytest
 from pipeline import storage
 from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
+from pipeline.fit import SUCCESS_STATUSES
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera
 from pipeline.video import write_video
 from tests.files import all_files_whole
@@ -74,7 +75,7 @@ def test_sample_end_to_end_then_cached_then_refit_only(tmp_path, fast_config, ca
     folder = tmp_path / "sample"
     assert main(["process", "--out", str(folder), "--config", str(fast_config)]) == 0
     captured = capsys.readouterr()
-    assert "report.html" in captured.out and "Solved_To_Acceptable_Level" in captured.out + "Solve_Succeeded"
+    assert "report.html" in captured.out and any(status in captured.out for status in SUCCESS_STATUSES)
     assert "verdict         reliable" in captured.out
     for stage in ("calibrate", "track", "fit", "report"):
         assert f"whip: {stage}" in captured.err  # a plain line per stage when not on a terminal
