@@ -38,6 +38,7 @@ LAYERS = {
     "stations": 5,
     "prbm": 5,
     "metrics": 5,
+    "kinematics": 5,  # the whip's state from its stations: observed start, driven base angle
     "simulate": 6,
     "track": 7,
     "reference": 7,
@@ -54,6 +55,7 @@ LAYERS = {
     "report.comparison": 9.3,
     "report.text": 9.4,
     "report.sections": 9.5,
+    "report.damping": 9.5,  # the damping-law study's section
     "report": 9.6,
     "rerun_log": 9,
     "synthetic": 9,

@@ -97,3 +97,147 @@ def test_prbm_fallback_says_what_it_is(spec):
     motion = compute_reference(spec, ReferenceParams(duration_s=0.05, output_rate_hz=400.0, backend="prbm"))
     assert "prbm" in motion.source and "99" in motion.source
     assert np.isnan(motion.energy_j).all()
+
+
+# The sag shape is the small-deflection beam's: at a sag of a few centimetres on 1 m the arc-length
+# parametrisation shortens the chord by ~(16/5 sag)^2 / 2 ~ 0.1 %, a fraction of a millimetre.
+SAG_SHAPE_M = 5e-4
+
+
+def test_the_rod_starts_from_the_shape_asked_for(spec, rng):
+    """Turned about the pivot by the release angle, and sagging by sag_m at its middle, tip on its support."""
+    pytest.importorskip("elastica")
+    angle_deg, sag_m = rng.uniform(-20.0, 10.0), rng.uniform(0.005, 0.05)
+    params = ReferenceParams(
+        duration_s=0.01, output_rate_hz=400.0, backend="pyelastica", release_angle_deg=angle_deg, sag_m=sag_m
+    )
+    motion = compute_reference(spec, params)
+    start = motion.nodes_m[0]
+    turn = np.radians(angle_deg)
+    # Into the frame of the chord from the pivot to the tip: along it, and the sag below it.
+    along = start @ np.array([np.cos(turn), np.sin(turn)])
+    below = start @ np.array([np.sin(turn), -np.cos(turn)])
+    assert below[-1] == pytest.approx(0.0, abs=SAG_SHAPE_M)  # the tip on its support
+    middle = np.argmin(np.abs(motion.node_s_m - spec.length_m / 2))
+    assert below[middle] == pytest.approx(sag_m, abs=SAG_SHAPE_M)
+    np.testing.assert_allclose(along, motion.node_s_m, atol=SAG_SHAPE_M + (16 / 5 * sag_m) ** 2)
+    # Each element keeps its rest length (the sag is a bend, not a stretch).
+    segments = np.linalg.norm(np.diff(start, axis=0), axis=1)
+    np.testing.assert_allclose(segments, spec.length_m / params.elements, rtol=1e-9)
+
+
+def test_new_options_leave_old_keys_alone_and_change_the_key_when_set(spec):
+    base = reference_key(spec, ReferenceParams(), "pyelastica")
+    # A reference cached before these options existed keeps its key (the defaults are left out) ...
+    assert reference_key(spec, ReferenceParams(base="free", drive_amplitude_deg=5.0), "pyelastica") == base
+    # ... and each of them, set, makes a new one.
+    for options in (
+        {"release_angle_deg": -5.0},
+        {"sag_m": 0.01},
+        {"kelvin_voigt_pa_s": 1e4},
+        {"base": "driven"},
+    ):
+        assert reference_key(spec, ReferenceParams(**options), "pyelastica") != base
+
+
+# ---------------------------------------------------------------- Kelvin-Voigt bending damping
+
+CANTILEVER_ROOT = 1.8751040687  # first root of cos x cosh x = -1: omega_1 = root^2 sqrt(EI / (rho A L^4))
+# A single mode's energy decays at tau omega^2; the rod's first mode differs from Euler-Bernoulli's by its
+# shear and the discretisation (20 elements), and the regression over the energy's 2 omega ripple costs a
+# few per cent more: measured 1.8 %.
+MODE_DECAY_REL = 0.1
+
+
+@pytest.mark.slow
+def test_kelvin_voigt_bending_damps_a_bending_mode_at_its_predicted_rate(rng):
+    """A short cantilever (its base clamped by a still drive) without gravity, released from a small
+    bend: once the higher modes have died (each decays at tau omega_k^2, 39 times faster for the second),
+    the energy falls as exp(-tau omega_1^2 t), the Kelvin-Voigt law for one mode."""
+    pytest.importorskip("elastica")
+    from pipeline.config import WhipSpec
+
+    short = WhipSpec(length_m=0.2, mass_kg=0.03, gravity_m_s2=1e-9)  # the whip's section, 0.2 m of it
+    omega = CANTILEVER_ROOT**2 * np.sqrt(
+        short.bending_stiffness_n_m2 / (short.mass_kg / short.length_m * short.length_m**4)
+    )
+    tau_s = rng.uniform(3e-3, 6e-3)
+    motion = compute_reference(
+        short,
+        ReferenceParams(
+            duration_s=0.6,
+            output_rate_hz=500.0,
+            elements=20,
+            backend="pyelastica",
+            sag_m=0.002,
+            base="driven",
+            drive_amplitude_deg=0.0,
+            kelvin_voigt_pa_s=tau_s * short.youngs_modulus_pa,
+        ),
+    )
+    late = motion.t_s >= 0.2
+    rate = -np.polyfit(motion.t_s[late], np.log(motion.energy_j[late]), 1)[0]
+    assert rate == pytest.approx(tau_s * omega**2, rel=MODE_DECAY_REL)
+
+
+# The PRBM's beta is the rod's relaxation time eta / E (a joint of length gamma L has c / K = beta). A finite
+# chain also fits a little damping to an undamped rod, standing in for the bending waves it cannot carry
+# (1.4 to 3 ms from 39R to 9R): beside a rod of 25 to 40 ms this is a few per cent at 29R (measured 3.6 %
+# at 25 ms, 2.6 % at 40 ms), within the issue's 10 %.
+KELVIN_VOIGT_BETA_REL = 0.10
+K_THETA_REL = 0.05  # the rod's K_theta is 1; 29R fits it within 2 % (measured 1.6 %)
+
+
+@pytest.mark.slow
+def test_the_kelvin_voigt_law_recovers_the_rods_damping(spec, rng):
+    pytest.importorskip("elastica")
+    from pipeline.config import KELVIN_VOIGT_UNIT_S, FitParams, SimulationParams
+    from pipeline.fit import fit_order
+    from pipeline.records import StationTracks, default_station_s_m
+
+    tau_s = rng.uniform(25e-3, 40e-3)
+    motion = compute_reference(
+        spec,
+        ReferenceParams(
+            duration_s=0.8,
+            output_rate_hz=240.0,
+            backend="pyelastica",
+            kelvin_voigt_pa_s=tau_s * spec.youngs_modulus_pa,
+        ),
+    )
+    stations = stations_from_nodes(motion)[1:]
+    tracks = StationTracks(
+        motion.t_s[1:], default_station_s_m(1.0), stations + rng.normal(0.0, 1e-3, stations.shape)
+    )
+    # beta is in ms and bounded by damping_scale_max: 100 ms here, above any rod of this test.
+    params = FitParams(start="ideal", window_s=0.8, damping_scale_max=100.0)
+    fit = fit_order(spec, 29, tracks, SimulationParams(damping="kelvin-voigt"), params)
+    assert fit.damping_scale * KELVIN_VOIGT_UNIT_S == pytest.approx(tau_s, rel=KELVIN_VOIGT_BETA_REL)
+    assert fit.k_theta == pytest.approx(1.0, rel=K_THETA_REL)
+
+
+# The clamp sets the first element's director each step; the rod's explicit step lets it lag by a
+# fraction of a degree at the drive's fastest (measured 0.34 deg at 30 deg per half second).
+CLAMP_FOLLOWS_DEG = 0.5
+
+
+@pytest.mark.slow
+def test_a_driven_rod_turns_its_root_as_the_motor_does(spec, rng):
+    pytest.importorskip("elastica")
+    from pipeline.reference import base_angle_rad
+
+    params = ReferenceParams(
+        duration_s=0.4,
+        output_rate_hz=500.0,
+        backend="pyelastica",
+        base="driven",
+        drive_amplitude_deg=rng.uniform(-40.0, -10.0),
+        drive_frequency_hz=rng.uniform(0.5, 1.5),
+        release_angle_deg=rng.uniform(-10.0, 10.0),
+    )
+    motion = compute_reference(spec, params)
+    root = np.degrees(np.unwrap(np.arctan2(*np.diff(motion.nodes_m[:, :2], axis=1)[:, 0, ::-1].T)))
+    np.testing.assert_allclose(
+        root, np.degrees(base_angle_rad(spec, params, motion.t_s)), atol=CLAMP_FOLLOWS_DEG
+    )
+    assert np.abs(motion.nodes_m[:, 0]).max() < 1e-9  # the base node stays on the pivot
