@@ -158,7 +158,9 @@ def interrupt_during(tmp_path: Path, config: Path, stage_done: str, delay_s: flo
 def test_ctrl_c_during_the_fit_is_one_line_and_the_rerun_resumes(tmp_path, orders):
     config = tmp_path / "whip.toml"
     config.write_text("[fit]\nwindow_s = 1.0\n")
-    code, err, out, command = interrupt_during(tmp_path, config, "track", 1.5, orders)
+    # Soon after tracking: a 99R fit from the compiled cache takes about a second on 2 cores, so a later
+    # signal can land after it, in the report, and the test would not be about the fit any more.
+    code, err, out, command = interrupt_during(tmp_path, config, "track", 0.3, orders)
     assert code == 130, err
     problems = [line for line in err.splitlines() if not line.startswith("whip: ")]
     assert problems == [], err  # no solver dump, no worker traceback, no fatal error
