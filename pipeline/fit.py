@@ -231,7 +231,12 @@ def evaluate_grid(
     z = np.vstack([values, *(np.full_like(values, v) for v in rest)])
     n_times = problem.observations.t_s.size
     try:
-        mapped = problem.positions.map(values.size, "thread", max(1, min(threads, values.size)))
+        workers = max(1, min(threads, values.size))
+        # One thread: a serial map, so no C++ thread runs the integrator outside Python's own threads
+        # (inside a Dask worker's task thread, a one-thread map ended once in an interpreter
+        # SystemError; a serial map costs nothing there).
+        positions = problem.positions
+        mapped = positions.map(values.size, "thread", workers) if workers > 1 else positions.map(values.size)
         flat = np.asarray(mapped(z))
         columns: list[np.ndarray | None] = [
             flat[:, i * n_times : (i + 1) * n_times] for i in range(values.size)
