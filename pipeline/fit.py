@@ -69,6 +69,9 @@ ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 # or than these steps (0.02 % in K_theta, 1e-4 of the damping scale, 1 us, 0.001 deg), changes nothing
 # anyone could measure, so the fit stops there.
 STEP_OF_STANDARD_ERROR = 0.1
+# Backtracks of IPOPT's line search before a trial point is accepted anyway (see _ipopt_options): a
+# Gauss-Newton step that three halvings do not make acceptable is lost in the integrator's noise.
+LINE_SEARCH_TRIALS = 3
 RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 # A direction of z whose scaled Jacobian column has a singular value below this share of the largest
 # carries no information: its interval is unbounded.
@@ -632,9 +635,16 @@ def _ipopt_options(params: FitParams, start_objective: float, *, joint: bool = F
     less than ACCEPTABLE_OBJECTIVE_CHANGE per step while the parameter is
     still far from its optimum (Kelvin-Voigt's beta stopped 4 % off, 10
     standard errors, on an exact model with 0.1 mm noise).
+
+    Within one iteration the line search can still chase that noise: at 29R
+    under the consistent law on the sample, 405 integrations for 13
+    iterations (33 s) that moved K_theta by 0.02 %. A trial point is
+    therefore accepted after LINE_SEARCH_TRIALS backtracks (7 integrations,
+    0.9 s, the same K_theta to 0.02 %); the step test then ends the fit.
     """
     return {
         "max_iter": params.max_iter,
+        "accept_after_max_steps": LINE_SEARCH_TRIALS,
         "tol": params.tol,
         "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
         "acceptable_tol": ACCEPTABLE_GRADIENT,
