@@ -171,8 +171,12 @@ def instrumented() -> tuple[float, dict, dict, list[float], list[float]]:
     from pipeline.jobs.cluster import DaskExecutor
     from pipeline.jobs.study import load_study_config
 
+    import dask
+
     started = time.perf_counter()
+    # As whip batch's own local cluster: without Dask's profiler, whose hour of call trees grows a worker.
     with (
+        dask.config.set({"distributed.worker.profile.enabled": False}),
         LocalCluster(
             n_workers=WORKERS,
             threads_per_worker=1,
