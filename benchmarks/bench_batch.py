@@ -165,13 +165,12 @@ def task_table(records: list[dict]) -> dict[str, dict[str, float]]:
 
 def instrumented() -> tuple[float, dict, dict, list[float], list[float]]:
     """The batch on a cluster made here: wall time, task kinds, RSS per worker per video, round trips."""
+    import dask
     from distributed import Client, LocalCluster, get_task_stream
 
     from pipeline.jobs.batch import BatchJob, run_batch
     from pipeline.jobs.cluster import DaskExecutor
     from pipeline.jobs.study import load_study_config
-
-    import dask
 
     started = time.perf_counter()
     # As whip batch's own local cluster: without Dask's profiler, whose hour of call trees grows a worker.
