@@ -18,12 +18,12 @@ from pipeline.board_toml import board_from_toml, board_to_toml
 from pipeline.boards import BoardError, BoardSpec, Detection, detect_board
 from pipeline.calibrate import (
     CalibrationError,
-    _fit,
     calibrate_camera,
     intrinsics_covariance,
     mapping_sigma_mm,
     plane_uncertainty,
 )
+from pipeline.calibrate.fitting import _fit
 from pipeline.camera import (
     CameraModel,
     IntrinsicsUncertainty,

@@ -16,7 +16,9 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[2] / "pipeline"
 
-# Lower number = lower layer (DESIGN.md, "Layers"). "" is the package's own __init__ (its version).
+# Lower number = lower layer (DESIGN.md, "Layers"). "" is the package's own __init__ (its version). A
+# subpackage's entry is its layer among the other modules; its parts sit below the entry, and an import
+# across packages is judged by the packages' layers.
 LAYERS = {
     "": -1,
     "errors": 0,
@@ -24,7 +26,13 @@ LAYERS = {
     "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
-    "boards": 3,  # the board pattern registry and detection
+    # boards: the pattern registry in a package, its parts below its entry
+    "boards.pattern": 2.91,  # a pattern's registry entry, the detection record, BoardError
+    "boards.grid": 2.92,  # corner refinement and labelling, shared by the full-grid patterns
+    "boards.chessboard": 2.93,
+    "boards.circles": 2.93,
+    "boards.charuco": 2.94,  # over the chessboard's points and extent
+    "boards": 3,  # the registry, BoardSpec, detect_board
     "board_toml": 3.5,  # board.toml, over the registry
     "camera": 4,
     "camera_json": 4.5,  # camera.json and anchor.json
@@ -32,7 +40,15 @@ LAYERS = {
     "storage": 4,
     "tables": 4,
     # pure stages: peers, none imports another
-    "calibrate": 5,
+    # calibrate is one stage in a package: its parts build on one another below its entry, and outside
+    # the package they all count at the package's layer (5), as peers of the other stages
+    "calibrate.fitting": 4.91,  # the fit record shared by the parts, poses, residuals
+    "calibrate.views": 4.92,  # the board in every view, too-few-views messages
+    "calibrate.selection": 4.92,  # outlier views, the distortion model by held-out error
+    "calibrate.plane": 4.92,  # the plane view's pose and checks, the swing area
+    "calibrate.uncertainty": 4.93,  # the intrinsics' and the plane mapping's uncertainty
+    "calibrate.coverage": 4.93,  # cells over the image, the swing area's coverage
+    "calibrate": 5,  # the stage's entry
     "segment": 5,
     "skeleton": 5,
     "stations": 5,
@@ -76,7 +92,20 @@ LAYERS = {
     "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
     "jobs.cluster": 15.5,  # Dask: a cluster and an Executor over it
     "jobs.batch": 16,
+    # the CLI: shared helpers, then one module per subcommand, then the parser over them all
+    "cli.common": 19,  # exit codes, warnings, option types, the config
+    "cli.display": 19,  # progress bars and lines, a study's videos
+    "cli.printing": 19.1,  # the printing of outcomes
+    "cli.simulate": 19.5,
+    "cli.calibrate": 19.5,
+    "cli.synth": 19.5,
+    "cli.track": 19.5,
+    "cli.fit": 19.5,
+    "cli.report": 19.5,  # report and view
+    "cli.process": 19.5,
+    "cli.batch": 19.5,
     "cli": 20,
+    "cli.__main__": 21,  # python -m pipeline.cli
 }
 ONLY_IMPORTED_BY = {
     # study_report draws the figures across a study's videos: the report package stays one video's.
@@ -87,7 +116,7 @@ ONLY_IMPORTED_BY = {
     "distributed": {"jobs.cluster", "jobs.batch"},
     "elastica": {"reference"},
 }
-CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs
+CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs, and the CLI's own modules
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -135,6 +164,16 @@ def known_module(name: str, layers: dict[str, float]) -> str | None:
     return None
 
 
+def package_of(name: str) -> str:
+    """The top-level module or package ``name`` is inside ("" for the package itself)."""
+    return name.split(".")[0]
+
+
+def outside_package(this: str, target: str) -> bool:
+    """Whether ``target`` lies outside the top-level package of ``this``."""
+    return package_of(this) != package_of(target)
+
+
 def violations(
     root: Path,
     package: str,
@@ -160,8 +199,17 @@ def violations(
                 continue  # the module's own package
             if layers[target] >= layers[this]:
                 found.append(f"{this} (layer {layers[this]}) imports {target} (layer {layers[target]})")
-            if this == "cli" and not any(target == a or target.startswith("jobs") for a in cli_may_import):
-                found.append(f"cli: imports {target}; the CLI calls jobs only")
+            elif outside_package(this, target) and layers[package_of(target)] >= layers[package_of(this)]:
+                # Across packages a module counts at its package's layer: a stage split into a package
+                # stays a peer of the other stages.
+                found.append(
+                    f"{this} (in {package_of(this)}, layer {layers[package_of(this)]}) imports {target} "
+                    f"(in {package_of(target)}, layer {layers[package_of(target)]})"
+                )
+            if package_of(this) == "cli" and not any(
+                target == a or package_of(target) in ("jobs", "cli") for a in cli_may_import
+            ):
+                found.append(f"{this}: imports {target}; the CLI calls jobs only")
     return found
 
 
@@ -185,9 +233,12 @@ TOY_LAYERS = {
     "errors": 0,
     "metrics": 5,
     "segment": 5,
+    "calib.fitting": 4.9,
+    "calib": 5,
     "runner": 7,
     "jobs": 10,
     "jobs.track": 12,
+    "cli.fit": 19.5,
     "cli": 20,
 }
 
@@ -247,9 +298,45 @@ def test_stages_of_one_layer_do_not_import_each_other(tmp_path):
     assert toy_violations(root) == ["segment (layer 5) imports metrics (layer 5)"]
 
 
+@pytest.mark.parametrize(
+    ("files", "expected"),
+    [
+        (
+            {"calib/fitting.py": "from toy.segment import f\n"},
+            "calib.fitting (layer 4.9) imports segment (layer 5)",
+        ),
+        (
+            {"segment.py": "from toy.calib.fitting import f\n"},
+            "segment (in segment, layer 5) imports calib.fitting (in calib, layer 5)",
+        ),
+        (
+            {"calib/__init__.py": "from .fitting import f\n", "calib/fitting.py": "from .. import errors\n"},
+            None,
+        ),
+    ],
+)
+def test_a_stage_split_into_a_package_stays_a_peer(tmp_path, files, expected):
+    root = toy_package(tmp_path, {"calib/__init__.py": "", "calib/fitting.py": "", **files})
+    assert toy_violations(root) == ([] if expected is None else [expected])
+
+
 def test_the_cli_may_call_only_jobs(tmp_path):
     root = toy_package(tmp_path, {"runner.py": "", "cli.py": "from toy.runner import run\n"})
     assert toy_violations(root) == ["cli: imports runner; the CLI calls jobs only"]
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("from toy.runner import run\n", ["cli.fit: imports runner; the CLI calls jobs only"]),
+        ("from toy.jobs.track import run\nfrom toy import errors\n", []),
+    ],
+)
+def test_a_cli_split_into_modules_still_calls_only_jobs(tmp_path, text, expected):
+    root = toy_package(
+        tmp_path, {"runner.py": "", "cli/__init__.py": "from .fit import run\n", "cli/fit.py": text}
+    )
+    assert toy_violations(root) == expected
 
 
 def test_a_heavy_library_outside_its_module_is_caught(tmp_path):
