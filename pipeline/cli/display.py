@@ -1,0 +1,87 @@
+"""Progress on the terminal: a bar per long stage, a line per finished stage, and a study's videos."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from typing import Any
+
+PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "fit": "order", "report": "step"}
+
+
+def progress_bar(label: str) -> Callable[[int, int | None], None] | None:
+    """A progress bar on stderr for a long stage (tqdm), on a terminal only."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bar: dict[str, Any] = {}
+
+    def show(done: int, total: int | None) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=total, desc=label, unit=PROGRESS_UNITS.get(label, "step"), leave=False)
+        if total is not None and bar["bar"].total != total:  # a stage that found more work on the way
+            bar["bar"].total = total
+        bar["bar"].update(done - bar["bar"].n)
+        if total and done >= total:
+            bar["bar"].close()
+
+    return show
+
+
+def stage_line(stage: str, cached: bool, seconds: float) -> None:
+    """One plain line per finished stage, so a log file (or a terminal) shows where the run is."""
+    print(f"whip: {stage:<9} {'cached' if cached else f'done in {seconds:.1f} s'}", file=sys.stderr)
+
+
+class BatchDisplay:
+    """The progress of a study: a bar of videos with each running video's stage on a terminal, and a
+    plain line per finished video either way."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.bar: Any = None
+        self.running: dict[str, str] = {}
+        self.lock = threading.Lock()  # stages arrive on Dask's event thread, videos on the main one
+
+    def start(self, study, cluster) -> None:
+        print(
+            f"whip: study {study.name}: {len(study.videos)} videos on {cluster.description}", file=sys.stderr
+        )
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(study.videos), desc="videos", unit="video", leave=False)
+
+    def stage(self, event) -> None:
+        with self.lock:
+            self.running[event.video] = event.text
+            if self.bar is not None:
+                self.bar.set_postfix_str(", ".join(f"{v}: {t}" for v, t in list(self.running.items())[-3:]))
+
+    def video(self, result, done: int, total: int) -> None:
+        line = f"whip: [{done}/{total}] {result.name:<16} {result.status:<10} {_video_summary(result)}"
+        with self.lock:
+            self.running.pop(result.name, None)
+            if self.bar is not None:
+                self.bar.write(line, file=sys.stderr)
+                self.bar.update(1)
+            else:
+                print(line, file=sys.stderr)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _video_summary(result) -> str:
+    fit = result.preferred
+    cached = " (cached)" if result.cached else ""
+    if fit is None:
+        return result.message
+    low, high = result.preferred_interval
+    return (
+        f"{fit.order}R K_theta {fit.k_theta:.4g} [{low:.4g}, {high:.4g}], RMS {1000 * fit.rms_m:.2f} mm, "
+        f"{result.wall_s:.1f} s{cached}"
+    )
