@@ -34,6 +34,7 @@ LAYERS = {
     "boards.charuco": 2.94,  # over the chessboard's points and extent
     "boards": 3,  # the registry, BoardSpec, detect_board
     "board_toml": 3.5,  # board.toml, over the registry
+    "camera_quality": 3.9,  # the calibration's uncertainty, model choice and coverage records
     "camera": 4,
     "camera_json": 4.5,  # camera.json and anchor.json
     "video": 4,
