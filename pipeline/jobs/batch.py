@@ -26,6 +26,9 @@ until a cluster is used); the cluster and the Executor over it are
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
+import gc
 import logging
 import os
 import socket
@@ -264,6 +267,27 @@ def _worker_name() -> str:
         return f"{socket.gethostname()}:{os.getpid()}"
 
 
+def release_freed_memory() -> bool:
+    """Give the memory a finished video freed back to the system; whether it could be (glibc only).
+
+    A video's task runs on a new thread every time: it secedes from the worker's
+    pool while its small tasks run, and Dask starts a thread in its place. glibc
+    serves each new thread from a malloc arena of its own and keeps the pages a
+    video freed in it, so without a trim a worker grew by about 5 MB a video
+    (``benchmarks/bench_batch.py``'s memory table); ``malloc_trim`` hands those
+    pages back, from every arena. Elsewhere than glibc this does nothing.
+    """
+    gc.collect()
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    trim(0)
+    return True
+
+
 def process_video(task: VideoTask) -> VideoResult:
     """On a worker: ``whip process`` one video of the study; its failure becomes its result, never raised.
 
@@ -304,6 +328,7 @@ def process_video(task: VideoTask) -> VideoResult:
         )
     finally:
         reporter.release()
+        release_freed_memory()
     status, message = outcome_status(outcome.verdict, outcome.failed_orders)
     warnings = ((f"{outcome.results_dir}: {took_over}",) if took_over else ()) + outcome.warnings
     return VideoResult(
