@@ -1,4 +1,4 @@
-"""A study's worker gives back the memory a finished video freed (glibc keeps it in the video thread's arena)."""
+"""A study's worker gives back the memory a finished video freed (glibc keeps it in its thread's arena)."""
 
 import sys
 import threading
