@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import DAMPING_LAWS, KELVIN_VOIGT_UNIT_S, FitParams, SimulationParams
-from pipeline.fit import fit_order
+from pipeline.fit_one import fit_order
 from pipeline.records import FitResult, StationTracks, default_station_s_m
 from tests.numpy_prbm import NumpyPrbm
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import FitParams, SimulationParams
-from pipeline.fit import fit_order
+from pipeline.fit_one import fit_order
 from pipeline.records import FitResult, StationTracks, default_station_s_m
 from pipeline.reference import ReferenceParams, compute_reference, stations_from_nodes
 from tests.numpy_prbm import NumpyPrbm

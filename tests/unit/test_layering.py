@@ -42,7 +42,12 @@ LAYERS = {
     "simulate": 6,
     "track": 7,
     "reference": 7,
-    "fit": 8,
+    "fit_problem": 7.6,  # one order's model, integrator and objective, and the decade grid
+    "fit_intervals": 7.7,  # Gauss-Newton covariances and 95 % intervals
+    "fit_refine": 7.8,  # IPOPT from the grid's best point
+    "fit_start": 7.8,  # the model's start and a driven base's measured angle
+    "fit_one": 7.9,  # the fit of one order: grid, IPOPT, result
+    "fit": 8,  # sweeps and the damping-law study; the fit's public names
     "gates": 8.5,  # footage checks and result gates, over tracks and fits
     "study": 8.7,  # a study's table of videos and its results table across them, over fits and gates
     # the report: a package over matplotlib, its modules in the order they build on one another
@@ -82,7 +87,7 @@ ONLY_IMPORTED_BY = {
     # study_report draws the figures across a study's videos: the report package stays one video's.
     "matplotlib": {"report.style", "report.figures", "study_report"},
     "rerun": {"rerun_log"},
-    "casadi": {"prbm", "simulate", "fit"},
+    "casadi": {"prbm", "simulate", "fit_problem", "fit_refine"},
     "dask": {"jobs.cluster", "jobs.batch"},
     "distributed": {"jobs.cluster", "jobs.batch"},
     "elastica": {"reference"},

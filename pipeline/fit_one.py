@@ -1,0 +1,230 @@
+"""The fit of one order: the decade grid, then IPOPT from its best point, and the result.
+
+The objective is flat towards small K_theta (the whip then moves as a free
+chain) and has local minima, so the decade grid of the paper is evaluated
+first and IPOPT refines from its best point (:mod:`pipeline.fit_refine`).
+Both are reported, with the intervals of :mod:`pipeline.fit_intervals` and,
+when asked, the error on a held-out tail of the window.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from pipeline.config import FitParams, SimulationParams, WhipSpec
+from pipeline.fit_intervals import intervals
+from pipeline.fit_problem import (
+    ANGLE_INDEX,
+    ANGLE_UNIT_RAD,
+    DAMPING_INDEX,
+    K_INDEX,
+    OFFSET_INDEX,
+    OFFSET_UNIT_S,
+    FitError,
+    FitProblem,
+    StopRequested,
+    build_problem,
+    evaluate_grid,
+    fits_damping,
+    window,
+)
+from pipeline.fit_refine import Refinement, refine
+from pipeline.fit_start import Start, base_drive, check_options, model_start
+from pipeline.metrics import relative_error_percent, summarise
+from pipeline.prbm import spring_stiffness_n_m
+from pipeline.records import BaseDrive, FitResult, GridPoint, StationTracks
+
+
+def fit_order(
+    spec: WhipSpec,
+    order: int,
+    observations: StationTracks,
+    simulation: SimulationParams,
+    params: FitParams,
+    *,
+    strict: bool = True,
+    threads: int = 1,
+    stop_requested: StopRequested | None = None,
+    drive: BaseDrive | None = None,
+    holdout_s: float | None = None,
+) -> FitResult:
+    """Grid + IPOPT fit of one order to the valid observations in the window.
+
+    Parameters
+    ----------
+    observations : StationTracks
+        Every tracked frame: those before release give the observed start.
+    drive : BaseDrive, optional
+        A driven base's angle; default measured from ``observations`` (``simulation.base = "driven"``).
+    holdout_s : float, optional
+        Also fit without the last ``holdout_s`` of the window, from this fit's optimum, and record the
+        RMS on them (:attr:`FitResult.holdout_rms_m`).
+
+    The grid's simulations run in ``threads`` threads of one CasADi map.
+    ``stop_requested()`` is polled between the grid and the solver and by the
+    solver's callbacks; when it turns true, KeyboardInterrupt is raised.
+
+    Raises
+    ------
+    FitError
+        When IPOPT fails or does not converge and ``strict`` (otherwise the
+        result is returned with ``success`` False and the solver's status).
+    """
+    started = time.perf_counter()
+    check_options(simulation, params)
+    drive = base_drive(observations, simulation) if drive is None else drive
+    start = model_start(spec, order, observations, params)
+    windowed = window(observations, params.window_s)
+    problem = build_problem(spec, order, windowed, simulation, initial=start.initial, drive=drive)
+    rest = (1.0, 0.0, start.release_angle_deg)
+    grid = evaluate_grid(problem, params.grid_log10, threads, rest=rest)
+    finite = [point for point in grid if math.isfinite(point.objective)]
+    if not finite:
+        raise FitError(f"{order}R: the model could not be simulated at any grid point")
+    best = min(finite, key=lambda point: point.objective)
+    if stop_requested is not None and stop_requested():
+        raise KeyboardInterrupt
+    first = np.array([_bracketed_start(grid, best), *rest])
+    if fits_damping(params, problem.damping):
+        first = _damped_start(problem, params, threads, first, best)
+    refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first)
+    if not refined.success and strict:
+        raise FitError(
+            f"{order}R: IPOPT did not converge ({refined.status}); try a wider window, other bounds "
+            "or more iterations (fit.max_iter)"
+        )
+    holdout = math.nan
+    if holdout_s is not None:
+        holdout = _holdout_rms(spec, order, windowed, simulation, params, start, drive, refined, holdout_s)
+    return _result(problem, refined, grid, best, start, simulation, params, started, holdout)
+
+
+def _damped_start(
+    problem: FitProblem, params: FitParams, threads: int, first: np.ndarray, best: GridPoint
+) -> np.ndarray:
+    """Where IPOPT starts a fit of K_theta and the damping: the better of the grid at the law's
+    coefficient (scale 1) and the grid without damping (scale 0).
+
+    Stiffness and damping trade: on a whip that barely damps, Eq. 12's optimum at scale 1 lies
+    a decade or more of K_theta from the joint optimum, and IPOPT's path between them through
+    heavily damped (stiff) models cost 20 iterations and 365 integrations at 19R on the sample,
+    against 8 from the undamped grid's best point. One more grid is far cheaper.
+    """
+    undamped = evaluate_grid(problem, params.grid_log10, threads, rest=(0.0, *first[OFFSET_INDEX:]))
+    finite = [point for point in undamped if math.isfinite(point.objective)]
+    if not finite:
+        return first
+    best_undamped = min(finite, key=lambda point: point.objective)
+    if best_undamped.objective >= best.objective:
+        return first
+    start = first.copy()
+    start[K_INDEX], start[DAMPING_INDEX] = _bracketed_start(undamped, best_undamped), 0.0
+    return start
+
+
+def _result(
+    problem: FitProblem,
+    refined: Refinement,
+    grid: tuple[GridPoint, ...],
+    best: GridPoint,
+    start: Start,
+    simulation: SimulationParams,
+    params: FitParams,
+    started: float,
+    holdout_rms_m: float,
+) -> FitResult:
+    spec, z = problem.spec, refined.z
+    errors = relative_error_percent(refined.stations_m, problem.observations.stations_m, spec.length_m)
+    summary = summarise(errors, problem.observations.t_s, spec.length_m)
+    found = intervals(refined, damping_scale_max=params.damping_scale_max)
+    notes = start.notes
+    if not found.damping_identifiable:
+        notes += (
+            f"{problem.order}R: the data do not pin the damping down (its 95 % interval would span the "
+            f"whole allowed range 0 .. {params.damping_scale_max:g}): it is reported as unbounded",
+        )
+    angles = None if start.initial is None else start.initial.angles_rad
+    release_angle_rad = float(z[ANGLE_INDEX] * ANGLE_UNIT_RAD + (0.0 if angles is None else angles[0]))
+    stats = refined.stats
+    return FitResult(
+        order=problem.order,
+        k_theta=float(10.0 ** z[K_INDEX]),
+        log10_k_theta=float(z[K_INDEX]),
+        interval_log10=found.log10_k_theta,
+        k_n_m_per_rad=float(spring_stiffness_n_m(spec, problem.order, float(10.0 ** z[K_INDEX]))),
+        damping_scale=float(z[DAMPING_INDEX]),
+        release_offset_s=float(z[OFFSET_INDEX] * OFFSET_UNIT_S),
+        objective=refined.objective,
+        rms_m=summary.rms_m,
+        mean_average_percent=summary.mean_average_percent,
+        max_maximum_percent=summary.max_maximum_percent,
+        sum_of_squares=summary.sum_of_squares,
+        stations_used=summary.stations_used,
+        frames_used=summary.frames_used,
+        status=refined.status,
+        success=refined.success,
+        iterations=int(stats.get("iter_count", -1)),
+        wall_s=time.perf_counter() - started,
+        grid_best_log10=best.log10_k_theta,
+        grid=grid,
+        model_stations_m=refined.stations_m,
+        damping=simulation.damping,
+        damping_interval=found.damping_scale,
+        damping_identifiable=found.damping_identifiable,
+        correlation=found.correlation,
+        start=start.used,
+        release_angle_rad=release_angle_rad,
+        base=simulation.base,
+        holdout_rms_m=holdout_rms_m,
+        notes=notes,
+    )
+
+
+def _holdout_rms(
+    spec: WhipSpec,
+    order: int,
+    windowed: StationTracks,
+    simulation: SimulationParams,
+    params: FitParams,
+    start: Start,
+    drive: BaseDrive | None,
+    full: Refinement,
+    holdout_s: float,
+) -> float:
+    """RMS station distance on the last ``holdout_s`` of the window of a fit that did not see them.
+
+    The fit starts from the full fit's optimum (no grid): the held-out fit is
+    near it, and this costs a few sensitivity integrations instead of a sweep.
+    """
+    until_s = float(windowed.t_s[-1]) - holdout_s
+    held = windowed.t_s > until_s + 1e-9
+    if until_s <= 0 or not windowed.valid[held].any():
+        return math.nan
+    problem = build_problem(
+        spec, order, windowed, simulation, initial=start.initial, drive=drive, fit_until_s=until_s
+    )
+    refined = refine(problem, full.z[K_INDEX], params, start=full.z)
+    distance = np.linalg.norm(refined.stations_m[held] - windowed.stations_m[held], axis=-1)
+    return float(np.sqrt(np.mean(distance[np.isfinite(distance)] ** 2)))
+
+
+def _bracketed_start(grid: tuple[GridPoint, ...], best: GridPoint) -> float:
+    """Vertex of the parabola through log f at the best grid point and its neighbours.
+
+    Starting IPOPT there, inside the bracket, saves it iterations (each costs
+    a sensitivity integration); at the grid's ends, the best point itself.
+    """
+    values = sorted(grid, key=lambda point: point.log10_k_theta)
+    index = values.index(best)
+    if index in (0, len(values) - 1):
+        return best.log10_k_theta
+    left, right = values[index - 1], values[index + 1]
+    x = np.array([left.log10_k_theta, best.log10_k_theta, right.log10_k_theta])
+    y = np.log([max(p.objective, 1e-300) for p in (left, best, right)])
+    curvature, slope, _ = np.polyfit(x, y, 2)
+    if not (np.isfinite(curvature) and curvature > 0):
+        return best.log10_k_theta
+    return float(np.clip(-slope / (2 * curvature), x[0], x[2]))

@@ -1,0 +1,366 @@
+"""IPOPT's refinement of one order's fit from the grid's best point.
+
+IPOPT runs through CasADi, with exact gradients J^T r from the integrator's
+forward sensitivities and the Gauss-Newton Hessian J^T J, both from one
+integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
+own tests or once the next Gauss-Newton step is below resolution
+(:class:`_Converged`).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from pipeline.config import FitParams
+from pipeline.fit_intervals import standard_errors
+from pipeline.fit_problem import (
+    K_INDEX,
+    SUCCESS_STATUSES,
+    Z_SIZE,
+    FitError,
+    FitProblem,
+    StopRequested,
+    as_stations,
+    bounds_of,
+    free_indices,
+)
+
+# IPOPT's "acceptable" stop (see _ipopt_options). With f scaled to 1 at the start, a scaled gradient
+# of 1e-3 leaves a Newton step of about 1e-3 in log10 K_theta (0.2 % in K_theta), far inside the
+# interval any tracked video gives; a relative change of 1e-4 in f is the step before.
+ACCEPTABLE_GRADIENT = 1e-3
+ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
+# Our own stop (_Converged): IPOPT's line search cannot resolve f below the integrator's noise and
+# spends tens of integrations there (49R, Eq. 12, the sample: 418 evaluations for a last step of
+# 0.08 % in K_theta). A Gauss-Newton step smaller than a tenth of each parameter's standard error,
+# or than these steps (0.02 % in K_theta, 1e-4 of the damping scale, 1 us, 0.001 deg), changes nothing
+# anyone could measure, so the fit stops there.
+STEP_OF_STANDARD_ERROR = 0.1
+# Backtracks of IPOPT's line search before a trial point is accepted anyway (see _ipopt_options): a
+# Gauss-Newton step that three halvings do not make acceptable is lost in the integrator's noise.
+LINE_SEARCH_TRIALS = 3
+RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
+
+
+class _GaussNewtonTerms:
+    """Residuals r, their Jacobian J and the model's stations at recent z, shared by IPOPT's callbacks.
+
+    IPOPT asks for f at a trial point and, once it accepts the point, for the
+    gradient and the Hessian there: all three come from one forward-sensitivity
+    integration. A few recent points are kept, since the solution IPOPT returns
+    need not be the last point it tried.
+    """
+
+    def __init__(
+        self, function: ca.Function, scale: float, keep: int = 8, stop_requested: StopRequested | None = None
+    ) -> None:
+        self.function, self.scale, self.keep = function, scale, keep
+        self.stop_requested = stop_requested or (lambda: False)
+        self.cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        # Set when Ctrl-C arrived inside a callback: from then on every callback answers NaN, so
+        # IPOPT gives up at once, and refine() raises KeyboardInterrupt once the solver has returned.
+        self.interrupted = False
+        # Set when _Converged stopped IPOPT because the next step would be below resolution.
+        self.converged = False
+
+    def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(r (2ST,), J (2ST, 4) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
+        key = np.asarray(z, dtype=float).tobytes()
+        if key in self.cache:
+            self.cache.move_to_end(key)
+        else:
+            r, jacobian, positions = self.function(z)
+            self.cache[key] = (np.asarray(r).ravel(), np.asarray(jacobian), np.asarray(positions))
+            if len(self.cache) > self.keep:
+                self.cache.popitem(last=False)
+        return self.cache[key]
+
+    def objective(self, z: np.ndarray) -> float:
+        r = self.at(z)[0]
+        return 0.5 * self.scale * float(r @ r)
+
+
+class _TermsCallback(ca.Callback):
+    """A CasADi callback that reads the shared :class:`_GaussNewtonTerms`; subclasses give the
+    input and output sparsities (``SPARSITY_IN``, ``SPARSITY_OUT``) and ``eval``."""
+
+    SPARSITY_IN: tuple[ca.Sparsity, ...] = ()
+    SPARSITY_OUT: tuple[ca.Sparsity, ...] = ()
+
+    def __init__(self, terms: _GaussNewtonTerms, name: str) -> None:
+        ca.Callback.__init__(self)
+        self.terms = terms
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return len(self.SPARSITY_IN)
+
+    def get_n_out(self) -> int:
+        return len(self.SPARSITY_OUT)
+
+    def get_sparsity_in(self, index: int) -> ca.Sparsity:
+        return self.SPARSITY_IN[index]
+
+    def get_sparsity_out(self, index: int) -> ca.Sparsity:
+        return self.SPARSITY_OUT[index]
+
+    def eval(self, arguments):
+        # A KeyboardInterrupt must not unwind through CasADi and IPOPT's C++ frames (they would print it
+        # as a failed evaluation and go on): note it, answer NaN until the solver stops.
+        if self.terms.stop_requested():
+            self.terms.interrupted = True
+        if not self.terms.interrupted:
+            try:
+                return self.evaluate(arguments)
+            except KeyboardInterrupt:
+                self.terms.interrupted = True
+        return [ca.DM(sparsity, np.nan) for sparsity in self.SPARSITY_OUT]
+
+    def evaluate(self, arguments) -> list:
+        raise TypeError(f"{type(self).__name__} must define evaluate")  # a programming error
+
+
+class _Objective(_TermsCallback):
+    """z -> f for IPOPT, from the shared terms."""
+
+    SPARSITY_IN = (ca.Sparsity.dense(Z_SIZE, 1),)
+    SPARSITY_OUT = (ca.Sparsity.dense(1, 1),)
+
+    def evaluate(self, arguments):
+        return [self.terms.objective(np.asarray(arguments[0]).ravel())]
+
+
+class _Gradient(_TermsCallback):
+    """(z, p) -> (f, J^T r / n) for IPOPT."""
+
+    SPARSITY_IN = (ca.Sparsity.dense(Z_SIZE, 1), ca.Sparsity.dense(0, 1))
+    SPARSITY_OUT = (ca.Sparsity.dense(1, 1), ca.Sparsity.dense(Z_SIZE, 1))
+
+    def evaluate(self, arguments):
+        z = np.asarray(arguments[0]).ravel()
+        r, jacobian, _ = self.terms.at(z)
+        return [self.terms.objective(z), self.terms.scale * (jacobian.T @ r)]
+
+
+class _Hessian(_TermsCallback):
+    """(z, p, lam_f, lam_g) -> upper triangle of lam_f J^T J / n for IPOPT."""
+
+    SPARSITY_IN = (
+        ca.Sparsity.dense(Z_SIZE, 1),
+        ca.Sparsity.dense(0, 1),
+        ca.Sparsity.dense(1, 1),
+        ca.Sparsity.dense(0, 1),
+    )
+    SPARSITY_OUT = (ca.Sparsity.upper(Z_SIZE),)
+
+    def evaluate(self, arguments):
+        _, jacobian, _ = self.terms.at(np.asarray(arguments[0]).ravel())
+        hessian = float(arguments[2]) * self.terms.scale * (jacobian.T @ jacobian)
+        return [ca.project(ca.DM(hessian), self.SPARSITY_OUT[0])]
+
+
+class _Converged(_TermsCallback):
+    """IPOPT's iteration callback: stop once the next Gauss-Newton step is below resolution.
+
+    Below resolution: smaller in every fitted entry of z than STEP_OF_STANDARD_ERROR of its
+    standard error or its RESOLUTION_STEP, the step clipped to the bounds.
+    """
+
+    SPARSITY_IN = tuple(
+        ca.Sparsity.dense(Z_SIZE, 1)
+        if name in ("x", "lam_x")
+        else ca.Sparsity.dense(1, 1)
+        if name == "f"
+        else ca.Sparsity(0, 0)
+        for name in ca.nlpsol_out()
+    )
+    SPARSITY_OUT = (ca.Sparsity.dense(1, 1),)
+
+    def __init__(
+        self, terms: _GaussNewtonTerms, free: list[int], bounds: tuple[np.ndarray, np.ndarray]
+    ) -> None:
+        self.free, self.bounds = free, bounds
+        super().__init__(terms, "fit_converged")
+
+    def evaluate(self, arguments):
+        z = np.asarray(arguments[0]).ravel()
+        r, jacobian, _ = self.terms.at(z)
+        columns = jacobian[:, self.free]
+        try:
+            step = -np.linalg.lstsq(columns, r, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            return [0]
+        lower, upper = (bound[self.free] for bound in self.bounds)
+        step = np.clip(z[self.free] + step, lower, upper) - z[self.free]
+        standard_error = standard_errors(columns, r, round(2.0 / self.terms.scale))
+        floor = np.maximum(STEP_OF_STANDARD_ERROR * standard_error, np.take(RESOLUTION_STEP, self.free))
+        self.terms.converged = bool(np.all(np.abs(step) <= floor))
+        return [int(self.terms.converged)]
+
+
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """IPOPT's answer and what the fit reports from it, all at the solution z.
+
+    Attributes
+    ----------
+    z : (4,) float64
+        [log10 K_theta, damping scale, release offset in ms, release angle in degrees].
+    stats : dict
+        IPOPT's statistics (``return_status``, ``iter_count``, ...).
+    residual : (2 S T,) float64
+        Masked residuals / L.
+    jacobian : (2 S T, F) float64
+        d residual / d z in the F fitted directions.
+    stations_m : (T, S, 2) float64
+        The model's stations.
+    objective : float
+        f(z).
+    free : tuple of int
+        The fitted entries of z, in the order of the Jacobian's columns.
+    valid_count : int
+        Valid station observations in the residuals.
+    """
+
+    z: np.ndarray
+    stats: dict
+    residual: np.ndarray
+    jacobian: np.ndarray
+    stations_m: np.ndarray
+    objective: float
+    free: tuple[int, ...] = (K_INDEX,)
+    valid_count: int = 1
+
+    @property
+    def status(self) -> str:
+        """IPOPT's status, or ``Solved_Step_Below_Resolution`` when our own test stopped it."""
+        return str(self.stats.get("return_status", "unknown"))
+
+    @property
+    def success(self) -> bool:
+        return self.status in SUCCESS_STATUSES
+
+
+def refine(
+    problem: FitProblem,
+    start_log10: float,
+    params: FitParams,
+    *,
+    stop_requested: StopRequested | None = None,
+    start: np.ndarray | None = None,
+) -> Refinement:
+    """IPOPT from ``start_log10`` (the rest of z at 1, 0 and 0), or from the whole of ``start``.
+
+    The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
+    the residual Jacobian J, which the integrator gives by forward sensitivities in
+    the directions being fitted: far cheaper than an adjoint gradient plus a
+    quasi-Newton Hessian for a problem this small. f comes from the same
+    integration, so an accepted step costs one integration. IPOPT stops at its
+    own tests or ours (:class:`_Converged`). When ``stop_requested()`` turns
+    true, the solver is stopped at its next evaluation and KeyboardInterrupt raised.
+    """
+    z = ca.MX.sym("z", Z_SIZE)
+    residual = problem.residuals(z)
+    # Forward sensitivities only in the directions being fitted (fixed ones have zero columns).
+    free = free_indices(params, problem.damping)
+    seeds = np.zeros((Z_SIZE, len(free)))
+    seeds[free, range(len(free))] = 1.0
+    jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
+    terms = _GaussNewtonTerms(
+        ca.Function("r_J_positions", [z], [residual, jacobian, problem.positions(z)]),
+        1.0 / problem.valid_count,
+        stop_requested=stop_requested,
+    )
+    lower, upper = bounds_of(params, problem)
+    # Kept alive while the solver runs.
+    objective = _Objective(terms, "fit_f")
+    gradient, hessian = _Gradient(terms, "fit_grad_f"), _Hessian(terms, "fit_hess_lag")
+    converged = _Converged(terms, free, (lower, upper))
+    first = np.array([start_log10, 1.0, 0.0, 0.0]) if start is None else np.asarray(start, float)
+    first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
+    solver = ca.nlpsol(
+        "fit",
+        "ipopt",
+        {"x": z, "f": objective(z)},
+        {
+            "grad_f": gradient,
+            "hess_lag": hessian,
+            "iteration_callback": converged,
+            "ipopt": _ipopt_options(params, terms.objective(first), joint=len(free) > 1),
+            "print_time": False,
+            "error_on_fail": False,
+            # f is a callback without derivatives: no nlp_grad (it only serves multipliers we do not use).
+            "no_nlp_grad": True,
+            # A NaN answer is deliberate (a step the integrator could not take, or the solver being
+            # stopped after Ctrl-C): IPOPT backtracks or stops; CasADi need not print each one.
+            "show_eval_warnings": False,
+        },
+    )
+    try:
+        solution = solver(x0=first, lbx=lower, ubx=upper)
+    except RuntimeError as error:
+        if terms.interrupted:
+            raise KeyboardInterrupt from None
+        raise FitError(f"{problem.order}R: IPOPT could not run ({_first_line(error)})") from error
+    if terms.interrupted:
+        raise KeyboardInterrupt
+    stats = dict(solver.stats())
+    if terms.converged and stats.get("return_status") == "User_Requested_Stop":
+        stats["return_status"] = "Solved_Step_Below_Resolution"
+        stats["success"] = True  # our own convergence test stopped it, not a failure
+    z_best = np.asarray(solution["x"]).ravel()
+    r, jacobian_best, positions = terms.at(z_best)
+    return Refinement(
+        z=z_best,
+        stats=stats,
+        residual=r,
+        jacobian=jacobian_best[:, free],
+        stations_m=as_stations(positions),
+        objective=terms.objective(z_best),
+        free=tuple(free),
+        valid_count=problem.valid_count,
+    )
+
+
+def _ipopt_options(params: FitParams, start_objective: float, *, joint: bool = False) -> dict:
+    """IPOPT's options: the objective scaled to about 1 at the start, so tol is relative to the fit.
+
+    Gauss-Newton converges only linearly where the model cannot fit exactly,
+    and f is only known to about the integrator's tolerance, so near the
+    optimum IPOPT's line search ends up chasing integration noise (tens of
+    backtracks, each an integration). A point is therefore accepted once its
+    scaled gradient is below ACCEPTABLE_GRADIENT and f changed by less than
+    ACCEPTABLE_OBJECTIVE_CHANGE (relative) in the last step, or once the next
+    step would be below resolution (:class:`_Converged`).
+
+    A ``joint`` fit (the damping or more with K_theta) relies on the second
+    test alone: along a weakly curved direction (a damping scale) f changes by
+    less than ACCEPTABLE_OBJECTIVE_CHANGE per step while the parameter is
+    still far from its optimum (Kelvin-Voigt's beta stopped 4 % off, 10
+    standard errors, on an exact model with 0.1 mm noise).
+
+    Within one iteration the line search can still chase that noise: at 29R
+    under the consistent law on the sample, 405 integrations for 13
+    iterations (33 s) that moved K_theta by 0.02 %. A trial point is
+    therefore accepted after LINE_SEARCH_TRIALS backtracks (7 integrations,
+    0.9 s, the same K_theta to 0.02 %); the step test then ends the fit.
+    """
+    return {
+        "max_iter": params.max_iter,
+        "accept_after_max_steps": LINE_SEARCH_TRIALS,
+        "tol": params.tol,
+        "obj_scaling_factor": 1.0 / max(start_objective, 1e-300),
+        "acceptable_tol": ACCEPTABLE_GRADIENT,
+        "acceptable_iter": 0 if joint else 1,
+        "acceptable_obj_change_tol": ACCEPTABLE_OBJECTIVE_CHANGE,
+        "print_level": 0,
+        "sb": "yes",
+    }
+
+
+def _first_line(error: Exception) -> str:
+    return str(error).strip().splitlines()[-1] if str(error).strip() else type(error).__name__

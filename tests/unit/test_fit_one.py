@@ -1,0 +1,79 @@
+"""The fit of one order: recovery of a known value, the plateau trap, the interval, missing stations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.config import FitParams, SimulationParams
+from pipeline.fit_one import fit_order
+from pipeline.fit_problem import build_problem, window
+from pipeline.fit_refine import refine
+from pipeline.prbm import build_model
+from pipeline.records import StationTracks, default_station_s_m
+from pipeline.reference import stations_from_nodes
+from pipeline.simulate import simulate
+
+RECOVERY_REL = 0.05  # a known K_theta recovered within 5 %
+NOISE_M = 0.001  # 1 mm Gaussian noise on every station, a camera's typical error
+FPS = 120.0
+
+
+def observed(spec, order, k_theta, rng, *, duration_s=1.0, damping="eq12"):
+    t_s = np.arange(1, int(duration_s * FPS) + 1) / FPS
+    truth = simulate(build_model(spec, order, damping=damping), k_theta, t_s).stations_m
+    noisy = truth + rng.normal(0.0, NOISE_M, truth.shape)
+    return StationTracks(t_s, default_station_s_m(spec.length_m), noisy)
+
+
+@pytest.mark.parametrize(("order", "k_theta"), [(4, 0.8), (4, 2e-3), (9, 1.3), (9, 1e-3)])
+def test_recovers_a_known_k_theta_with_its_interval(spec, rng, order, k_theta):
+    observations = observed(spec, order, k_theta, rng)
+    result = fit_order(spec, order, observations, SimulationParams(), FitParams())
+    assert result.success
+    assert result.k_theta == pytest.approx(k_theta, rel=RECOVERY_REL)
+    low, high = result.interval_log10
+    assert low < np.log10(k_theta) < high
+    assert result.rms_m == pytest.approx(NOISE_M * np.sqrt(2), rel=0.2)  # residuals are the noise
+    assert len(result.grid) == len(FitParams().grid_log10)
+
+
+def test_grid_then_refine_escapes_the_local_minimum_that_traps_a_local_start(spec, rod_reference):
+    """The Cosserat rod seen by an undamped 4R model has a second minimum near K_theta = 25 (an
+    almost rigid whip); IPOPT started beyond it stays there, the grid + refine does not."""
+    t_s = np.arange(1, 73) / FPS  # 0.6 s, what the cached rod covers
+    rod = stations_from_nodes(rod_reference)
+    index = np.searchsorted(rod_reference.t_s, t_s - 1e-9)
+    observations = StationTracks(t_s, default_station_s_m(spec.length_m), rod[index])
+    simulation = SimulationParams(damping="off")
+    params = FitParams(window_s=0.6)
+    problem = build_problem(spec, 4, window(observations, params.window_s), simulation)
+    trapped = refine(problem, 1.8, params)
+    found = fit_order(spec, 4, observations, simulation, params)
+    assert trapped.stats["success"] and trapped.z[0] > 1.0  # IPOPT "converges" at the stiff local minimum ...
+    assert float(problem.objective(trapped.z)) > 10 * found.objective  # ... far worse than the optimum
+    assert abs(found.log10_k_theta) < 0.2  # grid + refine reaches the optimum near K_theta = 1
+    assert found.objective <= min(point.objective for point in found.grid)
+
+
+def test_fitting_damping_and_release_offset(spec, rng):
+    t_s = np.arange(1, 121) / FPS
+    model = build_model(spec, 4, damping="eq12")
+    shift_s = 0.003
+    truth = simulate(model, 0.5, t_s + shift_s, damping_scale=2.0).stations_m
+    observations = StationTracks(t_s, default_station_s_m(1.0), truth + rng.normal(0, NOISE_M, truth.shape))
+    params = FitParams(fit_damping=True, fit_release_offset=True)
+    result = fit_order(spec, 4, observations, SimulationParams(), params)
+    assert result.k_theta == pytest.approx(0.5, rel=0.1)
+    assert result.damping_scale == pytest.approx(2.0, rel=0.2)
+    assert result.release_offset_s == pytest.approx(shift_s, abs=0.001)
+
+
+def test_missing_observations_are_skipped(spec, rng):
+    observations = observed(spec, 4, 0.8, rng)
+    stations = observations.stations_m.copy()
+    stations[::3, 5:] = np.nan  # a third of the frames lose their outer half
+    holed = StationTracks(observations.t_s, observations.station_s_m, stations)
+    result = fit_order(spec, 4, holed, SimulationParams(), FitParams())
+    assert result.stations_used == int(np.isfinite(stations[..., 0]).sum())
+    assert result.k_theta == pytest.approx(0.8, rel=RECOVERY_REL)
