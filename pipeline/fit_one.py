@@ -90,7 +90,7 @@ def fit_order(
     first = np.array([_bracketed_start(grid, best), *rest])
     if fits_damping(params, problem.damping):
         first = _damped_start(problem, params, threads, first, best)
-    refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first)
+    refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first, threads=threads)
     if not refined.success and strict:
         raise FitError(
             f"{order}R: IPOPT did not converge ({refined.status}); try a wider window, other bounds "

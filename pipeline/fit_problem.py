@@ -71,6 +71,10 @@ class FitProblem:
         z -> f(z).
     valid_count : int
         Valid station observations the objective counts.
+    observed_m : (2S, T) float64
+        The observed stations, interleaved x, y as the model's, zero where not valid.
+    mask : (2S, T) float64
+        1 where an observation enters the residuals, else 0.
     damping : str
         The damping law.
     """
@@ -82,7 +86,13 @@ class FitProblem:
     residuals: ca.Function
     objective: ca.Function
     valid_count: int
+    observed_m: np.ndarray
+    mask: np.ndarray
     damping: str = "eq12"
+
+    def residual_of(self, positions_m: np.ndarray) -> np.ndarray:
+        """Masked residuals / L (2 S T,) of model stations (2S, T), in the order of :attr:`residuals`."""
+        return ((positions_m - self.observed_m) * self.mask).ravel(order="F") / self.spec.length_m
 
 
 def build_problem(
@@ -142,6 +152,8 @@ def build_problem(
         residuals=ca.Function("residuals", [z], [residual]),
         objective=ca.Function("objective", [z], [objective]),
         valid_count=count,
+        observed_m=observed,
+        mask=mask,
         damping=simulation.damping,
     )
 
@@ -192,18 +204,8 @@ def evaluate_grid(
     """
     values = np.asarray(grid_log10, dtype=float)
     z = np.vstack([values, *(np.full_like(values, v) for v in rest)])
-    n_times = problem.observations.t_s.size
     try:
-        workers = max(1, min(threads, values.size))
-        # One thread: a serial map, so no C++ thread runs the integrator outside Python's own threads
-        # (inside a Dask worker's task thread, a one-thread map ended once in an interpreter
-        # SystemError; a serial map costs nothing there).
-        positions = problem.positions
-        mapped = positions.map(values.size, "thread", workers) if workers > 1 else positions.map(values.size)
-        flat = np.asarray(mapped(z))
-        columns: list[np.ndarray | None] = [
-            flat[:, i * n_times : (i + 1) * n_times] for i in range(values.size)
-        ]
+        columns: list[np.ndarray | None] = list(positions_at(problem, z, threads))
     except RuntimeError:
         columns = [_positions_or_none(problem, z[:, i]) for i in range(values.size)]
     return tuple(
@@ -212,6 +214,26 @@ def evaluate_grid(
         else GridPoint(float(value), math.inf, math.inf, math.inf, ())
         for value, column in zip(values, columns, strict=True)
     )
+
+
+def positions_at(problem: FitProblem, z: np.ndarray, threads: int = 1) -> list[np.ndarray]:
+    """The model's stations (2S, T) at each column of ``z`` (4, m), simulated in ``threads`` threads.
+
+    Raises
+    ------
+    RuntimeError
+        When any of the simulations fails.
+    """
+    count = z.shape[1]
+    n_times = problem.observations.t_s.size
+    workers = max(1, min(threads, count))
+    # One thread: a serial map, so no C++ thread runs the integrator outside Python's own threads
+    # (inside a Dask worker's task thread, a one-thread map ended once in an interpreter
+    # SystemError; a serial map costs nothing there).
+    positions = problem.positions
+    mapped = positions.map(count, "thread", workers) if workers > 1 else positions.map(count)
+    flat = np.asarray(mapped(z))
+    return [flat[:, i * n_times : (i + 1) * n_times] for i in range(count)]
 
 
 def _positions_or_none(problem: FitProblem, z: np.ndarray) -> np.ndarray | None:

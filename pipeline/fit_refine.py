@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -18,6 +19,7 @@ import numpy as np
 from pipeline.config import FitParams
 from pipeline.fit_intervals import standard_errors
 from pipeline.fit_problem import (
+    DAMPING_INDEX,
     K_INDEX,
     SUCCESS_STATUSES,
     Z_SIZE,
@@ -27,6 +29,7 @@ from pipeline.fit_problem import (
     as_stations,
     bounds_of,
     free_indices,
+    positions_at,
 )
 
 # IPOPT's "acceptable" stop (see _ipopt_options). With f scaled to 1 at the start, a scaled gradient
@@ -44,44 +47,129 @@ STEP_OF_STANDARD_ERROR = 0.1
 # Gauss-Newton step that three halvings do not make acceptable is lost in the integrator's noise.
 LINE_SEARCH_TRIALS = 3
 RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
+# Forward-difference steps of z's entries for the residual Jacobian. A forward difference errs by
+# about step / 2 times the curvature over the slope (truncation) plus the integrator's noise
+# (rtol 1e-6: stations repeat to ~1e-6 of L as the parameters move) over the step: 1e-3 of a decade
+# of K_theta (0.23 %) and 1e-3 of the damping scale keep both near 1e-3 of J, which moves a
+# Gauss-Newton step by as much and an interval's width by 0.1 %. The release offset enters linearly
+# (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
+DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
+
+JacobianMethod = Literal["differences", "sensitivities"]
+"""How the residual Jacobian is computed (:func:`refine`)."""
+
+
+def default_jacobian(free: list[int]) -> JacobianMethod:
+    """Differences unless the damping scale is fitted.
+
+    On a whip that barely damps, the damping's column of J is small against
+    the integrator's noise, and the fit moves along the valley where K_theta
+    and the damping trade: with differences (first order at 1e-3, or second
+    order at 1e-2) joint fits wandered (19R, consistent law, the sample: 21
+    to 50 iterations against 7 with sensitivities).
+    """
+    return "sensitivities" if DAMPING_INDEX in free else "differences"
 
 
 class _GaussNewtonTerms:
     """Residuals r, their Jacobian J and the model's stations at recent z, shared by IPOPT's callbacks.
 
     IPOPT asks for f at a trial point and, once it accepts the point, for the
-    gradient and the Hessian there: all three come from one forward-sensitivity
-    integration. A few recent points are kept, since the solution IPOPT returns
-    need not be the last point it tried.
+    gradient and the Hessian there. f needs one plain integration; J, asked
+    for only at accepted points, one more per fitted direction by forward
+    differences (:data:`DIFFERENCE_STEP`, all in one mapped call), or one
+    forward-sensitivity integration (``method = "sensitivities"``). A few
+    recent points are kept, since the solution IPOPT returns need not be the
+    last point it tried.
     """
 
     def __init__(
-        self, function: ca.Function, scale: float, keep: int = 8, stop_requested: StopRequested | None = None
+        self,
+        problem: FitProblem,
+        free: list[int],
+        bounds: tuple[np.ndarray, np.ndarray],
+        *,
+        method: JacobianMethod = "differences",
+        threads: int = 1,
+        keep: int = 8,
+        stop_requested: StopRequested | None = None,
     ) -> None:
-        self.function, self.scale, self.keep = function, scale, keep
+        self.problem, self.free, self.bounds, self.threads, self.keep = problem, free, bounds, threads, keep
+        self.scale = 1.0 / problem.valid_count
+        self.sensitivities = _sensitivity_function(problem, free) if method == "sensitivities" else None
         self.stop_requested = stop_requested or (lambda: False)
-        self.cache: OrderedDict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+        self.points: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self.jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        # Plain integrations and Jacobians computed, for the benchmarks.
+        self.integrations = 0
+        self.jacobian_count = 0
         # Set when Ctrl-C arrived inside a callback: from then on every callback answers NaN, so
         # IPOPT gives up at once, and refine() raises KeyboardInterrupt once the solver has returned.
         self.interrupted = False
         # Set when _Converged stopped IPOPT because the next step would be below resolution.
         self.converged = False
 
+    def residual(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r (2ST,), model stations (2S, T)) at ``z``: one plain integration unless cached."""
+        key = np.asarray(z, dtype=float).tobytes()
+        if key not in self.points:
+            positions = positions_at(self.problem, np.asarray(z, float).reshape(-1, 1))[0]
+            self.integrations += 1
+            self._keep(self.points, key, (self.problem.residual_of(positions), positions))
+        self.points.move_to_end(key)
+        return self.points[key]
+
     def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(r (2ST,), J (2ST, 4) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
-        key = np.asarray(z, dtype=float).tobytes()
-        if key in self.cache:
-            self.cache.move_to_end(key)
-        else:
-            r, jacobian, positions = self.function(z)
-            self.cache[key] = (np.asarray(r).ravel(), np.asarray(jacobian), np.asarray(positions))
-            if len(self.cache) > self.keep:
-                self.cache.popitem(last=False)
-        return self.cache[key]
+        z = np.asarray(z, dtype=float)
+        key = z.tobytes()
+        if key not in self.jacobians:
+            if self.sensitivities is not None:
+                r, jacobian, positions = (np.asarray(v) for v in self.sensitivities(z))
+                self._keep(self.points, key, (r.ravel(), positions))
+            else:
+                jacobian = self._differences(z)
+            self.jacobian_count += 1
+            self._keep(self.jacobians, key, jacobian)
+        self.jacobians.move_to_end(key)
+        r, positions = self.residual(z)
+        return r, self.jacobians[key], positions
+
+    def _differences(self, z: np.ndarray) -> np.ndarray:
+        """Forward differences of r in the free directions (backwards at an upper bound)."""
+        r, _ = self.residual(z)
+        steps = np.zeros(Z_SIZE)
+        for index in self.free:
+            step = DIFFERENCE_STEP[index]
+            steps[index] = -step if z[index] + step > self.bounds[1][index] else step
+        shifted = z[:, None] + np.diag(steps)[:, self.free]
+        columns = positions_at(self.problem, shifted, self.threads)
+        self.integrations += len(self.free)
+        jacobian = np.zeros((r.size, Z_SIZE))
+        for index, positions in zip(self.free, columns, strict=True):
+            jacobian[:, index] = (self.problem.residual_of(positions) - r) / steps[index]
+        return jacobian
+
+    def _keep(self, cache: OrderedDict, key: bytes, value) -> None:
+        cache[key] = value
+        if len(cache) > self.keep:
+            cache.popitem(last=False)
 
     def objective(self, z: np.ndarray) -> float:
-        r = self.at(z)[0]
+        r = self.residual(z)[0]
         return 0.5 * self.scale * float(r @ r)
+
+
+def _sensitivity_function(problem: FitProblem, free: list[int]) -> ca.Function:
+    """z -> (r, J (2ST, 4), positions) by forward sensitivities in the ``free`` directions."""
+    z = ca.MX.sym("z", Z_SIZE)
+    # One integration feeds every output: the residuals are formed from the positions.
+    positions = problem.positions(z)
+    residual = ca.vec((positions - problem.observed_m) * problem.mask) / problem.spec.length_m
+    seeds = np.zeros((Z_SIZE, len(free)))
+    seeds[free, range(len(free))] = 1.0
+    jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
+    return ca.Function("r_J_positions", [z], [residual, jacobian, positions])
 
 
 class _TermsCallback(ca.Callback):
@@ -224,6 +312,8 @@ class Refinement:
         The fitted entries of z, in the order of the Jacobian's columns.
     valid_count : int
         Valid station observations in the residuals.
+    integrations : int
+        Integrations the solver ran (a sensitivity integration counts as one).
     """
 
     z: np.ndarray
@@ -234,6 +324,7 @@ class Refinement:
     objective: float
     free: tuple[int, ...] = (K_INDEX,)
     valid_count: int = 1
+    integrations: int = 0
 
     @property
     def status(self) -> str:
@@ -252,30 +343,35 @@ def refine(
     *,
     stop_requested: StopRequested | None = None,
     start: np.ndarray | None = None,
+    threads: int = 1,
+    jacobian: JacobianMethod | None = None,
 ) -> Refinement:
     """IPOPT from ``start_log10`` (the rest of z at 1, 0 and 0), or from the whole of ``start``.
 
     The gradient J^T r and the Gauss-Newton Hessian J^T J are both built from
-    the residual Jacobian J, which the integrator gives by forward sensitivities in
-    the directions being fitted: far cheaper than an adjoint gradient plus a
-    quasi-Newton Hessian for a problem this small. f comes from the same
-    integration, so an accepted step costs one integration. IPOPT stops at its
-    own tests or ours (:class:`_Converged`). When ``stop_requested()`` turns
-    true, the solver is stopped at its next evaluation and KeyboardInterrupt raised.
+    the residual Jacobian J in the directions being fitted, by forward
+    differences (``jacobian = "differences"``: one plain integration per
+    fitted direction, run in ``threads`` threads) or the integrator's forward
+    sensitivities (``"sensitivities"``); by default differences unless the
+    damping is fitted (:func:`default_jacobian`). On this model a
+    sensitivity integration costs 5 to 13 plain ones (adaptive steps must
+    follow the sensitivities too), so differences make an accepted step cost
+    1 + F plain integrations and a rejected trial one; the two Jacobians agree
+    to about 1e-3 (:data:`DIFFERENCE_STEP`). IPOPT stops at its own tests or
+    ours (:class:`_Converged`). When ``stop_requested()`` turns true, the
+    solver is stopped at its next evaluation and KeyboardInterrupt raised.
     """
     z = ca.MX.sym("z", Z_SIZE)
-    residual = problem.residuals(z)
-    # Forward sensitivities only in the directions being fitted (fixed ones have zero columns).
     free = free_indices(params, problem.damping)
-    seeds = np.zeros((Z_SIZE, len(free)))
-    seeds[free, range(len(free))] = 1.0
-    jacobian = ca.jtimes(residual, z, ca.DM(seeds)) @ ca.DM(seeds.T)
+    lower, upper = bounds_of(params, problem)
     terms = _GaussNewtonTerms(
-        ca.Function("r_J_positions", [z], [residual, jacobian, problem.positions(z)]),
-        1.0 / problem.valid_count,
+        problem,
+        free,
+        (lower, upper),
+        method=jacobian or default_jacobian(free),
+        threads=threads,
         stop_requested=stop_requested,
     )
-    lower, upper = bounds_of(params, problem)
     # Kept alive while the solver runs.
     objective = _Objective(terms, "fit_f")
     gradient, hessian = _Gradient(terms, "fit_grad_f"), _Hessian(terms, "fit_hess_lag")
@@ -323,6 +419,7 @@ def refine(
         objective=terms.objective(z_best),
         free=tuple(free),
         valid_count=problem.valid_count,
+        integrations=terms.integrations + (terms.jacobian_count if terms.sensitivities is not None else 0),
     )
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import FitParams, SimulationParams
-from pipeline.fit import sweep
+from pipeline.fit import SUCCESS_STATUSES, sweep
 from pipeline.prbm import build_model
 from pipeline.records import StationTracks, default_station_s_m
 from pipeline.simulate import simulate
@@ -30,7 +30,9 @@ def test_sweep_flags_failures_instead_of_raising(spec, rng):
     params = FitParams(orders=(1, 4), max_iter=1)
     results = sweep(spec, observations, SimulationParams(), params)
     assert [r.order for r in results] == [1, 4]
-    assert all(not r.success and r.status == "Maximum_Iterations_Exceeded" for r in results)
+    # One iteration is too few for 4R from the grid's best point (1R may already stop on the step test).
+    assert not results[1].success and results[1].status == "Maximum_Iterations_Exceeded"
+    assert all(r.success == (r.status in SUCCESS_STATUSES) for r in results)
 
 
 def test_sweep_in_worker_processes_matches_serial(spec, rng):
