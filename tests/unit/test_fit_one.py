@@ -8,7 +8,7 @@ import pytest
 from pipeline.config import FitParams, SimulationParams
 from pipeline.fit_one import fit_order
 from pipeline.fit_problem import build_problem, window
-from pipeline.fit_refine import refine
+from pipeline.fit_refine import _GaussNewtonTerms, refine
 from pipeline.prbm import build_model
 from pipeline.records import StationTracks, default_station_s_m
 from pipeline.reference import stations_from_nodes
@@ -77,3 +77,29 @@ def test_missing_observations_are_skipped(spec, rng):
     result = fit_order(spec, 4, holed, SimulationParams(), FitParams())
     assert result.stations_used == int(np.isfinite(stations[..., 0]).sum())
     assert result.k_theta == pytest.approx(0.8, rel=RECOVERY_REL)
+
+
+def test_difference_jacobian_matches_the_sensitivities_and_the_fit_does_not_move(spec, rng):
+    """The residual Jacobian by forward differences against the integrator's forward sensitivities,
+    and the fitted K_theta with each, on an undamped chain at a random stiffness."""
+    order, k_theta = 4, 10.0 ** rng.uniform(-2.0, 0.5)
+    simulation, params = SimulationParams(damping="off"), FitParams(window_s=0.5)
+    observations = window(observed(spec, order, k_theta, rng, duration_s=0.5, damping="off"), params.window_s)
+    problem = build_problem(spec, order, observations, simulation)
+    bounds = (np.array([params.lower_log10, 1, 0, 0]), np.array([params.upper_log10, 1, 0, 0]))
+    z = np.array([np.log10(k_theta) + rng.uniform(-0.3, 0.3), 1.0, 0.0, 0.0])
+    column = {
+        method: _GaussNewtonTerms(problem, [0], bounds, method=method).at(z)[1][:, 0]
+        for method in ("differences", "sensitivities")
+    }
+    # A forward difference at 1e-3 decade errs by about 1e-3 of the column (fit_refine.DIFFERENCE_STEP);
+    # 1e-2 leaves room for the integrator's noise in both.
+    difference = np.linalg.norm(column["differences"] - column["sensitivities"])
+    assert difference < 1e-2 * np.linalg.norm(column["sensitivities"])
+    fits = {
+        method: refine(problem, float(z[0]), params, jacobian=method).z[0]
+        for method in ("differences", "sensitivities")
+    }
+    # Both stop when the next step is below the fit's resolution: 1e-4 decade (fit_refine.RESOLUTION_STEP),
+    # or 0.1 of a standard error; they agree to a few of those.
+    assert fits["differences"] == pytest.approx(fits["sensitivities"], abs=5e-4)
