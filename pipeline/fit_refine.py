@@ -16,10 +16,9 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from pipeline.config import FitParams
+from pipeline.config import DAMPING_LAWS, FitParams
 from pipeline.fit_intervals import standard_errors
 from pipeline.fit_problem import (
-    DAMPING_INDEX,
     K_INDEX,
     SUCCESS_STATUSES,
     Z_SIZE,
@@ -59,16 +58,20 @@ JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
 
 
-def default_jacobian(free: list[int]) -> JacobianMethod:
-    """Differences unless the damping scale is fitted.
+def default_jacobian(damping: str) -> JacobianMethod:
+    """Differences for an undamped model, sensitivities for a damped one.
 
-    On a whip that barely damps, the damping's column of J is small against
-    the integrator's noise, and the fit moves along the valley where K_theta
-    and the damping trade: with differences (first order at 1e-3, or second
-    order at 1e-2) joint fits wandered (19R, consistent law, the sample: 21
-    to 50 iterations against 7 with sensitivities).
+    Undamped models run CVODES Adams (:func:`pipeline.simulate.default_method`),
+    whose stations move smoothly with the parameters: differences agree with
+    the sensitivities to about 1e-3 and the fitted K_theta moves by at most
+    1.6e-4 decade (tracked sample, 1R to 99R), at 2 plain integrations per
+    Jacobian instead of one sensitivity integration costing 6 to 13. Damped
+    models run BDF, whose variable order and Newton iterations make the
+    stations rough at the scale of a difference step: with differences the
+    fitted K_theta moved by 0.017 decade at 19R under Eq. 12 (0.7 of its
+    95 % half-width) and 49R took 34 iterations instead of 2.
     """
-    return "sensitivities" if DAMPING_INDEX in free else "differences"
+    return "differences" if DAMPING_LAWS[damping].name == "off" else "sensitivities"
 
 
 class _GaussNewtonTerms:
@@ -352,12 +355,12 @@ def refine(
     the residual Jacobian J in the directions being fitted, by forward
     differences (``jacobian = "differences"``: one plain integration per
     fitted direction, run in ``threads`` threads) or the integrator's forward
-    sensitivities (``"sensitivities"``); by default differences unless the
-    damping is fitted (:func:`default_jacobian`). On this model a
-    sensitivity integration costs 5 to 13 plain ones (adaptive steps must
-    follow the sensitivities too), so differences make an accepted step cost
-    1 + F plain integrations and a rejected trial one; the two Jacobians agree
-    to about 1e-3 (:data:`DIFFERENCE_STEP`). IPOPT stops at its own tests or
+    sensitivities (``"sensitivities"``); by default differences for an
+    undamped model only (:func:`default_jacobian`). On an undamped model a
+    sensitivity integration costs 6 to 13 plain ones (measured at 49R and
+    99R), so differences make an accepted step cost 1 + F plain integrations;
+    the two Jacobians agree to about 1e-3 (:data:`DIFFERENCE_STEP`). Either
+    way a trial point costs one plain integration. IPOPT stops at its own tests or
     ours (:class:`_Converged`). When ``stop_requested()`` turns true, the
     solver is stopped at its next evaluation and KeyboardInterrupt raised.
     """
@@ -368,7 +371,7 @@ def refine(
         problem,
         free,
         (lower, upper),
-        method=jacobian or default_jacobian(free),
+        method=jacobian or default_jacobian(problem.damping),
         threads=threads,
         stop_requested=stop_requested,
     )
