@@ -78,10 +78,12 @@ class _GaussNewtonTerms:
     """Residuals r, their Jacobian J and the model's stations at recent z, shared by IPOPT's callbacks.
 
     IPOPT asks for f at a trial point and, once it accepts the point, for the
-    gradient and the Hessian there. f needs one plain integration; J, asked
-    for only at accepted points, one more per fitted direction by forward
-    differences (:data:`DIFFERENCE_STEP`, all in one mapped call), or one
-    forward-sensitivity integration (``method = "sensitivities"``). A few
+    gradient and the Hessian there. With differences, f needs one plain
+    integration and J, asked for only at accepted points, one more per fitted
+    direction (:data:`DIFFERENCE_STEP`, all in one mapped call). With
+    sensitivities (``method = "sensitivities"``), r, J and the stations come
+    from one forward-sensitivity integration at every trial point, since damped
+    fits accept nearly all of them. A few
     recent points are kept, since the solution IPOPT returns need not be the
     last point it tried.
     """
@@ -116,6 +118,9 @@ class _GaussNewtonTerms:
         """(r (2ST,), model stations (2S, T)) at ``z``: one plain integration unless cached."""
         key = np.asarray(z, dtype=float).tobytes()
         if key not in self.points:
+            if self.sensitivities is not None:
+                # Damped fits accept nearly every trial point: its sensitivities come with it.
+                return self.at(z)[::2]
             positions = positions_at(self.problem, np.asarray(z, float).reshape(-1, 1))[0]
             self.integrations += 1
             self._keep(self.points, key, (self.problem.residual_of(positions), positions))
@@ -126,14 +131,14 @@ class _GaussNewtonTerms:
         """(r (2ST,), J (2ST, 4) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
         z = np.asarray(z, dtype=float)
         key = z.tobytes()
-        if key not in self.jacobians:
-            if self.sensitivities is not None:
-                r, jacobian, positions = (np.asarray(v) for v in self.sensitivities(z))
-                self._keep(self.points, key, (r.ravel(), positions))
-            else:
-                jacobian = self._differences(z)
-            self.jacobian_count += 1
+        if self.sensitivities is not None and (key not in self.jacobians or key not in self.points):
+            r, jacobian, positions = (np.asarray(v) for v in self.sensitivities(z))
+            self._keep(self.points, key, (r.ravel(), positions))
             self._keep(self.jacobians, key, jacobian)
+            self.jacobian_count += 1
+        elif key not in self.jacobians:
+            self._keep(self.jacobians, key, self._differences(z))
+            self.jacobian_count += 1
         self.jacobians.move_to_end(key)
         r, positions = self.residual(z)
         return r, self.jacobians[key], positions
