@@ -40,6 +40,7 @@ LAYERS = {
     "metrics": 5,
     "kinematics": 5,  # the whip's state from its stations: observed start, driven base angle
     "simulate": 6,
+    "pivot": 6.5,  # the pivot from the motion: the whip's centre of rotation, over segment/skeleton/stations
     "track": 7,
     "reference": 7,
     "fit": 8,
