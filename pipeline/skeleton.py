@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy.interpolate import make_lsq_spline
-from scipy.sparse import coo_matrix, diags
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
@@ -57,8 +57,9 @@ SPUR_ATTEMPTS = 4
 # The way round a spur must reach this share of the way into it (the whip beyond the spur's root is at
 # least as long as the spur, less the few widths by which a skeleton falls short of the whip's end).
 SPUR_ALTERNATIVE_SHARE = 0.9
-# Half of the 8-neighbourhood: with the other half implied, every edge is listed once.
-_FORWARD_NEIGHBOURS = [(0, 1), (1, -1), (1, 0), (1, 1)]
+# The 8-neighbourhood (row, column steps) and the length of each step, pixels.
+_NEIGHBOURS = [(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc]
+_NEIGHBOUR_PX = np.array([np.hypot(dr, dc) for dr, dc in _NEIGHBOURS])
 
 
 @dataclass(frozen=True)
@@ -118,19 +119,7 @@ def pivot_path(
     rows, columns = np.nonzero(skeleton)
     if rows.size < 2:
         return None
-    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
-    index = np.full((mask.shape[0] + 2, mask.shape[1] + 2), -1, dtype=np.int32)
-    index[rows + 1, columns + 1] = np.arange(rows.size, dtype=np.int32)
-    sources, targets, weights = [], [], []
-    for dr, dc in _FORWARD_NEIGHBOURS:  # each edge once; the graph is undirected
-        neighbour = index[rows + 1 + dr, columns + 1 + dc]
-        linked = np.flatnonzero(neighbour >= 0)
-        sources.append(linked)
-        targets.append(neighbour[linked])
-        weights.append(np.full(linked.size, np.hypot(dr, dc)))
-    graph = coo_matrix(
-        (np.concatenate(weights), (np.concatenate(sources), np.concatenate(targets))), shape=(rows.size,) * 2
-    ).tocsr()
+    graph = _skeleton_graph(rows, columns, mask.shape)
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
     points = np.column_stack([columns, rows]).astype(np.float64)
     nodes = _farthest(graph, start)
@@ -153,9 +142,26 @@ def pivot_path(
     return farthest
 
 
+def _skeleton_graph(rows: np.ndarray, columns: np.ndarray, shape: tuple[int, ...]) -> csr_matrix:
+    """The skeleton pixels' (N,) 8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
+
+    Built in CSR order directly (a row per pixel, its neighbours in a fixed order), so that the
+    shortest-path search needs neither a conversion nor a symmetrised copy of the graph.
+    """
+    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
+    index = np.full((shape[0] + 2, shape[1] + 2), -1, dtype=np.int32)
+    index[rows + 1, columns + 1] = np.arange(rows.size, dtype=np.int32)
+    neighbours = np.stack([index[rows + 1 + dr, columns + 1 + dc] for dr, dc in _NEIGHBOURS], axis=1)
+    present = neighbours >= 0
+    indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
+    weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
+    return csr_matrix((weights, neighbours[present], indptr), shape=(rows.size,) * 2)
+
+
 def _farthest(graph, start: int) -> np.ndarray:
-    """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph."""
-    distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
+    """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph
+    (listing every edge both ways)."""
+    distance, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
     nodes: list[int] = []
@@ -183,11 +189,13 @@ def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
 
 
 def _without(graph, nodes: np.ndarray):
-    """The graph with every edge of ``nodes`` removed."""
-    keep = np.ones(graph.shape[0])
-    keep[nodes] = 0.0
-    scale = diags(keep)
-    return (scale @ graph @ scale).tocsr()
+    """The graph with every edge of ``nodes`` removed (both ways)."""
+    gone = np.zeros(graph.shape[0], bool)
+    gone[nodes] = True
+    sources = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
+    kept = ~(gone[sources] | gone[graph.indices])
+    indptr = np.concatenate(([0], np.cumsum(np.bincount(sources[kept], minlength=graph.shape[0]))))
+    return csr_matrix((graph.data[kept], graph.indices[kept], indptr.astype(np.int32)), shape=graph.shape)
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:

@@ -34,6 +34,12 @@ from pipeline.stations import (
 __all__ = ["PivotReport", "TrackError"]  # re-exported: the errors and report of tracking as a whole
 
 USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
+# A whole whip measured short has its tip station placed straight on along the last segment, beyond the
+# visible end. Farther than this many whip widths beyond, that is a guess, not a measurement: where the
+# smear of a fast tip is faint (its contrast spread over the blur), compression wipes its end out, the
+# visible end falls short and the last segment's direction across the smear sends the tip several
+# pixels off. On sharp footage the visible end is within a fifth of a width of s = L.
+MAX_TIP_GAP_WIDTHS = 1.0
 
 
 @dataclass(frozen=True)
@@ -218,6 +224,8 @@ def track_frame(
         touches_wide=seg.touches_wide,
         params=params.stations,
     )
+    if quality == QUALITY_OK and _tip_unseen(length_m, spec):
+        quality = QUALITY_OCCLUDED  # the tip's end is not seen: the stations reach only what is
     # A whole whip reaches s = L even when measured a little short; a part of one reaches what is seen
     # (a rounded tip's cap is the whip's end only when the whole whip is seen).
     reach_m = spec.length_m if quality == QUALITY_OK else length_m
@@ -227,6 +235,12 @@ def track_frame(
     if seen.any():
         stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
     return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px)
+
+
+def _tip_unseen(length_m: float, spec: WhipSpec) -> bool:
+    """Whether the visible end (``length_m`` from the pivot, metres) stops more than MAX_TIP_GAP_WIDTHS
+    whip widths short of the whip's end (s = L, plus a rounded tip's cap)."""
+    return spec.length_m + spec.tip_cap_m - length_m > MAX_TIP_GAP_WIDTHS * 2.0 * spec.radius_m
 
 
 def _pixels_at(points_px: np.ndarray, s_m: np.ndarray, targets_m: np.ndarray) -> np.ndarray:
