@@ -27,7 +27,7 @@ from pipeline.synthetic import (
     truth_table,
 )
 from pipeline.tables import station_table
-from pipeline.track import TrackError, prepare, track_chunk
+from pipeline.track import MAX_TIP_GAP_WIDTHS, TrackError, _tip_unseen, prepare, track_chunk
 from pipeline.video import keyframe_indices, read_range, write_video
 
 # Accuracy targets on rendered footage with truth (sharp 1 ms exposure, smooth wall).
@@ -448,3 +448,22 @@ def test_a_pivot_outside_the_image_is_said(short_clip, tmp_path):
     with pytest.raises(TrackError, match="outside the 640x360 image"):
         track(video, tmp_path / "camera.json", tmp_path / "out")
     assert not (tmp_path / "out" / "tracks.parquet").exists()
+
+
+# ---------------------------------------------------------------- a tip that is not seen
+
+
+def test_a_visible_end_over_a_whip_width_short_of_the_tip_is_not_a_whole_whip(rng):
+    """The tip station is placed along the last segment past the visible end: beyond a whip width it is
+    extrapolated, so the frame is not ok. A rounded tip's cap counts as seen length; whatever the whip."""
+    for _ in range(20):
+        spec = WhipSpec(
+            length_m=float(rng.uniform(0.3, 2.0)),
+            radius_m=float(rng.uniform(0.001, 0.01)),
+            tip_shape=str(rng.choice(["flat", "rounded"])),
+        )
+        end_m = spec.length_m + spec.tip_cap_m
+        gap_m = MAX_TIP_GAP_WIDTHS * 2.0 * spec.radius_m
+        assert not _tip_unseen(end_m, spec)
+        assert not _tip_unseen(end_m - 0.9 * gap_m, spec)
+        assert _tip_unseen(end_m - 1.1 * gap_m, spec)
