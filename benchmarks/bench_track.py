@@ -11,6 +11,10 @@ run ``--repeat`` times (default 3), interleaved, and the fastest run of each
 is reported: this machine's speed drifts by over 1.5x within an hour, mostly
 when the hypervisor takes CPU time for other machines (the table's last
 column: the share of both cores' time stolen during the reported runs).
+On a machine others load, the wall-time ratio measures the load as much as
+the tracker: the CPU-time ratio (all of tracking's processes, workers
+included, against decoding's, in the same runs) is the steadier measure of
+the work per frame; the wall-time target assumes both cores are free.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ CALIBRATION = REPO / "calibration" / "sample"
 sys.path.insert(0, str(REPO))
 
 CHILD = r"""
-import json, sys, time
+import json, resource, sys, time
 from pathlib import Path
 from pipeline.video import FrameReader
 from pipeline.config import Config
@@ -46,7 +50,10 @@ wall = time.perf_counter() - start
 # VmHWM, not ru_maxrss: the latter keeps the forking parent's high-water mark across exec.
 status = Path("/proc/self/status").read_text()
 peak_mb = int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmHWM"))) / 1024
-print(json.dumps({"frames": frames, "wall_s": wall, "peak_mb": peak_mb}))
+# CPU time of this process and of its reaped children (the worker pool's processes), user + system.
+usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+cpu_s = sum(u.ru_utime + u.ru_stime for u in usage)
+print(json.dumps({"frames": frames, "wall_s": wall, "peak_mb": peak_mb, "cpu_s": cpu_s}))
 """
 
 
@@ -96,6 +103,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="runs of each, interleaved; the fastest counts")
     repeat = parser.parse_args().repeat
+    print("load average (1, 5, 15 min) before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     with tempfile.TemporaryDirectory() as folder:
         camera = Path(folder) / "camera.json"
         run_calibrate(CalibrateJob(CALIBRATION, out=camera), Config())  # once, outside the timings
@@ -109,17 +117,19 @@ def main() -> None:
                 tracks.append(measure("track", video, Path(folder) / f"out{frames}", camera))
             rows.append((frames, fastest(decodes), fastest(tracks)))
     print(
-        "| frames | decode fps | track fps | track / decode time | decode peak MB | track peak MB "
-        "| CPU stolen (decode, track) |"
+        "| frames | decode fps | track fps | track / decode time | track / decode CPU time | decode peak MB "
+        "| track peak MB | CPU stolen (decode, track) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for frames, decode, track in rows:
         print(
             f"| {frames} | {decode['frames'] / decode['wall_s']:.0f} "
             f"| {track['frames'] / track['wall_s']:.0f} "
-            f"| {track['wall_s'] / decode['wall_s']:.1f} | {decode['peak_mb']:.0f} | {track['peak_mb']:.0f} "
+            f"| {track['wall_s'] / decode['wall_s']:.1f} | {track['cpu_s'] / decode['cpu_s']:.1f} "
+            f"| {decode['peak_mb']:.0f} | {track['peak_mb']:.0f} "
             f"| {decode['steal']:.0%}, {track['steal']:.0%} |"
         )
+    print("load average (1, 5, 15 min) after: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
 
 
 if __name__ == "__main__":
