@@ -741,10 +741,13 @@ class Start:
     notes: tuple[str, ...] = ()
 
 
-def model_start(spec: WhipSpec, order: int, observations: StationTracks, params: FitParams) -> Start:
+def model_start(
+    spec: WhipSpec, order: int, observations: StationTracks, params: FitParams, *, base: str = "free"
+) -> Start:
     """The start ``params.start`` asks for, falling back to the ideal one with a note when it cannot be had.
 
-    ``observations`` are every tracked frame (those before release give the observed start).
+    ``observations`` are every tracked frame (those before release give the observed start); a
+    driven ``base``'s model has a hub before the whip's links (:mod:`pipeline.prbm`).
     """
     if params.start == "ideal":
         return Start(None, "ideal")
@@ -761,6 +764,7 @@ def model_start(spec: WhipSpec, order: int, observations: StationTracks, params:
             spec.length_m,
             window_s=params.start_window_s,
             gravity_m_s2=spec.gravity_m_s2,
+            hub=base == "driven",
         )
     except DriveError as error:
         note = (
@@ -834,7 +838,7 @@ def fit_order(
     started = time.perf_counter()
     _check_options(simulation, params)
     drive = base_drive(observations, simulation) if drive is None else drive
-    start = model_start(spec, order, observations, params)
+    start = model_start(spec, order, observations, params, base=simulation.base)
     windowed = window(observations, params.window_s)
     problem = build_problem(spec, order, windowed, simulation, initial=start.initial, drive=drive)
     rest = (1.0, 0.0, start.release_angle_deg)
@@ -912,7 +916,9 @@ def _result(
         k_theta=float(10.0 ** z[K_INDEX]),
         log10_k_theta=float(z[K_INDEX]),
         interval_log10=found.log10_k_theta,
-        k_n_m_per_rad=float(spring_stiffness_n_m(spec, problem.order, float(10.0 ** z[K_INDEX]))),
+        k_n_m_per_rad=float(
+            spring_stiffness_n_m(spec, problem.order, float(10.0 ** z[K_INDEX]), base=simulation.base)
+        ),
         damping_scale=float(z[DAMPING_INDEX]),
         release_offset_s=float(z[OFFSET_INDEX] * OFFSET_UNIT_S),
         objective=refined.objective,

@@ -250,9 +250,19 @@ def _is_moving(t_s: np.ndarray, stations_m: np.ndarray) -> bool:
 
 
 def observed_start(
-    tracks: StationTracks, n_links: int, length_m: float, *, window_s: float, gravity_m_s2: float = 9.81
+    tracks: StationTracks,
+    n_links: int,
+    length_m: float,
+    *,
+    window_s: float,
+    gravity_m_s2: float = 9.81,
+    hub: bool = False,
 ) -> ObservedStart:
     """The chain's angles (and rates) at t = 0 from the frames around release (:func:`release_frames`).
+
+    With ``hub`` (a driven model: link 0 a zero-length hub, the whip the other
+    n_links - 1 equal links), the whip's links are fitted and the hub takes the
+    first one's angle and rate (the drive then sets the hub's own).
 
     A whip at rest (no station's speed clearly non-zero) is fitted once to
     the mean of each station over the frames that show it, its rates zero. A
@@ -265,6 +275,13 @@ def observed_start(
     DriveError
         When the release frame does not show the whole whip (the message says why).
     """
+    if hub:
+        found = observed_start(tracks, n_links - 1, length_m, window_s=window_s, gravity_m_s2=gravity_m_s2)
+        state = InitialState(
+            np.concatenate([found.state.angles_rad[:1], found.state.angles_rad]),
+            np.concatenate([found.state.rates_rad_s[:1], found.state.rates_rad_s]),
+        )
+        return ObservedStart(state, found.at_rest, found.frames, found.rms_m)
     frames, reason = release_frames(tracks, window_s, gravity_m_s2=gravity_m_s2)
     if frames.size == 0:
         raise DriveError(reason)

@@ -20,6 +20,29 @@ Model (Kwok, Zhong & Du, CAD'18)
   angular acceleration as an input ``u`` (rad/s^2); whatever torque the motor
   needs is not modelled.
 
+A driven base: the clamp as a Hencky bar chain
+----------------------------------------------
+A free pivot carries no moment, so the part of the whip between the pivot and
+the first spring (half a link) may as well be rigid: the paper's N + 1 equal
+links converge to the rod. A clamp carries the largest bending moment of the
+whole whip, and a rigid first link of length gamma L there leaves the root
+unable to bend over that length: the chain is too stiff by O(1/N) and the fit
+makes up for it with a K_theta that creeps up to the rod's only slowly
+(measured on the clamped Cosserat rod: 0.46 at 9R, 0.74 at 19R). A soft whip
+clamped near horizontal bends most of all right at its root.
+
+So a driven model is the Hencky bar chain of a clamped beam: its link 0 is the
+motor's hub, of zero length and mass, turned by the drive; the whip is N equal
+links of length l = L / N (gamma = 1 / N), each a joint's element centred on
+the joint, with N springs: one at the clamp (s = 0) between the hub and the
+first link, which stands for the bending of the first half element only and so
+has the stiffness 2 E I / l that a length l / 2 implies, and N - 1 interior
+springs E I / l at s = l, 2 l, ... (each K_theta times those: Eq. 3 with the
+driven chain's gamma). The state keeps its size 2 (N + 1): the hub's angle and
+rate, then the bends of the N joints; the damping laws apply joint by joint to
+each joint's own stiffness (Kelvin-Voigt's c = beta K then holds at the clamp
+too).
+
 State and parameters
 --------------------
 The public state is ``x = [theta (n), theta_dot (n)]`` with n = N + 1 and
@@ -129,8 +152,13 @@ class PrbmModel:
 
     @property
     def n_links(self) -> int:
-        """Number of rigid links, N + 1."""
+        """Number of rigid links, N + 1 (a driven model's first is its zero-length hub)."""
         return self.order + 1
+
+    @property
+    def whip_links(self) -> int:
+        """Links that make up the whip: N + 1 for a free base, N for a driven one (module docstring)."""
+        return whip_links(self.order, self.base)
 
     @property
     def n_algebraic(self) -> int:
@@ -139,41 +167,70 @@ class PrbmModel:
 
     @property
     def link_length_m(self) -> float:
-        """Length of each link, gamma L with gamma = 1 / (N + 1)."""
-        return self.spec.length_m / self.n_links
+        """Length of each of the whip's links, gamma L: L / (N + 1), or L / N for a driven base."""
+        return self.spec.length_m / self.whip_links
 
     @property
     def link_mass_kg(self) -> float:
-        """Mass of each link, m / (N + 1): the whip's mass shared equally."""
-        return self.spec.mass_kg / self.n_links
+        """Mass of each of the whip's links: the whip's mass shared equally among them."""
+        return self.spec.mass_kg / self.whip_links
 
     @property
     def link_inertia_kg_m2(self) -> float:
-        """Link inertia about its centre, Eq. 10: m_i r^2 / 4 + m_i (gamma L)^2 / 12."""
-        return link_inertia_kg_m2(self.spec, self.order)
+        """Inertia of one of the whip's links about its centre, Eq. 10: m_i r^2 / 4 + m_i (gamma L)^2 / 12."""
+        return link_inertia_kg_m2(self.spec, self.order, base=self.base)
 
     @property
     def is_undamped(self) -> bool:
         """Whether the damping law gives no joint damping for any parameters."""
-        probe = _damping_coefficient(self.spec, self.order, self.damping, ca.SX.sym("k"), ca.SX.sym("s"))
+        probe = _damping_coefficient(
+            self.spec, self.order, self.damping, ca.SX.sym("k"), ca.SX.sym("s"), base=self.base
+        )
         return bool(probe.is_zero())
 
     def spring_stiffness_n_m(self, k_theta: float) -> float:
-        """Joint stiffness K = K_theta E I / (gamma L) (Eq. 3), N m/rad."""
-        return spring_stiffness_n_m(self.spec, self.order, k_theta)
+        """Stiffness of an interior joint, K = K_theta E I / (gamma L) (Eq. 3), N m/rad."""
+        return spring_stiffness_n_m(self.spec, self.order, k_theta, base=self.base)
+
+    def joint_stiffness_n_m(self, k_theta: float) -> np.ndarray:
+        """(N,) stiffness of joints 1 .. N, N m/rad: K each, a driven model's clamp 2 K (module docstring)."""
+        return self.spring_stiffness_n_m(k_theta) * joint_weights(self.order, self.base)
 
 
-def link_inertia_kg_m2(spec: WhipSpec, order: int) -> float:
-    """Eq. 10: inertia of one link about its centre, kg m^2 (solid rod about a diameter)."""
-    n_links = order + 1
+def whip_links(order: int, base: str = "free") -> int:
+    """Equal links that make up the whip: N + 1 behind a free pivot, N behind a driven hub."""
+    return order if base == "driven" else order + 1
+
+
+def joint_weights(order: int, base: str = "free") -> np.ndarray:
+    """(N,) each joint's stiffness over K: 1, and at a driven model's clamp 4 N / (2 N - 1).
+
+    The clamp's spring stands for the first half element (Hencky's 2 E I / l as N grows); at finite
+    N its weight is the one with which the chain's tip sags under its own weight exactly as much as
+    the clamped beam's, q L^4 / (8 E I) (small deflections): the N - 1 interior springs give
+    q L^4 (1 - 1/N)^2 / (8 E I) of it, the clamp's the rest, q L^4 (2 N - 1) / (8 N^2 E I), which
+    needs w K = 4 N E I / ((2 N - 1) l). (A uniform load because gravity is what bends the whip most.)
+    """
+    weights = np.ones(order)
+    if base == "driven":
+        weights[0] = 4.0 * order / (2.0 * order - 1.0)
+    return weights
+
+
+def link_inertia_kg_m2(spec: WhipSpec, order: int, *, base: str = "free") -> float:
+    """Eq. 10: inertia of one of the whip's links about its centre, kg m^2 (solid rod about a diameter)."""
+    n_links = whip_links(order, base)
     mass_kg = spec.mass_kg / n_links
     length_m = spec.length_m / n_links
     return mass_kg * spec.radius_m**2 / 4.0 + mass_kg * length_m**2 / 12.0
 
 
-def spring_stiffness_n_m(spec: WhipSpec, order: int, k_theta: float) -> float:
-    """Eq. 3: K = K_theta E I / (gamma L) with gamma = 1 / (N + 1), N m/rad."""
-    gamma = 1.0 / (order + 1)
+def spring_stiffness_n_m(spec: WhipSpec, order: int, k_theta: float, *, base: str = "free") -> float:
+    """Eq. 3: K = K_theta E I / (gamma L), gamma = 1 / (N + 1) (a driven base: 1 / N), N m/rad.
+
+    The stiffness of an interior joint; a driven model's clamp has twice it (:func:`joint_weights`).
+    """
+    gamma = 1.0 / whip_links(order, base)
     return k_theta * spec.bending_stiffness_n_m2 / (gamma * spec.length_m)
 
 
@@ -217,7 +274,9 @@ def absolute_from_state(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.cumsum(state[..., :n_links], axis=-1), np.cumsum(state[..., n_links:], axis=-1)
 
 
-def _damping_coefficient(spec: WhipSpec, order: int, damping: str, stiffness: ca.SX, scale: ca.SX) -> ca.SX:
+def _damping_coefficient(
+    spec: WhipSpec, order: int, damping: str, stiffness: ca.SX, scale: ca.SX, *, base: str = "free"
+) -> ca.SX:
     """Equivalent viscous damping c_eq of each joint, from the law's entry in :data:`DAMPING_LAWS`.
 
     Eq. 12 gives the hysteresis loss of a flexure as an equivalent viscous
@@ -231,8 +290,8 @@ def _damping_coefficient(spec: WhipSpec, order: int, damping: str, stiffness: ca
     return ca.SX(
         law.coefficient(
             stiffness,
-            spec.mass_kg / (order + 1),
-            link_inertia_kg_m2(spec, order),
+            spec.mass_kg / whip_links(order, base),
+            link_inertia_kg_m2(spec, order, base=base),
             spec.loss_coefficient,
             scale,
         )
@@ -247,6 +306,41 @@ def _shift_down(vector: ca.SX) -> ca.SX:
 def _shift_up(vector: ca.SX) -> ca.SX:
     """``[v_1, ..., v_{n-1}, 0]``: the value of the next link (zero past the tip)."""
     return ca.vertcat(vector[1:], ca.SX.zeros(1))
+
+
+Scalars = float | ca.DM
+"""A property of every link: one value for all, or (n,) DM, one per link (a driven model's hub)."""
+
+
+def _largest(value: Scalars) -> float:
+    """The largest of a per-link property: that of the whip's links (a hub has none)."""
+    return float(ca.mmax(value)) if isinstance(value, ca.DM) else float(value)
+
+
+def _link_lengths(n_links: int, length_m: float, *, hub: bool) -> Scalars:
+    """Every link's length: ``length_m``, after a zero-length hub if there is one."""
+    return ca.DM([0.0] + [length_m] * (n_links - 1)) if hub else length_m
+
+
+def _geometry(spec: WhipSpec, order: int, base: str) -> dict:
+    """Link length, mass and inertia (one value, or per link behind a driven hub) and gravity."""
+    n_links, count = order + 1, whip_links(order, base)
+    length_m, mass_kg = spec.length_m / count, spec.mass_kg / count
+    inertia = link_inertia_kg_m2(spec, order, base=base)
+    if base != "driven":
+        return {
+            "length_m": length_m,
+            "mass_kg": mass_kg,
+            "inertia_kg_m2": inertia,
+            "gravity_m_s2": spec.gravity_m_s2,
+        }
+    behind_hub = ca.DM([0.0, *([1.0] * count)])  # the hub has no mass
+    return {
+        "length_m": _link_lengths(n_links, length_m, hub=True),
+        "mass_kg": behind_hub * mass_kg,
+        "inertia_kg_m2": behind_hub * inertia,
+        "gravity_m_s2": spec.gravity_m_s2,
+    }
 
 
 def _joint_torques(theta: ca.SX, theta_dot: ca.SX, stiffness: ca.SX, damping_c: ca.SX) -> ca.SX:
@@ -313,9 +407,9 @@ def _forward_dynamics(
     stiffness: ca.SX,
     damping_c: ca.SX,
     *,
-    length_m: float,
-    mass_kg: float,
-    inertia_kg_m2: float,
+    length_m: Scalars,
+    mass_kg: Scalars,
+    inertia_kg_m2: Scalars,
     gravity_m_s2: float,
     base_acceleration: ca.SX | None = None,
 ) -> ca.SX:
@@ -327,7 +421,8 @@ def _forward_dynamics(
     Per link: M = [[I_P, -m d_y, m d_x], [-m d_y, m, 0], [m d_x, 0, m]] about
     the proximal joint with d = (l/2) u, bias p = (m g d_x, -m w^2 d_x,
     -m w^2 d_y + m g) (velocity terms less gravity). Joint j's transform uses
-    r = l u_{j-1}: X = [[1, 0, 0], [-r_y, 1, 0], [r_x, 0, 1]].
+    r = l u_{j-1}: X = [[1, 0, 0], [-r_y, 1, 0], [r_x, 0, 1]]. The link's length,
+    mass and inertia are one value for every link, or (n,) DM (a driven model's hub).
     """
     n_links = theta.numel()
     half = 0.5 * length_m
@@ -376,9 +471,9 @@ def _newton_euler_residual(
     stiffness: ca.SX,
     damping_c: ca.SX,
     *,
-    length_m: float,
-    mass_kg: float,
-    inertia_kg_m2: float,
+    length_m: Scalars,
+    mass_kg: Scalars,
+    inertia_kg_m2: Scalars,
     gravity_m_s2: float,
     base_acceleration: ca.SX | None = None,
 ) -> tuple[ca.SX, ca.SX]:
@@ -387,12 +482,14 @@ def _newton_euler_residual(
     Link i with axis e = (cos q, sin q), normal n = (-sin q, cos q), proximal
     joint acceleration a_i (a_0 = 0), angular acceleration alpha_i and
     tangential term t_i = alpha_i n_i - w_i^2 e_i; f_i is the force of link
-    i - 1 on link i over m_i (f_{N+1} = 0 at the free tip):
+    i - 1 on link i over m, the mass of a whip link (f_{N+1} = 0 at the free tip);
+    links of other masses m_i and lengths l_i (a driven model's massless hub)
+    scale by mu_i = m_i / m and lambda_i = l_i / l:
 
-    * joint kinematics  a_{i+1} = a_i + l t_i
-    * Newton            a_i + (l/2) t_i = f_i - f_{i+1} - g y
-    * Euler, over m l   (I_C / (m l)) alpha_i = (tau_i - tau_{i+1}) / (m l)
-                        - (1/2) e_i x (f_i + f_{i+1})
+    * joint kinematics  a_{i+1} = a_i + l_i t_i
+    * Newton            mu_i (a_i + (l_i/2) t_i) = f_i - f_{i+1} - mu_i g y
+    * Euler, over m l   (I_i / (m l)) alpha_i = (tau_i - tau_{i+1}) / (m l)
+                        - (lambda_i / 2) e_i x (f_i + f_{i+1})
 
     With ``base_acceleration`` u (a driven base), link 0's Euler equation,
     which would give the motor's torque, is replaced by l (alpha_0 - u) = 0.
@@ -412,39 +509,47 @@ def _newton_euler_residual(
     next_f_x, next_f_y = _shift_up(f_x), _shift_up(f_y)
     bend, bend_rate = q - _shift_down(q), w - _shift_down(w)
     torque = _joint_torques(bend, bend_rate, stiffness, damping_c)
-    moment_l = mass_kg * length_m
+    whip_mass_kg, whip_length_m = _largest(mass_kg), _largest(length_m)
+    mass_ratio, length_ratio = mass_kg / whip_mass_kg, length_m / whip_length_m
+    moment_l = whip_mass_kg * whip_length_m
     half = 0.5 * length_m
-    kinematics_x = a_x - _shift_down(a_x) - length_m * _shift_down(t_x)
-    kinematics_y = a_y - _shift_down(a_y) - length_m * _shift_down(t_y)
+    kinematics_x = a_x - _shift_down(a_x) - _shift_down(length_m * t_x)
+    kinematics_y = a_y - _shift_down(a_y) - _shift_down(length_m * t_y)
     euler = (
         (inertia_kg_m2 / moment_l) * alpha
         - (torque - _shift_up(torque)) / moment_l
-        + 0.5 * (cos_q * (f_y + next_f_y) - sin_q * (f_x + next_f_x))
+        + 0.5 * length_ratio * (cos_q * (f_y + next_f_y) - sin_q * (f_x + next_f_x))
     )
     if base_acceleration is not None:
-        euler = ca.vertcat(length_m * (alpha[0] - base_acceleration), euler[1:])
-    newton_x = a_x + half * t_x - f_x + next_f_x
-    newton_y = a_y + half * t_y - f_y + next_f_y + gravity_m_s2
+        euler = ca.vertcat(whip_length_m * (alpha[0] - base_acceleration), euler[1:])
+    newton_x = mass_ratio * (a_x + half * t_x) - f_x + next_f_x
+    newton_y = mass_ratio * (a_y + half * t_y) - f_y + next_f_y + mass_ratio * gravity_m_s2
     rows = ca.horzcat(kinematics_x, kinematics_y, euler, newton_x, newton_y).T
     return alpha, ca.vec(rows)[2:]  # link 0 has no joint kinematics
 
 
-def _joint_positions(cos_q: ca.SX, sin_q: ca.SX, length_m: float) -> tuple[ca.SX, ca.SX]:
+def _joint_positions(cos_q: ca.SX, sin_q: ca.SX, length_m: Scalars) -> tuple[ca.SX, ca.SX]:
     """(n,) x and y of each link's proximal joint, metres (the pivot first)."""
     return _shift_down(ca.cumsum(length_m * cos_q)), _shift_down(ca.cumsum(length_m * sin_q))
 
 
-def _station_expressions(angles: ca.SX, station_s_m: np.ndarray, length_m: float) -> ca.SX:
+def _station_expressions(
+    angles: ca.SX, station_s_m: np.ndarray, length_m: float, *, hub: bool = False
+) -> ca.SX:
     """(2S,) positions of arc-length stations along the rigid chain, interleaved x, y.
 
-    Station s lies on link j = min(floor(s / l), N) at distance s - j l from
-    that link's proximal joint; the tip (s = L) is the end of the last link.
+    Station s lies on whip link j = min(floor(s / l), last) at distance s - j l
+    from that link's proximal joint; the tip (s = L) is the end of the last
+    link. With a ``hub`` (a driven model), link 0 has zero length and the whip's
+    links are 1 .. N.
     """
     n_links = angles.numel()
+    first = 1 if hub else 0
     cos_q, sin_q = ca.cos(angles), ca.sin(angles)
-    joint_x, joint_y = _joint_positions(cos_q, sin_q, length_m)
-    links = np.minimum(np.floor(station_s_m / length_m + 1e-12).astype(int), n_links - 1)
-    along = ca.DM(station_s_m - links * length_m)
+    joint_x, joint_y = _joint_positions(cos_q, sin_q, _link_lengths(n_links, length_m, hub=hub))
+    whip = np.minimum(np.floor(station_s_m / length_m + 1e-12).astype(int), n_links - 1 - first)
+    links = whip + first
+    along = ca.DM(station_s_m - whip * length_m)
     index = [int(j) for j in links]
     station_x = joint_x[index] + along * cos_q[index]
     station_y = joint_y[index] + along * sin_q[index]
@@ -457,9 +562,9 @@ def _energy_expressions(
     theta: ca.SX,
     stiffness: ca.SX,
     *,
-    length_m: float,
-    mass_kg: float,
-    inertia_kg_m2: float,
+    length_m: Scalars,
+    mass_kg: Scalars,
+    inertia_kg_m2: Scalars,
     gravity_m_s2: float,
 ) -> tuple[ca.SX, ca.SX, ca.SX]:
     """Kinetic, gravitational and spring energy of the chain, joules."""
@@ -470,11 +575,9 @@ def _energy_expressions(
     joint_vx = _shift_down(ca.cumsum(-length_m * rates * sin_q))
     joint_vy = _shift_down(ca.cumsum(length_m * rates * cos_q))
     centre_vx, centre_vy = joint_vx - half * rates * sin_q, joint_vy + half * rates * cos_q
-    kinetic = 0.5 * mass_kg * ca.sumsqr(ca.vertcat(centre_vx, centre_vy)) + 0.5 * inertia_kg_m2 * ca.sumsqr(
-        rates
-    )
-    gravity = mass_kg * gravity_m_s2 * ca.sum1(joint_y + half * sin_q)
-    spring = 0.5 * stiffness * ca.sumsqr(theta[1:])
+    kinetic = 0.5 * ca.sum1(mass_kg * (centre_vx**2 + centre_vy**2)) + 0.5 * ca.sum1(inertia_kg_m2 * rates**2)
+    gravity = gravity_m_s2 * ca.sum1(mass_kg * (joint_y + half * sin_q))
+    spring = 0.5 * ca.sum1(stiffness * theta[1:] ** 2)
     return kinetic, gravity, spring
 
 
@@ -552,17 +655,15 @@ def build_model(
         raise ModelError(f"base: expected one of {', '.join(map(repr, BASES))}, got {base!r}")
     stations = _checked_stations(spec, station_s_m)
     n_links = order + 1
-    geometry = {
-        "length_m": spec.length_m / n_links,
-        "mass_kg": spec.mass_kg / n_links,
-        "inertia_kg_m2": link_inertia_kg_m2(spec, order),
-        "gravity_m_s2": spec.gravity_m_s2,
-    }
+    hub = base == "driven"
+    geometry = _geometry(spec, order, base)
     x = ca.SX.sym("x", 2 * n_links)
     p = ca.SX.sym("p", 2)
     theta, theta_dot = x[:n_links], x[n_links:]
-    stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0)
-    damping_c = _damping_coefficient(spec, order, damping, stiffness, p[1])
+    stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0, base=base)
+    if hub:
+        stiffness = stiffness * ca.DM(joint_weights(order, base))
+    damping_c = _damping_coefficient(spec, order, damping, stiffness, p[1], base=base)
     u = ca.SX.sym("u", 1) if base == "driven" else None
     theta_ddot = _forward_dynamics(
         theta, theta_dot, stiffness, damping_c, **geometry, base_acceleration=None if u is None else u[0]
@@ -571,7 +672,7 @@ def build_model(
     ode = ca.Function("prbm_ode", inputs, [ca.vertcat(theta_dot, theta_ddot)], names, ["xdot"])
 
     angles, rates = ca.cumsum(theta), ca.cumsum(theta_dot)
-    station_xy = _station_expressions(angles, stations, geometry["length_m"])
+    station_xy = _station_expressions(angles, stations, spec.length_m / whip_links(order, base), hub=hub)
     stations_fn = ca.Function("prbm_stations", [x], [station_xy], ["x"], ["xy"])
     energy_terms = _energy_expressions(angles, rates, theta, stiffness, **geometry)
     energy = ca.Function("prbm_energy", [x, p], [ca.vertcat(*energy_terms)], ["x", "p"], ["energy"])

@@ -16,6 +16,12 @@ base node pinned in position, gravity along -y.
   first element's director is turned to theta_b(t) = theta_b(0) +
   A (1 - cos 2 pi f t) / 2 (``drive_amplitude_deg``, ``drive_frequency_hz``; it
   starts from rest), a motor's clamp. :func:`base_angle_rad` gives theta_b.
+  The clamped element is centred on the pivot (its nodes at -l/2 and l/2, the
+  whip's arc length s = 0 at its middle), so the rod's first bending couple,
+  at s = l / 2, stands for the material of 0 .. l, and the rod bends from the
+  clamp on: a clamped element that started at the pivot would hold the
+  whip's first l rigid where a clamp's moment is largest, a rod stiffer by
+  O(l / L) (its first half element lost). The recorded node 0 is the pivot.
 * **Damping.** ``kelvin_voigt_pa_s`` adds Kelvin-Voigt bending damping: the
   material's bending moment is E I kappa + eta I kappa_dot, applied as a couple
   eta I (omega_{i+1} - omega_i) / l_i against the rate of change of curvature
@@ -47,7 +53,7 @@ import numpy as np
 
 from pipeline.config import KELVIN_VOIGT_UNIT_S, SimulationParams, WhipSpec
 from pipeline.errors import PipelineError
-from pipeline.prbm import build_model
+from pipeline.prbm import build_model, whip_links
 from pipeline.records import BaseDrive, InitialState, default_station_s_m, frozen_array
 from pipeline.simulate import simulate
 
@@ -187,6 +193,8 @@ def reference_key(spec: WhipSpec, params: ReferenceParams, backend: str) -> str:
     if params.base == "free":
         options.pop("drive_amplitude_deg", None)
         options.pop("drive_frequency_hz", None)
+    else:
+        options["clamp"] = "centred"  # the clamped element centred on the pivot (module docstring)
     text = json.dumps({"spec": asdict(spec), "params": options, "backend": backend}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -292,7 +300,7 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
     position, directors = _start_geometry(spec, params)
     rod = ea.CosseratRod.straight_rod(
         params.elements,
-        np.zeros(3),
+        position[:, 0].copy(),
         np.array([1.0, 0.0, 0.0]),
         np.array([0.0, 0.0, 1.0]),
         spec.length_m,
@@ -330,39 +338,58 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
             ea.AnalyticalLinearDamper, uniform_damping_constant=params.damping_per_s, time_step=dt_s
         )
     recorded: dict[str, list] = {"t": [], "xy": [], "energy": []}
+    driven = params.base == "driven"
 
     class Recorder(ea.CallBackBaseClass):
         def make_callback(self, system, time, current_step: int) -> None:
             if current_step % steps_per_output:
                 return
             recorded["t"].append(float(time))
-            recorded["xy"].append(system.position_collection[:2].T.copy())
+            xy = system.position_collection[:2].T.copy()
+            if driven:
+                xy[0] = 0.5 * (xy[0] + xy[1])  # the clamped element's middle: the pivot, s = 0
+            recorded["xy"].append(xy)
             recorded["energy"].append(_rod_energy(system, spec.gravity_m_s2))
 
     simulator.collect_diagnostics(rod).using(Recorder)
     simulator.finalize()
     with contextlib.redirect_stdout(io.StringIO()):  # PyElastica prints its final time
         ea.integrate(ea.PositionVerlet(), simulator, params.duration_s, total_steps, progress_bar=False)
-    node_s_m = np.linspace(0.0, spec.length_m, params.elements + 1)
     return ReferenceMotion(
         t_s=np.array(recorded["t"]),
         nodes_m=np.array(recorded["xy"]),
-        node_s_m=node_s_m,
+        node_s_m=rod_node_s_m(spec, params),
         source=SOURCE_ROD,
         energy_j=np.array(recorded["energy"]),
     )
+
+
+def rod_element_m(spec: WhipSpec, params: ReferenceParams) -> float:
+    """Rest length of the rod's elements: L / n, or L / (n - 1/2) for a clamp centred on the pivot."""
+    return spec.length_m / (params.elements - 0.5 if params.base == "driven" else params.elements)
+
+
+def rod_node_s_m(spec: WhipSpec, params: ReferenceParams) -> np.ndarray:
+    """(n + 1,) arc length of each recorded node from the pivot, metres (a driven rod's node 0: the pivot)."""
+    if params.base != "driven":
+        return np.linspace(0.0, spec.length_m, params.elements + 1)
+    element_m = rod_element_m(spec, params)
+    return np.concatenate([[0.0], (np.arange(1, params.elements + 1) - 0.5) * element_m])
 
 
 def _start_geometry(spec: WhipSpec, params: ReferenceParams) -> tuple[np.ndarray, np.ndarray]:
     """Nodes (3, n + 1) and directors (3, 3, n) of the starting shape, each element its rest length.
 
     Directors as PyElastica's straight rod has them: d1 the plane's normal z,
-    d3 the element's tangent, d2 = d3 x d1.
+    d3 the element's tangent, d2 = d3 x d1. A driven rod's first node lies half
+    an element behind the pivot, along the base's angle (module docstring).
     """
     count = params.elements
-    segment_m = spec.length_m / count
-    angles = start_angles_rad(spec, params, (np.arange(count) + 0.5) * segment_m)
+    segment_m = rod_element_m(spec, params)
+    offset_m = 0.5 * segment_m if params.base == "driven" else 0.0
+    angles = start_angles_rad(spec, params, np.maximum((np.arange(count) + 0.5) * segment_m - offset_m, 0.0))
     nodes = _positions_of(angles, segment_m)
+    nodes -= offset_m * np.array([math.cos(angles[0]), math.sin(angles[0])])
     position = np.vstack([nodes.T, np.zeros(count + 1)])
     tangent = np.vstack([np.cos(angles), np.sin(angles), np.zeros(count)])
     normal = np.tile(np.array([[0.0], [0.0], [1.0]]), (1, count))
@@ -424,8 +451,8 @@ def kelvin_voigt_bending_class() -> type:
 
 @functools.cache
 def driven_base_class() -> type:
-    """PyElastica constraint of a driven base (needs PyElastica): the base node pinned, the first
-    element's director turned to :func:`base_angle_rad` and spun at its rate.
+    """PyElastica constraint of a driven base (needs PyElastica): the first element, centred on the
+    pivot, turned to :func:`base_angle_rad` about its middle and spun at its rate.
 
     ``using(cls, params=..., spec=..., constrained_position_idx=(0,), constrained_director_idx=(0,))``.
     """
@@ -439,17 +466,25 @@ def driven_base_class() -> type:
             super().__init__(**kwargs)
             self.params, self.spec = params, spec
 
+            self.half_m = 0.5 * rod_element_m(spec, params)
+
         def constrain_values(self, system, time: np.float64) -> None:
             angle = float(base_angle_rad(self.spec, self.params, np.array([time]))[0])
             tangent = np.array([math.cos(angle), math.sin(angle), 0.0])
             normal = np.array([0.0, 0.0, 1.0])
-            system.position_collection[..., 0] = 0.0
+            # The clamped element turns about its middle, the pivot (module docstring).
+            system.position_collection[..., 0] = -self.half_m * tangent
             system.director_collection[..., 0] = np.stack([normal, np.cross(tangent, normal), tangent])
 
         def constrain_rates(self, system, time: np.float64) -> None:
-            system.velocity_collection[..., 0] = 0.0
+            angle = float(base_angle_rad(self.spec, self.params, np.array([time]))[0])
+            rate = base_rate_rad_s(self.params, float(time))
+            # Node 0 at -h (cos, sin) moves at -h rate (-sin, cos).
+            system.velocity_collection[..., 0] = (
+                self.half_m * rate * np.array([math.sin(angle), -math.cos(angle), 0.0])
+            )
             axis = system.director_collection[:, 2, 0]
-            system.omega_collection[..., 0] = axis * base_rate_rad_s(self.params, float(time))
+            system.omega_collection[..., 0] = axis * rate
 
     return DrivenBase
 
@@ -471,10 +506,13 @@ def _prbm_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
     kelvin_voigt = params.kelvin_voigt_pa_s > 0
     damping = "kelvin-voigt" if kelvin_voigt else "off"
     model = build_model(spec, FALLBACK_ORDER, damping=damping, station_s_m=node_s_m, base=params.base)
-    count = round(params.duration_s * params.output_rate_hz) + 1
-    t_s = np.arange(count) / params.output_rate_hz
-    centres = (np.arange(FALLBACK_ORDER + 1) + 0.5) * spec.length_m / (FALLBACK_ORDER + 1)
-    angles = start_angles_rad(spec, params, centres)
+    samples = round(params.duration_s * params.output_rate_hz) + 1
+    t_s = np.arange(samples) / params.output_rate_hz
+    count = whip_links(FALLBACK_ORDER, params.base)  # a driven chain's link 0 is its hub
+    centres = (np.arange(count) + 0.5) * spec.length_m / count
+    whip = start_angles_rad(spec, params, centres)
+    hub = start_angles_rad(spec, params, np.zeros(1 if params.base == "driven" else 0))
+    angles = np.concatenate([hub, whip])
     # beta = eta / E is the relaxation time of the material (module docstring).
     beta_scale = params.kelvin_voigt_pa_s / spec.youngs_modulus_pa / KELVIN_VOIGT_UNIT_S
     result = simulate(
@@ -486,10 +524,10 @@ def _prbm_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
         params=SimulationParams(damping=damping, base=params.base),
         drive=reference_drive(spec, params) if params.base == "driven" else None,
     )
-    start = _positions_of(angles, spec.length_m / angles.size)
+    start = _positions_of(whip, spec.length_m / count)
     start_nodes = (
-        np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 0]),
-        np.interp(node_s_m, np.linspace(0.0, spec.length_m, angles.size + 1), start[:, 1]),
+        np.interp(node_s_m, np.linspace(0.0, spec.length_m, count + 1), start[:, 0]),
+        np.interp(node_s_m, np.linspace(0.0, spec.length_m, count + 1), start[:, 1]),
     )
     nodes = np.concatenate([np.column_stack(start_nodes)[None], result.stations_m])
     return ReferenceMotion(
@@ -497,7 +535,7 @@ def _prbm_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
         nodes_m=nodes,
         node_s_m=node_s_m,
         source=SOURCE_PRBM,
-        energy_j=np.full(count, np.nan),
+        energy_j=np.full(samples, np.nan),
     )
 
 

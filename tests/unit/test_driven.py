@@ -1,8 +1,9 @@
 """A driven base: the model, the simulation following a drive, the fit from an encoder or the footage,
-and a bad encoder said in one line.
+the convergence to the clamped rod, and a bad encoder said in one line.
 
-A free whip is also a driven one: driven by its own base link's motion, the other links must move as
-they do free. The truth here is the independent numpy PRBM swinging freely, its base angle the drive.
+The truth for the equations is written independently of ``pipeline.prbm``: behind a driven model's
+zero-length hub the whip is a chain of N equal links pinned at the pivot (the independent numpy PRBM of
+N links) with one more spring, at the clamp, between the hub's angle and the first link.
 """
 
 from __future__ import annotations
@@ -13,8 +14,10 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import fsolve
 
-from pipeline.config import Config, FitParams, SimulationParams
+from pipeline.config import KELVIN_VOIGT_UNIT_S, Config, FitParams, SimulationParams, WhipSpec
 from pipeline.fit import fit_order
 from pipeline.jobs.fit import base_drive_of
 from pipeline.kinematics import DriveError, base_angle_from_stations
@@ -29,32 +32,100 @@ ENCODER_HZ = 1000.0
 EQUATIONS = 1e-9  # two evaluations of the same equations: rounding only
 
 
-@pytest.mark.parametrize("damping", ["off", "eq12", "kelvin-voigt"])
-def test_driven_equations_are_the_free_ones_at_the_free_base_acceleration(spec, rng, damping):
-    """ODE and Newton-Euler DAE: given the base acceleration the free model has, the driven model gives
-    every other joint the free model's acceleration."""
-    order = int(rng.integers(1, 30))
-    free, driven = (
-        build_model(spec, order, damping=damping),
-        build_model(spec, order, damping=damping, base="driven"),
-    )
+def clamp_weight(order: int) -> float:
+    """The clamp's stiffness over an interior joint's: the chain's own-weight tip sag is the beam's.
+
+    Interior springs at s = a .. (N - 1) a, a = L / N, under the moment q (L - s)^2 / 2 sag the tip by
+    q a^4 sum k^3 / (2 E I) = q L^4 (1 - 1/N)^2 / (8 E I); the clamp's spring w E I / a must give the
+    rest of q L^4 / (8 E I): q L^3 a / (2 w E I) = q L^4 (2N - 1) / (8 N^2 E I), so w = 4N / (2N - 1).
+    """
+    return 4.0 * order / (2.0 * order - 1.0)
+
+
+class ClampedChain:
+    """An independent driven N-R chain: N links of L / N behind a hub whose angle is prescribed."""
+
+    def __init__(self, order: int, k_theta: float, *, kelvin_voigt_s: float = 0.0) -> None:
+        self.whip = NumpyPrbm(order - 1, k_theta)  # N links, joint stiffness K = K_theta E I N / L
+        self.whip.damping = kelvin_voigt_s * self.whip.stiffness
+        self.clamp_n_m = clamp_weight(order) * self.whip.stiffness
+        self.clamp_damping = kelvin_voigt_s * self.clamp_n_m
+        self.n = order + 1
+
+    def accelerations(self, q_whip, w_whip, hub_rad: float, hub_rate: float) -> np.ndarray:
+        """Absolute angular accelerations of the whip's links (N,)."""
+        whip = self.whip
+        coriolis = (whip.coupling * np.sin(q_whip[:, None] - q_whip[None, :])) @ (w_whip**2)
+        forces = (
+            coriolis
+            + whip.g * np.cos(q_whip) * whip.gravity_lever
+            + whip.stiffness * whip.laplacian @ q_whip
+            + whip.damping * whip.laplacian @ w_whip
+        )
+        forces[0] += self.clamp_n_m * (q_whip[0] - hub_rad) + self.clamp_damping * (w_whip[0] - hub_rate)
+        return np.linalg.solve(whip.mass_matrix(q_whip), -forces)
+
+    def simulate(self, t_s: np.ndarray, hub, hub_rate) -> np.ndarray:
+        """Absolute whip states (T, 2N) from straight along the hub at rest; ``hub(t)``, ``hub_rate(t)``."""
+        n = self.n - 1
+
+        def rhs(t: float, y: np.ndarray) -> np.ndarray:
+            return np.concatenate([y[n:], self.accelerations(y[:n], y[n:], hub(t), hub_rate(t))])
+
+        y0 = np.concatenate([np.full(n, hub(0.0)), np.zeros(n)])
+        solution = solve_ivp(
+            rhs, (0.0, float(t_s[-1])), y0, t_eval=t_s, rtol=1e-10, atol=1e-10, method="DOP853"
+        )
+        assert solution.success
+        return solution.y.T
+
+
+@pytest.mark.parametrize("damping", ["off", "kelvin-voigt"])
+def test_driven_equations_are_those_of_a_clamped_chain(spec, rng, damping):
+    """ODE and Newton-Euler DAE against the independent Lagrangian chain, at random states and inputs."""
+    order = int(rng.integers(1, 25))
+    model = build_model(spec, order, damping=damping, base="driven")
     n = order + 1
-    x, p = rng.normal(0.0, 0.5, 2 * n), [rng.uniform(-2, 1), rng.uniform(0.1, 3)]
-    f = np.asarray(free.ode(x, p)).ravel()
-    np.testing.assert_allclose(
-        np.asarray(driven.ode(x, p, f[n])).ravel(), f, atol=EQUATIONS * np.abs(f).max()
+    x, u = rng.normal(0.0, 0.5, 2 * n), rng.normal(0.0, 20.0)
+    p = [rng.uniform(-2, 1), rng.uniform(0.1, 3) if damping == "kelvin-voigt" else 1.0]
+    beta_s = p[1] * KELVIN_VOIGT_UNIT_S if damping == "kelvin-voigt" else 0.0
+    chain = ClampedChain(order, 10 ** p[0], kelvin_voigt_s=beta_s)
+    q, w = np.cumsum(x[:n]), np.cumsum(x[n:])
+    expected = np.concatenate([[u], chain.accelerations(q[1:], w[1:], q[0], w[0])])
+    relative = np.asarray(model.ode(x, p, u)).ravel()[n:]
+    np.testing.assert_allclose(np.cumsum(relative), expected, atol=EQUATIONS * np.abs(expected).max())
+    z = ca.SX.sym("z", model.n_algebraic)
+    absolute = np.concatenate([q, w])
+    ode, alg = model.dae(absolute, z, p, u)
+    function = ca.Function("f", [z], [alg, ca.jacobian(alg, z), ode])
+    residual, jacobian, _ = function(np.zeros(model.n_algebraic))
+    solved = -np.linalg.solve(np.asarray(jacobian), np.asarray(residual).ravel())
+    from_dae = np.asarray(function(solved)[2]).ravel()[n:]
+    np.testing.assert_allclose(from_dae, expected, atol=EQUATIONS * np.abs(expected).max())
+
+
+# Gravity's sag of a whip 1e5 times stiffer is 1.6e-4 L at the tip: the small-deflection formula then
+# holds to (sag / L)^2 = 3e-8, and the rest is the root finder's tolerance.
+STATIC_SAG_REL = 1e-6
+
+
+def test_the_driven_chain_sags_under_its_weight_as_the_clamped_beam(rng):
+    """At rest, clamped horizontally: the tip's sag is q L^4 / (8 E I) at every order (the clamp's weight)."""
+    stiff = WhipSpec(youngs_modulus_pa=WhipSpec().youngs_modulus_pa * 1e5)
+    order = int(rng.integers(1, 40))
+    model = build_model(stiff, order, damping="off", base="driven")
+    n = order + 1
+
+    def accelerations(bends: np.ndarray) -> np.ndarray:
+        x = np.concatenate([[0.0], bends, np.zeros(n)])
+        return np.asarray(model.ode(x, [0.0, 1.0], 0.0)).ravel()[n + 1 :]
+
+    bends = fsolve(accelerations, np.zeros(order), xtol=1e-12)
+    tip_m = np.asarray(model.stations(np.concatenate([[0.0], bends, np.zeros(n)]))).ravel()[-1]
+    q_n_m = stiff.mass_kg * stiff.gravity_m_s2 / stiff.length_m
+    assert -tip_m == pytest.approx(
+        q_n_m * stiff.length_m**4 / (8 * stiff.bending_stiffness_n_m2), rel=STATIC_SAG_REL
     )
-    z = ca.SX.sym("z", free.n_algebraic)
-
-    def accelerations(model, *u):
-        ode, alg = model.dae(x, z, p, *u)
-        function = ca.Function("f", [z], [alg, ca.jacobian(alg, z), ode])
-        residual, jacobian, _ = function(np.zeros(free.n_algebraic))
-        solved = -np.linalg.solve(np.asarray(jacobian), np.asarray(residual).ravel())
-        return np.asarray(function(solved)[2]).ravel()
-
-    a = accelerations(free)
-    np.testing.assert_allclose(accelerations(driven, a[n]), a, atol=EQUATIONS * np.abs(a).max())
 
 
 def _free_truth(
@@ -65,34 +136,104 @@ def _free_truth(
     return truth, np.vstack([np.zeros(2 * truth.n), truth.simulate(t_s[1:])])
 
 
-# The drive reaches the integrator as a Chebyshev series of the drive's spline; its base rate then
-# differs by a few mrad/s from the truth's, which moves the rest of the whip by 0.07 to 0.45 mm over 0.5 s
-# (measured; more for a softer whip, whose base moves faster): below a camera's millimetre.
+def _swing(rng) -> tuple[float, float]:
+    """A motor's swing from rest: amplitude (rad, downwards) and frequency (Hz), drawn from wide ranges."""
+    return math.radians(rng.uniform(-40.0, -10.0)), rng.uniform(0.5, 1.5)
+
+
+def _hub(amplitude_rad: float, frequency_hz: float):
+    omega = 2 * math.pi * frequency_hz
+    return (
+        lambda t: amplitude_rad * 0.5 * (1 - math.cos(omega * t)),
+        lambda t: amplitude_rad * 0.5 * omega * math.sin(omega * t),
+    )
+
+
+def _clamped_truth(order: int, k_theta: float, rng, duration_s: float) -> tuple[ClampedChain, np.ndarray]:
+    """Encoder-rate absolute states (T, 2n), the hub first, of the independent chain swung by a motor."""
+    chain = ClampedChain(order, k_theta)
+    hub, hub_rate = _hub(*_swing(rng))
+    t_s = np.arange(round(duration_s * ENCODER_HZ) + 1) / ENCODER_HZ
+    whip = chain.simulate(t_s, hub, hub_rate)
+    hub_states = np.column_stack([[hub(t) for t in t_s], [hub_rate(t) for t in t_s]])
+    return chain, np.column_stack([hub_states[:, 0], whip[:, :order], hub_states[:, 1], whip[:, order:]])
+
+
+def _chain_stations(states: np.ndarray, order: int) -> np.ndarray:
+    """(T, S, 2) stations of the whip's N links (the hub has no length)."""
+    whip = NumpyPrbm(order - 1, 1.0)
+    return np.array([whip.stations(x[1 : order + 1], S_M) for x in states])
+
+
+# The drive reaches the integrator as a Chebyshev series of the drive's spline; its rate differs by a
+# few mrad/s from the truth's, which moves the whip by tenths of a millimetre over 0.5 s: below a camera's
+# millimetre.
 DRIVEN_FOLLOWS_M = 6e-4
 
 
-def test_a_driven_model_moves_as_the_free_whip_whose_base_drives_it(spec, rng):
+def test_a_driven_model_moves_as_the_independent_clamped_chain(spec, rng):
     order, k_theta = 9, 10 ** rng.uniform(-1.0, 0.0)
-    truth, states = _free_truth(order, k_theta, 0.5, ENCODER_HZ)
+    _, states = _clamped_truth(order, k_theta, rng, 0.5)
     t_s = np.arange(states.shape[0]) / ENCODER_HZ
-    drive = BaseDrive(t_s, states[:, 0], "the free truth")
-    frames = t_s[4::4]
+    drive = BaseDrive(t_s, states[:, 0], "the motor")
     model = build_model(spec, order, damping="off", base="driven")
     driven = simulate(
-        model, k_theta, frames, params=SimulationParams(damping="off", base="driven"), drive=drive
+        model, k_theta, t_s[4::4], params=SimulationParams(damping="off", base="driven"), drive=drive
     )
-    expected = np.array([truth.stations(x[: truth.n], S_M) for x in states[4::4]])
-    assert np.abs(driven.stations_m - expected).max() < DRIVEN_FOLLOWS_M
+    assert np.abs(driven.stations_m - _chain_stations(states[4::4], order)).max() < DRIVEN_FOLLOWS_M
     np.testing.assert_allclose(driven.angles_rad[:, 0], states[4::4, 0], atol=1e-5)
 
 
-def _tracks(truth: NumpyPrbm, states: np.ndarray, rng, noise_m: float) -> StationTracks:
-    """Frames at 240 fps from encoder-rate states, 12 still frames before release, Gaussian noise."""
+# The clamped Cosserat rod (30 elements, its clamp centred on the pivot: converged to 0.3 % in K_theta
+# against 100) swung by a motor: the driven chain converges to it at second order (K_theta - 1 measured
+# 0.12 at 9R, 0.035 at 19R), the free base's pace (0.95 and 0.98 on the free rod).
+ROD_K_THETA_REL = 0.05
+
+
+@pytest.mark.slow
+def test_the_driven_chain_converges_to_the_clamped_rod(spec, rng):
+    pytest.importorskip("elastica")
+    from pipeline.reference import ReferenceParams, compute_reference, reference_drive, stations_from_nodes
+
+    amplitude_rad, frequency_hz = _swing(rng)
+    params = ReferenceParams(
+        duration_s=0.4,
+        output_rate_hz=FPS,
+        elements=30,
+        max_time_step_s=5e-5,
+        backend="pyelastica",
+        base="driven",
+        drive_amplitude_deg=math.degrees(amplitude_rad),
+        drive_frequency_hz=frequency_hz,
+    )
+    motion = compute_reference(spec, params)
+    tracks = StationTracks(motion.t_s[1:], S_M, stations_from_nodes(motion)[1:])
+    fit_params = FitParams(start="ideal", window_s=params.duration_s)
+    simulation = SimulationParams(damping="off", base="driven")
+    errors = {
+        order: fit_order(
+            spec, order, tracks, simulation, fit_params, drive=reference_drive(spec, params)
+        ).k_theta
+        - 1.0
+        for order in (9, 19)
+    }
+    assert abs(errors[19]) < ROD_K_THETA_REL
+    assert abs(errors[19]) < abs(errors[9]) / 2  # converging, not a lucky order
+
+
+def _tracks(truth: NumpyPrbm | None, states: np.ndarray, rng, noise_m: float) -> StationTracks:
+    """Frames at 240 fps from encoder-rate states, 12 still frames before release, Gaussian noise.
+
+    ``truth`` None: the states are a clamped chain's (:func:`_clamped_truth`)."""
     t_encoder = np.arange(states.shape[0]) / ENCODER_HZ
     t_frames = np.arange(1, int(t_encoder[-1] * FPS) + 1) / FPS
     index = np.searchsorted(t_encoder, t_frames - 1e-12)
-    moving = np.array([truth.stations(states[i, : truth.n], S_M) for i in index])
-    still = np.repeat(truth.stations(np.zeros(truth.n), S_M)[None], 13, axis=0)
+    if truth is None:
+        moving = _chain_stations(states[index], states.shape[1] // 2 - 1)
+        still = np.repeat(_chain_stations(states[:1], states.shape[1] // 2 - 1), 13, axis=0)
+    else:
+        moving = np.array([truth.stations(states[i, : truth.n], S_M) for i in index])
+        still = np.repeat(truth.stations(np.zeros(truth.n), S_M)[None], 13, axis=0)
     t_s = np.concatenate([np.arange(-12, 1) / FPS, t_encoder[index]])
     stations = np.concatenate([still, moving])
     return StationTracks(t_s, S_M, stations + rng.normal(0.0, noise_m, stations.shape))
@@ -108,10 +249,11 @@ def _config(tmp_path, encoder: np.ndarray | None, window_s: float) -> Config:
 
 
 def test_a_driven_fit_recovers_k_theta_from_an_encoder(spec, rng, tmp_path):
-    """The encoder's angles (a CSV in degrees at 1 kHz) drive the model: K_theta within 5 %."""
+    """The encoder's angles (a CSV in degrees at 1 kHz) of a motor swinging the independent clamped chain
+    drive the model: K_theta within 5 %."""
     order, k_theta = 9, 10 ** rng.uniform(-0.5, 0.5)
-    truth, states = _free_truth(order, k_theta, 0.6, ENCODER_HZ)
-    tracks = _tracks(truth, states, rng, noise_m=5e-4)
+    _, states = _clamped_truth(order, k_theta, rng, 0.6)
+    tracks = _tracks(None, states, rng, noise_m=5e-4)
     t_encoder = np.arange(states.shape[0]) / ENCODER_HZ
     config = _config(tmp_path, np.column_stack([t_encoder, np.degrees(states[:, 0])]), 0.6)
     encoder = base_drive_of(config, tracks)
