@@ -306,7 +306,53 @@ def _add_synth(subparsers, common: argparse.ArgumentParser) -> None:
         "--reference", choices=["auto", "pyelastica", "prbm"], default="auto", help="reference motion model"
     )
     parser.add_argument("--config", type=Path, default=None, help="whip.toml with the [whip] spec")
+    motion = parser.add_argument_group(
+        "the reference motion (default: released straight and horizontal at rest)"
+    )
+    motion.add_argument(
+        "--release-angle",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="start turned about the pivot (below: < 0)",
+    )
+    motion.add_argument(
+        "--sag", type=float, default=0.0, metavar="M", help="start sagging by M at its middle"
+    )
+    motion.add_argument(
+        "--base",
+        choices=["free", "driven"],
+        default="free",
+        help="free pivot, or a motor's clamp (its hub drawn; <video>.encoder.csv written)",
+    )
+    motion.add_argument(
+        "--drive-amplitude", type=float, default=-30.0, metavar="DEG", help="driven swing A (default -30)"
+    )
+    motion.add_argument(
+        "--drive-frequency",
+        type=float,
+        default=1.0,
+        metavar="HZ",
+        help="driven swing's frequency f (default 1)",
+    )
+    motion.add_argument(
+        "--kelvin-voigt", type=float, default=0.0, metavar="PA_S", help="bending viscosity eta (Kelvin-Voigt)"
+    )
     parser.set_defaults(handler=_synth)
+
+
+def _synth_motion(args: argparse.Namespace) -> dict:
+    """The reference's start, drive and damping options; a free base's drive options left out."""
+    motion = {
+        "release_angle_deg": args.release_angle,
+        "sag_m": args.sag,
+        "kelvin_voigt_pa_s": args.kelvin_voigt,
+    }
+    if args.base == "driven":
+        motion.update(
+            base="driven", drive_amplitude_deg=args.drive_amplitude, drive_frequency_hz=args.drive_frequency
+        )
+    return motion
 
 
 def _synth(args: argparse.Namespace) -> int:
@@ -323,6 +369,7 @@ def _synth(args: argparse.Namespace) -> int:
             tip_out=args.tip_out,
             image_size=args.size,
             reference_backend=args.reference,
+            motion=_synth_motion(args),
         ),
         _config(args),
     )

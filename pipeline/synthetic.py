@@ -17,7 +17,7 @@ frames to disk is the runner's job.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
 import cv2
@@ -407,6 +407,10 @@ class SceneParams:
         that hides the whip's base, metres; 0 for none (the bare bolt, behind the whip).
     hub_bgr : (3,) int
         Colour of the hub, BGR.
+    hub_arm_m : float
+        Width of a dark arm painted on the hub from its centre to its rim, opposite the
+        whip's root, that turns with a driven base (:func:`render_whip_video`'s ``hub_angle``),
+        metres; 0 for none. The footage's measure of the drive (:mod:`pipeline.hub`).
     wall : str
         "smooth" (lit noise with shelves, boxes and cables) or one of
         :data:`WALL_PHOTOS`: a scikit-image photograph tiled over the wall.
@@ -429,6 +433,7 @@ class SceneParams:
     occluder_s: tuple[float, float] | None = None
     hub_radius_m: float = 0.0
     hub_bgr: tuple[int, int, int] = (150, 150, 155)
+    hub_arm_m: float = 0.0
     wall: str = "smooth"
     wall_range: tuple[float, float] = (90.0, 235.0)
     wall_scale: float = 1.0
@@ -446,6 +451,8 @@ class SceneParams:
             raise SceneError(
                 "scene: expected 0 <= wall_range low < high <= 255, wall_scale > 0, hub_radius_m >= 0"
             )
+        if not (0.0 <= self.hub_arm_m < self.hub_radius_m or self.hub_arm_m == 0.0):
+            raise SceneError("scene: expected 0 <= hub_arm_m < hub_radius_m (the arm is painted on the hub)")
 
 
 def frame_times_s(params: SceneParams, duration_s: float) -> np.ndarray:
@@ -667,6 +674,26 @@ def whip_positions(motion: ReferenceMotion, t_s: np.ndarray) -> np.ndarray:
     )
 
 
+HUB_ARM_SHADE = 0.35
+"""The hub's arm is painted this fraction of the hub's brightness: dark against it, as a stripe of tape."""
+
+
+def _arm_coverage(scene: _Scene, angle_rad: float) -> np.ndarray | None:
+    """Coverage (h, w, 1) of the hub's arm in the hub's box, pointing at ``angle_rad`` + pi (world)."""
+    if scene.hub is None or scene.params.hub_arm_m <= 0:
+        return None
+    box, hub = scene.hub
+    world = scene.world_m[box]
+    tail = angle_rad + np.pi
+    along = world[..., 0] * np.cos(tail) + world[..., 1] * np.sin(tail)
+    across = -world[..., 0] * np.sin(tail) + world[..., 1] * np.cos(tail)
+    half = 0.5 * scene.params.hub_arm_m
+    # Box-filtered edges one pixel wide (as the whip's), on the pivot's side clipped at the centre.
+    side = np.clip((half - np.abs(across)) / scene.pixel_m + 0.5, 0.0, 1.0)
+    ahead = np.clip(along / scene.pixel_m + 0.5, 0.0, 1.0)
+    return np.nan_to_num(side * ahead)[..., None].astype(np.float32) * hub
+
+
 def render_whip_video(
     camera: CameraModel,
     spec: WhipSpec,
@@ -675,11 +702,14 @@ def render_whip_video(
     duration_s: float,
     *,
     anchor: Anchor | None = None,
+    hub_angle: Callable[[float], float] | None = None,
 ) -> Iterator[np.ndarray]:
     """Frames (H, W, 3) uint8 BGR of the whip released at t = 0, one per :func:`frame_times_s`.
 
     A generator: frames are made one at a time, so memory stays flat. The
     whip hangs from ``anchor`` (default: the scene's, :func:`scene_anchor`).
+    ``hub_angle(t_s)``: a driven base's angle (radians, world), which the hub's
+    arm (``params.hub_arm_m``) turns with; default the angle of the whip's root.
     """
     if motion.t_s[-1] < duration_s - 1e-9:
         raise SceneError(
@@ -700,12 +730,22 @@ def render_whip_video(
         if scene.hub is not None:  # in front of the whip: it hides the base
             box, hub = scene.hub
             image[box] += hub * (hub_colour - image[box])
+            arm = _arm_coverage(scene, _root_angle(motion, t_s) if hub_angle is None else hub_angle(t_s))
+            if arm is not None:
+                image[box] += arm * (HUB_ARM_SHADE * hub_colour - image[box])
         occluded = _occluder_at(params, t_s, image.shape[:2])
         if occluded is not None:
             image[occluded] = (70.0, 60.0, 55.0)
         image *= np.float32(1.0 + params.flicker * rng.standard_normal())
         image += np.float32(params.noise_sigma) * rng.standard_normal(image.shape, dtype=np.float32)
         yield np.clip(image + 0.5, 0, 255).astype(np.uint8)
+
+
+def _root_angle(motion: ReferenceMotion, t_s: float) -> float:
+    """The angle of the whip's first segment at ``t_s`` (the clamp's, for a driven rod), radians."""
+    nodes = whip_positions(motion, np.array([t_s]))[0]
+    step = nodes[1] - nodes[0]
+    return float(np.arctan2(step[1], step[0]))
 
 
 def _occluder_at(params: SceneParams, t_s: float, shape: tuple[int, int]) -> np.ndarray | None:

@@ -28,9 +28,11 @@ from pipeline.jobs.layout import (
 from pipeline.reference import (
     ReferenceMotion,
     ReferenceParams,
+    base_angle_rad,
     compute_reference,
     motion_from_arrays,
     motion_to_arrays,
+    reference_drive,
     reference_key,
     resolve_backend,
 )
@@ -83,18 +85,48 @@ def synth_job(
     tip_out: bool,
     image_size: tuple[int, int],
     reference_backend: str,
+    motion: dict[str, Any] | None = None,
 ) -> SynthJob:
     """The job of ``whip synth``'s options: a pole crossing 0.25-0.4 s if ``occluder``, the camera
-    1.5 m from the plane (the tip leaves the view) if ``tip_out``, else 2.1 m (the whole swing in view)."""
+    1.5 m from the plane (the tip leaves the view) if ``tip_out``, else 2.1 m (the whole swing in view).
+
+    ``motion`` holds the reference's start, drive and damping options (:class:`ReferenceParams`'s
+    ``release_angle_deg``, ``sag_m``, ``base``, ``drive_amplitude_deg``, ``drive_frequency_hz``,
+    ``kelvin_voigt_pa_s``); a driven base is drawn with a hub that turns with it (:func:`driven_scene`).
+    """
+    reference = ReferenceParams(backend=reference_backend, **(motion or {}))
+    scene = SceneParams(fps=fps, seed=seed, occluder_s=(0.25, 0.4) if occluder else None)
     return SynthJob(
         video=video,
         calibration=calibration,
         duration_s=duration_s,
-        scene=SceneParams(fps=fps, seed=seed, occluder_s=(0.25, 0.4) if occluder else None),
-        reference=ReferenceParams(backend=reference_backend),
+        scene=driven_scene(scene) if reference.base == "driven" else scene,
+        reference=reference,
         image_size=image_size,
         distance_m=1.5 if tip_out else 2.1,
     )
+
+
+DRIVEN_HUB_RADIUS_M = 0.05
+"""The hub a driven whip is clamped in, drawn 5 cm in radius (a motor's flange): 23 px at the default
+2.2 mm a pixel, so its arm's rings (:mod:`pipeline.hub`) are 7 to 19 px round."""
+
+DRIVEN_HUB_ARM_M = 0.015
+"""The arm painted on the hub, 1.5 cm wide: 7 px at 2.2 mm a pixel, several samples across at every ring."""
+
+
+def driven_scene(scene: SceneParams) -> SceneParams:
+    """A scene for a driven whip: the motor's hub drawn, with its arm turning with the drive."""
+    return replace(
+        scene,
+        hub_radius_m=max(scene.hub_radius_m, DRIVEN_HUB_RADIUS_M),
+        hub_arm_m=scene.hub_arm_m or DRIVEN_HUB_ARM_M,
+    )
+
+
+def encoder_file(video: Path) -> Path:
+    """The drive's angles beside a driven synthetic video: ``<video>.encoder.csv`` (t_s, angle_deg)."""
+    return Path(video).with_suffix(".encoder.csv")
 
 
 @dataclass(frozen=True)
@@ -120,8 +152,14 @@ def run_synth(job: SynthJob, config: Config) -> SynthOutcome:
     motion, cached = reference_motion(config.whip, reference, job.cache_dir)
     camera = synthetic.scene_camera(image_size=job.image_size, distance_m=job.distance_m)
     anchor = synthetic.scene_anchor(camera)
+    hub_angle = None
+    if reference.base == "driven":
+
+        def hub_angle(t_s: float) -> float:
+            return float(base_angle_rad(config.whip, reference, np.array([t_s]))[0])
+
     frames = synthetic.render_whip_video(
-        camera, config.whip, motion, job.scene, job.duration_s, anchor=anchor
+        camera, config.whip, motion, job.scene, job.duration_s, anchor=anchor, hub_angle=hub_angle
     )
     with storage.atomic_path(job.video) as temporary:
         count = write_video(temporary, frames, job.scene.fps)
@@ -147,6 +185,10 @@ def run_synth(job: SynthJob, config: Config) -> SynthOutcome:
         "version": __version__,
     }
     storage.write_json(metadata_path, metadata)
+    if reference.base == "driven":
+        drive = reference_drive(config.whip, reference)
+        encoder = pd.DataFrame({"t_s": drive.t_s, "angle_deg": np.degrees(drive.angle_rad)})
+        storage.write_table(encoder_file(job.video), encoder)
     if job.calibration is not None:
         write_synthetic_calibration(camera, Path(job.calibration), job.calibration_views, seed=job.scene.seed)
     return SynthOutcome(

@@ -303,3 +303,58 @@ def test_a_soft_whip_bent_at_its_root_is_not_measured_from_the_footage(rng):
     with pytest.raises(DriveError, match=r"bends by \d+ deg between the pivot and the first station"):
         base_angle_from_stations(tracks)
     assert math.isfinite(float(tracks.t_s[-1]))
+
+
+# ---------------------------------------------------------------- rendered footage, through the pipeline
+
+# A 640x360 clip of 0.3 s at 240 fps (about 4.4 mm a pixel) of the driven rod: tracked, its stations
+# carry ~1 mm of noise; at 19R the chain is within 3.5 % of the clamped rod (above), so K_theta within 5 %.
+RENDERED_K_THETA_REL = 0.05
+
+
+@pytest.mark.slow
+def test_a_rendered_driven_swing_is_fitted_through_the_pipeline(spec, rng, tmp_path):
+    """``whip synth``'s job renders the driven rod (its hub drawn, the encoder CSV beside the video), the
+    tracker tracks it and the driven fit, following the encoder, finds K_theta = 1 within 5 %."""
+    pytest.importorskip("elastica")
+    from pipeline import storage
+    from pipeline.camera_json import camera_to_json
+    from pipeline.jobs.synth import SynthJob, encoder_file, run_synth
+    from pipeline.jobs.track import TrackJob, run_track
+    from pipeline.reference import ReferenceParams
+    from pipeline.synthetic import SceneParams, scene_camera
+
+    amplitude_rad, frequency_hz = _swing(rng)
+    size, duration_s = (640, 360), 0.3
+    reference = ReferenceParams(
+        output_rate_hz=2400.0,
+        elements=30,
+        max_time_step_s=5e-5,
+        backend="pyelastica",
+        base="driven",
+        drive_amplitude_deg=math.degrees(amplitude_rad),
+        drive_frequency_hz=frequency_hz,
+    )
+    video = tmp_path / "driven.mp4"
+    job = SynthJob(
+        video,
+        None,
+        duration_s=duration_s,
+        scene=SceneParams(seed=int(rng.integers(1000)), hub_radius_m=0.03),
+        reference=reference,
+        image_size=size,
+        cache_dir=tmp_path / "cache",
+    )
+    run_synth(job, Config())
+    camera_path = tmp_path / "camera.json"
+    storage.write_json(camera_path, camera_to_json(scene_camera(image_size=size)))
+    tracked = run_track(TrackJob(video, camera_path, results_dir=tmp_path / "out"), Config()).tracks.stations
+    config = replace(
+        Config(),
+        fit=FitParams(window_s=duration_s, encoder_csv=str(encoder_file(video))),
+        simulation=SimulationParams(damping="off", base="driven"),
+    )
+    drive = base_drive_of(config, tracked)
+    assert drive is not None
+    fit = fit_order(spec, 19, tracked, config.simulation, config.fit, drive=drive)
+    assert fit.k_theta == pytest.approx(1.0, rel=RENDERED_K_THETA_REL)

@@ -39,6 +39,7 @@ LAYERS = {
     "prbm": 5,
     "metrics": 5,
     "kinematics": 5,  # the whip's state from its stations: observed start, driven base angle
+    "hub": 5,  # a driven base's angle from the motor's hub in the footage
     "simulate": 6,
     "track": 7,
     "reference": 7,

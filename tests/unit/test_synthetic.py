@@ -245,3 +245,33 @@ def test_more_sub_samples_where_the_whip_moves_faster(rod_reference, spec):
     fast = scene.blur_offsets_s(rod_reference, 0.41)
     assert at_rest.size == params.blur_samples < fast.size
     assert np.ptp(fast) < params.exposure_s and np.mean(fast) == pytest.approx(0.0, abs=1e-12)
+
+
+# The arm's direction from its rings, on compressed footage: the profile's centroid moves with the arm's
+# edges, which compression shifts by a tenth of a pixel, 0.3 deg at the innermost ring (7 px round at
+# 2.2 mm a pixel); the half degree is what a driven fit needs of its base angle.
+HUB_ANGLE_DEG = 0.5
+
+
+def test_the_hubs_arm_gives_the_drive_angle_on_rendered_footage(tmp_path, rod_reference, spec, rng):
+    """A driven scene's hub (5 cm, its arm 1.5 cm wide, turned to a random angle every frame), rendered on
+    a photograph, compressed at a random CRF and decoded: every frame's drive angle within 0.5 deg."""
+    from pipeline.hub import HubError, arm_angle_rad, hub_rings
+    from pipeline.jobs.synth import driven_scene
+
+    camera = scene_camera()
+    anchor = scene_anchor(camera)
+    params = driven_scene(SceneParams(still_frames=2, wall=str(rng.choice(["brick", "gravel", "coffee"]))))
+    times = frame_times_s(params, 0.03)
+    truth = dict(zip(times, rng.uniform(-np.pi, np.pi, times.size), strict=True))
+    frames = render_whip_video(camera, spec, rod_reference, params, 0.03, hub_angle=truth.__getitem__)
+    path = tmp_path / "hub.mp4"
+    write_video(path, frames, params.fps, crf=int(rng.integers(18, 29)))
+    rings = hub_rings(camera, anchor, radius_m=params.hub_radius_m)
+    hub = {"radius_m": params.hub_radius_m, "arm_m": params.hub_arm_m}
+    found = [arm_angle_rad(f, camera, anchor, **hub, rings=rings) for f in FrameReader(path)]
+    error_deg = np.degrees(np.angle(np.exp(1j * (np.array(found) - np.array(list(truth.values()))))))
+    assert np.abs(error_deg).max() < HUB_ANGLE_DEG
+    bare = _frame_at(camera, spec, rod_reference, replace(params, hub_arm_m=0.0), 0).astype(np.uint8)
+    with pytest.raises(HubError, match="no arm on the hub"):
+        arm_angle_rad(bare, camera, anchor, **hub)

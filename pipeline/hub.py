@@ -1,0 +1,175 @@
+"""A driven base's angle from the footage: the motor's hub and the dark arm painted on it.
+
+A motor-driven whip is clamped in a rigid hub that turns with the drive. The
+hub is a disc of known radius about the pivot with a dark arm (a stripe of
+tape) from its centre to its rim, on the side opposite the whip's root; the
+arm's direction, plus pi, is the drive's angle. Unlike the whip's first
+centimetres, which a soft whip bends by tens of degrees within 10 cm of a
+clamp, the hub is rigid, so its angle is the drive's however the whip bends.
+
+Per frame (:func:`arm_angle_rad`): the image is sampled on rings about the
+pivot in the swing plane (world coordinates through the camera model, so lens
+distortion and the plane's tilt do not bend the angles) from
+:data:`RING_FROM` to :data:`RING_TO` of the hub's radius; the rings' mean
+brightness against the world angle is a profile whose dip is the arm; the dip's
+centre is the centroid of the dip's depth below the hub's own level (the
+profile's median, the disc being mostly bare) over the arm's angular width. Over time
+(:func:`hub_drive`): the angles unwrapped and smoothed by a cubic smoothing
+spline whose smoothing is chosen by generalised cross-validation, as the
+stations' base angle is.
+
+Angles are absolute, from the world x axis, counter-clockwise positive.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import cv2
+import numpy as np
+from scipy.interpolate import make_smoothing_spline
+
+from pipeline.camera import Anchor, CameraModel, world_to_pixel
+from pipeline.errors import PipelineError
+from pipeline.records import BaseDrive
+
+RING_FROM = 0.45
+"""Innermost ring, as a share of the hub's radius: closer in, an edge that compression shifts by a tenth
+of a pixel turns the arm by more (0.55 deg measured at CRF 28 from 0.3 of the radius)."""
+
+RING_TO = 0.85
+"""Outermost ring, as a share of the hub's radius: clear of the rim's anti-aliased edge and the whip."""
+
+ANGLE_STEP_RAD = math.radians(0.25)
+"""Spacing of a ring's samples: a fraction of the arm's angular width at the rings (degrees)."""
+
+MIN_DIP_SIGMAS = 8.0
+"""The arm's dip must stand this many times the profile's noise (its robust spread) above it, or the
+frame does not show the arm (the hub hidden, or no arm on it)."""
+
+
+class HubError(PipelineError, ValueError):
+    """The hub's arm cannot be measured in the footage."""
+
+
+def _rings_px(
+    camera: CameraModel, anchor: Anchor, radius_m: float, angles_rad: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (R, A) x and y of the rings' samples: world rings about the pivot."""
+    pixel_m = radius_m * ANGLE_STEP_RAD  # rings about as far apart as the samples along them
+    radii = np.arange(RING_FROM * radius_m, RING_TO * radius_m, max(pixel_m, 1e-6))
+    world = np.stack(
+        [radii[:, None] * np.cos(angles_rad)[None, :], radii[:, None] * np.sin(angles_rad)[None, :]],
+        axis=-1,
+    )
+    pixels = world_to_pixel(camera, anchor, world.reshape(-1, 2)).reshape(world.shape)
+    return pixels[..., 0].astype(np.float32), pixels[..., 1].astype(np.float32)
+
+
+def _grey(frame: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY) if frame.ndim == 3 else frame
+
+
+def _dip_centre_rad(angles_rad: np.ndarray, profile: np.ndarray, half_width_rad: float) -> float:
+    """Centre of the profile's darkest dip: the centroid of its depth below the hub's level (the median).
+
+    Within a window of the arm's widest angular half-width (at the innermost ring) about the deepest
+    sample, re-centred on the centroid until it settles; the depth is not clipped at zero there, so the
+    noise on either side of the arm weighs nothing on average instead of pulling the centroid to the
+    window's middle.
+    """
+    level = float(np.median(profile))
+    noise = 1.4826 * float(np.median(np.abs(profile - level)))
+    depth = level - profile
+    deepest = int(np.argmax(depth))
+    if depth[deepest] < MIN_DIP_SIGMAS * max(noise, 1e-6):
+        raise HubError(
+            f"no arm on the hub: its darkest direction is {depth[deepest]:.1f} grey levels below the hub, "
+            f"{MIN_DIP_SIGMAS:g} times its noise ({noise:.2f}) needed"
+        )
+    count = angles_rad.size
+    reach = int(np.ceil(half_width_rad / ANGLE_STEP_RAD))
+    offsets = np.arange(-reach, reach + 1)
+    centre = float(deepest)
+    for _ in range(5):
+        index = (round(centre) + offsets) % count
+        weights = depth[index]
+        shift = float(np.sum(weights * (offsets + round(centre) - centre)) / np.sum(weights))
+        centre += shift
+        if abs(shift) < 1e-3:
+            break
+    return float(angles_rad[0] + centre * ANGLE_STEP_RAD)
+
+
+def arm_angle_rad(
+    frame: np.ndarray,
+    camera: CameraModel,
+    anchor: Anchor,
+    *,
+    radius_m: float,
+    arm_m: float,
+    rings=None,
+) -> float:
+    """The drive's angle in one frame: the hub's arm's direction plus pi, radians (world).
+
+    Parameters
+    ----------
+    frame : (H, W, 3) uint8 BGR or (H, W) grey
+    camera, anchor : the scene's camera model and the whip's world frame.
+    radius_m, arm_m : float
+        The hub's radius and its arm's width, metres.
+    rings : optional
+        The rings' pixel coordinates from a previous call (:func:`hub_rings`), to reuse.
+
+    Raises
+    ------
+    HubError
+        When the frame shows no arm (no dip well above the profile's noise).
+    """
+    angles, (map_x, map_y) = rings if rings is not None else hub_rings(camera, anchor, radius_m=radius_m)
+    samples = cv2.remap(_grey(frame).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
+    profile = samples.mean(axis=0)
+    # The arm's angular half-width at the innermost ring, and a margin for its anti-aliased edges.
+    half_width_rad = math.atan2(0.5 * arm_m, RING_FROM * radius_m) + math.radians(5.0)
+    return math.remainder(_dip_centre_rad(angles, profile, half_width_rad) + math.pi, 2 * math.pi)
+
+
+def hub_rings(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> tuple[np.ndarray, tuple]:
+    """The rings' world angles (A,) and pixel maps, computed once per camera (:func:`arm_angle_rad`)."""
+    if not radius_m > 0:
+        raise HubError(f"hub radius: expected > 0 m, got {radius_m!r}")
+    angles = np.arange(0.0, 2 * math.pi, ANGLE_STEP_RAD)
+    return angles, _rings_px(camera, anchor, radius_m, angles)
+
+
+def hub_drive(
+    frames: Iterable[np.ndarray],
+    t_s: np.ndarray,
+    camera: CameraModel,
+    anchor: Anchor,
+    *,
+    radius_m: float,
+    arm_m: float,
+    source: str = "footage (hub)",
+) -> BaseDrive:
+    """The drive's angle over the video: :func:`arm_angle_rad` per frame, unwrapped and smoothed in time.
+
+    Parameters
+    ----------
+    frames : iterable of (H, W, 3) uint8
+        The video's frames, at times ``t_s`` (seconds from release, (F,)).
+
+    Raises
+    ------
+    HubError
+        When a frame shows no arm, or fewer than 4 frames are given.
+    """
+    rings = hub_rings(camera, anchor, radius_m=radius_m)
+    angles = np.unwrap(
+        [arm_angle_rad(frame, camera, anchor, radius_m=radius_m, rings=rings) for frame in frames]
+    )
+    t_s = np.asarray(t_s, float)
+    if angles.size != t_s.size or t_s.size < 4:
+        raise HubError(f"expected one time per frame and at least 4 frames, got {angles.size} and {t_s.size}")
+    return BaseDrive(t_s, make_smoothing_spline(t_s, angles)(t_s), source)
