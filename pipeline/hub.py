@@ -167,7 +167,10 @@ def hub_drive(
     """
     rings = hub_rings(camera, anchor, radius_m=radius_m)
     angles = np.unwrap(
-        [arm_angle_rad(frame, camera, anchor, radius_m=radius_m, rings=rings) for frame in frames]
+        [
+            arm_angle_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings)
+            for frame in frames
+        ]
     )
     t_s = np.asarray(t_s, float)
     if angles.size != t_s.size or t_s.size < 4:

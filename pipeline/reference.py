@@ -317,7 +317,7 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
             driven_base_class(),
             params=params,
             spec=spec,
-            constrained_position_idx=(0,),
+            constrained_position_idx=(0, 1),
             constrained_director_idx=(0,),
         )
     else:
@@ -347,7 +347,7 @@ def _rod_motion(spec: WhipSpec, params: ReferenceParams) -> ReferenceMotion:
             recorded["t"].append(float(time))
             xy = system.position_collection[:2].T.copy()
             if driven:
-                xy[0] = 0.5 * (xy[0] + xy[1])  # the clamped element's middle: the pivot, s = 0
+                xy[0] = 0.0  # the clamp's point: its element's middle, held there
             recorded["xy"].append(xy)
             recorded["energy"].append(_rod_energy(system, spec.gravity_m_s2))
 
@@ -452,17 +452,16 @@ def kelvin_voigt_bending_class() -> type:
 @functools.cache
 def driven_base_class() -> type:
     """PyElastica constraint of a driven base (needs PyElastica): the first element, centred on the
-    pivot, turned to :func:`base_angle_rad` about its middle and spun at its rate.
+    pivot, turned to :func:`base_angle_rad` about its middle and spun at its rate (both its nodes and
+    its director held: a clamp).
 
-    ``using(cls, params=..., spec=..., constrained_position_idx=(0,), constrained_director_idx=(0,))``.
+    ``using(cls, params=..., spec=..., constrained_position_idx=(0, 1), constrained_director_idx=(0,))``.
     """
     from elastica.boundary_conditions import ConstraintBase
 
     class DrivenBase(ConstraintBase):
-        def __init__(
-            self, fixed_position, fixed_director, *, params: ReferenceParams, spec: WhipSpec, **kwargs
-        ) -> None:
-            # PyElastica hands the constrained node's position and element's director first.
+        def __init__(self, *fixed, params: ReferenceParams, spec: WhipSpec, **kwargs) -> None:
+            # PyElastica hands the constrained nodes' positions and the element's director first.
             super().__init__(**kwargs)
             self.params, self.spec = params, spec
 
@@ -472,17 +471,19 @@ def driven_base_class() -> type:
             angle = float(base_angle_rad(self.spec, self.params, np.array([time]))[0])
             tangent = np.array([math.cos(angle), math.sin(angle), 0.0])
             normal = np.array([0.0, 0.0, 1.0])
-            # The clamped element turns about its middle, the pivot (module docstring).
+            # The clamped element turns about its middle, the pivot (module docstring): both its nodes
+            # held, or the element's chord would lag its director by the shear the drive's moment makes.
             system.position_collection[..., 0] = -self.half_m * tangent
+            system.position_collection[..., 1] = self.half_m * tangent
             system.director_collection[..., 0] = np.stack([normal, np.cross(tangent, normal), tangent])
 
         def constrain_rates(self, system, time: np.float64) -> None:
             angle = float(base_angle_rad(self.spec, self.params, np.array([time]))[0])
             rate = base_rate_rad_s(self.params, float(time))
-            # Node 0 at -h (cos, sin) moves at -h rate (-sin, cos).
-            system.velocity_collection[..., 0] = (
-                self.half_m * rate * np.array([math.sin(angle), -math.cos(angle), 0.0])
-            )
+            # Node 0 at -h (cos, sin) moves at -h rate (-sin, cos), node 1 the other way.
+            normal_velocity = self.half_m * rate * np.array([-math.sin(angle), math.cos(angle), 0.0])
+            system.velocity_collection[..., 0] = -normal_velocity
+            system.velocity_collection[..., 1] = normal_velocity
             axis = system.director_collection[:, 2, 0]
             system.omega_collection[..., 0] = axis * rate
 

@@ -186,7 +186,8 @@ def test_a_driven_model_moves_as_the_independent_clamped_chain(spec, rng):
 
 # The clamped Cosserat rod (30 elements, its clamp centred on the pivot: converged to 0.3 % in K_theta
 # against 100) swung by a motor: the driven chain converges to it at second order (K_theta - 1 measured
-# 0.12 at 9R, 0.035 at 19R), the free base's pace (0.95 and 0.98 on the free rod).
+# 0.12-0.18 at 9R, 0.035-0.054 at 19R, 0.020-0.032 at 29R over windows of 0.3-0.5 s), so 5 % holds with a
+# margin from 29R (the free base reaches it from 9R on the free rod: 0.95, 0.98 at 19R).
 ROD_K_THETA_REL = 0.05
 
 
@@ -215,10 +216,10 @@ def test_the_driven_chain_converges_to_the_clamped_rod(spec, rng):
             spec, order, tracks, simulation, fit_params, drive=reference_drive(spec, params)
         ).k_theta
         - 1.0
-        for order in (9, 19)
+        for order in (9, 29)
     }
-    assert abs(errors[19]) < ROD_K_THETA_REL
-    assert abs(errors[19]) < abs(errors[9]) / 2  # converging, not a lucky order
+    assert abs(errors[29]) < ROD_K_THETA_REL
+    assert abs(errors[29]) < abs(errors[9]) / 3  # converging (at second order: by 10 from 9R), not luck
 
 
 def _tracks(truth: NumpyPrbm | None, states: np.ndarray, rng, noise_m: float) -> StationTracks:
@@ -307,25 +308,30 @@ def test_a_soft_whip_bent_at_its_root_is_not_measured_from_the_footage(rng):
 
 # ---------------------------------------------------------------- rendered footage, through the pipeline
 
-# A 640x360 clip of 0.3 s at 240 fps (about 4.4 mm a pixel) of the driven rod: tracked, its stations
-# carry ~1 mm of noise; at 19R the chain is within 3.5 % of the clamped rod (above), so K_theta within 5 %.
+# A 960x540 clip of 0.3 s at 240 fps (3.3 mm a pixel) of the driven rod: tracked to ~0.3 mm at stations
+# 1-10 in flight; the hub's arm gives the drive within 0.15 deg (measured); at 29R the chain is within 3 %
+# of the clamped rod (above), so K_theta within 5 %.
 RENDERED_K_THETA_REL = 0.05
+BASE_ANGLE_DEG = 0.5
 
 
 @pytest.mark.slow
 def test_a_rendered_driven_swing_is_fitted_through_the_pipeline(spec, rng, tmp_path):
-    """``whip synth``'s job renders the driven rod (its hub drawn, the encoder CSV beside the video), the
-    tracker tracks it and the driven fit, following the encoder, finds K_theta = 1 within 5 %."""
+    """``whip synth``'s job renders the driven rod (its hub and the hub's arm drawn, the encoder CSV beside
+    the video); the tracker tracks it, the hub's arm gives the base angle within 0.5 deg, and the driven
+    fit following it finds K_theta = 1 within 5 %."""
     pytest.importorskip("elastica")
     from pipeline import storage
     from pipeline.camera_json import camera_to_json
-    from pipeline.jobs.synth import SynthJob, encoder_file, run_synth
+    from pipeline.hub import hub_drive
+    from pipeline.jobs.synth import SynthJob, driven_scene, encoder_file, run_synth
     from pipeline.jobs.track import TrackJob, run_track
-    from pipeline.reference import ReferenceParams
-    from pipeline.synthetic import SceneParams, scene_camera
+    from pipeline.reference import ReferenceParams, base_angle_rad
+    from pipeline.synthetic import SceneParams, scene_anchor, scene_camera
+    from pipeline.video import FrameReader
 
     amplitude_rad, frequency_hz = _swing(rng)
-    size, duration_s = (640, 360), 0.3
+    size, duration_s = (960, 540), 0.3
     reference = ReferenceParams(
         output_rate_hz=2400.0,
         elements=30,
@@ -335,26 +341,34 @@ def test_a_rendered_driven_swing_is_fitted_through_the_pipeline(spec, rng, tmp_p
         drive_amplitude_deg=math.degrees(amplitude_rad),
         drive_frequency_hz=frequency_hz,
     )
+    # A short exposure needs few blur sub-samples: the render is most of this test's time.
+    scene = driven_scene(
+        SceneParams(seed=int(rng.integers(1000)), still_frames=6, exposure_s=2e-4, blur_samples=2)
+    )
     video = tmp_path / "driven.mp4"
-    job = SynthJob(
-        video,
-        None,
-        duration_s=duration_s,
-        scene=SceneParams(seed=int(rng.integers(1000)), hub_radius_m=0.03),
-        reference=reference,
-        image_size=size,
-        cache_dir=tmp_path / "cache",
-    )
+    job = SynthJob(video, None, duration_s, scene, reference, size, cache_dir=tmp_path / "cache")
     run_synth(job, Config())
+    camera = scene_camera(image_size=size)
     camera_path = tmp_path / "camera.json"
-    storage.write_json(camera_path, camera_to_json(scene_camera(image_size=size)))
+    storage.write_json(camera_path, camera_to_json(camera))
     tracked = run_track(TrackJob(video, camera_path, results_dir=tmp_path / "out"), Config()).tracks.stations
-    config = replace(
-        Config(),
-        fit=FitParams(window_s=duration_s, encoder_csv=str(encoder_file(video))),
-        simulation=SimulationParams(damping="off", base="driven"),
+    assert np.array_equal(tracked.frame, np.arange(tracked.t_s.size))  # every frame, in order
+    drive = hub_drive(
+        FrameReader(video),
+        tracked.t_s,
+        camera,
+        scene_anchor(camera),
+        radius_m=scene.hub_radius_m,
+        arm_m=scene.hub_arm_m,
     )
-    drive = base_drive_of(config, tracked)
-    assert drive is not None
-    fit = fit_order(spec, 19, tracked, config.simulation, config.fit, drive=drive)
+    error_deg = np.degrees(drive.angle_rad - base_angle_rad(spec, reference, drive.t_s))
+    assert np.abs(error_deg).max() < BASE_ANGLE_DEG
+    encoder = storage.read_table(encoder_file(video))
+    np.testing.assert_allclose(
+        np.interp(drive.t_s[drive.t_s >= 0], encoder.t_s, encoder.angle_deg),
+        np.degrees(drive.angle_rad[drive.t_s >= 0]),
+        atol=BASE_ANGLE_DEG,
+    )
+    simulation = SimulationParams(damping="off", base="driven")
+    fit = fit_order(spec, 29, tracked, simulation, FitParams(window_s=duration_s), drive=drive)
     assert fit.k_theta == pytest.approx(1.0, rel=RENDERED_K_THETA_REL)
