@@ -275,3 +275,48 @@ def test_the_hubs_arm_gives_the_drive_angle_on_rendered_footage(tmp_path, rod_re
     bare = _frame_at(camera, spec, rod_reference, replace(params, hub_arm_m=0.0), 0).astype(np.uint8)
     with pytest.raises(HubError, match="no arm on the hub"):
         arm_angle_rad(bare, camera, anchor, **hub)
+
+
+def test_whip_synth_passes_the_references_start_drive_and_damping(tmp_path, capsys):
+    """The options reach the job's reference (a driven base drawn with its hub and arm), and a bad one is
+    said in one line by the CLI."""
+    from pipeline.cli import _synth_motion, build_parser, main
+    from pipeline.jobs.synth import synth_job
+
+    argv = ["synth", "--video", str(tmp_path / "d.mp4"), "--release-angle", "-5", "--sag", "0.01"]
+    argv += [
+        "--base",
+        "driven",
+        "--drive-amplitude",
+        "-20",
+        "--drive-frequency",
+        "2",
+        "--kelvin-voigt",
+        "5e5",
+    ]
+    args = build_parser().parse_args(argv)
+    job = synth_job(
+        args.video,
+        None,
+        duration_s=0.1,
+        fps=240.0,
+        seed=0,
+        occluder=False,
+        tip_out=False,
+        image_size=(320, 180),
+        reference_backend="prbm",
+        motion=_synth_motion(args),
+    )
+    reference = job.reference
+    assert (reference.release_angle_deg, reference.sag_m, reference.base) == (-5.0, 0.01, "driven")
+    assert (reference.drive_amplitude_deg, reference.drive_frequency_hz, reference.kelvin_voigt_pa_s) == (
+        -20.0,
+        2.0,
+        5e5,
+    )
+    assert job.scene.hub_radius_m > 0 and job.scene.hub_arm_m > 0
+    free = build_parser().parse_args(["synth", "--drive-amplitude", "-20"])
+    assert "drive_amplitude_deg" not in _synth_motion(free)  # a free base has no drive
+    assert main(["synth", "--video", str(tmp_path / "bad.mp4"), "--release-angle", "95"]) == 1
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("whip: error:") and "release_angle_deg" in error and "\n" not in error
