@@ -19,6 +19,10 @@ spline whose smoothing is chosen by generalised cross-validation, as the
 stations' base angle is.
 
 Angles are absolute, from the world x axis, counter-clockwise positive.
+
+Known limit: on H.264 footage a slowly starting turn lags by up to 0.4-0.67
+degrees (the encoder keeps the previous frame's blocks while the arm's edges
+move by a fraction of a pixel a frame); a turning arm is within 0.3 degrees.
 """
 
 from __future__ import annotations
