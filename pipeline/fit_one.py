@@ -76,7 +76,7 @@ def fit_order(
     started = time.perf_counter()
     check_options(simulation, params)
     drive = base_drive(observations, simulation) if drive is None else drive
-    start = model_start(spec, order, observations, params)
+    start = model_start(spec, order, observations, params, base=simulation.base)
     windowed = window(observations, params.window_s)
     problem = build_problem(spec, order, windowed, simulation, initial=start.initial, drive=drive)
     rest = (1.0, 0.0, start.release_angle_deg)
@@ -154,7 +154,9 @@ def _result(
         k_theta=float(10.0 ** z[K_INDEX]),
         log10_k_theta=float(z[K_INDEX]),
         interval_log10=found.log10_k_theta,
-        k_n_m_per_rad=float(spring_stiffness_n_m(spec, problem.order, float(10.0 ** z[K_INDEX]))),
+        k_n_m_per_rad=float(
+            spring_stiffness_n_m(spec, problem.order, float(10.0 ** z[K_INDEX]), base=simulation.base)
+        ),
         damping_scale=float(z[DAMPING_INDEX]),
         release_offset_s=float(z[OFFSET_INDEX] * OFFSET_UNIT_S),
         objective=refined.objective,

@@ -42,10 +42,13 @@ class Start:
     notes: tuple[str, ...] = ()
 
 
-def model_start(spec: WhipSpec, order: int, observations: StationTracks, params: FitParams) -> Start:
+def model_start(
+    spec: WhipSpec, order: int, observations: StationTracks, params: FitParams, *, base: str = "free"
+) -> Start:
     """The start ``params.start`` asks for, falling back to the ideal one with a note when it cannot be had.
 
-    ``observations`` are every tracked frame (those before release give the observed start).
+    ``observations`` are every tracked frame (those before release give the observed start); a
+    driven ``base``'s model has a hub before the whip's links (:mod:`pipeline.prbm`).
     """
     if params.start == "ideal":
         return Start(None, "ideal")
@@ -62,6 +65,7 @@ def model_start(spec: WhipSpec, order: int, observations: StationTracks, params:
             spec.length_m,
             window_s=params.start_window_s,
             gravity_m_s2=spec.gravity_m_s2,
+            hub=base == "driven",
         )
     except DriveError as error:
         note = (

@@ -56,6 +56,7 @@ LAYERS = {
     "prbm": 5,
     "metrics": 5,
     "kinematics": 5,  # the whip's state from its stations: observed start, driven base angle
+    "hub": 5,  # a driven base's angle from the motor's hub in the footage
     "simulate": 6,
     "pivot": 6.5,  # the pivot from the motion: the whip's centre of rotation, over segment/skeleton/stations
     "track": 7,
