@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline import __version__, storage, synthetic
+from pipeline import __version__, board_scenes, storage, synthetic
 from pipeline.board_toml import board_to_toml
 from pipeline.camera import CameraModel
 from pipeline.camera_json import anchor_to_json, camera_to_json
@@ -209,8 +209,8 @@ def write_synthetic_calibration(camera: CameraModel, folder: Path, count: int, *
     board = camera.board
     plane = camera.require_plane()
     layout = CalibrationFolder(folder)
-    poses = list(synthetic.board_view_poses(camera, board, count, rng=rng))
-    images = synthetic.render_boards(
+    poses = list(board_scenes.board_view_poses(camera, board, count, rng=rng))
+    images = board_scenes.render_boards(
         camera, board, [*poses, (plane.rotation, plane.translation_m)], supersample=2, rng=rng
     )
     for index, image in enumerate(images[:-1]):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import skimage.data
 
+from pipeline.board_scenes import board_view_poses, random_board_poses, render_boards, rotation_from_euler
 from pipeline.board_toml import board_from_toml, board_to_toml
 from pipeline.boards import BoardError, BoardSpec, Detection, detect_board
 from pipeline.calibrate import (
@@ -35,7 +36,6 @@ from pipeline.camera import (
     world_to_pixel,
 )
 from pipeline.config import DISTORTION_MODELS, CalibrationParams, ConfigError, config_from_toml
-from pipeline.synthetic import board_view_poses, random_board_poses, render_boards, rotation_from_euler
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
 # OpenCV's published result for these 13 views (REFERENCE.md).

@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.board_scenes import rotation_from_euler
 from pipeline.boards import BoardError, BoardSpec
 from pipeline.camera import (
     Anchor,
@@ -23,7 +24,6 @@ from pipeline.camera import (
     world_to_pixel,
 )
 from pipeline.camera_json import anchor_from_json, anchor_to_json, camera_from_json, camera_to_json
-from pipeline.synthetic import rotation_from_euler
 
 ROUND_TRIP_M = 1e-9  # plane -> pixel -> plane: far below any camera's resolution
 

@@ -82,6 +82,7 @@ LAYERS = {
     "report.damping": 9.5,  # the damping-law study's section
     "report": 9.6,
     "rerun_log": 9,
+    "board_scenes": 8.9,  # rendered calibration boards (ground truth)
     "synthetic": 9,
     "study_report": 9,  # study.html: figures across a study's videos, over the study's table
     "jobs": 10,
