@@ -319,8 +319,20 @@ def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, Clu
     finally:
         with quiet_dask():
             with contextlib.suppress(Exception):
+                # The scheduler closes before its workers: a worker's heartbeat in between would log an
+                # error to the terminal (after Ctrl-C too) about a shutdown that is going as it should.
+                client.run(_quiet_worker_logs)
+            with contextlib.suppress(Exception):
                 client.close()
             cluster.close()
+
+
+def _quiet_worker_logs() -> None:
+    """On a local worker about to be closed: Dask's own logging says nothing below critical."""
+    names = ("distributed", "tornado", "asyncio", *logging.root.manager.loggerDict)
+    for name in names:
+        if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 @contextlib.contextmanager

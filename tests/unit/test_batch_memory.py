@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.jobs.batch import release_freed_memory
+from pipeline.jobs.video_task import release_freed_memory
 
 CHURN_MB = 200  # what the thread allocates in small blocks, as a video's frames and tables do
 BLOCK_BYTES = 2000  # below glibc's mmap threshold (128 KiB): served from the thread's arena

@@ -100,6 +100,7 @@ LAYERS = {
     "jobs.process": 15,
     "jobs.study": 14,  # a study on disk: its table of videos read, its tables and report written
     "jobs.cluster": 15.5,  # Dask: a cluster and an Executor over it
+    "jobs.video_task": 15.8,  # a study's video as one task on a Dask worker
     "jobs.batch": 16,
     # the CLI: shared helpers, then one module per subcommand, then the parser over them all
     "cli.common": 19,  # exit codes, warnings, option types, the config
@@ -122,7 +123,7 @@ ONLY_IMPORTED_BY = {
     "rerun": {"rerun_log"},
     "casadi": {"prbm", "simulate", "fit_problem", "fit_refine"},
     "dask": {"jobs.cluster", "jobs.batch"},
-    "distributed": {"jobs.cluster", "jobs.batch"},
+    "distributed": {"jobs.cluster", "jobs.video_task", "jobs.batch"},
     "elastica": {"reference"},
 }
 CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs, and the CLI's own modules

@@ -330,7 +330,7 @@ def write_lock(results: ResultsDir, **holder) -> None:
 
 
 def test_only_a_lock_of_a_batch_worker_the_cluster_lost_is_taken_over(tmp_path):
-    from pipeline.jobs.batch import _held_by_lost_worker
+    from pipeline.jobs.video_task import _held_by_lost_worker
 
     results = ResultsDir(tmp_path / "video")
     live = {("node7", 4242)}
