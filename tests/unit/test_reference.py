@@ -172,6 +172,9 @@ MODE_DECAY_REL = 0.1
 # at 10 and 20 elements: the forcing damps a bending mode 12 % less than the material law. (With the clamp
 # element starting at the pivot the rate was 1.10, 0.99, 0.93 of it at 10, 20, 40 elements: the 1.8 %
 # once measured at 20 was the shortened cantilever's higher frequency making up for the weak damping.)
+# The shortfall is the forcing's time step, not the law: the couple is taken at the rates the step ends
+# with, and the rotation the elastic couple re-imposes every step is partly relaxed within it. At tau
+# 4.5 ms, 10 elements, the rate is 0.79 of tau omega^2 with 5e-5 s steps and 0.905 with 1.25e-5 s.
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="Kelvin-Voigt forcing damps the first bending mode 12 % weakly")
 def test_kelvin_voigt_bending_damps_a_bending_mode_at_its_predicted_rate(rng):
