@@ -113,7 +113,7 @@ def arm_angle_rad(
     *,
     radius_m: float,
     arm_m: float,
-    rings=None,
+    rings: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> float:
     """The drive's angle in one frame: the hub's arm's direction plus pi, radians (world).
 
@@ -139,7 +139,9 @@ def arm_angle_rad(
     return math.remainder(_dip_centre_rad(angles, profile, half_width_rad) + math.pi, 2 * math.pi)
 
 
-def hub_rings(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> tuple[np.ndarray, tuple]:
+def hub_rings(
+    camera: CameraModel, anchor: Anchor, *, radius_m: float
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
     """The rings' world angles (A,) and pixel maps, computed once per camera (:func:`arm_angle_rad`)."""
     if not radius_m > 0:
         raise HubError(f"hub radius: expected > 0 m, got {radius_m!r}")

@@ -217,5 +217,7 @@ def detect_board(
     Detection or None
         None if the board is not found.
     """
+    if tries == "fallback" and not board.kind.fallback:
+        return None  # one detector: nothing to fall back on
     params = CalibrationParams() if params is None else params
     return board.kind.detect(gray, board, params, orientation, tries)

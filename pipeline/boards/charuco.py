@@ -44,8 +44,6 @@ def _detect_charuco(
     tries: Tries = "all",
 ) -> Detection | None:
     # The markers number the corners: no orientation to choose, and part of the board may be out of view.
-    if tries == "fallback":
-        return None  # one detector: nothing to fall back on
     printed = charuco_board(board)
     corners, ids, marker_corners, _ = cv2.aruco.CharucoDetector(printed).detectBoard(gray)
     if ids is None or len(ids) < MIN_PARTIAL_POINTS:

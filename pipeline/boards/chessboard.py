@@ -104,4 +104,5 @@ PATTERN = BoardPattern(
     _chessboard_found,
     _chessboard_extent,
     _chessboard_dark,
+    fallback=True,
 )

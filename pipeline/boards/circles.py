@@ -29,8 +29,6 @@ def _detect_circles(
     tries: Tries = "all",
 ) -> Detection | None:
     # Blob centres need no sub-pixel refinement; every circle looks alike, so the image orders them.
-    if tries == "fallback":
-        return None  # one detector: nothing to fall back on
     found, centres = cv2.findCirclesGrid(gray, board.pattern_size, flags=cv2.CALIB_CB_ASYMMETRIC_GRID)
     if not found:
         return None

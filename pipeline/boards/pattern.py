@@ -77,6 +77,9 @@ class BoardPattern:
         board points in square units (the renderer draws the board from it).
     partial : bool
         Whether a view may show only part of the board (its points carry ids).
+    fallback : bool
+        Whether ``detect`` has slower detectors after its first, fast one
+        (``tries="fallback"`` finds nothing on a pattern without).
     """
 
     name: str
@@ -87,3 +90,4 @@ class BoardPattern:
     extent_squares: Callable[[int, int], tuple[tuple[float, float], tuple[float, float]]]
     dark: Callable[[BoardSpec, np.ndarray, np.ndarray], np.ndarray]
     partial: bool = False
+    fallback: bool = False

@@ -327,23 +327,21 @@ def _local_cluster(count: int, dashboard: str | None) -> Iterator[tuple[Any, Clu
             cluster.close()
 
 
-def _quiet_worker_logs() -> None:
-    """On a local worker about to be closed: Dask's own logging says nothing below critical."""
-    names = ("distributed", "tornado", "asyncio", *logging.root.manager.loggerDict)
-    for name in names:
-        if name.split(".")[0] in ("distributed", "tornado", "asyncio"):
-            logging.getLogger(name).setLevel(logging.CRITICAL)
+DASK_LOGGERS = ("distributed", "tornado", "asyncio")  # Dask's own, and those of its event loop
+
+
+def _loggers(roots: tuple[str, ...], *, children: bool) -> list[logging.Logger]:
+    """The ``roots`` loggers and, with ``children``, every child of theirs that exists so far (a child
+    given a level of its own does not follow its parent's)."""
+    names = [*roots]
+    if children:
+        names += [n for n in logging.root.manager.loggerDict if n.split(".")[0] in roots and n not in roots]
+    return [logging.getLogger(name) for name in names]
 
 
 @contextlib.contextmanager
-def _dask_logging() -> Iterator[None]:
-    """While a study runs, Dask's own log says only errors (warnings too with --debug): its information
-    lines (workers starting, connections) would bury the study's progress."""
-    import distributed  # noqa: F401  (its loggers exist, with their configured levels, from its import)
-
-    level = logging.WARNING if log.isEnabledFor(logging.DEBUG) else logging.ERROR
-    names = ["distributed", *(n for n in logging.root.manager.loggerDict if n.startswith("distributed."))]
-    loggers = [logging.getLogger(name) for name in names]
+def _at_least(loggers: list[logging.Logger], level: int) -> Iterator[None]:
+    """While inside: each of ``loggers`` says nothing below ``level``; their own levels after."""
     levels = [logger.level for logger in loggers]
     for logger in loggers:
         logger.setLevel(max(level, logger.level))
@@ -354,15 +352,25 @@ def _dask_logging() -> Iterator[None]:
             logger.setLevel(previous)
 
 
+def _quiet_worker_logs() -> None:
+    """On a local worker about to be closed: Dask's own logging says nothing below critical."""
+    for logger in _loggers(DASK_LOGGERS, children=True):
+        logger.setLevel(logging.CRITICAL)
+
+
+@contextlib.contextmanager
+def _dask_logging() -> Iterator[None]:
+    """While a study runs, Dask's own log says only errors (warnings too with --debug): its information
+    lines (workers starting, connections) would bury the study's progress."""
+    import distributed  # noqa: F401  (its loggers exist, with their configured levels, from its import)
+
+    level = logging.WARNING if log.isEnabledFor(logging.DEBUG) else logging.ERROR
+    with _at_least(_loggers(("distributed",), children=True), level):
+        yield
+
+
 @contextlib.contextmanager
 def quiet_dask() -> Iterator[None]:
     """While a cluster closes (after Ctrl-C too): Dask's own logging says nothing below an error."""
-    loggers = [logging.getLogger(name) for name in ("distributed", "tornado", "asyncio")]
-    levels = [logger.level for logger in loggers]
-    for logger in loggers:
-        logger.setLevel(logging.CRITICAL)
-    try:
+    with _at_least(_loggers(DASK_LOGGERS, children=False), logging.CRITICAL):
         yield
-    finally:
-        for logger, level in zip(loggers, levels, strict=True):
-            logger.setLevel(level)
