@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 
+from pipeline.report.style import FIGURE_WIDTH_IN, PNG_DPI, legend_outside, order_colours, plain_log_ticks
 from pipeline.study import BUG, CRASHED, ERROR, RELIABLE, UNRELIABLE, numeric_labels
 
 STATUS_COLOURS = {
@@ -26,21 +27,21 @@ STATUS_COLOURS = {
     BUG: "#c0392b",
     CRASHED: "#6c3483",
 }
-FIGURE_SIZE_IN = (7.5, 4.0)
+FIGURE_SIZE_IN = (FIGURE_WIDTH_IN, 4.0)  # the report's width, so both read alike side by side
 MAX_BAR_DECADES = 3.0  # intervals of K_theta wider than this are left out of the plots (the table has them)
 
 
 def _figure(size_in: tuple[float, float] = FIGURE_SIZE_IN):
     from matplotlib.figure import Figure
 
-    figure = Figure(figsize=size_in, dpi=100)
+    # A Figure, not pyplot: a study's report may be built on a thread that is not the main one.
+    figure = Figure(figsize=size_in, layout="constrained")
     return figure, figure.subplots()
 
 
 def _png(figure) -> bytes:
-    figure.tight_layout()
     buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
+    figure.savefig(buffer, format="png", dpi=PNG_DPI)
     return buffer.getvalue()
 
 
@@ -55,6 +56,7 @@ def figure_k_theta_against(table: pd.DataFrame, label: str) -> bytes:
     figure, axes = _figure()
     fitted = _fitted(table)
     orders = sorted(int(o) for o in fitted["order"].dropna().unique())
+    colours = order_colours(orders)  # each order in the colour the per-video reports give it
     offsets = np.linspace(-0.15, 0.15, len(orders)) if len(orders) > 1 else [0.0]
     values = pd.to_numeric(fitted[label], errors="coerce").astype(float)
     spread = float(np.ptp(values.dropna())) if values.notna().any() else 1.0
@@ -68,15 +70,17 @@ def figure_k_theta_against(table: pd.DataFrame, label: str) -> bytes:
         low = (k - low_k).where(drawn, 0.0).clip(lower=0)
         high = (high_k - k).where(drawn, 0.0).clip(lower=0)
         preferred = rows["preferred"].fillna(False).astype(bool)
-        line = axes.errorbar(x, k, yerr=[low, high], fmt="o", capsize=3, label=f"{order}R", alpha=0.85)
-        axes.scatter(x[preferred], k[preferred], s=90, facecolors="none", edgecolors=line[0].get_color())
+        colour = colours[order]
+        axes.errorbar(x, k, yerr=[low, high], fmt="o", capsize=3, label=f"{order}R", color=colour)
+        axes.scatter(x[preferred], k[preferred], s=90, facecolors="none", edgecolors=colour)
     axes.set_yscale("log")
+    plain_log_ticks(axes)
     axes.set_xlabel(label)
     axes.set_ylabel("K_theta")
     axes.set_title(f"K_theta against {label} (ringed: the order each video's verdict judges)")
     axes.grid(True, which="both", alpha=0.3)
     if orders:
-        axes.legend(title="order")
+        legend_outside(axes, title="order")
     return _png(figure)
 
 
@@ -86,12 +90,19 @@ def figure_error_per_video(table: pd.DataFrame) -> bytes:
     fitted = _fitted(table)
     orders = sorted(int(o) for o in fitted["order"].dropna().unique())
     figure, axes = _figure((max(7.5, 0.6 * len(videos) * max(1, len(orders)) ** 0.5), 4.0))
+    colours = order_colours(orders)
     width = 0.8 / max(1, len(orders))
     positions = np.arange(len(videos))
     for index, order in enumerate(orders):
         rows = fitted[fitted["order"] == order].set_index("video")
         heights = [float(rows.loc[v, "average_error_percent"]) if v in rows.index else np.nan for v in videos]
-        axes.bar(positions + (index - (len(orders) - 1) / 2) * width, heights, width, label=f"{order}R")
+        axes.bar(
+            positions + (index - (len(orders) - 1) / 2) * width,
+            heights,
+            width,
+            label=f"{order}R",
+            color=colours[order],
+        )
     for position, video in zip(positions, videos, strict=True):
         status = table.loc[table["video"] == video, "status"].iloc[0]
         if status not in (RELIABLE, UNRELIABLE):
@@ -101,7 +112,7 @@ def figure_error_per_video(table: pd.DataFrame) -> bytes:
     axes.set_title("Error per video (time mean of the average station error)")
     axes.grid(True, axis="y", alpha=0.3)
     if orders:
-        axes.legend(title="order")
+        legend_outside(axes, title="order")
     return _png(figure)
 
 
@@ -125,7 +136,7 @@ def figure_preferred_order(table: pd.DataFrame) -> bytes:
     axes.set_ylabel("preferred order N")
     axes.set_title("Order preferred per video (converged, smallest RMS)")
     axes.grid(True, axis="y", alpha=0.3)
-    axes.legend(handles=[Patch(color=STATUS_COLOURS[status], label=status) for status in shown])
+    legend_outside(axes, [Patch(color=STATUS_COLOURS[status], label=status) for status in shown])
     return _png(figure)
 
 

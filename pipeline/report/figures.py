@@ -25,13 +25,13 @@ from pipeline.report.style import (
     _finish,
     _instant_colours,
     _key,
-    _legend_outside,
     _new_figure,
-    _plain_log_ticks,
     _plot,
     _pyplot,
     _station_axis,
     _whip_axes,
+    legend_outside,
+    plain_log_ticks,
 )
 from pipeline.report.words import _argmax_2d, _list_of_times, _order_list, _sci
 
@@ -67,7 +67,7 @@ def figure_positions(
         handles.append(_key(colour, label, marker="o", markersize=3))
     _whip_axes(axes)
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles)
+    legend_outside(axes, handles)
     default = (
         f"The whip every {every_s:g} s from release, the pivot O as a black square. Look for the wave "
         "travelling from the pivot to the tip as the whip falls, and the tip lagging behind the base."
@@ -115,7 +115,7 @@ def figure_observed_vs_model(
     _whip_axes(axes)
     title = f"Fig. 4: the observed whip and the fitted {order}R model at the paper's instants"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles)
+    legend_outside(axes, handles)
     caption = (
         f"Tracked stations (dots) and the fitted {order}R model (lines, the same colour) at "
         f"{_list_of_times(drawn_at)} s after release, in the swing plane with the pivot O at the origin. "
@@ -146,7 +146,7 @@ def figure_station_errors(
     axes.set_ylabel(ERROR_LABEL)
     title = f"Fig. 5: {order}R, relative error of each station at the paper's instants"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles)
+    legend_outside(axes, handles)
     worst = _argmax_2d(at)
     caption = (
         f"The {order}R model's error at each station, in percent of the whip's length L, at the instants "
@@ -180,14 +180,14 @@ def figure_grid(fit: FitResult) -> Figure:
         _plot(axes, station[keep], value[keep], label, "-o", color=colour, markersize=3)
         handles.append(_key(colour, label, marker="o", markersize=3))
     axes.set_yscale("log")
-    _plain_log_ticks(axes)
+    plain_log_ticks(axes)
     count = max((v.size for v in values), default=11)
     _station_axis(axes, first=1, last=count - 1)
     axes.set_xlim(0.5, count - 0.5)
     axes.set_ylabel("mean over time of $e_k$ (% of L)")
     title = f"Figs. 6-7: {fit.order}R, mean error per station for each $K_\\theta$ of the decade grid"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles, title="grid point")
+    legend_outside(axes, handles, title="grid point")
     best = min(points, key=lambda p: p.objective) if points else None
     caption = (
         f"For each K_theta of the paper's decade grid, the {fit.order}R model's error at each station, "
@@ -219,7 +219,7 @@ def figure_orders(errors: pd.DataFrame, colours: dict[int, str]) -> Figure:
     axes.set_ylabel("mean over time of $e_k$ (% of L)")
     title = "Fig. 8: every order at its fitted $K_\\theta$, mean error per station"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles, title="order")
+    legend_outside(axes, handles, title="order")
     tips = {order: mean[-1] for order, mean in means.items() if np.isfinite(mean[-1])}
     caption = (
         "Each order at its own fitted K_theta: the error at each station averaged over the fit window. "
@@ -261,7 +261,7 @@ def figure_over_time(errors: pd.DataFrame, colours: dict[int, str]) -> Figure:
     axes.grid(alpha=0.3)
     title = "Fig. 9: maximum and average relative error over time"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles)
+    legend_outside(axes, handles)
     caption = (
         "The largest (dashed) and the average (solid) station error at each tracked frame, per order; the "
         f"grey lines are the paper's {PAPER_PREFERRED_ORDER}R on its own footage "
@@ -299,13 +299,13 @@ def figure_objective(fits: Sequence[FitResult], colours: dict[int, str]) -> Figu
         handles.append(_key(colours[fit.order], f"{fit.order}R: $K_\\theta$ = {_sci(fit.k_theta)}", lw=1.0))
     handles.append(_key("0.3", "IPOPT's optimum", marker="*", linestyle="none", markersize=10))
     axes.set_yscale("log")
-    _plain_log_ticks(axes)
+    plain_log_ticks(axes)
     axes.set_xlabel("$\\log_{10} K_\\theta$")
     axes.set_ylabel("objective $f = \\overline{|p_{model} - p_{obs}|^2} \\,/\\, 2L^2$")
     axes.grid(alpha=0.3)
     title = "The least-squares objective against $\\log_{10} K_\\theta$"
     axes.set_title(title, fontsize=10)
-    _legend_outside(axes, handles)
+    legend_outside(axes, handles)
     caption = (
         "The objective the fit minimises, on the decade grid (dots) and at IPOPT's optimum (star), per "
         "order. Look for a clear valley around each star: a flat curve means the data hardly constrain "
@@ -336,7 +336,7 @@ def figure_against_truth(
     axes.set_ylim(bottom=0)
     axes.grid(alpha=0.3)
     axes.set_title(title, fontsize=10)
-    _legend_outside(
+    legend_outside(
         axes,
         [
             _key("#1f77b4", "mean over stations", lw=1.5),
@@ -444,7 +444,7 @@ def figure_damping_study(study: DampingStudy) -> Figure:
     right.set_ylabel(f"RMS on the last {study.holdout_s:g} s, not fitted (mm)")
     left.set_title("$K_\\theta$ against N", fontsize=10)
     right.set_title("held-out error against N", fontsize=10)
-    _legend_outside(right, handles, title="damping law")
+    legend_outside(right, handles, title="damping law")
     caption = (
         f"Every order fitted under each damping law to the same tracks (left), and the RMS station error "
         f"over the window's last {study.holdout_s:g} s of each law's fit made without them (right). Look for "

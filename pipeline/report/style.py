@@ -151,7 +151,7 @@ def _finish(figure, name: str, title: str, caption: str) -> Figure:
     return Figure(name, png.getvalue(), svg.getvalue(), title, caption, drawn, colours)
 
 
-def _legend_outside(axes, handles=None, title: str | None = None) -> None:
+def legend_outside(axes, handles=None, title: str | None = None) -> None:
     """The legend to the right of the axes, never over the data."""
     axes.legend(
         handles=handles,
@@ -171,7 +171,7 @@ def _key(colour, label: str, **style):
     return Line2D([], [], color=colour, label=label, **style)
 
 
-def _plain_log_ticks(axes) -> None:
+def plain_log_ticks(axes) -> None:
     """Log-axis ticks as plain numbers (0.5, 1, 2, 5), not 5x10^-1."""
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 

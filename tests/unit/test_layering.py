@@ -84,7 +84,7 @@ LAYERS = {
     "rerun_log": 9,
     "board_scenes": 8.9,  # rendered calibration boards (ground truth)
     "synthetic": 9,
-    "study_report": 9,  # study.html: figures across a study's videos, over the study's table
+    "study_report": 9.7,  # study.html: figures across a study's videos, in the report's style
     "jobs": 10,
     "jobs.common": 10,
     "jobs.layout": 10,

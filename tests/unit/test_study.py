@@ -317,6 +317,37 @@ def test_the_study_report_is_self_contained_with_its_figures(results_table):
     assert html.count("data:image/png;base64,") == 1  # nothing fitted: only the status of each video
 
 
+# A marker's core is drawn in its colour exactly; anti-aliasing only touches its rim.
+COLOUR_TOLERANCE = 3  # per channel, 0..255
+
+
+def _pixels_of(png: bytes, colour: str) -> int:
+    import cv2
+
+    from pipeline.report.style import rgb
+
+    image = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return int(np.all(np.abs(image.astype(int) - rgb(colour)) <= COLOUR_TOLERANCE, axis=2).sum())
+
+
+def test_the_study_figures_give_each_order_the_colour_the_reports_give_it(results_table):
+    """A study's figures sit beside the per-video reports: 4R and 9R in the reports' colours (the plotting
+    library's own cycle would give 4R the colour the reports keep for 1R), at the reports' resolution."""
+    from pipeline.report.style import PNG_DPI, order_colours
+    from pipeline.study_report import FIGURE_SIZE_IN, figure_error_per_video, figure_k_theta_against
+
+    _, table, _ = results_table
+    colours = order_colours([4, 9])
+    one_r = order_colours([1])[1]
+    for png in (figure_k_theta_against(table, "length_m"), figure_error_per_video(table)):
+        assert all(_pixels_of(png, colours[order]) > 0 for order in (4, 9))
+        assert _pixels_of(png, one_r) == 0
+    import cv2
+
+    height_px = cv2.imdecode(np.frombuffer(figure_k_theta_against(table, "length_m"), np.uint8), 0).shape[0]
+    assert height_px == round(FIGURE_SIZE_IN[1] * PNG_DPI)
+
+
 def test_the_readme_shows_the_study_table_as_the_code_has_it():
     assert schema_markdown(STUDY_COLUMNS) in README.read_text()
 
