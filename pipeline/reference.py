@@ -26,8 +26,10 @@ base node pinned in position, gravity along -y.
   material's bending moment is E I kappa + eta I kappa_dot, applied as a couple
   eta I (omega_{i+1} - omega_i) / l_i against the rate of change of curvature
   between neighbouring elements (exact for planar motion), by the custom
-  forcing :class:`KelvinVoigtBending`. Its relaxation time eta / E is the
-  PRBM's Kelvin-Voigt beta (a joint of length gamma L then has c / K = beta).
+  forcing :class:`KelvinVoigtBending`, backward Euler over each step with the
+  rod's own couples in the balance, so a bending mode decays at tau omega^2
+  whatever the step. Its relaxation time eta / E is the PRBM's Kelvin-Voigt
+  beta (a joint of length gamma L then has c / K = beta).
   Optional drag-like damping uses PyElastica's ``AnalyticalLinearDamper``
   with a ``uniform_damping_constant`` (1/s) on every element's translational
   and angular velocities; unlike the PRBM's joint damping it also slows the
@@ -413,11 +415,25 @@ def kelvin_voigt_bending_class() -> type:
     a tridiagonal solve): explicitly it would be stable only for steps below about
     2 rho l^2 / (4 E tau) (1e-9 / tau s for this whip at 100 elements), while the rotation of an
     element against its neighbours it damps is a mode of ~1e4 rad/s that is then simply
-    overdamped, as it is in the material. ``fixed_first`` holds the first element's rate (a
-    driven base, whose rate the constraint sets).
+    overdamped, as it is in the material. Those end rates are the ones the whole step gives:
+    the balance I (omega' - omega) / h = T + couple(omega') holds the couples T the rod and
+    the other forcings already put on each element this step (its bending and shear couples:
+    PyElastica computes them before it applies forcings). Without them the elastic couple
+    would turn an element by h T / I each step beyond the damped balance (its inertia I is
+    tiny), so the rod would bend partly undamped: a bending mode would lose its energy 12-25 %
+    slower than tau omega^2, the more so the longer the step. With them a cantilever's first
+    mode decays at tau omega^2 within 0.3 % at 10-40 elements and steps of 1.25e-5-5e-5 s
+    (``tests/unit/test_reference.py``, ``benchmarks/bench_reference.py``); the 0.2-0.3 % it
+    falls short is the share of the mode's energy in shear, which the law does not damp.
+    ``fixed_first`` holds the first element's rate (a driven base, whose rate the constraint
+    sets).
     """
+    import numba
     from elastica.external_forces import NoForces
-    from scipy.linalg import solve_banded
+
+    # Compiled as PyElastica's own kernels are: in NumPy, the dozen small-array calls a step cost more
+    # than the undamped rod's whole step.
+    torques = numba.njit(cache=True)(_kelvin_voigt_torques)
 
     class KelvinVoigtBending(NoForces):
         def __init__(self, relaxation_time_s: float, time_step_s: float, fixed_first: bool = False) -> None:
@@ -427,26 +443,90 @@ def kelvin_voigt_bending_class() -> type:
             self.fixed_first = bool(fixed_first)
 
         def apply_torques(self, system, time: float = 0.0) -> None:
-            axis = system.director_collection[:, 2, :]  # the plane's normal z in each element's frame
-            rates = np.einsum("jk,jk->k", axis, system.omega_collection)
-            inertia = np.einsum("jk,jjk,jk->k", axis, system.mass_second_moment_of_inertia, axis)
-            effective = inertia / (self.time_step_s * system.dilatation)
-            coupling = self.relaxation_time_s * system.bend_matrix[0, 0, :] / system.rest_voronoi_lengths
-            banded = np.zeros((3, rates.size))
-            banded[1] = effective + np.pad(coupling, (1, 0)) + np.pad(coupling, (0, 1))
-            banded[0, 1:] = -coupling
-            banded[2, :-1] = -coupling
-            right = effective * rates
-            if self.fixed_first:
-                banded[1, 0], banded[0, 1], right[0] = 1.0, 0.0, rates[0]
-            ended = solve_banded((1, 1), banded, right)
-            couple = coupling * np.diff(ended)
-            torque = np.pad(couple, (0, 1)) - np.pad(couple, (1, 0))
-            if self.fixed_first:
-                torque[0] = 0.0
-            system.external_torques += axis * torque
+            torques(
+                system.director_collection,
+                system.omega_collection,
+                system.mass_second_moment_of_inertia,
+                system.dilatation,
+                system.bend_matrix,
+                system.rest_voronoi_lengths,
+                system.internal_torques,
+                system.external_torques,
+                self.relaxation_time_s,
+                self.time_step_s,
+                self.fixed_first,
+            )
 
     return KelvinVoigtBending
+
+
+def _kelvin_voigt_torques(
+    directors: np.ndarray,
+    omega: np.ndarray,
+    inertia: np.ndarray,
+    dilatation: np.ndarray,
+    bend: np.ndarray,
+    rest_voronoi_m: np.ndarray,
+    internal_torques: np.ndarray,
+    external_torques: np.ndarray,
+    relaxation_time_s: float,
+    step_s: float,
+    fixed_first: bool,
+) -> None:
+    """Add the Kelvin-Voigt couples of :func:`kelvin_voigt_bending_class` to ``external_torques``.
+
+    Arrays as PyElastica's rod holds them, n elements: ``directors`` (3, 3, n), ``omega``,
+    ``internal_torques`` and ``external_torques`` (3, n) in the elements' frames, ``inertia``
+    (3, 3, n) kg m, ``dilatation`` (n,), ``bend`` (3, 3, n - 1) N m^2, ``rest_voronoi_m`` (n - 1,).
+    Written in loops for numba; it runs as plain Python too.
+    """
+    n = omega.shape[1]
+    rate = np.empty(n)  # rad/s about the plane's normal z
+    diagonal = np.empty(n)
+    right = np.empty(n)
+    for k in range(n):
+        # d_j . z for each director j: the plane's normal z in element k's frame.
+        z0, z1, z2 = directors[0, 2, k], directors[1, 2, k], directors[2, 2, k]
+        rate[k] = z0 * omega[0, k] + z1 * omega[1, k] + z2 * omega[2, k]
+        about_z = z0 * z0 * inertia[0, 0, k] + z1 * z1 * inertia[1, 1, k] + z2 * z2 * inertia[2, 2, k]
+        effective = about_z / (step_s * dilatation[k])  # N m s: I / h, as PyElastica's update divides
+        # Backward Euler needs the rates the step ends with under every couple, not only this one: the
+        # elastic and shear couples turn an element within the step, and left out of this balance they
+        # would turn it by h T / I undamped (an element's inertia is tiny), bending the rod undamped.
+        others = (
+            z0 * (internal_torques[0, k] + external_torques[0, k])
+            + z1 * (internal_torques[1, k] + external_torques[1, k])
+            + z2 * (internal_torques[2, k] + external_torques[2, k])
+        )
+        diagonal[k] = effective
+        right[k] = effective * rate[k] + others
+    coupling = np.empty(n - 1)  # N m s: tau B / l between elements k and k + 1
+    for k in range(n - 1):
+        coupling[k] = relaxation_time_s * bend[0, 0, k] / rest_voronoi_m[k]
+        diagonal[k] += coupling[k]
+        diagonal[k + 1] += coupling[k]
+    upper = -coupling.copy()
+    if fixed_first:  # the driven base's element keeps the rate its constraint set
+        diagonal[0], upper[0], right[0] = 1.0, 0.0, rate[0]
+    # Thomas algorithm (the matrix is diagonally dominant: each row's inertia term is positive).
+    for k in range(1, n):
+        factor = -coupling[k - 1] / diagonal[k - 1]
+        diagonal[k] -= factor * upper[k - 1]
+        right[k] -= factor * right[k - 1]
+    ended = np.empty(n)
+    ended[n - 1] = right[n - 1] / diagonal[n - 1]
+    for k in range(n - 2, -1, -1):
+        ended[k] = (right[k] - upper[k] * ended[k + 1]) / diagonal[k]
+    for k in range(n):
+        torque = 0.0
+        if k < n - 1:
+            torque += coupling[k] * (ended[k + 1] - ended[k])
+        if k > 0:
+            torque -= coupling[k - 1] * (ended[k] - ended[k - 1])
+        if fixed_first and k == 0:
+            torque = 0.0
+        for j in range(3):
+            external_torques[j, k] += directors[j, 2, k] * torque
 
 
 @functools.cache
