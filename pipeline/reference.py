@@ -197,6 +197,10 @@ def reference_key(spec: WhipSpec, params: ReferenceParams, backend: str) -> str:
         options.pop("drive_frequency_hz", None)
     else:
         options["clamp"] = "centred"  # the clamped element centred on the pivot (module docstring)
+    if params.kelvin_voigt_pa_s > 0:
+        # The forcing's balance holds the rod's own couples: a damped rod cached without them (its modes
+        # damped 9-18 % weakly) is not this one.
+        options["kelvin_voigt_balance"] = "all-couples"
     text = json.dumps({"spec": asdict(spec), "params": options, "backend": backend}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

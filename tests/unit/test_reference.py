@@ -158,6 +158,20 @@ def test_new_options_leave_old_keys_alone_and_change_the_key_when_set(spec):
         assert reference_key(spec, ReferenceParams(**options), "pyelastica") != base
 
 
+def test_a_damped_rod_cached_before_its_forcing_held_the_rods_couples_is_not_reused(spec):
+    """The key of a Kelvin-Voigt rod is not the one its parameters alone gave (the weakly damped rod's)."""
+    import hashlib
+    import json
+    from dataclasses import asdict
+
+    params = ReferenceParams(kelvin_voigt_pa_s=7e5)
+    options = {k: v for k, v in asdict(params).items() if k not in ("release_angle_deg", "sag_m", "base")}
+    for name in ("drive_amplitude_deg", "drive_frequency_hz"):
+        del options[name]
+    text = json.dumps({"spec": asdict(spec), "params": options, "backend": "pyelastica"}, sort_keys=True)
+    assert reference_key(spec, params, "pyelastica") != hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 # ---------------------------------------------------------------- Kelvin-Voigt bending damping
 
 CANTILEVER_ROOT = 1.8751040687  # first root of cos x cosh x = -1: omega_1 = root^2 sqrt(EI / (rho A L^4))
@@ -181,6 +195,48 @@ def _mode_crossings(motion) -> tuple[np.ndarray, np.ndarray]:
     part = across[i] / (across[i] - across[i + 1])
     t_s = motion.t_s[i] + part * (motion.t_s[i + 1] - motion.t_s[i])
     return t_s, np.log(motion.energy_j[i] * (1.0 - part) + motion.energy_j[i + 1] * part)
+
+
+BALANCE_REL = 1e-9  # a tridiagonal solve of a diagonally dominant system: round-off only
+
+
+@pytest.mark.parametrize("fixed_first", [False, True])
+def test_the_kelvin_voigt_couples_are_backward_euler_over_the_whole_step(rng, fixed_first):
+    """The couples the forcing adds are those of the rates the step ends with under them AND the rod's own
+    couples (a free rod: they sum to zero; a driven base's element keeps its rate and gets none)."""
+    from pipeline.reference import _kelvin_voigt_torques
+
+    n, step_s, tau_s = int(rng.integers(5, 40)), rng.uniform(1e-5, 5e-5), rng.uniform(1e-3, 5e-2)
+    angle = rng.uniform(-np.pi, np.pi, n)
+    # Each element's directors as rows: d1 the plane's normal z, d2 and d3 in the plane.
+    directors = np.zeros((3, 3, n))
+    directors[0, 2] = 1.0
+    directors[1, 0], directors[1, 1] = -np.sin(angle), np.cos(angle)
+    directors[2, 0], directors[2, 1] = np.cos(angle), np.sin(angle)
+    inertia = np.zeros((3, 3, n))
+    inertia[[0, 1, 2], [0, 1, 2]] = rng.uniform(1e-10, 1e-8, (3, n))
+    dilatation = rng.uniform(0.99, 1.01, n)
+    bend = np.zeros((3, 3, n - 1))
+    bend[0, 0] = rng.uniform(5e-3, 2e-2, n - 1)
+    voronoi_m = rng.uniform(5e-3, 2e-2, n - 1)
+    omega, internal, external = (rng.normal(0.0, scale, (3, n)) for scale in (10.0, 1e-3, 1e-4))
+    added = external.copy()
+    _kelvin_voigt_torques(
+        directors, omega, inertia, dilatation, bend, voronoi_m, internal, added, tau_s, step_s, fixed_first
+    )
+    couple = (added - external)[0]  # about z
+    assert np.abs(added - external)[1:].max() == 0.0
+    ended = omega[0] + step_s * dilatation / inertia[0, 0] * (internal[0] + external[0] + couple)
+    if fixed_first:
+        ended[0] = omega[0, 0]
+    between = tau_s * bend[0, 0] / voronoi_m * np.diff(ended)
+    expected = np.pad(between, (0, 1)) - np.pad(between, (1, 0))
+    if fixed_first:
+        assert couple[0] == 0.0
+        expected[0] = 0.0
+    else:
+        assert abs(couple.sum()) <= BALANCE_REL * np.abs(couple).max()
+    np.testing.assert_allclose(couple, expected, rtol=0.0, atol=BALANCE_REL * np.abs(expected).max())
 
 
 @pytest.mark.slow
