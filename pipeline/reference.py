@@ -199,7 +199,7 @@ def reference_key(spec: WhipSpec, params: ReferenceParams, backend: str) -> str:
         options["clamp"] = "centred"  # the clamped element centred on the pivot (module docstring)
     if params.kelvin_voigt_pa_s > 0:
         # The forcing's balance holds the rod's own couples: a damped rod cached without them (its modes
-        # damped 9-18 % weakly) is not this one.
+        # damped 6-25 % weakly) is not this one.
         options["kelvin_voigt_balance"] = "all-couples"
     text = json.dumps({"spec": asdict(spec), "params": options, "backend": backend}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -424,8 +424,9 @@ def kelvin_voigt_bending_class() -> type:
     the other forcings already put on each element this step (its bending and shear couples:
     PyElastica computes them before it applies forcings). Without them the elastic couple
     would turn an element by h T / I each step beyond the damped balance (its inertia I is
-    tiny), so the rod would bend partly undamped: a bending mode would lose its energy 12-25 %
-    slower than tau omega^2, the more so the longer the step. With them a cantilever's first
+    tiny), so the rod would bend partly undamped: a bending mode would lose its energy 6-25 %
+    slower than tau omega^2 (tau 3-6 ms, steps of 1.25e-5-5e-5 s: the longer, the slower), and
+    a rod of 20 elements would blow up at 5e-5 s. With them a cantilever's first
     mode decays at tau omega^2 within 0.3 % at 10-40 elements and steps of 1.25e-5-5e-5 s
     (``tests/unit/test_reference.py``, ``benchmarks/bench_reference.py``); the 0.2-0.3 % it
     falls short is the share of the mode's energy in shear, which the law does not damp.

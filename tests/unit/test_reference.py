@@ -179,8 +179,8 @@ CANTILEVER_ROOT = 1.8751040687  # first root of cos x cosh x = -1: omega_1 = roo
 # damped, and omega^2 = omega_d^2 + sigma^2 / 4 from the crossings' spacing. The rod's sigma is measured
 # 0.2-0.3 % below tau omega^2 at 10 and 20 elements and steps of 5e-5 and 2e-5 s: the share of the mode's
 # energy held in shear, which the law (bending only) leaves undamped at L / r = 40. A forcing that took the
-# couple at the step's rates without the rod's other couples was 9-18 % weak here (the longer the step, the
-# weaker), and unstable at 20 elements and 5e-5 s.
+# couple at the step's rates without the rod's other couples was 9-18 % weak here at tau 4.5 ms (the longer
+# the step, the weaker), and unstable at 20 elements and 5e-5 s.
 MODE_DECAY_REL = 0.01
 # The rod rings at Euler-Bernoulli's omega_1: omega^2 measured 0.4-0.6 % below it (shear, rotary inertia).
 MODE_FREQUENCY_REL = 0.015
