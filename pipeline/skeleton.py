@@ -48,6 +48,17 @@ SMEAR_LEVEL = 0.25
 # A tip smeared wider than this many whip widths is not followed round a curl: the smear's centre is
 # too uncertain across it to tell a curl from compression blocks, and the straight extension is kept.
 SMEAR_NO_CURL_WIDTHS = 2.0
+# A free end carries no bending moment, so the whip's curvature falls to zero at its tip: its last
+# FREE_END_WIDTHS whip widths bend no more than the whip just before them does. The centreline's end is
+# checked against the continuation of the FREE_END_FIT_WIDTHS before them (their curvature held, an
+# upper bound); one farther off than FREE_END_SLACK_WIDTHS followed something that is not the whip (a
+# compression lump, or the faint and lopsided end of a smear that compression has eaten into), so where
+# the tip is cannot be told. The slack is half a width: a sharp whip's ridge is precise to a tenth of a
+# pixel, and a free end that really turned by half its width over its last two widths would be bent
+# at a radius of four widths, which no free end is.
+FREE_END_WIDTHS = 2.0
+FREE_END_FIT_WIDTHS = 4.0
+FREE_END_SLACK_WIDTHS = 0.5
 # A skeleton path turning by more than this within two whip widths has left the whip for a spur: the
 # rendered Cosserat rod never turns by more than 7 degrees over that length, and a rod bent so tightly
 # would be strained by a quarter of its radius over its width.
@@ -77,11 +88,15 @@ class Centreline:
         own (nominal) width when sharp, and where motion blurs it over more
         than about two widths, the smear's, measured above a quarter of its
         peak (b + w / 2 for a blur b of a whip w wide).
+    tip_strays : bool
+        The centreline's end leaves the continuation of the whip before it
+        (:func:`end_strays`): the tip's position is ambiguous.
     """
 
     points_px: np.ndarray
     tip_at_border: bool
     tip_width_px: float
+    tip_strays: bool = False
 
 
 def pivot_path(
@@ -437,6 +452,32 @@ def _extension_on_ridge(
     )
 
 
+def end_strays(points_px: np.ndarray, width_px: float) -> bool:
+    """Whether a centreline's end strays from the continuation of the whip before it.
+
+    A quadratic (its curvature held) is fitted by least squares to the
+    centreline (P, 2) over the FREE_END_FIT_WIDTHS whip widths before its
+    last FREE_END_WIDTHS, and continued to the end's foot on it; the end
+    strays when it lies more than FREE_END_SLACK_WIDTHS across from that
+    point. False when the centreline is too short to tell.
+    """
+    s = arc_length(points_px)
+    cut_px = s[-1] - FREE_END_WIDTHS * width_px
+    inside = (s >= cut_px - FREE_END_FIT_WIDTHS * width_px) & (s <= cut_px)
+    if s[0] > cut_px - FREE_END_FIT_WIDTHS * width_px or inside.sum() < 4:
+        return False
+    u = s[inside] - cut_px
+    design = np.column_stack([np.ones_like(u), u, 0.5 * u**2])
+    (point, velocity, bend), *_ = np.linalg.lstsq(design, points_px[inside], rcond=None)
+    tangent = velocity / max(float(np.hypot(*velocity)), 1e-12)
+    normal = np.array([-tangent[1], tangent[0]])
+    along = float((points_px[-1] - point) @ tangent)
+    if along <= 0.0:
+        return True  # the end turned back on the whip
+    continued = point + along * tangent + 0.5 * along**2 * float(bend @ normal) * normal
+    return abs(float((points_px[-1] - continued) @ normal)) > FREE_END_SLACK_WIDTHS * width_px
+
+
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
     """Pull the first tip's straight extension onto the ridge too, and extend again.
 
@@ -524,8 +565,11 @@ def centreline(
     extension = tip - curve[-1]
     steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
     tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
+    points_px = np.vstack([curve, tail]) + offset
     return Centreline(
-        points_px=np.vstack([curve, tail]) + offset,
+        points_px=points_px,
         tip_at_border=at_border,
         tip_width_px=tip_spread_px,
+        # A tip smeared wide was extended straight already, from the smear's centre before it.
+        tip_strays=not smeared and end_strays(points_px, width_px),
     )

@@ -95,6 +95,10 @@ class FrameTrack:
         Width across the whip over its last two widths (the whip's width when
         sharp; the smear's, above a quarter of its peak, when motion blurs it),
         pixels; NaN if not measured.
+    tip_ambiguous : bool
+        The centreline's end strays from the whip's continuation
+        (:func:`pipeline.skeleton.end_strays`): the tip station (s = L) is
+        kept in the table but not valid, and the fit uses the other ten.
     """
 
     stations_px: np.ndarray
@@ -102,6 +106,7 @@ class FrameTrack:
     length_m: float
     quality: str
     tip_smear_px: float = float("nan")
+    tip_ambiguous: bool = False
 
 
 def prepare(
@@ -234,7 +239,7 @@ def track_frame(
     seen = np.all(np.isfinite(stations_m), axis=1)
     if seen.any():
         stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
-    return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px)
+    return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px, line.tip_strays)
 
 
 def _tip_unseen(length_m: float, spec: WhipSpec) -> bool:
@@ -399,11 +404,14 @@ def finish(
     if release is None:
         raise TrackError("the whip's tip never falls in this video, so the release cannot be found")
     stations_px = np.stack([f.stations_px for f in frames])
+    valid = np.all(np.isfinite(stations_m), axis=2) & usable[:, None]
+    # Where the tip cannot be told, its station stays in the table for inspection but is not valid.
+    valid[:, -1] &= ~np.array([f.tip_ambiguous for f in frames])
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),
         stations_m=stations_m,
-        valid=np.all(np.isfinite(stations_m), axis=2) & usable[:, None],
+        valid=valid,
         frame=np.arange(len(frames)),
         stations_px=stations_px,
         quality=np.array([f.quality for f in frames], dtype=object),

@@ -286,14 +286,18 @@ def draw_scene(rng: np.random.Generator, *, photo_only: bool) -> dict:
 
 
 def scene_accuracy(both: pd.DataFrame) -> dict[str, float]:
-    """The targets' numbers: post-release frames flagged ok, stations 0-10."""
+    """The targets' numbers: post-release frames flagged ok, their valid stations 0-10 (a tip that
+    cannot be told is kept out of the fit, so out of these too); and the share of those frames whose
+    tip station is valid."""
     post = both[both.t_s_true >= 0]
-    ok = post[post.quality == QUALITY_OK]
+    ok_frames = post[post.quality == QUALITY_OK]
+    ok = ok_frames[ok_frames.valid]
     return {
         "mean": float(ok.error_px.mean()),
         "p95": float(np.percentile(ok.error_px, 95)),
         "tip_p95": float(np.percentile(ok[ok.station == 10].error_px, 95)),
         "ok": float((post.drop_duplicates("frame").quality == QUALITY_OK).mean()),
+        "tip_valid": float(ok_frames[ok_frames.station == 10].valid.mean()),
     }
 
 
