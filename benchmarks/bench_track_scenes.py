@@ -19,7 +19,9 @@ bundled sample:
 Each scene's wall, whip colour, texture scale and seed are drawn as the
 integration tests draw theirs (``draw_scene`` in tests/integration/
 test_track.py), and its numbers are the tests' ``scene_accuracy``: post-release
-frames flagged ok, stations 0-10, pixel distance to the rendered truth. Unlike
+frames flagged ok, their valid stations 0-10, pixel distance to the rendered truth;
+"tip valid" is the share of those frames whose tip station is valid (a tip whose
+position cannot be told is kept out of the fit). Unlike
 the tests, the release falls at a random instant within its frame. Pivot error:
 the centre of rotation fitted from the motion vs the true pivot pixel (even
 where ``pivot_mm`` overrides it). Release error: the median over frames of
@@ -121,7 +123,7 @@ def measure(row: Row, outcome: TrackOutcome, truth: pd.DataFrame, fps: float) ->
     both = joined(station_table(outcome.tracks.stations), truth)
     row.numbers = scene_accuracy(both)
     post = both[both.t_s_true >= 0]
-    ok = post[post.quality == QUALITY_OK]
+    ok = post[(post.quality == QUALITY_OK) & post.valid]
     row.errors_px = ok.error_px.to_numpy()
     row.tip_errors_px = ok[ok.station == 10].error_px.to_numpy()
     frames = post.drop_duplicates("frame")
@@ -256,15 +258,15 @@ TYPE_NAMES = {
 
 def print_scenes(rows: list[Row]) -> None:
     print(
-        "| scene | wall | whip | tip | CRF | mean px | p95 px | tip p95 px | frames ok | pivot px (sigma) "
-        "| pivot used | release frames | s | verdict |"
+        "| scene | wall | whip | tip | CRF | mean px | p95 px | tip p95 px | tip valid | frames ok "
+        "| pivot px (sigma) | pivot used | release frames | s | verdict |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         if row.error is not None:
             print(
                 f"| {row.label} | {row.wall} | {row.whip} | {row.tip} | {row.crf} "
-                f"| error: {row.error} | | | | | | | {row.seconds:.0f} | FAIL |"
+                f"| error: {row.error} | | | | | | | | {row.seconds:.0f} | FAIL |"
             )
             continue
         n = row.numbers
@@ -275,6 +277,7 @@ def print_scenes(rows: list[Row]) -> None:
         print(
             f"| {row.label} | {row.wall} | {row.whip} | {row.tip} | {row.crf} "
             + "".join(f"| {cell(key, n[key])} " for key in ("mean", "p95", "tip_p95"))
+            + f"| {cell('ok', n['tip_valid'])} "
             + f"| {cell('ok', n['ok'])}{f' ({row.flags})' if row.flags else ''} "
             + f"| {pivot} | {row.pivot_source} | {cell('release', n['release'])} | {row.seconds:.0f} "
             f"| {'pass' if not missed else 'FAIL: ' + ', '.join(missed)} |"
@@ -283,7 +286,7 @@ def print_scenes(rows: list[Row]) -> None:
             print(
                 f"| {row.label}, every visible station of every frame (the sample's test) | | | | "
                 f"| {n['all_valid']:.2f} | {n['all_valid_p95']:.2f} | {n['all_valid_tip_p95']:.2f} "
-                f"| | | | | | {'pass' if misses(_as_all_valid(n), SAMPLE_TARGETS) == [] else 'FAIL'} |"
+                f"| | | | | | | {'pass' if misses(_as_all_valid(n), SAMPLE_TARGETS) == [] else 'FAIL'} |"
             )
 
 
