@@ -469,14 +469,18 @@ def quality_counts(tracks: Tracks) -> dict[str, int]:
 
 
 def summary(tracks: Tracks, spec: WhipSpec) -> dict[str, float]:
-    """One-screen numbers: frames, fps, release, share ok, median length."""
+    """One-screen numbers: frames, fps, release, share ok, share of those whose tip is valid, median
+    length."""
     stations = tracks.stations
     assert stations.quality is not None and stations.length_m is not None  # tracking always sets them
+    ok = stations.quality == QUALITY_OK
     return {
         "frames": stations.n_times,
         "fps": float(tracks.fps),
         "release_frame": int(tracks.release.frame),
         "release_time_s": float(tracks.release.time_s),
-        "share_ok": float(np.mean(stations.quality == QUALITY_OK)),
+        "share_ok": float(np.mean(ok)),
+        # A tip whose position cannot be told is not valid in a frame otherwise ok.
+        "share_ok_tip_valid": float(np.mean(stations.valid[ok, -1])) if ok.any() else 0.0,
         "median_length_ratio": float(np.nanmedian(stations.length_m) / spec.length_m),
     }

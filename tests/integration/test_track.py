@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -17,10 +18,12 @@ from pipeline.config import Config, ExecutionParams, TrackParams, VideoParams, W
 from pipeline.jobs.frames import TRACKING_PIXELS, ranges, sample_frames
 from pipeline.jobs.track import TrackJob, run_track
 from pipeline.records import PlanarFrame
+from pipeline.skeleton import end_strays
 from pipeline.stations import QUALITY_OCCLUDED, QUALITY_OK, QUALITY_TRUNCATED
 from pipeline.synthetic import (
     WALL_PHOTOS,
     SceneParams,
+    release_frame,
     render_whip_video,
     scene_anchor,
     scene_camera,
@@ -172,7 +175,14 @@ def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(p
 
 def test_occluder_frames_are_flagged_and_no_station_sits_on_it(tmp_path, rod_reference, spec):
     video, camera_path, truth, _ = render(
-        tmp_path, rod_reference, spec, name="occluded", size=(960, 540), occluder_s=(0.2, 0.35), seed=2
+        tmp_path,
+        rod_reference,
+        spec,
+        name="occluded",
+        duration_s=0.4,  # the pole has passed by 0.35 s
+        size=(960, 540),
+        occluder_s=(0.2, 0.35),
+        seed=2,
     )
     both = joined(table(track(video, camera_path, tmp_path / "out")), truth)
     hidden_frames = set(both[~both.valid_true].frame)
@@ -471,3 +481,89 @@ def test_a_visible_end_over_a_whip_width_short_of_the_tip_is_not_a_whole_whip(rn
         assert not _tip_unseen(end_m, spec)
         assert not _tip_unseen(end_m - 0.9 * gap_m, spec)
         assert _tip_unseen(end_m - 1.1 * gap_m, spec)
+
+
+# ---------------------------------------------------------------- a smeared tip at the bottom of the swing
+
+# Phone slow motion at the tip's fastest: the rod's motion from a random instant near the bottom of the
+# swing, a full-frame exposure of 1/240 to 1/120 s, a photographed wall, either tip and CRF 24-30.
+SMEAR_SEED = 20_151
+SMEAR_FRAMES = 10  # enough for the targets' percentiles to mean something, few enough to render fast
+SMEAR_START_S = (0.34, 0.44)  # the rod released from horizontal sweeps past the bottom then
+BACKGROUND_FPS = 12.0  # samples of the whole swing for the background, as a video's are spread over it
+
+
+def test_a_smeared_tip_at_the_bottom_of_the_swing_meets_the_targets_where_valid(tmp_path, rod_reference):
+    """On the frames flagged ok, the valid stations meet the phone-slow-motion targets: a tip whose
+    position cannot be told (its centreline's end strays from the whip's continuation) is not valid,
+    rather than a confident wrong number."""
+    rng = np.random.default_rng(SMEAR_SEED)
+    fps = float(rng.uniform(120.0, 240.0))
+    spec = WhipSpec(tip_shape=str(rng.choice(["flat", "rounded"])))
+    scene = draw_scene(rng, photo_only=True)
+    crf = int(rng.integers(24, 31))
+    start = int(np.searchsorted(rod_reference.t_s, rng.uniform(*SMEAR_START_S)))
+    motion = replace(
+        rod_reference,
+        t_s=rod_reference.t_s[start:] - rod_reference.t_s[start],
+        nodes_m=rod_reference.nodes_m[start:],
+        energy_j=rod_reference.energy_j[start:],
+    )
+    params = SceneParams(fps=fps, still_frames=1, exposure_s=1.0 / fps, **scene)
+    camera = scene_camera()
+    duration_s = SMEAR_FRAMES / fps
+    video, spread = tmp_path / "smear.mp4", tmp_path / "spread.mp4"
+    write_video(video, render_whip_video(camera, spec, motion, params, duration_s), fps, crf=crf)
+    write_video(
+        spread,
+        render_whip_video(camera, spec, rod_reference, replace(params, fps=BACKGROUND_FPS), 0.5),
+        BACKGROUND_FPS,
+        crf=crf,
+    )
+    track_params = TrackParams()
+    context = prepare(
+        camera, spec, list(read_range(spread, 0, 100)), track_params, anchor=board_anchor(camera)
+    )
+    tracked = track_chunk(read_range(video, 0, 100), context, track_params)
+    truth = truth_table(camera, spec, motion, params, duration_s)
+    moving = [frame for frame in range(len(tracked)) if frame >= release_frame(params)]
+    ok = [frame for frame in moving if tracked[frame].quality == QUALITY_OK]
+    errors, tips = [], []
+    for frame in ok:
+        true_px = truth[truth.frame == frame].sort_values("station")[["x_px", "y_px"]].to_numpy()
+        error_px = np.hypot(*(tracked[frame].stations_px - true_px).T)
+        if tracked[frame].tip_ambiguous:
+            error_px = error_px[:-1]
+        else:
+            tips.append(error_px[-1])
+        errors.append(error_px)
+    every = np.concatenate(errors)
+    accuracy = {
+        "mean": float(every.mean()),
+        "p95": float(np.percentile(every, 95)),
+        "tip_p95": float(np.percentile(tips, 95)),
+        "ok": len(ok) / len(moving),
+    }
+    meets(accuracy, BLUR_TARGETS)
+    assert len(tips) >= 0.5 * len(ok), "most tips must still be placed for this test to mean anything"
+
+
+def test_a_centreline_end_that_strays_from_the_whips_continuation_is_told(rng):
+    """A free end bent as a whip bends (its curvature falling to zero at the tip) does not stray;
+    one hooked across by more than half a width over its last width does; whatever the whip."""
+    for _ in range(20):
+        width_px = float(rng.uniform(3.0, 12.0))
+        length_px = float(rng.uniform(15.0, 40.0)) * width_px
+        # The turning rate at the base of the end's stretch, at most one whip width of radius in 15.
+        curvature = float(rng.uniform(-1.0, 1.0)) / (15.0 * width_px)
+        s = np.arange(0.0, length_px, 2.0)
+        angle = float(rng.uniform(0, 2 * np.pi)) + curvature * (s - 0.5 * s**2 / length_px)
+        steps = np.column_stack([np.cos(angle), np.sin(angle)]) * 2.0
+        points = np.cumsum(steps, axis=0) + rng.normal(0.0, 0.1, steps.shape)  # ridge noise
+        assert not end_strays(points, width_px)
+        hooked = points.copy()
+        last = s > length_px - width_px
+        normal = np.array([-np.sin(angle[-1]), np.cos(angle[-1])])
+        across = rng.choice([-1.0, 1.0]) * rng.uniform(0.7, 1.5) * width_px
+        hooked[last] += np.linspace(0.0, 1.0, int(last.sum()))[:, None] * across * normal
+        assert end_strays(hooked, width_px)
