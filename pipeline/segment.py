@@ -174,13 +174,15 @@ def _shares(
     top-left pixel is ``origin`` (x, y). Returns (N,) shares, (N, 3) C - B,
     (N, 3) F - B, and the pixels' rows and columns in the box (N,).
     """
-    found = cv2.findNonZero(where.astype(np.uint8))  # several times faster than np.nonzero
+    found = cv2.findNonZero(where.view(np.uint8))  # several times faster than np.nonzero
     points = np.zeros((0, 2), np.intp) if found is None else found.reshape(-1, 2)
     columns, rows = points[:, 0], points[:, 1]
     flat = (rows + origin[1]) * frame.shape[1] + (columns + origin[0])
     wall = matched.reshape(-1, 3)[flat].astype(np.float32)
     towards = np.asarray(whip_bgr, np.float32) - wall
-    difference = frame.reshape(-1, 3)[flat].astype(np.float32) - wall
+    # Indexed by row and column, not flattened: a window of a converted frame is a view that flattening
+    # would copy whole.
+    difference = frame[rows + origin[1], columns + origin[0]].astype(np.float32) - wall
     norm2 = np.einsum("ij,ij->i", towards, towards)
     floor = (
         np.square(least.reshape(-1)[flat].astype(np.float32)) if isinstance(least, np.ndarray) else least**2
@@ -329,8 +331,9 @@ def _segment(
         mask = refined[0]
     if whip_bgr is not None and frame.ndim == 3:
         crop = _coverage_contrast(frame, matched, whip_bgr, low_image, mask, (x0, y0))
-    wide_crop = wide[y0:y1, x0:x1].astype(bool)
-    near = cv2.dilate(mask.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    # 0/1 uint8 and bool images share their bytes: views, not copies.
+    wide_crop = wide[y0:y1, x0:x1].view(bool)
+    near = cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
     crop[wide_crop] = 0.0
     height, width = contrast.shape
     return Segmentation(
@@ -384,11 +387,13 @@ def _coverage_contrast(
     mask and a pixel round it only: farther out the whip covers less than
     the foreground threshold, alike on both of its sides, and it is zero.
     """
-    near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    near = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
     share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low, origin)
-    inside = mask[rows, columns]
+    inside = np.flatnonzero(mask[rows, columns])
     # The unit only: a sparse sample of the whip's pixels gives the median to well under a grey level.
-    scale = float(np.median(np.abs(towards[inside][::4]).max(axis=1))) if inside.any() else 1.0
+    sample = np.abs(towards[inside[::4]])
+    largest = np.maximum(np.maximum(sample[:, 0], sample[:, 1]), sample[:, 2])
+    scale = quantile(largest, 0.5) if inside.size else 1.0
     out = np.zeros(mask.shape, np.float32)
     out[rows, columns] = np.clip(share, 0.0, 1.5) * scale
     return out
@@ -444,13 +449,13 @@ def _without_halo(
     textured wall of nearly its colour) it thins there but stays whole.
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
-    core = cv2.dilate(crop * mask.astype(np.float32), np.ones((side, side), np.uint8))
+    core = cv2.dilate(np.where(mask, crop, np.float32(0.0)), np.ones((side, side), np.uint8))
     level = np.maximum(core * np.float32(relative_low), low)
-    inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    inner = cv2.erode(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
     strong = mask & (inner | keep | (crop > level))
     if np.array_equal(strong, mask):
         return None
-    return strong.astype(np.uint8)
+    return strong.view(np.uint8)
 
 
 def uncut_radius_px(whip_width_px: float, params: SegmentParams) -> int:
@@ -553,9 +558,11 @@ def _pivot_component(
     y0, y1 = max(0, int(y) - r), min(height, int(y) + r + 1)
     if x0 >= x1 or y0 >= y1:
         return None
-    rows, columns = np.mgrid[y0:y1, x0:x1]
+    # Open grids: the disc test broadcasts a column against a row instead of building two full boxes.
+    rows, columns = np.ogrid[y0:y1, x0:x1]
     inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
-    seeds = np.column_stack([columns[inside], rows[inside]])
+    seed_rows, seed_columns = np.nonzero(inside)
+    seeds = np.column_stack([seed_columns + x0, seed_rows + y0])
     fill = np.zeros((height + 2, width + 2), np.uint8)
     best = None
     label = 1  # each component filled gets its own label, 2..255, in the mask
@@ -566,7 +573,7 @@ def _pivot_component(
             candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
         seeds = seeds[fill[seeds[:, 1] + 1, seeds[:, 0] + 1] == 0]  # the seeds no component holds yet
-        box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).astype(np.uint8)
+        box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).view(np.uint8)
         if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
             continue
         if best is None or area > best[0]:

@@ -14,12 +14,14 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from pipeline.errors import PipelineError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 TABLE_SUFFIXES = (".csv", ".parquet")
 
@@ -110,6 +112,10 @@ def write_table(path: Path, table: pd.DataFrame) -> None:
 
 def read_table(path: Path) -> pd.DataFrame:
     """Read a table written by :func:`write_table`."""
+    # Imported here: pandas takes half a second to import, and the tracking workers, which import this
+    # module through the jobs layer, never read a table.
+    import pandas as pd
+
     path = Path(path)
     if not path.is_file():
         raise StorageError(f"{path}: file not found")

@@ -109,14 +109,37 @@ def _reporting(
             progress(count, total)
 
 
-def _sample_range(video: Path, start: int, stop: int, stride: int) -> tuple[int, list[np.ndarray]]:
-    """In a worker: every stride-th frame (by global index) of frames start .. stop - 1."""
+def _sample_range(
+    video: Path, start: int, stop: int, stride: int, keyframes: list[int] | None = None
+) -> tuple[int, list[np.ndarray]]:
+    """In a worker: every stride-th frame (by global index) of frames start .. stop - 1.
+
+    With the video's ``keyframes``, each keyframe interval is decoded from its
+    keyframe to its last sample only, and the next read seeks to the next
+    keyframe: the frames after an interval's last sample are never decoded
+    (a sixth of them for 31 samples of 3000 frames with keyframes every 250).
+    """
     first = -(-start // stride) * stride
-    frames = _read_samples(video, first, stop, stride, threads=1) if first < stop else []
+    frames: list[np.ndarray] = []
+    for low, high in _keyframe_groups(range(first, stop, stride), keyframes):
+        frames.extend(_read_samples(video, low, high, stride, threads=1))
     expected = len(range(first, stop, stride))
     if len(frames) != expected:
         raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
     return start, frames
+
+
+def _keyframe_groups(targets: range, keyframes: list[int] | None) -> list[tuple[int, int]]:
+    """The ``targets`` (a range with a step) as (first, last + 1) runs, one per keyframe interval they
+    fall in (one run without ``keyframes``)."""
+    if not targets:
+        return []
+    if not keyframes:
+        return [(targets[0], targets[-1] + 1)]
+    keys = np.asarray(sorted(keyframes))
+    interval = np.searchsorted(keys, np.asarray(targets), side="right")
+    runs = np.split(np.asarray(targets), np.flatnonzero(np.diff(interval)) + 1)
+    return [(int(run[0]), int(run[-1]) + 1) for run in runs]
 
 
 def _track_range(video: Path, start: int, stop: int, context: TrackContext, params: TrackParams) -> list:
@@ -215,7 +238,9 @@ def _track_with(
     if samples is None:
         stride = sample_stride(total, count)
         halves = ranges(total, execution.workers, stride, keyframes)
-        parts = [executor.submit(_sample_range, video, start, stop, stride) for start, stop in halves]
+        parts = [
+            executor.submit(_sample_range, video, start, stop, stride, keyframes) for start, stop in halves
+        ]
         samples = [frame for part in parts for frame in part.result()[1]][:count]
     context = prepare(camera, spec, samples, params, anchor=anchor)
     del samples
