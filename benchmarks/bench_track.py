@@ -15,6 +15,11 @@ On a machine others load, the wall-time ratio measures the load as much as
 the tracker: the CPU-time ratio (all of tracking's processes, workers
 included, against decoding's, in the same runs) is the steadier measure of
 the work per frame; the wall-time target assumes both cores are free.
+
+``--stages N`` instead tracks the first N frames of the 3000-frame video in
+this process (no workers) and prints the CPU time per frame of each stage
+(inclusive: a stage's time holds that of the stages it calls), and of
+decoding those frames, to see where tracking's time goes.
 """
 
 from __future__ import annotations
@@ -96,17 +101,113 @@ def fastest(runs: list[dict]) -> dict:
     return min(runs, key=lambda run: run["wall_s"])
 
 
+# The stages timed by --stages: (module, function) in the order of a frame's tracking, each patched in the
+# module that calls it (the tracker calls segment_frame and centreline by the names it imported).
+STAGES = [
+    ("track", "search_window"),
+    ("track", "segment_frame"),
+    ("segment", "bgr_pixels"),
+    ("segment", "_gain"),
+    ("segment", "_contrast"),
+    ("segment", "_thresholds"),
+    ("segment", "_above"),
+    ("segment", "_wide_regions"),
+    ("segment", "_bridged"),
+    ("segment", "_pivot_component"),
+    ("segment", "_without_halo"),
+    ("segment", "_coverage_contrast"),
+    ("track", "centreline"),
+    ("skeleton", "pivot_path"),
+    ("skeleton", "skeletonize"),
+    ("skeleton", "_skeleton_graph"),
+    ("skeleton", "_farthest"),
+    ("skeleton", "_sharp_turn"),
+    ("skeleton", "_spline"),
+    ("skeleton", "_onto_ridge"),
+    ("skeleton", "_extend_to_tip"),
+    ("skeleton", "_extension_on_ridge"),
+    ("skeleton", "_second_pass"),
+    ("track", "pixel_to_world"),
+    ("track", "place_stations"),
+]
+
+
+def stage_table(video: Path, camera_path: Path, count: int) -> None:
+    """Track the first ``count`` frames in this process; print each stage's CPU ms per frame."""
+    import importlib
+    import time
+
+    import cv2
+
+    from pipeline.camera import board_anchor
+    from pipeline.config import Config
+    from pipeline.jobs.calibrate import load_camera
+    from pipeline.jobs.frames import TRACKING_PIXELS, sample_frames
+    from pipeline.video import read_range
+
+    cv2.setNumThreads(1)  # as in the workers
+    config, camera = Config(), load_camera(camera_path)
+    track = importlib.import_module("pipeline.track")
+    samples = sample_frames(video, config.track.segment.background_frames, None)
+    context = track.prepare(camera, config.whip, samples, config.track, anchor=board_anchor(camera))
+    del samples
+    start = time.process_time()
+    frames = list(read_range(video, 0, count, threads=1, pixel_format=TRACKING_PIXELS))
+    decode_s = time.process_time() - start
+    spent: dict[str, float] = {}
+    for module_name, name in STAGES:
+        module = importlib.import_module(f"pipeline.{module_name}")
+        setattr(module, name, _timed(getattr(module, name), name, spent))
+    start = time.process_time()
+    track.track_chunk(frames, context, config.track)
+    total_s = time.process_time() - start
+    print(f"{len(frames)} frames of {video.name}, one process; CPU ms per frame, inclusive")
+    print("| stage | ms / frame |\n|---|---|")
+    print(f"| decode (planar, one thread) | {decode_s / len(frames) * 1e3:.3f} |")
+    print(f"| track_frame (all stages) | {total_s / len(frames) * 1e3:.3f} |")
+    for _, name in STAGES:
+        print(f"| {name} | {spent.get(name, 0.0) / len(frames) * 1e3:.3f} |")
+
+
+def _timed(function, name: str, spent: dict[str, float]):
+    """``function`` adding its CPU time to ``spent[name]`` (its outermost calls only, when it recurses)."""
+    import functools
+    import time
+
+    depth = [0]
+
+    @functools.wraps(function)
+    def timed(*args, **kwargs):
+        depth[0] += 1
+        start = time.process_time()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            depth[0] -= 1
+            if depth[0] == 0:
+                spent[name] = spent.get(name, 0.0) + time.process_time() - start
+
+    return timed
+
+
 def main() -> None:
     from pipeline.config import Config
     from pipeline.jobs.calibrate import CalibrateJob, run_calibrate
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="runs of each, interleaved; the fastest counts")
-    repeat = parser.parse_args().repeat
+    parser.add_argument("--stages", type=int, default=0, help="per-stage CPU times over this many frames")
+    arguments = parser.parse_args()
+    repeat = arguments.repeat
     print("load average (1, 5, 15 min) before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     with tempfile.TemporaryDirectory() as folder:
         camera = Path(folder) / "camera.json"
         run_calibrate(CalibrateJob(CALIBRATION, out=camera), Config())  # once, outside the timings
+        if arguments.stages:
+            video = Path(folder) / "loop3000.mp4"
+            looped_video(video, 3000)
+            stage_table(video, camera, arguments.stages)
+            return
         rows = []
         for frames in (300, 3000):
             video = Path(folder) / f"loop{frames}.mp4"

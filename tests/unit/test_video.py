@@ -82,6 +82,25 @@ def test_worker_sampling_gives_the_sequential_samples(sparse):
     assert same_frames(samples, decoded[::stride])
 
 
+@pytest.mark.parametrize("stride", [7, 10])
+def test_worker_sampling_by_keyframe_interval_gives_the_sequential_samples(dense, sparse, stride):
+    """Each keyframe interval is decoded up to its last sample only; the samples are the same frames."""
+    for path, decoded in (dense, sparse):
+        keyframes = keyframe_indices(path)
+        parts = [
+            scheduling._sample_range(path, start, stop, stride, keyframes)
+            for start, stop in [(0, 40), (40, FRAMES)]
+        ]
+        samples = [frame for _, frames in parts for frame in frames]
+        assert same_frames(samples, decoded[::stride])
+
+
+def test_sampling_stops_each_keyframe_interval_at_its_last_sample():
+    assert scheduling._keyframe_groups(range(0, 60, 7), [0, 40]) == [(0, 36), (42, 57)]
+    assert scheduling._keyframe_groups(range(3, 60, 7), None) == [(3, 60)]
+    assert scheduling._keyframe_groups(range(40, 40, 7), [0]) == []
+
+
 @pytest.mark.parametrize(
     "keyframes", [None, [0, 250, 500, 750, 1000, 1250, 1500, 1750, 2000, 2250, 2500, 2750]]
 )
