@@ -36,6 +36,10 @@ STARTS = ("observed", "ideal", "fitted")
 """Initial states of a fit: the tracked shape at release, the paper's (straight, horizontal, at
 rest), or straight at rest at a fitted release angle."""
 
+DRIVES = ("auto", "encoder", "hub", "stations")
+"""Where a driven base's angle comes from (``[fit] drive``): "auto" takes the encoder when
+``[fit] encoder_csv`` is given, else the hub when ``[hub]`` gives its geometry, else the stations."""
+
 STUDIES = ("damping",)
 """Studies ``whip process --study`` can add to the report."""
 
@@ -502,6 +506,12 @@ class FitParams:
         The observed start is taken from the frames this long before release.
     max_release_angle_deg : float
         Bound of the fitted release angle (start = "fitted"), degrees either side of horizontal.
+    drive : {"auto", "encoder", "hub", "stations"}
+        With a driven base (``[simulation] base = "driven"``), where its angle comes from: the
+        encoder's CSV (``encoder_csv``), the motor's hub in the footage (its arm; ``[hub]`` gives its
+        geometry), or the whip's tangent at the pivot from the first stations (a stiff root only).
+        "auto": the encoder if ``encoder_csv`` is given, else the hub if ``[hub] radius_m`` is,
+        else the stations (the most direct measure the user has given first).
     encoder_csv : str
         With a driven base (``[simulation] base = "driven"``): a CSV of the base angle with columns
         ``t_s`` (seconds from release) and ``angle_rad`` or ``angle_deg`` (from the world x axis,
@@ -531,6 +541,7 @@ class FitParams:
     start: str = option("observed", choices=STARTS)
     start_window_s: float = option(0.05, low=0.0, high=1.0, low_open=True)
     max_release_angle_deg: float = option(30.0, low=0.0, high=90.0, low_open=True)
+    drive: str = option("auto", choices=DRIVES)
     encoder_csv: str = ""
     study_laws: tuple[str, ...] = option(
         ("eq12", "consistent", "kelvin-voigt", "off"), choices=lambda: DAMPING_LAWS, unique=True
@@ -554,6 +565,46 @@ class FitParams:
             f"expected values within [fit.lower_log10, fit.upper_log10] = "
             f"[{self.lower_log10:g}, {self.upper_log10:g}], got {list(self.grid_log10)!r}",
         )
+
+
+@dataclass(frozen=True)
+class HubParams:
+    """The motor's hub a driven whip is clamped in, seen in the footage (:mod:`pipeline.hub`).
+
+    A rigid disc about the pivot with a dark arm (a stripe of tape) painted from its centre to its
+    rim on the side opposite the whip's root; its angle is the drive's (``[fit] drive = "hub"``).
+
+    Attributes
+    ----------
+    radius_m : float
+        The hub's radius in the swing plane, metres; 0: no hub (its drive cannot be measured).
+    arm_width_m : float
+        The arm's width across, metres (its length is the radius); below the radius.
+    """
+
+    SECTION: ClassVar[str] = "hub"
+
+    radius_m: float = option(0.0, low=0.0, high=10.0)
+    arm_width_m: float = option(0.0, low=0.0, high=10.0)
+
+    def __post_init__(self) -> None:
+        check_options(self, self.SECTION)
+        require(
+            (self.radius_m > 0) == (self.arm_width_m > 0),
+            f"{self.SECTION}.arm_width_m",
+            f"expected both radius_m and arm_width_m (or neither), got radius_m = {self.radius_m:g}, "
+            f"arm_width_m = {self.arm_width_m:g}",
+        )
+        require(
+            self.arm_width_m < self.radius_m or self.radius_m == 0,
+            f"{self.SECTION}.arm_width_m",
+            f"expected an arm narrower than the hub's radius ({self.radius_m:g} m), got {self.arm_width_m!r}",
+        )
+
+    @property
+    def given(self) -> bool:
+        """Whether the hub's geometry is given (it can then be measured)."""
+        return self.radius_m > 0
 
 
 # ---------------------------------------------------------------- footage and result gates
@@ -694,10 +745,35 @@ class Config:
     calibrate: CalibrationParams = field(default_factory=CalibrationParams)
     track: TrackParams = field(default_factory=TrackParams)
     fit: FitParams = field(default_factory=FitParams)
+    hub: HubParams = field(default_factory=HubParams)
     video: VideoParams = field(default_factory=VideoParams)
     gates: GateParams = field(default_factory=GateParams)
     recording: RecordingParams = field(default_factory=RecordingParams)
     execution: ExecutionParams = field(default_factory=ExecutionParams)
+
+    def __post_init__(self) -> None:
+        # Checked only with a driven base: a free base's config may keep a drive it does not use.
+        driven = self.simulation.base == "driven"
+        require(
+            not (driven and self.fit.drive == "encoder" and not self.fit.encoder_csv),
+            "fit.encoder_csv",
+            'expected the encoder\'s CSV with fit.drive = "encoder" and a driven base, got none; give it, '
+            'or choose fit.drive = "hub" or "stations"',
+        )
+        require(
+            not (driven and self.fit.drive == "hub" and not self.hub.given),
+            "hub.radius_m",
+            'expected the hub\'s geometry with fit.drive = "hub" and a driven base: set [hub] radius_m and '
+            'arm_width_m (metres), or choose fit.drive = "encoder" or "stations"',
+        )
+
+    def drive_source(self) -> str:
+        """Where a driven base's angle comes from ("encoder", "hub", "stations"; "" for a free base)."""
+        if self.simulation.base != "driven":
+            return ""
+        if self.fit.drive != "auto":
+            return self.fit.drive
+        return "encoder" if self.fit.encoder_csv else "hub" if self.hub.given else "stations"
 
     def results_key_parts(self) -> dict[str, Any]:
         """The sections that shape results, for cache keys (execution is left out: see the README)."""

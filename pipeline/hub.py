@@ -139,14 +139,83 @@ def arm_angle_rad(
     return math.remainder(_dip_centre_rad(angles, profile, half_width_rad) + math.pi, 2 * math.pi)
 
 
+MIN_ARM_PX = 2.0
+"""Narrowest arm measured, pixels across: narrower, the arm's dip is a blend of its two anti-aliased edges
+and its centroid follows how the pixel grid cuts it rather than its direction."""
+
+MIN_RING_SPAN_PX = 4.0
+"""Fewest pixels from the innermost ring to the outermost: the profile is the mean of rings that sample
+the arm at different pixels, which only averages the grid's bias away over a few of them."""
+
+
 def hub_rings(
-    camera: CameraModel, anchor: Anchor, *, radius_m: float
+    camera: CameraModel, anchor: Anchor, *, radius_m: float, arm_m: float | None = None
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
-    """The rings' world angles (A,) and pixel maps, computed once per camera (:func:`arm_angle_rad`)."""
+    """The rings' world angles (A,) and pixel maps, computed once per camera (:func:`arm_angle_rad`).
+
+    Raises
+    ------
+    HubError
+        For a radius that is not positive, or a hub (or, when ``arm_m`` is given, an arm) too small in
+        the image to be measured (:data:`MIN_RING_SPAN_PX`, :data:`MIN_ARM_PX`).
+    """
     if not radius_m > 0:
         raise HubError(f"hub radius: expected > 0 m, got {radius_m!r}")
     angles = np.arange(0.0, 2 * math.pi, ANGLE_STEP_RAD)
-    return angles, _rings_px(camera, anchor, radius_m, angles)
+    map_x, map_y = _rings_px(camera, anchor, radius_m, angles)
+    # Pixels per metre along the rings' radii, the smallest over the directions (the plane is tilted).
+    span_px = float(np.min(np.hypot(map_x[-1] - map_x[0], map_y[-1] - map_y[0])))
+    px_per_m = span_px / ((RING_TO - RING_FROM) * radius_m)
+    if span_px < MIN_RING_SPAN_PX or (arm_m is not None and arm_m * px_per_m < MIN_ARM_PX):
+        raise HubError(
+            f"the hub is {radius_m * px_per_m:.1f} px in radius and its arm "
+            f"{(arm_m or 0.0) * px_per_m:.1f} px wide in this video: too small to measure (at least "
+            f"{MIN_RING_SPAN_PX / (RING_TO - RING_FROM):.0f} px and {MIN_ARM_PX:g} px); film the hub "
+            "larger, or give the encoder's angles"
+        )
+    return angles, (map_x, map_y)
+
+
+def arm_angles_rad(
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    anchor: Anchor,
+    *,
+    radius_m: float,
+    arm_m: float,
+) -> np.ndarray:
+    """:func:`arm_angle_rad` of every frame, unwrapped, (F,) radians (world), before any smoothing.
+
+    Raises
+    ------
+    HubError
+        When a frame shows no arm (the message names the frame, counted from 0).
+    """
+    rings = hub_rings(camera, anchor, radius_m=radius_m, arm_m=arm_m)
+    angles = []
+    for index, frame in enumerate(frames):
+        try:
+            angles.append(arm_angle_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings))
+        except HubError as error:
+            raise HubError(f"frame {index}: {error}") from None
+    return np.unwrap(np.asarray(angles, float))
+
+
+def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
+    """The per-frame angles smoothed in time: a cubic smoothing spline, its smoothing by generalised
+    cross-validation (as the stations' base angle is).
+
+    Raises
+    ------
+    HubError
+        When the times and angles differ in number, or there are fewer than 4.
+    """
+    t_s, angles_rad = np.asarray(t_s, float), np.asarray(angles_rad, float)
+    if angles_rad.size != t_s.size or t_s.size < 4:
+        raise HubError(
+            f"expected one time per frame and at least 4 frames, got {angles_rad.size} and {t_s.size}"
+        )
+    return BaseDrive(t_s, make_smoothing_spline(t_s, angles_rad)(t_s), source)
 
 
 def hub_drive(
@@ -159,26 +228,17 @@ def hub_drive(
     arm_m: float,
     source: str = "footage (hub)",
 ) -> BaseDrive:
-    """The drive's angle over the video: :func:`arm_angle_rad` per frame, unwrapped and smoothed in time.
+    """The drive's angle over the video: :func:`arm_angles_rad`, then :func:`smooth_drive`.
 
     Parameters
     ----------
-    frames : iterable of (H, W, 3) uint8
+    frames : iterable of (H, W, 3) uint8 or (H, W) uint8
         The video's frames, at times ``t_s`` (seconds from release, (F,)).
 
     Raises
     ------
     HubError
-        When a frame shows no arm, or fewer than 4 frames are given.
+        When a frame shows no arm, the hub is too small in the image, or fewer than 4 frames are given.
     """
-    rings = hub_rings(camera, anchor, radius_m=radius_m)
-    angles = np.unwrap(
-        [
-            arm_angle_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings)
-            for frame in frames
-        ]
-    )
-    t_s = np.asarray(t_s, float)
-    if angles.size != t_s.size or t_s.size < 4:
-        raise HubError(f"expected one time per frame and at least 4 frames, got {angles.size} and {t_s.size}")
-    return BaseDrive(t_s, make_smoothing_spline(t_s, angles)(t_s), source)
+    angles = arm_angles_rad(frames, camera, anchor, radius_m=radius_m, arm_m=arm_m)
+    return smooth_drive(t_s, angles, source=source)

@@ -439,6 +439,9 @@ class FitResult:
     release_angle_rad : float
         The base link's angle at t = 0 (fitted for start "fitted", measured for "observed").
     base : {"free", "driven"}
+    drive_source : str
+        Where a driven base's angle came from (the encoder's file, the hub's arm in the footage, the
+        stations); "" for a free base, or when not recorded (an older document).
     holdout_rms_m : float
         RMS station distance over the end of the window of the same fit made without it (NaN when
         not computed: only the damping study does).
@@ -476,6 +479,7 @@ class FitResult:
     base: str = "free"
     holdout_rms_m: float = math.nan
     notes: tuple[str, ...] = ()
+    drive_source: str = ""
 
     def to_json(self) -> dict[str, Any]:
         """Plain data for ``fits/N{N}.json``, with the schema and its version."""
@@ -502,6 +506,8 @@ class FitResult:
                 f"{source}: fit schema version {version!r} is not supported "
                 f"(expected 1 or {FIT_SCHEMA_VERSION}); re-run whip fit"
             )
+        # Added within version 2: a document written before it reads as not recorded.
+        document = {"drive_source": "", **document}
         values = _typed_fields(cls, document, source, skip={"model_stations_m", "grid"})
         grid = document.get("grid", [])
         if not isinstance(grid, list):

@@ -14,8 +14,9 @@ from pipeline import __version__, storage
 from pipeline.jobs.common import log
 from pipeline.jobs.layout import ResultsDir
 
-STAGES = ("calibrate", "track", "fit", "study", "report")
-"""The cached stages of ``whip process``, in order (``study`` only with ``--study``)."""
+STAGES = ("calibrate", "track", "hub", "fit", "study", "report")
+"""The cached stages of ``whip process``, in order (``hub`` only for a driven base measured from the
+motor's hub, ``study`` only with ``--study``)."""
 
 
 def content_key(*parts: object) -> str:

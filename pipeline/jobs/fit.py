@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-
-import numpy as np
-import pandas as pd
 
 from pipeline import storage
 from pipeline.config import PAPER_ORDERS, Config
@@ -16,9 +13,9 @@ from pipeline.fit import FitError, damping_study, sweep, window
 from pipeline.gates import Check, fit_checks
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, read_json
+from pipeline.jobs.drive import base_drive_of, drive_summary
 from pipeline.jobs.layout import ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
-from pipeline.kinematics import DriveError, base_angle_from_stations, check_encoder, encoder_drive
 from pipeline.records import BaseDrive, DampingStudy, FitResult, RecordError, StationTracks
 from pipeline.tables import TableError, station_table, station_tracks, sweep_table
 
@@ -60,53 +57,6 @@ def read_tracks(results: ResultsDir, length_m: float) -> StationTracks:
         raise TableError(f"{error}; re-run whip track, or fix the table") from None
 
 
-def base_drive_of(config: Config, observations: StationTracks) -> BaseDrive | None:
-    """A driven base's angle: ``[fit] encoder_csv`` checked against the footage, or None (the fit then
-    measures it from the footage, or the base is free).
-
-    Raises
-    ------
-    DriveError
-        For an encoder file that cannot be read, is too short, or is on another clock or zero than the
-        footage (one line saying which and how to fix it).
-    """
-    if config.simulation.base != "driven" or not config.fit.encoder_csv:
-        return None
-    path = Path(config.fit.encoder_csv)
-    encoder = encoder_drive(*_encoder_columns(path), source=str(path))
-    try:
-        footage = base_angle_from_stations(observations)
-    except DriveError:
-        footage = None  # the footage cannot say: only the encoder's length is checked
-    check_encoder(encoder, footage, window_s=config.fit.window_s)
-    return encoder
-
-
-def _encoder_columns(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(t_s, angle_rad) of an encoder CSV with columns t_s and angle_rad or angle_deg."""
-    if not path.is_file():
-        raise DriveError(f"{path}: no such encoder file (fit.encoder_csv)")
-    try:
-        table = pd.read_csv(path)
-    except (ValueError, OSError, UnicodeDecodeError) as error:
-        raise DriveError(f"{path}: not a CSV table ({error})") from None
-    if "t_s" not in table or not ({"angle_rad", "angle_deg"} & set(table.columns)):
-        raise DriveError(
-            f"{path}: expected columns t_s and angle_rad (or angle_deg), got "
-            + ", ".join(map(str, table.columns))
-        )
-    try:
-        t_s = table["t_s"].to_numpy(float)
-        angle = (
-            table["angle_rad"].to_numpy(float)
-            if "angle_rad" in table
-            else np.radians(table["angle_deg"].to_numpy(float))
-        )
-    except ValueError:
-        raise DriveError(f"{path}: t_s and the angle must be numbers") from None
-    return t_s, angle
-
-
 def fit_outputs(results: ResultsDir, orders: tuple[int, ...]) -> list[Path]:
     """The files :func:`run_fit` writes for ``orders``."""
     per_order = [path for order in orders for path in (results.fit(order), results.model(order))]
@@ -144,7 +94,7 @@ def _fit(
     StageCache(results_dir).invalidate_from("fit")
     workers = config.execution.workers
     arguments = (config.whip, observations, config.simulation, fit_params)
-    drive = base_drive_of(config, observations)
+    drive = base_drive_of(config, observations, results_dir)
     if len(fit_params.orders) > 1 and workers > 1:
         with (executor_for or process_pool)(workers) as executor:
             results = sweep(*arguments, executor=executor, progress=progress, drive=drive)
@@ -153,6 +103,7 @@ def _fit(
             results = sweep(
                 *arguments, threads=workers, progress=progress, stop_requested=stop_requested, drive=drive
             )
+    results = _with_drive(results, drive)
     window_obs = window(observations, fit_params.window_s)
     checks: list[Check] = []
     for result in results:
@@ -176,12 +127,18 @@ def _fit(
             "orders": [r.order for r in results],
             "fit": asdict(fit_params),
             "simulation": asdict(config.simulation),
+            "drive": drive_summary(drive),
             "checks": [c.to_json() for c in checks],
         },
     )
     _move_other_orders_aside(results_dir, {r.order for r in results})
     failed = tuple(r.order for r in results if not r.success)
     return FitOutcome(tuple(results), results_dir.sweep, failed, tuple(checks))
+
+
+def _with_drive(results: Sequence[FitResult], drive: BaseDrive | None) -> list[FitResult]:
+    """The fits with where their drive came from (the report says it)."""
+    return [r if drive is None else replace(r, drive_source=drive.source) for r in results]
 
 
 def fit_notes(fits: tuple[FitResult, ...] | list[FitResult]) -> list[str]:
@@ -254,7 +211,7 @@ def run_damping_study(
         params = replace(config.fit, orders=orders)
         observations = read_tracks(results_dir, config.whip.length_m)
         arguments = (config.whip, observations, config.simulation, params)
-        drive = base_drive_of(config, observations)
+        drive = base_drive_of(config, observations, results_dir)
         workers = config.execution.workers
         if workers > 1:
             with (executor_for or process_pool)(workers) as executor:
@@ -264,7 +221,11 @@ def run_damping_study(
                 study = damping_study(
                     *arguments, progress=progress, stop_requested=stop_requested, drive=drive
                 )
-        study = replace(study, tracks_sha256=storage.file_sha256(results_dir.tracks))
+        study = replace(
+            study,
+            fits=tuple(_with_drive(study.fits, drive)),
+            tracks_sha256=storage.file_sha256(results_dir.tracks),
+        )
         storage.write_json(results_dir.damping_study, study.to_json())
     return study
 

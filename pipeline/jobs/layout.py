@@ -89,6 +89,11 @@ class ResultsDir:
         return self.root / "track.json"
 
     @property
+    def hub_drive(self) -> Path:
+        """A driven base's angle measured from the motor's hub over the tracked frames (CSV)."""
+        return self.root / "hub_drive.csv"
+
+    @property
     def fits_dir(self) -> Path:
         return self.root / "fits"
 

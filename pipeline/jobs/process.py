@@ -15,6 +15,7 @@ from pipeline.gates import Verdict
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import CalibrateJob, calibration_hashes, load_camera, run_calibrate
 from pipeline.jobs.common import Progress, manifest, read_json
+from pipeline.jobs.drive import encoder_input, measure_hub, require_encoder
 from pipeline.jobs.fit import FitJob, StudyJob, fit_notes, fit_outputs, load_fits, run_damping_study, run_fit
 from pipeline.jobs.layout import SAMPLE_CALIBRATION, SAMPLE_VIDEO, CalibrationFolder, ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
@@ -129,6 +130,7 @@ def run_process(
     if job.orders is not None:
         config = replace(config, fit=replace(config.fit, orders=tuple(dict.fromkeys(job.orders))))
     check_footage(video, config)  # footage too slow to track is refused before anything is written
+    require_encoder(config)  # and a missing encoder file, before tracking
     results = ResultsDir(job.results_dir) if job.results_dir is not None else ResultsDir.for_video(video)
     with results_lock(results) as took_over:
         return _process(
@@ -183,13 +185,17 @@ def _process(
         warnings.extend(read_json(results.track_info, "re-run whip process").get("warnings", []))
     done("track")
 
-    # An encoder's angles are an input of the fit: their content, not only their path, is in its key.
-    encoder = Path(config.fit.encoder_csv) if config.fit.encoder_csv else None
-    encoded = [storage.file_sha256(encoder)] if encoder is not None and encoder.is_file() else []
-    if encoded and encoder is not None:
-        inputs[str(encoder)] = encoded[0]
+    # A driven base's angle is an input of the fit: the encoder's content (not only its path), or the
+    # hub's measure over the tracked frames (its own stage, cached by the tracks and the hub's geometry).
+    encoder = encoder_input(config)
+    inputs.update(encoder)
+    drive_keys = list(encoder.values())
+    if config.drive_source() == "hub":
+        measure_hub(results, config, cache=cache, progress=progress_for("hub"))
+        drive_keys.append(cache.keys["hub"])
+        done("hub")
     fit_key = content_key(
-        "fit", track_key, parts["fit"], parts["simulation"], parts["whip"], parts["gates"], *encoded
+        "fit", track_key, parts["fit"], parts["simulation"], parts["whip"], parts["gates"], *drive_keys
     )
     cache.stage(
         "fit",
@@ -243,6 +249,7 @@ def _process(
         "cache_hits": cache.hits,
         "stage_keys": cache.keys,
         "warnings": warnings,
+        "drive": read_json(results.fits_index, "re-run whip fit").get("drive", {}),
         "verdict": judged.to_json(),
     }
     storage.write_json(results.manifest, manifest(config, inputs=inputs, timings_s=timings, extra=extra))

@@ -136,14 +136,12 @@ def _start_blocks(fits: Sequence[FitResult]) -> list[tuple]:
     starts = sorted({fit.start for fit in fits})
     angles = ", ".join(f"{fit.order}R {math.degrees(fit.release_angle_rad):+.2f}°" for fit in fits)
     bases = {fit.base for fit in fits}
+    drives = sorted({fit.drive_source for fit in fits if fit.drive_source})
+    driven = "driven (its measured angle prescribed" + (f", from {' / '.join(drives)})" if drives else ")")
     text = (
         f"Each model started from {' / '.join(_START_WORDS.get(start, start) for start in starts)}; "
         f"base link at release: {angles}. Base: "
-        + (
-            "driven (its measured angle prescribed)"
-            if bases == {"driven"}
-            else "free to turn about the pivot"
-        )
+        + (driven if bases == {"driven"} else "free to turn about the pivot")
         + "."
     )
     notes = list(dict.fromkeys(note for fit in fits for note in fit.notes))

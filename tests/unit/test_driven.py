@@ -8,6 +8,7 @@ N links) with one more spring, at the clamp, between the hub's angle and the fir
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -17,13 +18,16 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import fsolve
 
-from pipeline.config import KELVIN_VOIGT_UNIT_S, Config, FitParams, SimulationParams, WhipSpec
+from pipeline.config import KELVIN_VOIGT_UNIT_S, Config, FitParams, HubParams, SimulationParams, WhipSpec
 from pipeline.fit import fit_order
-from pipeline.jobs.fit import base_drive_of
+from pipeline.jobs.common import load_config
+from pipeline.jobs.drive import base_drive_of
 from pipeline.kinematics import DriveError, base_angle_from_stations
+from pipeline.options import ConfigError
 from pipeline.prbm import build_model
 from pipeline.records import BaseDrive, StationTracks, default_station_s_m
 from pipeline.simulate import simulate
+from tests.conftest import TEST_SEED
 from tests.numpy_prbm import NumpyPrbm
 
 S_M = default_station_s_m(1.0)
@@ -306,6 +310,32 @@ def test_a_soft_whip_bent_at_its_root_is_not_measured_from_the_footage(rng):
     assert math.isfinite(float(tracks.t_s[-1]))
 
 
+# ---------------------------------------------------------------- where the drive comes from
+
+
+def test_the_drive_comes_from_what_is_given_and_a_missing_input_is_said_at_load():
+    """ "auto": the encoder if its CSV is given, else the hub if its geometry is, else the stations; a drive
+    asked of an input that is not given is refused when the config is built, naming the key to set."""
+    driven = SimulationParams(base="driven")
+    hub = HubParams(radius_m=0.05, arm_width_m=0.015)
+    encoder = FitParams(encoder_csv="encoder.csv")
+    assert Config(simulation=driven).drive_source() == "stations"
+    assert Config(simulation=driven, hub=hub).drive_source() == "hub"
+    assert Config(simulation=driven, hub=hub, fit=encoder).drive_source() == "encoder"
+    assert Config(hub=hub, fit=encoder).drive_source() == ""  # a free base has no drive
+    assert Config(simulation=driven, hub=hub, fit=replace(encoder, drive="stations")).drive_source() == (
+        "stations"
+    )
+    with pytest.raises(ConfigError, match=r"hub\.radius_m: .*set \[hub\] radius_m and arm_width_m"):
+        Config(simulation=driven, fit=FitParams(drive="hub"))
+    with pytest.raises(ConfigError, match=r"fit\.encoder_csv: expected the encoder's CSV"):
+        Config(simulation=driven, fit=FitParams(drive="encoder"))
+    with pytest.raises(ConfigError, match=r"hub\.arm_width_m: expected both"):
+        HubParams(radius_m=0.05)
+    with pytest.raises(ConfigError, match=r"hub\.arm_width_m: expected an arm narrower"):
+        HubParams(radius_m=0.01, arm_width_m=0.02)
+
+
 # ---------------------------------------------------------------- rendered footage, through the pipeline
 
 # A 1280x720 clip of 0.3 s at 240 fps (2.2 mm a pixel) of the driven rod: tracked to ~0.3 mm at stations
@@ -317,27 +347,26 @@ RENDERED_K_THETA_REL = 0.05
 # keeps the previous frame's blocks while the arm's edges move by a fraction of a pixel a frame. So the
 # issue's half degree is not met on such footage; a degree is.
 HUB_LAGS_DEG = 1.0
+RENDERED_S = 0.3
 
 
-@pytest.mark.slow
-def test_a_rendered_driven_swing_is_fitted_through_the_pipeline(spec, rng, tmp_path):
-    """``whip synth``'s job renders the driven rod (its hub and the hub's arm drawn, the encoder CSV beside
-    the video); the tracker tracks it, the hub's arm gives the base angle within a degree (not the half
-    degree the issue asks: compression lags a slow turn), and the driven fit following it finds
-    K_theta = 1 within 5 %."""
+@pytest.fixture(scope="module")
+def driven_clip(tmp_path_factory, spec):
+    """``whip synth``'s job renders the driven rod at a random swing (its hub and the hub's arm drawn, the
+    encoder CSV beside the video), and ``whip process`` measures the hub and fits 29R to it, once for the
+    module's tests: (video, camera.json, whip.toml, reference, scene, outcome)."""
     pytest.importorskip("elastica")
     from pipeline import storage
     from pipeline.camera_json import camera_to_json
-    from pipeline.hub import hub_drive
-    from pipeline.jobs.layout import truth_files
-    from pipeline.jobs.synth import SynthJob, driven_scene, encoder_file, run_synth
-    from pipeline.jobs.track import TrackJob, run_track
-    from pipeline.reference import ReferenceParams, base_angle_rad
-    from pipeline.synthetic import SceneParams, scene_anchor, scene_camera
-    from pipeline.video import FrameReader
+    from pipeline.jobs.process import ProcessJob, run_process
+    from pipeline.jobs.synth import SynthJob, driven_scene, run_synth
+    from pipeline.reference import ReferenceParams
+    from pipeline.synthetic import SceneParams, scene_camera
 
+    rng = np.random.default_rng(TEST_SEED)
+    root = tmp_path_factory.mktemp("driven")
     amplitude_rad, frequency_hz = _swing(rng)
-    size, duration_s = (1280, 720), 0.3
+    size = (1280, 720)
     reference = ReferenceParams(
         output_rate_hz=2400.0,
         elements=30,
@@ -347,37 +376,113 @@ def test_a_rendered_driven_swing_is_fitted_through_the_pipeline(spec, rng, tmp_p
         drive_amplitude_deg=math.degrees(amplitude_rad),
         drive_frequency_hz=frequency_hz,
     )
-    # A short exposure needs few blur sub-samples: the render is most of this test's time.
+    # A short exposure needs few blur sub-samples: the render is most of this fixture's time.
     scene = driven_scene(
         SceneParams(seed=int(rng.integers(1000)), still_frames=4, exposure_s=2e-4, blur_samples=2)
     )
-    video = tmp_path / "driven.mp4"
-    job = SynthJob(video, None, duration_s, scene, reference, size, cache_dir=tmp_path / "cache")
-    run_synth(job, Config())
-    camera = scene_camera(image_size=size)
-    camera_path = tmp_path / "camera.json"
-    storage.write_json(camera_path, camera_to_json(camera))
-    tracked = run_track(TrackJob(video, camera_path, results_dir=tmp_path / "out"), Config()).tracks.stations
-    assert np.array_equal(tracked.frame, np.arange(tracked.t_s.size))  # every frame, in order
-    drive = hub_drive(
-        FrameReader(video),
-        tracked.t_s,
-        camera,
-        scene_anchor(camera),
-        radius_m=scene.hub_radius_m,
-        arm_m=scene.hub_arm_m,
+    video = root / "driven.mp4"
+    run_synth(SynthJob(video, None, RENDERED_S, scene, reference, size, cache_dir=root / "cache"), Config())
+    camera_path = root / "camera.json"
+    storage.write_json(camera_path, camera_to_json(scene_camera(image_size=size)))
+    toml = root / "whip.toml"
+    toml.write_text(
+        '[simulation]\ndamping = "off"\nbase = "driven"\n'
+        f'[fit]\norders = [29]\nwindow_s = {RENDERED_S}\ndrive = "hub"\n'
+        f"[hub]\nradius_m = {scene.hub_radius_m}\narm_width_m = {scene.hub_arm_m}\n"
     )
+    job = ProcessJob(video, camera_path, results_dir=root / "out", recording=False, config_file=toml)
+    outcome = run_process(job, load_config(toml))
+    return video, camera_path, toml, reference, scene, outcome
+
+
+@pytest.mark.slow
+def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spec):
+    """``whip process`` with ``drive = "hub"``: the hub's arm measured over the tracked frames gives the base
+    angle within a degree of the truth (not the half degree the issue asks: compression lags a slow turn),
+    written to hub_drive.csv; the driven fit following it finds K_theta = 1 within 5 %; the fit, the report
+    and the manifest say where the drive came from, and a second run takes every stage from the cache."""
+    from pipeline import storage
+    from pipeline.jobs.layout import ResultsDir, truth_files
+    from pipeline.jobs.process import ProcessJob, run_process
+    from pipeline.jobs.synth import encoder_file
+    from pipeline.reference import base_angle_rad
+
+    video, camera_path, toml, reference, _, outcome = driven_clip
+    results = ResultsDir(outcome.results_dir)
+    drive = storage.read_table(results.hub_drive)
     # Against the truth at each frame's true time: the tracker's release instant is its own estimate.
     truth = storage.read_table(truth_files(video)[0]).drop_duplicates("frame").sort_values("frame")
+    assert np.array_equal(drive.frame, truth.frame)  # every frame, in order
     error_deg = np.degrees(drive.angle_rad - base_angle_rad(spec, reference, truth.t_s.to_numpy()))
     assert np.abs(error_deg).max() < HUB_LAGS_DEG
     encoder = storage.read_table(encoder_file(video))
     after = truth.t_s.to_numpy() >= 0
     np.testing.assert_allclose(
         np.interp(truth.t_s.to_numpy()[after], encoder.t_s, encoder.angle_deg),
-        np.degrees(drive.angle_rad[after]),
+        drive.angle_deg.to_numpy()[after],
         atol=HUB_LAGS_DEG,
     )
-    simulation = SimulationParams(damping="off", base="driven")
-    fit = fit_order(spec, 29, tracked, simulation, FitParams(window_s=duration_s), drive=drive)
+    (fit,) = outcome.fits
+    assert fit.base == "driven" and fit.order == 29
     assert fit.k_theta == pytest.approx(1.0, rel=RENDERED_K_THETA_REL)
+    assert "hub_drive.csv" in fit.drive_source
+    assert "hub_drive.csv" in results.report_markdown.read_text()
+    document = storage.read_table(results.hub_drive)
+    assert set(document.columns) >= {"frame", "t_s", "angle_rad", "angle_deg", "measured_rad"}
+    manifest = json.loads(results.manifest.read_text())
+    assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
+    again = run_process(
+        ProcessJob(video, camera_path, results_dir=results.root, recording=False, config_file=toml),
+        load_config(toml),
+    )
+    assert again.cache_hits == {stage: True for stage in ("calibrate", "track", "hub", "fit", "report")}
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("whip: error: ") and "\n" not in err, err
+    return err
+
+
+@pytest.mark.slow
+def test_a_hub_that_cannot_be_measured_is_said_in_one_line(driven_clip, tmp_path, capsys, rng):
+    """No hub geometry with ``drive = "hub"``: refused at load, saying what to set. A frame where no arm is
+    seen (the hub painted over in one random frame after release): ``whip fit`` names the frame and what to
+    set, exits 1, and writes neither the drive nor any fit."""
+    import cv2
+
+    from pipeline import storage
+    from pipeline.camera import world_to_pixel
+    from pipeline.camera_json import anchor_from_json
+    from pipeline.cli import main
+    from pipeline.jobs.calibrate import load_camera
+    from pipeline.jobs.layout import ResultsDir
+    from pipeline.video import FrameReader, write_video
+
+    video, _, toml, _, scene, outcome = driven_clip
+    source = ResultsDir(outcome.results_dir)
+    bare = tmp_path / "bare.toml"
+    bare.write_text('[simulation]\nbase = "driven"\n[fit]\ndrive = "hub"\n')
+    assert main(["fit", str(source.root), "--config", str(bare)]) == 1
+    assert "set [hub] radius_m and arm_width_m" in _one_error_line(capsys)
+
+    results = ResultsDir(tmp_path / "copy")
+    results.root.mkdir()
+    for name in ("tracks", "camera", "anchor"):
+        storage.write_bytes(getattr(results, name), getattr(source, name).read_bytes())
+    camera = load_camera(source.camera)
+    anchor = anchor_from_json(json.loads(source.anchor.read_text()))
+    centre, rim = world_to_pixel(camera, anchor, np.array([[0.0, 0.0], [scene.hub_radius_m, 0.0]]))
+    radius_px = int(np.ceil(np.hypot(*(rim - centre)))) + 2
+    frames = [frame.copy() for frame in FrameReader(video)]
+    blank = int(rng.integers(scene.still_frames + 1, len(frames)))
+    cv2.circle(frames[blank], tuple(round(c) for c in centre), radius_px, scene.hub_bgr, -1)
+    painted = tmp_path / "painted.mp4"
+    write_video(painted, frames, scene.fps)
+    info = json.loads(source.track_info.read_text())
+    info["video"]["path"] = str(painted)
+    storage.write_json(results.track_info, info)
+    assert main(["fit", str(results.root), "--config", str(toml)]) == 1
+    message = _one_error_line(capsys)
+    assert f"frame {blank}: no arm on the hub" in message and "check [hub] radius_m" in message
+    assert not results.hub_drive.exists() and not results.fits_dir.exists()

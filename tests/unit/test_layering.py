@@ -95,6 +95,7 @@ LAYERS = {
     "jobs.simulate": 12,
     "jobs.synth": 12,
     "jobs.track": 13,
+    "jobs.drive": 12.5,  # a driven base's angle: the encoder, the hub measured over the tracked frames
     "jobs.fit": 13,
     "jobs.report": 14,
     "jobs.process": 15,
