@@ -16,13 +16,17 @@ centre is the centroid of the dip's depth below the hub's own level (the
 profile's median, the disc being mostly bare) over the arm's angular width. Over time
 (:func:`hub_drive`): the angles unwrapped and smoothed by a cubic smoothing
 spline whose smoothing is chosen by generalised cross-validation, as the
-stations' base angle is.
+stations' base angle is, fitted as an expectile where the arm turns (below).
 
 Angles are absolute, from the world x axis, counter-clockwise positive.
 
-Known limit: on H.264 footage a slowly starting turn lags by up to 0.4-0.67
-degrees (the encoder keeps the previous frame's blocks while the arm's edges
-move by a fraction of a pixel a frame); a turning arm is within 0.3 degrees.
+Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
+quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
+leads; the smoothing therefore follows the frames that lead where the arm turns (:func:`smooth_drive`).
+Measured on 24 rendered clips (``benchmarks/bench_hub.py``): every frame within 0.30 degrees of the truth
+at CRF 18-20 and 0.47 at 21-24, against 0.43 and 0.82 for a fit centred on the frames; at CRF 26-28 up
+to 0.83 (1.14 centred): there even the leading frames lag, and a still arm is off by up to 0.37 degrees
+(compression's own error, which no fit over time removes).
 """
 
 from __future__ import annotations
@@ -201,9 +205,35 @@ def arm_angles_rad(
     return np.unwrap(np.asarray(angles, float))
 
 
+LEAD_EXPECTILE = 0.9
+"""The drive is the expectile of this level of the frames' angles in the direction the arm turns: a frame
+ahead of the fit weighs LEAD_EXPECTILE / (1 - LEAD_EXPECTILE) = 9 times one behind it. H.264 refreshes a
+block of a slowly turning arm only once its change outgrows the quantiser, so the decoded arm lags the truth
+by a sawtooth of up to 1.5 degrees and seldom leads it (measured on rendered footage at CRF 18-28); a fit
+centred on the frames lags by half the sawtooth, one that follows the leading frames does not. On noise
+without lag the 0.9 expectile of a normal spread lies 0.86 sigma ahead of its centre, a few hundredths
+of a degree for an arm measured sharply."""
+
+TURNING_SHARE_OF_NOISE = 0.1
+"""The arm turns (and may lag) where the fit moves by more than this share of one frame's noise from one
+frame to the next; at rest the fit is centred (the expectile's lead would be a bias there)."""
+
+EXPECTILE_ITERATIONS = 30
+
+
+def _frame_noise_rad(angles_rad: np.ndarray) -> float:
+    """One frame's noise: the robust spread of the second differences over sqrt(6) (white noise)."""
+    second = np.diff(angles_rad, 2)
+    return 1.4826 * float(np.median(np.abs(second - np.median(second)))) / math.sqrt(6.0)
+
+
 def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
-    """The per-frame angles smoothed in time: a cubic smoothing spline, its smoothing by generalised
-    cross-validation (as the stations' base angle is).
+    """The per-frame angles smoothed in time, following the frames that lead where the arm turns.
+
+    A cubic smoothing spline (its smoothing by generalised cross-validation, as the stations' base angle
+    is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns and by
+    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), reweighted until the frames
+    ahead of it stay the same.
 
     Raises
     ------
@@ -215,7 +245,21 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         raise HubError(
             f"expected one time per frame and at least 4 frames, got {angles_rad.size} and {t_s.size}"
         )
-    return BaseDrive(t_s, make_smoothing_spline(t_s, angles_rad)(t_s), source)
+    spline = make_smoothing_spline(t_s, angles_rad)
+    noise_rad = _frame_noise_rad(angles_rad)
+    step_s = np.gradient(t_s)
+    weights = np.ones_like(angles_rad)
+    for _ in range(EXPECTILE_ITERATIONS):
+        rate = spline.derivative()(t_s)
+        turning = np.abs(rate) * step_s > TURNING_SHARE_OF_NOISE * noise_rad
+        ahead = (angles_rad - spline(t_s)) * np.sign(rate) > 0
+        lead = np.where(ahead, LEAD_EXPECTILE, 1.0 - LEAD_EXPECTILE) * 2.0
+        updated = np.where(turning, lead, 1.0)
+        if np.array_equal(updated, weights):
+            break
+        weights = updated
+        spline = make_smoothing_spline(t_s, angles_rad, w=weights)
+    return BaseDrive(t_s, spline(t_s), source)
 
 
 def hub_drive(

@@ -336,17 +336,67 @@ def test_the_drive_comes_from_what_is_given_and_a_missing_input_is_said_at_load(
         HubParams(radius_m=0.01, arm_width_m=0.02)
 
 
+# ---------------------------------------------------------------- the hub's drive over time
+
+FPS_HUB = 240.0
+
+
+def _lagging(truth_rad: np.ndarray, rng, *, refresh_rad: float, noise_rad: float) -> np.ndarray:
+    """What a decoder shows of a turning arm: the last refreshed angle, refreshed (to within a random share
+    of the change) once the arm has moved on by more than a random threshold near ``refresh_rad``, plus
+    white noise. Written from the encoder's behaviour, not from :mod:`pipeline.hub`."""
+    shown, held = np.empty_like(truth_rad), truth_rad[0]
+    for k, angle in enumerate(truth_rad):
+        if abs(angle - held) > refresh_rad * rng.uniform(0.5, 1.5):
+            held += (angle - held) * rng.uniform(0.7, 1.0)
+        shown[k] = held
+    return shown + rng.normal(0.0, noise_rad, truth_rad.shape)
+
+
+# On a sawtooth of refreshes every ~0.6 deg (each 70-100 % complete) with 0.05 deg noise, a centred fit
+# lags by 0.30-0.42 deg at worst; the fit that follows the leading frames by 0.14-0.26 deg (30 draws), 0.45
+# to 0.81 of the centred fit's (60 draws): what is left is the refreshes' own shortfall.
+LEAD_FOLLOWS_DEG = 0.3
+LEAD_SHARE_OF_CENTRED = 0.85
+# Without lag (every frame fresh, normal noise of sigma): the 0.9 expectile leads by 0.86 sigma, and the
+# spline's own noise adds up to 1.75 sigma (a centred fit's worst frame over 30 draws); measured worst 3.2.
+LEAD_BIAS_SIGMAS = 4.0
+
+
+def test_the_hubs_drive_follows_the_leading_frames_of_a_lagging_decoder(rng):
+    """A drive from rest at a random swing, shown by a decoder that holds each refresh: the drive fitted to
+    it lags far less than a centred fit; on frames without lag it is not pushed ahead by much more than its
+    noise."""
+    from scipy.interpolate import make_smoothing_spline
+
+    from pipeline.hub import smooth_drive
+
+    amplitude_rad, frequency_hz = _swing(rng)
+    t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
+    hub, _ = _hub(amplitude_rad, frequency_hz)
+    truth = np.array([hub(max(t, 0.0)) for t in t_s])
+    shown = _lagging(truth, rng, refresh_rad=math.radians(0.6), noise_rad=math.radians(0.05))
+    centred = np.abs(np.degrees(make_smoothing_spline(t_s, shown)(t_s) - truth)).max()
+    lead = np.abs(np.degrees(smooth_drive(t_s, shown, source="test").angle_rad - truth)).max()
+    assert lead < LEAD_FOLLOWS_DEG and lead < LEAD_SHARE_OF_CENTRED * centred
+    sigma_rad = math.radians(0.1)
+    fresh = truth + rng.normal(0.0, sigma_rad, truth.shape)
+    bias = smooth_drive(t_s, fresh, source="test").angle_rad - truth
+    assert np.abs(bias).max() < LEAD_BIAS_SIGMAS * sigma_rad
+
+
 # ---------------------------------------------------------------- rendered footage, through the pipeline
 
 # A 1280x720 clip of 0.3 s at 240 fps (2.2 mm a pixel) of the driven rod: tracked to ~0.3 mm at stations
 # 1-9 in flight; at 29R the chain is within 3 % of the clamped rod (above), and the fit from the hub's
 # drive found 1.021, so K_theta within 5 %.
 RENDERED_K_THETA_REL = 0.05
-# The hub's arm on H.264 footage: within 0.3 deg of the truth while it turns fast or at random (the hub
-# test in test_synthetic.py), but a slowly starting turn lags by up to 0.4-0.67 deg (measured): the encoder
-# keeps the previous frame's blocks while the arm's edges move by a fraction of a pixel a frame. So the
-# issue's half degree is not met on such footage; a degree is.
-HUB_LAGS_DEG = 1.0
+# The hub's drive on H.264 footage at CRF 20 (whip synth's): a slowly turning arm's decoded image lags the
+# truth in a sawtooth (the encoder refreshes its blocks only once the change outgrows the quantiser), which a
+# fit centred on the frames followed by up to 0.43 deg over 9 rendered clips at CRF 18-20 (0.6 on this one);
+# the fit that follows the leading frames (pipeline.hub.smooth_drive) kept within 0.30 there (0.35 here).
+# The issue's half degree holds at CRF 18-24 (0.47 at worst over 16 clips), not at 26-28 (0.83).
+HUB_LAGS_DEG = 0.5
 RENDERED_S = 0.3
 
 
@@ -398,9 +448,9 @@ def driven_clip(tmp_path_factory, spec):
 @pytest.mark.slow
 def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spec):
     """``whip process`` with ``drive = "hub"``: the hub's arm measured over the tracked frames gives the base
-    angle within a degree of the truth (not the half degree the issue asks: compression lags a slow turn),
-    written to hub_drive.csv; the driven fit following it finds K_theta = 1 within 5 %; the fit, the report
-    and the manifest say where the drive came from, and a second run takes every stage from the cache."""
+    angle within half a degree of the truth in every frame, written to hub_drive.csv; the driven fit
+    following it finds K_theta = 1 within 5 %; the fit, the report and the manifest say where the drive came
+    from, and a second run takes every stage from the cache."""
     from pipeline import storage
     from pipeline.jobs.layout import ResultsDir, truth_files
     from pipeline.jobs.process import ProcessJob, run_process

@@ -1,0 +1,128 @@
+"""The hub's drive angle on rendered H.264 footage against the truth, per compression level.
+
+Run from the repository root: ``python benchmarks/bench_hub.py [--clips 24] [--seed 1]``.
+
+Renders ``--clips`` driven scenes (``whip synth``'s hub: 5 cm, its arm 1.5 cm
+wide, 1280x720 at 240 fps, 2.2 mm a pixel) turning from rest as
+theta(t) = A (1 - cos 2 pi f t) / 2 with A in -40..-10 deg and f in 0.5..1.5 Hz,
+on a wall drawn from smooth and four photographs, 4 frames at rest then 0.3 s,
+compressed at a CRF drawn from 18..28; the whip's own motion is the bundled
+reference rod (the hub hides its root, so it does not touch the measure). Each
+frame's arm is measured (:func:`pipeline.hub.arm_angles_rad`) and smoothed in
+time two ways: the baseline, a cubic smoothing spline centred on the frames
+(generalised cross-validation), as the measure was before; and
+:func:`pipeline.hub.smooth_drive`, which follows the frames that lead where the
+arm turns. Printed per CRF band: the worst frame's error over the clips (the
+target is the issue's half degree in every frame), the median clip's worst
+frame, and the error at rest (before release: compression's own, which no fit
+over time removes). The load average is printed: the numbers do not depend on
+it, the time does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import make_smoothing_spline
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
+WALLS = ("smooth", "brick", "gravel", "coffee", "grass")
+BANDS = ((18, 20), (21, 24), (25, 28))
+TARGET_DEG = 0.5
+DURATION_S = 0.3
+
+
+def clip(seed: int, folder: Path) -> dict:
+    """One rendered, compressed and decoded clip: its drive, CRF and per-frame measure and truth."""
+    from pipeline import hub
+    from pipeline.config import WhipSpec
+    from pipeline.jobs.synth import driven_scene
+    from pipeline.reference import motion_from_arrays
+    from pipeline.synthetic import SceneParams, frame_times_s, render_whip_video, scene_anchor, scene_camera
+    from pipeline.video import FrameReader, write_video
+
+    rng = np.random.default_rng(seed)
+    amplitude_rad, frequency_hz = math.radians(rng.uniform(-40, -10)), rng.uniform(0.5, 1.5)
+    crf, wall = int(rng.integers(18, 29)), str(rng.choice(WALLS))
+    scene = driven_scene(SceneParams(seed=seed, still_frames=4, exposure_s=2e-4, blur_samples=2, wall=wall))
+
+    def drive(t_s: float) -> float:
+        return amplitude_rad * 0.5 * (1 - math.cos(2 * math.pi * frequency_hz * max(t_s, 0.0)))
+
+    with np.load(REFERENCE) as arrays:
+        motion = motion_from_arrays(arrays)
+    camera = scene_camera()
+    anchor = scene_anchor(camera)
+    path = folder / f"hub{seed}.mp4"
+    frames = render_whip_video(camera, WhipSpec(), motion, scene, DURATION_S, hub_angle=drive)
+    write_video(path, frames, scene.fps, crf=crf)
+    t_s = frame_times_s(scene, DURATION_S)
+    measured = hub.arm_angles_rad(
+        FrameReader(path, pixel_format="gray"),
+        camera,
+        anchor,
+        radius_m=scene.hub_radius_m,
+        arm_m=scene.hub_arm_m,
+    )
+    truth = np.array([drive(t) for t in t_s])
+    centred = make_smoothing_spline(t_s, measured)(t_s)
+    lead = hub.smooth_drive(t_s, measured, source="bench").angle_rad
+    rest = t_s < 0
+    return {
+        "seed": seed,
+        "crf": crf,
+        "wall": wall,
+        "amplitude_deg": math.degrees(amplitude_rad),
+        "frequency_hz": frequency_hz,
+        "centred_deg": float(np.abs(np.degrees(centred - truth)).max()),
+        "lead_deg": float(np.abs(np.degrees(lead - truth)).max()),
+        "rest_deg": float(np.abs(np.degrees(measured[rest] - truth[rest])).max()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clips", type=int, default=24)
+    parser.add_argument("--seed", type=int, default=1, help="first clip's seed (the others follow)")
+    args = parser.parse_args()
+    print(f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    started = time.perf_counter()
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for seed in range(args.seed, args.seed + args.clips):
+            row = clip(seed, Path(folder))
+            rows.append(row)
+            print(
+                f"seed {seed:3d}  CRF {row['crf']}  {row['wall']:<7} A {row['amplitude_deg']:6.1f} deg  "
+                f"f {row['frequency_hz']:.2f} Hz  worst frame: centred {row['centred_deg']:.2f}  "
+                f"leading {row['lead_deg']:.2f}  at rest {row['rest_deg']:.2f} deg",
+                flush=True,
+            )
+    wall_s = time.perf_counter() - started
+    print(f"\n{len(rows)} clips in {wall_s:.0f} s; target {TARGET_DEG} deg in every frame")
+    print("| CRF | clips | centred fit: worst / median | leading fit: worst / median | at rest: worst |")
+    print("|---|---:|---:|---:|---:|")
+    for low, high in BANDS:
+        band = [row for row in rows if low <= row["crf"] <= high]
+        if not band:
+            continue
+
+        def stat(key: str, band: list = band) -> str:
+            values = [row[key] for row in band]
+            return f"{max(values):.2f} / {np.median(values):.2f}"
+
+        print(
+            f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('lead_deg')} | "
+            f"{max(row['rest_deg'] for row in band):.2f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
