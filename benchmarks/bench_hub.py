@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +33,7 @@ import numpy as np
 from scipy.interpolate import make_smoothing_spline
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's pipeline, not an installed copy
 REFERENCE = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
 WALLS = ("smooth", "brick", "gravel", "coffee", "grass")
 BANDS = ((18, 20), (21, 24), (25, 28))

@@ -6,7 +6,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "fit": "order", "report": "step"}
+PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "hub": "frame", "fit": "order", "report": "step"}
 
 
 def progress_bar(label: str) -> Callable[[int, int | None], None] | None:
