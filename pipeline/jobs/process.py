@@ -210,7 +210,7 @@ def _process(
     study_key = ""
     if "damping" in job.studies:
         study_key = content_key(
-            "study", track_key, parts["fit"], parts["simulation"], parts["whip"], job.orders
+            "study", track_key, parts["fit"], parts["simulation"], parts["whip"], job.orders, *drive_keys
         )
         cache.stage(
             "study",
