@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -89,7 +90,10 @@ def fit_order(
         raise KeyboardInterrupt
     first = np.array([_bracketed_start(grid, best), *rest])
     if fits_damping(params, problem.damping):
-        first = _damped_start(problem, params, threads, first, best)
+        undamped = build_problem(
+            spec, order, windowed, replace(simulation, damping="off"), initial=start.initial, drive=drive
+        )
+        first = _damped_start(undamped, params, threads, first, best)
     refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first, threads=threads)
     if not refined.success and strict:
         raise FitError(
@@ -103,17 +107,20 @@ def fit_order(
 
 
 def _damped_start(
-    problem: FitProblem, params: FitParams, threads: int, first: np.ndarray, best: GridPoint
+    undamped_problem: FitProblem, params: FitParams, threads: int, first: np.ndarray, best: GridPoint
 ) -> np.ndarray:
-    """Where IPOPT starts a fit of K_theta and the damping: the better of the grid at the law's
+    """Where a fit of K_theta and the damping starts: the better of the grid at the law's
     coefficient (scale 1) and the grid without damping (scale 0).
 
     Stiffness and damping trade: on a whip that barely damps, Eq. 12's optimum at scale 1 lies
     a decade or more of K_theta from the joint optimum, and IPOPT's path between them through
     heavily damped (stiff) models cost 20 iterations and 365 integrations at 19R on the sample,
-    against 8 from the undamped grid's best point. One more grid is far cheaper.
+    against 8 from the undamped grid's best point. One more grid is far cheaper, the more so
+    as ``undamped_problem`` is the same order under the law "off": its models run Adams, which
+    integrates an undamped chain three times faster than BDF does the damped law at scale 0
+    (0.24 s against 0.75 s for the grid at 19R on the sample, same objectives to 4 digits).
     """
-    undamped = evaluate_grid(problem, params.grid_log10, threads, rest=(0.0, *first[OFFSET_INDEX:]))
+    undamped = evaluate_grid(undamped_problem, params.grid_log10, threads, rest=(0.0, *first[OFFSET_INDEX:]))
     finite = [point for point in undamped if math.isfinite(point.objective)]
     if not finite:
         return first

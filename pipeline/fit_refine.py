@@ -54,6 +54,17 @@ RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 # (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 
+# Projected Gauss-Newton iterations a joint fit takes before IPOPT is asked (see _gauss_newton): from the
+# grid's start the sample's 19R fits converge in 3 to 5; a fit still moving after this many goes to IPOPT.
+GAUSS_NEWTON_ITERATIONS = 12
+# f is known only to the integrator's noise: at rtol 1e-6 it repeats to about 1e-3 of itself (19R, the
+# sample, as z moves by 1e-4), while a step of one standard error changes it by about 1 / (2 S T) of itself
+# (2e-4 at 240 fps over 1 s). A Gauss-Newton step within one standard error that no line search makes
+# decrease f is therefore lost in that noise: the fit stops there ("Solved_To_Acceptable_Level"), where
+# IPOPT went on to try tens of points in the same band (19R, consistent law: 17 sensitivity integrations
+# that moved the damping scale by 0.2 of its standard error).
+NOISE_STEP_OF_STANDARD_ERROR = 1.0
+
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
 
@@ -117,10 +128,15 @@ class _GaussNewtonTerms:
     def residual(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (2ST,), model stations (2S, T)) at ``z``: one plain integration unless cached."""
         key = np.asarray(z, dtype=float).tobytes()
+        if key not in self.points and self.sensitivities is not None:
+            # Damped fits accept nearly every trial point: its sensitivities come with it.
+            return self.at(z)[::2]
+        return self._plain(z)
+
+    def _plain(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, model stations) at ``z`` from the cache or one plain integration."""
+        key = np.asarray(z, dtype=float).tobytes()
         if key not in self.points:
-            if self.sensitivities is not None:
-                # Damped fits accept nearly every trial point: its sensitivities come with it.
-                return self.at(z)[::2]
             positions = positions_at(self.problem, np.asarray(z, float).reshape(-1, 1))[0]
             self.integrations += 1
             self._keep(self.points, key, (self.problem.residual_of(positions), positions))
@@ -137,15 +153,16 @@ class _GaussNewtonTerms:
             self._keep(self.jacobians, key, jacobian)
             self.jacobian_count += 1
         elif key not in self.jacobians:
-            self._keep(self.jacobians, key, self._differences(z))
+            self._keep(self.jacobians, key, self.differences(z)[1])
             self.jacobian_count += 1
         self.jacobians.move_to_end(key)
         r, positions = self.residual(z)
         return r, self.jacobians[key], positions
 
-    def _differences(self, z: np.ndarray) -> np.ndarray:
-        """Forward differences of r in the free directions (backwards at an upper bound)."""
-        r, _ = self.residual(z)
+    def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, J (2ST, 4)) at ``z`` by plain integrations only: forward differences of r in the free
+        directions (backwards at an upper bound). J is not kept: :meth:`at` gives the terms' own."""
+        r, _ = self._plain(z)
         steps = np.zeros(Z_SIZE)
         for index in self.free:
             step = DIFFERENCE_STEP[index]
@@ -156,7 +173,7 @@ class _GaussNewtonTerms:
         jacobian = np.zeros((r.size, Z_SIZE))
         for index, positions in zip(self.free, columns, strict=True):
             jacobian[:, index] = (self.problem.residual_of(positions) - r) / steps[index]
-        return jacobian
+        return r, jacobian
 
     def _keep(self, cache: OrderedDict, key: bytes, value) -> None:
         cache[key] = value
@@ -259,6 +276,44 @@ class _Hessian(_TermsCallback):
         return [ca.project(ca.DM(hessian), self.SPARSITY_OUT[0])]
 
 
+def _bounded_step(
+    columns: np.ndarray, r: np.ndarray, z: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
+    """The Gauss-Newton step (F,) of the F fitted entries ``z`` within their bounds.
+
+    An entry the full step would take past a bound is held at that bound and
+    the step of the others solved again with it fixed (an active set: the
+    minimum of the linearised problem within the box, for the few parameters
+    a fit has), rather than clipped, which would leave the others where the
+    unclipped step put them.
+    """
+    fixed = np.zeros(z.size, dtype=bool)
+    step = np.zeros(z.size)
+    for _ in range(z.size):
+        moving = ~fixed
+        if not moving.any():
+            break
+        rest = r + columns[:, fixed] @ step[fixed]
+        step[moving] = -np.linalg.lstsq(columns[:, moving], rest, rcond=None)[0]
+        target = z + step
+        past = moving & ((target < lower) | (target > upper))
+        if not past.any():
+            break
+        step[past] = np.clip(target[past], lower[past], upper[past]) - z[past]
+        fixed |= past
+    return np.clip(z + step, lower, upper) - z
+
+
+def _below_resolution(
+    terms: _GaussNewtonTerms, free: list[int], columns: np.ndarray, r: np.ndarray, step: np.ndarray
+) -> bool:
+    """Whether every entry of ``step`` is below STEP_OF_STANDARD_ERROR of its standard error or its
+    RESOLUTION_STEP (a step that changes nothing anyone could measure)."""
+    standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
+    floor = np.maximum(STEP_OF_STANDARD_ERROR * standard_error, np.take(RESOLUTION_STEP, free))
+    return bool(np.all(np.abs(step) <= floor))
+
+
 class _Converged(_TermsCallback):
     """IPOPT's iteration callback: stop once the next Gauss-Newton step is below resolution.
 
@@ -286,15 +341,12 @@ class _Converged(_TermsCallback):
         z = np.asarray(arguments[0]).ravel()
         r, jacobian, _ = self.terms.at(z)
         columns = jacobian[:, self.free]
+        lower, upper = (bound[self.free] for bound in self.bounds)
         try:
-            step = -np.linalg.lstsq(columns, r, rcond=None)[0]
+            step = np.clip(z[self.free] - np.linalg.lstsq(columns, r, rcond=None)[0], lower, upper)
         except np.linalg.LinAlgError:
             return [0]
-        lower, upper = (bound[self.free] for bound in self.bounds)
-        step = np.clip(z[self.free] + step, lower, upper) - z[self.free]
-        standard_error = standard_errors(columns, r, round(2.0 / self.terms.scale))
-        floor = np.maximum(STEP_OF_STANDARD_ERROR * standard_error, np.take(RESOLUTION_STEP, self.free))
-        self.terms.converged = bool(np.all(np.abs(step) <= floor))
+        self.terms.converged = _below_resolution(self.terms, self.free, columns, r, step - z[self.free])
         return [int(self.terms.converged)]
 
 
@@ -366,10 +418,12 @@ def refine(
     99R), so differences make an accepted step cost 1 + F plain integrations;
     the two Jacobians agree to about 1e-3 (:data:`DIFFERENCE_STEP`). Either
     way a trial point costs one plain integration. IPOPT stops at its own tests or
-    ours (:class:`_Converged`). When ``stop_requested()`` turns true, the
-    solver is stopped at its next evaluation and KeyboardInterrupt raised.
+    ours (:class:`_Converged`). A joint fit (two or more fitted entries) first
+    takes projected Gauss-Newton steps (:func:`_gauss_newton`) and asks IPOPT
+    only if those do not converge; the statistics then count both's iterations.
+    When ``stop_requested()`` turns true, the solver is stopped at its next
+    evaluation and KeyboardInterrupt raised.
     """
-    z = ca.MX.sym("z", Z_SIZE)
     free = free_indices(params, problem.damping)
     lower, upper = bounds_of(params, problem)
     terms = _GaussNewtonTerms(
@@ -380,12 +434,45 @@ def refine(
         threads=threads,
         stop_requested=stop_requested,
     )
+    first = np.array([start_log10, 1.0, 0.0, 0.0]) if start is None else np.asarray(start, float)
+    first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
+    z_best, steps, converged = first, 0, None
+    if len(free) > 1:
+        z_best, steps, converged = _gauss_newton(terms, first)
+    if converged is not None:
+        stats: dict = {"return_status": converged, "success": True, "iter_count": steps}
+    else:
+        stats, z_best = _ipopt(problem, terms, z_best, params, objective_scale=terms.objective(first))
+        stats["iter_count"] = int(stats.get("iter_count", 0)) + steps
+    r, jacobian_best, positions = terms.at(z_best)
+    return Refinement(
+        z=z_best,
+        stats=stats,
+        residual=r,
+        jacobian=jacobian_best[:, free],
+        stations_m=as_stations(positions),
+        objective=terms.objective(z_best),
+        free=tuple(free),
+        valid_count=problem.valid_count,
+        integrations=terms.integrations + (terms.jacobian_count if terms.sensitivities is not None else 0),
+    )
+
+
+def _ipopt(
+    problem: FitProblem,
+    terms: _GaussNewtonTerms,
+    first: np.ndarray,
+    params: FitParams,
+    *,
+    objective_scale: float,
+) -> tuple[dict, np.ndarray]:
+    """IPOPT from ``first`` on the shared terms: (its statistics, its solution z)."""
+    z = ca.MX.sym("z", Z_SIZE)
+    lower, upper = terms.bounds
     # Kept alive while the solver runs.
     objective = _Objective(terms, "fit_f")
     gradient, hessian = _Gradient(terms, "fit_grad_f"), _Hessian(terms, "fit_hess_lag")
-    converged = _Converged(terms, free, (lower, upper))
-    first = np.array([start_log10, 1.0, 0.0, 0.0]) if start is None else np.asarray(start, float)
-    first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
+    converged = _Converged(terms, terms.free, (lower, upper))
     solver = ca.nlpsol(
         "fit",
         "ipopt",
@@ -394,7 +481,7 @@ def refine(
             "grad_f": gradient,
             "hess_lag": hessian,
             "iteration_callback": converged,
-            "ipopt": _ipopt_options(params, terms.objective(first), joint=len(free) > 1),
+            "ipopt": _ipopt_options(params, objective_scale, joint=len(terms.free) > 1),
             "print_time": False,
             "error_on_fail": False,
             # f is a callback without derivatives: no nlp_grad (it only serves multipliers we do not use).
@@ -416,19 +503,84 @@ def refine(
     if terms.converged and stats.get("return_status") == "User_Requested_Stop":
         stats["return_status"] = "Solved_Step_Below_Resolution"
         stats["success"] = True  # our own convergence test stopped it, not a failure
-    z_best = np.asarray(solution["x"]).ravel()
-    r, jacobian_best, positions = terms.at(z_best)
-    return Refinement(
-        z=z_best,
-        stats=stats,
-        residual=r,
-        jacobian=jacobian_best[:, free],
-        stations_m=as_stations(positions),
-        objective=terms.objective(z_best),
-        free=tuple(free),
-        valid_count=problem.valid_count,
-        integrations=terms.integrations + (terms.jacobian_count if terms.sensitivities is not None else 0),
-    )
+    return stats, np.asarray(solution["x"]).ravel()
+
+
+def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarray, int, str | None]:
+    """Projected Gauss-Newton steps of a joint fit from ``first``: (z, steps taken, status or None).
+
+    The fit is a small nonlinear least-squares problem and J^T J its exact
+    Gauss-Newton matrix, so from the grid's start full steps within the bounds
+    (:func:`_bounded_step`) converge in a few iterations, each one sensitivity
+    integration; IPOPT's interior point instead pushed a damping scale
+    starting at its bound 0 into the interior and crept back along the
+    barrier (8 iterations, 10 sensitivity integrations at 19R under Eq. 12
+    on the sample, where this takes 2). A step is halved up to
+    LINE_SEARCH_TRIALS times until f decreases. The fit stops as IPOPT's own
+    test (:class:`_Converged`) would, once the next step is below resolution
+    by the terms' own Jacobian ("Solved_Step_Below_Resolution"), or at the
+    integrator's noise floor (:data:`NOISE_STEP_OF_STANDARD_ERROR`:
+    "Solved_To_Acceptable_Level").
+
+    The first step's Jacobian is taken by forward differences (plain
+    integrations): it only points the way, and a start at damping scale 0
+    is where a sensitivity integration costs most (10 plain ones under BDF,
+    the undamped modes persisting). Status None (no decrease, a failed
+    integration, or GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
+    """
+    free = terms.free
+    lower, upper = (bound[free] for bound in terms.bounds)
+    z = first.copy()
+    try:
+        r, jacobian = terms.differences(z)
+    except RuntimeError:
+        return z, 0, None
+    exact = terms.sensitivities is None  # differences are then the terms' own Jacobian
+    steps = 0
+    while steps < GAUSS_NEWTON_ITERATIONS:
+        if terms.stop_requested():
+            raise KeyboardInterrupt
+        columns = jacobian[:, free]
+        step = _bounded_step(columns, r, z[free], lower, upper)
+        if _below_resolution(terms, free, columns, r, step):
+            if exact:
+                return z, steps, "Solved_Step_Below_Resolution"
+            r, jacobian, _ = terms.at(z)  # judge convergence by the sensitivities
+            exact = True
+            continue
+        noise = exact and _within_noise(terms, columns, r, step)
+        # Within the noise a shorter step cannot show a decrease either: one trial only.
+        trial = _decrease(terms, z, step, float(r @ r), trials=1 if noise else LINE_SEARCH_TRIALS + 1)
+        if trial is None:
+            return z, steps, "Solved_To_Acceptable_Level" if noise else None
+        z, steps = trial, steps + 1
+        r, jacobian, _ = terms.at(z)
+        exact = True
+    return z, steps, None
+
+
+def _within_noise(terms: _GaussNewtonTerms, columns: np.ndarray, r: np.ndarray, step: np.ndarray) -> bool:
+    """Whether ``step`` is within NOISE_STEP_OF_STANDARD_ERROR of each parameter's standard error, where
+    the integrator's noise in f hides whether it decreases (module constants)."""
+    standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
+    return bool(np.all(np.abs(step) <= NOISE_STEP_OF_STANDARD_ERROR * standard_error))
+
+
+def _decrease(
+    terms: _GaussNewtonTerms, z: np.ndarray, step: np.ndarray, squares: float, *, trials: int
+) -> np.ndarray | None:
+    """z plus ``step``, halved until r.r falls below ``squares`` (at most ``trials`` points), or None."""
+    for _ in range(trials):
+        trial = z.copy()
+        trial[terms.free] += step
+        try:
+            r = terms.residual(trial)[0]
+        except RuntimeError:  # the integrator failed there: a shorter step
+            r = None
+        if r is not None and np.all(np.isfinite(r)) and float(r @ r) < squares:
+            return trial
+        step = step / 2.0
+    return None
 
 
 def _ipopt_options(params: FitParams, start_objective: float, *, joint: bool = False) -> dict:
