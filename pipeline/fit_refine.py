@@ -59,10 +59,10 @@ DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 GAUSS_NEWTON_ITERATIONS = 12
 # f is known only to the integrator's noise: at rtol 1e-6 it repeats to about 1e-3 of itself (19R, the
 # sample, as z moves by 1e-4), while a step of one standard error changes it by about 1 / (2 S T) of itself
-# (2e-4 at 240 fps over 1 s). A Gauss-Newton step within one standard error that no line search makes
-# decrease f is therefore lost in that noise: the fit stops there ("Solved_To_Acceptable_Level"), where
-# IPOPT went on to try tens of points in the same band (19R, consistent law: 17 sensitivity integrations
-# that moved the damping scale by 0.2 of its standard error).
+# (2e-4 at 240 fps over 1 s). The Gauss-Newton step is smooth in z (at 1e-6 it points to the optimum
+# found at 1e-8 to within 0.05 standard errors on the same case), so a step within one standard error is
+# taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
+# one standard error from that optimum).
 NOISE_STEP_OF_STANDARD_ERROR = 1.0
 
 JacobianMethod = Literal["differences", "sensitivities"]
@@ -516,11 +516,11 @@ def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarr
     starting at its bound 0 into the interior and crept back along the
     barrier (8 iterations, 10 sensitivity integrations at 19R under Eq. 12
     on the sample, where this takes 2). A step is halved up to
-    LINE_SEARCH_TRIALS times until f decreases. The fit stops as IPOPT's own
-    test (:class:`_Converged`) would, once the next step is below resolution
-    by the terms' own Jacobian ("Solved_Step_Below_Resolution"), or at the
-    integrator's noise floor (:data:`NOISE_STEP_OF_STANDARD_ERROR`:
-    "Solved_To_Acceptable_Level").
+    LINE_SEARCH_TRIALS times until f decreases, except within the integrator's
+    noise (:data:`NOISE_STEP_OF_STANDARD_ERROR`), where it is taken as it is.
+    The fit stops as IPOPT's own test (:class:`_Converged`) would, once the
+    next step is below resolution by the terms' own Jacobian
+    ("Solved_Step_Below_Resolution").
 
     The first step's Jacobian is taken by forward differences (plain
     integrations): it only points the way, and a start at damping scale 0
@@ -548,11 +548,13 @@ def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarr
             r, jacobian, _ = terms.at(z)  # judge convergence by the sensitivities
             exact = True
             continue
-        noise = exact and _within_noise(terms, columns, r, step)
-        # Within the noise a shorter step cannot show a decrease either: one trial only.
-        trial = _decrease(terms, z, step, float(r @ r), trials=1 if noise else LINE_SEARCH_TRIALS + 1)
+        if exact and _within_noise(terms, columns, r, step):
+            # f cannot tell whether the step decreases it; the step itself is smooth in z: take it.
+            trial: np.ndarray | None = _shifted(z, free, step)
+        else:
+            trial = _decrease(terms, z, step, float(r @ r))
         if trial is None:
-            return z, steps, "Solved_To_Acceptable_Level" if noise else None
+            return z, steps, None
         z, steps = trial, steps + 1
         r, jacobian, _ = terms.at(z)
         exact = True
@@ -566,13 +568,17 @@ def _within_noise(terms: _GaussNewtonTerms, columns: np.ndarray, r: np.ndarray, 
     return bool(np.all(np.abs(step) <= NOISE_STEP_OF_STANDARD_ERROR * standard_error))
 
 
-def _decrease(
-    terms: _GaussNewtonTerms, z: np.ndarray, step: np.ndarray, squares: float, *, trials: int
-) -> np.ndarray | None:
-    """z plus ``step``, halved until r.r falls below ``squares`` (at most ``trials`` points), or None."""
-    for _ in range(trials):
-        trial = z.copy()
-        trial[terms.free] += step
+def _shifted(z: np.ndarray, free: list[int], step: np.ndarray) -> np.ndarray:
+    """A copy of z with ``step`` added to its ``free`` entries."""
+    moved = z.copy()
+    moved[free] += step
+    return moved
+
+
+def _decrease(terms: _GaussNewtonTerms, z: np.ndarray, step: np.ndarray, squares: float) -> np.ndarray | None:
+    """z plus ``step`` (halved up to LINE_SEARCH_TRIALS times) where r.r falls below ``squares``, or None."""
+    for _ in range(LINE_SEARCH_TRIALS + 1):
+        trial = _shifted(z, terms.free, step)
         try:
             r = terms.residual(trial)[0]
         except RuntimeError:  # the integrator failed there: a shorter step
