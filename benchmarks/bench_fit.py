@@ -1,6 +1,6 @@
 """Fit wall time: grid + IPOPT beside the paper's decade grid alone, on the bundled sample's truth.
 
-Run from the repository root: ``python benchmarks/bench_fit.py [--quick]``.
+Run from the repository root: ``python benchmarks/bench_fit.py [--quick] [--cpu]``.
 The observations are the 11 true stations of ``videos/sample.truth.parquet``
 (240 fps, 1 s), so the numbers do not depend on the tracker. Damping is the
 default (Eq. 12). ``--quick`` skips the 12-order sweep.
@@ -9,11 +9,13 @@ The second table times the joint fit of K_theta and the damping scale at 19R
 against the one-parameter fit of the same law (its coefficient fixed), both
 measured in the same run: ``fit.fit_damping`` for Eq. 12 and its consistent
 form, and Kelvin-Voigt (whose beta is always fitted) against the consistent
-law's one-parameter fit.
+law's one-parameter fit. ``--cpu`` times the joint-fit table by this process's CPU time (all its
+threads), steadier than wall time when others load the machine.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -22,6 +24,8 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import pandas as pd
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's pipeline, not an installed one
 
 from pipeline.config import PAPER_ORDERS, FitParams, SimulationParams, WhipSpec
 from pipeline.fit import build_problem, evaluate_grid, fit_order, sweep, window
@@ -80,14 +84,16 @@ def main() -> None:
 
 
 def _timed_fit(spec, order, observed, law, params) -> tuple[float, object]:
-    started = time.perf_counter()
+    clock = time.process_time if "--cpu" in sys.argv else time.perf_counter
+    started = clock()
     result = fit_order(spec, order, observed, SimulationParams(damping=law), params, threads=THREADS)
-    return time.perf_counter() - started, result
+    return clock() - started, result
 
 
 def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 3) -> None:
     """Joint (K_theta, damping) fits against one-parameter fits at ``order``: best of ``repeats`` each."""
-    print()
+    clock = "CPU" if "--cpu" in sys.argv else "wall"
+    print(f"\njoint fits, {clock} time, load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(
         f"| {order}R | 1 parameter s | 2 parameters s | ratio | K_theta (1 / 2) | damping scale (2) "
         "| iterations (1 / 2) |"
@@ -95,12 +101,11 @@ def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 3) -
     print("|---|---|---|---|---|---|---|")
     one, joint = replace(params, fit_damping=False), replace(params, fit_damping=True)
     for law, baseline_law in (("eq12", "eq12"), ("consistent", "consistent"), ("kelvin-voigt", "consistent")):
-        single = min(
-            (_timed_fit(spec, order, observed, baseline_law, one) for _ in range(repeats)), key=lambda r: r[0]
-        )
-        double = min(
-            (_timed_fit(spec, order, observed, law, joint) for _ in range(repeats)), key=lambda r: r[0]
-        )
+        singles, doubles = [], []
+        for _ in range(repeats):  # interleaved, so a burst of load hits both alike
+            singles.append(_timed_fit(spec, order, observed, baseline_law, one))
+            doubles.append(_timed_fit(spec, order, observed, law, joint))
+        single, double = min(singles, key=lambda r: r[0]), min(doubles, key=lambda r: r[0])
         name = law if law == baseline_law else f"{law} (vs {baseline_law})"
         print(
             f"| {name} | {single[0]:.2f} | {double[0]:.2f} | {double[0] / single[0]:.1f} "

@@ -23,7 +23,7 @@ the stations of "after" and "independent". ``--sensitivities`` also times one
 forward-sensitivity integration (d stations / d log10 K_theta, as the fit
 uses) before and after. Run from the repository root:
 
-    python benchmarks/bench_simulate.py [--orders 19,49,99] [--repeats 5] [--sensitivities]
+    python benchmarks/bench_simulate.py [--orders 19,49,99] [--repeats 5] [--sensitivities] [--cpu]
 """
 
 from __future__ import annotations
@@ -62,10 +62,13 @@ def fastest(function: Callable[[], object], repeats: int) -> float:
     return min(times)
 
 
+CLOCK: list[Callable[[], float]] = [time.perf_counter]  # --cpu: this process's CPU time instead
+
+
 def timed(function: Callable[[], object]) -> tuple[float, object]:
-    started = time.perf_counter()
+    started = CLOCK[0]()
     result = function()
-    return time.perf_counter() - started, result
+    return CLOCK[0]() - started, result
 
 
 class Case:
@@ -221,13 +224,24 @@ def main() -> None:
     parser.add_argument(
         "--cold", action="store_true", help="compile into a fresh cache (default: the user cache)"
     )
+    parser.add_argument(
+        "--cpu",
+        action="store_true",
+        help="time by this process's CPU time rather than wall time: steadier when others load the machine "
+        "(the simulators run in one thread; a build's compiler runs in child processes and is not counted)",
+    )
     args = parser.parse_args()
+    if args.cpu:
+        CLOCK[0] = time.process_time
     if args.cold:
         os.environ["WHIP_CACHE_DIR"] = tempfile.mkdtemp(prefix="whip-bench-cache-")
     params, spec = SimulationParams(), WhipSpec()
     t_s = np.arange(int(DURATION_S * FPS) + 1) / FPS
     print(f"rtol = {params.rtol:g}, atol = {params.atol:g}; {DURATION_S:g} s simulated, {FPS} outputs/s")
-    print(f"fastest of {args.repeats} interleaved runs; times in seconds; x = how many times faster")
+    print(
+        f"fastest of {args.repeats} interleaved runs; times in seconds ({'CPU' if args.cpu else 'wall'}); "
+        f"x = how many times faster; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}"
+    )
     print(HEADER)
     print("-" * len(HEADER))
     rows, sensitivity_rows = [], []

@@ -14,17 +14,20 @@ from the damping law and the size of the chain:
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
     and its step would have to follow K_theta, which the fit varies inside
     one integrator Function.)
-``"bdf-dae"`` (damped models of 20 links or more)
+``"bdf-dae"`` (damped models of 35 links or more)
     IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
     (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
     modes the more the higher their frequency, so BDF steps over the fastest
     ones; each Newton step factorises a banded sparse Jacobian in O(N)
     instead of the explicit ODE's dense 2n x 2n one. Algebraic variables are
     excluded from the error test; their initial values are solved for.
-``"bdf-ode"`` (damped models of fewer than 20 links)
-    CVODES BDF on the explicit ODE with a dense Newton matrix: for small
-    chains the dense matrix is cheaper than the DAE's three-and-a-half times
-    larger sparse one.
+``"bdf-ode"`` (damped models of fewer than 35 links)
+    CVODES BDF on the explicit ODE with a dense Newton matrix, factorised by
+    LAPACK's dense LU: for short chains the dense matrix is cheaper than the
+    DAE's three-and-a-half times larger sparse one, and CVODES takes fewer
+    steps than IDAS does on the DAE (19R: 210-410 against 285-510, half the
+    right-hand sides). Measured (1 s, rtol 1e-6, both compiled, CPU time):
+    the ODE is 1.3-1.7x faster at 29R, the DAE 1.3-1.8x faster at 39R.
 
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
@@ -35,12 +38,14 @@ independent scipy implementation tighten both to 1e-11.
 
 Compiled right-hand sides
 -------------------------
-For the Adams and DAE integrators of models of :data:`COMPILE_MIN_LINKS`
-links or more, the right-hand side, its Jacobian (DAE) and its first and
+For models of :data:`COMPILE_MIN_LINKS` links or more, the right-hand
+side, its Jacobian (BDF) and its first and
 second forward derivatives (for sensitivities) are generated as C by
 CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
 ``cc``) and loaded as CasADi external functions: several times faster than
-CasADi's virtual machine. Libraries are cached in ``$WHIP_CACHE_DIR``
+CasADi's virtual machine (the dense ODE only below :data:`DAE_MIN_LINKS`
+links, where it is the default: the C of its dense Jacobian's derivatives
+grows like N^3). Libraries are cached in ``$WHIP_CACHE_DIR``
 (default ``$XDG_CACHE_HOME/whip-pipeline``, else ``~/.cache/whip-pipeline``),
 in ``casadi/``, named by a hash of the serialised model equations and the
 CasADi version, so a model is compiled once per machine. A library is
@@ -98,8 +103,9 @@ from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, St
 Method = Literal["adams", "bdf-dae", "bdf-ode"]
 """Integration method (module docstring)."""
 
-DAE_MIN_LINKS = 20
-"""Smallest damped chain integrated as the banded DAE rather than the dense ODE."""
+DAE_MIN_LINKS = 35
+"""Smallest damped chain integrated as the banded DAE rather than the dense ODE (between the 30 and 40
+links where each was measured faster; module docstring)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
@@ -431,7 +437,9 @@ def _integrator_options(params: SimulationParams, method: Method) -> dict:
             "calc_ic": True,
             "first_time": _CONSISTENCY_TRIAL_S,
         }
-    return options
+    # The dense ODE's Newton matrix is dense: LAPACK's LU factorises it faster than CasADi's default
+    # sparse LU (csparse), which cost 18-40 % more per simulation at 19R and 29R (compiled).
+    return options | {"linear_solver": "lapacklu"}
 
 
 def _cumulative(n_links: int) -> ca.DM:
@@ -458,10 +466,15 @@ def _consistent_algebraic(model: PrbmModel, x_abs: ca.MX, oracle_p: ca.MX) -> ca
     return ca.solve(matrix, -offset, "csparse")
 
 
-def _dense_ode_states(model: PrbmModel, times: np.ndarray, options: dict, x0: ca.MX, p: ca.MX) -> ca.MX:
-    """States (2n, T) in the public state from CVODES BDF on the relative-angle ODE."""
-    solver = ca.integrator("prbm_cvodes", "cvodes", _ode_oracle(model), 0.0, list(times), options)
-    return solver(x0=x0, p=p)["xf"]
+def _dense_ode_states(
+    model: PrbmModel, times: np.ndarray, options: dict, x0: ca.MX, p: ca.MX, compiled: bool
+) -> tuple[ca.MX, bool]:
+    """States (2n, T) in the public state from CVODES BDF on the relative-angle ODE, and whether it
+    runs compiled C."""
+    oracle = _ode_oracle(model)
+    external = compiled_oracle(oracle, implicit=True) if compiled else None
+    solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
+    return solver(x0=x0, p=p)["xf"], external is not None
 
 
 def _dae_states(
@@ -502,7 +515,7 @@ def _integrator(
     oracle_p = p if drive_p is None else ca.vertcat(p, ca.DM(drive_p))
     options = _integrator_options(params, method)
     if method == "bdf-ode":
-        xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p), False
+        xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p, compiled)
     else:
         # The DAE and the Adams ODE integrate absolute angles and rates.
         x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
@@ -586,9 +599,11 @@ def make_simulator(
     method : {"adams", "bdf-dae", "bdf-ode"}, optional
         Integrator; default :func:`default_method`.
     compiled : bool, optional
-        Run the equations of the Adams and DAE integrators as compiled C;
-        default for models of :data:`COMPILE_MIN_LINKS` links or more. The
-        dense ODE integrator always runs in CasADi's virtual machine.
+        Run the model's equations as compiled C; default for models of
+        :data:`COMPILE_MIN_LINKS` links or more, except the dense ODE of
+        :data:`DAE_MIN_LINKS` links or more (not its default there: the C of
+        its dense Jacobian's derivatives grows like N^3 and took gcc over
+        17 minutes and 9 GB at 99R).
     drive : BaseDrive, optional
         The base angle over 0 .. t_s[-1]; required by a driven model, refused by a free one.
 
@@ -602,7 +617,10 @@ def make_simulator(
     if method not in get_args(Method):
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
     profile = _drive_profile_for(model, drive, times)
-    compiled = model.n_links >= COMPILE_MIN_LINKS if compiled is None else compiled
+    if compiled is None:
+        compiled = model.n_links >= COMPILE_MIN_LINKS and (
+            method != "bdf-ode" or model.n_links < DAE_MIN_LINKS
+        )
     drive_p = None if profile is None else profile.parameters
     integrator, is_compiled = _integrator(model, times, params, method, compiled, drive_p)
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)

@@ -251,8 +251,8 @@ def cache(tmp_path, monkeypatch):
 def test_default_method_follows_damping_and_size(spec):
     assert make_simulator(build_model(spec, 4, damping="off"), np.array([0.1])).method == "adams"
     assert make_simulator(build_model(spec, 4), np.array([0.1])).method == "bdf-ode"
-    assert make_simulator(build_model(spec, 19), np.array([0.1])).method == "bdf-dae"
-    assert make_simulator(build_model(spec, 19, damping="consistent"), np.array([0.1])).method == "bdf-dae"
+    assert make_simulator(build_model(spec, 19), np.array([0.1])).method == "bdf-ode"
+    assert make_simulator(build_model(spec, 34, damping="consistent"), np.array([0.1])).method == "bdf-dae"
 
 
 @pytest.mark.parametrize("method", ["adams", "bdf-dae", "bdf-ode"])
@@ -269,7 +269,7 @@ def test_every_method_agrees_with_independent_numpy_model(spec, method, order, k
     assert np.linalg.norm(result.stations_m - expected, axis=-1).max() < AGREEMENT_M
 
 
-@pytest.mark.parametrize("method", ["adams", "bdf-dae"])
+@pytest.mark.parametrize("method", ["adams", "bdf-dae", "bdf-ode"])
 def test_compiled_and_virtual_machine_agree(spec, cache, method):
     model = build_model(spec, 4)
     t_s = np.linspace(0, 0.5, 11)
@@ -283,7 +283,7 @@ def test_compiled_and_virtual_machine_agree(spec, cache, method):
 def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
     model = build_model(spec, 19)
     t_s = np.linspace(0, 1, 21)
-    sparse = run(make_simulator(model, t_s, TIGHT), 1.0).stations_m
+    sparse = run(make_simulator(model, t_s, TIGHT, method="bdf-dae"), 1.0).stations_m
     dense = run(make_simulator(model, t_s, TIGHT, method="bdf-ode"), 1.0).stations_m
     assert np.linalg.norm(sparse - dense, axis=-1).max() < AGREEMENT_M
 
@@ -330,7 +330,7 @@ def test_bdf_dae_sensitivities_match_finite_differences_and_the_dense_ode(spec, 
     t_s = np.linspace(0, 0.5, 11)
     x0 = np.zeros(2 * model.n_links)
     p = parameter_vector(1e-2, 1.0)
-    simulator = make_simulator(model, t_s, TIGHT, compiled=compiled)
+    simulator = make_simulator(model, t_s, TIGHT, method="bdf-dae", compiled=compiled)
     assert simulator.method == "bdf-dae" and simulator.compiled == compiled
     analytic = _station_jacobian(simulator, x0, p)
     numeric = _finite_differences(simulator, x0, p, FD_STEP_DAE)
@@ -339,7 +339,8 @@ def test_bdf_dae_sensitivities_match_finite_differences_and_the_dense_ode(spec, 
         np.testing.assert_allclose(
             analytic[:, column], numeric[:, column], atol=1e-5 * np.abs(numeric[:, column]).max()
         )
-    dense = _station_jacobian(make_simulator(model, t_s, TIGHT, method="bdf-ode"), x0, p)
+    # The dense ODE, compiled or not as the DAE is (the fit's default at this order).
+    dense = _station_jacobian(make_simulator(model, t_s, TIGHT, method="bdf-ode", compiled=compiled), x0, p)
     np.testing.assert_allclose(analytic, dense, atol=1e-7 * np.abs(dense).max())
 
 
