@@ -131,9 +131,9 @@ class _GaussNewtonTerms:
         if key not in self.points and self.sensitivities is not None:
             # Damped fits accept nearly every trial point: its sensitivities come with it.
             return self.at(z)[::2]
-        return self._plain(z)
+        return self.plain(z)
 
-    def _plain(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def plain(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, model stations) at ``z`` from the cache or one plain integration."""
         key = np.asarray(z, dtype=float).tobytes()
         if key not in self.points:
@@ -162,7 +162,7 @@ class _GaussNewtonTerms:
     def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J (2ST, 4)) at ``z`` by plain integrations only: forward differences of r in the free
         directions (backwards at an upper bound). J is not kept: :meth:`at` gives the terms' own."""
-        r, _ = self._plain(z)
+        r, _ = self.plain(z)
         steps = np.zeros(Z_SIZE)
         for index in self.free:
             step = DIFFERENCE_STEP[index]
@@ -522,11 +522,14 @@ def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarr
     next step is below resolution by the terms' own Jacobian
     ("Solved_Step_Below_Resolution").
 
-    The first step's Jacobian is taken by forward differences (plain
-    integrations): it only points the way, and a start at damping scale 0
-    is where a sensitivity integration costs most (10 plain ones under BDF,
-    the undamped modes persisting). Status None (no decrease, a failed
-    integration, or GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
+    Until a step is within the noise or below resolution, Jacobians are
+    taken by forward differences and trial points by plain integrations
+    (1 + F plain integrations a step): they only point the way, and near
+    damping scale 0, where a barely damped whip's optimum lies, a sensitivity
+    integration costs about 10 plain ones under BDF (the undamped modes
+    persisting). From there on the terms' own Jacobian (sensitivities)
+    decides. Status None (no decrease, a failed integration, or
+    GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
     """
     free = terms.free
     lower, upper = (bound[free] for bound in terms.bounds)
@@ -542,22 +545,27 @@ def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarr
             raise KeyboardInterrupt
         columns = jacobian[:, free]
         step = _bounded_step(columns, r, z[free], lower, upper)
-        if _below_resolution(terms, free, columns, r, step):
-            if exact:
-                return z, steps, "Solved_Step_Below_Resolution"
-            r, jacobian, _ = terms.at(z)  # judge convergence by the sensitivities
+        below = _below_resolution(terms, free, columns, r, step)
+        noise = _within_noise(terms, columns, r, step)
+        if (below or noise) and not exact:
+            r, jacobian, _ = terms.at(z)  # near the optimum: the terms' own Jacobian decides
             exact = True
             continue
-        if exact and _within_noise(terms, columns, r, step):
-            # f cannot tell whether the step decreases it; the step itself is smooth in z: take it.
-            trial: np.ndarray | None = _shifted(z, free, step)
-        else:
-            trial = _decrease(terms, z, step, float(r @ r))
+        if below:
+            return z, steps, "Solved_Step_Below_Resolution"
+        # Within the noise f cannot tell whether the step decreases it; the step itself is smooth in z.
+        trial = _shifted(z, free, step) if noise else _decrease(terms, z, step, float(r @ r))
         if trial is None:
             return z, steps, None
         z, steps = trial, steps + 1
-        r, jacobian, _ = terms.at(z)
-        exact = True
+        try:
+            if noise:
+                r, jacobian, _ = terms.at(z)
+            else:
+                r, jacobian = terms.differences(z)  # far from the optimum differences point the way
+                exact = terms.sensitivities is None
+        except RuntimeError:
+            return z, steps, None
     return z, steps, None
 
 
@@ -580,7 +588,7 @@ def _decrease(terms: _GaussNewtonTerms, z: np.ndarray, step: np.ndarray, squares
     for _ in range(LINE_SEARCH_TRIALS + 1):
         trial = _shifted(z, terms.free, step)
         try:
-            r = terms.residual(trial)[0]
+            r = terms.plain(trial)[0]
         except RuntimeError:  # the integrator failed there: a shorter step
             r = None
         if r is not None and np.all(np.isfinite(r)) and float(r @ r) < squares:

@@ -43,9 +43,9 @@ side, its Jacobian (BDF) and its first and
 second forward derivatives (for sensitivities) are generated as C by
 CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
 ``cc``) and loaded as CasADi external functions: several times faster than
-CasADi's virtual machine (the dense ODE only below :data:`DAE_MIN_LINKS`
-links, where it is the default: the C of its dense Jacobian's derivatives
-grows like N^3). Libraries are cached in ``$WHIP_CACHE_DIR``
+CasADi's virtual machine (the dense ODE from :data:`ODE_COMPILE_MIN_LINKS`
+to below :data:`DAE_MIN_LINKS` links, where it is the default: the C of its
+dense Jacobian's derivatives grows like N^3). Libraries are cached in ``$WHIP_CACHE_DIR``
 (default ``$XDG_CACHE_HOME/whip-pipeline``, else ``~/.cache/whip-pipeline``),
 in ``casadi/``, named by a hash of the serialised model equations and the
 CasADi version, so a model is compiled once per machine. A library is
@@ -109,6 +109,11 @@ links where each was measured faster; module docstring)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
+
+ODE_COMPILE_MIN_LINKS = 20
+"""Smallest chain whose dense ODE (``"bdf-ode"``) is compiled: its library, with the dense Jacobian's
+derivatives, takes gcc several seconds per model and law once per machine (75 s at 19R with the
+machine's two cores shared twelve ways), worth it where a fit runs hundreds of simulations (19R up)."""
 
 DRIVE_TERMS = 64
 """Chebyshev terms of a driven base's acceleration: follows drives up to about 20 Hz over 1 s."""
@@ -600,10 +605,10 @@ def make_simulator(
         Integrator; default :func:`default_method`.
     compiled : bool, optional
         Run the model's equations as compiled C; default for models of
-        :data:`COMPILE_MIN_LINKS` links or more, except the dense ODE of
-        :data:`DAE_MIN_LINKS` links or more (not its default there: the C of
-        its dense Jacobian's derivatives grows like N^3 and took gcc over
-        17 minutes and 9 GB at 99R).
+        :data:`COMPILE_MIN_LINKS` links or more, and for the dense ODE from
+        :data:`ODE_COMPILE_MIN_LINKS` to below :data:`DAE_MIN_LINKS` links (not
+        beyond, where it is not the default: the C of its dense Jacobian's
+        derivatives grows like N^3 and took gcc over 17 minutes and 9 GB at 99R).
     drive : BaseDrive, optional
         The base angle over 0 .. t_s[-1]; required by a driven model, refused by a free one.
 
@@ -618,8 +623,10 @@ def make_simulator(
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
     profile = _drive_profile_for(model, drive, times)
     if compiled is None:
-        compiled = model.n_links >= COMPILE_MIN_LINKS and (
-            method != "bdf-ode" or model.n_links < DAE_MIN_LINKS
+        compiled = (
+            ODE_COMPILE_MIN_LINKS <= model.n_links < DAE_MIN_LINKS
+            if method == "bdf-ode"
+            else model.n_links >= COMPILE_MIN_LINKS
         )
     drive_p = None if profile is None else profile.parameters
     integrator, is_compiled = _integrator(model, times, params, method, compiled, drive_p)
