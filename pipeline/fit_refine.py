@@ -4,7 +4,10 @@ IPOPT runs through CasADi, with exact gradients J^T r from the integrator's
 forward sensitivities and the Gauss-Newton Hessian J^T J, both from one
 integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
 own tests or once the next Gauss-Newton step is below resolution
-(:class:`_Converged`).
+(:class:`_Converged`). A joint fit (the damping, a release offset or angle
+with K_theta) first takes projected Gauss-Newton steps of its own
+(:func:`_gauss_newton`), which converge in two or three from the grid's
+start; IPOPT continues only from where they stall.
 """
 
 from __future__ import annotations
@@ -55,7 +58,7 @@ RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 
 # Projected Gauss-Newton iterations a joint fit takes before IPOPT is asked (see _gauss_newton): from the
-# grid's start the sample's 19R fits converge in 3 to 5; a fit still moving after this many goes to IPOPT.
+# grid's start the sample's 19R fits converge in 2 or 3; a fit still moving after this many goes to IPOPT.
 GAUSS_NEWTON_ITERATIONS = 12
 # f is known only to the integrator's noise: at rtol 1e-6 it repeats to about 1e-3 of itself (19R, the
 # sample, as z moves by 1e-4), while a step of one standard error changes it by about 1 / (2 S T) of itself
@@ -511,11 +514,11 @@ def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarr
 
     The fit is a small nonlinear least-squares problem and J^T J its exact
     Gauss-Newton matrix, so from the grid's start full steps within the bounds
-    (:func:`_bounded_step`) converge in a few iterations, each one sensitivity
-    integration; IPOPT's interior point instead pushed a damping scale
-    starting at its bound 0 into the interior and crept back along the
-    barrier (8 iterations, 10 sensitivity integrations at 19R under Eq. 12
-    on the sample, where this takes 2). A step is halved up to
+    (:func:`_bounded_step`) converge in a few iterations; IPOPT's interior
+    point instead pushed a damping scale starting at its bound 0 into the
+    interior and crept back along the barrier (8 iterations, 10 sensitivity
+    integrations at 19R under Eq. 12 on the sample, where this takes 2
+    steps and one sensitivity integration). A step is halved up to
     LINE_SEARCH_TRIALS times until f decreases, except within the integrator's
     noise (:data:`NOISE_STEP_OF_STANDARD_ERROR`), where it is taken as it is.
     The fit stops as IPOPT's own test (:class:`_Converged`) would, once the
