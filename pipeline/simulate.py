@@ -14,20 +14,21 @@ from the damping law and the size of the chain:
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
     and its step would have to follow K_theta, which the fit varies inside
     one integrator Function.)
-``"bdf-dae"`` (damped models of 35 links or more)
+``"bdf-dae"`` (damped models of 25 links or more)
     IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
     (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
     modes the more the higher their frequency, so BDF steps over the fastest
     ones; each Newton step factorises a banded sparse Jacobian in O(N)
     instead of the explicit ODE's dense 2n x 2n one. Algebraic variables are
     excluded from the error test; their initial values are solved for.
-``"bdf-ode"`` (damped models of fewer than 35 links)
+``"bdf-ode"`` (damped models of fewer than 25 links)
     CVODES BDF on the explicit ODE with a dense Newton matrix, factorised by
     LAPACK's dense LU: for short chains the dense matrix is cheaper than the
     DAE's three-and-a-half times larger sparse one, and CVODES takes fewer
     steps than IDAS does on the DAE (19R: 210-410 against 285-510, half the
-    right-hand sides). Measured (1 s, rtol 1e-6, both compiled, CPU time):
-    the ODE is 1.3-1.7x faster at 29R, the DAE 1.3-1.8x faster at 39R.
+    right-hand sides). Measured (1 s, rtol 1e-6, both compiled, quiet
+    machine): the ODE is 2.0x faster at 19R, the two tie at 29R
+    (``benchmarks/bench_simulate.py``), and the DAE is 1.3-1.8x faster at 39R.
 
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
@@ -103,9 +104,9 @@ from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, St
 Method = Literal["adams", "bdf-dae", "bdf-ode"]
 """Integration method (module docstring)."""
 
-DAE_MIN_LINKS = 35
-"""Smallest damped chain integrated as the banded DAE rather than the dense ODE (between the 30 and 40
-links where each was measured faster; module docstring)."""
+DAE_MIN_LINKS = 25
+"""Smallest damped chain integrated as the banded DAE rather than the dense ODE: between the 20 links where
+the ODE is twice as fast and the 30 where they tie (module docstring)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
