@@ -6,7 +6,7 @@ integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
 own tests or once the next Gauss-Newton step is below resolution
 (:class:`_Converged`). A joint fit (the damping, a release offset or angle
 with K_theta) first takes projected Gauss-Newton steps of its own
-(:func:`_gauss_newton`), which converge in two or three from the grid's
+(:func:`pipeline.fit_gauss_newton.gauss_newton`), which converge in two or three from the grid's
 start; IPOPT continues only from where they stall.
 """
 
@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from pipeline.config import DAMPING_LAWS, FitParams
-from pipeline.fit_intervals import standard_errors
+from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, below_resolution, gauss_newton
 from pipeline.fit_problem import (
     K_INDEX,
     SUCCESS_STATUSES,
@@ -39,16 +39,6 @@ from pipeline.fit_problem import (
 # interval any tracked video gives; a relative change of 1e-4 in f is the step before.
 ACCEPTABLE_GRADIENT = 1e-3
 ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
-# Our own stop (_Converged): IPOPT's line search cannot resolve f below the integrator's noise and
-# spends tens of integrations there (49R, Eq. 12, the sample: 418 evaluations for a last step of
-# 0.08 % in K_theta). A Gauss-Newton step smaller than a tenth of each parameter's standard error,
-# or than these steps (0.02 % in K_theta, 1e-4 of the damping scale, 1 us, 0.001 deg), changes nothing
-# anyone could measure, so the fit stops there.
-STEP_OF_STANDARD_ERROR = 0.1
-# Backtracks of IPOPT's line search before a trial point is accepted anyway (see _ipopt_options): a
-# Gauss-Newton step that three halvings do not make acceptable is lost in the integrator's noise.
-LINE_SEARCH_TRIALS = 3
-RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 # Forward-difference steps of z's entries for the residual Jacobian. A forward difference errs by
 # about step / 2 times the curvature over the slope (truncation) plus the integrator's noise
 # (rtol 1e-6: stations repeat to ~1e-6 of L as the parameters move) over the step: 1e-3 of a decade
@@ -56,17 +46,6 @@ RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 # Gauss-Newton step by as much and an interval's width by 0.1 %. The release offset enters linearly
 # (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
-
-# Projected Gauss-Newton iterations a joint fit takes before IPOPT is asked (see _gauss_newton): from the
-# grid's start the sample's 19R fits converge in 2 or 3; a fit still moving after this many goes to IPOPT.
-GAUSS_NEWTON_ITERATIONS = 12
-# f is known only to the integrator's noise: at rtol 1e-6 it repeats to about 1e-3 of itself (19R, the
-# sample, as z moves by 1e-4), while a step of one standard error changes it by about 1 / (2 S T) of itself
-# (2e-4 at 240 fps over 1 s). The Gauss-Newton step is smooth in z (at 1e-6 it points to the optimum
-# found at 1e-8 to within 0.05 standard errors on the same case), so a step within one standard error is
-# taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
-# one standard error from that optimum).
-NOISE_STEP_OF_STANDARD_ERROR = 1.0
 
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
@@ -279,49 +258,11 @@ class _Hessian(_TermsCallback):
         return [ca.project(ca.DM(hessian), self.SPARSITY_OUT[0])]
 
 
-def _bounded_step(
-    columns: np.ndarray, r: np.ndarray, z: np.ndarray, lower: np.ndarray, upper: np.ndarray
-) -> np.ndarray:
-    """The Gauss-Newton step (F,) of the F fitted entries ``z`` within their bounds.
-
-    An entry the full step would take past a bound is held at that bound and
-    the step of the others solved again with it fixed (an active set: the
-    minimum of the linearised problem within the box, for the few parameters
-    a fit has), rather than clipped, which would leave the others where the
-    unclipped step put them.
-    """
-    fixed = np.zeros(z.size, dtype=bool)
-    step = np.zeros(z.size)
-    for _ in range(z.size):
-        moving = ~fixed
-        if not moving.any():
-            break
-        rest = r + columns[:, fixed] @ step[fixed]
-        step[moving] = -np.linalg.lstsq(columns[:, moving], rest, rcond=None)[0]
-        target = z + step
-        past = moving & ((target < lower) | (target > upper))
-        if not past.any():
-            break
-        step[past] = np.clip(target[past], lower[past], upper[past]) - z[past]
-        fixed |= past
-    return np.clip(z + step, lower, upper) - z
-
-
-def _below_resolution(
-    terms: _GaussNewtonTerms, free: list[int], columns: np.ndarray, r: np.ndarray, step: np.ndarray
-) -> bool:
-    """Whether every entry of ``step`` is below STEP_OF_STANDARD_ERROR of its standard error or its
-    RESOLUTION_STEP (a step that changes nothing anyone could measure)."""
-    standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
-    floor = np.maximum(STEP_OF_STANDARD_ERROR * standard_error, np.take(RESOLUTION_STEP, free))
-    return bool(np.all(np.abs(step) <= floor))
-
-
 class _Converged(_TermsCallback):
     """IPOPT's iteration callback: stop once the next Gauss-Newton step is below resolution.
 
-    Below resolution: smaller in every fitted entry of z than STEP_OF_STANDARD_ERROR of its
-    standard error or its RESOLUTION_STEP, the step clipped to the bounds.
+    Below resolution: smaller in every fitted entry of z than fit_gauss_newton.STEP_OF_STANDARD_ERROR of its
+    standard error or its RESOLUTION_STEP there, the step clipped to the bounds.
     """
 
     SPARSITY_IN = tuple(
@@ -349,7 +290,7 @@ class _Converged(_TermsCallback):
             step = np.clip(z[self.free] - np.linalg.lstsq(columns, r, rcond=None)[0], lower, upper)
         except np.linalg.LinAlgError:
             return [0]
-        self.terms.converged = _below_resolution(self.terms, self.free, columns, r, step - z[self.free])
+        self.terms.converged = below_resolution(self.terms, self.free, columns, r, step - z[self.free])
         return [int(self.terms.converged)]
 
 
@@ -422,7 +363,7 @@ def refine(
     the two Jacobians agree to about 1e-3 (:data:`DIFFERENCE_STEP`). Either
     way a trial point costs one plain integration. IPOPT stops at its own tests or
     ours (:class:`_Converged`). A joint fit (two or more fitted entries) first
-    takes projected Gauss-Newton steps (:func:`_gauss_newton`) and asks IPOPT
+    takes projected Gauss-Newton steps (:func:`pipeline.fit_gauss_newton.gauss_newton`) and asks IPOPT
     only if those do not converge; the statistics then count both's iterations.
     When ``stop_requested()`` turns true, the solver is stopped at its next
     evaluation and KeyboardInterrupt raised.
@@ -441,7 +382,7 @@ def refine(
     first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
     z_best, steps, converged = first, 0, None
     if len(free) > 1:
-        z_best, steps, converged = _gauss_newton(terms, first)
+        z_best, steps, converged = gauss_newton(terms, first)
     if converged is not None:
         stats: dict = {"return_status": converged, "success": True, "iter_count": steps}
     else:
@@ -507,97 +448,6 @@ def _ipopt(
         stats["return_status"] = "Solved_Step_Below_Resolution"
         stats["success"] = True  # our own convergence test stopped it, not a failure
     return stats, np.asarray(solution["x"]).ravel()
-
-
-def _gauss_newton(terms: _GaussNewtonTerms, first: np.ndarray) -> tuple[np.ndarray, int, str | None]:
-    """Projected Gauss-Newton steps of a joint fit from ``first``: (z, steps taken, status or None).
-
-    The fit is a small nonlinear least-squares problem and J^T J its exact
-    Gauss-Newton matrix, so from the grid's start full steps within the bounds
-    (:func:`_bounded_step`) converge in a few iterations; IPOPT's interior
-    point instead pushed a damping scale starting at its bound 0 into the
-    interior and crept back along the barrier (8 iterations, 10 sensitivity
-    integrations at 19R under Eq. 12 on the sample, where this takes 2
-    steps and one sensitivity integration). A step is halved up to
-    LINE_SEARCH_TRIALS times until f decreases, except within the integrator's
-    noise (:data:`NOISE_STEP_OF_STANDARD_ERROR`), where it is taken as it is.
-    The fit stops as IPOPT's own test (:class:`_Converged`) would, once the
-    next step is below resolution by the terms' own Jacobian
-    ("Solved_Step_Below_Resolution").
-
-    Until a step is within the noise or below resolution, Jacobians are
-    taken by forward differences and trial points by plain integrations
-    (1 + F plain integrations a step): they only point the way, and near
-    damping scale 0, where a barely damped whip's optimum lies, a sensitivity
-    integration costs about 10 plain ones under BDF (the undamped modes
-    persisting). From there on the terms' own Jacobian (sensitivities)
-    decides. Status None (no decrease, a failed integration, or
-    GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
-    """
-    free = terms.free
-    lower, upper = (bound[free] for bound in terms.bounds)
-    z = first.copy()
-    try:
-        r, jacobian = terms.differences(z)
-    except RuntimeError:
-        return z, 0, None
-    exact = terms.sensitivities is None  # differences are then the terms' own Jacobian
-    steps = 0
-    while steps < GAUSS_NEWTON_ITERATIONS:
-        if terms.stop_requested():
-            raise KeyboardInterrupt
-        columns = jacobian[:, free]
-        step = _bounded_step(columns, r, z[free], lower, upper)
-        below = _below_resolution(terms, free, columns, r, step)
-        noise = _within_noise(terms, columns, r, step)
-        if (below or noise) and not exact:
-            r, jacobian, _ = terms.at(z)  # near the optimum: the terms' own Jacobian decides
-            exact = True
-            continue
-        if below:
-            return z, steps, "Solved_Step_Below_Resolution"
-        # Within the noise f cannot tell whether the step decreases it; the step itself is smooth in z.
-        trial = _shifted(z, free, step) if noise else _decrease(terms, z, step, float(r @ r))
-        if trial is None:
-            return z, steps, None
-        z, steps = trial, steps + 1
-        try:
-            if noise:
-                r, jacobian, _ = terms.at(z)
-            else:
-                r, jacobian = terms.differences(z)  # far from the optimum differences point the way
-                exact = terms.sensitivities is None
-        except RuntimeError:
-            return z, steps, None
-    return z, steps, None
-
-
-def _within_noise(terms: _GaussNewtonTerms, columns: np.ndarray, r: np.ndarray, step: np.ndarray) -> bool:
-    """Whether ``step`` is within NOISE_STEP_OF_STANDARD_ERROR of each parameter's standard error, where
-    the integrator's noise in f hides whether it decreases (module constants)."""
-    standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
-    return bool(np.all(np.abs(step) <= NOISE_STEP_OF_STANDARD_ERROR * standard_error))
-
-
-def _shifted(z: np.ndarray, free: list[int], step: np.ndarray) -> np.ndarray:
-    """A copy of z with ``step`` added to its ``free`` entries."""
-    moved = z.copy()
-    moved[free] += step
-    return moved
-
-
-def _decrease(terms: _GaussNewtonTerms, z: np.ndarray, step: np.ndarray, squares: float) -> np.ndarray | None:
-    """z plus ``step`` (halved up to LINE_SEARCH_TRIALS times) where r.r falls below ``squares``, or None."""
-    for _ in range(LINE_SEARCH_TRIALS + 1):
-        trial = _shifted(z, terms.free, step)
-        try:
-            r = terms.plain(trial)[0]
-        except RuntimeError:  # the integrator failed there: a shorter step
-            r = None
-        if r is not None and np.all(np.isfinite(r)) and float(r @ r) < squares:
-            return trial
-        step = step / 2.0
-    return None
 
 
 def _ipopt_options(params: FitParams, start_objective: float, *, joint: bool = False) -> dict:

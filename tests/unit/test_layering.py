@@ -63,6 +63,7 @@ LAYERS = {
     "reference": 7,
     "fit_problem": 7.6,  # one order's model, integrator and objective, and the decade grid
     "fit_intervals": 7.7,  # Gauss-Newton covariances and 95 % intervals
+    "fit_gauss_newton": 7.75,  # a joint fit's Gauss-Newton steps and the fit's resolution test
     "fit_refine": 7.8,  # IPOPT from the grid's best point
     "fit_start": 7.8,  # the model's start and a driven base's measured angle
     "fit_one": 7.9,  # the fit of one order: grid, IPOPT, result
