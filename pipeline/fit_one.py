@@ -103,7 +103,7 @@ def fit_order(
     holdout = math.nan
     if holdout_s is not None:
         holdout = _holdout_rms(spec, order, windowed, simulation, params, start, drive, refined, holdout_s)
-    return _result(problem, refined, grid, best, start, simulation, params, started, holdout)
+    return _result(problem, refined, grid, best, start, simulation, params, started, holdout, drive)
 
 
 def _damped_start(
@@ -142,6 +142,7 @@ def _result(
     params: FitParams,
     started: float,
     holdout_rms_m: float,
+    drive: BaseDrive | None,
 ) -> FitResult:
     spec, z = problem.spec, refined.z
     errors = relative_error_percent(refined.stations_m, problem.observations.stations_m, spec.length_m)
@@ -187,6 +188,7 @@ def _result(
         start=start.used,
         release_angle_rad=release_angle_rad,
         base=simulation.base,
+        drive_source=drive.source if drive is not None else "",
         holdout_rms_m=holdout_rms_m,
         notes=notes,
     )

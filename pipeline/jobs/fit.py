@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures import Executor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -16,7 +16,7 @@ from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, re
 from pipeline.jobs.drive import base_drive_of, drive_summary
 from pipeline.jobs.layout import ResultsDir, move_aside
 from pipeline.jobs.lock import results_lock
-from pipeline.records import BaseDrive, DampingStudy, FitResult, RecordError, StationTracks
+from pipeline.records import DampingStudy, FitResult, RecordError, StationTracks
 from pipeline.tables import TableError, station_table, station_tracks, sweep_table
 
 
@@ -103,7 +103,6 @@ def _fit(
             results = sweep(
                 *arguments, threads=workers, progress=progress, stop_requested=stop_requested, drive=drive
             )
-    results = _with_drive(results, drive)
     window_obs = window(observations, fit_params.window_s)
     checks: list[Check] = []
     for result in results:
@@ -134,11 +133,6 @@ def _fit(
     _move_other_orders_aside(results_dir, {r.order for r in results})
     failed = tuple(r.order for r in results if not r.success)
     return FitOutcome(tuple(results), results_dir.sweep, failed, tuple(checks))
-
-
-def _with_drive(results: Sequence[FitResult], drive: BaseDrive | None) -> list[FitResult]:
-    """The fits with where their drive came from (the report says it)."""
-    return [r if drive is None else replace(r, drive_source=drive.source) for r in results]
 
 
 def fit_notes(fits: tuple[FitResult, ...] | list[FitResult]) -> list[str]:
@@ -221,11 +215,7 @@ def run_damping_study(
                 study = damping_study(
                     *arguments, progress=progress, stop_requested=stop_requested, drive=drive
                 )
-        study = replace(
-            study,
-            fits=tuple(_with_drive(study.fits, drive)),
-            tracks_sha256=storage.file_sha256(results_dir.tracks),
-        )
+        study = replace(study, tracks_sha256=storage.file_sha256(results_dir.tracks))
         storage.write_json(results_dir.damping_study, study.to_json())
     return study
 
