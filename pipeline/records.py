@@ -695,7 +695,8 @@ class PlanarFrame:
     @property
     def shape(self) -> tuple[int, int, int]:
         """(H, W, 3), as the BGR array would be."""
-        return (*self.luma.shape, 3)
+        height, width = self.luma.shape
+        return (height, width, 3)
 
     def bgr(self, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """BGR pixels (h, w, 3) uint8 of ``window`` = (x0, y0, x1, y1), or of the whole frame (BT.601)."""

@@ -175,7 +175,7 @@ def _shares(
     (N, 3) F - B, and the pixels' rows and columns in the box (N,).
     """
     found = cv2.findNonZero(where.view(np.uint8))  # several times faster than np.nonzero
-    points = np.zeros((0, 2), np.intp) if found is None else found.reshape(-1, 2)
+    points = np.zeros((0, 2), np.intp) if found is None else np.asarray(found.reshape(-1, 2), np.intp)
     columns, rows = points[:, 0], points[:, 1]
     flat = (rows + origin[1]) * frame.shape[1] + (columns + origin[0])
     wall = matched.reshape(-1, 3)[flat].astype(np.float32)
