@@ -10,6 +10,7 @@ changes nothing anyone could measure (:func:`below_resolution`).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -44,9 +45,9 @@ class ResidualTerms(Protocol):
     """What the steps need of the residual terms (:class:`pipeline.fit_refine._GaussNewtonTerms`).
 
     ``free`` lists the fitted entries of z, ``bounds`` their (lower, upper) over all of z, ``scale`` is one
-    over the number of valid residuals, ``sensitivities`` is None when the terms' own Jacobian is by
-    differences; ``at(z)`` gives (r, J, stations) by the terms' own Jacobian, ``differences(z)`` (r, J) by
-    forward differences, ``plain(z)`` (r, stations) from a plain integration.
+    over the number of valid residuals; ``differences(z)`` gives (r, J) by forward differences,
+    ``accurate(z)`` (r, J) by second-order differences, ``plain(z)`` (r, stations) from a plain
+    integration.
     """
 
     free: list[int]
@@ -54,14 +55,36 @@ class ResidualTerms(Protocol):
     scale: float
     stop_requested: Callable[[], bool]
 
-    @property
-    def sensitivities(self) -> object | None: ...
-
-    def at(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
-
     def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
+    def accurate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
     def plain(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass(frozen=True, eq=False)
+class Steps:
+    """Where the Gauss-Newton steps ended.
+
+    Attributes
+    ----------
+    z : (4,) float64
+    steps : int
+        Steps taken.
+    status : str or None
+        ``"Solved_Step_Below_Resolution"``, or None when the caller should hand z to IPOPT.
+    residual : (2 S T,) float64 or None
+        r at z (when solved).
+    jacobian : (2 S T, 4) float64 or None
+        J by second-order differences at z or at a point within NOISE_STEP_OF_STANDARD_ERROR of a
+        standard error of it (when solved).
+    """
+
+    z: np.ndarray
+    steps: int
+    status: str | None = None
+    residual: np.ndarray | None = None
+    jacobian: np.ndarray | None = None
 
 
 def bounded_step(
@@ -102,8 +125,8 @@ def below_resolution(
     return bool(np.all(np.abs(step) <= floor))
 
 
-def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> tuple[np.ndarray, int, str | None]:
-    """Projected Gauss-Newton steps of a joint fit from ``first``: (z, steps taken, status or None).
+def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
+    """Projected Gauss-Newton steps of a joint fit from ``first``.
 
     The fit is a small nonlinear least-squares problem and J^T J its exact
     Gauss-Newton matrix, so from the grid's start full steps within the bounds
@@ -111,20 +134,24 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> tuple[np.ndarray, i
     point instead pushed a damping scale starting at its bound 0 into the
     interior and crept back along the barrier (8 iterations, 10 sensitivity
     integrations at 19R under Eq. 12 on the sample, where this takes 2
-    steps and one sensitivity integration). A step is halved up to
-    LINE_SEARCH_TRIALS times until f decreases, except within the integrator's
-    noise (:data:`NOISE_STEP_OF_STANDARD_ERROR`), where it is taken as it is.
-    The fit stops as IPOPT's own test (:class:`pipeline.fit_refine._Converged`) would, once the
-    next step is below resolution by the terms' own Jacobian
-    ("Solved_Step_Below_Resolution").
+    steps). Far from the optimum the Jacobian is taken by forward differences
+    and a step halved up to LINE_SEARCH_TRIALS times until f decreases (1 + F
+    plain integrations a step): they only point the way.
 
-    Until a step is within the noise or below resolution, Jacobians are
-    taken by forward differences and trial points by plain integrations
-    (1 + F plain integrations a step): they only point the way, and near
-    damping scale 0, where a barely damped whip's optimum lies, a sensitivity
-    integration costs about 10 plain ones under BDF (the undamped modes
-    persisting). From there on the terms' own Jacobian (sensitivities)
-    decides. Status None (no decrease, a failed integration, or
+    Once a step is within NOISE_STEP_OF_STANDARD_ERROR of a standard error
+    (or below resolution), f cannot tell whether it decreases, but the step
+    itself is smooth in z: the Jacobian is taken once more, by second-order
+    differences (F more plain integrations, reusing the forward ones), and
+    kept for the steps that follow (a chord method: one plain integration a
+    step), since over one standard error it changes by far less than its own
+    error. Second-order differences stay within 1e-3 of the forward
+    sensitivities (19R, the sample, each law), where forward ones err by
+    4e-3 to 3e-2 under BDF; a sensitivity integration near a barely damped
+    optimum costs 6 to 30 plain ones (the undamped modes persisting, and BDF
+    controlling the sensitivities' error too). The fit stops as IPOPT's own
+    test (:class:`pipeline.fit_refine._Converged`) would, once the next step is
+    below resolution by that Jacobian ("Solved_Step_Below_Resolution").
+    Status None (no decrease, a failed integration, or
     GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
     """
     free = terms.free
@@ -133,8 +160,8 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> tuple[np.ndarray, i
     try:
         r, jacobian = terms.differences(z)
     except RuntimeError:
-        return z, 0, None
-    exact = terms.sensitivities is None  # differences are then the terms' own Jacobian
+        return Steps(z, 0)
+    accurate = False
     steps = 0
     while steps < GAUSS_NEWTON_ITERATIONS:
         if terms.stop_requested():
@@ -143,26 +170,26 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> tuple[np.ndarray, i
         step = bounded_step(columns, r, z[free], lower, upper)
         below = below_resolution(terms, free, columns, r, step)
         noise = _within_noise(terms, columns, r, step)
-        if (below or noise) and not exact:
-            r, jacobian, _ = terms.at(z)  # near the optimum: the terms' own Jacobian decides
-            exact = True
-            continue
-        if below:
-            return z, steps, "Solved_Step_Below_Resolution"
-        # Within the noise f cannot tell whether the step decreases it; the step itself is smooth in z.
-        trial = _shifted(z, free, step) if noise else _decrease(terms, z, step, float(r @ r))
-        if trial is None:
-            return z, steps, None
-        z, steps = trial, steps + 1
         try:
-            if noise:
-                r, jacobian, _ = terms.at(z)
-            else:
-                r, jacobian = terms.differences(z)  # far from the optimum differences point the way
-                exact = terms.sensitivities is None
+            if (below or noise) and not accurate:
+                r, jacobian = terms.accurate(z)  # near the optimum: a Jacobian fit to decide
+                accurate = True
+                continue
+            if below:
+                return Steps(z, steps, "Solved_Step_Below_Resolution", r, jacobian)
+            if noise:  # f cannot tell whether the step decreases it; the step itself is smooth in z
+                z, steps = _shifted(z, free, step), steps + 1
+                r = terms.plain(z)[0]
+                continue
+            trial = _decrease(terms, z, step, float(r @ r))
+            if trial is None:
+                return Steps(z, steps)
+            z, steps = trial, steps + 1
+            r, jacobian = terms.differences(z)  # far from the optimum differences point the way
+            accurate = False
         except RuntimeError:
-            return z, steps, None
-    return z, steps, None
+            return Steps(z, steps)
+    return Steps(z, steps)
 
 
 def _within_noise(terms: ResidualTerms, columns: np.ndarray, r: np.ndarray, step: np.ndarray) -> bool:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -90,11 +89,11 @@ def fit_order(
         raise KeyboardInterrupt
     first = np.array([_bracketed_start(grid, best), *rest])
     if fits_damping(params, problem.damping):
-        undamped = build_problem(
-            spec, order, windowed, replace(simulation, damping="off"), initial=start.initial, drive=drive
+        refined = _joint_fit(problem, params, threads, first, best, stop_requested)
+    else:
+        refined = refine(
+            problem, first[0], params, stop_requested=stop_requested, start=first, threads=threads
         )
-        first = _damped_start(undamped, params, threads, first, best)
-    refined = refine(problem, first[0], params, stop_requested=stop_requested, start=first, threads=threads)
     if not refined.success and strict:
         raise FitError(
             f"{order}R: IPOPT did not converge ({refined.status}); try a wider window, other bounds "
@@ -106,30 +105,39 @@ def fit_order(
     return _result(problem, refined, grid, best, start, simulation, params, started, holdout, drive)
 
 
-def _damped_start(
-    undamped_problem: FitProblem, params: FitParams, threads: int, first: np.ndarray, best: GridPoint
-) -> np.ndarray:
-    """Where a fit of K_theta and the damping starts: the better of the grid at the law's
-    coefficient (scale 1) and the grid without damping (scale 0).
+def _joint_fit(
+    problem: FitProblem,
+    params: FitParams,
+    threads: int,
+    first: np.ndarray,
+    best: GridPoint,
+    stop_requested: StopRequested | None,
+) -> Refinement:
+    """K_theta and the damping fitted together, from the grid's K_theta without damping (scale 0).
 
     Stiffness and damping trade: on a whip that barely damps, Eq. 12's optimum at scale 1 lies
-    a decade or more of K_theta from the joint optimum, and IPOPT's path between them through
-    heavily damped (stiff) models cost 20 iterations and 365 integrations at 19R on the sample,
-    against 8 from the undamped grid's best point. One more grid is far cheaper, the more so
-    as ``undamped_problem`` is the same order under the law "off": its models run Adams, which
-    integrates an undamped chain three times faster than BDF does the damped law at scale 0
-    (0.24 s against 0.75 s for the grid at 19R on the sample, same objectives to 4 digits).
+    a decade or more of K_theta from the joint optimum, and the path from there through heavily
+    damped (stiff) models is long (IPOPT: 20 iterations and 365 integrations at 19R on the sample;
+    the Gauss-Newton steps: a first step to the bounds that no halving makes acceptable). From the
+    grid's K_theta at scale 0 the steps move both the whole way (6 steps of 3 plain integrations
+    there), at less than the cost of a second grid without damping that would start them nearer
+    (9 integrations, 2.5 times the grid at scale 1: an undamped stiff whip is the dearest model
+    to integrate). Should the fit from there end worse than the grid's best point at scale 1 (a
+    law whose coefficient the data do prefer, across a ridge in between), it is fitted again from
+    that point and the better kept.
     """
-    undamped = evaluate_grid(undamped_problem, params.grid_log10, threads, rest=(0.0, *first[OFFSET_INDEX:]))
-    finite = [point for point in undamped if math.isfinite(point.objective)]
-    if not finite:
-        return first
-    best_undamped = min(finite, key=lambda point: point.objective)
-    if best_undamped.objective >= best.objective:
-        return first
-    start = first.copy()
-    start[K_INDEX], start[DAMPING_INDEX] = _bracketed_start(undamped, best_undamped), 0.0
-    return start
+    undamped = first.copy()
+    undamped[DAMPING_INDEX] = 0.0
+    refined = refine(
+        problem, undamped[K_INDEX], params, stop_requested=stop_requested, start=undamped, threads=threads
+    )
+    if refined.success and refined.objective <= best.objective:
+        return refined
+    again = refine(
+        problem, first[K_INDEX], params, stop_requested=stop_requested, start=first, threads=threads
+    )
+    better = again.success and (not refined.success or again.objective < refined.objective)
+    return again if better else refined
 
 
 def _result(

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 
 from pipeline.config import DAMPING_LAWS, FitParams
-from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, below_resolution, gauss_newton
+from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, Steps, below_resolution, gauss_newton
 from pipeline.fit_problem import (
     K_INDEX,
     SUCCESS_STATUSES,
@@ -144,18 +144,58 @@ class _GaussNewtonTerms:
     def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J (2ST, 4)) at ``z`` by plain integrations only: forward differences of r in the free
         directions (backwards at an upper bound). J is not kept: :meth:`at` gives the terms' own."""
-        r, _ = self.plain(z)
-        steps = np.zeros(Z_SIZE)
-        for index in self.free:
-            step = DIFFERENCE_STEP[index]
-            steps[index] = -step if z[index] + step > self.bounds[1][index] else step
-        shifted = z[:, None] + np.diag(steps)[:, self.free]
-        columns = positions_at(self.problem, shifted, self.threads)
-        self.integrations += len(self.free)
+        steps = {index: self._difference_step(z, index) for index in self.free}
+        r, shifted = self._residuals(z, [_moved(z, index, step) for index, step in steps.items()])
         jacobian = np.zeros((r.size, Z_SIZE))
-        for index, positions in zip(self.free, columns, strict=True):
-            jacobian[:, index] = (self.problem.residual_of(positions) - r) / steps[index]
+        for (index, step), moved in zip(steps.items(), shifted, strict=True):
+            jacobian[:, index] = (moved - r) / step
         return r, jacobian
+
+    def accurate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, J (2ST, 4)) at ``z`` by second-order differences of r in the free directions.
+
+        Central differences, or one-sided ones of second order (-3 r0 + 4 r1 - r2) / 2h at a bound;
+        both reuse the forward (or backward) point of :meth:`differences` at the same z, so they cost
+        one more plain integration per fitted direction.
+        """
+        steps = {index: self._difference_step(z, index) for index in self.free}
+        points, formulas = [], []
+        for index, step in steps.items():
+            central = self.bounds[0][index] <= z[index] - step <= self.bounds[1][index]
+            second = -step if central else 2.0 * step
+            points += [_moved(z, index, step), _moved(z, index, second)]
+            formulas.append(central)
+        r, shifted = self._residuals(z, points)
+        jacobian = np.zeros((r.size, Z_SIZE))
+        for number, ((index, step), central) in enumerate(zip(steps.items(), formulas, strict=True)):
+            near, far = shifted[2 * number], shifted[2 * number + 1]
+            jacobian[:, index] = (
+                (near - far) / (2 * step) if central else (4 * near - 3 * r - far) / (2 * step)
+            )
+        return r, jacobian
+
+    def _difference_step(self, z: np.ndarray, index: int) -> float:
+        """DIFFERENCE_STEP of entry ``index``, negative where a forward step would pass its upper bound."""
+        step = DIFFERENCE_STEP[index]
+        return -step if z[index] + step > self.bounds[1][index] else step
+
+    def _residuals(self, z: np.ndarray, shifted: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """r at ``z`` and at each of ``shifted``: those not cached simulated together in one mapped call
+        of ``threads`` threads (the point at z alone, as a trial point is simulated alone)."""
+        r, _ = self.plain(z)
+        found = {
+            point.tobytes(): self.points[point.tobytes()][0]
+            for point in shifted
+            if point.tobytes() in self.points
+        }
+        missing = [point for point in shifted if point.tobytes() not in found]
+        if missing:
+            columns = positions_at(self.problem, np.column_stack(missing), self.threads)
+            self.integrations += len(missing)
+            for point, positions in zip(missing, columns, strict=True):
+                found[point.tobytes()] = self.problem.residual_of(positions)
+                self._keep(self.points, point.tobytes(), (found[point.tobytes()], positions))
+        return r, [found[point.tobytes()] for point in shifted]
 
     def _keep(self, cache: OrderedDict, key: bytes, value) -> None:
         cache[key] = value
@@ -165,6 +205,13 @@ class _GaussNewtonTerms:
     def objective(self, z: np.ndarray) -> float:
         r = self.residual(z)[0]
         return 0.5 * self.scale * float(r @ r)
+
+
+def _moved(z: np.ndarray, index: int, step: float) -> np.ndarray:
+    """A copy of z with ``step`` added to entry ``index``."""
+    moved = np.array(z, dtype=float)
+    moved[index] += step
+    return moved
 
 
 def _sensitivity_function(problem: FitProblem, free: list[int]) -> ca.Function:
@@ -380,15 +427,15 @@ def refine(
     )
     first = np.array([start_log10, 1.0, 0.0, 0.0]) if start is None else np.asarray(start, float)
     first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
-    z_best, steps, converged = first, 0, None
-    if len(free) > 1:
-        z_best, steps, converged = gauss_newton(terms, first)
-    if converged is not None:
-        stats: dict = {"return_status": converged, "success": True, "iter_count": steps}
+    found = gauss_newton(terms, first) if len(free) > 1 else Steps(first, 0)
+    if found.status is not None and found.residual is not None and found.jacobian is not None:
+        stats: dict = {"return_status": found.status, "success": True, "iter_count": found.steps}
+        z_best, r, jacobian_best = found.z, found.residual, found.jacobian
+        positions = terms.plain(z_best)[1]
     else:
-        stats, z_best = _ipopt(problem, terms, z_best, params, objective_scale=terms.objective(first))
-        stats["iter_count"] = int(stats.get("iter_count", 0)) + steps
-    r, jacobian_best, positions = terms.at(z_best)
+        stats, z_best = _ipopt(problem, terms, found.z, params, objective_scale=terms.objective(first))
+        stats["iter_count"] = int(stats.get("iter_count", 0)) + found.steps
+        r, jacobian_best, positions = terms.at(z_best)
     return Refinement(
         z=z_best,
         stats=stats,
