@@ -1,16 +1,16 @@
 """Fit wall time: grid + IPOPT beside the paper's decade grid alone, on the bundled sample's truth.
 
-Run from the repository root: ``python benchmarks/bench_fit.py [--quick] [--cpu]``.
+Run from the repository root: ``python benchmarks/bench_fit.py [--quick] [--joint]``.
 The observations are the 11 true stations of ``videos/sample.truth.parquet``
 (240 fps, 1 s), so the numbers do not depend on the tracker. Damping is the
-default (Eq. 12). ``--quick`` skips the 12-order sweep.
+default (Eq. 12). ``--quick`` skips the 12-order sweep, ``--joint`` runs the joint-fit table alone.
 
 The second table times the joint fit of K_theta and the damping scale at 19R
 against the one-parameter fit of the same law (its coefficient fixed), both
 measured in the same run: ``fit.fit_damping`` for Eq. 12 and its consistent
 form, and Kelvin-Voigt (whose beta is always fitted) against the consistent
-law's one-parameter fit. ``--cpu`` times the joint-fit table by this process's CPU time (all its
-threads), steadier than wall time when others load the machine.
+law's one-parameter fit, each by CPU time (this process, all its threads: steadier than wall time
+when others load the machine) and wall time.
 """
 
 from __future__ import annotations
@@ -56,6 +56,9 @@ def grid_only(spec, order, observed, simulation, params) -> tuple[float, float]:
 def main() -> None:
     spec, simulation, params = WhipSpec(), SimulationParams(), FitParams()
     observed = observations()
+    if "--joint" in sys.argv:
+        joint_fit_table(spec, observed, params)
+        return
     print("| order | grid only s | grid best log10 | grid + IPOPT s | fitted log10 K_theta | iterations |")
     print("|---|---|---|---|---|---|")
     for order in (4, 99):
@@ -83,35 +86,42 @@ def main() -> None:
         print(f"sweep of {len(PAPER_ORDERS)} orders, {workers} worker(s): {wall:.1f} s, {ok} converged")
 
 
-def _timed_fit(spec, order, observed, law, params) -> tuple[float, object]:
-    clock = time.process_time if "--cpu" in sys.argv else time.perf_counter
-    started = clock()
+def _timed_fit(spec, order, observed, law, params) -> tuple[float, float, object]:
+    """(CPU s of this process, all its threads; wall s; the FitResult) of one fit."""
+    started_cpu, started_wall = time.process_time(), time.perf_counter()
     result = fit_order(spec, order, observed, SimulationParams(damping=law), params, threads=THREADS)
-    return clock() - started, result
+    return time.process_time() - started_cpu, time.perf_counter() - started_wall, result
 
 
-def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 3) -> None:
-    """Joint (K_theta, damping) fits against one-parameter fits at ``order``: best of ``repeats`` each."""
-    clock = "CPU" if "--cpu" in sys.argv else "wall"
-    print(f"\njoint fits, {clock} time, load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 5) -> None:
+    """Joint (K_theta, damping) fits against one-parameter fits at ``order``: fastest of ``repeats`` each.
+
+    Both are whole fits (``fit_order``: the start, the grid, the steps, the intervals), the baseline
+    measured interleaved with the joint fit so a burst of load hits both alike; CPU time (this process,
+    all threads) is the steadier figure on a loaded machine, wall time the one a user waits.
+    """
+    print(f"\njoint fits, fastest of {repeats}, load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print(
-        f"| {order}R | 1 parameter s | 2 parameters s | ratio | K_theta (1 / 2) | damping scale (2) "
-        "| iterations (1 / 2) |"
+        f"| {order}R | 1 parameter CPU s | 2 parameters CPU s | ratio CPU | 1 parameter wall s "
+        "| 2 parameters wall s | ratio wall | K_theta (1 / 2) | damping scale (2) | iterations (1 / 2) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     one, joint = replace(params, fit_damping=False), replace(params, fit_damping=True)
     for law, baseline_law in (("eq12", "eq12"), ("consistent", "consistent"), ("kelvin-voigt", "consistent")):
         singles, doubles = [], []
         for _ in range(repeats):  # interleaved, so a burst of load hits both alike
             singles.append(_timed_fit(spec, order, observed, baseline_law, one))
             doubles.append(_timed_fit(spec, order, observed, law, joint))
-        single, double = min(singles, key=lambda r: r[0]), min(doubles, key=lambda r: r[0])
+        cpu_1, cpu_2 = min(r[0] for r in singles), min(r[0] for r in doubles)
+        wall_1, wall_2 = min(r[1] for r in singles), min(r[1] for r in doubles)
+        single, double = singles[-1][2], doubles[-1][2]
         name = law if law == baseline_law else f"{law} (vs {baseline_law})"
         print(
-            f"| {name} | {single[0]:.2f} | {double[0]:.2f} | {double[0] / single[0]:.1f} "
-            f"| {single[1].k_theta:.4g} / {double[1].k_theta:.4g} | {double[1].damping_scale:.3g} "
-            f"| {single[1].iterations} / {double[1].iterations} |"
+            f"| {name} | {cpu_1:.3f} | {cpu_2:.3f} | {cpu_2 / cpu_1:.2f} | {wall_1:.3f} | {wall_2:.3f} "
+            f"| {wall_2 / wall_1:.2f} | {single.k_theta:.4g} / {double.k_theta:.4g} "
+            f"| {double.damping_scale:.3g} | {single.iterations} / {double.iterations} |"
         )
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 
 if __name__ == "__main__":

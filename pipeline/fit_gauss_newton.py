@@ -9,6 +9,7 @@ changes nothing anyone could measure (:func:`below_resolution`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -39,6 +40,10 @@ GAUSS_NEWTON_ITERATIONS = 12
 # taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
 # one standard error from that optimum).
 NOISE_STEP_OF_STANDARD_ERROR = 1.0
+# Near the optimum the steps keep one Jacobian (a chord method, see gauss_newton), whose steps shrink by the
+# Jacobian's relative error each (1e-3 here) while the residuals are above the integrator's noise; a step no
+# smaller than this share of the one before has reached that noise, and the fit stops there.
+CHORD_CONTRACTION = 0.5
 
 
 class ResidualTerms(Protocol):
@@ -46,7 +51,8 @@ class ResidualTerms(Protocol):
 
     ``free`` lists the fitted entries of z, ``bounds`` their (lower, upper) over all of z, ``scale`` is one
     over the number of valid residuals; ``differences(z)`` gives (r, J) by forward differences,
-    ``accurate(z)`` (r, J) by second-order differences, ``plain(z)`` (r, stations) from a plain
+    ``accurate(z, standard_error)`` (r, J) by second-order differences over steps of about one
+    standard error, ``plain(z)`` (r, stations) from a plain
     integration.
     """
 
@@ -57,7 +63,7 @@ class ResidualTerms(Protocol):
 
     def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
-    def accurate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+    def accurate(self, z: np.ndarray, standard_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
     def plain(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -162,23 +168,26 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
     except RuntimeError:
         return Steps(z, 0)
     accurate = False
-    steps = 0
+    steps, chord = 0, math.inf  # chord: the last chord step, in standard errors
     while steps < GAUSS_NEWTON_ITERATIONS:
         if terms.stop_requested():
             raise KeyboardInterrupt
         columns = jacobian[:, free]
         step = bounded_step(columns, r, z[free], lower, upper)
-        below = below_resolution(terms, free, columns, r, step)
-        noise = _within_noise(terms, columns, r, step)
+        standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
+        size = float(np.max(np.abs(step) / standard_error))
         try:
-            if (below or noise) and not accurate:
-                r, jacobian = terms.accurate(z)  # near the optimum: a Jacobian fit to decide
+            if not accurate and (
+                size <= NOISE_STEP_OF_STANDARD_ERROR or below_resolution(terms, free, columns, r, step)
+            ):
+                r, jacobian = terms.accurate(z, standard_error)  # near the optimum: a Jacobian fit to decide
                 accurate = True
                 continue
-            if below:
+            if accurate and (size <= STEP_OF_STANDARD_ERROR or size > CHORD_CONTRACTION * chord):
                 return Steps(z, steps, "Solved_Step_Below_Resolution", r, jacobian)
-            if noise:  # f cannot tell whether the step decreases it; the step itself is smooth in z
-                z, steps = _shifted(z, free, step), steps + 1
+            if accurate and size <= NOISE_STEP_OF_STANDARD_ERROR:
+                # f cannot tell whether the step decreases it; the step itself is smooth in z.
+                z, steps, chord = _shifted(z, free, step), steps + 1, size
                 r = terms.plain(z)[0]
                 continue
             trial = _decrease(terms, z, step, float(r @ r))
@@ -186,17 +195,10 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
                 return Steps(z, steps)
             z, steps = trial, steps + 1
             r, jacobian = terms.differences(z)  # far from the optimum differences point the way
-            accurate = False
+            accurate, chord = False, math.inf
         except RuntimeError:
             return Steps(z, steps)
     return Steps(z, steps)
-
-
-def _within_noise(terms: ResidualTerms, columns: np.ndarray, r: np.ndarray, step: np.ndarray) -> bool:
-    """Whether ``step`` is within NOISE_STEP_OF_STANDARD_ERROR of each parameter's standard error, where
-    the integrator's noise in f hides whether it decreases (module constants)."""
-    standard_error = standard_errors(columns, r, round(2.0 / terms.scale))
-    return bool(np.all(np.abs(step) <= NOISE_STEP_OF_STANDARD_ERROR * standard_error))
 
 
 def _shifted(z: np.ndarray, free: list[int], step: np.ndarray) -> np.ndarray:

@@ -46,6 +46,15 @@ ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 # Gauss-Newton step by as much and an interval's width by 0.1 %. The release offset enters linearly
 # (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
+# Near the optimum the Jacobian the fit decides by (and its intervals come from) is taken by second-order
+# differences over one standard error of each parameter: the span over which the fit uses its linear
+# model, and where central differences' truncation (growing as h^2) and the integrator's noise (as 1/h,
+# relative to the column as that noise is to the residuals) are both small. 19R, the sample, the damping
+# column against the forward sensitivities: 1.7e-4, 1.8e-4, 3.4e-4 of it under Eq. 12, the consistent law
+# and Kelvin-Voigt, against 3.2e-3, 1.7e-3, 4.2e-3 over DIFFERENCE_STEP (whose one step is 15, 0.2 and 0.05
+# standard errors there). The step is kept within this range of DIFFERENCE_STEP, so that a standard error
+# that noise-free data shrink to the integrator's noise, or a flat direction widens, does not take it there.
+ACCURATE_STEP_RANGE = (0.1, 10.0)
 
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
@@ -151,23 +160,25 @@ class _GaussNewtonTerms:
             jacobian[:, index] = (moved - r) / step
         return r, jacobian
 
-    def accurate(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def accurate(self, z: np.ndarray, standard_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J (2ST, 4)) at ``z`` by second-order differences of r in the free directions.
 
-        Central differences, or one-sided ones of second order (-3 r0 + 4 r1 - r2) / 2h at a bound;
-        both reuse the forward (or backward) point of :meth:`differences` at the same z, so they cost
-        one more plain integration per fitted direction.
+        Each direction's step is its ``standard_error`` (F,) within ACCURATE_STEP_RANGE of its
+        DIFFERENCE_STEP (see there); central differences, or one-sided ones of second order
+        (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. 2 F plain integrations, in one mapped
+        call.
         """
-        steps = {index: self._difference_step(z, index) for index in self.free}
+        low, high = ACCURATE_STEP_RANGE
         points, formulas = [], []
-        for index, step in steps.items():
+        for index, error in zip(self.free, standard_error, strict=True):
+            step = float(np.clip(error, low * DIFFERENCE_STEP[index], high * DIFFERENCE_STEP[index]))
+            step = -step if z[index] + step > self.bounds[1][index] else step
             central = self.bounds[0][index] <= z[index] - step <= self.bounds[1][index]
-            second = -step if central else 2.0 * step
-            points += [_moved(z, index, step), _moved(z, index, second)]
-            formulas.append(central)
+            points += [_moved(z, index, step), _moved(z, index, -step if central else 2.0 * step)]
+            formulas.append((index, step, central))
         r, shifted = self._residuals(z, points)
         jacobian = np.zeros((r.size, Z_SIZE))
-        for number, ((index, step), central) in enumerate(zip(steps.items(), formulas, strict=True)):
+        for number, (index, step, central) in enumerate(formulas):
             near, far = shifted[2 * number], shifted[2 * number + 1]
             jacobian[:, index] = (
                 (near - far) / (2 * step) if central else (4 * near - 3 * r - far) / (2 * step)
