@@ -103,7 +103,8 @@ class _GaussNewtonTerms:
     ) -> None:
         self.problem, self.free, self.bounds, self.threads, self.keep = problem, free, bounds, threads, keep
         self.scale = 1.0 / problem.valid_count
-        self.sensitivities = _sensitivity_function(problem, free) if method == "sensitivities" else None
+        self.method = method
+        self._sensitivities: ca.Function | None = None
         self.stop_requested = stop_requested or (lambda: False)
         self.points: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -116,10 +117,21 @@ class _GaussNewtonTerms:
         # Set when _Converged stopped IPOPT because the next step would be below resolution.
         self.converged = False
 
+    @property
+    def sensitivities(self) -> ca.Function | None:
+        """z -> (r, J, stations) by forward sensitivities (``method = "sensitivities"``), else None.
+
+        Built when first asked for: a joint fit's Gauss-Newton steps, which take differences, never
+        ask, and building it (differentiating the integrator) costs 15 ms at 19R.
+        """
+        if self.method == "sensitivities" and self._sensitivities is None:
+            self._sensitivities = _sensitivity_function(self.problem, self.free)
+        return self._sensitivities
+
     def residual(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (2ST,), model stations (2S, T)) at ``z``: one plain integration unless cached."""
         key = np.asarray(z, dtype=float).tobytes()
-        if key not in self.points and self.sensitivities is not None:
+        if key not in self.points and self.method == "sensitivities":
             # Damped fits accept nearly every trial point: its sensitivities come with it.
             return self.at(z)[::2]
         return self.plain(z)
@@ -138,8 +150,9 @@ class _GaussNewtonTerms:
         """(r (2ST,), J (2ST, 4) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
         z = np.asarray(z, dtype=float)
         key = z.tobytes()
-        if self.sensitivities is not None and (key not in self.jacobians or key not in self.points):
-            r, jacobian, positions = (np.asarray(v) for v in self.sensitivities(z))
+        sensitivities = self.sensitivities
+        if sensitivities is not None and (key not in self.jacobians or key not in self.points):
+            r, jacobian, positions = (np.asarray(v) for v in sensitivities(z))
             self._keep(self.points, key, (r.ravel(), positions))
             self._keep(self.jacobians, key, jacobian)
             self.jacobian_count += 1
@@ -456,7 +469,7 @@ def refine(
         objective=terms.objective(z_best),
         free=tuple(free),
         valid_count=problem.valid_count,
-        integrations=terms.integrations + (terms.jacobian_count if terms.sensitivities is not None else 0),
+        integrations=terms.integrations + (terms.jacobian_count if terms.method == "sensitivities" else 0),
     )
 
 
