@@ -40,6 +40,10 @@ GAUSS_NEWTON_ITERATIONS = 12
 # taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
 # one standard error from that optimum).
 NOISE_STEP_OF_STANDARD_ERROR = 1.0
+# That repeatability of f (relative) at the default tolerances: a step within one standard error that raises f
+# by more is not lost in the noise (1R under the consistent law on the sample: 6 %, the Gauss-Newton model
+# being far from linear along a valley whose standard errors span decades).
+OBJECTIVE_NOISE = 1e-3
 # Near the optimum the steps keep one Jacobian (a chord method, see gauss_newton), whose steps shrink by the
 # Jacobian's relative error each (1e-3 here) while the residuals are above the integrator's noise; a step no
 # smaller than this share of the one before has reached that noise, and the fit stops there.
@@ -167,7 +171,11 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
         r, jacobian = terms.differences(z)
     except RuntimeError:
         return Steps(z, 0)
-    accurate = False
+    # accurate: the Jacobian is one of second-order differences (at z, or within one standard error of it);
+    # near: one has been taken, and every Jacobian after a searched step is one too (forward differences
+    # over DIFFERENCE_STEP, many standard errors of a well-determined damping scale, point a step that
+    # is within the noise astray: 4R, Eq. 12, the sample).
+    accurate = near = False
     steps, chord = 0, math.inf  # chord: the last chord step, in standard errors
     while steps < GAUSS_NEWTON_ITERATIONS:
         if terms.stop_requested():
@@ -181,21 +189,28 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
                 size <= NOISE_STEP_OF_STANDARD_ERROR or below_resolution(terms, free, columns, r, step)
             ):
                 r, jacobian = terms.accurate(z, standard_error)  # near the optimum: a Jacobian fit to decide
-                accurate = True
+                accurate = near = True
                 continue
             if accurate and (size <= STEP_OF_STANDARD_ERROR or size > CHORD_CONTRACTION * chord):
                 return Steps(z, steps, "Solved_Step_Below_Resolution", r, jacobian)
             if accurate and size <= NOISE_STEP_OF_STANDARD_ERROR:
-                # f cannot tell whether the step decreases it; the step itself is smooth in z.
-                z, steps, chord = _shifted(z, free, step), steps + 1, size
-                r = terms.plain(z)[0]
-                continue
+                # f cannot tell whether the step decreases it; the step itself is smooth in z. Unless f
+                # rises beyond its noise: the model is then not linear over one standard error (a flat,
+                # curved valley), and the step is searched along as far from the optimum.
+                trial = _shifted(z, free, step)
+                r_trial = terms.plain(trial)[0]
+                if float(r_trial @ r_trial) <= (1.0 + OBJECTIVE_NOISE) * float(r @ r):
+                    z, r, steps, chord = trial, r_trial, steps + 1, size
+                    continue
             trial = _decrease(terms, z, step, float(r @ r))
             if trial is None:
                 return Steps(z, steps)
-            z, steps = trial, steps + 1
-            r, jacobian = terms.differences(z)  # far from the optimum differences point the way
-            accurate, chord = False, math.inf
+            z, steps, chord = trial, steps + 1, math.inf
+            if near:
+                r, jacobian = terms.accurate(z, standard_error)
+            else:
+                r, jacobian = terms.differences(z)  # far from the optimum differences point the way
+            accurate = near
         except RuntimeError:
             return Steps(z, steps)
     return Steps(z, steps)
