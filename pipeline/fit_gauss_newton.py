@@ -40,14 +40,16 @@ GAUSS_NEWTON_ITERATIONS = 12
 # taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
 # one standard error from that optimum).
 NOISE_STEP_OF_STANDARD_ERROR = 1.0
-# That repeatability of f (relative) at the default tolerances: a step within one standard error that raises f
-# by more is not lost in the noise (1R under the consistent law on the sample: 6 %, the Gauss-Newton model
-# being far from linear along a valley whose standard errors span decades).
-OBJECTIVE_NOISE = 1e-3
-# Near the optimum the steps keep one Jacobian (a chord method, see gauss_newton), whose steps shrink by the
-# Jacobian's relative error each (1e-3 here) while the residuals are above the integrator's noise; a step no
-# smaller than this share of the one before has reached that noise, and the fit stops there.
-CHORD_CONTRACTION = 0.5
+# A bound on that repeatability of f (relative): 1e-3 with the dense ODE at 19R, a few 1e-3 with the DAE at
+# 29R (the sample: f moved by 1e-3 between points 0.06 standard errors apart). A step near the optimum that
+# raises f by more is not lost in the noise (1R under the consistent law on the sample: 6 %, the
+# Gauss-Newton model being far from linear along a valley whose standard errors span decades).
+OBJECTIVE_NOISE = 1e-2
+# Near the optimum each step shrinks by the Jacobian's relative error and the model's curvature over it while
+# the residuals are above the integrator's noise; a step no smaller than this share of the one before has
+# reached that noise, and the fit stops there (29R, the sample: the DAE's stations repeat less closely than
+# the dense ODE's at 19R, and steps of 1.1, 1.4, 1.5 standard errors followed one another).
+CONTRACTION = 0.5
 
 
 class ResidualTerms(Protocol):
@@ -174,9 +176,10 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
     # accurate: the Jacobian is one of second-order differences (at z, or within one standard error of it);
     # near: one has been taken, and every Jacobian after a searched step is one too (forward differences
     # over DIFFERENCE_STEP, many standard errors of a well-determined damping scale, point a step that
-    # is within the noise astray: 4R, Eq. 12, the sample).
+    # is within the noise astray: 4R, Eq. 12, the sample). last: the last step taken since, in standard
+    # errors.
     accurate = near = False
-    steps, chord = 0, math.inf  # chord: the last chord step, in standard errors
+    steps, last = 0, math.inf
     while steps < GAUSS_NEWTON_ITERATIONS:
         if terms.stop_requested():
             raise KeyboardInterrupt
@@ -191,23 +194,32 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
                 r, jacobian = terms.accurate(z, standard_error)  # near the optimum: a Jacobian fit to decide
                 accurate = near = True
                 continue
-            if accurate and (size <= STEP_OF_STANDARD_ERROR or size > CHORD_CONTRACTION * chord):
+            if accurate and (size <= STEP_OF_STANDARD_ERROR or size > CONTRACTION * last):
                 return Steps(z, steps, "Solved_Step_Below_Resolution", r, jacobian)
-            if accurate and size <= NOISE_STEP_OF_STANDARD_ERROR:
-                # f cannot tell whether the step decreases it; the step itself is smooth in z. Unless f
-                # rises beyond its noise: the model is then not linear over one standard error (a flat,
-                # curved valley), and the step is searched along as far from the optimum.
+            if accurate:
+                # Near the optimum f barely tells whether the step decreases it; the step itself is smooth
+                # in z. Unless f rises beyond its noise: the model is then not linear over the step (a
+                # flat, curved valley), and the step is searched along as far from the optimum.
                 trial = _shifted(z, free, step)
                 r_trial = terms.plain(trial)[0]
                 if float(r_trial @ r_trial) <= (1.0 + OBJECTIVE_NOISE) * float(r @ r):
-                    z, r, steps, chord = trial, r_trial, steps + 1, size
+                    z, r, steps, last = trial, r_trial, steps + 1, size
+                    if size > NOISE_STEP_OF_STANDARD_ERROR:  # beyond one standard error J is taken again
+                        r, jacobian = terms.accurate(z, standard_error)
                     continue
             trial = _decrease(terms, z, step, float(r @ r))
+            if trial is None and not accurate:
+                # Forward differences' error may have pointed the step astray (the DAE's stations, from
+                # 25 links, are rougher than the dense ODE's): the second-order Jacobian decides first.
+                r, jacobian = terms.accurate(z, standard_error)
+                accurate = near = True
+                continue
             if trial is None:
                 return Steps(z, steps)
-            z, steps, chord = trial, steps + 1, math.inf
+            z, steps = trial, steps + 1
             if near:
                 r, jacobian = terms.accurate(z, standard_error)
+                last = size
             else:
                 r, jacobian = terms.differences(z)  # far from the optimum differences point the way
             accurate = near

@@ -77,6 +77,8 @@ class FitProblem:
         1 where an observation enters the residuals, else 0.
     damping : str
         The damping law.
+    method : {"adams", "bdf-dae", "bdf-ode"}
+        The integrator that runs (:func:`pipeline.simulate.default_method`).
     """
 
     order: int
@@ -89,6 +91,7 @@ class FitProblem:
     observed_m: np.ndarray
     mask: np.ndarray
     damping: str = "eq12"
+    method: str = "bdf-ode"
 
     def residual_of(self, positions_m: np.ndarray) -> np.ndarray:
         """Masked residuals / L (2 S T,) of model stations (2S, T), in the order of :attr:`residuals`."""
@@ -155,6 +158,7 @@ def build_problem(
         observed_m=observed,
         mask=mask,
         damping=simulation.damping,
+        method=simulator.method,
     )
 
 

@@ -47,13 +47,16 @@ ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 # (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 # Near the optimum the Jacobian the fit decides by (and its intervals come from) is taken by second-order
-# differences over one standard error of each parameter: the span over which the fit uses its linear
-# model, and where central differences' truncation (growing as h^2) and the integrator's noise (as 1/h,
-# relative to the column as that noise is to the residuals) are both small. 19R, the sample, the damping
-# column against the forward sensitivities: 1.7e-4, 1.8e-4, 3.4e-4 of it under Eq. 12, the consistent law
-# and Kelvin-Voigt, against 3.2e-3, 1.7e-3, 4.2e-3 over DIFFERENCE_STEP (whose one step is 15, 0.2 and 0.05
-# standard errors there). The step is kept within this range of DIFFERENCE_STEP, so that a standard error
-# that noise-free data shrink to the integrator's noise, or a flat direction widens, does not take it there.
+# differences over ACCURATE_STEP_OF_STANDARD_ERROR standard errors of each parameter: about the span over
+# which the fit uses its linear model, where central differences' truncation (growing as h^2) and the
+# integrator's noise (as 1/h, relative to the column as that noise is to the residuals) are both small.
+# The damping column against the forward sensitivities on the sample, over 1, 3 and 10 standard errors:
+# 19R (dense ODE) 2e-4, 3e-4, 3e-3 under Eq. 12 (the consistent law and Kelvin-Voigt alike within 2x);
+# 29R (the DAE, noisier) 3e-2, 7e-3, 3e-3 under Eq. 12 (1e-2, 1e-2, 7e-3 consistent; 3e-2, 7e-3, 3e-3
+# Kelvin-Voigt). Over DIFFERENCE_STEP instead (15, 0.2 and 0.05 standard errors at 19R): 3e-3, 2e-3, 4e-3.
+# The step is kept within ACCURATE_STEP_RANGE of DIFFERENCE_STEP, so that a standard error that
+# noise-free data shrink to the integrator's noise, or a flat direction widens, does not take it there.
+ACCURATE_STEP_OF_STANDARD_ERROR = 3.0
 ACCURATE_STEP_RANGE = (0.1, 10.0)
 
 JacobianMethod = Literal["differences", "sensitivities"]
@@ -176,15 +179,26 @@ class _GaussNewtonTerms:
     def accurate(self, z: np.ndarray, standard_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J (2ST, 4)) at ``z`` by second-order differences of r in the free directions.
 
-        Each direction's step is its ``standard_error`` (F,) within ACCURATE_STEP_RANGE of its
-        DIFFERENCE_STEP (see there); central differences, or one-sided ones of second order
-        (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. 2 F plain integrations, in one mapped
-        call.
+        Each direction's step is ACCURATE_STEP_OF_STANDARD_ERROR of its ``standard_error`` (F,), within
+        ACCURATE_STEP_RANGE of its DIFFERENCE_STEP (see there); central differences, or one-sided ones
+        of second order (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. 2 F plain
+        integrations, in one mapped call.
         """
+        if self.problem.method == "bdf-dae":
+            # The DAE's stations are rougher at the scale of these steps (29R, the sample: the damping
+            # column errs by 1e-2 over 1 to 3 standard errors, which left a fit 2 standard errors short).
+            r, jacobian, _ = self.at(z) if self.method == "sensitivities" else (*self.differences(z), None)
+            return r, jacobian
         low, high = ACCURATE_STEP_RANGE
         points, formulas = [], []
         for index, error in zip(self.free, standard_error, strict=True):
-            step = float(np.clip(error, low * DIFFERENCE_STEP[index], high * DIFFERENCE_STEP[index]))
+            step = float(
+                np.clip(
+                    ACCURATE_STEP_OF_STANDARD_ERROR * error,
+                    low * DIFFERENCE_STEP[index],
+                    high * DIFFERENCE_STEP[index],
+                )
+            )
             step = -step if z[index] + step > self.bounds[1][index] else step
             central = self.bounds[0][index] <= z[index] - step <= self.bounds[1][index]
             points += [_moved(z, index, step), _moved(z, index, -step if central else 2.0 * step)]
