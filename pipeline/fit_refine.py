@@ -54,10 +54,12 @@ DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 # 19R (dense ODE) 2e-4, 3e-4, 3e-3 under Eq. 12 (the consistent law and Kelvin-Voigt alike within 2x);
 # 29R (the DAE, noisier) 3e-2, 7e-3, 3e-3 under Eq. 12 (1e-2, 1e-2, 7e-3 consistent; 3e-2, 7e-3, 3e-3
 # Kelvin-Voigt). Over DIFFERENCE_STEP instead (15, 0.2 and 0.05 standard errors at 19R): 3e-3, 2e-3, 4e-3.
-# The step is kept within ACCURATE_STEP_RANGE of DIFFERENCE_STEP, so that a standard error that
-# noise-free data shrink to the integrator's noise, or a flat direction widens, does not take it there.
+# 4R under Kelvin-Voigt (1 mm noise, standard error 0.04 of the scale), against a reference at rtol 1e-11:
+# 2.6e-2, 6.4e-3, 6.5e-4 over 0.01, 0.03, 0.1. The step is kept within ACCURATE_STEP_RANGE of
+# DIFFERENCE_STEP, so that a standard error that noise-free data shrink to the integrator's noise, or a
+# flat direction widens (an unbounded one), does not take it there.
 ACCURATE_STEP_OF_STANDARD_ERROR = 3.0
-ACCURATE_STEP_RANGE = (0.1, 10.0)
+ACCURATE_STEP_RANGE = (0.1, 100.0)
 
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
