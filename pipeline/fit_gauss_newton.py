@@ -31,14 +31,16 @@ RESOLUTION_STEP = (1e-4, 1e-4, 1e-3, 1e-3)
 LINE_SEARCH_TRIALS = 3
 
 # Projected Gauss-Newton iterations a joint fit takes before IPOPT is asked (see gauss_newton): from the
-# grid's start the sample's 19R fits converge in 2 or 3; a fit still moving after this many goes to IPOPT.
+# grid's K_theta at scale 0 the sample's fits (1R to 29R, each law) converge in 1 to 8; a fit still moving
+# after this many goes to IPOPT.
 GAUSS_NEWTON_ITERATIONS = 12
 # f is known only to the integrator's noise: at rtol 1e-6 it repeats to about 1e-3 of itself (19R, the
 # sample, as z moves by 1e-4), while a step of one standard error changes it by about 1 / (2 S T) of itself
 # (2e-4 at 240 fps over 1 s). The Gauss-Newton step is smooth in z (at 1e-6 it points to the optimum
 # found at 1e-8 to within 0.05 standard errors on the same case), so a step within one standard error is
 # taken without asking f, which cannot tell (IPOPT's line search, asking it, stopped the Eq. 12 fit there
-# one standard error from that optimum).
+# one standard error from that optimum). Within one standard error the Jacobian changes by far less than its
+# own error, so such steps keep it.
 NOISE_STEP_OF_STANDARD_ERROR = 1.0
 # A bound on that repeatability of f (relative): 1e-3 with the dense ODE at 19R, a few 1e-3 with the DAE at
 # 29R (the sample: f moved by 1e-3 between points 0.06 standard errors apart). A step near the optimum that
@@ -141,29 +143,29 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
     """Projected Gauss-Newton steps of a joint fit from ``first``.
 
     The fit is a small nonlinear least-squares problem and J^T J its exact
-    Gauss-Newton matrix, so from the grid's start full steps within the bounds
-    (:func:`bounded_step`) converge in a few iterations; IPOPT's interior
-    point instead pushed a damping scale starting at its bound 0 into the
-    interior and crept back along the barrier (8 iterations, 10 sensitivity
-    integrations at 19R under Eq. 12 on the sample, where this takes 2
-    steps). Far from the optimum the Jacobian is taken by forward differences
-    and a step halved up to LINE_SEARCH_TRIALS times until f decreases (1 + F
-    plain integrations a step): they only point the way.
+    Gauss-Newton matrix, so full steps within the bounds (:func:`bounded_step`)
+    converge in a few iterations; IPOPT's interior point instead pushed a
+    damping scale starting at its bound 0 into the interior and crept back
+    along the barrier (8 iterations, 10 sensitivity integrations at 19R under
+    Eq. 12 on the sample). Far from the optimum the Jacobian is taken by
+    forward differences and a step halved up to LINE_SEARCH_TRIALS times until
+    f decreases (1 + F plain integrations a step): they only point the way.
 
-    Once a step is within NOISE_STEP_OF_STANDARD_ERROR of a standard error
-    (or below resolution), f cannot tell whether it decreases, but the step
-    itself is smooth in z: the Jacobian is taken once more, by second-order
-    differences (F more plain integrations, reusing the forward ones), and
-    kept for the steps that follow (a chord method: one plain integration a
-    step), since over one standard error it changes by far less than its own
-    error. Second-order differences stay within 1e-3 of the forward
-    sensitivities (19R, the sample, each law), where forward ones err by
-    4e-3 to 3e-2 under BDF; a sensitivity integration near a barely damped
-    optimum costs 6 to 30 plain ones (the undamped modes persisting, and BDF
-    controlling the sensitivities' error too). The fit stops as IPOPT's own
-    test (:class:`pipeline.fit_refine._Converged`) would, once the next step is
-    below resolution by that Jacobian ("Solved_Step_Below_Resolution").
-    Status None (no decrease, a failed integration, or
+    Once a step is within NOISE_STEP_OF_STANDARD_ERROR of a standard error (or
+    below resolution), the Jacobian is taken again by the terms' ``accurate``
+    (second-order differences over a few standard errors: 2 F plain
+    integrations, within 3e-4 of the forward sensitivities at 19R on the
+    sample under each law, where forward differences err by 2e-3 to 3e-2; a
+    sensitivity integration near a barely damped optimum costs 6 to 30 plain
+    ones there). From then on f barely tells whether a step decreases it, but
+    the step itself is smooth in z: a step is taken unless it raises f beyond
+    OBJECTIVE_NOISE (then it is searched along), steps within one standard
+    error keep the Jacobian (a chord method: one plain integration a step),
+    longer ones take it again. The fit stops once the next step is within
+    STEP_OF_STANDARD_ERROR of every standard error, or no smaller than
+    CONTRACTION of the one before (the noise reached):
+    "Solved_Step_Below_Resolution", with r and that Jacobian. Status None (no
+    decrease even by that Jacobian, a failed integration, or
     GAUSS_NEWTON_ITERATIONS spent): the caller hands z to IPOPT.
     """
     free = terms.free
@@ -200,10 +202,10 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
                 # Near the optimum f barely tells whether the step decreases it; the step itself is smooth
                 # in z. Unless f rises beyond its noise: the model is then not linear over the step (a
                 # flat, curved valley), and the step is searched along as far from the optimum.
-                trial = _shifted(z, free, step)
-                r_trial = terms.plain(trial)[0]
-                if float(r_trial @ r_trial) <= (1.0 + OBJECTIVE_NOISE) * float(r @ r):
-                    z, r, steps, last = trial, r_trial, steps + 1, size
+                taken = _shifted(z, free, step)
+                r_taken = terms.plain(taken)[0]
+                if float(r_taken @ r_taken) <= (1.0 + OBJECTIVE_NOISE) * float(r @ r):
+                    z, r, steps, last = taken, r_taken, steps + 1, size
                     if size > NOISE_STEP_OF_STANDARD_ERROR:  # beyond one standard error J is taken again
                         r, jacobian = terms.accurate(z, standard_error)
                     continue

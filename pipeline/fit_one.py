@@ -119,12 +119,13 @@ def _joint_fit(
     a decade or more of K_theta from the joint optimum, and the path from there through heavily
     damped (stiff) models is long (IPOPT: 20 iterations and 365 integrations at 19R on the sample;
     the Gauss-Newton steps: a first step to the bounds that no halving makes acceptable). From the
-    grid's K_theta at scale 0 the steps move both the whole way (6 steps of 3 plain integrations
-    there), at less than the cost of a second grid without damping that would start them nearer
-    (9 integrations, 2.5 times the grid at scale 1: an undamped stiff whip is the dearest model
-    to integrate). Should the fit from there end worse than the grid's best point at scale 1 (a
-    law whose coefficient the data do prefer, across a ridge in between), it is fitted again from
-    that point and the better kept.
+    grid's K_theta at scale 0 the steps move both the whole way (Eq. 12 at 19R: 6 steps of 3 plain
+    integrations, 0.15 s), for less than a second grid without damping that would start them nearer
+    (9 integrations, 0.19 to 0.25 s, 2 to 4 times the grid at scale 1: an undamped stiff whip is the
+    dearest model to integrate), and to the same optimum on the sample from 1R to 29R under each
+    law. Should the fit from there end worse than the grid's best point at scale 1 (a law whose
+    coefficient the data do prefer, across a ridge in between), it is fitted again from that point
+    and the better kept.
     """
     undamped = first.copy()
     undamped[DAMPING_INDEX] = 0.0

@@ -6,8 +6,10 @@ integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
 own tests or once the next Gauss-Newton step is below resolution
 (:class:`_Converged`). A joint fit (the damping, a release offset or angle
 with K_theta) first takes projected Gauss-Newton steps of its own
-(:func:`pipeline.fit_gauss_newton.gauss_newton`), which converge in two or three from the grid's
-start; IPOPT continues only from where they stall.
+(:func:`pipeline.fit_gauss_newton.gauss_newton`) on Jacobians by differences
+(second-order ones near the optimum, except with the DAE, whose stations are
+too rough for them: its sensitivities there); IPOPT continues only from where
+they stall.
 """
 
 from __future__ import annotations
