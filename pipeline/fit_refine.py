@@ -62,6 +62,10 @@ DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 # flat direction widens (an unbounded one), does not take it there.
 ACCURATE_STEP_OF_STANDARD_ERROR = 3.0
 ACCURATE_STEP_RANGE = (0.1, 100.0)
+# A step within this factor of DIFFERENCE_STEP is DIFFERENCE_STEP itself, so that the forward point of the
+# differences just taken at the same z serves (one plain integration fewer): at 19R on the sample K_theta's
+# column over DIFFERENCE_STEP (5 standard errors) errs by 1e-4 to 5e-4, as over 3.
+ACCURATE_STEP_REUSE = 3.0
 
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
@@ -185,8 +189,8 @@ class _GaussNewtonTerms:
 
         Each direction's step is ACCURATE_STEP_OF_STANDARD_ERROR of its ``standard_error`` (F,), within
         ACCURATE_STEP_RANGE of its DIFFERENCE_STEP (see there); central differences, or one-sided ones
-        of second order (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. 2 F plain
-        integrations, in one mapped call.
+        of second order (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. Up to 2 F plain
+        integrations, in one mapped call (fewer where a step is DIFFERENCE_STEP: ACCURATE_STEP_REUSE).
         """
         if self.problem.method == "bdf-dae":
             # The DAE's stations are rougher at the scale of these steps (29R, the sample: the damping
@@ -196,13 +200,10 @@ class _GaussNewtonTerms:
         low, high = ACCURATE_STEP_RANGE
         points, formulas = [], []
         for index, error in zip(self.free, standard_error, strict=True):
-            step = float(
-                np.clip(
-                    ACCURATE_STEP_OF_STANDARD_ERROR * error,
-                    low * DIFFERENCE_STEP[index],
-                    high * DIFFERENCE_STEP[index],
-                )
-            )
+            forward = DIFFERENCE_STEP[index]
+            step = float(np.clip(ACCURATE_STEP_OF_STANDARD_ERROR * error, low * forward, high * forward))
+            if forward / ACCURATE_STEP_REUSE <= step <= forward * ACCURATE_STEP_REUSE:
+                step = forward  # the forward point of differences() at this z serves
             step = -step if z[index] + step > self.bounds[1][index] else step
             central = self.bounds[0][index] <= z[index] - step <= self.bounds[1][index]
             points += [_moved(z, index, step), _moved(z, index, -step if central else 2.0 * step)]
