@@ -3,7 +3,8 @@
 Run from the repository root: ``python benchmarks/bench_fit.py [--quick] [--joint]``.
 The observations are the 11 true stations of ``videos/sample.truth.parquet``
 (240 fps, 1 s), so the numbers do not depend on the tracker. Damping is the
-default (Eq. 12). ``--quick`` skips the 12-order sweep, ``--joint`` runs the joint-fit table alone.
+default (Eq. 12). ``--quick`` skips the 12-order sweep, ``--joint`` runs the joint-fit table alone,
+``--accuracy`` the joint fits against the optimum at rtol 1e-9 (``--order N``, default 19).
 
 The second table times the joint fit of K_theta and the damping scale at 19R
 against the one-parameter fit of the same law (its coefficient fixed), both
@@ -23,12 +24,17 @@ from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
+from scipy.optimize import least_squares
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's pipeline, not an installed one
 
 from pipeline.config import PAPER_ORDERS, FitParams, SimulationParams, WhipSpec
-from pipeline.fit import build_problem, evaluate_grid, fit_order, sweep, window
+from pipeline.fit import build_problem, covariance_of, evaluate_grid, fit_order, model_start, sweep, window
+from pipeline.fit_intervals import Z95
+from pipeline.fit_problem import DAMPING_INDEX, K_INDEX, bounds_of
+from pipeline.fit_refine import _GaussNewtonTerms
 from pipeline.records import StationTracks
 from pipeline.tables import station_tracks
 
@@ -58,6 +64,9 @@ def main() -> None:
     observed = observations()
     if "--joint" in sys.argv:
         joint_fit_table(spec, observed, params)
+        return
+    if "--accuracy" in sys.argv:
+        accuracy_table(spec, observed, params)
         return
     print("| order | grid only s | grid best log10 | grid + IPOPT s | fitted log10 K_theta | iterations |")
     print("|---|---|---|---|---|---|")
@@ -122,6 +131,66 @@ def joint_fit_table(spec, observed, params, order: int = 19, repeats: int = 5) -
             f"| {double.damping_scale:.3g} | {single.iterations} / {double.iterations} |"
         )
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
+# The reference optimum's integrator tolerances: a thousand times tighter than the default 1e-6, so its
+# stations repeat to far below what the fit at the default can resolve.
+REFERENCE_TOLERANCE = 1e-9
+
+
+def _reference(spec, order, observed, law, params) -> tuple[np.ndarray, np.ndarray, float]:
+    """The joint optimum (log10 K_theta, damping scale) at REFERENCE_TOLERANCE by scipy's least squares
+    on the forward sensitivities (an independent solver), its standard errors and their correlation."""
+    simulation = SimulationParams(damping=law, rtol=REFERENCE_TOLERANCE, atol=REFERENCE_TOLERANCE)
+    start = model_start(spec, order, observed, params, base=simulation.base)
+    problem = build_problem(spec, order, window(observed, params.window_s), simulation, initial=start.initial)
+    free = [K_INDEX, DAMPING_INDEX]
+    lower, upper = bounds_of(params, problem)
+    terms = _GaussNewtonTerms(problem, free, (lower, upper), method="sensitivities")
+    rest = np.zeros(2)
+
+    def residual(x):
+        return terms.at(np.concatenate([x, rest]))[0]
+
+    def jacobian(x):
+        return terms.at(np.concatenate([x, rest]))[1][:, free]
+
+    first = fit_order(spec, order, observed, SimulationParams(damping=law), params, threads=THREADS)
+    found = least_squares(
+        residual,
+        [first.log10_k_theta, first.damping_scale],
+        jac=jacobian,
+        bounds=(lower[free], upper[free]),
+        xtol=1e-12,
+        ftol=1e-15,
+        gtol=1e-15,
+    )
+    covariance = covariance_of(found.jac, found.fun, 2 * problem.valid_count)
+    error = np.sqrt(np.diag(covariance))
+    return found.x, error, float(covariance[0, 1] / (error[0] * error[1]))
+
+
+def accuracy_table(spec, observed, params) -> None:
+    """Joint fits at the default tolerances against the optimum at REFERENCE_TOLERANCE, in its standard
+    errors, with the 95 % half-widths and the correlation of both."""
+    order = int(sys.argv[sys.argv.index("--order") + 1]) if "--order" in sys.argv else 19
+    joint = replace(params, fit_damping=True)
+    print(f"\n{order}R joint fits against the optimum at rtol {REFERENCE_TOLERANCE:g}")
+    print(
+        "| law | log10 K_theta off (SE) | damping off (SE) | K_theta half-width (reference) "
+        "| damping half-width (reference) | correlation (reference) |"
+    )
+    print("|---|---|---|---|---|---|")
+    for law in ("eq12", "consistent", "kelvin-voigt"):
+        reference, error, correlation = _reference(spec, order, observed, law, joint)
+        fit = fit_order(spec, order, observed, SimulationParams(damping=law), joint, threads=THREADS)
+        off = (np.array([fit.log10_k_theta, fit.damping_scale]) - reference) / error
+        half_k = (fit.interval_log10[1] - fit.interval_log10[0]) / 2
+        half_d = (fit.damping_interval[1] - fit.damping_interval[0]) / 2
+        print(
+            f"| {law} | {off[0]:+.2f} | {off[1]:+.2f} | {half_k:.3g} ({Z95 * error[0]:.3g}) "
+            f"| {half_d:.3g} ({Z95 * error[1]:.3g}) | {fit.correlation:.4f} ({correlation:.4f}) |"
+        )
 
 
 if __name__ == "__main__":
