@@ -6,8 +6,10 @@ integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
 own tests or once the next Gauss-Newton step is below resolution
 (:class:`_Converged`). A joint fit (the damping, a release offset or angle
 with K_theta) first takes projected Gauss-Newton steps of its own
-(:func:`pipeline.fit_gauss_newton.gauss_newton`), which converge in two or three from the grid's
-start; IPOPT continues only from where they stall.
+(:func:`pipeline.fit_gauss_newton.gauss_newton`) on Jacobians by differences
+(second-order ones near the optimum, except with the DAE, whose stations are
+too rough for them: its sensitivities there); IPOPT continues only from where
+they stall.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import casadi as ca
 import numpy as np
 
 from pipeline.config import DAMPING_LAWS, FitParams
-from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, below_resolution, gauss_newton
+from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, Steps, below_resolution, gauss_newton
 from pipeline.fit_problem import (
     K_INDEX,
     SUCCESS_STATUSES,
@@ -46,6 +48,24 @@ ACCEPTABLE_OBJECTIVE_CHANGE = 1e-4
 # Gauss-Newton step by as much and an interval's width by 0.1 %. The release offset enters linearly
 # (a first-order time shift), so any step is exact: 0.01 ms. 1e-3 degree of release angle.
 DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
+# Near the optimum the Jacobian the fit decides by (and its intervals come from) is taken by second-order
+# differences over ACCURATE_STEP_OF_STANDARD_ERROR standard errors of each parameter: about the span over
+# which the fit uses its linear model, where central differences' truncation (growing as h^2) and the
+# integrator's noise (as 1/h, relative to the column as that noise is to the residuals) are both small.
+# The damping column against the forward sensitivities on the sample, over 1, 3 and 10 standard errors:
+# 19R (dense ODE) 2e-4, 3e-4, 3e-3 under Eq. 12 (the consistent law and Kelvin-Voigt alike within 2x);
+# 29R (the DAE, noisier) 3e-2, 7e-3, 3e-3 under Eq. 12 (1e-2, 1e-2, 7e-3 consistent; 3e-2, 7e-3, 3e-3
+# Kelvin-Voigt). Over DIFFERENCE_STEP instead (15, 0.2 and 0.05 standard errors at 19R): 3e-3, 2e-3, 4e-3.
+# 4R under Kelvin-Voigt (1 mm noise, standard error 0.04 of the scale), against a reference at rtol 1e-11:
+# 2.6e-2, 6.4e-3, 6.5e-4 over 0.01, 0.03, 0.1. The step is kept within ACCURATE_STEP_RANGE of
+# DIFFERENCE_STEP, so that a standard error that noise-free data shrink to the integrator's noise, or a
+# flat direction widens (an unbounded one), does not take it there.
+ACCURATE_STEP_OF_STANDARD_ERROR = 3.0
+ACCURATE_STEP_RANGE = (0.1, 100.0)
+# A step within this factor of DIFFERENCE_STEP is DIFFERENCE_STEP itself, so that the forward point of the
+# differences just taken at the same z serves (one plain integration fewer): at 19R on the sample K_theta's
+# column over DIFFERENCE_STEP (5 standard errors) errs by 1e-4 to 5e-4, as over 3.
+ACCURATE_STEP_REUSE = 3.0
 
 JacobianMethod = Literal["differences", "sensitivities"]
 """How the residual Jacobian is computed (:func:`refine`)."""
@@ -94,7 +114,8 @@ class _GaussNewtonTerms:
     ) -> None:
         self.problem, self.free, self.bounds, self.threads, self.keep = problem, free, bounds, threads, keep
         self.scale = 1.0 / problem.valid_count
-        self.sensitivities = _sensitivity_function(problem, free) if method == "sensitivities" else None
+        self.method = method
+        self._sensitivities: ca.Function | None = None
         self.stop_requested = stop_requested or (lambda: False)
         self.points: OrderedDict[bytes, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self.jacobians: OrderedDict[bytes, np.ndarray] = OrderedDict()
@@ -107,10 +128,21 @@ class _GaussNewtonTerms:
         # Set when _Converged stopped IPOPT because the next step would be below resolution.
         self.converged = False
 
+    @property
+    def sensitivities(self) -> ca.Function | None:
+        """z -> (r, J, stations) by forward sensitivities (``method = "sensitivities"``), else None.
+
+        Built when first asked for: a joint fit's Gauss-Newton steps, which take differences, never
+        ask, and building it (differentiating the integrator) costs 15 ms at 19R.
+        """
+        if self.method == "sensitivities" and self._sensitivities is None:
+            self._sensitivities = _sensitivity_function(self.problem, self.free)
+        return self._sensitivities
+
     def residual(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r (2ST,), model stations (2S, T)) at ``z``: one plain integration unless cached."""
         key = np.asarray(z, dtype=float).tobytes()
-        if key not in self.points and self.sensitivities is not None:
+        if key not in self.points and self.method == "sensitivities":
             # Damped fits accept nearly every trial point: its sensitivities come with it.
             return self.at(z)[::2]
         return self.plain(z)
@@ -129,8 +161,9 @@ class _GaussNewtonTerms:
         """(r (2ST,), J (2ST, 4) with zero columns where z is fixed, model stations (2S, T)) at ``z``."""
         z = np.asarray(z, dtype=float)
         key = z.tobytes()
-        if self.sensitivities is not None and (key not in self.jacobians or key not in self.points):
-            r, jacobian, positions = (np.asarray(v) for v in self.sensitivities(z))
+        sensitivities = self.sensitivities
+        if sensitivities is not None and (key not in self.jacobians or key not in self.points):
+            r, jacobian, positions = (np.asarray(v) for v in sensitivities(z))
             self._keep(self.points, key, (r.ravel(), positions))
             self._keep(self.jacobians, key, jacobian)
             self.jacobian_count += 1
@@ -144,18 +177,68 @@ class _GaussNewtonTerms:
     def differences(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(r, J (2ST, 4)) at ``z`` by plain integrations only: forward differences of r in the free
         directions (backwards at an upper bound). J is not kept: :meth:`at` gives the terms' own."""
-        r, _ = self.plain(z)
-        steps = np.zeros(Z_SIZE)
-        for index in self.free:
-            step = DIFFERENCE_STEP[index]
-            steps[index] = -step if z[index] + step > self.bounds[1][index] else step
-        shifted = z[:, None] + np.diag(steps)[:, self.free]
-        columns = positions_at(self.problem, shifted, self.threads)
-        self.integrations += len(self.free)
+        steps = {index: self._difference_step(z, index) for index in self.free}
+        r, shifted = self._residuals(z, [_moved(z, index, step) for index, step in steps.items()])
         jacobian = np.zeros((r.size, Z_SIZE))
-        for index, positions in zip(self.free, columns, strict=True):
-            jacobian[:, index] = (self.problem.residual_of(positions) - r) / steps[index]
+        for (index, step), moved in zip(steps.items(), shifted, strict=True):
+            jacobian[:, index] = (moved - r) / step
         return r, jacobian
+
+    def accurate(self, z: np.ndarray, standard_error: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(r, J (2ST, 4)) at ``z`` by second-order differences of r in the free directions.
+
+        Each direction's step is ACCURATE_STEP_OF_STANDARD_ERROR of its ``standard_error`` (F,), within
+        ACCURATE_STEP_RANGE of its DIFFERENCE_STEP (see there); central differences, or one-sided ones
+        of second order (4 r1 - 3 r0 - r2) / 2h where z - h would pass a bound. Up to 2 F plain
+        integrations, in one mapped call (fewer where a step is DIFFERENCE_STEP: ACCURATE_STEP_REUSE).
+        """
+        if self.problem.method == "bdf-dae":
+            # The DAE's stations are rougher at the scale of these steps (29R, the sample: the damping
+            # column errs by 1e-2 over 1 to 3 standard errors, which left a fit 2 standard errors short).
+            r, jacobian, _ = self.at(z) if self.method == "sensitivities" else (*self.differences(z), None)
+            return r, jacobian
+        low, high = ACCURATE_STEP_RANGE
+        points, formulas = [], []
+        for index, error in zip(self.free, standard_error, strict=True):
+            forward = DIFFERENCE_STEP[index]
+            step = float(np.clip(ACCURATE_STEP_OF_STANDARD_ERROR * error, low * forward, high * forward))
+            if forward / ACCURATE_STEP_REUSE <= step <= forward * ACCURATE_STEP_REUSE:
+                step = forward  # the forward point of differences() at this z serves
+            step = -step if z[index] + step > self.bounds[1][index] else step
+            central = self.bounds[0][index] <= z[index] - step <= self.bounds[1][index]
+            points += [_moved(z, index, step), _moved(z, index, -step if central else 2.0 * step)]
+            formulas.append((index, step, central))
+        r, shifted = self._residuals(z, points)
+        jacobian = np.zeros((r.size, Z_SIZE))
+        for number, (index, step, central) in enumerate(formulas):
+            near, far = shifted[2 * number], shifted[2 * number + 1]
+            jacobian[:, index] = (
+                (near - far) / (2 * step) if central else (4 * near - 3 * r - far) / (2 * step)
+            )
+        return r, jacobian
+
+    def _difference_step(self, z: np.ndarray, index: int) -> float:
+        """DIFFERENCE_STEP of entry ``index``, negative where a forward step would pass its upper bound."""
+        step = DIFFERENCE_STEP[index]
+        return -step if z[index] + step > self.bounds[1][index] else step
+
+    def _residuals(self, z: np.ndarray, shifted: list[np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
+        """r at ``z`` and at each of ``shifted``: those not cached simulated together in one mapped call
+        of ``threads`` threads (the point at z alone, as a trial point is simulated alone)."""
+        r, _ = self.plain(z)
+        found = {
+            point.tobytes(): self.points[point.tobytes()][0]
+            for point in shifted
+            if point.tobytes() in self.points
+        }
+        missing = [point for point in shifted if point.tobytes() not in found]
+        if missing:
+            columns = positions_at(self.problem, np.column_stack(missing), self.threads)
+            self.integrations += len(missing)
+            for point, positions in zip(missing, columns, strict=True):
+                found[point.tobytes()] = self.problem.residual_of(positions)
+                self._keep(self.points, point.tobytes(), (found[point.tobytes()], positions))
+        return r, [found[point.tobytes()] for point in shifted]
 
     def _keep(self, cache: OrderedDict, key: bytes, value) -> None:
         cache[key] = value
@@ -165,6 +248,13 @@ class _GaussNewtonTerms:
     def objective(self, z: np.ndarray) -> float:
         r = self.residual(z)[0]
         return 0.5 * self.scale * float(r @ r)
+
+
+def _moved(z: np.ndarray, index: int, step: float) -> np.ndarray:
+    """A copy of z with ``step`` added to entry ``index``."""
+    moved = np.array(z, dtype=float)
+    moved[index] += step
+    return moved
 
 
 def _sensitivity_function(problem: FitProblem, free: list[int]) -> ca.Function:
@@ -380,15 +470,15 @@ def refine(
     )
     first = np.array([start_log10, 1.0, 0.0, 0.0]) if start is None else np.asarray(start, float)
     first = np.clip(first, np.minimum(lower, upper), np.maximum(lower, upper))
-    z_best, steps, converged = first, 0, None
-    if len(free) > 1:
-        z_best, steps, converged = gauss_newton(terms, first)
-    if converged is not None:
-        stats: dict = {"return_status": converged, "success": True, "iter_count": steps}
+    found = gauss_newton(terms, first) if len(free) > 1 else Steps(first, 0)
+    if found.status is not None and found.residual is not None and found.jacobian is not None:
+        stats: dict = {"return_status": found.status, "success": True, "iter_count": found.steps}
+        z_best, r, jacobian_best = found.z, found.residual, found.jacobian
+        positions = terms.plain(z_best)[1]
     else:
-        stats, z_best = _ipopt(problem, terms, z_best, params, objective_scale=terms.objective(first))
-        stats["iter_count"] = int(stats.get("iter_count", 0)) + steps
-    r, jacobian_best, positions = terms.at(z_best)
+        stats, z_best = _ipopt(problem, terms, found.z, params, objective_scale=terms.objective(first))
+        stats["iter_count"] = int(stats.get("iter_count", 0)) + found.steps
+        r, jacobian_best, positions = terms.at(z_best)
     return Refinement(
         z=z_best,
         stats=stats,
@@ -398,7 +488,7 @@ def refine(
         objective=terms.objective(z_best),
         free=tuple(free),
         valid_count=problem.valid_count,
-        integrations=terms.integrations + (terms.jacobian_count if terms.sensitivities is not None else 0),
+        integrations=terms.integrations + (terms.jacobian_count if terms.method == "sensitivities" else 0),
     )
 
 
