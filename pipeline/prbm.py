@@ -412,12 +412,15 @@ def _forward_dynamics(
     inertia_kg_m2: Scalars,
     gravity_m_s2: float,
     base_acceleration: ca.SX | None = None,
+    extra_torque: ca.SX | None = None,
 ) -> ca.SX:
     """Articulated-body algorithm for a planar chain pinned at the origin.
 
     Returns the (n,) relative joint accelerations theta_ddot, rad/s^2. With
     ``base_acceleration`` the base joint is driven: its acceleration is given
     instead of found from its (zero) torque, and the outward pass starts from it.
+    ``extra_torque`` (n,), N m, is added to every joint's torque (a symbol to
+    differentiate by: d theta_ddot / d torque is the inverse mass matrix).
     Per link: M = [[I_P, -m d_y, m d_x], [-m d_y, m, 0], [m d_x, 0, m]] about
     the proximal joint with d = (l/2) u, bias p = (m g d_x, -m w^2 d_x,
     -m w^2 d_y + m g) (velocity terms less gravity). Joint j's transform uses
@@ -431,6 +434,8 @@ def _forward_dynamics(
     cos_q, sin_q = ca.cos(angles), ca.sin(angles)
     w2 = omega**2
     torque = _joint_torques(theta, theta_dot, stiffness, damping_c)
+    if extra_torque is not None:
+        torque = torque + extra_torque
     d_x, d_y = half * cos_q, half * sin_q
     ones = ca.SX.ones(n_links)
     rigid_ia = ca.horzcat(
@@ -597,6 +602,60 @@ def _dae_function(
     )
 
 
+def _joint_laws(spec: WhipSpec, order: int, damping: str, base: str, p: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Each joint's stiffness (N m/rad) and damping (N m s/rad) for ``p = [log10 K_theta, damping_scale]``."""
+    stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0, base=base)
+    if base == "driven":
+        stiffness = stiffness * ca.DM(joint_weights(order, base))
+    return stiffness, _damping_coefficient(spec, order, damping, stiffness, p[1], base=base)
+
+
+def ode_newton_jacobian(model: PrbmModel) -> ca.Function:
+    """The part of :attr:`PrbmModel.ode`'s Jacobian that makes a damped chain stiff, for BDF's Newton matrix.
+
+    ``(x[2n], p[2]) -> J (2n, 2n)`` (a driven model: ``(x, p, u[1])``), the
+    Jacobian of ``[theta_dot, theta_ddot]`` with the joint springs' and
+    dampers' terms only: ``[[0, I], [M^-1 dtau/dtheta, M^-1 dtau/dtheta_dot]]``,
+    M^-1 the inverse mass matrix in relative angles (the derivative of the
+    accelerations by the joint torques, through the articulated-body
+    algorithm's torque path alone). It leaves out gravity's and the
+    velocity-product terms' derivatives and that of M^-1 by the angles.
+
+    Why: BDF's Newton iteration needs only an approximate Jacobian (it
+    converges to the same solution, and the error test does not use it), and
+    the stiffness of a damped chain is in its springs and dampers: the terms
+    left out are of the order of omega h and g h^2 / l against 1 in the
+    Newton matrix I - h J. Measured at 19R and 29R, K_theta = 1, both damping laws: as
+    many Newton iterations per step as with the exact Jacobian (1.1), the
+    Jacobian 3x (19R) to 6x (29R) fewer operations.
+    """
+    spec, order, n_links = model.spec, model.order, model.n_links
+    x, p = ca.SX.sym("x", 2 * n_links), ca.SX.sym("p", 2)
+    u = ca.SX.sym("u", 1) if model.base == "driven" else None
+    theta, theta_dot = x[:n_links], x[n_links:]
+    stiffness, damping_c = _joint_laws(spec, order, model.damping, model.base, p)
+    extra = ca.SX.sym("extra_torque", n_links)
+    accelerations = _forward_dynamics(
+        theta,
+        theta_dot,
+        stiffness,
+        damping_c,
+        **_geometry(spec, order, model.base),
+        base_acceleration=None if u is None else u[0],
+        extra_torque=extra,
+    )
+    # The accelerations are linear in the torques: the derivative holds no extra torque.
+    inverse_mass = ca.densify(ca.jacobian(accelerations, extra))
+    torque = _joint_torques(theta, theta_dot, stiffness, damping_c)
+    lower = ca.horzcat(
+        ca.mtimes(inverse_mass, ca.jacobian(torque, theta)),
+        ca.mtimes(inverse_mass, ca.jacobian(torque, theta_dot)),
+    )
+    jacobian = ca.vertcat(ca.horzcat(ca.SX(n_links, n_links), ca.SX.eye(n_links)), ca.densify(lower))
+    inputs, names = ([x, p], ["x", "p"]) if u is None else ([x, p, u], ["x", "p", "u"])
+    return ca.Function("prbm_ode_newton_jacobian", inputs, [jacobian], names, ["jac"])
+
+
 def _checked_stations(spec: WhipSpec, station_s_m: np.ndarray | None) -> np.ndarray:
     stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
     if (
@@ -660,10 +719,7 @@ def build_model(
     x = ca.SX.sym("x", 2 * n_links)
     p = ca.SX.sym("p", 2)
     theta, theta_dot = x[:n_links], x[n_links:]
-    stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, order, 1.0, base=base)
-    if hub:
-        stiffness = stiffness * ca.DM(joint_weights(order, base))
-    damping_c = _damping_coefficient(spec, order, damping, stiffness, p[1], base=base)
+    stiffness, damping_c = _joint_laws(spec, order, damping, base, p)
     u = ca.SX.sym("u", 1) if base == "driven" else None
     theta_ddot = _forward_dynamics(
         theta, theta_dot, stiffness, damping_c, **geometry, base_acceleration=None if u is None else u[0]

@@ -14,21 +14,27 @@ from the damping law and the size of the chain:
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
     and its step would have to follow K_theta, which the fit varies inside
     one integrator Function.)
-``"bdf-dae"`` (damped models of 25 links or more)
+``"bdf-dae"`` (damped models of 45 links or more)
     IDAS (variable-order BDF) on the Newton-Euler DAE in absolute angles
     (:attr:`pipeline.prbm.PrbmModel.dae`). Joint damping damps a chain's
     modes the more the higher their frequency, so BDF steps over the fastest
     ones; each Newton step factorises a banded sparse Jacobian in O(N)
     instead of the explicit ODE's dense 2n x 2n one. Algebraic variables are
     excluded from the error test; their initial values are solved for.
-``"bdf-ode"`` (damped models of fewer than 25 links)
+``"bdf-ode"`` (damped models of fewer than 45 links)
     CVODES BDF on the explicit ODE with a dense Newton matrix, factorised by
     LAPACK's dense LU: for short chains the dense matrix is cheaper than the
     DAE's three-and-a-half times larger sparse one, and CVODES takes fewer
-    steps than IDAS does on the DAE (19R: 210-410 against 285-510, half the
-    right-hand sides). Measured (1 s, rtol 1e-6, both compiled, quiet
-    machine): the ODE is 2.0x faster at 19R, the two tie at 29R
-    (``benchmarks/bench_simulate.py``), and the DAE is 1.3-1.8x faster at 39R.
+    steps than IDAS does on the DAE, with half the Newton iterations per
+    step (29R: 220-510 steps and 1.1 iterations a step, against 280-600 and
+    2.1-2.3). The Newton matrix holds only the springs' and dampers' part of
+    the Jacobian (:func:`pipeline.prbm.ode_newton_jacobian`): the exact dense
+    Jacobian cost 3x (19R) to 6x (29R) as many operations for the same
+    iterations. Measured (1 s, rtol 1e-6, K_theta = 1, both compiled, CPU
+    time, load 8-10 on 2 cores): the ODE is 1.8-2.2x faster than the DAE at
+    29R, 1.9x at 39R, 1.3x at 49R (eq12) but its library then takes gcc 5x
+    as long to compile (67 s against 10 s), and at 59R it is 7x slower
+    (CasADi's OpenBLAS threads its 120 x 120 LU on a loaded machine).
 
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
@@ -45,8 +51,8 @@ second forward derivatives (for sensitivities) are generated as C by
 CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
 ``cc``) and loaded as CasADi external functions: several times faster than
 CasADi's virtual machine (the dense ODE from :data:`ODE_COMPILE_MIN_LINKS`
-to below :data:`DAE_MIN_LINKS` links, where it is the default: the C of its
-dense Jacobian's derivatives grows like N^3). Libraries are cached in ``$WHIP_CACHE_DIR``
+to below :data:`DAE_MIN_LINKS` links, where it is the default: its C grows
+faster than the DAE's). Libraries are cached in ``$WHIP_CACHE_DIR``
 (default ``$XDG_CACHE_HOME/whip-pipeline``, else ``~/.cache/whip-pipeline``),
 in ``casadi/``, named by a hash of the serialised model equations and the
 CasADi version, so a model is compiled once per machine. A library is
@@ -98,23 +104,24 @@ from scipy.interpolate import CubicSpline
 
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
-from pipeline.prbm import PrbmModel, absolute_from_state, state_from_absolute
+from pipeline.prbm import PrbmModel, absolute_from_state, ode_newton_jacobian, state_from_absolute
 from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, StationTracks, frozen_array
 
 Method = Literal["adams", "bdf-dae", "bdf-ode"]
 """Integration method (module docstring)."""
 
-DAE_MIN_LINKS = 25
-"""Smallest damped chain integrated as the banded DAE rather than the dense ODE: between the 20 links where
-the ODE is twice as fast and the 30 where they tie (module docstring)."""
+DAE_MIN_LINKS = 45
+"""Smallest damped chain integrated as the banded DAE rather than the dense ODE: between the 40 links (39R)
+where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five times the compile time
+(module docstring)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
 
 ODE_COMPILE_MIN_LINKS = 20
-"""Smallest chain whose dense ODE (``"bdf-ode"``) is compiled: its library, with the dense Jacobian's
-derivatives, takes gcc several seconds per model and law once per machine (75 s at 19R with the
-machine's two cores shared twelve ways), worth it where a fit runs hundreds of simulations (19R up)."""
+"""Smallest chain whose dense ODE (``"bdf-ode"``) is compiled: its library takes gcc several seconds per
+model and law once per machine (12 s at 19R with the machine's two cores loaded five-fold), worth it where
+a fit runs hundreds of simulations (19R up)."""
 
 DRIVE_TERMS = 64
 """Chebyshev terms of a driven base's acceleration: follows drives up to about 20 Hz over 1 s."""
@@ -130,7 +137,7 @@ COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
 _CONSISTENCY_TRIAL_S = 1e-9  # "first_time" of IDAS (see _integrator_options)
-_CODEGEN_FORMAT = "prbm-codegen-2"  # part of the cache key: bump when the generated functions change
+_CODEGEN_FORMAT = "prbm-codegen-3"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
 _DYN_OUT = ["ode", "alg", "quad", "zero"]
 _JACOBIAN_OUT = ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"]  # what IDAS asks its oracle for
@@ -261,10 +268,26 @@ def _dae_oracle(model: PrbmModel) -> ca.Function:
 
 
 def _jacobian_function(oracle: ca.Function) -> ca.Function:
-    """The Jacobian blocks IDAS factorises, named as IDAS looks them up in a compiled library."""
+    """The oracle's exact Jacobian blocks (the DAE's, banded), named as an integrator looks them up in a
+    compiled library."""
     blocks = oracle.factory("prbm_jacobian", _DYN_IN, [name.replace("_", ":") for name in _JACOBIAN_OUT])
     inputs = blocks.sx_in()
     return ca.Function("jacF", inputs, blocks.call(inputs), _DYN_IN, _JACOBIAN_OUT)
+
+
+def _ode_newton_jacobian_function(model: PrbmModel) -> ca.Function:
+    """The dense ODE's Newton Jacobian (:func:`pipeline.prbm.ode_newton_jacobian`) in the same scheme.
+
+    CVODES evaluates it at every linear-solver setup; the exact Jacobian of the dense
+    ODE cost 3x (19R) to 6x (29R) more operations and changes neither the number of
+    Newton iterations nor the solution (the error test does not use it).
+    """
+    t, oracle_p, p, extra = _oracle_symbols(model)
+    n_states = 2 * model.n_links
+    x, z, u = ca.SX.sym("x", n_states), ca.SX.sym("z", 0, 1), ca.SX.sym("u", 0, 1)
+    jacobian = ode_newton_jacobian(model)(x, p, *extra)
+    blocks = [jacobian, ca.SX(0, n_states), ca.SX(n_states, 0), ca.SX(0, 0)]
+    return ca.Function("jacF", [t, x, z, oracle_p, u], blocks, _DYN_IN, _JACOBIAN_OUT)
 
 
 # ------------------------------------------------------------ compiled libraries
@@ -285,29 +308,31 @@ def _compiler() -> list[str] | None:
     return None if executable is None else [executable, *command[1:]]
 
 
-def _library_key(oracle: ca.Function, implicit: bool) -> str:
+def _library_key(oracle: ca.Function, jacobian: ca.Function | None) -> str:
     """Hash of everything the generated code depends on: the equations and the code generator.
 
     The compiler is left out: any working compiler gives a library that computes the same.
     """
     digest = hashlib.sha256()
-    for part in (_CODEGEN_FORMAT, str(implicit), ca.CasadiMeta.version(), sys.platform, *COMPILER_FLAGS):
+    for part in (_CODEGEN_FORMAT, ca.CasadiMeta.version(), sys.platform, *COMPILER_FLAGS):
         digest.update(part.encode() + b"\0")
-    digest.update(oracle.serialize().encode())
+    for function in (oracle, jacobian):
+        digest.update((function.serialize() if function is not None else "explicit").encode() + b"\0")
     return digest.hexdigest()[:40]
 
 
-def _generate_sources(oracle: ca.Function, implicit: bool, directory: Path) -> list[Path]:
+def _generate_sources(oracle: ca.Function, jacobian: ca.Function | None, directory: Path) -> list[Path]:
     """C sources of the functions the integrator evaluates, one translation unit each.
 
-    The oracle and, for an implicit integrator, its Jacobian; its forward
-    derivative (sensitivities); for an implicit integrator its second forward
-    derivative too (the coupling of the sensitivity equations' Newton
-    matrix). Separate units compile in parallel.
+    The oracle and, for an implicit integrator, its Newton ``jacobian``
+    ("jacF"); the oracle's forward derivative (sensitivities); for an
+    implicit integrator its second forward derivative too (the coupling of
+    the sensitivity equations' Newton matrix). Separate units compile in
+    parallel.
     """
     derivative = oracle.forward(1)
-    groups = [[oracle, _jacobian_function(oracle)] if implicit else [oracle], [derivative]]
-    if implicit:
+    groups = [[oracle] if jacobian is None else [oracle, jacobian], [derivative]]
+    if jacobian is not None:
         groups.append([derivative.forward(1)])
     sources = []
     for index, functions in enumerate(groups):
@@ -366,25 +391,29 @@ def _compile(sources: list[Path], library: Path, compiler: list[str]) -> None:
         raise OSError(f"{compiler[0]} could not link: {linked.stderr.decode(errors='replace').strip()[:300]}")
 
 
-def _build_library(oracle: ca.Function, implicit: bool, library: Path, compiler: list[str]) -> None:
+def _build_library(
+    oracle: ca.Function, jacobian: ca.Function | None, library: Path, compiler: list[str]
+) -> None:
     """Generate and compile the library in a scratch directory, then rename it into the cache."""
     library.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=library.parent, prefix="build-") as scratch:
         built = Path(scratch) / library.name
-        _compile(_generate_sources(oracle, implicit, Path(scratch)), built, compiler)
+        _compile(_generate_sources(oracle, jacobian, Path(scratch)), built, compiler)
         os.replace(built, library)
 
 
-def compiled_oracle(oracle: ca.Function, *, implicit: bool) -> ca.Function | None:
+def compiled_oracle(oracle: ca.Function, *, jacobian: ca.Function | None) -> ca.Function | None:
     """The oracle as a CasADi external function from a cached compiled library.
 
     Parameters
     ----------
     oracle : casadi.Function
         A DAE in CasADi's integrator oracle scheme.
-    implicit : bool
-        Whether an implicit (Newton) integrator will use it: the library
-        then also holds the Jacobian and second derivatives that needs.
+    jacobian : casadi.Function or None
+        For an implicit (Newton) integrator, the Jacobian blocks it factorises
+        ("jacF", :data:`_JACOBIAN_OUT`): the library then also holds them and
+        the second derivatives the sensitivity equations need. None for an
+        explicit integrator.
 
     Returns
     -------
@@ -392,14 +421,14 @@ def compiled_oracle(oracle: ca.Function, *, implicit: bool) -> ca.Function | Non
         None, with a :class:`RuntimeWarning`, when no library could be
         compiled or loaded: the caller then uses ``oracle`` itself.
     """
-    library = cache_dir() / f"prbm-{_library_key(oracle, implicit)}.so"
+    library = cache_dir() / f"prbm-{_library_key(oracle, jacobian)}.so"
     try:
         if not library.exists():
             compiler = _compiler()
             if compiler is None:
                 _warn_virtual_machine(f"no C compiler found (CC={os.environ.get('CC', '')!r})")
                 return None
-            _build_library(oracle, implicit, library, compiler)
+            _build_library(oracle, jacobian, library, compiler)
         return ca.external(oracle.name(), str(library))
     except (OSError, RuntimeError) as error:
         _warn_virtual_machine(_error_summary(error))
@@ -478,7 +507,7 @@ def _dense_ode_states(
     """States (2n, T) in the public state from CVODES BDF on the relative-angle ODE, and whether it
     runs compiled C."""
     oracle = _ode_oracle(model)
-    external = compiled_oracle(oracle, implicit=True) if compiled else None
+    external = compiled_oracle(oracle, jacobian=_ode_newton_jacobian_function(model)) if compiled else None
     solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
     return solver(x0=x0, p=p)["xf"], external is not None
 
@@ -488,7 +517,7 @@ def _dae_states(
 ) -> tuple[ca.MX, bool]:
     """Absolute states (2n, T) from IDAS on the Newton-Euler DAE, and whether it runs compiled C."""
     oracle = _dae_oracle(model)
-    external = compiled_oracle(oracle, implicit=True) if compiled else None
+    external = compiled_oracle(oracle, jacobian=_jacobian_function(oracle)) if compiled else None
     solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
     z0 = _consistent_algebraic(model, x0_abs, p)
     return solver(x0=x0_abs, z0=z0, p=p)["xf"], external is not None
@@ -499,7 +528,7 @@ def _adams_states(
 ) -> tuple[ca.MX, bool]:
     """Absolute states (2n, T) from CVODES Adams on the absolute-angle ODE, and whether it runs compiled C."""
     oracle = _absolute_ode_oracle(model)
-    external = compiled_oracle(oracle, implicit=False) if compiled else None
+    external = compiled_oracle(oracle, jacobian=None) if compiled else None
     solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
     return solver(x0=x0_abs, p=p)["xf"], external is not None
 
@@ -608,8 +637,8 @@ def make_simulator(
         Run the model's equations as compiled C; default for models of
         :data:`COMPILE_MIN_LINKS` links or more, and for the dense ODE from
         :data:`ODE_COMPILE_MIN_LINKS` to below :data:`DAE_MIN_LINKS` links (not
-        beyond, where it is not the default: the C of its dense Jacobian's
-        derivatives grows like N^3 and took gcc over 17 minutes and 9 GB at 99R).
+        beyond, where it is not the default: its library took gcc 12 s at 19R, 31 s
+        at 39R and 100 s at 59R on the loaded 2-core machine, the DAE's 6-14 s).
     drive : BaseDrive, optional
         The base angle over 0 .. t_s[-1]; required by a driven model, refused by a free one.
 

@@ -14,6 +14,7 @@ from pipeline.prbm import (
     absolute_from_state,
     build_model,
     link_inertia_kg_m2,
+    ode_newton_jacobian,
     spring_stiffness_n_m,
     state_from_absolute,
 )
@@ -159,6 +160,30 @@ def test_dae_jacobian_is_banded(spec):
         assert np.abs(rows - cols).max() <= 2 * ALGEBRAIC_PER_LINK
         counts.append(pattern.nnz())
     assert 1.9 < counts[1] / counts[0] < 2.1
+
+
+@pytest.mark.parametrize("order", [4, 19])
+def test_newton_jacobian_is_the_inverse_mass_matrix_times_the_joints_derivatives(spec, rng, order):
+    # The numpy model's mass matrix is in absolute angles q = C theta (C the running sums), so in the
+    # relative angles M^-1 = D M_abs^-1 D^T with D = C^-1 the first differences; a joint's torque
+    # -K theta_j - c theta_dot_j acts on theta_j alone.
+    model = build_model(spec, order, damping="eq12")
+    k_theta, damping_scale = 3e-2, 2.0
+    ref = NumpyPrbm(order, k_theta, damping_scale=damping_scale)
+    angles, rates = rng.uniform(-1, 1, order + 1), rng.uniform(-3, 3, order + 1)
+    state = state_from_absolute(angles, rates)
+    jacobian = np.asarray(ode_newton_jacobian(model)(state, [math.log10(k_theta), damping_scale]))
+    n = order + 1
+    differences = np.eye(n) - np.eye(n, k=-1)
+    inverse_mass = differences @ np.linalg.inv(ref.mass_matrix(angles)) @ differences.T
+    joints = np.r_[0.0, np.ones(order)]  # the pivot has no spring
+    expected_lower = np.hstack(
+        [inverse_mass * (-ref.stiffness * joints), inverse_mass * (-ref.damping * joints)]
+    )
+    upper = np.hstack([np.zeros((n, n)), np.eye(n)])
+    np.testing.assert_array_equal(jacobian[:n], upper)
+    # Both are the same exact quantity; they differ by floating-point rounding of the inverses only.
+    np.testing.assert_allclose(jacobian[n:], expected_lower, atol=1e-10 * np.abs(expected_lower).max())
 
 
 def test_undamped_is_a_property_of_the_law(spec):

@@ -252,7 +252,8 @@ def test_default_method_follows_damping_and_size(spec):
     assert make_simulator(build_model(spec, 4, damping="off"), np.array([0.1])).method == "adams"
     assert make_simulator(build_model(spec, 4), np.array([0.1])).method == "bdf-ode"
     assert make_simulator(build_model(spec, 19), np.array([0.1])).method == "bdf-ode"
-    assert make_simulator(build_model(spec, 29, damping="consistent"), np.array([0.1])).method == "bdf-dae"
+    assert make_simulator(build_model(spec, 39, damping="consistent"), np.array([0.1])).method == "bdf-ode"
+    assert make_simulator(build_model(spec, 49, damping="consistent"), np.array([0.1])).method == "bdf-dae"
 
 
 @pytest.mark.parametrize("method", ["adams", "bdf-dae", "bdf-ode"])
