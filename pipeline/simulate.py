@@ -60,7 +60,11 @@ compiled in a scratch directory and renamed into place, so concurrent
 processes never load a partial file (two that miss together both compile
 and the second rename wins, with identical content). Without a working
 compiler the virtual machine evaluates the model and a
-:class:`RuntimeWarning` says so.
+:class:`RuntimeWarning` says so. There the dense ODE's Newton matrix is
+CasADi's exact Jacobian, not :func:`pipeline.prbm.ode_newton_jacobian`
+(CasADi derives both the Jacobian and the sensitivities' forward derivatives
+from one expression): the same solution within the tolerances, not to the
+last digit.
 
 A driven base
 -------------

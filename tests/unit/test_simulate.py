@@ -21,6 +21,7 @@ TIGHT = SimulationParams(rtol=1e-11, atol=1e-11)  # for comparisons at 1e-6 m an
 FREQUENCY_REL_TOL = 0.005  # small swings: the linearised eigenvalues predict the frequencies well within this
 ENERGY_REL_TOL = 1e-6  # damping off: integrated at TIGHT tolerances, the energy drifts far less than this
 AGREEMENT_M = 1e-6  # CasADi model vs the independent numpy model, both at TIGHT tolerances
+DEFAULT_ACCURACY_M = 1e-5  # default tolerances: stations within 10 um of a converged solution (simulate docs)
 CONVERGENCE_OF_L = 0.005  # 19R and 99R within 0.5 % of L at K_theta = 1: the PRBM converges with N
 
 
@@ -377,15 +378,30 @@ def test_compiled_library_is_cached_and_reused(spec, cache, monkeypatch):
 
 
 def test_without_a_compiler_the_virtual_machine_runs(spec, cache, monkeypatch):
+    # The DAE: its library holds the exact Jacobian CasADi's virtual machine derives, so the two runs are
+    # the same computation (the dense ODE's library holds a Newton matrix of its own, tested below).
     monkeypatch.setenv("CC", str(cache / "no-such-compiler"))
     model = build_model(spec, 19)
     t_s = np.linspace(0, 0.3, 4)
     with pytest.warns(RuntimeWarning, match="no C compiler"):
-        simulator = make_simulator(model, t_s)
+        simulator = make_simulator(model, t_s, method="bdf-dae")
     assert not simulator.compiled and not list(cache.glob("*.so"))
     monkeypatch.delenv("CC")
-    expected = run(make_simulator(model, t_s, compiled=True), 1.0).stations_m
+    expected = run(make_simulator(model, t_s, method="bdf-dae", compiled=True), 1.0).stations_m
     np.testing.assert_allclose(run(simulator, 1.0).stations_m, expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("damping", ["eq12", "consistent"])
+def test_compiled_dense_ode_at_default_tolerances_is_close_to_a_tight_solution(spec, damping):
+    # The compiled dense ODE's Newton matrix holds only the springs' and dampers' Jacobian
+    # (prbm.ode_newton_jacobian); the solution must still be as accurate as the defaults promise
+    # (module docstring of pipeline.simulate: within about 1e-5 m of a converged solution).
+    model = build_model(spec, 19, damping=damping)
+    t_s = np.linspace(0, 1, 21)
+    simulator = make_simulator(model, t_s)
+    assert simulator.method == "bdf-ode" and simulator.compiled
+    tight = run(make_simulator(model, t_s, TIGHT, compiled=False), 1.0).stations_m
+    assert np.linalg.norm(run(simulator, 1.0).stations_m - tight, axis=-1).max() < DEFAULT_ACCURACY_M
 
 
 def test_a_failing_compiler_falls_back_to_the_virtual_machine(spec, cache, monkeypatch, tmp_path):
