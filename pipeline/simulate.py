@@ -98,6 +98,7 @@ import subprocess
 import sys
 import tempfile
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
@@ -312,20 +313,39 @@ def _compiler() -> list[str] | None:
     return None if executable is None else [executable, *command[1:]]
 
 
-def _library_key(oracle: ca.Function, jacobian: ca.Function | None) -> str:
+@dataclass(frozen=True)
+class NewtonJacobian:
+    """The Jacobian blocks an implicit integrator factorises, as a compiled library holds them.
+
+    Attributes
+    ----------
+    kind : str
+        Which Jacobian (part of the library's cache key; with the oracle and
+        :data:`_CODEGEN_FORMAT` it determines the generated code).
+    build : callable
+        ``() -> casadi.Function`` named "jacF" with outputs :data:`_JACOBIAN_OUT`;
+        called only when the library is compiled (building the dense ODE's
+        takes longer than loading a cached library).
+    """
+
+    kind: str
+    build: Callable[[], ca.Function]
+
+
+def _library_key(oracle: ca.Function, jacobian: NewtonJacobian | None) -> str:
     """Hash of everything the generated code depends on: the equations and the code generator.
 
     The compiler is left out: any working compiler gives a library that computes the same.
     """
     digest = hashlib.sha256()
-    for part in (_CODEGEN_FORMAT, ca.CasadiMeta.version(), sys.platform, *COMPILER_FLAGS):
+    kind = "explicit" if jacobian is None else jacobian.kind
+    for part in (_CODEGEN_FORMAT, kind, ca.CasadiMeta.version(), sys.platform, *COMPILER_FLAGS):
         digest.update(part.encode() + b"\0")
-    for function in (oracle, jacobian):
-        digest.update((function.serialize() if function is not None else "explicit").encode() + b"\0")
+    digest.update(oracle.serialize().encode())
     return digest.hexdigest()[:40]
 
 
-def _generate_sources(oracle: ca.Function, jacobian: ca.Function | None, directory: Path) -> list[Path]:
+def _generate_sources(oracle: ca.Function, jacobian: NewtonJacobian | None, directory: Path) -> list[Path]:
     """C sources of the functions the integrator evaluates, one translation unit each.
 
     The oracle and, for an implicit integrator, its Newton ``jacobian``
@@ -335,7 +355,7 @@ def _generate_sources(oracle: ca.Function, jacobian: ca.Function | None, directo
     parallel.
     """
     derivative = oracle.forward(1)
-    groups = [[oracle] if jacobian is None else [oracle, jacobian], [derivative]]
+    groups = [[oracle] if jacobian is None else [oracle, jacobian.build()], [derivative]]
     if jacobian is not None:
         groups.append([derivative.forward(1)])
     sources = []
@@ -396,7 +416,7 @@ def _compile(sources: list[Path], library: Path, compiler: list[str]) -> None:
 
 
 def _build_library(
-    oracle: ca.Function, jacobian: ca.Function | None, library: Path, compiler: list[str]
+    oracle: ca.Function, jacobian: NewtonJacobian | None, library: Path, compiler: list[str]
 ) -> None:
     """Generate and compile the library in a scratch directory, then rename it into the cache."""
     library.parent.mkdir(parents=True, exist_ok=True)
@@ -406,18 +426,18 @@ def _build_library(
         os.replace(built, library)
 
 
-def compiled_oracle(oracle: ca.Function, *, jacobian: ca.Function | None) -> ca.Function | None:
+def compiled_oracle(oracle: ca.Function, *, jacobian: NewtonJacobian | None) -> ca.Function | None:
     """The oracle as a CasADi external function from a cached compiled library.
 
     Parameters
     ----------
     oracle : casadi.Function
         A DAE in CasADi's integrator oracle scheme.
-    jacobian : casadi.Function or None
-        For an implicit (Newton) integrator, the Jacobian blocks it factorises
-        ("jacF", :data:`_JACOBIAN_OUT`): the library then also holds them and
-        the second derivatives the sensitivity equations need. None for an
-        explicit integrator.
+    jacobian : NewtonJacobian or None
+        For an implicit (Newton) integrator, the Jacobian blocks it
+        factorises: the library then also holds them and the second
+        derivatives the sensitivity equations need. None for an explicit
+        integrator.
 
     Returns
     -------
@@ -511,7 +531,8 @@ def _dense_ode_states(
     """States (2n, T) in the public state from CVODES BDF on the relative-angle ODE, and whether it
     runs compiled C."""
     oracle = _ode_oracle(model)
-    external = compiled_oracle(oracle, jacobian=_ode_newton_jacobian_function(model)) if compiled else None
+    jacobian = NewtonJacobian("springs-and-dampers", lambda: _ode_newton_jacobian_function(model))
+    external = compiled_oracle(oracle, jacobian=jacobian) if compiled else None
     solver = ca.integrator("prbm_cvodes", "cvodes", external or oracle, 0.0, list(times), options)
     return solver(x0=x0, p=p)["xf"], external is not None
 
@@ -521,7 +542,8 @@ def _dae_states(
 ) -> tuple[ca.MX, bool]:
     """Absolute states (2n, T) from IDAS on the Newton-Euler DAE, and whether it runs compiled C."""
     oracle = _dae_oracle(model)
-    external = compiled_oracle(oracle, jacobian=_jacobian_function(oracle)) if compiled else None
+    jacobian = NewtonJacobian("exact", lambda: _jacobian_function(oracle))
+    external = compiled_oracle(oracle, jacobian=jacobian) if compiled else None
     solver = ca.integrator("prbm_idas", "idas", external or oracle, 0.0, list(times), options)
     z0 = _consistent_algebraic(model, x0_abs, p)
     return solver(x0=x0_abs, z0=z0, p=p)["xf"], external is not None
