@@ -33,12 +33,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import replace
 
 import cv2
 import numpy as np
 from scipy.interpolate import make_smoothing_spline
 
-from pipeline.camera import Anchor, CameraModel, world_to_pixel
+from pipeline.camera import Anchor, CameraModel, pivot_pixel, world_to_pixel
 from pipeline.errors import PipelineError
 from pipeline.records import BaseDrive
 
@@ -218,6 +219,18 @@ TURNING_SHARE_OF_NOISE = 0.1
 """The arm turns (and may lag) where the fit moves by more than this share of one frame's noise from one
 frame to the next; at rest the fit is centred (the expectile's lead would be a bias there)."""
 
+STALE_SHARE_OF_STEP = 0.5
+"""A frame is stale (its arm's blocks not refreshed) when its angle moved from the previous frame's by less
+than this share of the fit's own step there: a refreshed frame catches up by at least the step."""
+
+TRAILING_STALE_WEIGHT = 0.3
+"""Weight, relative to the expectile's, of a frame behind the fit after the video's last refreshed frame.
+Within a run of stale frames the lag grows by one step a frame, and a refresh ends it; after the last
+refresh none does, so those frames say only that the drive is ahead of them, and at full weight they bent
+the spline's free end back by up to 0.8 degrees (13 of 24 clips' worst frame was the last one). Not zero:
+a clip that ends at rest has no refresh to come either, and its last frames are then the only measure of
+its end (weights near zero left the end to the spline's extrapolation: 2-3 degrees off)."""
+
 EXPECTILE_ITERATIONS = 30
 
 
@@ -227,13 +240,22 @@ def _frame_noise_rad(angles_rad: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(second - np.median(second)))) / math.sqrt(6.0)
 
 
+def _trailing_stale(angles_rad: np.ndarray, fit_step_rad: np.ndarray) -> np.ndarray:
+    """(F,) bool: the frames after the last one that moved by a fit's step (:data:`STALE_SHARE_OF_STEP`)."""
+    moved = np.abs(np.diff(angles_rad, prepend=angles_rad[0])) >= STALE_SHARE_OF_STEP * fit_step_rad
+    last = np.flatnonzero(moved)
+    return np.arange(angles_rad.size) > (last[-1] if last.size else angles_rad.size)
+
+
 def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
     """The per-frame angles smoothed in time, following the frames that lead where the arm turns.
 
     A cubic smoothing spline (its smoothing by generalised cross-validation, as the stations' base angle
     is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns and by
-    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), reweighted until the frames
-    ahead of it stay the same.
+    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames after
+    the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the weights
+    stay the same. The drive's standard uncertainty (``sigma_rad``) is the frames' RMS about it; the
+    pivot's share is added by :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -251,15 +273,48 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     weights = np.ones_like(angles_rad)
     for _ in range(EXPECTILE_ITERATIONS):
         rate = spline.derivative()(t_s)
-        turning = np.abs(rate) * step_s > TURNING_SHARE_OF_NOISE * noise_rad
+        fit_step_rad = np.abs(rate) * step_s
+        turning = fit_step_rad > TURNING_SHARE_OF_NOISE * noise_rad
         ahead = (angles_rad - spline(t_s)) * np.sign(rate) > 0
-        lead = np.where(ahead, LEAD_EXPECTILE, 1.0 - LEAD_EXPECTILE) * 2.0
+        behind = np.where(_trailing_stale(angles_rad, fit_step_rad), TRAILING_STALE_WEIGHT, 1.0)
+        lead = np.where(ahead, LEAD_EXPECTILE, (1.0 - LEAD_EXPECTILE) * behind) * 2.0
         updated = np.where(turning, lead, 1.0)
         if np.array_equal(updated, weights):
             break
         weights = updated
         spline = make_smoothing_spline(t_s, angles_rad, w=weights)
-    return BaseDrive(t_s, spline(t_s), source)
+    smooth = spline(t_s)
+    scatter_rad = float(np.sqrt(np.mean((angles_rad - smooth) ** 2)))
+    return BaseDrive(t_s, smooth, source, sigma_rad=scatter_rad)
+
+
+def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:
+    """How far the arm's measured angle turns per pixel the pivot is off across the arm, radians per pixel.
+
+    A ring of radius r (pixels) about a centre d pixels off the arm's axis, across it, sees the arm d / r
+    radians aside (d much less than r); the profile is the rings' mean, so the angle moves by d times the
+    rings' mean of 1 / r. At 2.2 mm a pixel on a 5 cm hub that is 0.07 rad (4 degrees) a pixel: a pivot
+    found to 0.3 px turns the drive by up to 1.2 degrees (measured: 0.9-1.4 at rest on rendered clips).
+    """
+    _, (map_x, map_y) = hub_rings(camera, anchor, radius_m=radius_m)
+    centre = pivot_pixel(camera, anchor)
+    return float(np.mean(1.0 / np.hypot(map_x - centre[0], map_y - centre[1])))
+
+
+def drive_uncertainty(
+    scatter_rad: float, camera: CameraModel, anchor: Anchor, *, radius_m: float
+) -> tuple[float, float | None]:
+    """The hub's drive's standard uncertainty and the pivot's share of it, radians.
+
+    ``scatter_rad`` (the frames' RMS about the drive) and, when the anchor knows its pivot's standard
+    uncertainty, that times :func:`pivot_sensitivity_rad_per_px`, added in quadrature. The pivot's share
+    is None when its uncertainty was not estimated (a pivot given on the board); the total is then the
+    scatter alone.
+    """
+    if anchor.pivot_sigma_px is None:
+        return scatter_rad, None
+    pivot_rad = anchor.pivot_sigma_px * pivot_sensitivity_rad_per_px(camera, anchor, radius_m=radius_m)
+    return math.hypot(scatter_rad, pivot_rad), pivot_rad
 
 
 def hub_drive(
@@ -285,4 +340,6 @@ def hub_drive(
         When a frame shows no arm, the hub is too small in the image, or fewer than 4 frames are given.
     """
     angles = arm_angles_rad(frames, camera, anchor, radius_m=radius_m, arm_m=arm_m)
-    return smooth_drive(t_s, angles, source=source)
+    drive = smooth_drive(t_s, angles, source=source)
+    sigma_rad, _ = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=radius_m)
+    return replace(drive, sigma_rad=sigma_rad)

@@ -299,11 +299,14 @@ class BaseDrive:
         Absolute angle of the base link from the world x axis, counter-clockwise positive.
     source : str
         Where the angle came from ("footage", "encoder <file>", "reference"...).
+    sigma_rad : float or None
+        The angle's standard uncertainty, radians (None: not estimated).
     """
 
     t_s: np.ndarray
     angle_rad: np.ndarray
     source: str = "given"
+    sigma_rad: float | None = None
 
     def __post_init__(self) -> None:
         t_s = frozen_array("t_s", self.t_s, (None,))
@@ -311,6 +314,8 @@ class BaseDrive:
             raise RecordError(f"t_s: expected at least 4 strictly increasing times, got {t_s.size}")
         object.__setattr__(self, "t_s", t_s)
         object.__setattr__(self, "angle_rad", frozen_array("angle_rad", self.angle_rad, t_s.shape))
+        if self.sigma_rad is not None and not (math.isfinite(self.sigma_rad) and self.sigma_rad >= 0):
+            raise RecordError(f"sigma_rad: expected a finite angle >= 0 or None, got {self.sigma_rad!r}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -20,7 +20,7 @@ import pandas as pd
 from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
-from pipeline.hub import HubError, arm_angles_rad, smooth_drive
+from pipeline.hub import HubError, arm_angles_rad, drive_uncertainty, smooth_drive
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import load_camera
 from pipeline.jobs.common import Progress, read_json
@@ -38,6 +38,11 @@ from pipeline.video import FrameReader
 HUB_COLUMNS = ("frame", "t_s", "angle_rad", "angle_deg", "measured_rad")
 """hub_drive.csv: the frame, its time from release, the drive (smoothed in time, radians and degrees)
 and the arm's angle measured in that frame alone (radians)."""
+
+HUB_SIGMA_COLUMNS = ("sigma_rad", "pivot_sigma_rad")
+"""hub_drive.csv's uncertainty (:func:`pipeline.hub.drive_uncertainty`): the drive's standard uncertainty
+and the pivot's share of it (empty when the pivot's uncertainty was not estimated), radians; the same in
+every row today. Files written before they were added read as not estimated."""
 
 STATIONS_SOURCE = f"the whip's tangent at the pivot (its first {BASE_STATIONS} stations)"
 
@@ -216,6 +221,7 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
             f"{video}: {measured.size} of the {frames.size} tracked frames decode; re-run whip track"
         )
     drive = smooth_drive(t_s, measured, source=_hub_source(results))
+    sigma_rad, pivot_rad = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=hub.radius_m)
     table = pd.DataFrame(
         {
             "frame": frames,
@@ -223,6 +229,8 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
             "angle_rad": drive.angle_rad,
             "angle_deg": np.degrees(drive.angle_rad),
             "measured_rad": measured,
+            "sigma_rad": sigma_rad,
+            "pivot_sigma_rad": math.nan if pivot_rad is None else pivot_rad,
         }
     )
     storage.write_table(results.hub_drive, table)
@@ -264,15 +272,24 @@ def read_hub_drive(results: ResultsDir) -> BaseDrive:
     angle = table["angle_rad"].to_numpy(float)
     if not np.all(np.isfinite(angle)):
         raise storage.StorageError(f"{path}: angle_rad: expected finite angles; re-run whip fit")
-    return BaseDrive(table["t_s"].to_numpy(float), angle, _hub_source(results))
+    sigma = table["sigma_rad"].to_numpy(float) if "sigma_rad" in table else np.array([math.nan])
+    known = bool(np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
+    return BaseDrive(
+        table["t_s"].to_numpy(float),
+        angle,
+        _hub_source(results),
+        sigma_rad=float(sigma.max()) if known else None,
+    )
 
 
 def drive_summary(drive: BaseDrive | None) -> dict[str, object]:
-    """Where the drive came from and its range, for the manifest (empty for a free base)."""
+    """Where the drive came from, its range and standard uncertainty, for the manifest (empty for a free
+    base; ``sigma_deg`` None where the source gives none)."""
     if drive is None:
         return {}
     return {
         "source": drive.source,
+        "sigma_deg": None if drive.sigma_rad is None else math.degrees(drive.sigma_rad),
         "t_s": [float(drive.t_s[0]), float(drive.t_s[-1])],
         "angle_deg": [float(np.degrees(drive.angle_rad.min())), float(np.degrees(drive.angle_rad.max()))],
         "frames": int(drive.t_s.size),
