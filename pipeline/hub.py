@@ -292,13 +292,15 @@ def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_
     """How far the arm's measured angle turns per pixel the pivot is off across the arm, radians per pixel.
 
     A ring of radius r (pixels) about a centre d pixels off the arm's axis, across it, sees the arm d / r
-    radians aside (d much less than r); the profile is the rings' mean, so the angle moves by d times the
-    rings' mean of 1 / r. At 2.2 mm a pixel on a 5 cm hub that is 0.07 rad (4 degrees) a pixel: a pivot
-    found to 0.3 px turns the drive by up to 1.2 degrees (measured: 0.9-1.4 at rest on rendered clips).
+    radians aside (d much less than r). The profile is the rings' mean, so its dip's centroid weighs each
+    ring by its dip's area, the arm's width over r: the angle moves by d sum(r^-2) / sum(r^-1). At 2.2 mm
+    a pixel on a 5 cm hub that is 0.072 rad (4.1 degrees) a pixel (a rendered arm: 4.2), so a pivot found
+    to 0.3 px turns the drive by up to 1.2 degrees.
     """
     _, (map_x, map_y) = hub_rings(camera, anchor, radius_m=radius_m)
     centre = pivot_pixel(camera, anchor)
-    return float(np.mean(1.0 / np.hypot(map_x - centre[0], map_y - centre[1])))
+    radius_px = np.hypot(map_x - centre[0], map_y - centre[1]).mean(axis=1)
+    return float(np.sum(radius_px**-2.0) / np.sum(1.0 / radius_px))
 
 
 def drive_uncertainty(

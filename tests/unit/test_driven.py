@@ -385,6 +385,66 @@ def test_the_hubs_drive_follows_the_leading_frames_of_a_lagging_decoder(rng):
     assert np.abs(bias).max() < LEAD_BIAS_SIGMAS * sigma_rad
 
 
+# The pivot's share of the hub's uncertainty: the measured turn of the arm's angle when the pivot is moved
+# across the arm, against pivot_sensitivity_rad_per_px's d sum(r^-2) / sum(r^-1). The dip's centroid weighs
+# its rings only about as their dips' areas (anti-aliased edges, the window about it): 3.5 % apart on
+# rendered arms; without the areas' weights (the rings' mean of 1 / r) 7 %.
+PIVOT_SENSITIVITY_REL = 0.05
+PIVOT_OFF_PX = 0.5  # well under the innermost ring's 10 px, where the turn is still d / r
+
+
+def test_the_hubs_angle_turns_with_its_pivot_as_its_uncertainty_says(spec, rod_reference, rng):
+    """A rendered hub (uncompressed) at random angles, measured about a pivot moved half a pixel across the
+    arm: the angle turns by the pivot's sensitivity times the move; the drive's uncertainty adds the
+    pivot's share to the frames' scatter in quadrature, and has no pivot share where the anchor knows no
+    pivot uncertainty."""
+    from pipeline.camera import Anchor, pivot_pixel, pixel_size_m
+    from pipeline.hub import arm_angle_rad, drive_uncertainty, pivot_sensitivity_rad_per_px
+    from pipeline.jobs.synth import driven_scene
+    from pipeline.synthetic import SceneParams, frame_times_s, render_whip_video, scene_anchor, scene_camera
+
+    camera = scene_camera()
+    anchor = scene_anchor(camera)
+    scene = driven_scene(SceneParams(still_frames=1, wall=str(rng.choice(["smooth", "brick", "grass"]))))
+    times = frame_times_s(scene, 0.01)
+    truth = dict(zip(times, rng.uniform(-np.pi, np.pi, times.size), strict=True))
+    frames = render_whip_video(camera, spec, rod_reference, scene, 0.01, hub_angle=truth.__getitem__)
+    hub = {"radius_m": scene.hub_radius_m, "arm_m": scene.hub_arm_m}
+    sensitivity = pivot_sensitivity_rad_per_px(camera, anchor, radius_m=scene.hub_radius_m)
+    pixel_m = pixel_size_m(camera, pivot_pixel(camera, anchor))
+    for frame, angle in zip(frames, truth.values(), strict=True):
+        across = PIVOT_OFF_PX * pixel_m * np.array([math.sin(angle), -math.cos(angle)])
+        moved = Anchor(
+            anchor.pivot_board_m + across @ anchor.world_axes_board,
+            anchor.world_axes_board,
+            anchor.source,
+            pivot_sigma_px=PIVOT_OFF_PX,
+        )
+        turn = math.remainder(
+            arm_angle_rad(frame.astype(np.uint8), camera, moved, **hub)
+            - arm_angle_rad(frame.astype(np.uint8), camera, anchor, **hub),
+            2 * math.pi,
+        )
+        assert abs(turn) == pytest.approx(sensitivity * PIVOT_OFF_PX, rel=PIVOT_SENSITIVITY_REL)
+    scatter_rad = math.radians(rng.uniform(0.05, 0.3))
+    total, pivot = drive_uncertainty(scatter_rad, camera, moved, radius_m=scene.hub_radius_m)
+    moved_sensitivity = pivot_sensitivity_rad_per_px(camera, moved, radius_m=scene.hub_radius_m)
+    assert pivot == pytest.approx(moved_sensitivity * PIVOT_OFF_PX, rel=1e-12)
+    assert total == pytest.approx(math.hypot(scatter_rad, pivot), rel=1e-12)
+    assert drive_uncertainty(scatter_rad, camera, anchor, radius_m=scene.hub_radius_m) == (scatter_rad, None)
+
+
+def test_a_drives_uncertainty_must_be_a_finite_angle():
+    """BaseDrive's sigma_rad: None or a finite angle >= 0, else refused."""
+    from pipeline.records import RecordError
+
+    t_s = np.linspace(0.0, 0.1, 5)
+    assert BaseDrive(t_s, np.zeros(5), sigma_rad=0.01).sigma_rad == 0.01
+    for bad in (-0.01, math.nan, math.inf):
+        with pytest.raises(RecordError, match="sigma_rad"):
+            BaseDrive(t_s, np.zeros(5), sigma_rad=bad)
+
+
 # ---------------------------------------------------------------- rendered footage, through the pipeline
 
 # A 1280x720 clip of 0.3 s at 240 fps (2.2 mm a pixel) of the driven rod: tracked to ~0.3 mm at stations
@@ -479,8 +539,13 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     assert "hub_drive.csv" in results.report_markdown.read_text()
     document = storage.read_table(results.hub_drive)
     assert set(document.columns) >= {"frame", "t_s", "angle_rad", "angle_deg", "measured_rad"}
+    # The drive's uncertainty: the frames' RMS about it (the pivot is the board's, its uncertainty unknown).
+    scatter_rad = np.sqrt(np.mean((document.measured_rad - document.angle_rad) ** 2))
+    np.testing.assert_allclose(document.sigma_rad, scatter_rad, rtol=1e-9)
+    assert document.pivot_sigma_rad.isna().all()
     manifest = json.loads(results.manifest.read_text())
     assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
+    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(scatter_rad), rel=1e-9)
     again = run_process(
         ProcessJob(video, camera_path, results_dir=results.root, recording=False, config_file=toml),
         load_config(toml),
