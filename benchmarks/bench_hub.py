@@ -15,8 +15,13 @@ time two ways: the baseline, a cubic smoothing spline centred on the frames
 arm turns. Printed per CRF band: the worst frame's error over the clips (the
 target is the issue's half degree in every frame), the median clip's worst
 frame, and the error at rest (before release: compression's own, which no fit
-over time removes). The load average is printed: the numbers do not depend on
-it, the time does.
+over time removes); the drive's standard uncertainty from the footage (the
+frames' scatter about it, ``BaseDrive.sigma_rad``), median and the largest
+ratio of a clip's worst frame to it; and the leading fit's worst frame when the
+pivot is off by 0.3 px in a random direction (a pivot found from the whip's
+motion is known to about that), beside the pivot's share of the uncertainty
+that ``pipeline.hub.drive_uncertainty`` reports for it. The load average is
+printed: the numbers do not depend on it, the time does.
 """
 
 from __future__ import annotations
@@ -39,11 +44,13 @@ WALLS = ("smooth", "brick", "gravel", "coffee", "grass")
 BANDS = ((18, 20), (21, 24), (25, 28))
 TARGET_DEG = 0.5
 DURATION_S = 0.3
+PIVOT_OFF_PX = 0.3
 
 
 def clip(seed: int, folder: Path) -> dict:
     """One rendered, compressed and decoded clip: its drive, CRF and per-frame measure and truth."""
     from pipeline import hub
+    from pipeline.camera import Anchor, pivot_pixel, pixel_size_m
     from pipeline.config import WhipSpec
     from pipeline.jobs.synth import driven_scene
     from pipeline.reference import motion_from_arrays
@@ -75,8 +82,22 @@ def clip(seed: int, folder: Path) -> dict:
     )
     truth = np.array([drive(t) for t in t_s])
     centred = make_smoothing_spline(t_s, measured)(t_s)
-    lead = hub.smooth_drive(t_s, measured, source="bench").angle_rad
+    smoothed = hub.smooth_drive(t_s, measured, source="bench")
+    lead = smoothed.angle_rad
     rest = t_s < 0
+    direction = rng.uniform(0, 2 * math.pi)
+    off_m = PIVOT_OFF_PX * pixel_size_m(camera, pivot_pixel(camera, anchor))
+    off = off_m * np.array([math.cos(direction), math.sin(direction)])
+    moved = Anchor(
+        anchor.pivot_board_m + off @ anchor.world_axes_board,
+        anchor.world_axes_board,
+        anchor.source,
+        pivot_sigma_px=PIVOT_OFF_PX,
+    )
+    hub_size = {"radius_m": scene.hub_radius_m, "arm_m": scene.hub_arm_m}
+    off_measured = hub.arm_angles_rad(FrameReader(path, pixel_format="gray"), camera, moved, **hub_size)
+    off_lead = hub.smooth_drive(t_s, off_measured, source="bench").angle_rad
+    _, pivot_rad = hub.drive_uncertainty(0.0, camera, moved, radius_m=scene.hub_radius_m)
     return {
         "seed": seed,
         "crf": crf,
@@ -86,6 +107,9 @@ def clip(seed: int, folder: Path) -> dict:
         "centred_deg": float(np.abs(np.degrees(centred - truth)).max()),
         "lead_deg": float(np.abs(np.degrees(lead - truth)).max()),
         "rest_deg": float(np.abs(np.degrees(measured[rest] - truth[rest])).max()),
+        "sigma_deg": math.degrees(smoothed.sigma_rad or math.nan),
+        "pivot_off_deg": float(np.abs(np.degrees(off_lead - truth)).max()),
+        "pivot_sigma_deg": math.degrees(pivot_rad or math.nan),
     }
 
 
@@ -104,13 +128,18 @@ def main() -> None:
             print(
                 f"seed {seed:3d}  CRF {row['crf']}  {row['wall']:<7} A {row['amplitude_deg']:6.1f} deg  "
                 f"f {row['frequency_hz']:.2f} Hz  worst frame: centred {row['centred_deg']:.2f}  "
-                f"leading {row['lead_deg']:.2f}  at rest {row['rest_deg']:.2f} deg",
+                f"leading {row['lead_deg']:.2f}  at rest {row['rest_deg']:.2f}  "
+                f"sigma {row['sigma_deg']:.2f}  "
+                f"pivot off: {row['pivot_off_deg']:.2f} (its sigma {row['pivot_sigma_deg']:.2f}) deg",
                 flush=True,
             )
     wall_s = time.perf_counter() - started
     print(f"\n{len(rows)} clips in {wall_s:.0f} s; target {TARGET_DEG} deg in every frame")
-    print("| CRF | clips | centred fit: worst / median | leading fit: worst / median | at rest: worst |")
-    print("|---|---:|---:|---:|---:|")
+    print(
+        "| CRF | clips | centred fit: worst / median | leading fit: worst / median | at rest: worst "
+        f"| sigma: median, worst frame / sigma | pivot {PIVOT_OFF_PX} px off: worst (its sigma) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for low, high in BANDS:
         band = [row for row in rows if low <= row["crf"] <= high]
         if not band:
@@ -120,9 +149,12 @@ def main() -> None:
             values = [row[key] for row in band]
             return f"{max(values):.2f} / {np.median(values):.2f}"
 
+        sigma = np.median([row["sigma_deg"] for row in band])
+        ratio = max(row["lead_deg"] / row["sigma_deg"] for row in band)
         print(
             f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('lead_deg')} | "
-            f"{max(row['rest_deg'] for row in band):.2f} |"
+            f"{max(row['rest_deg'] for row in band):.2f} | {sigma:.2f}, {ratio:.1f} | "
+            f"{max(row['pivot_off_deg'] for row in band):.2f} ({band[0]['pivot_sigma_deg']:.2f}) |"
         )
 
 
