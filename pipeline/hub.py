@@ -22,11 +22,16 @@ Angles are absolute, from the world x axis, counter-clockwise positive.
 
 Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
-leads; the smoothing therefore follows the frames that lead where the arm turns (:func:`smooth_drive`).
-Measured on 24 rendered clips (``benchmarks/bench_hub.py``): every frame within 0.30 degrees of the truth
-at CRF 18-20 and 0.47 at 21-24, against 0.43 and 0.82 for a fit centred on the frames; at CRF 26-28 up
-to 0.83 (1.14 centred): there even the leading frames lag, and a still arm is off by up to 0.37 degrees
-(compression's own error, which no fit over time removes).
+leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
+frames after the last refresh (:func:`smooth_drive`). Measured on 3 x 24 rendered clips
+(``benchmarks/bench_hub.py`` with seeds 1, 101 and 201), the worst frame at CRF 18-20: 0.30, 0.42, 0.49
+degrees; at 21-24: 0.43, 0.69, 0.72; at 25-28: 0.84, 0.64, 1.49. The issue's half degree holds in every
+frame at CRF 18-20 only; the median clip's worst frame: 0.18-0.26, 0.32-0.38 and 0.55-0.70 degrees.
+
+Uncertainty (:func:`drive_uncertainty`): the frames' RMS about the drive (a clip's worst frame was up to
+4.5 times it on the rendered clips, 2 times in the median) and the pivot's share: a pivot d pixels off
+across the arm turns the measure by about d / r at ring radius r, 4 degrees a pixel on a 5 cm hub filmed
+at 2.2 mm a pixel (:func:`pivot_sensitivity_rad_per_px`).
 """
 
 from __future__ import annotations

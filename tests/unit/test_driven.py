@@ -454,8 +454,8 @@ RENDERED_K_THETA_REL = 0.05
 # The hub's drive on H.264 footage at CRF 20 (whip synth's): a slowly turning arm's decoded image lags the
 # truth in a sawtooth (the encoder refreshes its blocks only once the change outgrows the quantiser), which a
 # fit centred on the frames followed by up to 0.43 deg over 9 rendered clips at CRF 18-20 (0.6 on this one);
-# the fit that follows the leading frames (pipeline.hub.smooth_drive) kept within 0.30 there (0.35 here).
-# The half degree holds at CRF 18-24 (0.47 at worst over 16 clips), not at 26-28 (0.83).
+# the fit that follows the leading frames (pipeline.hub.smooth_drive) kept within 0.49 over 28 clips at CRF
+# 18-20 of three seeds (0.35 here). At 21-24 up to 0.72, at 25-28 up to 1.49 (benchmarks/bench_hub.py).
 HUB_LAGS_DEG = 0.5
 RENDERED_S = 0.3
 
