@@ -458,6 +458,7 @@ RENDERED_K_THETA_REL = 0.05
 # 18-20 of three seeds (0.35 here). At 21-24 up to 0.72, at 25-28 up to 1.49 (benchmarks/bench_hub.py).
 HUB_LAGS_DEG = 0.5
 RENDERED_S = 0.3
+CSV_DIGITS_REL = 1e-7  # the station table's codec writes about 9 significant digits (1.4e-8 seen)
 
 
 @pytest.fixture(scope="module")
@@ -512,6 +513,7 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     following it finds K_theta = 1 within 5 %; the fit, the report and the manifest say where the drive came
     from, and a second run takes every stage from the cache."""
     from pipeline import storage
+    from pipeline.jobs.drive import HUB_COLUMNS, HUB_SIGMA_COLUMNS
     from pipeline.jobs.layout import ResultsDir, truth_files
     from pipeline.jobs.process import ProcessJob, run_process
     from pipeline.jobs.synth import encoder_file
@@ -538,14 +540,14 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     assert "hub_drive.csv" in fit.drive_source
     assert "hub_drive.csv" in results.report_markdown.read_text()
     document = storage.read_table(results.hub_drive)
-    assert set(document.columns) >= {"frame", "t_s", "angle_rad", "angle_deg", "measured_rad"}
+    assert set(document.columns) >= {*HUB_COLUMNS, *HUB_SIGMA_COLUMNS}
     # The drive's uncertainty: the frames' RMS about it (the pivot is the board's, its uncertainty unknown).
     scatter_rad = np.sqrt(np.mean((document.measured_rad - document.angle_rad) ** 2))
-    np.testing.assert_allclose(document.sigma_rad, scatter_rad, rtol=1e-9)
+    np.testing.assert_allclose(document.sigma_rad, scatter_rad, rtol=CSV_DIGITS_REL)
     assert document.pivot_sigma_rad.isna().all()
     manifest = json.loads(results.manifest.read_text())
     assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
-    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(scatter_rad), rel=1e-9)
+    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(scatter_rad), rel=CSV_DIGITS_REL)
     again = run_process(
         ProcessJob(video, camera_path, results_dir=results.root, recording=False, config_file=toml),
         load_config(toml),
