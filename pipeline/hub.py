@@ -22,23 +22,29 @@ Angles are absolute, from the world x axis, counter-clockwise positive.
 
 Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
-leads; the smoothing therefore follows the frames that lead where the arm turns (:func:`smooth_drive`).
-Measured on 24 rendered clips (``benchmarks/bench_hub.py``): every frame within 0.30 degrees of the truth
-at CRF 18-20 and 0.47 at 21-24, against 0.43 and 0.82 for a fit centred on the frames; at CRF 26-28 up
-to 0.83 (1.14 centred): there even the leading frames lag, and a still arm is off by up to 0.37 degrees
-(compression's own error, which no fit over time removes).
+leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
+frames after the last refresh (:func:`smooth_drive`). Measured on 3 x 24 rendered clips
+(``benchmarks/bench_hub.py`` with seeds 1, 101 and 201), the worst frame at CRF 18-20: 0.30, 0.42, 0.49
+degrees; at 21-24: 0.43, 0.69, 0.72; at 25-28: 0.84, 0.64, 1.49. The issue's half degree holds in every
+frame at CRF 18-20 only; the median clip's worst frame: 0.18-0.26, 0.32-0.38 and 0.55-0.70 degrees.
+
+Uncertainty (:func:`drive_uncertainty`): the frames' RMS about the drive (a clip's worst frame was up to
+4.5 times it on the rendered clips, 2 times in the median) and the pivot's share: a pivot d pixels off
+across the arm turns the measure by about d / r at ring radius r, 4 degrees a pixel on a 5 cm hub filmed
+at 2.2 mm a pixel (:func:`pivot_sensitivity_rad_per_px`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import replace
 
 import cv2
 import numpy as np
 from scipy.interpolate import make_smoothing_spline
 
-from pipeline.camera import Anchor, CameraModel, world_to_pixel
+from pipeline.camera import Anchor, CameraModel, pivot_pixel, world_to_pixel
 from pipeline.errors import PipelineError
 from pipeline.records import BaseDrive
 
@@ -218,6 +224,18 @@ TURNING_SHARE_OF_NOISE = 0.1
 """The arm turns (and may lag) where the fit moves by more than this share of one frame's noise from one
 frame to the next; at rest the fit is centred (the expectile's lead would be a bias there)."""
 
+STALE_SHARE_OF_STEP = 0.5
+"""A frame is stale (its arm's blocks not refreshed) when its angle moved from the previous frame's by less
+than this share of the fit's own step there: a refreshed frame catches up by at least the step."""
+
+TRAILING_STALE_WEIGHT = 0.3
+"""Weight, relative to the expectile's, of a frame behind the fit after the video's last refreshed frame.
+Within a run of stale frames the lag grows by one step a frame, and a refresh ends it; after the last
+refresh none does, so those frames say only that the drive is ahead of them, and at full weight they bent
+the spline's free end back by up to 0.8 degrees (13 of 24 clips' worst frame was the last one). Not zero:
+a clip that ends at rest has no refresh to come either, and its last frames are then the only measure of
+its end (weights near zero left the end to the spline's extrapolation: 2-3 degrees off)."""
+
 EXPECTILE_ITERATIONS = 30
 
 
@@ -227,13 +245,22 @@ def _frame_noise_rad(angles_rad: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(second - np.median(second)))) / math.sqrt(6.0)
 
 
+def _trailing_stale(angles_rad: np.ndarray, fit_step_rad: np.ndarray) -> np.ndarray:
+    """(F,) bool: the frames after the last one that moved by a fit's step (:data:`STALE_SHARE_OF_STEP`)."""
+    moved = np.abs(np.diff(angles_rad, prepend=angles_rad[0])) >= STALE_SHARE_OF_STEP * fit_step_rad
+    last = np.flatnonzero(moved)
+    return np.arange(angles_rad.size) > (last[-1] if last.size else angles_rad.size)
+
+
 def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
     """The per-frame angles smoothed in time, following the frames that lead where the arm turns.
 
     A cubic smoothing spline (its smoothing by generalised cross-validation, as the stations' base angle
     is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns and by
-    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), reweighted until the frames
-    ahead of it stay the same.
+    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames after
+    the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the weights
+    stay the same. The drive's standard uncertainty (``sigma_rad``) is the frames' RMS about it; the
+    pivot's share is added by :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -251,15 +278,50 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     weights = np.ones_like(angles_rad)
     for _ in range(EXPECTILE_ITERATIONS):
         rate = spline.derivative()(t_s)
-        turning = np.abs(rate) * step_s > TURNING_SHARE_OF_NOISE * noise_rad
+        fit_step_rad = np.abs(rate) * step_s
+        turning = fit_step_rad > TURNING_SHARE_OF_NOISE * noise_rad
         ahead = (angles_rad - spline(t_s)) * np.sign(rate) > 0
-        lead = np.where(ahead, LEAD_EXPECTILE, 1.0 - LEAD_EXPECTILE) * 2.0
+        behind = np.where(_trailing_stale(angles_rad, fit_step_rad), TRAILING_STALE_WEIGHT, 1.0)
+        lead = np.where(ahead, LEAD_EXPECTILE, (1.0 - LEAD_EXPECTILE) * behind) * 2.0
         updated = np.where(turning, lead, 1.0)
         if np.array_equal(updated, weights):
             break
         weights = updated
         spline = make_smoothing_spline(t_s, angles_rad, w=weights)
-    return BaseDrive(t_s, spline(t_s), source)
+    smooth = spline(t_s)
+    scatter_rad = float(np.sqrt(np.mean((angles_rad - smooth) ** 2)))
+    return BaseDrive(t_s, smooth, source, sigma_rad=scatter_rad)
+
+
+def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:
+    """How far the arm's measured angle turns per pixel the pivot is off across the arm, radians per pixel.
+
+    A ring of radius r (pixels) about a centre d pixels off the arm's axis, across it, sees the arm d / r
+    radians aside (d much less than r). The profile is the rings' mean, so its dip's centroid weighs each
+    ring by its dip's area, the arm's width over r: the angle moves by d sum(r^-2) / sum(r^-1). At 2.2 mm
+    a pixel on a 5 cm hub that is 0.072 rad (4.1 degrees) a pixel (a rendered arm: 4.2), so a pivot found
+    to 0.3 px turns the drive by up to 1.2 degrees.
+    """
+    _, (map_x, map_y) = hub_rings(camera, anchor, radius_m=radius_m)
+    centre = pivot_pixel(camera, anchor)
+    radius_px = np.hypot(map_x - centre[0], map_y - centre[1]).mean(axis=1)
+    return float(np.sum(radius_px**-2.0) / np.sum(1.0 / radius_px))
+
+
+def drive_uncertainty(
+    scatter_rad: float, camera: CameraModel, anchor: Anchor, *, radius_m: float
+) -> tuple[float, float | None]:
+    """The hub's drive's standard uncertainty and the pivot's share of it, radians.
+
+    ``scatter_rad`` (the frames' RMS about the drive) and, when the anchor knows its pivot's standard
+    uncertainty, that times :func:`pivot_sensitivity_rad_per_px`, added in quadrature. The pivot's share
+    is None when its uncertainty was not estimated (a pivot given on the board); the total is then the
+    scatter alone.
+    """
+    if anchor.pivot_sigma_px is None:
+        return scatter_rad, None
+    pivot_rad = anchor.pivot_sigma_px * pivot_sensitivity_rad_per_px(camera, anchor, radius_m=radius_m)
+    return math.hypot(scatter_rad, pivot_rad), pivot_rad
 
 
 def hub_drive(
@@ -285,4 +347,6 @@ def hub_drive(
         When a frame shows no arm, the hub is too small in the image, or fewer than 4 frames are given.
     """
     angles = arm_angles_rad(frames, camera, anchor, radius_m=radius_m, arm_m=arm_m)
-    return smooth_drive(t_s, angles, source=source)
+    drive = smooth_drive(t_s, angles, source=source)
+    sigma_rad, _ = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=radius_m)
+    return replace(drive, sigma_rad=sigma_rad)
