@@ -212,7 +212,8 @@ def gauss_newton(terms: ResidualTerms, first: np.ndarray) -> Steps:
             trial = _decrease(terms, z, step, float(r @ r))
             if trial is None and not accurate:
                 # Forward differences' error may have pointed the step astray (the DAE's stations, from
-                # 25 links, are rougher than the dense ODE's): the second-order Jacobian decides first.
+                # pipeline.simulate.DAE_MIN_LINKS, are rougher than the dense ODE's): the second-order
+                # Jacobian decides first.
                 r, jacobian = terms.accurate(z, standard_error)
                 accurate = near = True
                 continue

@@ -54,8 +54,11 @@ DIFFERENCE_STEP = (1e-3, 1e-3, 1e-2, 1e-3)
 # integrator's noise (as 1/h, relative to the column as that noise is to the residuals) are both small.
 # The damping column against the forward sensitivities on the sample, over 1, 3 and 10 standard errors:
 # 19R (dense ODE) 2e-4, 3e-4, 3e-3 under Eq. 12 (the consistent law and Kelvin-Voigt alike within 2x);
-# 29R (the DAE, noisier) 3e-2, 7e-3, 3e-3 under Eq. 12 (1e-2, 1e-2, 7e-3 consistent; 3e-2, 7e-3, 3e-3
-# Kelvin-Voigt). Over DIFFERENCE_STEP instead (15, 0.2 and 0.05 standard errors at 19R): 3e-3, 2e-3, 4e-3.
+# 29R and 39R (the compiled dense ODE, its approximate Newton matrix) 2e-4, 4e-4, 2e-3 and 4e-4, 2e-3, 2e-3
+# under Eq. 12 (29R consistent 2e-4, 1e-3, 2e-3); 29R on the DAE (the simulator's choice from
+# pipeline.simulate.DAE_MIN_LINKS links), noisier: 3e-2, 7e-3, 3e-3 under Eq. 12 (1e-2, 1e-2, 7e-3
+# consistent; 3e-2, 7e-3, 3e-3 Kelvin-Voigt). Over DIFFERENCE_STEP instead (15, 0.2 and 0.05 standard
+# errors at 19R): 3e-3, 2e-3, 4e-3.
 # 4R under Kelvin-Voigt (1 mm noise, standard error 0.04 of the scale), against a reference at rtol 1e-11:
 # 2.6e-2, 6.4e-3, 6.5e-4 over 0.01, 0.03, 0.1. The step is kept within ACCURATE_STEP_RANGE of
 # DIFFERENCE_STEP, so that a standard error that noise-free data shrink to the integrator's noise, or a
@@ -193,8 +196,9 @@ class _GaussNewtonTerms:
         integrations, in one mapped call (fewer where a step is DIFFERENCE_STEP: ACCURATE_STEP_REUSE).
         """
         if self.problem.method == "bdf-dae":
-            # The DAE's stations are rougher at the scale of these steps (29R, the sample: the damping
-            # column errs by 1e-2 over 1 to 3 standard errors, which left a fit 2 standard errors short).
+            # The integrator the simulator chose (pipeline.simulate.default_method). The DAE's stations are
+            # rougher at the scale of these steps (29R on the DAE, the sample: the damping column erred by
+            # 1e-2 over 1 to 3 standard errors, which left a fit 2 standard errors short).
             r, jacobian, _ = self.at(z) if self.method == "sensitivities" else (*self.differences(z), None)
             return r, jacobian
         low, high = ACCURATE_STEP_RANGE

@@ -12,7 +12,7 @@ from pipeline.fit_problem import DAMPING_INDEX, K_INDEX, bounds_of, build_proble
 from pipeline.fit_refine import _GaussNewtonTerms
 from pipeline.prbm import build_model
 from pipeline.records import StationTracks, default_station_s_m
-from pipeline.simulate import simulate
+from pipeline.simulate import default_method, simulate
 
 FPS = 120.0
 NOISE_M = 0.001  # 1 mm on every station, a camera's typical error
@@ -23,9 +23,12 @@ COLUMN_TOLERANCE = 3e-3
 STANDARD_ERROR_REL = 1e-2
 
 
+# 4R runs the interpreted dense ODE; 29R the compiled one with its approximate Newton matrix
+# (pipeline.simulate.ODE_COMPILE_MIN_LINKS to DAE_MIN_LINKS), whose stations the fit now differences there.
+@pytest.mark.parametrize("order", [4, 29])
 @pytest.mark.parametrize("damping", ["eq12", "kelvin-voigt"])
-def test_accurate_jacobian_matches_the_sensitivities(spec, rng, damping):
-    order, k_theta, scale = 4, 10 ** rng.uniform(-0.5, 0.0), rng.uniform(0.5, 2.0)
+def test_accurate_jacobian_matches_the_sensitivities(spec, rng, damping, order):
+    k_theta, scale = 10 ** rng.uniform(-0.5, 0.0), rng.uniform(0.5, 2.0)
     t_s = np.arange(1, int(FPS) + 1) / FPS
     truth = simulate(build_model(spec, order, damping=damping), k_theta, t_s, damping_scale=scale).stations_m
     tracks = StationTracks(
@@ -33,6 +36,8 @@ def test_accurate_jacobian_matches_the_sensitivities(spec, rng, damping):
     )
     params = FitParams(fit_damping=True, start="ideal")
     problem = build_problem(spec, order, window(tracks, params.window_s), SimulationParams(damping=damping))
+    # The Jacobian's choice follows the integrator the simulator itself picks for this model.
+    assert problem.method == default_method(build_model(spec, order, damping=damping))
     free = [K_INDEX, DAMPING_INDEX]
     terms = _GaussNewtonTerms(problem, free, bounds_of(params, problem), method="sensitivities")
     z = np.array([np.log10(k_theta), scale, 0.0, 0.0])
