@@ -317,10 +317,18 @@ def _segment(
     chosen = _pivot_component(candidates, contrast, pivot_px, params.pivot_radius_px, high)
     if chosen is None:
         return None
+    drawn, colours = None, None
+    if whip_bgr is not None and frame.ndim == 3:
+        colours = _Colours(frame, matched, np.asarray(whip_bgr, np.float32), low_image)
+        chosen, drawn = _across_gaps(
+            candidates, contrast, chosen, pivot_px, whip_width_px, params.pivot_radius_px, high, colours
+        )
     mask, (x0, y0, x1, y1) = chosen
     crop = contrast[y0:y1, x0:x1].astype(np.float32)
     low_crop = low_image[y0:y1, x0:x1] if isinstance(low_image, np.ndarray) else low_image
     bridge = mask & (foreground[y0:y1, x0:x1] == 0)
+    if drawn is not None:  # a bridge across a gap is kept whole, however faint its pixels
+        bridge |= mask & (drawn[y0:y1, x0:x1] > 0)
     cored = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low, keep=bridge)
     if cored is not None:
         refined = _pivot_component(
@@ -329,6 +337,20 @@ def _segment(
         if refined is None:
             return None
         mask = refined[0]
+        if drawn is not None and colours is not None:
+            # The whip was joined across a gap: dropping the halo can open one again where its faint
+            # pieces met, so it is joined again, now on the cored mask.
+            mask = _rejoined(
+                cored,
+                crop,
+                mask,
+                pivot_px - np.array([x0, y0]),
+                whip_width_px,
+                params,
+                low,
+                colours,
+                (x0, y0, x1, y1),
+            )
     if whip_bgr is not None and frame.ndim == 3:
         crop = _coverage_contrast(frame, matched, whip_bgr, low_image, mask, (x0, y0))
     # 0/1 uint8 and bool images share their bytes: views, not copies.
@@ -361,6 +383,189 @@ def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
     side = (int(np.ceil(whip_width_px)) + 1) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
     return cv2.morphologyEx(strong, cv2.MORPH_CLOSE, kernel)
+
+
+# The whip crossing a band of the wall of nearly its own colour (a photograph's face, a board's grain,
+# a mount's edge) keeps little contrast there: its foreground breaks, and where the band is wider than
+# the whip, closing the strong pixels (:func:`_bridged`) leaves a gap. Its colour still tells it: each
+# pixel it covers is the wall's colour moved towards the whip's (:func:`_shares`), which no wall does by
+# itself. So from the far end of the pivot's component the gap is followed along the whip's direction
+# while the pixels across it are more whip than wall (a share above GAP_SHARE: half, the whip's edge),
+# allowing runs without it no longer than a whip width (what :func:`_bridged` closes anyway), until it
+# meets a piece of more whip: one holding a pixel as strong as the whip's component must (above the high
+# threshold) and at least GAP_RUN_WIDTHS whip widths long (its area over its width), so compression
+# specks (a few pixels) are crossed, never joined for themselves. What hides the whip (a pole, a hand)
+# is not the whip's colour, so the whip beyond it stays apart. A random walk over noise does not last:
+# the share's noise is at most the noise over the low threshold (a fifth), so a step's best of a few
+# pixels across passes half by chance a few times in a hundred, and a whip width of misses ends it.
+GAP_SHARE = 0.5
+GAP_RUN_WIDTHS = 2.0
+# A gap is followed at most this many whip widths (a fifth of a whip 100 widths long): farther, the
+# whip's direction at the gap's start says too little of where it is.
+GAP_MAX_WIDTHS = 20.0
+# The end's direction is the principal axis of the component's pixels within this many widths of it.
+GAP_AXIS_WIDTHS = 3.0
+# A whip crosses few such bands between its pivot and its tip.
+MAX_GAPS = 8
+
+
+@dataclass(frozen=True)
+class _Colours:
+    """What the gap-following needs of a searched frame: the frame, the gain-matched background, the
+    whip's colour (3,) and the low threshold (a (H, W) uint8 image or a number)."""
+
+    frame: np.ndarray
+    matched: np.ndarray
+    whip_bgr: np.ndarray
+    low: np.ndarray | float
+
+
+def _across_gaps(
+    candidates: np.ndarray,
+    contrast: np.ndarray,
+    chosen: tuple[np.ndarray, tuple[int, int, int, int]],
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    radius_px: float,
+    high: float,
+    colours: _Colours,
+) -> tuple[tuple[np.ndarray, tuple[int, int, int, int]], np.ndarray | None]:
+    """The pivot component ``chosen`` (as :func:`_pivot_component` gives it) joined across gaps to the
+    whip pieces that continue it (see GAP_SHARE), and the bridges drawn, (H, W) uint8 0/1 (None if none).
+
+    Where a piece is joined, a bridge a whip wide is drawn into a copy of ``candidates`` (H, W) uint8
+    0/1 and the component is found again, so the result is one component of the candidates and bridges.
+    """
+    joined, drawn = candidates, None
+    for _ in range(MAX_GAPS):
+        path = _gap_path(joined, contrast, chosen, pivot_px, whip_width_px, high, colours)
+        if path is None:
+            break
+        if drawn is None:
+            joined, drawn = candidates.copy(), np.zeros_like(candidates)
+        for image in (joined, drawn):
+            cv2.polylines(image, [path], False, 1, max(1, round(whip_width_px)))
+        found = _pivot_component(joined, contrast, pivot_px, radius_px, high)
+        if found is None:  # cannot happen: the bridge only adds to the component
+            break
+        chosen = found
+    return chosen, drawn
+
+
+def _rejoined(
+    cored: np.ndarray,
+    crop: np.ndarray,
+    mask: np.ndarray,
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    params: SegmentParams,
+    low: float,
+    colours: _Colours,
+    box: tuple[int, int, int, int],
+) -> np.ndarray:
+    """The cored component ``mask`` (h, w) bool of the crop ``box`` (x0, y0, x1, y1) joined across gaps
+    again (:func:`_across_gaps` on the crop; its pieces need only a pixel above ``low``), (h, w) bool."""
+    x0, y0, x1, y1 = box
+    rows, columns = np.nonzero(mask)
+    if rows.size == 0:
+        return mask
+    top, left = int(rows.min()), int(columns.min())
+    chosen = (mask[top : rows.max() + 1, left : columns.max() + 1], (left, top, 0, 0))
+    window = (slice(y0, y1), slice(x0, x1))
+    cropped = _Colours(
+        colours.frame[window],
+        colours.matched[window],
+        colours.whip_bgr,
+        colours.low[window] if isinstance(colours.low, np.ndarray) else colours.low,
+    )
+    (joined, (left, top, _, _)), _ = _across_gaps(
+        cored, crop, chosen, pivot_px, whip_width_px, params.pivot_radius_px, low, cropped
+    )
+    out = np.zeros_like(mask)
+    out[top : top + joined.shape[0], left : left + joined.shape[1]] = joined
+    return out
+
+
+def _end_and_axis(
+    chosen: tuple[np.ndarray, tuple[int, int, int, int]], pivot_px: np.ndarray, whip_width_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The component's pixel farthest from the pivot (x, y) and the unit direction (2,) it leaves in."""
+    mask, (x0, y0, _, _) = chosen
+    rows, columns = np.nonzero(mask)
+    points = np.column_stack([columns + x0, rows + y0]).astype(np.float64)
+    far = int(np.argmax(np.hypot(*(points - pivot_px).T)))
+    end = points[far]
+    near = points[np.hypot(*(points - end).T) <= GAP_AXIS_WIDTHS * whip_width_px]
+    centred = near - near.mean(axis=0)
+    axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
+    if axis @ (end - pivot_px) < 0:
+        axis = -axis
+    return end, axis
+
+
+def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it."""
+    wall = colours.matched[ys, xs].astype(np.float32)
+    towards = colours.whip_bgr.astype(np.float32) - wall
+    difference = colours.frame[ys, xs].astype(np.float32) - wall
+    low = colours.low[ys, xs].astype(np.float32) if isinstance(colours.low, np.ndarray) else colours.low
+    norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
+    return np.einsum("ij,ij->i", difference, towards) / norm2
+
+
+def _gap_path(
+    candidates: np.ndarray,
+    contrast: np.ndarray,
+    chosen: tuple[np.ndarray, tuple[int, int, int, int]],
+    pivot_px: np.ndarray,
+    whip_width_px: float,
+    high: float,
+    colours: _Colours,
+) -> np.ndarray | None:
+    """The path (K, 1, 2) int32 (x, y) pixels across a gap from the far end of the pivot component
+    ``chosen`` to a piece of more whip (see GAP_SHARE), or None if there is none."""
+    mask, (x0, y0, _, _) = chosen
+    end, axis = _end_and_axis(chosen, pivot_px, whip_width_px)
+    normal = np.array([-axis[1], axis[0]])
+    height, width = candidates.shape
+    across = np.arange(-np.ceil(whip_width_px), np.ceil(whip_width_px) + 1)
+    fill = np.zeros((height + 2, width + 2), np.uint8)
+    path, lateral, missed = [end], 0.0, 0
+    for step in np.arange(1.0, GAP_MAX_WIDTHS * whip_width_px + 1.0):
+        points = end + step * axis + (lateral + across)[:, None] * normal
+        xs, ys = np.round(points).astype(int).T
+        inside = (xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)
+        if not inside.all():
+            return None
+        share = _share_at(colours, xs, ys)
+        best = int(np.argmax(share))
+        if share[best] < GAP_SHARE:
+            missed += 1
+            if missed > whip_width_px:
+                return None
+            path.append(end + step * axis + lateral * normal)
+            continue
+        missed = 0
+        # Follow the whip across: a bend moves its centre by under a pixel a step.
+        lateral += float(np.clip(across[best], -1.0, 1.0))
+        path.append(end + step * axis + lateral * normal)
+        x, y = int(xs[best]), int(ys[best])
+        if not candidates[y, x] or fill[y + 1, x + 1]:
+            continue
+        if x0 <= x < x0 + mask.shape[1] and y0 <= y < y0 + mask.shape[0] and mask[y - y0, x - x0]:
+            continue  # the component itself (the march set off along its edge)
+        flags = 8 | (1 << 8) | cv2.FLOODFILL_MASK_ONLY
+        area, _, _, (left, top, w, h) = cv2.floodFill(candidates, fill, (x, y), 0, 0, 0, flags)
+        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1]
+        piece = box == 1
+        box[piece] = 2  # looked at: not filled again
+        long_enough = area >= GAP_RUN_WIDTHS * whip_width_px**2
+        if (
+            long_enough
+            and cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=piece.view(np.uint8))[1] > high
+        ):
+            return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2)
+    return None
 
 
 def _coverage_contrast(
@@ -406,13 +611,21 @@ def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
     return (contrast > level).astype(np.uint8)
 
 
+# The contrast's median over a window is a whole grey level: it can read this much above the noise.
+MEDIAN_ROUNDING_GREY = 1.0
+
+
 def _thresholds(
     contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
 ) -> tuple[np.ndarray | float, float, np.ndarray | float, float]:
     """The low and high thresholds, each per pixel with a noise map (else one value) and its typical value.
 
     With a map, a frame noisier than the samples the map came from (a
-    keyframe coded otherwise, a darker spell) scales it up, never down.
+    keyframe coded otherwise, a darker spell) scales it up, never down. The
+    contrast is in whole grey levels, so its median reads up to one level
+    above the same noise as the map's (smoothed) level: only the excess
+    beyond that level counts, or a small window (the search near the last
+    frame's whip) would raise its thresholds by a third for nothing.
     """
     observed = quantile(contrast[::4, ::4], 0.5)
     if noise is None:
@@ -420,7 +633,7 @@ def _thresholds(
         high = max(2.0 * params.min_contrast, params.high_factor * observed)
         return low, low, high, high
     expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
-    scale = max(1.0, observed / expected)
+    scale = max(1.0, (observed - MEDIAN_ROUNDING_GREY) / expected)
     if scale > 1.0:
         low_image, high_image = _scaled_thresholds(noise.level, params, scale)
     else:
