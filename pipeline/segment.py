@@ -337,9 +337,9 @@ def _segment(
         if refined is None:
             return None
         mask = refined[0]
-        if drawn is not None and colours is not None:
-            # The whip was joined across a gap: dropping the halo can open one again where its faint
-            # pieces met, so it is joined again, now on the cored mask.
+        if colours is not None:
+            # Dropping the halo can split the whip where its faint pieces met (over a band of its own
+            # colour): it is joined again across such gaps, now on the cored mask.
             mask = _rejoined(
                 cored,
                 crop,
@@ -390,16 +390,24 @@ def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
 # the whip, closing the strong pixels (:func:`_bridged`) leaves a gap. Its colour still tells it: each
 # pixel it covers is the wall's colour moved towards the whip's (:func:`_shares`), which no wall does by
 # itself. So from the far end of the pivot's component the gap is followed along the whip's direction
-# while the pixels across it are more whip than wall (a share above GAP_SHARE: half, the whip's edge),
-# allowing runs without it no longer than a whip width (what :func:`_bridged` closes anyway), until it
-# meets a piece of more whip: one holding a pixel as strong as the whip's component must (above the high
-# threshold) and at least GAP_RUN_WIDTHS whip widths long (its area over its width), so compression
-# specks (a few pixels) are crossed, never joined for themselves. What hides the whip (a pole, a hand)
+# while three pixels across it have a mean share above GAP_SHARE: a third, since compression (chroma at
+# half resolution, coarsely quantised) keeps as little as half of a thin whip's colour difference on
+# rendered CRF 28 footage, while the noise of that mean is at most a tenth (the share's noise is the
+# noise over the low threshold, a fifth or less, over sqrt 3), so noise passes it at 3 sigma;
+# allowing runs where it is seen absent no longer than a whip width (what :func:`_bridged` closes
+# anyway), until it meets a piece of more whip: one holding a pixel as strong as the whip's component
+# must (above the high threshold) and at least GAP_RUN_WIDTHS whip widths long (its area over its
+# width), so compression specks (a few pixels) are crossed, never joined for themselves. Where the wall
+# is the whip's colour to within the low threshold, neither its presence nor its absence shows: such a
+# blind stretch is crossed straight on if the piece beyond it is at least GAP_BLIND_FACTOR times as long
+# (a long run of whip on the line the whip leaves along is the whip, not something that happens to lie
+# there). What hides the whip (a pole, a hand)
 # is not the whip's colour, so the whip beyond it stays apart. A random walk over noise does not last:
 # the share's noise is at most the noise over the low threshold (a fifth), so a step's best of a few
 # pixels across passes half by chance a few times in a hundred, and a whip width of misses ends it.
-GAP_SHARE = 0.5
+GAP_SHARE = 1.0 / 3.0
 GAP_RUN_WIDTHS = 2.0
+GAP_BLIND_FACTOR = 2.0
 # A gap is followed at most this many whip widths (a fifth of a whip 100 widths long): farther, the
 # whip's direction at the gap's start says too little of where it is.
 GAP_MAX_WIDTHS = 20.0
@@ -503,14 +511,17 @@ def _end_and_axis(
     return end, axis
 
 
-def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it."""
+def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it, and whether
+    the wall there is within the low threshold of the whip's colour (N,) bool: no sign of the whip there
+    either way."""
     wall = colours.matched[ys, xs].astype(np.float32)
     towards = colours.whip_bgr.astype(np.float32) - wall
     difference = colours.frame[ys, xs].astype(np.float32) - wall
     low = colours.low[ys, xs].astype(np.float32) if isinstance(colours.low, np.ndarray) else colours.low
     norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
-    return np.einsum("ij,ij->i", difference, towards) / norm2
+    blind = np.abs(towards).max(axis=1) <= low
+    return np.einsum("ij,ij->i", difference, towards) / norm2, blind
 
 
 def _gap_path(
@@ -529,43 +540,60 @@ def _gap_path(
     normal = np.array([-axis[1], axis[0]])
     height, width = candidates.shape
     across = np.arange(-np.ceil(whip_width_px), np.ceil(whip_width_px) + 1)
+    centre = across.size // 2
     fill = np.zeros((height + 2, width + 2), np.uint8)
-    path, lateral, missed = [end], 0.0, 0
+    path, lateral, missed, blind_px = [end], 0.0, 0, 0
     for step in np.arange(1.0, GAP_MAX_WIDTHS * whip_width_px + 1.0):
         points = end + step * axis + (lateral + across)[:, None] * normal
         xs, ys = np.round(points).astype(int).T
-        inside = (xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)
-        if not inside.all():
+        if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
             return None
-        share = _share_at(colours, xs, ys)
+        share, blind = _share_at(colours, xs, ys)
+        # Three pixels across (the whip is wider): their mean's noise is the share's over sqrt 3.
+        share = np.convolve(share, np.full(3, 1.0 / 3.0), mode="same")
         best = int(np.argmax(share))
-        if share[best] < GAP_SHARE:
+        if share[best] >= GAP_SHARE:
+            missed = 0
+            # Follow the whip across: a bend moves its centre by under a pixel a step.
+            lateral += float(np.clip(across[best], -1.0, 1.0))
+        elif blind[centre]:
+            blind_px += 1
+            best = centre
+        else:
             missed += 1
             if missed > whip_width_px:
                 return None
-            path.append(end + step * axis + lateral * normal)
-            continue
-        missed = 0
-        # Follow the whip across: a bend moves its centre by under a pixel a step.
-        lateral += float(np.clip(across[best], -1.0, 1.0))
+            best = centre
         path.append(end + step * axis + lateral * normal)
         x, y = int(xs[best]), int(ys[best])
         if not candidates[y, x] or fill[y + 1, x + 1]:
             continue
         if x0 <= x < x0 + mask.shape[1] and y0 <= y < y0 + mask.shape[0] and mask[y - y0, x - x0]:
             continue  # the component itself (the march set off along its edge)
-        flags = 8 | (1 << 8) | cv2.FLOODFILL_MASK_ONLY
-        area, _, _, (left, top, w, h) = cv2.floodFill(candidates, fill, (x, y), 0, 0, 0, flags)
-        box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1]
-        piece = box == 1
-        box[piece] = 2  # looked at: not filled again
-        long_enough = area >= GAP_RUN_WIDTHS * whip_width_px**2
-        if (
-            long_enough
-            and cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=piece.view(np.uint8))[1] > high
-        ):
+        least_px = max(GAP_RUN_WIDTHS * whip_width_px, GAP_BLIND_FACTOR * blind_px) * whip_width_px
+        if _more_whip(candidates, contrast, fill, (x, y), high, least_px):
             return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2)
     return None
+
+
+def _more_whip(
+    candidates: np.ndarray,
+    contrast: np.ndarray,
+    fill: np.ndarray,
+    seed: tuple[int, int],
+    high: float,
+    least_px: float,
+) -> bool:
+    """Whether the piece of ``candidates`` at ``seed`` (x, y) has at least ``least_px`` pixels and one
+    above ``high``; it is marked in ``fill`` ((H + 2, W + 2) uint8) as looked at."""
+    flags = 8 | (1 << 8) | cv2.FLOODFILL_MASK_ONLY
+    area, _, _, (left, top, w, h) = cv2.floodFill(candidates, fill, seed, 0, 0, 0, flags)
+    box = fill[top + 1 : top + h + 1, left + 1 : left + w + 1]
+    piece = box == 1
+    box[piece] = 2  # looked at: not filled again
+    if area < least_px:
+        return False
+    return cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=piece.view(np.uint8))[1] > high
 
 
 def _coverage_contrast(
