@@ -137,6 +137,13 @@ class SceneParams:
         it, lighter or darker); the smooth wall ignores it.
     wall_scale : float
         Magnification of the photograph before it is tiled.
+    band_m : (low, high) or None
+        Heights (world y, metres) between which a horizontal band of the wall
+        is painted nearly the whip's own colour (as seen, after the lighting):
+        the whip hanging across it all but vanishes there (a photograph's
+        face or a mount's edge of the whip's colour). None for no band.
+    band_mix : float
+        How far (0..1) the band's colour is moved from the wall's to the whip's.
     seed : int
     """
 
@@ -155,6 +162,8 @@ class SceneParams:
     wall: str = "smooth"
     wall_range: tuple[float, float] = (90.0, 235.0)
     wall_scale: float = 1.0
+    band_m: tuple[float, float] | None = None
+    band_mix: float = 0.9
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -171,6 +180,8 @@ class SceneParams:
             )
         if not (0.0 <= self.hub_arm_m < self.hub_radius_m or self.hub_arm_m == 0.0):
             raise SceneError("scene: expected 0 <= hub_arm_m < hub_radius_m (the arm is painted on the hub)")
+        if self.band_m is not None and not (self.band_m[0] < self.band_m[1] and 0.0 <= self.band_mix <= 1.0):
+            raise SceneError("scene: expected band_m = (low, high) with low < high, and 0 <= band_mix <= 1")
 
 
 def frame_times_s(params: SceneParams, duration_s: float) -> np.ndarray:
@@ -306,7 +317,12 @@ def _background(
     rows, columns = np.mgrid[0:height, 0:width]
     gradient = 0.75 + 0.35 * (columns / width) * (1.0 - 0.5 * rows / height)
     vignette = 1.0 - 0.25 * (((columns - width / 2) / width) ** 2 + ((rows - height / 2) / height) ** 2)
-    return (image * (gradient * vignette)[..., None]).astype(np.float32)
+    lit = image * (gradient * vignette)[..., None]
+    if params.band_m is not None:  # painted after the light: as seen, it is nearly the whip's colour
+        with np.errstate(invalid="ignore"):
+            band = (y_m >= params.band_m[0]) & (y_m <= params.band_m[1])
+        lit[band] += params.band_mix * (np.array(params.whip_bgr, np.float64) - lit[band])
+    return lit.astype(np.float32)
 
 
 def _smooth_wall(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:

@@ -245,3 +245,61 @@ def test_a_rod_crossing_a_cable_of_its_own_colour_stays_whole():
     seg = segment_frame(image, background, PIVOT, 5.0, PARAMS)
     assert seg is not None
     assert seg.offset_px[0] + np.flatnonzero(seg.mask.any(axis=0)).max() >= 175
+
+
+# A whip crossing a band of the wall of nearly its own colour (b2 of bench_track_scenes --seed 7: a face
+# in the astronaut photograph) is found whole beyond the band: its mask reaches within this share of the
+# pivot-to-tip distance (the last few per cent are the tip's cap and the smear of its end).
+BAND_REACH_SHARE = 0.95
+BAND_M = (-0.30, -0.26)  # 4 cm of wall, four whip widths: more than closing the strong pixels bridges
+
+
+@pytest.fixture(scope="module")
+def band_clip(rod_reference):
+    """Half a second at 48 fps over a photograph with a band of the whip's colour 0.26-0.30 m below the
+    pivot, the whip's context as tracking prepares it, and the truth."""
+    from pipeline.camera import board_anchor
+    from pipeline.config import TrackParams, WhipSpec
+    from pipeline.synthetic import SceneParams, render_whip_video, scene_camera, truth_tracks
+    from pipeline.track import prepare
+
+    spec, camera = WhipSpec(), scene_camera()
+    params = SceneParams(
+        fps=48.0,
+        still_frames=3,
+        wall="brick",
+        whip_bgr=(60, 70, 190),
+        wall_range=(100.0, 230.0),
+        wall_scale=1.5,
+        band_m=BAND_M,
+        seed=3,
+    )
+    frames = list(render_whip_video(camera, spec, rod_reference, params, 0.5))
+    context = prepare(camera, spec, frames, TrackParams(), anchor=board_anchor(camera))
+    return frames, context, truth_tracks(camera, spec, rod_reference, params, 0.5)
+
+
+def test_a_whip_crossing_a_band_of_its_own_colour_is_found_beyond_it(band_clip):
+    """Where the whip crosses the band its contrast is gone over several of its widths; the segmentation
+    follows its colour across and reaches the tip (before, it stopped at the band: 0.27-0.41 of the way)."""
+    frames, context, truth = band_clip
+    band_height_m = BAND_M[1] - BAND_M[0]
+    # Frames where the whip crosses the band and its tip hangs clear below it (not along it).
+    crossing = np.flatnonzero(truth.stations_m[:, -1, 1] < BAND_M[0] - band_height_m)
+    assert crossing.size >= 5
+    for index in crossing:
+        seg = segment_frame(
+            frames[index],
+            context.background,
+            context.pivot_px,
+            context.whip_width_px,
+            PARAMS,
+            noise=context.noise,
+            seed_radius_px=context.seed_radius_px,
+            whip_bgr=context.whip_bgr,
+        )
+        assert seg is not None
+        rows, columns = np.nonzero(seg.mask)
+        reach_px = np.hypot(*(np.column_stack([columns, rows]) + seg.offset_px - context.pivot_px).T).max()
+        tip_px = np.hypot(*(truth.stations_px[index, -1] - context.pivot_px))
+        assert reach_px >= BAND_REACH_SHARE * tip_px, (index, reach_px / tip_px)
