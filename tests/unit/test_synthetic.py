@@ -321,3 +321,22 @@ def test_whip_synth_passes_the_references_start_drive_and_damping(tmp_path, caps
     assert main(["synth", "--video", str(tmp_path / "bad.mp4"), "--release-angle", "95"]) == 1
     error = capsys.readouterr().err.strip()
     assert error.startswith("whip: error:") and "release_angle_deg" in error and "\n" not in error
+
+
+# The band is painted band_mix of the way to the whip's colour: within (1 - mix) of the wall's difference
+# from it, plus a grey level of rounding.
+def test_a_band_of_the_whips_colour_is_painted_where_asked(rod_reference, spec):
+    band = replace(QUIET, wall="coffee", band_m=(-0.2, -0.15), band_mix=0.9)
+    plain = _frame_at(SMALL, spec, rod_reference, replace(band, band_m=None), 0)
+    image = _frame_at(SMALL, spec, rod_reference, band, 0)
+    anchor = scene_anchor(SMALL)
+    inside, outside = (
+        world_to_pixel(SMALL, anchor, np.array([[0.3, -0.175], [0.3, -0.25]])).round().astype(int)
+    )
+    whip = np.array(band.whip_bgr, np.float32)
+    wall_difference = np.abs(plain[inside[1], inside[0]] - whip).max()
+    assert wall_difference > 30  # the wall there differs from the whip: the band is what makes it alike
+    assert np.abs(image[inside[1], inside[0]] - whip).max() <= (1 - band.band_mix) * wall_difference + 1.0
+    np.testing.assert_array_equal(image[outside[1], outside[0]], plain[outside[1], outside[0]])
+    with pytest.raises(SceneError, match="band_m"):
+        SceneParams(band_m=(-0.1, -0.2))
