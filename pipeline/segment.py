@@ -512,16 +512,19 @@ def _end_and_axis(
 
 
 def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it, and whether
-    the wall there is within the low threshold of the whip's colour (N,) bool: no sign of the whip there
-    either way."""
+    """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it (0 where the
+    colour is off the wall-to-whip mix by more than the low threshold: something else, such as a dark
+    pole in front of a wall the whip is darker than too), and whether the wall there is within the low
+    threshold of the whip's colour (N,) bool: no sign of the whip there either way."""
     wall = colours.matched[ys, xs].astype(np.float32)
     towards = colours.whip_bgr.astype(np.float32) - wall
     difference = colours.frame[ys, xs].astype(np.float32) - wall
     low = colours.low[ys, xs].astype(np.float32) if isinstance(colours.low, np.ndarray) else colours.low
     norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
+    share = np.einsum("ij,ij->i", difference, towards) / norm2
+    off = np.abs(difference - np.clip(share, 0.0, 1.0)[:, None] * towards).max(axis=1) > low
     blind = np.abs(towards).max(axis=1) <= low
-    return np.einsum("ij,ij->i", difference, towards) / norm2, blind
+    return np.where(off, 0.0, share), blind & ~off
 
 
 def _gap_path(
