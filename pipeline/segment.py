@@ -642,21 +642,13 @@ def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
     return (contrast > level).astype(np.uint8)
 
 
-# The contrast's median over a window is a whole grey level: it can read this much above the noise.
-MEDIAN_ROUNDING_GREY = 1.0
-
-
 def _thresholds(
     contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
 ) -> tuple[np.ndarray | float, float, np.ndarray | float, float]:
     """The low and high thresholds, each per pixel with a noise map (else one value) and its typical value.
 
     With a map, a frame noisier than the samples the map came from (a
-    keyframe coded otherwise, a darker spell) scales it up, never down. The
-    contrast is in whole grey levels, so its median reads up to one level
-    above the same noise as the map's (smoothed) level: only the excess
-    beyond that level counts, or a small window (the search near the last
-    frame's whip) would raise its thresholds by a third for nothing.
+    keyframe coded otherwise, a darker spell) scales it up, never down.
     """
     observed = quantile(contrast[::4, ::4], 0.5)
     if noise is None:
@@ -664,7 +656,7 @@ def _thresholds(
         high = max(2.0 * params.min_contrast, params.high_factor * observed)
         return low, low, high, high
     expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
-    scale = max(1.0, (observed - MEDIAN_ROUNDING_GREY) / expected)
+    scale = max(1.0, observed / expected)
     if scale > 1.0:
         low_image, high_image = _scaled_thresholds(noise.level, params, scale)
     else:
