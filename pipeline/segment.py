@@ -389,22 +389,21 @@ def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
 # a mount's edge) keeps little contrast there: its foreground breaks, and where the band is wider than
 # the whip, closing the strong pixels (:func:`_bridged`) leaves a gap. Its colour still tells it: each
 # pixel it covers is the wall's colour moved towards the whip's (:func:`_shares`), which no wall does by
-# itself. So from the far end of the pivot's component the gap is followed along the whip's direction
-# while three pixels across it have a mean share above GAP_SHARE: a third, since compression (chroma at
-# half resolution, coarsely quantised) keeps as little as half of a thin whip's colour difference on
-# rendered CRF 28 footage, while the noise of that mean is at most a tenth (the share's noise is the
-# noise over the low threshold, a fifth or less, over sqrt 3), so noise passes it at 3 sigma;
-# allowing runs where it is seen absent no longer than a whip width (what :func:`_bridged` closes
-# anyway), until it meets a piece of more whip: one holding a pixel as strong as the whip's component
-# must (above the high threshold) and at least GAP_RUN_WIDTHS whip widths long (its area over its
-# width), so compression specks (a few pixels) are crossed, never joined for themselves. Where the wall
-# is the whip's colour to within the low threshold, neither its presence nor its absence shows: such a
-# blind stretch is crossed straight on if the piece beyond it is at least GAP_BLIND_FACTOR times as long
-# (a long run of whip on the line the whip leaves along is the whip, not something that happens to lie
-# there). What hides the whip (a pole, a hand)
-# is not the whip's colour, so the whip beyond it stays apart. A random walk over noise does not last:
-# the share's noise is at most the noise over the low threshold (a fifth), so a step's best of a few
-# pixels across passes half by chance a few times in a hundred, and a whip width of misses ends it.
+# itself. So from the far end of the pivot's component the gap is followed along the whip's direction:
+# - a step is the whip where three pixels across have a mean share above GAP_SHARE, a third: compression
+#   (chroma at half resolution, coarsely quantised) keeps as little as half of a thin whip's colour
+#   difference on rendered CRF 28 footage, while the noise of that mean is at most a tenth (the share's
+#   noise is the noise over the low threshold, a fifth or less, over sqrt 3): noise passes at 3 sigma;
+# - a pixel whose colour is off the wall-to-whip mix by more than the low threshold is something else
+#   (a pole, a hand), whatever its share: the whip is seen absent there, and a run of such steps longer
+#   than a whip width (what :func:`_bridged` closes anyway) ends the search, so what hides the whip keeps
+#   the whip beyond it apart;
+# - where the wall is the whip's colour to within the low threshold, neither presence nor absence shows:
+#   such a blind stretch is crossed straight on, if the piece beyond is at least GAP_BLIND_FACTOR times
+#   as long (a long run of whip on the line the whip leaves along is the whip);
+# until it meets a piece of more whip: one holding a pixel as strong as the whip's component must (above
+# the high threshold) and at least GAP_RUN_WIDTHS whip widths long (its area over its width), so
+# compression specks (a few pixels) are crossed, never joined for themselves.
 GAP_SHARE = 1.0 / 3.0
 GAP_RUN_WIDTHS = 2.0
 GAP_BLIND_FACTOR = 2.0
