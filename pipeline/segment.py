@@ -498,11 +498,14 @@ def _end_and_axis(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The component's pixel farthest from the pivot (x, y) and the unit direction (2,) it leaves in."""
     mask, (x0, y0, _, _) = chosen
-    rows, columns = np.nonzero(mask)
-    points = np.column_stack([columns + x0, rows + y0]).astype(np.float64)
-    far = int(np.argmax(np.hypot(*(points - pivot_px).T)))
+    # findNonZero: several times faster than np.nonzero, in the same (row-major) order.
+    found = cv2.findNonZero(np.ascontiguousarray(mask).view(np.uint8))
+    points = found.reshape(-1, 2).astype(np.float64) + np.array([x0, y0], np.float64)
+    from_pivot = points - pivot_px
+    far = int(np.argmax(np.einsum("ij,ij->i", from_pivot, from_pivot)))
     end = points[far]
-    near = points[np.hypot(*(points - end).T) <= GAP_AXIS_WIDTHS * whip_width_px]
+    from_end = points - end
+    near = points[np.einsum("ij,ij->i", from_end, from_end) <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2]
     centred = near - near.mean(axis=0)
     axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
     if axis @ (end - pivot_px) < 0:
@@ -543,7 +546,7 @@ def _gap_path(
     height, width = candidates.shape
     across = np.arange(-np.ceil(whip_width_px), np.ceil(whip_width_px) + 1)
     centre = across.size // 2
-    fill = np.zeros((height + 2, width + 2), np.uint8)
+    fill: np.ndarray | None = None  # made at the first piece met (most searches meet none)
     path, lateral, missed, blind_px = [end], 0.0, 0, 0
     for step in np.arange(1.0, GAP_MAX_WIDTHS * whip_width_px + 1.0):
         points = end + step * axis + (lateral + across)[:, None] * normal
@@ -568,11 +571,13 @@ def _gap_path(
             best = centre
         path.append(end + step * axis + lateral * normal)
         x, y = int(xs[best]), int(ys[best])
-        if not candidates[y, x] or fill[y + 1, x + 1]:
+        if not candidates[y, x] or (fill is not None and fill[y + 1, x + 1]):
             continue
         if x0 <= x < x0 + mask.shape[1] and y0 <= y < y0 + mask.shape[0] and mask[y - y0, x - x0]:
             continue  # the component itself (the march set off along its edge)
         least_px = max(GAP_RUN_WIDTHS * whip_width_px, GAP_BLIND_FACTOR * blind_px) * whip_width_px
+        if fill is None:
+            fill = np.zeros((height + 2, width + 2), np.uint8)
         if _more_whip(candidates, contrast, fill, (x, y), high, least_px):
             return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2)
     return None
