@@ -507,7 +507,9 @@ def _end_and_axis(
     from_end = points - end
     near = points[np.einsum("ij,ij->i", from_end, from_end) <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2]
     centred = near - near.mean(axis=0)
-    axis = np.linalg.eigh(centred.T @ centred)[1][:, -1]
+    (xx, xy), (_, yy) = centred.T @ centred
+    angle = 0.5 * np.arctan2(2.0 * xy, xx - yy)  # the 2 x 2 scatter's principal axis, in closed form
+    axis = np.array([np.cos(angle), np.sin(angle)])
     if axis @ (end - pivot_px) < 0:
         axis = -axis
     return end, axis
@@ -546,6 +548,8 @@ def _gap_path(
     height, width = candidates.shape
     across = np.arange(-np.ceil(whip_width_px), np.ceil(whip_width_px) + 1)
     centre = across.size // 2
+    if _nothing_ahead(candidates, chosen, colours, end, axis, normal, across, whip_width_px):
+        return None
     fill: np.ndarray | None = None  # made at the first piece met (most searches meet none)
     path, lateral, missed, blind_px = [end], 0.0, 0, 0
     for step in np.arange(1.0, GAP_MAX_WIDTHS * whip_width_px + 1.0):
@@ -581,6 +585,55 @@ def _gap_path(
         if _more_whip(candidates, contrast, fill, (x, y), high, least_px):
             return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2)
     return None
+
+
+# The quick look ahead (:func:`_nothing_ahead`) counts a step as a miss only if its share is below GAP_SHARE
+# by more than the rounding its mean may carry (a sum of three in another order than np.convolve's), so it
+# never calls a step a miss that the step-by-step search would follow.
+_SHARE_ROUNDING = 1e-9
+
+
+def _nothing_ahead(
+    candidates: np.ndarray,
+    chosen: tuple[np.ndarray, tuple[int, int, int, int]],
+    colours: _Colours,
+    end: np.ndarray,
+    axis: np.ndarray,
+    normal: np.ndarray,
+    across: np.ndarray,
+    whip_width_px: float,
+) -> bool:
+    """Whether :func:`_gap_path` would end at its first steps with no gap: the whip is absent over more
+    than a whip width straight ahead of ``end`` (x, y) along ``axis`` (2,), no blind stretch and no
+    candidate pixel met there.
+
+    At most frames the component's far end is the tip, with the wall beyond it: the step-by-step search
+    then returns None after ``whip_width_px`` + 1 steps without moving sideways. Those steps are
+    evaluated here in one batch (the same pixels, the same shares), so a frame without a gap costs a few
+    array operations; anything else (a share near GAP_SHARE, a blind pixel, a candidate pixel, the frame's
+    edge) is left to the search itself.
+    """
+    steps = np.arange(1.0, np.floor(whip_width_px) + 2.0)  # the search ends once its misses exceed a width
+    points = end + steps[:, None, None] * axis + across[None, :, None] * normal  # (K, A, 2)
+    xs, ys = np.round(points).astype(int).transpose(2, 0, 1)
+    height, width = candidates.shape
+    if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
+        return False
+    share, blind = _share_at(colours, xs.ravel(), ys.ravel())
+    share = share.reshape(xs.shape)
+    mean_share = share.copy()  # three pixels across, zero beyond the ends, as np.convolve's "same"
+    mean_share[:, 1:] += share[:, :-1]
+    mean_share[:, :-1] += share[:, 1:]
+    mean_share /= 3.0
+    centre = across.size // 2
+    if mean_share.max() >= GAP_SHARE - _SHARE_ROUNDING or blind.reshape(xs.shape)[:, centre].any():
+        return False
+    mask, (x0, y0, _, _) = chosen
+    x, y = xs[:, centre], ys[:, centre]
+    inside = (x >= x0) & (x < x0 + mask.shape[1]) & (y >= y0) & (y < y0 + mask.shape[0])
+    in_component = np.zeros(x.shape, bool)
+    in_component[inside] = mask[y[inside] - y0, x[inside] - x0]
+    return not np.any(candidates[y, x].astype(bool) & ~in_component)
 
 
 def _more_whip(
