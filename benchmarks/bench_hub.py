@@ -20,7 +20,9 @@ frames' scatter about it, ``BaseDrive.sigma_rad``), median and the largest
 ratio of a clip's worst frame to it; and the leading fit's worst frame when the
 pivot is off by 0.3 px in a random direction (a pivot found from the whip's
 motion is known to about that), beside the pivot's share of the uncertainty
-that ``pipeline.hub.drive_uncertainty`` reports for it. The load average is
+that ``pipeline.hub.drive_uncertainty`` reports for it; and the same with the
+pivot combined with the hub's centre from its rim (``pipeline.hub.combined_anchor``), for the
+pivot 0.3 px off and for the exact pivot given the same uncertainty. The load average is
 printed: the numbers do not depend on it, the time does.
 """
 
@@ -32,6 +34,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +101,22 @@ def clip(seed: int, folder: Path) -> dict:
     off_measured = hub.arm_angles_rad(FrameReader(path, pixel_format="gray"), camera, moved, **hub_size)
     off_lead = hub.smooth_drive(t_s, off_measured, source="bench").angle_rad
     _, pivot_rad = hub.drive_uncertainty(0.0, camera, moved, radius_m=scene.hub_radius_m)
+    # The rim's centre combined with the pivot 0.3 px off, and with the exact pivot given the same sigma
+    # (a pivot from the motion that happened to be right: the combination must not spoil it much).
+    combined = {}
+    for name, given in (("off", moved), ("exact", replace(anchor, pivot_sigma_px=PIVOT_OFF_PX))):
+        rim = hub.rim_centre(
+            FrameReader(path, pixel_format="gray"), camera, given, radius_m=scene.hub_radius_m
+        )
+        about = hub.combined_anchor(given, rim)
+        angles = hub.arm_angles_rad(FrameReader(path, pixel_format="gray"), camera, about, **hub_size)
+        lead_rad = hub.smooth_drive(t_s, angles, source="bench").angle_rad
+        combined[f"combined_{name}_deg"] = float(np.abs(np.degrees(lead_rad - truth)).max())
+        combined[f"combined_{name}_px"] = float(
+            np.hypot(*(pivot_pixel(camera, about) - pivot_pixel(camera, anchor)))
+        )
+        _, share_rad = hub.drive_uncertainty(0.0, camera, about, radius_m=scene.hub_radius_m)
+        combined[f"combined_{name}_sigma_deg"] = math.degrees(share_rad or math.nan)
     return {
         "seed": seed,
         "crf": crf,
@@ -110,6 +129,7 @@ def clip(seed: int, folder: Path) -> dict:
         "sigma_deg": math.degrees(smoothed.sigma_rad or math.nan),
         "pivot_off_deg": float(np.abs(np.degrees(off_lead - truth)).max()),
         "pivot_sigma_deg": math.degrees(pivot_rad or math.nan),
+        **combined,
     }
 
 
@@ -130,16 +150,20 @@ def main() -> None:
                 f"f {row['frequency_hz']:.2f} Hz  worst frame: centred {row['centred_deg']:.2f}  "
                 f"leading {row['lead_deg']:.2f}  at rest {row['rest_deg']:.2f}  "
                 f"sigma {row['sigma_deg']:.2f}  "
-                f"pivot off: {row['pivot_off_deg']:.2f} (its sigma {row['pivot_sigma_deg']:.2f}) deg",
+                f"pivot off: {row['pivot_off_deg']:.2f} (its sigma {row['pivot_sigma_deg']:.2f}) deg  "
+                f"combined with the rim: off {row['combined_off_deg']:.2f} deg "
+                f"({row['combined_off_px']:.2f} px, sigma {row['combined_off_sigma_deg']:.2f}), "
+                f"exact {row['combined_exact_deg']:.2f} deg ({row['combined_exact_px']:.2f} px)",
                 flush=True,
             )
     wall_s = time.perf_counter() - started
     print(f"\n{len(rows)} clips in {wall_s:.0f} s; target {TARGET_DEG} deg in every frame")
     print(
         "| CRF | clips | centred fit: worst / median | leading fit: worst / median | at rest: worst "
-        f"| sigma: median, worst frame / sigma | pivot {PIVOT_OFF_PX} px off: worst (its sigma) |"
+        f"| sigma: median, worst frame / sigma | pivot {PIVOT_OFF_PX} px off: worst (its sigma) "
+        "| + rim: worst / median (sigma) | exact pivot + rim: worst / median |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for low, high in BANDS:
         band = [row for row in rows if low <= row["crf"] <= high]
         if not band:
@@ -150,11 +174,14 @@ def main() -> None:
             return f"{max(values):.2f} / {np.median(values):.2f}"
 
         sigma = np.median([row["sigma_deg"] for row in band])
+        combined_sigma = np.median([row["combined_off_sigma_deg"] for row in band])
         ratio = max(row["lead_deg"] / row["sigma_deg"] for row in band)
         print(
             f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('lead_deg')} | "
             f"{max(row['rest_deg'] for row in band):.2f} | {sigma:.2f}, {ratio:.1f} | "
-            f"{max(row['pivot_off_deg'] for row in band):.2f} ({band[0]['pivot_sigma_deg']:.2f}) |"
+            f"{max(row['pivot_off_deg'] for row in band):.2f} ({band[0]['pivot_sigma_deg']:.2f}) | "
+            f"{stat('combined_off_deg')} ({combined_sigma:.2f}) | "
+            f"{stat('combined_exact_deg')} |"
         )
 
 

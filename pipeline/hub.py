@@ -38,13 +38,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from scipy.interpolate import make_smoothing_spline
 
-from pipeline.camera import Anchor, CameraModel, pivot_pixel, world_to_pixel
+from pipeline.camera import Anchor, CameraModel, pivot_pixel, pixel_size_m, world_to_pixel
 from pipeline.errors import PipelineError
 from pipeline.records import BaseDrive
 
@@ -334,7 +334,8 @@ def hub_drive(
     arm_m: float,
     source: str = "footage (hub)",
 ) -> BaseDrive:
-    """The drive's angle over the video: :func:`arm_angles_rad`, then :func:`smooth_drive`.
+    """The drive's angle over the video: :func:`arm_angles_rad` about the pivot combined with the rim's
+    centre (:func:`combined_anchor`), then :func:`smooth_drive`.
 
     Parameters
     ----------
@@ -346,7 +347,157 @@ def hub_drive(
     HubError
         When a frame shows no arm, the hub is too small in the image, or fewer than 4 frames are given.
     """
-    angles = arm_angles_rad(frames, camera, anchor, radius_m=radius_m, arm_m=arm_m)
+    frames = list(frames)  # twice over: the rim's centre, then the arm about it
+    centred = combined_anchor(anchor, rim_centre(frames, camera, anchor, radius_m=radius_m))
+    angles = arm_angles_rad(frames, camera, centred, radius_m=radius_m, arm_m=arm_m)
     drive = smooth_drive(t_s, angles, source=source)
-    sigma_rad, _ = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=radius_m)
-    return replace(drive, sigma_rad=sigma_rad)
+    sigma_rad, pivot_rad = drive_uncertainty(drive.sigma_rad or 0.0, camera, centred, radius_m=radius_m)
+    return replace(drive, sigma_rad=sigma_rad, pivot_sigma_rad=pivot_rad)
+
+
+RIM_REACH_PX = 4.0
+"""The rim's edge is looked for this many pixels inside and outside the hub's radius about the pivot: a
+pivot found from the motion is within a pixel or so, and the edge's anti-aliased ramp is one pixel wide."""
+
+RIM_STEP_PX = 0.25
+"""Spacing of the samples across the rim, pixels: a fraction of the edge's one-pixel ramp."""
+
+RIM_ANGLES = 720
+"""Directions the rim's edge is found in (every half degree): about 2 pi times the hub's radius in pixels,
+so neighbouring directions see neighbouring pixels of the rim."""
+
+MIN_RIM_SIGMAS = 8.0
+"""A direction's edge counts when the hub's brightness differs from the wall's just outside it by this many
+times the samples' noise: a wall as bright as the hub there (or the whip leaving it) shows no edge."""
+
+RIM_OUTLIER_SIGMAS = 3.0
+"""Directions whose edge is this many robust spreads off the fitted circle are dropped (the arm reaching
+the rim, the whip's root, a wall edge next to the rim), and the circle fitted again."""
+
+
+def rim_maps(
+    camera: CameraModel, anchor: Anchor, *, radius_m: float
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """Samples across the hub's rim: directions (A,) rad, radii (R,) m, and their pixel maps (R, A) x, y."""
+    pixel_m = pixel_size_m(camera, pivot_pixel(camera, anchor))
+    directions = np.arange(RIM_ANGLES) * (2 * math.pi / RIM_ANGLES)
+    radii = radius_m + np.arange(-RIM_REACH_PX, RIM_REACH_PX + 0.5 * RIM_STEP_PX, RIM_STEP_PX) * pixel_m
+    world = np.stack(
+        [radii[:, None] * np.cos(directions)[None, :], radii[:, None] * np.sin(directions)[None, :]], axis=-1
+    )
+    pixels = world_to_pixel(camera, anchor, world.reshape(-1, 2)).reshape(world.shape)
+    return directions, radii, (pixels[..., 0].astype(np.float32), pixels[..., 1].astype(np.float32))
+
+
+def _rim_radii_m(samples: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
+    """(A,) the rim's radius in each direction, metres (NaN without a clear edge), from (R, A) samples.
+
+    The edge is where the samples cross halfway between the hub's level (the inner quarter's median) and
+    the wall's (the outer quarter's), the crossing nearest the expected radius, interpolated linearly.
+    """
+    count = radii_m.size
+    inside = np.median(samples[: count // 4], axis=0)
+    outside = np.median(samples[-(count // 4) :], axis=0)
+    contrast = inside - outside
+    noise = 1.4826 * float(np.median(np.abs(samples[: count // 4] - inside)))
+    above = (samples - 0.5 * (inside + outside)) * np.sign(contrast)
+    crossing = (above[:-1] > 0) & (above[1:] <= 0)
+    distance = np.where(crossing, np.abs(np.arange(count - 1) - 0.5 * count)[:, None], np.inf)
+    index = np.argmin(distance, axis=0)
+    columns = np.arange(samples.shape[1])
+    before, after = above[index, columns], above[index + 1, columns]
+    share = before / np.where(before != after, before - after, 1.0)
+    edge = radii_m[index] + share * (radii_m[index + 1] - radii_m[index])
+    clear = np.isfinite(distance[index, columns]) & (np.abs(contrast) > MIN_RIM_SIGMAS * max(noise, 1e-6))
+    return np.where(clear, edge, np.nan)
+
+
+def _circle_offset_m(directions_rad: np.ndarray, rim_m: np.ndarray) -> np.ndarray | None:
+    """(2,) the rim circle's centre from the pivot (world metres), robustly; None with too few edges.
+
+    A circle of radius R about (a, b), seen from a pivot off its centre by much less than R, is at
+    R + a cos(phi) + b sin(phi) in direction phi: linear least squares, outliers dropped and refitted.
+    """
+    valid = np.isfinite(rim_m)
+    keep = valid.copy()
+    design = np.stack([np.ones_like(directions_rad), np.cos(directions_rad), np.sin(directions_rad)], 1)
+    solution = None
+    for _ in range(5):
+        if keep.sum() < RIM_ANGLES // 4:  # a quarter of the rim: the offset is then well conditioned
+            return None
+        solution = np.linalg.lstsq(design[keep], rim_m[keep], rcond=None)[0]
+        residual = np.where(valid, rim_m - design @ solution, np.inf)
+        spread = 1.4826 * float(np.median(np.abs(residual[keep])))
+        updated = np.abs(residual) <= RIM_OUTLIER_SIGMAS * max(spread, 1e-12)
+        if np.array_equal(updated, keep):
+            break
+        keep = updated
+    return None if solution is None else solution[1:]
+
+
+@dataclass(frozen=True)
+class RimCentre:
+    """The hub's centre from its rim over a clip.
+
+    Attributes
+    ----------
+    offset_m : (2,) float64
+        The centre from the anchor's pivot, world metres (x, y in the swing plane).
+    sigma_px : float
+        Its standard uncertainty in the image, pixels (per axis), from the frames' scatter.
+    frames : int
+        Frames whose rim gave a centre.
+    """
+
+    offset_m: np.ndarray
+    sigma_px: float
+    frames: int
+
+
+RIM_SYSTEMATIC_PX = 0.15
+"""The rim's centre's error that the frames' scatter does not show, pixels per axis, added in quadrature:
+still frames repeat the same pixels and a clip's compression and wall shift the edge alike in every frame.
+Measured on 72 rendered clips (bench_hub's seeds 1-24, 101-124, 201-224, CRF 18-28, five walls): the
+centre's RMS error 0.148 px per axis (median 0.12 px, worst 0.59 px from the true centre), while the frames'
+scatter was a median 0.05 px."""
+
+
+def rim_centre(
+    frames: Iterable[np.ndarray], camera: CameraModel, anchor: Anchor, *, radius_m: float
+) -> RimCentre | None:
+    """The hub's centre from its rim: per frame a circle fitted to the rim's edge, then their median.
+
+    The standard uncertainty is the frames' robust scatter (not divided by the square root of their number:
+    consecutive frames share most of their compression error) and :data:`RIM_SYSTEMATIC_PX` in quadrature.
+    None when no frame shows enough of the rim (a quarter of its directions with a clear edge).
+    """
+    directions, radii_m, (map_x, map_y) = rim_maps(camera, anchor, radius_m=radius_m)
+    offsets = []
+    for frame in frames:
+        samples = cv2.remap(_grey(frame).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
+        offset = _circle_offset_m(directions, _rim_radii_m(samples, radii_m))
+        if offset is not None:
+            offsets.append(offset)
+    if not offsets:
+        return None
+    stacked = np.asarray(offsets)
+    centre_m = np.median(stacked, axis=0)
+    pixel_m = pixel_size_m(camera, pivot_pixel(camera, anchor))
+    scatter_px = 1.4826 * np.median(np.abs(stacked - centre_m), axis=0) / pixel_m
+    sigma_px = math.hypot(float(np.sqrt(np.mean(scatter_px**2))), RIM_SYSTEMATIC_PX)
+    return RimCentre(centre_m, sigma_px, len(offsets))
+
+
+def combined_anchor(anchor: Anchor, rim: RimCentre | None) -> Anchor:
+    """The anchor with its pivot moved to the inverse-variance mean of itself and the rim's centre.
+
+    Without the pivot's uncertainty (from the board, or ``pivot_mm``) or the rim's, the anchor as it is.
+    The combined pivot's uncertainty is sigma_p sigma_r / sqrt(sigma_p^2 + sigma_r^2).
+    """
+    if rim is None or anchor.pivot_sigma_px is None or not anchor.pivot_sigma_px > 0:
+        return anchor
+    pivot_var, rim_var = anchor.pivot_sigma_px**2, rim.sigma_px**2
+    weight = pivot_var / (pivot_var + rim_var)  # the rim's share of the combined centre
+    moved_board_m = anchor.pivot_board_m + (weight * rim.offset_m) @ anchor.world_axes_board
+    sigma_px = math.sqrt(pivot_var * rim_var / (pivot_var + rim_var))
+    return replace(anchor, pivot_board_m=moved_board_m, pivot_sigma_px=sigma_px)

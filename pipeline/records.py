@@ -301,12 +301,16 @@ class BaseDrive:
         Where the angle came from ("footage", "encoder <file>", "reference"...).
     sigma_rad : float or None
         The angle's standard uncertainty, radians (None: not estimated).
+    pivot_sigma_rad : float or None
+        The pivot's share of ``sigma_rad`` (a hub's arm measured about an uncertain centre), radians
+        (None: not estimated, or not part of the source's uncertainty).
     """
 
     t_s: np.ndarray
     angle_rad: np.ndarray
     source: str = "given"
     sigma_rad: float | None = None
+    pivot_sigma_rad: float | None = None
 
     def __post_init__(self) -> None:
         t_s = frozen_array("t_s", self.t_s, (None,))

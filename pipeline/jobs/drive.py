@@ -4,8 +4,10 @@ Which one is ``[fit] drive`` (:meth:`pipeline.config.Config.drive_source`). The
 hub is measured over the tracked frames (:func:`measure_hub`): the video is read
 again, the hub's arm found in every frame the tracks hold, and the drive written
 to ``hub_drive.csv`` (frame, t_s, the smoothed angle in radians and degrees, and
-each frame's own measure), cached by the tracks, the camera, the video and the
-hub's geometry, so ``whip fit`` and ``whip process`` measure it once.
+each frame's own measure, the uncertainty and the pivot's share), the arm measured about
+the pivot combined with the hub's centre from its rim (:func:`pipeline.hub.combined_anchor`);
+cached by the tracks, the camera, the video and the hub's geometry, so ``whip fit`` and
+``whip process`` measure it once.
 """
 
 from __future__ import annotations
@@ -20,7 +22,14 @@ import pandas as pd
 from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
-from pipeline.hub import HubError, arm_angles_rad, drive_uncertainty, smooth_drive
+from pipeline.hub import (
+    HubError,
+    arm_angles_rad,
+    combined_anchor,
+    drive_uncertainty,
+    rim_centre,
+    smooth_drive,
+)
 from pipeline.jobs.cache import StageCache, content_key
 from pipeline.jobs.calibrate import load_camera
 from pipeline.jobs.common import Progress, read_json
@@ -200,12 +209,20 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
     camera = load_camera(results.camera)
     anchor = anchor_from_json(read_json(results.anchor, "re-run whip track"))
     wanted = set(frames.tolist())
-    reader = FrameReader(video, pixel_format="gray")
-    chosen = (frame for index, frame in enumerate(reader) if index in wanted)
+
+    def chosen():
+        return (
+            frame for index, frame in enumerate(FrameReader(video, pixel_format="gray")) if index in wanted
+        )
+
     hub = config.hub
+    # The pivot combined with the hub's centre from its rim (a first pass over the frames), when the
+    # pivot's uncertainty is known (from the motion): the arm's angle is measured about the combined centre.
+    if anchor.pivot_sigma_px is not None:
+        anchor = combined_anchor(anchor, rim_centre(chosen(), camera, anchor, radius_m=hub.radius_m))
     try:
         measured = arm_angles_rad(
-            _counted(chosen, frames.size, progress),
+            _counted(chosen(), frames.size, progress),
             camera,
             anchor,
             radius_m=hub.radius_m,
@@ -272,24 +289,32 @@ def read_hub_drive(results: ResultsDir) -> BaseDrive:
     angle = table["angle_rad"].to_numpy(float)
     if not np.all(np.isfinite(angle)):
         raise storage.StorageError(f"{path}: angle_rad: expected finite angles; re-run whip fit")
-    sigma = table["sigma_rad"].to_numpy(float) if "sigma_rad" in table else np.array([math.nan])
-    known = bool(np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
     return BaseDrive(
         table["t_s"].to_numpy(float),
         angle,
         _hub_source(results),
-        sigma_rad=float(sigma.max()) if known else None,
+        sigma_rad=_column_sigma(table, "sigma_rad"),
+        pivot_sigma_rad=_column_sigma(table, "pivot_sigma_rad"),
     )
 
 
+def _column_sigma(table: pd.DataFrame, column: str) -> float | None:
+    """The largest of a column of standard uncertainties; None when absent, empty or not all >= 0."""
+    sigma = table[column].to_numpy(float) if column in table else np.array([math.nan])
+    known = bool(np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
+    return float(sigma.max()) if known else None
+
+
 def drive_summary(drive: BaseDrive | None) -> dict[str, object]:
-    """Where the drive came from, its range and standard uncertainty, for the manifest (empty for a free
-    base; ``sigma_deg`` None where the source gives none)."""
+    """Where the drive came from, its range and standard uncertainty and the pivot's share of it, for the
+    manifest and the report (empty for a free base; ``sigma_deg`` and ``pivot_sigma_deg`` None where the
+    source gives none)."""
     if drive is None:
         return {}
     return {
         "source": drive.source,
         "sigma_deg": None if drive.sigma_rad is None else math.degrees(drive.sigma_rad),
+        "pivot_sigma_deg": None if drive.pivot_sigma_rad is None else math.degrees(drive.pivot_sigma_rad),
         "t_s": [float(drive.t_s[0]), float(drive.t_s[-1])],
         "angle_deg": [float(np.degrees(drive.angle_rad.min())), float(np.degrees(drive.angle_rad.max()))],
         "frames": int(drive.t_s.size),

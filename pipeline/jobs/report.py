@@ -82,7 +82,8 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
     fits, models = load_fits(results, length_m)
     video = track_info.get("video", {})
     video_path = video.get("path")
-    fit_checks = read_json(results.fits_index, "re-run whip fit").get("checks", []) if fits else []
+    index = read_json(results.fits_index, "re-run whip fit") if fits else {}
+    fit_checks = index.get("checks", [])
     judged = verdict(
         [Check.from_json(c) for c in track_info.get("checks", [])],
         [Check.from_json(c) for c in fit_checks],
@@ -101,6 +102,7 @@ def report_inputs(results: ResultsDir, config: Config) -> report.ReportInputs:
         verdict=judged,
         provenance=provenance(results, config, video, [fit.order for fit in fits]),
         damping_study=load_damping_study(results),
+        drive=index.get("drive", {}),
     )
 
 

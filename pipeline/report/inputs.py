@@ -75,6 +75,9 @@ class ReportInputs:
         Configuration, version and input hashes (None: the report says they were not given).
     damping_study : DampingStudy or None
         ``whip process --study damping``'s fits of every order under every law (None: no study).
+    drive : dict
+        The fits' driven base (:func:`pipeline.jobs.drive.drive_summary`, from fits.json; empty for a
+        free base or fits written before it was recorded).
     """
 
     name: str
@@ -89,6 +92,7 @@ class ReportInputs:
     verdict: Verdict
     provenance: Provenance | None = None
     damping_study: DampingStudy | None = None
+    drive: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,7 @@ def _fits_blocks(inputs: ReportInputs, errors: pd.DataFrame, preferred: int | No
         "every time in errors.csv."
     )
     blocks = [("h2", "Fitted orders", "fitted-orders"), ("p", text), _table("fits", columns, rows)]
-    blocks += _start_blocks(inputs.fits) + _damping_blocks(inputs.fits)
+    blocks += _start_blocks(inputs.fits, inputs.drive) + _damping_blocks(inputs.fits)
     if preferred is not None and not errors.empty and preferred in set(errors.order):
         at = instant_errors(errors, preferred).by_time
         stations = at.shape[1]
@@ -131,8 +131,29 @@ _START_WORDS = {
 }
 
 
-def _start_blocks(fits: Sequence[FitResult]) -> list[tuple]:
-    """How the models started, the base, and any note the fits carry (a start that fell back)."""
+DRIVE_TARGET_DEG = 0.5
+"""The base angle's standard uncertainty issue 18 asks of a driven base measured from the footage, degrees."""
+
+
+def _drive_uncertainty_words(drive: dict) -> str:
+    """The drive's standard uncertainty and the pivot's share (``drive_summary``), "" when not estimated."""
+    sigma_deg, pivot_deg = drive.get("sigma_deg"), drive.get("pivot_sigma_deg")
+    if sigma_deg is None:
+        return ""
+    words = f"; its standard uncertainty {sigma_deg:.2f}°"
+    if pivot_deg is not None:
+        words += f", of which {pivot_deg:.2f}° from where the pivot is (added in quadrature)"
+    if sigma_deg > DRIVE_TARGET_DEG:
+        words += (
+            f". The drive is uncertain beyond the issue's half degree ({DRIVE_TARGET_DEG:g}°): the "
+            "prescribed base angle may be wrong by more than that, and the fitted K_theta and damping with it"
+        )
+    return words
+
+
+def _start_blocks(fits: Sequence[FitResult], drive: dict | None = None) -> list[tuple]:
+    """How the models started, the base (with a driven base's uncertainty, ``drive`` being
+    :func:`pipeline.jobs.drive.drive_summary`'s), and any note the fits carry (a start that fell back)."""
     starts = sorted({fit.start for fit in fits})
     angles = ", ".join(f"{fit.order}R {math.degrees(fit.release_angle_rad):+.2f}°" for fit in fits)
     bases = {fit.base for fit in fits}
@@ -141,7 +162,11 @@ def _start_blocks(fits: Sequence[FitResult]) -> list[tuple]:
     text = (
         f"Each model started from {' / '.join(_START_WORDS.get(start, start) for start in starts)}; "
         f"base link at release: {angles}. Base: "
-        + (driven if bases == {"driven"} else "free to turn about the pivot")
+        + (
+            driven + _drive_uncertainty_words(drive or {})
+            if bases == {"driven"}
+            else "free to turn about the pivot"
+        )
         + "."
     )
     notes = list(dict.fromkeys(note for fit in fits for note in fit.notes))
