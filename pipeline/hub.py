@@ -389,8 +389,9 @@ def rim_maps(
     return directions, radii, (pixels[..., 0].astype(np.float32), pixels[..., 1].astype(np.float32))
 
 
-def _rim_radii_m(samples: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
-    """(A,) the rim's radius in each direction, metres (NaN without a clear edge), from (R, A) samples.
+def _rim_radii_m(samples: np.ndarray, radii_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A,) the rim's radius in each direction, metres (NaN without a clear edge), and (A,) the edge's
+    contrast (grey levels), from (R, A) samples.
 
     The edge is where the samples cross halfway between the hub's level (the inner quarter's median) and
     the wall's (the outer quarter's), the crossing nearest the expected radius, interpolated linearly.
@@ -409,14 +410,18 @@ def _rim_radii_m(samples: np.ndarray, radii_m: np.ndarray) -> np.ndarray:
     share = before / np.where(before != after, before - after, 1.0)
     edge = radii_m[index] + share * (radii_m[index + 1] - radii_m[index])
     clear = np.isfinite(distance[index, columns]) & (np.abs(contrast) > MIN_RIM_SIGMAS * max(noise, 1e-6))
-    return np.where(clear, edge, np.nan)
+    return np.where(clear, edge, np.nan), np.abs(contrast)
 
 
-def _circle_offset_m(directions_rad: np.ndarray, rim_m: np.ndarray) -> np.ndarray | None:
+def _circle_offset_m(
+    directions_rad: np.ndarray, rim_m: np.ndarray, contrast: np.ndarray
+) -> np.ndarray | None:
     """(2,) the rim circle's centre from the pivot (world metres), robustly; None with too few edges.
 
     A circle of radius R about (a, b), seen from a pivot off its centre by much less than R, is at
-    R + a cos(phi) + b sin(phi) in direction phi: linear least squares, outliers dropped and refitted.
+    R + a cos(phi) + b sin(phi) in direction phi: least squares weighted by the edge's contrast squared
+    (an edge's position error is the noise over its contrast: a wall nearly as bright as the hub places
+    it by pixels), outliers dropped and refitted.
     """
     valid = np.isfinite(rim_m)
     keep = valid.copy()
@@ -425,8 +430,9 @@ def _circle_offset_m(directions_rad: np.ndarray, rim_m: np.ndarray) -> np.ndarra
     for _ in range(5):
         if keep.sum() < RIM_ANGLES // 4:  # a quarter of the rim: the offset is then well conditioned
             return None
-        solution = np.linalg.lstsq(design[keep], rim_m[keep], rcond=None)[0]
-        residual = np.where(valid, rim_m - design @ solution, np.inf)
+        weight = contrast[keep]
+        solution = np.linalg.lstsq(design[keep] * weight[:, None], rim_m[keep] * weight, rcond=None)[0]
+        residual = np.where(valid, (rim_m - design @ solution) * contrast, np.inf)
         spread = 1.4826 * float(np.median(np.abs(residual[keep])))
         updated = np.abs(residual) <= RIM_OUTLIER_SIGMAS * max(spread, 1e-12)
         if np.array_equal(updated, keep):
@@ -454,12 +460,13 @@ class RimCentre:
     frames: int
 
 
-RIM_SYSTEMATIC_PX = 0.15
+RIM_SYSTEMATIC_PX = 0.05
 """The rim's centre's error that the frames' scatter does not show, pixels per axis, added in quadrature:
 still frames repeat the same pixels and a clip's compression and wall shift the edge alike in every frame.
 Measured on 72 rendered clips (bench_hub's seeds 1-24, 101-124, 201-224, CRF 18-28, five walls): the
-centre's RMS error 0.148 px per axis (median 0.12 px, worst 0.59 px from the true centre), while the frames'
-scatter was a median 0.05 px."""
+centre's RMS error 0.051 px per axis (0.036, 0.046 and 0.069 px at CRF 18-20, 21-24, 25-28; median 0.05 px,
+worst 0.31 px from the true centre, at CRF 27), while the frames' scatter was a median 0.025 px; with this
+added the errors are 0.84 of the stated sigma (RMS), 2 % beyond two sigmas."""
 
 
 def rim_centre(
@@ -475,7 +482,7 @@ def rim_centre(
     offsets = []
     for frame in frames:
         samples = cv2.remap(_grey(frame).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-        offset = _circle_offset_m(directions, _rim_radii_m(samples, radii_m))
+        offset = _circle_offset_m(directions, *_rim_radii_m(samples, radii_m))
         if offset is not None:
             offsets.append(offset)
     if not offsets:
