@@ -445,6 +445,129 @@ def test_a_drives_uncertainty_must_be_a_finite_angle():
             BaseDrive(t_s, np.zeros(5), sigma_rad=bad)
 
 
+def test_the_rims_centre_weighs_against_the_pivot_by_inverse_variance(rng):
+    """combined_anchor: the pivot moved by the rim's offset times sigma_p^2 / (sigma_p^2 + sigma_r^2), its
+    sigma sigma_p sigma_r / sqrt(sigma_p^2 + sigma_r^2); a pivot without an uncertainty (the board's,
+    pivot_mm) or no rim leaves the anchor as it is."""
+    from pipeline.camera import world_to_board
+    from pipeline.hub import RimCentre, combined_anchor
+    from pipeline.synthetic import scene_anchor, scene_camera
+
+    anchor = replace(scene_anchor(scene_camera()), pivot_sigma_px=rng.uniform(0.1, 0.5))
+    rim = RimCentre(rng.normal(0.0, 1e-3, 2), sigma_px=rng.uniform(0.05, 0.5), frames=10)
+    pivot_var, rim_var = anchor.pivot_sigma_px**2, rim.sigma_px**2
+    combined = combined_anchor(anchor, rim)
+    moved_m = (combined.pivot_board_m - anchor.pivot_board_m) @ anchor.world_axes_board.T
+    np.testing.assert_allclose(moved_m, rim.offset_m * pivot_var / (pivot_var + rim_var), rtol=1e-12)
+    assert combined.pivot_sigma_px == pytest.approx(math.sqrt(pivot_var * rim_var / (pivot_var + rim_var)))
+    np.testing.assert_array_equal(world_to_board(combined, np.zeros((1, 2)))[0], combined.pivot_board_m)
+    board = replace(anchor, pivot_sigma_px=None)
+    assert combined_anchor(board, rim) is board
+    assert combined_anchor(anchor, None) is anchor
+
+
+# The hub's centre from its rim (pipeline.hub.rim_centre) on 72 rendered clips of benchmarks/bench_hub.py:
+# within 0.10 px of the disc's centre at CRF 18-20 (0.036 px RMS per axis). Combined with a pivot 0.3 px off
+# whose sigma is 0.3 px, the rim weighs about 0.97 (its sigma ~0.055 px), so the combined centre is within
+# 0.10 + 0.03 x 0.3 = 0.11 px of the truth: 0.15 px allows the band's worst clip and a margin.
+RIM_CENTRE_PX = 0.15
+RIM_PIVOT_OFF_PX = 0.3  # what the pivot from the whip's motion is known to
+
+
+@pytest.mark.slow
+def test_the_hubs_rim_corrects_a_pivot_known_to_its_uncertainty(spec, rod_reference, rng, tmp_path):
+    """A rendered driven hub at CRF <= 20, the pivot given 0.3 px off in a random direction with that sigma:
+    the pivot combined with the rim's centre is within RIM_CENTRE_PX of the disc's centre, and the drive
+    measured about it (hub_drive) within half a degree of the truth in every frame; its uncertainty's
+    pivot share is the combined centre's sigma times the pivot's sensitivity."""
+    from pipeline.camera import pivot_pixel, pixel_size_m
+    from pipeline.hub import combined_anchor, hub_drive, pivot_sensitivity_rad_per_px, rim_centre
+    from pipeline.jobs.synth import driven_scene
+    from pipeline.synthetic import SceneParams, frame_times_s, render_whip_video, scene_anchor, scene_camera
+    from pipeline.video import FrameReader, write_video
+
+    camera = scene_camera()
+    anchor = scene_anchor(camera)
+    wall = str(rng.choice(["smooth", "brick", "gravel", "coffee", "grass"]))
+    scene = driven_scene(
+        SceneParams(seed=int(rng.integers(1000)), still_frames=4, exposure_s=2e-4, blur_samples=2, wall=wall)
+    )
+    amplitude_rad, frequency_hz = _swing(rng)
+    angle, _ = _hub(amplitude_rad, frequency_hz)
+
+    def drive(t_s: float) -> float:
+        return angle(max(t_s, 0.0))  # at rest before release
+
+    duration_s = 0.15
+    video = tmp_path / "hub.mp4"
+    frames = render_whip_video(camera, spec, rod_reference, scene, duration_s, hub_angle=drive)
+    write_video(video, frames, scene.fps, crf=int(rng.integers(18, 21)))
+    t_s = frame_times_s(scene, duration_s)
+    pixel_m = pixel_size_m(camera, pivot_pixel(camera, anchor))
+    direction = rng.uniform(0.0, 2 * math.pi)
+    off_m = RIM_PIVOT_OFF_PX * pixel_m * np.array([math.cos(direction), math.sin(direction)])
+    given = replace(
+        anchor, pivot_board_m=anchor.pivot_board_m + off_m @ anchor.world_axes_board, pivot_sigma_px=0.3
+    )
+    decoded = list(FrameReader(video, pixel_format="gray"))
+    combined = combined_anchor(given, rim_centre(decoded, camera, given, radius_m=scene.hub_radius_m))
+    assert np.hypot(*(pivot_pixel(camera, combined) - pivot_pixel(camera, anchor))) < RIM_CENTRE_PX
+    measured = hub_drive(
+        decoded, t_s, camera, given, radius_m=scene.hub_radius_m, arm_m=scene.hub_arm_m, source="test"
+    )
+    truth_rad = np.array([drive(t) for t in t_s])
+    assert np.degrees(np.abs(measured.angle_rad - truth_rad)).max() < HUB_LAGS_DEG
+    sensitivity = pivot_sensitivity_rad_per_px(camera, combined, radius_m=scene.hub_radius_m)
+    assert measured.pivot_sigma_rad == pytest.approx(combined.pivot_sigma_px * sensitivity, rel=1e-12)
+
+
+def _report_base_sentence(drive: dict) -> str:
+    from pipeline.records import FitResult
+    from pipeline.report.sections import _start_blocks
+
+    fit = FitResult(
+        29,
+        1.0,
+        0.0,
+        (-0.1, 0.1),
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+        1e-3,
+        1.0,
+        1.0,
+        1.0,
+        10,
+        10,
+        "ok",
+        True,
+        1,
+        0.1,
+        0.0,
+        base="driven",
+        drive_source=str(drive.get("source", "")),
+    )
+    ((kind, text), *_) = _start_blocks([fit], drive)
+    assert kind == "p"
+    return text[text.index("Base:") :]
+
+
+def test_the_reports_base_sentence_gives_the_drives_uncertainty():
+    """The report's "Base:" sentence: a hub's drive's standard uncertainty and the pivot's share, in degrees;
+    beyond the issue's half degree it says the drive is uncertain beyond it; none said where none is known."""
+    source = "the hub's arm in the footage (hub_drive.csv)"
+    within = _report_base_sentence({"source": source, "sigma_deg": 0.31, "pivot_sigma_deg": 0.22})
+    assert "standard uncertainty 0.31°" in within and "0.22° from where the pivot is" in within
+    assert "half degree" not in within
+    beyond = _report_base_sentence({"source": source, "sigma_deg": 1.26, "pivot_sigma_deg": 1.23})
+    assert "standard uncertainty 1.26°" in beyond and "uncertain beyond the issue's half degree" in beyond
+    board = _report_base_sentence({"source": source, "sigma_deg": 0.2, "pivot_sigma_deg": None})
+    assert "standard uncertainty 0.20°" in board and "pivot" not in board
+    encoder = _report_base_sentence({"source": "encoder.csv", "sigma_deg": None, "pivot_sigma_deg": None})
+    assert "uncertainty" not in encoder
+
+
 # ---------------------------------------------------------------- rendered footage, through the pipeline
 
 # A 1280x720 clip of 0.3 s at 240 fps (2.2 mm a pixel) of the driven rod: tracked to ~0.3 mm at stations
