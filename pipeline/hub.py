@@ -32,6 +32,14 @@ Uncertainty (:func:`drive_uncertainty`): the frames' RMS about the drive (a clip
 4.5 times it on the rendered clips, 2 times in the median) and the pivot's share: a pivot d pixels off
 across the arm turns the measure by about d / r at ring radius r, 4 degrees a pixel on a 5 cm hub filmed
 at 2.2 mm a pixel (:func:`pivot_sensitivity_rad_per_px`).
+
+Centre: the arm is measured about the pivot combined with the disc's centre from its rim
+(:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
+their scatter plus :data:`RIM_SYSTEMATIC_PX`) by inverse-variance weighting (:func:`combined_anchor`),
+when the pivot's own uncertainty is known (the pivot from the whip's motion, about 0.3 px); a pivot from
+the board or ``pivot_mm`` (no uncertainty) is used as it is. On the 72 rendered clips with the pivot 0.3 px
+off the combined centre was within 0.03-0.3 px (the rim's error; median 0.05 px), the worst frame's error
+falling from up to 1.4-2.4 degrees to near the exact pivot's.
 """
 
 from __future__ import annotations
