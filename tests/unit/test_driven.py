@@ -469,7 +469,9 @@ def test_the_rims_centre_weighs_against_the_pivot_by_inverse_variance(rng):
 # The hub's centre from its rim (pipeline.hub.rim_centre) on 72 rendered clips of benchmarks/bench_hub.py:
 # within 0.10 px of the disc's centre at CRF 18-20 (0.036 px RMS per axis). Combined with a pivot 0.3 px off
 # whose sigma is 0.3 px, the rim weighs about 0.97 (its sigma ~0.055 px), so the combined centre is within
-# 0.10 + 0.03 x 0.3 = 0.11 px of the truth: 0.15 px allows the band's worst clip and a margin.
+# 0.10 + 0.03 x 0.3 = 0.11 px of the truth: 0.15 px allows the band's worst clip and a margin (measured:
+# 0.09 px worst, 0.04 median). The drive about it: worst frame 0.64 deg over those 28 clips (4 beyond half a
+# degree, 0.51-0.64; the exact pivot's worst 0.49), median 0.29; HUB_LAGS_DEG holds on this one.
 RIM_CENTRE_PX = 0.15
 RIM_PIVOT_OFF_PX = 0.3  # what the pivot from the whip's motion is known to
 
