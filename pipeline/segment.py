@@ -337,9 +337,10 @@ def _segment(
         if refined is None:
             return None
         mask = refined[0]
-        if colours is not None:
-            # Dropping the halo can split the whip where its faint pieces met (over a band of its own
-            # colour): it is joined again across such gaps, now on the cored mask.
+        # Dropping the halo can split the whip where its faint pieces met (over a band of its own colour):
+        # it is joined again across such gaps, now on the cored mask. Where the pivot's component holds
+        # every cored pixel there is no other piece to join, and the search would find none.
+        if colours is not None and np.count_nonzero(cored) > np.count_nonzero(mask):
             mask = _rejoined(
                 cored,
                 crop,
