@@ -132,7 +132,8 @@ _START_WORDS = {
 
 
 DRIVE_TARGET_DEG = 0.5
-"""The base angle's standard uncertainty issue 18 asks of a driven base measured from the footage, degrees."""
+"""A driven base's standard uncertainty above which the report warns, degrees: the accuracy the project
+asks of a base angle measured from the footage (issue 18)."""
 
 
 def _drive_uncertainty_words(drive: dict) -> str:
@@ -145,7 +146,7 @@ def _drive_uncertainty_words(drive: dict) -> str:
         words += f", of which {pivot_deg:.2f}° from where the pivot is (added in quadrature)"
     if sigma_deg > DRIVE_TARGET_DEG:
         words += (
-            f". The drive is uncertain beyond the issue's half degree ({DRIVE_TARGET_DEG:g}°): the "
+            f". The drive is uncertain by more than {DRIVE_TARGET_DEG:g}°: the "
             "prescribed base angle may be wrong by more than that, and the fitted K_theta and damping with it"
         )
     return words

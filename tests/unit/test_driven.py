@@ -557,13 +557,13 @@ def _report_base_sentence(drive: dict) -> str:
 
 def test_the_reports_base_sentence_gives_the_drives_uncertainty():
     """The report's "Base:" sentence: a hub's drive's standard uncertainty and the pivot's share, in degrees;
-    beyond the issue's half degree it says the drive is uncertain beyond it; none said where none is known."""
+    beyond half a degree it says the drive is uncertain by more than that; none said where none is known."""
     source = "the hub's arm in the footage (hub_drive.csv)"
     within = _report_base_sentence({"source": source, "sigma_deg": 0.31, "pivot_sigma_deg": 0.22})
     assert "standard uncertainty 0.31°" in within and "0.22° from where the pivot is" in within
     assert "half degree" not in within
     beyond = _report_base_sentence({"source": source, "sigma_deg": 1.26, "pivot_sigma_deg": 1.23})
-    assert "standard uncertainty 1.26°" in beyond and "uncertain beyond the issue's half degree" in beyond
+    assert "standard uncertainty 1.26°" in beyond and "uncertain by more than 0.5°" in beyond
     board = _report_base_sentence({"source": source, "sigma_deg": 0.2, "pivot_sigma_deg": None})
     assert "standard uncertainty 0.20°" in board and "pivot" not in board
     encoder = _report_base_sentence({"source": "encoder.csv", "sigma_deg": None, "pivot_sigma_deg": None})
