@@ -20,6 +20,8 @@ import numpy as np
 from pipeline.fit_problem import DAMPING_INDEX
 
 Z95 = 1.959963984540054
+CHI2_1_95 = 3.841458820694124
+"""The 95 % point of chi-squared with one degree of freedom: a score test's threshold (:func:`score_test`)."""
 # A direction of z whose scaled Jacobian column has a singular value below this share of the largest
 # carries no information: its interval is unbounded.
 NULL_SINGULAR_VALUE = 1e-8
@@ -132,6 +134,59 @@ def _around(centre: float, half: float) -> tuple[float, float]:
     if not np.isfinite(half):
         return (-math.inf, math.inf)
     return (float(centre - half), float(centre + half))
+
+
+@dataclass(frozen=True)
+class ScoreTest:
+    """Whether the data reject a parameter held fixed (:func:`score_test`).
+
+    Attributes
+    ----------
+    statistic : float
+        Chi-squared with one degree of freedom if the held value is right.
+    step : float
+        The Gauss-Newton step the data ask of the held parameter, in its units (its sign says which way).
+    """
+
+    statistic: float
+    step: float
+
+    @property
+    def rejected(self) -> bool:
+        """At 95 %: the held value is rejected."""
+        return bool(self.statistic > CHI2_1_95)
+
+
+def score_test(columns: np.ndarray, residual: np.ndarray, observed: int, held: np.ndarray) -> ScoreTest:
+    """Rao's score (Lagrange multiplier) test of a parameter held fixed in a least-squares fit.
+
+    At the fit's optimum the residuals r are orthogonal to the fitted parameters' columns J; the part
+    of the held parameter's column h orthogonal to them, h_perp, is what freeing it could still
+    explain: the statistic (h_perp . r)^2 / (s^2 h_perp . h_perp), with s^2 = r.r / (observed - p) as in
+    :func:`covariance_of`, is chi-squared with one degree of freedom when the held value is right. It
+    needs no second fit, only the held column at the optimum. Residuals correlated in time inflate it,
+    as they narrow the intervals: a rejection says the held value is not what the data want, its
+    p-value is optimistic.
+
+    Parameters
+    ----------
+    columns : (R, P) float64
+        d residual / d fitted parameters at the optimum.
+    residual : (R,) float64
+    observed : int
+        Residual entries that count (the rest are masked zeros).
+    held : (R,) float64
+        d residual / d the held parameter at the optimum.
+    """
+    basis, singular, _ = np.linalg.svd(columns, full_matrices=False)
+    basis = basis[:, singular > NULL_SINGULAR_VALUE * max(float(singular.max(initial=0.0)), 1e-300)]
+    perpendicular = held - basis @ (basis.T @ held)
+    squared_norm = float(perpendicular @ perpendicular)
+    if squared_norm <= (NULL_SINGULAR_VALUE * float(np.linalg.norm(held))) ** 2:
+        return ScoreTest(0.0, 0.0)  # freeing it could explain nothing the fitted ones do not
+    variance = float(residual @ residual) / max(observed - columns.shape[1], 1)
+    projection = float(perpendicular @ residual)
+    return ScoreTest(projection**2 / (variance * squared_norm), -projection / squared_norm)
 
 
 def interval_log10(refinement: Solution) -> tuple[float, float]:

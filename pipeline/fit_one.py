@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
-from pipeline.config import FitParams, SimulationParams, WhipSpec
-from pipeline.fit_intervals import intervals
+from pipeline.config import DAMPING_LAWS, FitParams, SimulationParams, WhipSpec
+from pipeline.fit_intervals import intervals, score_test
 from pipeline.fit_problem import (
     ANGLE_INDEX,
     ANGLE_UNIT_RAD,
@@ -29,6 +30,7 @@ from pipeline.fit_problem import (
     build_problem,
     evaluate_grid,
     fits_damping,
+    positions_at,
     window,
 )
 from pipeline.fit_refine import Refinement, refine
@@ -102,7 +104,48 @@ def fit_order(
     holdout = math.nan
     if holdout_s is not None:
         holdout = _holdout_rms(spec, order, windowed, simulation, params, start, drive, refined, holdout_s)
-    return _result(problem, refined, grid, best, start, simulation, params, started, holdout, drive)
+    result = _result(problem, refined, grid, best, start, simulation, params, started, holdout, drive)
+    held = _held_damping_note(problem, refined, threads)
+    return replace(result, notes=result.notes + held) if held else result
+
+
+DAMPING_DIFFERENCE_SHARE = 0.05
+"""Step of the held damping scale's central difference, a share of the scale: the stations move by
+about 5e-4 of L for it on the sample's 4R, three decades above the integrator's noise at rtol 1e-6, and
+the objective's curvature in the scale changes little over +-5 %."""
+
+
+def _held_damping_note(problem: FitProblem, refined: Refinement, threads: int) -> tuple[str, ...]:
+    """A note when the data reject the damping law's coefficient that the fit held fixed.
+
+    Under a law with a coefficient of its own (Eq. 12's eta, the consistent law's), K_theta is fitted
+    with the damping scale held at its configured value, and the two trade (the damping study shows
+    how far): a score test at the optimum (:func:`pipeline.fit_intervals.score_test`, the scale's
+    column by a central difference: two simulations) says whether freeing the scale would lower the
+    squares by more than noise, without fitting it.
+    """
+    law = DAMPING_LAWS[problem.damping]
+    scale = float(refined.z[DAMPING_INDEX])
+    if law.name == "off" or DAMPING_INDEX in refined.free or not scale > 0 or not refined.success:
+        return ()
+    step = DAMPING_DIFFERENCE_SHARE * scale
+    z = np.repeat(refined.z[:, None], 2, axis=1)
+    z[DAMPING_INDEX] += (step, -step)
+    try:
+        above, below = positions_at(problem, z, threads)
+    except RuntimeError:
+        return ()  # a model that cannot be simulated beside the optimum tells nothing here
+    held = (problem.residual_of(above) - problem.residual_of(below)) / (2 * step)
+    test = score_test(refined.jacobian, refined.residual, 2 * refined.valid_count, held)
+    if not test.rejected:
+        return ()
+    # The same words for every order, so a sweep's fits say it once (notes are gathered without repeats).
+    return (
+        f"the data reject the {law.name} law's damping at scale {scale:g}, which the fits held fixed "
+        f"(a score test at 95 %: they ask for {'less' if test.step < 0 else 'more'} damping), so K_theta "
+        "depends on that choice: fit the damping too (fit.fit_damping = true) or compare the laws "
+        "(whip process --study damping)",
+    )
 
 
 def _joint_fit(

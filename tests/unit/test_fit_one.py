@@ -103,3 +103,18 @@ def test_difference_jacobian_matches_the_sensitivities_and_the_fit_does_not_move
     # Both stop when the next step is below the fit's resolution: 1e-4 decade (fit_refine.RESOLUTION_STEP),
     # or 0.1 of a standard error; they agree to a few of those.
     assert fits["differences"] == pytest.approx(fits["sensitivities"], abs=5e-4)
+
+
+def test_a_held_damping_the_data_reject_is_noted_and_one_they_accept_is_not(spec, rng):
+    """Eq. 12's scale held at 1 on motion damped at 1 (no note) and at 0.3 (a note asking for less)."""
+    notes = {}
+    for true_scale in (1.0, 0.3):
+        t_s = np.arange(1, 121) / FPS
+        truth = simulate(build_model(spec, 4, damping="eq12"), 0.8, t_s, damping_scale=true_scale).stations_m
+        noisy = truth + rng.normal(0.0, NOISE_M, truth.shape)
+        result = fit_order(
+            spec, 4, StationTracks(t_s, default_station_s_m(1.0), noisy), SimulationParams(), FitParams()
+        )
+        notes[true_scale] = [note for note in result.notes if "score test" in note]
+    assert notes[1.0] == []
+    assert len(notes[0.3]) == 1 and "ask for less damping" in notes[0.3][0]
