@@ -13,17 +13,22 @@ figure the performance issue measured before this work, on its machine.
 checkout (``DIR``, e.g. ``git archive <commit> | tar -x -C DIR``) in the same
 run, on the same tracks: the code before a change, beside it.
 
-The machine is shared: the load average before and after is printed.
+The machine is shared: the load average before and after is printed, and beside each
+wall time the CPU time (user + system) of the sweep's processes (``whip`` and the workers it
+waited for): steadier than wall time when others load the machine, and divided by the
+workers it bounds what the sweep's wall time would be on two idle cores.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,16 +37,40 @@ TARGET_S = {"eq12": 10.0, "consistent": 20.0, "off": 60.0}
 ISSUE_TODAY_S = {"eq12": 46.0, "consistent": 161.0, "off": 726.0}
 
 
-def whip(*arguments: str, tree: Path = REPO) -> float:
-    """Run ``whip`` (the package of checkout ``tree``) in a fresh process; its wall time in seconds."""
-    started = time.perf_counter()
+@dataclass(frozen=True)
+class Timing:
+    """Wall time and the CPU time (user + system) of a process and the descendants it waited for, s."""
+
+    wall_s: float
+    cpu_s: float
+
+    def __str__(self) -> str:
+        return f"{self.wall_s:.1f} s (CPU {self.cpu_s:.1f} s)"
+
+
+def children_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def whip(*arguments: str, tree: Path = REPO) -> Timing:
+    """Run ``whip`` (the package of checkout ``tree``) in a fresh process and time it."""
+    started, cpu_before = time.perf_counter(), children_cpu_s()
     done = subprocess.run(
         [sys.executable, "-m", "pipeline.cli", *arguments], capture_output=True, text=True, cwd=tree
     )
-    wall = time.perf_counter() - started
+    timing = Timing(time.perf_counter() - started, children_cpu_s() - cpu_before)
     if done.returncode not in (0, 1):  # 1: a gate failed (an order unreliable); the timing still counts
         raise RuntimeError(f"whip {' '.join(arguments)} exited {done.returncode}: {done.stderr.strip()}")
-    return wall
+    return timing
+
+
+def fastest(timings: list[Timing]) -> Timing:
+    """The fastest wall time and, apart, the least CPU time of repeats."""
+    return Timing(min(t.wall_s for t in timings), min(t.cpu_s for t in timings))
+
+
+NOT_RUN = Timing(float("nan"), float("nan"))
 
 
 def tracked_sample() -> Path:
@@ -76,24 +105,27 @@ def main() -> None:
             two = str(config_file(Path(folder), law, 2))
             if not args.no_warmup:
                 whip(*sweep, two)  # fills the compiled-model cache
-            before = float("nan")
+            before = NOT_RUN
             if args.before is not None:
-                before = min(whip(*sweep, two, tree=args.before.resolve()) for _ in range(args.repeat))
-            best = min(whip(*sweep, two) for _ in range(args.repeat))
-            one = float("nan") if args.no_baseline else whip(*sweep, str(config_file(Path(folder), law, 1)))
+                before = fastest([whip(*sweep, two, tree=args.before.resolve()) for _ in range(args.repeat)])
+            best = fastest([whip(*sweep, two) for _ in range(args.repeat)])
+            one = NOT_RUN if args.no_baseline else whip(*sweep, str(config_file(Path(folder), law, 1)))
             rows.append((law, before, one, best))
-            print(f"  {law}: before {before:.1f} s, 1 worker {one:.1f} s, 2 workers {best:.1f} s", flush=True)
+            print(
+                f"  {law}: before {before}, 1 worker {one}, 2 workers {best}; load {os.getloadavg()[0]:.1f}",
+                flush=True,
+            )
     print()
     print(
-        "| damping | before, 2 workers s | 1 worker s (baseline) | 2 workers s | target s | issue's today s "
-        "| met |"
+        "| damping | before, 2 workers s | 1 worker s (baseline) | 2 workers s | 2 workers CPU s / 2 "
+        "| target s | issue's today s | met (wall) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for law, before, one, two in rows:
         target = TARGET_S.get(law, float("nan"))
         print(
-            f"| {law} | {before:.1f} | {one:.1f} | {two:.1f} | {target:g} "
-            f"| {ISSUE_TODAY_S.get(law, float('nan')):g} | {'yes' if two <= target else 'no'} |"
+            f"| {law} | {before} | {one} | {two.wall_s:.1f} | {two.cpu_s / 2:.1f} | {target:g} "
+            f"| {ISSUE_TODAY_S.get(law, float('nan')):g} | {'yes' if two.wall_s <= target else 'no'} |"
         )
     print(f"load average after: {os.getloadavg()}")
 
