@@ -15,8 +15,10 @@ repeats interleaved:
   Newton-Euler recursion, CVODES with its default options).
 
 Run times are those of the integrator call alone (the same work for all
-three: states at every output time). Each figure is the fastest of
-``--repeats`` runs; the spread column is the
+three: states at every output time), each run timed by both the wall clock
+and this process's CPU time (the simulators run in one thread; CPU time is
+steadier when others load the machine). Each figure is the fastest of
+``--repeats`` runs by that clock; the spread column is the
 largest (slowest - fastest) / fastest among the row's run times, a measure of
 the machine's noise. The agreement column is the largest distance between
 the stations of "after" and "independent". ``--sensitivities`` also times one
@@ -24,6 +26,8 @@ forward-sensitivity integration (d stations / d log10 K_theta, as the fit
 uses) before and after. Run from the repository root:
 
     python benchmarks/bench_simulate.py [--orders 19,49,99] [--repeats 5] [--sensitivities] [--cpu]
+
+(``--cpu`` times the builds and sensitivities by CPU time too; runs are always timed by both.)
 """
 
 from __future__ import annotations
@@ -63,6 +67,13 @@ def fastest(function: Callable[[], object], repeats: int) -> float:
 
 
 CLOCK: list[Callable[[], float]] = [time.perf_counter]  # --cpu: this process's CPU time instead
+
+
+def timed_both(function: Callable[[], object]) -> tuple[float, float, object]:
+    """(wall s, this process's CPU s, result) of one call."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = function()
+    return time.perf_counter() - wall, time.process_time() - cpu, result
 
 
 def timed(function: Callable[[], object]) -> tuple[float, object]:
@@ -149,6 +160,7 @@ class Row:
     k_theta: float
     case: Case
     run_s: dict[str, float]
+    run_cpu_s: dict[str, float]
     spread: float
     agreement_m: float
 
@@ -157,34 +169,40 @@ def measure(case: Case, k_theta: float, repeats: int) -> Row:
     """Interleave the three implementations' runs; keep each one's fastest."""
     runners = case.runners(k_theta)
     times: dict[str, list[float]] = {name: [] for name in runners}
+    cpu_times: dict[str, list[float]] = {name: [] for name in runners}
     last: dict[str, np.ndarray] = {}
     for _ in range(repeats):
         for name, runner in runners.items():
             if len(times[name]) >= 2 and min(times[name]) > SLOW_RUN_S:
                 continue  # slow runs vary less than they cost
-            elapsed, last[name] = timed(runner)
-            times[name].append(elapsed)
+            wall, cpu, last[name] = timed_both(runner)
+            times[name].append(wall)
+            cpu_times[name].append(cpu)
     spread = max((max(values) - min(values)) / min(values) for values in times.values())
     agreement = case.agreement_m(last["after"], last["independent"])
     best = {name: min(values) for name, values in times.items()}
-    return Row(case.order, case.damping, k_theta, case, best, spread, agreement)
+    best_cpu = {name: min(values) for name, values in cpu_times.items()}
+    return Row(case.order, case.damping, k_theta, case, best, best_cpu, spread, agreement)
 
 
 HEADER = (
     f"{'N':>3} {'damping':>7} {'K_th':>5} | {'build before':>12} {'after':>6} {'indep':>6} | "
     f"{'run before':>10} {'after':>7} {'indep':>7} | {'vs before':>9} {'vs indep':>8} | "
+    f"{'CPU after':>9} {'indep':>7} {'vs indep':>8} | "
     f"{'spread':>6} {'agree m':>8} {'method':>10} {'1st build':>9}"
 )
 
 
 def print_row(row: Row) -> None:
-    case, run_s = row.case, row.run_s
+    case, run_s, cpu_s = row.case, row.run_s, row.run_cpu_s
     method = case.simulator.method + ("/C" if case.simulator.compiled else "/VM")
     print(
         f"{row.order:>3} {row.damping:>7} {row.k_theta:>5g} | {case.build_before_s:>12.3f} "
         f"{case.build_after_s:>6.3f} {case.build_independent_s:>6.3f} | {run_s['before']:>10.4f} "
         f"{run_s['after']:>7.4f} {run_s['independent']:>7.4f} | "
-        f"{run_s['before'] / run_s['after']:>8.1f}x {run_s['independent'] / run_s['after']:>7.1f}x | "
+        f"{run_s['before'] / run_s['after']:>8.1f}x {run_s['independent'] / run_s['after']:>7.2f}x | "
+        f"{cpu_s['after']:>9.4f} {cpu_s['independent']:>7.4f} "
+        f"{cpu_s['independent'] / cpu_s['after']:>7.2f}x | "
         f"{row.spread:>5.0%} {row.agreement_m:>8.1e} {method:>10} {case.compile_s:>9.2f}",
         flush=True,
     )
@@ -199,6 +217,7 @@ def print_targets(rows: list[Row]) -> None:
         if row:
             print(
                 f"  simulate 1 s, 99R, {damping:>4}: {row.run_s['before']:.3f} -> {row.run_s['after']:.3f} s "
+                f"wall, CPU {row.run_cpu_s['before']:.3f} -> {row.run_cpu_s['after']:.3f} s "
                 f"(target <= {target} s)"
             )
     for damping in ("eq12", "off"):
@@ -209,9 +228,14 @@ def print_targets(rows: list[Row]) -> None:
                 f"  build 99R {damping:>4}: {case.build_before_s:.3f} -> {case.build_after_s:.3f} s with the "
                 f"library cached ({case.compile_s:.2f} s the first time) (target <= 0.3 s)"
             )
-    ratios = [row.run_s["independent"] / row.run_s["after"] for row in rows if row.order >= 19]
-    if ratios:
-        print(f"  vs independent at N >= 19: {min(ratios):.1f}x to {max(ratios):.1f}x faster (target >= 3x)")
+    for clock, key in (("wall", "run_s"), ("CPU", "run_cpu_s")):
+        runs = [getattr(row, key) for row in rows if row.order >= 19]
+        ratios = [run["independent"] / run["after"] for run in runs]
+        if ratios:
+            print(
+                f"  vs independent at N >= 19, {clock}: {min(ratios):.2f}x to {max(ratios):.2f}x faster "
+                "(target >= 3x)"
+            )
 
 
 def main() -> None:
@@ -227,8 +251,8 @@ def main() -> None:
     parser.add_argument(
         "--cpu",
         action="store_true",
-        help="time by this process's CPU time rather than wall time: steadier when others load the machine "
-        "(the simulators run in one thread; a build's compiler runs in child processes and is not counted)",
+        help="time the builds and sensitivities by this process's CPU time rather than wall time (runs are "
+        "always timed by both; a build's compiler runs in child processes and is not counted)",
     )
     args = parser.parse_args()
     if args.cpu:
@@ -239,7 +263,8 @@ def main() -> None:
     t_s = np.arange(int(DURATION_S * FPS) + 1) / FPS
     print(f"rtol = {params.rtol:g}, atol = {params.atol:g}; {DURATION_S:g} s simulated, {FPS} outputs/s")
     print(
-        f"fastest of {args.repeats} interleaved runs; times in seconds ({'CPU' if args.cpu else 'wall'}); "
+        f"fastest of {args.repeats} interleaved runs; run times in seconds, wall then CPU; builds by "
+        f"{'CPU' if args.cpu else 'wall'}; "
         f"x = how many times faster; load average {' '.join(f'{v:.2f}' for v in os.getloadavg())}"
     )
     print(HEADER)
