@@ -7,11 +7,13 @@ from the damping law and the size of the chain:
     CVODES Adams-Moulton with functional iteration on the explicit ODE
     (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
     Without damping the highest chain modes persist and every method must
-    step at their time scale; Adams then costs one to two right-hand sides
-    per step, with no Jacobian and no linear solve. Its corrector stops
-    iterating once the estimated remaining correction is below
-    :data:`ADAMS_CONVERGENCE_COEFFICIENT` of the error test's bound (SUNDIALS'
-    default is 0.1), which the error test then checks. (A fixed-step velocity
+    step at their time scale; Adams then costs about two right-hand sides
+    per step, with no Jacobian and no linear solve. (A looser corrector test,
+    ``nonlin_conv_coeff`` 1.0 for SUNDIALS' 0.1, takes one and a half times
+    less CPU time at 99R, K_theta = 1, but the solution is then rougher in
+    the parameters: at rtol 1e-11 (4R) its finite differences miss the
+    forward sensitivities by 1.3e-4 of their size, against 1e-5 with 0.1,
+    and the fit's difference quotients would inherit that.) (A fixed-step velocity
     Verlet at its stability limit needs six times fewer right-hand sides at
     99R, K_theta = 1, for a station error of 3e-6 m; but with its step capped
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
@@ -42,7 +44,7 @@ from the damping law and the size of the chain:
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
 positions stay within about 1e-5 m of a converged solution over 1 s (N = 19
-to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 2.7e-6 m with
+to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 1.7e-6 m with
 Adams; the dense ODE at 19R and 29R at most 4e-6 m for K_theta <= 1 and
 1e-5 m at 10, but under Eq. 12 at K_theta = 100 4.6e-5 m at 19R and 2e-5 m
 at 29R; far below what a camera resolves); the tests that compare with an
@@ -132,13 +134,6 @@ ODE_COMPILE_MIN_LINKS = 20
 """Smallest chain whose dense ODE (``"bdf-ode"``) is compiled: its library takes gcc several seconds per
 model and law once per machine (12 s at 19R with the machine's two cores loaded five-fold), worth it where
 a fit runs hundreds of simulations (19R up)."""
-
-ADAMS_CONVERGENCE_COEFFICIENT = 1.0
-"""CVODES' ``nonlin_conv_coeff`` for Adams' functional iteration (SUNDIALS' default 0.1). Measured undamped,
-1 s, default tolerances (19R, 49R: K_theta 1e-4, 1e-2, 1, 100; 99R: 1e-4, 1e-2, 1): 1.4-1.8x less CPU time
-where the chain is stiff (K_theta >= 1 at 49R and 99R, 100 at 19R; 99R, K_theta = 1: 65k right-hand sides
--> 42k), the same elsewhere (0.3 and 0.6 gained nothing or lost); station error against rtol = atol = 1e-11,
-outputs at 20 and 100 per second, at most 2.7e-6 m (19R, K_theta = 1e-3; 1.7e-6 m with 0.1)."""
 
 DRIVE_TERMS = 64
 """Chebyshev terms of a driven base's acceleration: follows drives up to about 20 Hz over 1 s."""
@@ -496,7 +491,6 @@ def _integrator_options(params: SimulationParams, method: Method) -> dict:
         return options | {
             "linear_multistep_method": "adams",
             "nonlinear_solver_iteration": "functional",
-            "nonlin_conv_coeff": ADAMS_CONVERGENCE_COEFFICIENT,
             "second_order_correction": False,
         }
     if method == "bdf-dae":

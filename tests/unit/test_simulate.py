@@ -22,10 +22,10 @@ FREQUENCY_REL_TOL = 0.005  # small swings: the linearised eigenvalues predict th
 ENERGY_REL_TOL = 1e-6  # damping off: integrated at TIGHT tolerances, the energy drifts far less than this
 AGREEMENT_M = 1e-6  # CasADi model vs the independent numpy model, both at TIGHT tolerances
 DEFAULT_ACCURACY_M = 1e-5  # default tolerances: stations within 10 um of a converged solution (simulate docs)
-# Adams (undamped) at default tolerances: the simulate docs state at most 2.7e-6 m (19R-99R, K_theta
-# 1e-4..100, with its corrector's convergence coefficient; it moves with the output grid); about twice
-# that leaves room for another grid and platform.
-ADAMS_DEFAULT_ACCURACY_M = 5e-6
+# Adams (undamped) at default tolerances: the simulate docs state at most 1.7e-6 m (19R-99R, K_theta
+# 1e-4..100; the error moves with the output grid); about twice that leaves room for another grid and
+# platform.
+ADAMS_DEFAULT_ACCURACY_M = 3e-6
 CONVERGENCE_OF_L = 0.005  # 19R and 99R within 0.5 % of L at K_theta = 1: the PRBM converges with N
 
 
@@ -410,8 +410,7 @@ def test_compiled_dense_ode_at_default_tolerances_is_close_to_a_tight_solution(s
 
 @pytest.mark.parametrize("k_theta", [1e-4, 100.0])
 def test_adams_at_default_tolerances_is_close_to_a_tight_solution(spec, k_theta):
-    # The extremes of the fit's range: at 1e-4 the corrector's looser convergence test
-    # (simulate.ADAMS_CONVERGENCE_COEFFICIENT) erred most, at 100 it saves most steps.
+    # The extremes of the fit's range: the softest and the stiffest chain (the most steps).
     model = build_model(spec, 19, damping="off")
     t_s = np.linspace(0, 1, 21)
     simulator = make_simulator(model, t_s)
