@@ -171,8 +171,13 @@ def measure(case: Case, k_theta: float, repeats: int) -> Row:
     times: dict[str, list[float]] = {name: [] for name in runners}
     cpu_times: dict[str, list[float]] = {name: [] for name in runners}
     last: dict[str, np.ndarray] = {}
-    for _ in range(repeats):
-        for name, runner in runners.items():
+    names = list(runners)
+    for repeat in range(repeats):
+        # Each implementation in turn runs first: a run finds the caches holding the previous one's data
+        # (19R, fastest of 60: 3-4 % more CPU time right after the independent implementation than after
+        # another run of the same simulator).
+        for name in names[repeat % len(names) :] + names[: repeat % len(names)]:
+            runner = runners[name]
             if len(times[name]) >= 2 and min(times[name]) > SLOW_RUN_S:
                 continue  # slow runs vary less than they cost
             wall, cpu, last[name] = timed_both(runner)
