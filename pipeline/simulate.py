@@ -8,7 +8,12 @@ from the damping law and the size of the chain:
     (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
     Without damping the highest chain modes persist and every method must
     step at their time scale; Adams then costs about two right-hand sides
-    per step, with no Jacobian and no linear solve. (A fixed-step velocity
+    per step, with no Jacobian and no linear solve. (A looser corrector test,
+    ``nonlin_conv_coeff`` 1.0 for SUNDIALS' 0.1, takes one and a half times
+    less CPU time at 99R, K_theta = 1, but the solution is then rougher in
+    the parameters: at rtol 1e-11 (4R) its finite differences miss the
+    forward sensitivities by 1.3e-4 of their size, against 1e-5 with 0.1,
+    and the fit's difference quotients would inherit that.) (A fixed-step velocity
     Verlet at its stability limit needs six times fewer right-hand sides at
     99R, K_theta = 1, for a station error of 3e-6 m; but with its step capped
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
@@ -39,8 +44,10 @@ from the damping law and the size of the chain:
 All three control the error in the angles (rad) and rates (rad/s) with the
 same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
 positions stay within about 1e-5 m of a converged solution over 1 s (N = 19
-to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 1e-6 m with
-Adams; far below what a camera resolves); the tests that compare with an
+to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 1.7e-6 m with
+Adams; the dense ODE at 19R and 29R at most 4e-6 m for K_theta <= 1 and
+1e-5 m at 10, but under Eq. 12 at K_theta = 100 4.6e-5 m at 19R and 2e-5 m
+at 29R; far below what a camera resolves); the tests that compare with an
 independent scipy implementation tighten both to 1e-11.
 
 Compiled right-hand sides
