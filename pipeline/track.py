@@ -190,7 +190,29 @@ def track_frame(
     pivot), then along the visible centreline. In a frame where the whole
     whip is seen (quality ok), all of them are placed, the tip at s = L; in
     others only those up to the end of what is seen.
+
+    The window near ``previous`` only saves time: its result is kept when it
+    holds the whole whip (quality ok). Anything less is decided on the whole
+    frame: the window's thresholds scale with its own median contrast, which
+    the whip's smear and halo fill more of than they do the frame's (on
+    rendered CRF 28 footage a grey level more, thresholds 15-27 % higher), and
+    can break a faint tip off a whip that the whole frame shows whole; the
+    piece left touches no edge of the window to call for a wider search.
     """
+    window = search_window(previous, context)
+    found = _measure(frame, context, params, window)
+    if window is not None and found.quality != QUALITY_OK:
+        found = _measure(frame, context, params, None)
+    return found
+
+
+def _measure(
+    frame: np.ndarray | PlanarFrame,
+    context: TrackContext,
+    params: TrackParams,
+    roi: tuple[int, int, int, int] | None,
+) -> FrameTrack:
+    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None)."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -201,7 +223,7 @@ def track_frame(
         context.pivot_px,
         context.whip_width_px,
         params.segment,
-        roi=search_window(previous, context),
+        roi=roi,
         noise=context.noise,
         seed_radius_px=context.seed_radius_px,
         whip_bgr=context.whip_bgr,
@@ -407,6 +429,7 @@ def finish(
     valid = np.all(np.isfinite(stations_m), axis=2) & usable[:, None]
     # Where the tip cannot be told, its station stays in the table for inspection but is not valid.
     valid[:, -1] &= ~np.array([f.tip_ambiguous for f in frames])
+    valid[:, -1] &= ~_smear_unseen(frames, stations_px[:, -1], context.whip_width_px, fps, exposure_s)
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),
@@ -419,6 +442,33 @@ def finish(
     )
     blur = _blur(frames, stations_px[:, -1], release.frame, context.whip_width_px, fps, exposure_s)
     return Tracks(stations=tracks, release=release, anchor=anchor, fps=fps, pivot=context.pivot, blur=blur)
+
+
+def _smear_unseen(
+    frames: Sequence[FrameTrack], tip_px: np.ndarray, whip_width_px: float, fps: float, exposure_s: float
+) -> np.ndarray:
+    """Which frames' tip (F, 2) pixels sits in a smear mostly unseen, so that where in it the whip was at
+    mid-exposure cannot be told, (F,) bool (all False when the exposure is unknown, ``exposure_s`` 0).
+
+    In one exposure the tip moves b = its speed x the exposure, and its smear spans b + w / 2 across
+    above a quarter of its peak (a whip w wide, :class:`BlurReport`); where the wall is of nearly the
+    whip's colour, or compression wipes the smear's faint edge out, less of it is measured
+    (``FrameTrack.tip_smear_px``), and the centreline's end sits in the part seen, the smear's centre
+    anywhere within half of what is not. Beyond MAX_TIP_GAP_WIDTHS whip widths that is a guess, as a
+    tip placed that far past the visible end is. The speed is the tracked tip's, between the nearest
+    frames where it was placed (a tip a few pixels off changes a smear of several widths little).
+    """
+    unseen = np.zeros(len(frames), bool)
+    placed = np.flatnonzero(np.all(np.isfinite(tip_px), axis=1))
+    if exposure_s <= 0 or placed.size < 2:
+        return unseen
+    velocity_px = np.gradient(tip_px[placed], placed, axis=0)  # per frame, central where both sides exist
+    blur_px = np.hypot(*velocity_px.T) * fps * exposure_s
+    smear_px = np.array([frames[index].tip_smear_px for index in placed])
+    expected_px = blur_px + 0.5 * whip_width_px
+    # NaN (no smear measured) compares false: nothing measured is left as the centreline placed it.
+    unseen[placed] = 0.5 * (expected_px - smear_px) > MAX_TIP_GAP_WIDTHS * whip_width_px
+    return unseen
 
 
 def _blur(
