@@ -415,6 +415,11 @@ GAP_MAX_WIDTHS = 20.0
 GAP_AXIS_WIDTHS = 3.0
 # A whip crosses few such bands between its pivot and its tip.
 MAX_GAPS = 8
+# Where no piece follows, the steps from the far end that are the whip (GAP_SHARE), before the first
+# that is not, are its faint end: a fast tip's smear over a wall of nearly its colour, or one whose
+# faint edge compression wiped out of the foreground. They are kept (at least TAIL_STEPS of them, so a
+# pixel of a sharp tip's soft edge is not a tail) and the search ends there.
+TAIL_STEPS = 2
 
 
 @dataclass(frozen=True)
@@ -446,9 +451,10 @@ def _across_gaps(
     """
     joined, drawn = candidates, None
     for _ in range(MAX_GAPS):
-        path = _gap_path(joined, contrast, chosen, pivot_px, whip_width_px, high, colours)
-        if path is None:
+        found_path = _gap_path(joined, contrast, chosen, pivot_px, whip_width_px, high, colours)
+        if found_path is None:
             break
+        path, gap = found_path
         if drawn is None:
             joined, drawn = candidates.copy(), np.zeros_like(candidates)
         for image in (joined, drawn):
@@ -457,6 +463,8 @@ def _across_gaps(
         if found is None:  # cannot happen: the bridge only adds to the component
             break
         chosen = found
+        if not gap:
+            break  # the whip's faint tail: nothing follows it
     return chosen, drawn
 
 
@@ -540,9 +548,10 @@ def _gap_path(
     whip_width_px: float,
     high: float,
     colours: _Colours,
-) -> np.ndarray | None:
-    """The path (K, 1, 2) int32 (x, y) pixels across a gap from the far end of the pivot component
-    ``chosen`` to a piece of more whip (see GAP_SHARE), or None if there is none."""
+) -> tuple[np.ndarray, bool] | None:
+    """The path (K, 1, 2) int32 (x, y) pixels from the far end of the pivot component ``chosen`` across
+    a gap to a piece of more whip (see GAP_SHARE), and True; else the whip's faint tail beyond that end
+    (see TAIL_STEPS), and False; None if there is neither."""
     mask, (x0, y0, _, _) = chosen
     end, axis = _end_and_axis(chosen, pivot_px, whip_width_px)
     normal = np.array([-axis[1], axis[0]])
@@ -553,16 +562,19 @@ def _gap_path(
         return None
     fill: np.ndarray | None = None  # made at the first piece met (most searches meet none)
     path, lateral, missed, blind_px = [end], 0.0, 0, 0
+    tail = 0  # steps of the path that are the whip, from the end, before any miss or blind step
     for step in np.arange(1.0, GAP_MAX_WIDTHS * whip_width_px + 1.0):
         points = end + step * axis + (lateral + across)[:, None] * normal
         xs, ys = np.round(points).astype(int).T
         if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
-            return None
+            break
         share, blind = _share_at(colours, xs, ys)
         # Three pixels across (the whip is wider): their mean's noise is the share's over sqrt 3.
         share = np.convolve(share, np.full(3, 1.0 / 3.0), mode="same")
         best = int(np.argmax(share))
         if share[best] >= GAP_SHARE:
+            if tail == len(path) - 1:
+                tail += 1
             missed = 0
             # Follow the whip across: a bend moves its centre by under a pixel a step.
             lateral += float(np.clip(across[best], -1.0, 1.0))
@@ -572,7 +584,7 @@ def _gap_path(
         else:
             missed += 1
             if missed > whip_width_px:
-                return None
+                break
             best = centre
         path.append(end + step * axis + lateral * normal)
         x, y = int(xs[best]), int(ys[best])
@@ -584,8 +596,10 @@ def _gap_path(
         if fill is None:
             fill = np.zeros((height + 2, width + 2), np.uint8)
         if _more_whip(candidates, contrast, fill, (x, y), high, least_px):
-            return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2)
-    return None
+            return np.round(np.array(path)).astype(np.int32).reshape(-1, 1, 2), True
+    if tail < TAIL_STEPS:
+        return None
+    return np.round(np.array(path[: tail + 1])).astype(np.int32).reshape(-1, 1, 2), False
 
 
 # The quick look ahead (:func:`_nothing_ahead`) counts a step as a miss only if its share is below GAP_SHARE

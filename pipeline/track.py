@@ -464,7 +464,7 @@ def _smear_unseen(
         return unseen
     velocity_px = np.gradient(tip_px[placed], placed, axis=0)  # per frame, central where both sides exist
     blur_px = np.hypot(*velocity_px.T) * fps * exposure_s
-    smear_px = np.array([frames[index].tip_smear_px for index in placed])
+    smear_px = np.array([frame.tip_smear_px for frame in frames])[placed]
     expected_px = blur_px + 0.5 * whip_width_px
     # NaN (no smear measured) compares false: nothing measured is left as the centreline placed it.
     unseen[placed] = 0.5 * (expected_px - smear_px) > MAX_TIP_GAP_WIDTHS * whip_width_px

@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -30,7 +31,17 @@ from pipeline.synthetic import (
     truth_table,
 )
 from pipeline.tables import station_table
-from pipeline.track import MAX_TIP_GAP_WIDTHS, TrackError, _tip_unseen, prepare, track_chunk
+from pipeline.track import (
+    MAX_TIP_GAP_WIDTHS,
+    FrameTrack,
+    TrackError,
+    _smear_unseen,
+    _tip_unseen,
+    prepare,
+    search_window,
+    track_chunk,
+    track_frame,
+)
 from pipeline.video import keyframe_indices, read_range, write_video
 
 # Accuracy targets on rendered footage with truth (sharp 1 ms exposure, smooth wall).
@@ -171,6 +182,55 @@ def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(p
         for a, b in zip(windowed, whole, strict=True)
     )
     assert sum(np.isfinite(track.stations_px).all() for track in windowed) >= 35
+
+
+# A wall patch in the search window that is noisier in one frame than in the background's samples: a
+# contrast of half the smallest low threshold (SegmentParams.min_contrast) is no foreground over the whole
+# frame, yet it is the window's median contrast, several times the samples' noise, and the window's
+# thresholds rise with it.
+WINDOW_PATTERN_SHARE = 0.5
+# The faded tip's peak contrast, in smallest low thresholds: above the whole frame's thresholds, below the
+# raised ones of the window.
+FADED_TIP_LOWS = 2.5
+WINDOW_FRAME = 60  # after release: the whip swings free, wholly in view
+
+
+def test_a_whip_found_short_in_the_search_window_is_searched_for_in_the_whole_frame(plain_clip, spec, rng):
+    """The window near the previous frame's whip only saves time: a whip it finds short (here its faint
+    tip lost to the thresholds of a window noisier than the frame) is looked for over the whole frame,
+    which shows it whole, rather than accepted because the piece left touches no edge of the window
+    (before, this frame was occluded at 0.88 L)."""
+    outcome, truth, _ = plain_clip
+    video = outcome.tracks_path.parents[1] / "plain.mp4"
+    params = TrackParams()
+    camera = scene_camera()
+    context = prepare(camera, spec, sample_frames(video, 15, None), params, anchor=board_anchor(camera))
+    frames = read_range(video, WINDOW_FRAME - 1, WINDOW_FRAME + 1, pixel_format=TRACKING_PIXELS)
+    before, frame = (f.bgr() for f in frames)
+    previous = track_frame(before, context, params)
+    assert previous.quality == QUALITY_OK
+    x0, y0, x1, y1 = search_window(previous, context)
+    wall = context.background.astype(np.float64)
+    image = frame.astype(np.float64)
+    # The tip's last tenth faded towards the wall, to a peak contrast of FADED_TIP_LOWS low thresholds.
+    true_px = truth[truth.frame == WINDOW_FRAME].sort_values("station")[["x_px", "y_px"]].to_numpy()
+    near_tip = np.zeros(frame.shape[:2], np.uint8)
+    thickness = round(4 * context.whip_width_px)
+    cv2.polylines(near_tip, [np.round(true_px[9:]).astype(np.int32)], False, 1, thickness)
+    tip = near_tip.astype(bool)
+    floor = params.segment.min_contrast
+    share = FADED_TIP_LOWS * floor / np.abs(image - wall)[tip].max()
+    image[tip] = wall[tip] + share * (image[tip] - wall[tip])
+    # Noise of +-WINDOW_PATTERN_SHARE low thresholds, its signs at random, over the window: the frame's
+    # gain (a median ratio) is unchanged, the window's median contrast rises to it.
+    sign = rng.choice([-1.0, 1.0], size=(y1 - y0, x1 - x0))[..., None]
+    image[y0:y1, x0:x1] += sign * WINDOW_PATTERN_SHARE * floor
+    edited = np.clip(np.round(image), 0, 255).astype(np.uint8)
+    whole = track_frame(edited, context, params)
+    assert whole.quality == QUALITY_OK, "the whole frame must show the faded whip whole for this test"
+    windowed = track_frame(edited, context, params, previous)
+    assert windowed.quality == QUALITY_OK
+    np.testing.assert_array_equal(windowed.stations_px, whole.stations_px)
 
 
 def test_occluder_frames_are_flagged_and_no_station_sits_on_it(tmp_path, rod_reference, spec):
@@ -481,6 +541,32 @@ def test_a_visible_end_over_a_whip_width_short_of_the_tip_is_not_a_whole_whip(rn
         assert not _tip_unseen(end_m, spec)
         assert not _tip_unseen(end_m - 0.9 * gap_m, spec)
         assert _tip_unseen(end_m - 1.1 * gap_m, spec)
+
+
+def _frames_with_smear(smear_px: np.ndarray) -> list[FrameTrack]:
+    """Whole frames (no stations needed) whose tip smear measured ``smear_px`` (F,) pixels across."""
+    missing = np.full((11, 2), np.nan)
+    return [FrameTrack(missing, missing, 1.0, QUALITY_OK, float(smear)) for smear in smear_px]
+
+
+def test_a_tip_in_a_smear_mostly_unseen_is_not_valid(rng):
+    """A tip moving b px in one exposure smears b + w / 2 across: measured that wide, its centre is the
+    whip at mid-exposure; measured as narrow as the sharp whip, the whip was anywhere within half the
+    unseen part of it, beyond MAX_TIP_GAP_WIDTHS whip widths a guess. Whatever the whip and the speed."""
+    for _ in range(20):
+        width_px = float(rng.uniform(3.0, 12.0))
+        fps = float(rng.uniform(120.0, 960.0))
+        limit_px = 2.0 * MAX_TIP_GAP_WIDTHS * width_px  # the unseen part of the smear that is a guess
+        # Blur per frame, exposure a full frame: half the frames well within, half well beyond the limit.
+        blur_px = width_px + limit_px * np.repeat([0.5, 1.5], 5)
+        tip_px = np.column_stack([np.cumsum(blur_px), np.full(blur_px.size, 100.0)])
+        seen_whole = _frames_with_smear(blur_px + 0.5 * width_px)
+        seen_sharp = _frames_with_smear(np.full(blur_px.size, width_px))
+        assert not _smear_unseen(seen_whole, tip_px, width_px, fps, 1.0 / fps).any()
+        unseen = _smear_unseen(seen_sharp, tip_px, width_px, fps, 1.0 / fps)
+        # The end frames' speeds are one-sided; the middle ones mix both halves' steps.
+        assert not unseen[:3].any() and unseen[-3:].all()
+        assert not _smear_unseen(seen_sharp, tip_px, width_px, fps, 0.0).any()  # the exposure unknown
 
 
 # ---------------------------------------------------------------- a smeared tip at the bottom of the swing

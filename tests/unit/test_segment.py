@@ -208,6 +208,29 @@ def test_a_smear_of_the_whip_is_no_occluder_but_a_pole_is():
     assert blocked is not None and blocked.touches_wide
 
 
+# The faint end below is kept to within this many pixels of where it ends (the drawn bridge's round cap,
+# half a whip width, and a pixel of rounding), and not beyond it.
+TAIL_END_TOL_PX = 4
+
+
+def test_a_faint_end_of_the_whip_below_the_thresholds_is_kept_by_its_colour():
+    """The whip's last 25 px (five widths) lie over a wall of nearly its colour, smeared to half its
+    colour there: their contrast (9) is under the low threshold (10), but each pixel is the wall's colour
+    moved half-way to the whip's, which no wall does by itself. The mask reaches that end (before, it
+    stopped where the contrast did, at x = 150), and no farther."""
+    whip = np.array([60.0, 70.0, 180.0])
+    wall = np.tile(np.array([175.0, 170.0, 163.0]), (120, 200, 1))
+    wall[:, 140:] = whip + 18.0  # a wall of nearly the whip's colour (not blind: 18 > the low threshold)
+    image = wall.copy()
+    image[58:63, 20:150] = whip
+    image[58:63, 150:175] = 0.5 * (wall[58:63, 150:175] + whip)
+    background = wall.round().astype(np.uint8)
+    seg = segment_frame(image.round().astype(np.uint8), background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert seg is not None
+    end_px = seg.offset_px[0] + np.flatnonzero(seg.mask.any(axis=0)).max()
+    assert 175 - TAIL_END_TOL_PX <= end_px <= 175 + TAIL_END_TOL_PX
+
+
 # On a wall with an edge under the rod, the coverage's centroid stays on the rod: within 0.05 px (the
 # interpolation of the profiles), where the colour difference's moves by over a tenth of a pixel.
 COVERAGE_CENTRE_TOL_PX = 0.05
