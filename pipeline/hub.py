@@ -56,12 +56,22 @@ from pipeline.camera import Anchor, CameraModel, pivot_pixel, pixel_size_m, worl
 from pipeline.errors import PipelineError
 from pipeline.records import BaseDrive
 
-RING_FROM = 0.45
-"""Innermost ring, as a share of the hub's radius: closer in, an edge that compression shifts by a tenth
-of a pixel turns the arm by more (0.55 deg measured at CRF 28 from 0.3 of the radius)."""
+RING_FROM = 0.35
+"""Innermost ring, as a share of the hub's radius. Each band of rings is measured and smoothed on its own
+(:data:`RING_BANDS`), so an inner band's coarser error (an edge that compression shifts by a tenth of a
+pixel turns it by more) weighs one band's share, not the whole profile's."""
 
 RING_TO = 0.85
 """Outermost ring, as a share of the hub's radius: clear of the rim's anti-aliased edge and the whip."""
+
+RING_BANDS = 5
+"""The rings are split into this many bands from :data:`RING_FROM` to :data:`RING_TO`, each a tenth of the
+radius wide (about 2.3 px on a 5 cm hub at 2.2 mm a pixel, so a band lies within one or two of H.264's
+blocks along the arm): each band's arm is measured and smoothed in time apart and the drive is their mean.
+The encoder refreshes the blocks along the arm at different frames, so one band's frames lead where
+another's are stale; a profile averaged over all rings before the fit mixed their sawtooths (measured on
+16 rendered clips, seeds 1-16: the median clip's worst frame 0.26 -> 0.18 deg at CRF 18-20, 0.39 -> 0.34
+at 21-24, and the worst clip's 0.30 -> 0.22, 0.43 -> 0.40, 0.84 -> 0.78)."""
 
 ANGLE_STEP_RAD = math.radians(0.25)
 """Spacing of a ring's samples: a fraction of the arm's angular width at the rings (degrees)."""
@@ -124,7 +134,12 @@ def _dip_centre_rad(angles_rad: np.ndarray, profile: np.ndarray, half_width_rad:
     return float(angles_rad[0] + centre * ANGLE_STEP_RAD)
 
 
-def arm_angle_rad(
+def _band_rows(ring_count: int) -> list[np.ndarray]:
+    """The rings' row indices of each band (:data:`RING_BANDS`), innermost first."""
+    return np.array_split(np.arange(ring_count), min(RING_BANDS, ring_count))
+
+
+def arm_band_angles_rad(
     frame: np.ndarray,
     camera: CameraModel,
     anchor: Anchor,
@@ -132,8 +147,11 @@ def arm_angle_rad(
     radius_m: float,
     arm_m: float,
     rings: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None,
-) -> float:
-    """The drive's angle in one frame: the hub's arm's direction plus pi, radians (world).
+) -> np.ndarray:
+    """The drive's angle in one frame from each band of rings (:data:`RING_BANDS`), (B,) radians (world).
+
+    Each band's profile is its rings' mean brightness against the world angle; its dip's centre
+    (:func:`_dip_centre_rad`), plus pi, is the band's angle.
 
     Parameters
     ----------
@@ -147,14 +165,38 @@ def arm_angle_rad(
     Raises
     ------
     HubError
-        When the frame shows no arm (no dip well above the profile's noise).
+        When a band shows no arm (no dip well above its profile's noise).
     """
     angles, (map_x, map_y) = rings if rings is not None else hub_rings(camera, anchor, radius_m=radius_m)
     samples = cv2.remap(_grey(frame).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
-    profile = samples.mean(axis=0)
-    # The arm's angular half-width at the innermost ring, and a margin for its anti-aliased edges.
-    half_width_rad = math.atan2(0.5 * arm_m, RING_FROM * radius_m) + math.radians(5.0)
-    return math.remainder(_dip_centre_rad(angles, profile, half_width_rad) + math.pi, 2 * math.pi)
+    found = []
+    for rows in _band_rows(samples.shape[0]):
+        # The arm's angular half-width at the band's innermost ring, and a margin for its anti-aliased edges.
+        inner_m = (RING_FROM + rows[0] * ANGLE_STEP_RAD) * radius_m
+        half_width_rad = math.atan2(0.5 * arm_m, inner_m) + math.radians(5.0)
+        centre = _dip_centre_rad(angles, samples[rows].mean(axis=0), half_width_rad)
+        found.append(math.remainder(centre + math.pi, 2 * math.pi))
+    return np.asarray(found)
+
+
+def arm_angle_rad(
+    frame: np.ndarray,
+    camera: CameraModel,
+    anchor: Anchor,
+    *,
+    radius_m: float,
+    arm_m: float,
+    rings: tuple[np.ndarray, tuple[np.ndarray, np.ndarray]] | None = None,
+) -> float:
+    """The drive's angle in one frame: the mean of :func:`arm_band_angles_rad`, radians (world).
+
+    Raises
+    ------
+    HubError
+        When a band of rings shows no arm (no dip well above its profile's noise).
+    """
+    bands = arm_band_angles_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings)
+    return math.remainder(float(bands_mean_rad(bands[:, None])[0]), 2 * math.pi)
 
 
 MIN_ARM_PX = 2.0
@@ -194,7 +236,7 @@ def hub_rings(
     return angles, (map_x, map_y)
 
 
-def arm_angles_rad(
+def band_angles_rad(
     frames: Iterable[np.ndarray],
     camera: CameraModel,
     anchor: Anchor,
@@ -202,7 +244,8 @@ def arm_angles_rad(
     radius_m: float,
     arm_m: float,
 ) -> np.ndarray:
-    """:func:`arm_angle_rad` of every frame, unwrapped, (F,) radians (world), before any smoothing.
+    """:func:`arm_band_angles_rad` of every frame, each band unwrapped over time, (B, F) radians (world),
+    before any smoothing.
 
     Raises
     ------
@@ -213,10 +256,40 @@ def arm_angles_rad(
     angles = []
     for index, frame in enumerate(frames):
         try:
-            angles.append(arm_angle_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings))
+            angles.append(
+                arm_band_angles_rad(frame, camera, anchor, radius_m=radius_m, arm_m=arm_m, rings=rings)
+            )
         except HubError as error:
             raise HubError(f"frame {index}: {error}") from None
-    return np.unwrap(np.asarray(angles, float))
+    if not angles:
+        return np.zeros((RING_BANDS, 0))
+    return np.unwrap(np.asarray(angles, float), axis=0).T
+
+
+def arm_angles_rad(
+    frames: Iterable[np.ndarray],
+    camera: CameraModel,
+    anchor: Anchor,
+    *,
+    radius_m: float,
+    arm_m: float,
+) -> np.ndarray:
+    """Every frame's angle, the mean of its bands' (:func:`band_angles_rad`), unwrapped, (F,) radians.
+
+    Raises
+    ------
+    HubError
+        When a frame shows no arm (the message names the frame, counted from 0).
+    """
+    bands = band_angles_rad(frames, camera, anchor, radius_m=radius_m, arm_m=arm_m)
+    return bands_mean_rad(bands)
+
+
+def bands_mean_rad(bands_rad: np.ndarray) -> np.ndarray:
+    """(F,) the mean over the bands of (B, F) unwrapped angles, each band on the first band's turn."""
+    bands_rad = np.asarray(bands_rad, float)
+    turns = np.round((bands_rad[:, :1] - bands_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
+    return np.mean(bands_rad - turns, axis=0)
 
 
 LEAD_EXPECTILE = 0.9
@@ -260,26 +333,8 @@ def _trailing_stale(angles_rad: np.ndarray, fit_step_rad: np.ndarray) -> np.ndar
     return np.arange(angles_rad.size) > (last[-1] if last.size else angles_rad.size)
 
 
-def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
-    """The per-frame angles smoothed in time, following the frames that lead where the arm turns.
-
-    A cubic smoothing spline (its smoothing by generalised cross-validation, as the stations' base angle
-    is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns and by
-    ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames after
-    the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the weights
-    stay the same. The drive's standard uncertainty (``sigma_rad``) is the frames' RMS about it; the
-    pivot's share is added by :func:`hub_drive` (:func:`drive_uncertainty`).
-
-    Raises
-    ------
-    HubError
-        When the times and angles differ in number, or there are fewer than 4.
-    """
-    t_s, angles_rad = np.asarray(t_s, float), np.asarray(angles_rad, float)
-    if angles_rad.size != t_s.size or t_s.size < 4:
-        raise HubError(
-            f"expected one time per frame and at least 4 frames, got {angles_rad.size} and {t_s.size}"
-        )
+def _follow_leading(t_s: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
+    """(F,) one series of angles smoothed in time, following its leading frames (:func:`smooth_drive`)."""
     spline = make_smoothing_spline(t_s, angles_rad)
     noise_rad = _frame_noise_rad(angles_rad)
     step_s = np.gradient(t_s)
@@ -296,24 +351,55 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
             break
         weights = updated
         spline = make_smoothing_spline(t_s, angles_rad, w=weights)
-    smooth = spline(t_s)
-    scatter_rad = float(np.sqrt(np.mean((angles_rad - smooth) ** 2)))
-    return BaseDrive(t_s, smooth, source, sigma_rad=scatter_rad)
+    return np.asarray(spline(t_s), float)
+
+
+def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
+    """The per-frame angles smoothed in time, following the frames that lead where the arm turns.
+
+    Each band's series (a row of (B, F) angles from :func:`band_angles_rad`, or one (F,) series) is
+    smoothed by a cubic smoothing spline (its smoothing by generalised cross-validation, as the stations'
+    base angle is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns
+    and by ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames
+    after the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the
+    weights stay the same; the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
+    RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
+    number: neighbouring bands share blocks, so their compression errors are alike); the pivot's share is
+    added by :func:`hub_drive` (:func:`drive_uncertainty`).
+
+    Raises
+    ------
+    HubError
+        When the times and angles differ in number, or there are fewer than 4.
+    """
+    t_s, angles_rad = np.asarray(t_s, float), np.asarray(angles_rad, float)
+    bands = np.atleast_2d(angles_rad)
+    if angles_rad.ndim > 2 or bands.shape[1] != t_s.size or t_s.size < 4:
+        raise HubError(
+            f"expected one time per frame and at least 4 frames, got {bands.shape[-1]} and {t_s.size}"
+        )
+    smooth = np.stack([_follow_leading(t_s, series) for series in bands])
+    scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
+    return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=scatter_rad)
 
 
 def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:
     """How far the arm's measured angle turns per pixel the pivot is off across the arm, radians per pixel.
 
     A ring of radius r (pixels) about a centre d pixels off the arm's axis, across it, sees the arm d / r
-    radians aside (d much less than r). The profile is the rings' mean, so its dip's centroid weighs each
-    ring by its dip's area, the arm's width over r: the angle moves by d sum(r^-2) / sum(r^-1). At 2.2 mm
-    a pixel on a 5 cm hub that is 0.072 rad (4.1 degrees) a pixel (a rendered arm: 4.2), so a pivot found
-    to 0.3 px turns the drive by up to 1.2 degrees.
+    radians aside (d much less than r). A band's profile is its rings' mean, so its dip's centroid weighs
+    each ring by its dip's area, the arm's width over r: the band's angle moves by d sum(r^-2) / sum(r^-1)
+    over its rings, and the drive (the bands' mean) by the mean of that over the bands. At 2.2 mm a pixel
+    on a 5 cm hub that is about 4.5 degrees a pixel, so a pivot found to 0.3 px turns the drive by up to
+    1.4 degrees.
     """
     _, (map_x, map_y) = hub_rings(camera, anchor, radius_m=radius_m)
     centre = pivot_pixel(camera, anchor)
     radius_px = np.hypot(map_x - centre[0], map_y - centre[1]).mean(axis=1)
-    return float(np.sum(radius_px**-2.0) / np.sum(1.0 / radius_px))
+    per_band = [
+        np.sum(radius_px[rows] ** -2.0) / np.sum(1.0 / radius_px[rows]) for rows in _band_rows(radius_px.size)
+    ]
+    return float(np.mean(per_band))
 
 
 def drive_uncertainty(
@@ -342,7 +428,7 @@ def hub_drive(
     arm_m: float,
     source: str = "footage (hub)",
 ) -> BaseDrive:
-    """The drive's angle over the video: :func:`arm_angles_rad` about the pivot combined with the rim's
+    """The drive's angle over the video: :func:`band_angles_rad` about the pivot combined with the rim's
     centre (:func:`combined_anchor`), then :func:`smooth_drive`.
 
     Parameters
@@ -357,8 +443,8 @@ def hub_drive(
     """
     frames = list(frames)  # twice over: the rim's centre, then the arm about it
     centred = combined_anchor(anchor, rim_centre(frames, camera, anchor, radius_m=radius_m))
-    angles = arm_angles_rad(frames, camera, centred, radius_m=radius_m, arm_m=arm_m)
-    drive = smooth_drive(t_s, angles, source=source)
+    bands = band_angles_rad(frames, camera, centred, radius_m=radius_m, arm_m=arm_m)
+    drive = smooth_drive(t_s, bands, source=source)
     sigma_rad, pivot_rad = drive_uncertainty(drive.sigma_rad or 0.0, camera, centred, radius_m=radius_m)
     return replace(drive, sigma_rad=sigma_rad, pivot_sigma_rad=pivot_rad)
 

@@ -24,7 +24,8 @@ from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
 from pipeline.hub import (
     HubError,
-    arm_angles_rad,
+    band_angles_rad,
+    bands_mean_rad,
     combined_anchor,
     drive_uncertainty,
     rim_centre,
@@ -221,7 +222,7 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
     if anchor.pivot_sigma_px is not None:
         anchor = combined_anchor(anchor, rim_centre(chosen(), camera, anchor, radius_m=hub.radius_m))
     try:
-        measured = arm_angles_rad(
+        bands = band_angles_rad(
             _counted(chosen(), frames.size, progress),
             camera,
             anchor,
@@ -233,11 +234,12 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
             f"{video}: {_named_frame(error, frames)}; check [hub] radius_m and arm_width_m, or choose "
             '[fit] drive = "encoder" or "stations"'
         ) from None
-    if measured.size != frames.size:
+    if bands.shape[1] != frames.size:
         raise HubError(
-            f"{video}: {measured.size} of the {frames.size} tracked frames decode; re-run whip track"
+            f"{video}: {bands.shape[1]} of the {frames.size} tracked frames decode; re-run whip track"
         )
-    drive = smooth_drive(t_s, measured, source=_hub_source(results))
+    measured = bands_mean_rad(bands)
+    drive = smooth_drive(t_s, bands, source=_hub_source(results))
     sigma_rad, pivot_rad = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=hub.radius_m)
     table = pd.DataFrame(
         {
