@@ -8,11 +8,12 @@ theta(t) = A (1 - cos 2 pi f t) / 2 with A in -40..-10 deg and f in 0.5..1.5 Hz,
 on a wall drawn from smooth and four photographs, 4 frames at rest then 0.3 s,
 compressed at a CRF drawn from 18..28; the whip's own motion is the bundled
 reference rod (the hub hides its root, so it does not touch the measure). Each
-frame's arm is measured (:func:`pipeline.hub.arm_angles_rad`) and smoothed in
-time two ways: the baseline, a cubic smoothing spline centred on the frames
-(generalised cross-validation), as the measure was before; and
+frame's arm is measured in bands of rings (:func:`pipeline.hub.band_angles_rad`)
+and smoothed in time three ways: a cubic smoothing spline centred on the bands'
+mean (generalised cross-validation); the bands' mean as one series through
 :func:`pipeline.hub.smooth_drive`, which follows the frames that lead where the
-arm turns. Printed per CRF band: the worst frame's error over the clips (the
+arm turns (the baseline: as one profile over all rings was before); and each
+band's series through it, the drive their mean (the method). Printed per CRF band: the worst frame's error over the clips (the
 target is the issue's half degree in every frame), the median clip's worst
 frame, and the error at rest (before release: compression's own, which no fit
 over time removes); the drive's standard uncertainty from the footage (the
@@ -22,7 +23,8 @@ pivot is off by 0.3 px in a random direction (a pivot found from the whip's
 motion is known to about that), beside the pivot's share of the uncertainty
 that ``pipeline.hub.drive_uncertainty`` reports for it; and the same with the
 pivot combined with the hub's centre from its rim (``pipeline.hub.combined_anchor``), for the
-pivot 0.3 px off and for the exact pivot given the same uncertainty. The load average is
+pivot 0.3 px off (with the ratio of its worst frame to the whole uncertainty the drive states) and
+for the exact pivot given the same uncertainty. The load average is
 printed: the numbers do not depend on it, the time does.
 """
 
@@ -76,16 +78,19 @@ def clip(seed: int, folder: Path) -> dict:
     frames = render_whip_video(camera, WhipSpec(), motion, scene, DURATION_S, hub_angle=drive)
     write_video(path, frames, scene.fps, crf=crf)
     t_s = frame_times_s(scene, DURATION_S)
-    measured = hub.arm_angles_rad(
+    bands = hub.band_angles_rad(
         FrameReader(path, pixel_format="gray"),
         camera,
         anchor,
         radius_m=scene.hub_radius_m,
         arm_m=scene.hub_arm_m,
     )
+    measured = hub.bands_mean_rad(bands)
     truth = np.array([drive(t) for t in t_s])
     centred = make_smoothing_spline(t_s, measured)(t_s)
-    smoothed = hub.smooth_drive(t_s, measured, source="bench")
+    # The baseline: the bands' mean smoothed as one series (as one profile over all rings was).
+    one_series = hub.smooth_drive(t_s, measured, source="bench").angle_rad
+    smoothed = hub.smooth_drive(t_s, bands, source="bench")
     lead = smoothed.angle_rad
     rest = t_s < 0
     direction = rng.uniform(0, 2 * math.pi)
@@ -98,7 +103,7 @@ def clip(seed: int, folder: Path) -> dict:
         pivot_sigma_px=PIVOT_OFF_PX,
     )
     hub_size = {"radius_m": scene.hub_radius_m, "arm_m": scene.hub_arm_m}
-    off_measured = hub.arm_angles_rad(FrameReader(path, pixel_format="gray"), camera, moved, **hub_size)
+    off_measured = hub.band_angles_rad(FrameReader(path, pixel_format="gray"), camera, moved, **hub_size)
     off_lead = hub.smooth_drive(t_s, off_measured, source="bench").angle_rad
     _, pivot_rad = hub.drive_uncertainty(0.0, camera, moved, radius_m=scene.hub_radius_m)
     # The rim's centre combined with the pivot 0.3 px off, and with the exact pivot given the same sigma
@@ -109,14 +114,21 @@ def clip(seed: int, folder: Path) -> dict:
             FrameReader(path, pixel_format="gray"), camera, given, radius_m=scene.hub_radius_m
         )
         about = hub.combined_anchor(given, rim)
-        angles = hub.arm_angles_rad(FrameReader(path, pixel_format="gray"), camera, about, **hub_size)
-        lead_rad = hub.smooth_drive(t_s, angles, source="bench").angle_rad
-        combined[f"combined_{name}_deg"] = float(np.abs(np.degrees(lead_rad - truth)).max())
+        angles = hub.band_angles_rad(FrameReader(path, pixel_format="gray"), camera, about, **hub_size)
+        combined_drive = hub.smooth_drive(t_s, angles, source="bench")
+        worst_deg = float(np.abs(np.degrees(combined_drive.angle_rad - truth)).max())
+        combined[f"combined_{name}_deg"] = worst_deg
         combined[f"combined_{name}_px"] = float(
             np.hypot(*(pivot_pixel(camera, about) - pivot_pixel(camera, anchor)))
         )
         _, share_rad = hub.drive_uncertainty(0.0, camera, about, radius_m=scene.hub_radius_m)
         combined[f"combined_{name}_sigma_deg"] = math.degrees(share_rad or math.nan)
+        # The drive's whole stated uncertainty (the frames' scatter and the centre's share), as hub_drive
+        # reports it, against the clip's worst frame: above about 3 the uncertainty is not honest.
+        total_rad, _ = hub.drive_uncertainty(
+            combined_drive.sigma_rad or 0.0, camera, about, radius_m=scene.hub_radius_m
+        )
+        combined[f"combined_{name}_ratio"] = worst_deg / math.degrees(total_rad)
     return {
         "seed": seed,
         "crf": crf,
@@ -124,6 +136,7 @@ def clip(seed: int, folder: Path) -> dict:
         "amplitude_deg": math.degrees(amplitude_rad),
         "frequency_hz": frequency_hz,
         "centred_deg": float(np.abs(np.degrees(centred - truth)).max()),
+        "one_series_deg": float(np.abs(np.degrees(one_series - truth)).max()),
         "lead_deg": float(np.abs(np.degrees(lead - truth)).max()),
         "rest_deg": float(np.abs(np.degrees(measured[rest] - truth[rest])).max()),
         "sigma_deg": math.degrees(smoothed.sigma_rad or math.nan),
@@ -148,6 +161,7 @@ def main() -> None:
             print(
                 f"seed {seed:3d}  CRF {row['crf']}  {row['wall']:<7} A {row['amplitude_deg']:6.1f} deg  "
                 f"f {row['frequency_hz']:.2f} Hz  worst frame: centred {row['centred_deg']:.2f}  "
+                f"one series {row['one_series_deg']:.2f}  "
                 f"leading {row['lead_deg']:.2f}  at rest {row['rest_deg']:.2f}  "
                 f"sigma {row['sigma_deg']:.2f}  "
                 f"pivot off: {row['pivot_off_deg']:.2f} (its sigma {row['pivot_sigma_deg']:.2f}) deg  "
@@ -159,11 +173,12 @@ def main() -> None:
     wall_s = time.perf_counter() - started
     print(f"\n{len(rows)} clips in {wall_s:.0f} s; target {TARGET_DEG} deg in every frame")
     print(
-        "| CRF | clips | centred fit: worst / median | leading fit: worst / median | at rest: worst "
+        "| CRF | clips | centred fit: worst / median | one series: worst / median "
+        "| leading fit per band: worst / median | at rest: worst "
         f"| sigma: median, worst frame / sigma | pivot {PIVOT_OFF_PX} px off: worst (its sigma) "
-        "| + rim: worst / median (sigma) | exact pivot + rim: worst / median |"
+        "| + rim: worst / median (sigma), worst frame / whole sigma | exact pivot + rim: worst / median |"
     )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for low, high in BANDS:
         band = [row for row in rows if low <= row["crf"] <= high]
         if not band:
@@ -177,10 +192,12 @@ def main() -> None:
         combined_sigma = np.median([row["combined_off_sigma_deg"] for row in band])
         ratio = max(row["lead_deg"] / row["sigma_deg"] for row in band)
         print(
-            f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('lead_deg')} | "
+            f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('one_series_deg')} | "
+            f"{stat('lead_deg')} | "
             f"{max(row['rest_deg'] for row in band):.2f} | {sigma:.2f}, {ratio:.1f} | "
             f"{max(row['pivot_off_deg'] for row in band):.2f} ({band[0]['pivot_sigma_deg']:.2f}) | "
-            f"{stat('combined_off_deg')} ({combined_sigma:.2f}) | "
+            f"{stat('combined_off_deg')} ({combined_sigma:.2f}), "
+            f"{max(row['combined_off_ratio'] for row in band):.1f} | "
             f"{stat('combined_exact_deg')} |"
         )
 

@@ -385,12 +385,50 @@ def test_the_hubs_drive_follows_the_leading_frames_of_a_lagging_decoder(rng):
     assert np.abs(bias).max() < LEAD_BIAS_SIGMAS * sigma_rad
 
 
+# Five bands of rings, each with its own sawtooth (H.264 refreshes the blocks along the arm at different
+# frames; the decoder above drawn apart per band): each band's leading fit, then their mean, lagged by
+# 0.14-0.20 deg at worst over 10 draws, 0.51-0.79 of the leading fit of the bands' mean (0.20-0.29); the
+# bands' sawtooths averaged before the fit no longer show which frames lead. 0.9 leaves a margin.
+BANDS_SHARE_OF_ONE_SERIES = 0.9
+BANDS = 5
+
+
+def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
+    """A drive shown by five bands whose decoder refreshes each at its own frames: the drive from the bands
+    (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
+    is the mean of the bands' own drives, its uncertainty their RMS about them; a band series whose length
+    differs from the times is refused."""
+    from pipeline.hub import HubError, smooth_drive
+
+    amplitude_rad, frequency_hz = _swing(rng)
+    t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
+    hub, _ = _hub(amplitude_rad, frequency_hz)
+    truth = np.array([hub(max(t, 0.0)) for t in t_s])
+    bands = np.stack(
+        [
+            _lagging(truth, rng, refresh_rad=math.radians(0.6), noise_rad=math.radians(0.05))
+            for _ in range(BANDS)
+        ]
+    )
+    drive = smooth_drive(t_s, bands, source="test")
+    worst_deg = np.abs(np.degrees(drive.angle_rad - truth)).max()
+    one_series = smooth_drive(t_s, bands.mean(axis=0), source="test").angle_rad
+    assert worst_deg < LEAD_FOLLOWS_DEG
+    assert worst_deg < BANDS_SHARE_OF_ONE_SERIES * np.abs(np.degrees(one_series - truth)).max()
+    each = np.stack([smooth_drive(t_s, band, source="test").angle_rad for band in bands])
+    np.testing.assert_allclose(drive.angle_rad, each.mean(axis=0), rtol=0, atol=1e-12)
+    assert drive.sigma_rad == pytest.approx(float(np.sqrt(np.mean((bands - each) ** 2))), rel=1e-12)
+    with pytest.raises(HubError, match="one time per frame"):
+        smooth_drive(t_s[1:], bands, source="test")
+
+
 # The pivot's share of the hub's uncertainty: the measured turn of the arm's angle when the pivot is moved
-# across the arm, against pivot_sensitivity_rad_per_px's d sum(r^-2) / sum(r^-1). The dip's centroid weighs
-# its rings only about as their dips' areas (anti-aliased edges, the window about it): 3.5 % apart on
-# rendered arms; without the areas' weights (the rings' mean of 1 / r) 7 %.
+# across the arm, against pivot_sensitivity_rad_per_px's d sum(r^-2) / sum(r^-1) over each band of rings,
+# their mean. The dip's centroid weighs its rings only about as their dips' areas (anti-aliased edges, the
+# window about it): 3.5 % apart on rendered arms measured as one profile; without the areas' weights (the
+# rings' mean of 1 / r) 7 %.
 PIVOT_SENSITIVITY_REL = 0.05
-PIVOT_OFF_PX = 0.5  # well under the innermost ring's 10 px, where the turn is still d / r
+PIVOT_OFF_PX = 0.5  # well under the innermost ring's 8 px, where the turn is still d / r
 
 
 def test_the_hubs_angle_turns_with_its_pivot_as_its_uncertainty_says(spec, rod_reference, rng):
