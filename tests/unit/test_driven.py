@@ -704,13 +704,17 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     assert "hub_drive.csv" in results.report_markdown.read_text()
     document = storage.read_table(results.hub_drive)
     assert set(document.columns) >= {*HUB_COLUMNS, *HUB_SIGMA_COLUMNS}
-    # The drive's uncertainty: the frames' RMS about it (the pivot is the board's, its uncertainty unknown).
+    # The drive's uncertainty: the bands' frames' RMS about their own fits (the pivot is the board's, its
+    # uncertainty unknown). The CSV holds the bands' mean (measured_rad) and the fits' mean (angle_rad),
+    # whose difference is the mean of the bands' residuals: its RMS is at most theirs (Cauchy-Schwarz).
+    sigma_rad = float(document.sigma_rad.iloc[0])
+    np.testing.assert_allclose(document.sigma_rad, sigma_rad, rtol=0)  # one value in every row
     scatter_rad = np.sqrt(np.mean((document.measured_rad - document.angle_rad) ** 2))
-    np.testing.assert_allclose(document.sigma_rad, scatter_rad, rtol=CSV_DIGITS_REL)
+    assert 0 < scatter_rad <= sigma_rad * (1 + CSV_DIGITS_REL)
     assert document.pivot_sigma_rad.isna().all()
     manifest = json.loads(results.manifest.read_text())
     assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
-    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(scatter_rad), rel=CSV_DIGITS_REL)
+    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(sigma_rad), rel=CSV_DIGITS_REL)
     again = run_process(
         ProcessJob(video, camera_path, results_dir=results.root, recording=False, config_file=toml),
         load_config(toml),
