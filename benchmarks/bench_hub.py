@@ -13,7 +13,8 @@ and smoothed in time three ways: a cubic smoothing spline centred on the bands'
 mean (generalised cross-validation); the bands' mean as one series through
 :func:`pipeline.hub.smooth_drive`, which follows the frames that lead where the
 arm turns (the baseline: as one profile over all rings was before); and each
-band's series through it, the drive their mean (the method). Printed per CRF band: the worst frame's error over the clips (the
+band's series through it, the drive their mean (the method). Printed per CRF band:
+the worst frame's error over the clips (the
 target is the issue's half degree in every frame), the median clip's worst
 frame, and the error at rest (before release: compression's own, which no fit
 over time removes); the drive's standard uncertainty from the footage (the
