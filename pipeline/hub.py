@@ -7,31 +7,38 @@ arm's direction, plus pi, is the drive's angle. Unlike the whip's first
 centimetres, which a soft whip bends by tens of degrees within 10 cm of a
 clamp, the hub is rigid, so its angle is the drive's however the whip bends.
 
-Per frame (:func:`arm_angle_rad`): the image is sampled on rings about the
+Per frame (:func:`arm_band_angles_rad`): the image is sampled on rings about the
 pivot in the swing plane (world coordinates through the camera model, so lens
 distortion and the plane's tilt do not bend the angles) from
-:data:`RING_FROM` to :data:`RING_TO` of the hub's radius; the rings' mean
-brightness against the world angle is a profile whose dip is the arm; the dip's
-centre is the centroid of the dip's depth below the hub's own level (the
-profile's median, the disc being mostly bare) over the arm's angular width. Over time
-(:func:`hub_drive`): the angles unwrapped and smoothed by a cubic smoothing
-spline whose smoothing is chosen by generalised cross-validation, as the
-stations' base angle is, fitted as an expectile where the arm turns (below).
+:data:`RING_FROM` to :data:`RING_TO` of the hub's radius, in :data:`RING_BANDS`
+bands; each band's rings' mean brightness against the world angle is a profile
+whose dip is the arm; the dip's centre is the centroid of the dip's depth below
+the hub's own level (the profile's median, the disc being mostly bare) over the
+arm's angular width. Over time (:func:`hub_drive`): each band's angles unwrapped
+and smoothed by a cubic smoothing spline whose smoothing is chosen by generalised
+cross-validation, as the stations' base angle is, fitted as an expectile where
+the arm turns (below); the drive is the bands' mean.
 
 Angles are absolute, from the world x axis, counter-clockwise positive.
 
 Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
 leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
-frames after the last refresh (:func:`smooth_drive`). Measured on 3 x 24 rendered clips
-(``benchmarks/bench_hub.py`` with seeds 1, 101 and 201), the worst frame at CRF 18-20: 0.30, 0.42, 0.49
-degrees; at 21-24: 0.43, 0.69, 0.72; at 25-28: 0.84, 0.64, 1.49. The issue's half degree holds in every
-frame at CRF 18-20 only; the median clip's worst frame: 0.18-0.26, 0.32-0.38 and 0.55-0.70 degrees.
+frames after the last refresh (:func:`smooth_drive`). The blocks along the arm refresh at different
+frames, so each band is followed on its own. Measured on 84 rendered clips (``benchmarks/bench_hub.py``'s scenes,
+seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst frame / the median clip's worst frame
+with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24: 0.82 / 0.36; 25-28: 1.26 / 0.60; with
+the pivot 0.3 px off and the rim's centre: 0.57 / 0.27, 1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and
+23 of 27 clips beyond half a degree). The issue's half degree is not held in every clip at any CRF.
+The worst frames are mostly the last: over the last 8-10 frames no band is refreshed, the lag grows by one
+step a frame, and the spline's free end follows it.
 
-Uncertainty (:func:`drive_uncertainty`): the frames' RMS about the drive (a clip's worst frame was up to
-4.5 times it on the rendered clips, 2 times in the median) and the pivot's share: a pivot d pixels off
-across the arm turns the measure by about d / r at ring radius r, 4 degrees a pixel on a 5 cm hub filmed
-at 2.2 mm a pixel (:func:`pivot_sensitivity_rad_per_px`).
+Uncertainty (:func:`drive_uncertainty`): the bands' frames' RMS about their own fits (a clip's worst frame
+was up to 3.4, 6.4 and 4.6 times it at CRF 18-20, 21-24 and 25-28 with the exact pivot, 1.0-1.9 times in
+the median) and the pivot's share: a pivot d pixels off across the arm turns the measure by about d / r
+at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
+(:func:`pivot_sensitivity_rad_per_px`); with both, the worst frame was up to 1.8, 4.2 and 4.1 times the
+whole.
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
@@ -69,9 +76,11 @@ RING_BANDS = 5
 radius wide (about 2.3 px on a 5 cm hub at 2.2 mm a pixel, so a band lies within one or two of H.264's
 blocks along the arm): each band's arm is measured and smoothed in time apart and the drive is their mean.
 The encoder refreshes the blocks along the arm at different frames, so one band's frames lead where
-another's are stale; a profile averaged over all rings before the fit mixed their sawtooths (measured on
-16 rendered clips, seeds 1-16: the median clip's worst frame 0.26 -> 0.18 deg at CRF 18-20, 0.39 -> 0.34
-at 21-24, and the worst clip's 0.30 -> 0.22, 0.43 -> 0.40, 0.84 -> 0.78)."""
+another's are stale; a profile averaged over all rings before the fit mixed their sawtooths. Measured on
+84 rendered clips (seeds 1, 101, 201, 301), the worst frame with the pivot 0.3 px off and the rim's
+centre, one profile from 0.45 of the radius -> these bands: 0.64 -> 0.57 deg at CRF 18-20 (5 -> 2 clips
+beyond half a degree), 1.00 -> 1.08 at 21-24, 1.61 -> 1.55 at 25-28; the worst frame over its stated
+uncertainty 2.3 -> 1.8, 4.2 -> 4.2, 4.4 -> 4.1."""
 
 ANGLE_STEP_RAD = math.radians(0.25)
 """Spacing of a ring's samples: a fraction of the arm's angular width at the rings (degrees)."""
@@ -390,8 +399,8 @@ def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_
     radians aside (d much less than r). A band's profile is its rings' mean, so its dip's centroid weighs
     each ring by its dip's area, the arm's width over r: the band's angle moves by d sum(r^-2) / sum(r^-1)
     over its rings, and the drive (the bands' mean) by the mean of that over the bands. At 2.2 mm a pixel
-    on a 5 cm hub that is about 4.5 degrees a pixel, so a pivot found to 0.3 px turns the drive by up to
-    1.4 degrees.
+    on a 5 cm hub that is about 4.4 degrees a pixel (one profile over 0.45-0.85 of the radius: 4.1), so a
+    pivot found to 0.3 px turns the drive by up to 1.3 degrees.
     """
     _, (map_x, map_y) = hub_rings(camera, anchor, radius_m=radius_m)
     centre = pivot_pixel(camera, anchor)

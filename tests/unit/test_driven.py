@@ -508,8 +508,9 @@ def test_the_rims_centre_weighs_against_the_pivot_by_inverse_variance(rng):
 # within 0.10 px of the disc's centre at CRF 18-20 (0.036 px RMS per axis). Combined with a pivot 0.3 px off
 # whose sigma is 0.3 px, the rim weighs about 0.97 (its sigma ~0.055 px), so the combined centre is within
 # 0.10 + 0.03 x 0.3 = 0.11 px of the truth: 0.15 px allows the band's worst clip and a margin (measured:
-# 0.09 px worst, 0.04 median). The drive about it: worst frame 0.64 deg over those 28 clips (4 beyond half a
-# degree, 0.51-0.64; the exact pivot's worst 0.49), median 0.29; HUB_LAGS_DEG holds on this one.
+# 0.09 px worst, 0.04 median). The drive about it, per band of rings: worst frame 0.57 deg over 33 clips of
+# four seeds (2 beyond half a degree; one profile over all rings: 0.64, 5 beyond), median 0.27; HUB_LAGS_DEG
+# holds on this one.
 RIM_CENTRE_PX = 0.15
 RIM_PIVOT_OFF_PX = 0.3  # what the pivot from the whip's motion is known to
 
@@ -617,8 +618,9 @@ RENDERED_K_THETA_REL = 0.05
 # The hub's drive on H.264 footage at CRF 20 (whip synth's): a slowly turning arm's decoded image lags the
 # truth in a sawtooth (the encoder refreshes its blocks only once the change outgrows the quantiser), which a
 # fit centred on the frames followed by up to 0.43 deg over 9 rendered clips at CRF 18-20 (0.6 on this one);
-# the fit that follows the leading frames (pipeline.hub.smooth_drive) kept within 0.49 over 28 clips at CRF
-# 18-20 of three seeds (0.35 here). At 21-24 up to 0.72, at 25-28 up to 1.49 (benchmarks/bench_hub.py).
+# the fit that follows the leading frames (pipeline.hub.smooth_drive), per band of rings, kept within 0.43
+# over 33 clips at CRF 18-20 of four seeds (one profile over all rings: 0.49). At 21-24 up to 0.82, at
+# 25-28 up to 1.26 (benchmarks/bench_hub.py's scenes, exact pivot).
 HUB_LAGS_DEG = 0.5
 RENDERED_S = 0.3
 CSV_DIGITS_REL = 1e-7  # the station table's codec writes about 9 significant digits (1.4e-8 seen)
