@@ -25,8 +25,8 @@ Compression: H.264 refreshes the blocks of a slowly turning arm only once its ch
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
 leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
 frames after the last refresh (:func:`smooth_drive`). The blocks along the arm refresh at different
-frames, so each band is followed on its own. Measured on 84 rendered clips (``benchmarks/bench_hub.py``'s scenes,
-seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst frame / the median clip's worst frame
+frames, so each band is followed on its own. Measured on 84 rendered clips
+(``benchmarks/bench_hub.py``'s scenes, seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst frame / the median clip's worst frame
 with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24: 0.82 / 0.36; 25-28: 1.26 / 0.60; with
 the pivot 0.3 px off and the rim's centre: 0.57 / 0.27, 1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and
 23 of 27 clips beyond half a degree). The issue's half degree is not held in every clip at any CRF.
