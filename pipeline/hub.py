@@ -26,12 +26,12 @@ quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees 
 leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
 frames after the last refresh (:func:`smooth_drive`). The blocks along the arm refresh at different
 frames, so each band is followed on its own. Measured on 84 rendered clips
-(``benchmarks/bench_hub.py``'s scenes, seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst frame / the median clip's worst frame
-with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24: 0.82 / 0.36; 25-28: 1.26 / 0.60; with
-the pivot 0.3 px off and the rim's centre: 0.57 / 0.27, 1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and
-23 of 27 clips beyond half a degree). The issue's half degree is not held in every clip at any CRF.
-The worst frames are mostly the last: over the last 8-10 frames no band is refreshed, the lag grows by one
-step a frame, and the spline's free end follows it.
+(``benchmarks/bench_hub.py``'s scenes, seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst
+frame / the median clip's worst frame with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24:
+0.82 / 0.36; 25-28: 1.26 / 0.60; with the pivot 0.3 px off and the rim's centre: 0.57 / 0.27,
+1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and 23 of 27 clips beyond half a degree). The issue's
+half degree is not held in every clip at any CRF. The worst frames are mostly the last: over the last
+8-10 frames no band is refreshed, the lag grows by one step a frame, and the spline's free end follows it.
 
 Uncertainty (:func:`drive_uncertainty`): the bands' frames' RMS about their own fits (a clip's worst frame
 was up to 3.4, 6.4 and 4.6 times it at CRF 18-20, 21-24 and 25-28 with the exact pivot, 1.0-1.9 times in
