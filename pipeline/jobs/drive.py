@@ -23,6 +23,9 @@ from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
 from pipeline.hub import (
+    RING_BANDS,
+    RING_FROM,
+    RING_TO,
     HubError,
     band_angles_rad,
     bands_mean_rad,
@@ -47,7 +50,7 @@ from pipeline.video import FrameReader
 
 HUB_COLUMNS = ("frame", "t_s", "angle_rad", "angle_deg", "measured_rad")
 """hub_drive.csv: the frame, its time from release, the drive (smoothed in time, radians and degrees)
-and the arm's angle measured in that frame alone (radians)."""
+and the arm's angle measured in that frame alone (the mean of its bands of rings', radians)."""
 
 HUB_SIGMA_COLUMNS = ("sigma_rad", "pivot_sigma_rad")
 """hub_drive.csv's uncertainty (:func:`pipeline.hub.drive_uncertainty`): the drive's standard uncertainty
@@ -162,7 +165,10 @@ def hub_key(results: ResultsDir, config: Config) -> str:
         raise storage.StorageError(f"{missing[0]}: missing; run whip track (or whip process) first")
     _, video_sha256 = _tracked_video(results)
     hashes = [storage.file_sha256(path) for path in files]
-    return content_key("hub", *hashes, video_sha256, asdict(config.hub))
+    # The measure's own rings in the key: a folder measured before the arm was split into bands of rings
+    # (same package version) is measured again rather than reused.
+    method = {"ring_from": RING_FROM, "ring_to": RING_TO, "ring_bands": RING_BANDS}
+    return content_key("hub", *hashes, video_sha256, asdict(config.hub), method)
 
 
 def measure_hub(
