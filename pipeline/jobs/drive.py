@@ -23,8 +23,12 @@ from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
 from pipeline.hub import (
+    RING_BANDS,
+    RING_FROM,
+    RING_TO,
     HubError,
-    arm_angles_rad,
+    band_angles_rad,
+    bands_mean_rad,
     combined_anchor,
     drive_uncertainty,
     rim_centre,
@@ -46,7 +50,7 @@ from pipeline.video import FrameReader
 
 HUB_COLUMNS = ("frame", "t_s", "angle_rad", "angle_deg", "measured_rad")
 """hub_drive.csv: the frame, its time from release, the drive (smoothed in time, radians and degrees)
-and the arm's angle measured in that frame alone (radians)."""
+and the arm's angle measured in that frame alone (the mean of its bands of rings', radians)."""
 
 HUB_SIGMA_COLUMNS = ("sigma_rad", "pivot_sigma_rad")
 """hub_drive.csv's uncertainty (:func:`pipeline.hub.drive_uncertainty`): the drive's standard uncertainty
@@ -161,7 +165,10 @@ def hub_key(results: ResultsDir, config: Config) -> str:
         raise storage.StorageError(f"{missing[0]}: missing; run whip track (or whip process) first")
     _, video_sha256 = _tracked_video(results)
     hashes = [storage.file_sha256(path) for path in files]
-    return content_key("hub", *hashes, video_sha256, asdict(config.hub))
+    # The measure's own rings in the key: a folder measured before the arm was split into bands of rings
+    # (same package version) is measured again rather than reused.
+    method = {"ring_from": RING_FROM, "ring_to": RING_TO, "ring_bands": RING_BANDS}
+    return content_key("hub", *hashes, video_sha256, asdict(config.hub), method)
 
 
 def measure_hub(
@@ -221,7 +228,7 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
     if anchor.pivot_sigma_px is not None:
         anchor = combined_anchor(anchor, rim_centre(chosen(), camera, anchor, radius_m=hub.radius_m))
     try:
-        measured = arm_angles_rad(
+        bands = band_angles_rad(
             _counted(chosen(), frames.size, progress),
             camera,
             anchor,
@@ -233,11 +240,12 @@ def _measure(results: ResultsDir, config: Config, progress: Progress | None) -> 
             f"{video}: {_named_frame(error, frames)}; check [hub] radius_m and arm_width_m, or choose "
             '[fit] drive = "encoder" or "stations"'
         ) from None
-    if measured.size != frames.size:
+    if bands.shape[1] != frames.size:
         raise HubError(
-            f"{video}: {measured.size} of the {frames.size} tracked frames decode; re-run whip track"
+            f"{video}: {bands.shape[1]} of the {frames.size} tracked frames decode; re-run whip track"
         )
-    drive = smooth_drive(t_s, measured, source=_hub_source(results))
+    measured = bands_mean_rad(bands)
+    drive = smooth_drive(t_s, bands, source=_hub_source(results))
     sigma_rad, pivot_rad = drive_uncertainty(drive.sigma_rad or 0.0, camera, anchor, radius_m=hub.radius_m)
     table = pd.DataFrame(
         {

@@ -385,12 +385,50 @@ def test_the_hubs_drive_follows_the_leading_frames_of_a_lagging_decoder(rng):
     assert np.abs(bias).max() < LEAD_BIAS_SIGMAS * sigma_rad
 
 
+# Five bands of rings, each with its own sawtooth (H.264 refreshes the blocks along the arm at different
+# frames; the decoder above drawn apart per band): each band's leading fit, then their mean, lagged by
+# 0.14-0.20 deg at worst over 10 draws, 0.51-0.79 of the leading fit of the bands' mean (0.20-0.29); the
+# bands' sawtooths averaged before the fit no longer show which frames lead. 0.9 leaves a margin.
+BANDS_SHARE_OF_ONE_SERIES = 0.9
+BANDS = 5
+
+
+def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
+    """A drive shown by five bands whose decoder refreshes each at its own frames: the drive from the bands
+    (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
+    is the mean of the bands' own drives, its uncertainty their RMS about them; a band series whose length
+    differs from the times is refused."""
+    from pipeline.hub import HubError, smooth_drive
+
+    amplitude_rad, frequency_hz = _swing(rng)
+    t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
+    hub, _ = _hub(amplitude_rad, frequency_hz)
+    truth = np.array([hub(max(t, 0.0)) for t in t_s])
+    bands = np.stack(
+        [
+            _lagging(truth, rng, refresh_rad=math.radians(0.6), noise_rad=math.radians(0.05))
+            for _ in range(BANDS)
+        ]
+    )
+    drive = smooth_drive(t_s, bands, source="test")
+    worst_deg = np.abs(np.degrees(drive.angle_rad - truth)).max()
+    one_series = smooth_drive(t_s, bands.mean(axis=0), source="test").angle_rad
+    assert worst_deg < LEAD_FOLLOWS_DEG
+    assert worst_deg < BANDS_SHARE_OF_ONE_SERIES * np.abs(np.degrees(one_series - truth)).max()
+    each = np.stack([smooth_drive(t_s, band, source="test").angle_rad for band in bands])
+    np.testing.assert_allclose(drive.angle_rad, each.mean(axis=0), rtol=0, atol=1e-12)
+    assert drive.sigma_rad == pytest.approx(float(np.sqrt(np.mean((bands - each) ** 2))), rel=1e-12)
+    with pytest.raises(HubError, match="one time per frame"):
+        smooth_drive(t_s[1:], bands, source="test")
+
+
 # The pivot's share of the hub's uncertainty: the measured turn of the arm's angle when the pivot is moved
-# across the arm, against pivot_sensitivity_rad_per_px's d sum(r^-2) / sum(r^-1). The dip's centroid weighs
-# its rings only about as their dips' areas (anti-aliased edges, the window about it): 3.5 % apart on
-# rendered arms; without the areas' weights (the rings' mean of 1 / r) 7 %.
+# across the arm, against pivot_sensitivity_rad_per_px's d sum(r^-2) / sum(r^-1) over each band of rings,
+# their mean. The dip's centroid weighs its rings only about as their dips' areas (anti-aliased edges, the
+# window about it): 3.5 % apart on rendered arms measured as one profile; without the areas' weights (the
+# rings' mean of 1 / r) 7 %.
 PIVOT_SENSITIVITY_REL = 0.05
-PIVOT_OFF_PX = 0.5  # well under the innermost ring's 10 px, where the turn is still d / r
+PIVOT_OFF_PX = 0.5  # well under the innermost ring's 8 px, where the turn is still d / r
 
 
 def test_the_hubs_angle_turns_with_its_pivot_as_its_uncertainty_says(spec, rod_reference, rng):
@@ -470,8 +508,9 @@ def test_the_rims_centre_weighs_against_the_pivot_by_inverse_variance(rng):
 # within 0.10 px of the disc's centre at CRF 18-20 (0.036 px RMS per axis). Combined with a pivot 0.3 px off
 # whose sigma is 0.3 px, the rim weighs about 0.97 (its sigma ~0.055 px), so the combined centre is within
 # 0.10 + 0.03 x 0.3 = 0.11 px of the truth: 0.15 px allows the band's worst clip and a margin (measured:
-# 0.09 px worst, 0.04 median). The drive about it: worst frame 0.64 deg over those 28 clips (4 beyond half a
-# degree, 0.51-0.64; the exact pivot's worst 0.49), median 0.29; HUB_LAGS_DEG holds on this one.
+# 0.09 px worst, 0.04 median). The drive about it, per band of rings: worst frame 0.57 deg over 33 clips of
+# four seeds (2 beyond half a degree; one profile over all rings: 0.64, 5 beyond), median 0.27; HUB_LAGS_DEG
+# holds on this one.
 RIM_CENTRE_PX = 0.15
 RIM_PIVOT_OFF_PX = 0.3  # what the pivot from the whip's motion is known to
 
@@ -579,8 +618,9 @@ RENDERED_K_THETA_REL = 0.05
 # The hub's drive on H.264 footage at CRF 20 (whip synth's): a slowly turning arm's decoded image lags the
 # truth in a sawtooth (the encoder refreshes its blocks only once the change outgrows the quantiser), which a
 # fit centred on the frames followed by up to 0.43 deg over 9 rendered clips at CRF 18-20 (0.6 on this one);
-# the fit that follows the leading frames (pipeline.hub.smooth_drive) kept within 0.49 over 28 clips at CRF
-# 18-20 of three seeds (0.35 here). At 21-24 up to 0.72, at 25-28 up to 1.49 (benchmarks/bench_hub.py).
+# the fit that follows the leading frames (pipeline.hub.smooth_drive), per band of rings, kept within 0.43
+# over 33 clips at CRF 18-20 of four seeds (one profile over all rings: 0.49). At 21-24 up to 0.82, at
+# 25-28 up to 1.26 (benchmarks/bench_hub.py's scenes, exact pivot).
 HUB_LAGS_DEG = 0.5
 RENDERED_S = 0.3
 CSV_DIGITS_REL = 1e-7  # the station table's codec writes about 9 significant digits (1.4e-8 seen)
@@ -666,13 +706,17 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     assert "hub_drive.csv" in results.report_markdown.read_text()
     document = storage.read_table(results.hub_drive)
     assert set(document.columns) >= {*HUB_COLUMNS, *HUB_SIGMA_COLUMNS}
-    # The drive's uncertainty: the frames' RMS about it (the pivot is the board's, its uncertainty unknown).
+    # The drive's uncertainty: the bands' frames' RMS about their own fits (the pivot is the board's, its
+    # uncertainty unknown). The CSV holds the bands' mean (measured_rad) and the fits' mean (angle_rad),
+    # whose difference is the mean of the bands' residuals: its RMS is at most theirs (Cauchy-Schwarz).
+    sigma_rad = float(document.sigma_rad.iloc[0])
+    np.testing.assert_allclose(document.sigma_rad, sigma_rad, rtol=0)  # one value in every row
     scatter_rad = np.sqrt(np.mean((document.measured_rad - document.angle_rad) ** 2))
-    np.testing.assert_allclose(document.sigma_rad, scatter_rad, rtol=CSV_DIGITS_REL)
+    assert 0 < scatter_rad <= sigma_rad * (1 + CSV_DIGITS_REL)
     assert document.pivot_sigma_rad.isna().all()
     manifest = json.loads(results.manifest.read_text())
     assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
-    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(scatter_rad), rel=CSV_DIGITS_REL)
+    assert manifest["drive"]["sigma_deg"] == pytest.approx(math.degrees(sigma_rad), rel=CSV_DIGITS_REL)
     again = run_process(
         ProcessJob(video, camera_path, results_dir=results.root, recording=False, config_file=toml),
         load_config(toml),
