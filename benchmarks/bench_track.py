@@ -7,14 +7,19 @@ swinging), then for each, in a fresh process: decode only, and the whole
 timed; process start-up and the worker pool are). Prints frames per second,
 the ratio to decoding, and peak resident memory (which should not grow with
 the video's length; the worker processes' memory is not included). Each is
-run ``--repeat`` times (default 3), interleaved, and the fastest run of each
-is reported: this machine's speed drifts by over 1.5x within an hour, mostly
-when the hypervisor takes CPU time for other machines (the table's last
-column: the share of both cores' time stolen during the reported runs).
-On a machine others load, the wall-time ratio measures the load as much as
-the tracker: the CPU-time ratio (all of tracking's processes, workers
-included, against decoding's, in the same runs) is the steadier measure of
-the work per frame; the wall-time target assumes both cores are free.
+run ``--repeat`` times (default 3), interleaved, and the shortest wall time
+and least CPU time of each are reported: this machine's speed drifts by over
+1.5x within an hour, mostly when the hypervisor takes CPU time for other
+machines (the table's last column: the share of both cores' time stolen
+during the fastest runs). On a machine others load, the wall-time ratio
+measures the load as much as the tracker: the CPU-time ratio (all of
+tracking's processes, workers and a fork server's included, against
+decoding's, in the same session) is the steadier measure of the work; the
+wall-time target assumes both cores are free.
+
+``--against DIR`` runs every measurement in a second checkout too (its root,
+e.g. main's worktree), interleaved with this one's, each child importing its
+own checkout's pipeline: a before/after in one session.
 
 ``--stages N`` instead tracks the first N frames of the 3000-frame video in
 this process (no workers) and prints the CPU time per frame of each stage
@@ -39,7 +44,7 @@ CALIBRATION = REPO / "calibration" / "sample"
 sys.path.insert(0, str(REPO))
 
 CHILD = r"""
-import json, resource, sys, time
+import json, os, resource, sys, time
 from pathlib import Path
 from pipeline.video import FrameReader
 from pipeline.config import Config
@@ -55,9 +60,24 @@ wall = time.perf_counter() - start
 # VmHWM, not ru_maxrss: the latter keeps the forking parent's high-water mark across exec.
 status = Path("/proc/self/status").read_text()
 peak_mb = int(next(line.split()[1] for line in status.splitlines() if line.startswith("VmHWM"))) / 1024
-# CPU time of this process and of its reaped children (the worker pool's processes), user + system.
+# CPU time of this process and of its reaped children (spawned workers), user + system, and of the
+# processes still alive below it with their own reaped children: a fork server outlives its pool, and
+# the workers it forked are its children, not this process's.
 usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
 cpu_s = sum(u.ru_utime + u.ru_stime for u in usage)
+parents = {}
+for stat in Path("/proc").glob("[0-9]*/stat"):
+    try:
+        fields = stat.read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        continue  # gone meanwhile
+    parents[int(stat.parent.name)] = (int(fields[1]), sum(int(f) for f in fields[11:15]))
+below, found = {os.getpid()}, True
+while found:
+    found = {pid for pid, (ppid, _) in parents.items() if ppid in below and pid not in below}
+    below |= found
+ticks = os.sysconf("SC_CLK_TCK")
+cpu_s += sum(parents[pid][1] for pid in below - {os.getpid()}) / ticks
 print(json.dumps({"frames": frames, "wall_s": wall, "peak_mb": peak_mb, "cpu_s": cpu_s}))
 """
 
@@ -81,14 +101,15 @@ def stolen_s() -> float:
     return int(fields[8]) / os.sysconf("SC_CLK_TCK") if len(fields) > 8 else 0.0
 
 
-def measure(mode: str, video: Path, out: Path, camera: Path) -> dict:
+def measure(mode: str, video: Path, out: Path, camera: Path, checkout: Path = REPO) -> dict:
+    """One run of ``mode`` in a fresh process importing the pipeline of ``checkout`` (its root)."""
     stolen_before = stolen_s()
     completed = subprocess.run(
         [sys.executable, "-c", CHILD, mode, str(video), str(camera), str(out)],
         capture_output=True,
         text=True,
         check=True,
-        cwd=REPO,
+        cwd=checkout,
     )
     run = json.loads(completed.stdout.strip().splitlines()[-1])
     # Share of the machine's CPU time taken by the hypervisor during the run (0 on a quiet host).
@@ -97,9 +118,22 @@ def measure(mode: str, video: Path, out: Path, camera: Path) -> dict:
 
 
 def fastest(runs: list[dict]) -> dict:
-    """The run with the shortest wall time (the one least disturbed by the rest of the machine)."""
-    return min(runs, key=lambda run: run["wall_s"])
+    """The shortest wall time and the least CPU time over the runs (each the least disturbed by the
+    rest of the machine, which slows both and, sharing the cores' caches, inflates CPU time too), and
+    the frames, peak memory and steal of the fastest run."""
+    quickest = min(runs, key=lambda run: run["wall_s"])
+    return {**quickest, "cpu_s": min(run["cpu_s"] for run in runs)}
 
+
+def label(checkout: Path) -> str:
+    """A checkout's folder name and commit."""
+    completed = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=checkout, check=False
+    )
+    return f"{checkout.name} {completed.stdout.strip()}".strip()
+
+
+MODES = ("decode", "track")
 
 # The stages timed by --stages: (module, function) in the order of a frame's tracking, each patched in the
 # module that calls it (the tracker calls segment_frame and centreline by the names it imported).
@@ -201,6 +235,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeat", type=int, default=3, help="runs of each, interleaved; the fastest counts")
     parser.add_argument("--stages", type=int, default=0, help="per-stage CPU times over this many frames")
+    parser.add_argument(
+        "--against",
+        type=Path,
+        help="another checkout's root (e.g. main's worktree): every run is repeated there, interleaved",
+    )
     arguments = parser.parse_args()
     repeat = arguments.repeat
     print("load average (1, 5, 15 min) before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
@@ -212,23 +251,28 @@ def main() -> None:
             looped_video(video, 3000)
             stage_table(video, camera, arguments.stages)
             return
+        checkouts = [REPO, *([arguments.against.resolve()] if arguments.against else [])]
         rows = []
         for frames in (300, 3000):
             video = Path(folder) / f"loop{frames}.mp4"
             looped_video(video, frames)
-            decodes, tracks = [], []
-            for _ in range(repeat):  # interleaved, so a slow spell of the machine hits both alike
-                decodes.append(measure("decode", video, Path(folder) / "out", camera))
-                tracks.append(measure("track", video, Path(folder) / f"out{frames}", camera))
-            rows.append((frames, fastest(decodes), fastest(tracks)))
+            runs: dict[tuple[Path, str], list[dict]] = {(c, m): [] for c in checkouts for m in MODES}
+            for _ in range(repeat):  # interleaved, so a slow spell of the machine hits all alike
+                for checkout in checkouts:
+                    for mode in MODES:
+                        out = Path(folder) / f"out{frames}{mode}"
+                        runs[checkout, mode].append(measure(mode, video, out, camera, checkout))
+            rows.extend(
+                (frames, label(c), fastest(runs[c, "decode"]), fastest(runs[c, "track"])) for c in checkouts
+            )
     print(
-        "| frames | decode fps | track fps | track / decode time | track / decode CPU time | decode peak MB "
-        "| track peak MB | CPU stolen (decode, track) |"
+        "| frames | checkout | decode fps | track fps | track / decode time | track / decode CPU time "
+        "| decode peak MB | track peak MB | CPU stolen (decode, track) |"
     )
-    print("|---|---|---|---|---|---|---|---|")
-    for frames, decode, track in rows:
+    print("|---|---|---|---|---|---|---|---|---|")
+    for frames, name, decode, track in rows:
         print(
-            f"| {frames} | {decode['frames'] / decode['wall_s']:.0f} "
+            f"| {frames} | {name} | {decode['frames'] / decode['wall_s']:.0f} "
             f"| {track['frames'] / track['wall_s']:.0f} "
             f"| {track['wall_s'] / decode['wall_s']:.1f} | {track['cpu_s'] / decode['cpu_s']:.1f} "
             f"| {decode['peak_mb']:.0f} | {track['peak_mb']:.0f} "

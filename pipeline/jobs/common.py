@@ -11,7 +11,7 @@ import subprocess
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
-from multiprocessing import get_context
+from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 from typing import Any
 
@@ -157,6 +157,22 @@ class WorkerPool(ProcessPoolExecutor):
         return False
 
 
-def process_pool(workers: int) -> Executor:
-    """The default executor: ``workers`` fresh (spawned) processes, each single-threaded in OpenCV."""
-    return WorkerPool(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_initialiser)
+def process_pool(workers: int, *, preload: tuple[str, ...] = ()) -> Executor:
+    """The default executor: ``workers`` fresh processes, each single-threaded in OpenCV.
+
+    Spawned (each imports what its tasks need), or with ``preload`` forked
+    from multiprocessing's fork server, which imports those modules once for
+    all of them and for every later pool of this process: a worker then
+    starts in milliseconds, sharing the server's memory, instead of spending
+    about a second of CPU importing. The server only imports: no thread of
+    Python's, OpenCV's or FFmpeg's runs in it when it forks (the BLAS
+    libraries' pools, started on import, stop for a fork and restart after it),
+    so forking it is safe where forking this process might not be. It is
+    started once per process: the first ``preload`` given is the one it keeps.
+    Where there is no fork server (Windows), the workers are spawned.
+    """
+    method = "forkserver" if preload and "forkserver" in get_all_start_methods() else "spawn"
+    context = get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload(list(preload))
+    return WorkerPool(max_workers=workers, mp_context=context, initializer=_worker_initialiser)

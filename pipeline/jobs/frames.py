@@ -17,12 +17,16 @@ import numpy as np
 
 from pipeline.camera import Anchor, CameraModel
 from pipeline.config import ExecutionParams, TrackParams, WhipSpec
-from pipeline.jobs.common import Progress
+from pipeline.jobs.common import Progress, process_pool
 from pipeline.records import PlanarFrame, bgr_pixels
 from pipeline.track import FrameTrack, TrackContext, prepare, track_chunk
 from pipeline.video import FrameReader, VideoError, keyframe_indices, read_range
 
 TRACKING_PIXELS = "planar"
+# What a tracking worker imports, for a pool whose workers are forked from a process that imported it
+# once (:func:`tracking_pool`): the script that started this process (a worker runs it before its first
+# task: the ``whip`` script imports the CLI) and this module (its tasks and everything they call).
+WORKER_PRELOAD = ("__main__", "pipeline.jobs.frames")
 
 
 def _read_samples(path: Path, start: int, stop: int, stride: int, *, threads: int = 0) -> list[np.ndarray]:
@@ -178,6 +182,12 @@ class TrackedFrames:
     frames: list[FrameTrack]
     decoded: int
     stopped_by: str | None
+
+
+def tracking_pool(workers: int) -> Executor:
+    """The default executor for tracking: ``workers`` processes forked from one that imported
+    :data:`WORKER_PRELOAD` once (:func:`pipeline.jobs.common.process_pool`)."""
+    return process_pool(workers, preload=WORKER_PRELOAD)
 
 
 def splits(execution: ExecutionParams, total: int | None) -> bool:

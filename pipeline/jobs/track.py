@@ -15,8 +15,8 @@ from pipeline.config import Config
 from pipeline.gates import Check, FootageError, footage_checks, tracking_checks
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.calibrate import CalibrateJob, load_camera, run_calibrate
-from pipeline.jobs.common import Progress, log, process_pool
-from pipeline.jobs.frames import splits, track_video
+from pipeline.jobs.common import Progress, log
+from pipeline.jobs.frames import splits, track_video, tracking_pool
 from pipeline.jobs.layout import CalibrationFolder, ResultsDir
 from pipeline.jobs.lock import results_lock
 from pipeline.tables import station_table
@@ -111,7 +111,7 @@ def run_track(
     """Track the whip in the video; write tracks.parquet/.csv, camera.json, anchor.json and track.json.
 
     ``executor_for(workers)`` gives the executor that tracks ranges of a video
-    long enough to split (default :func:`pipeline.jobs.common.process_pool`).
+    long enough to split (default :func:`pipeline.jobs.frames.tracking_pool`).
     """
     video = Path(job.video)
     info, fps, footage = check_footage(video, config)
@@ -143,7 +143,7 @@ def _track(
     log.debug("tracking %s: %s", video, f"{execution.workers} workers" if split else "one process")
     arguments = (video, camera, board_anchor(camera), config.whip, config.track, execution)
     if split:
-        with (executor_for or process_pool)(execution.workers) as pool:
+        with (executor_for or tracking_pool)(execution.workers) as pool:
             tracked = track_video(*arguments, total=info.frame_count, executor=pool, progress=progress)
     else:
         tracked = track_video(*arguments, total=info.frame_count, progress=progress)

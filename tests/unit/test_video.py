@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from itertools import pairwise
 
 import av
@@ -93,6 +94,21 @@ def test_worker_sampling_by_keyframe_interval_gives_the_sequential_samples(dense
         ]
         samples = [frame for _, frames in parts for frame in frames]
         assert same_frames(samples, decoded[::stride])
+
+
+def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
+    """The tracking pool's workers come from the fork server, which imported the tracker once; they
+    sample the same frames as this process."""
+    path, decoded = sparse
+    # eval: a builtin, so unpickling the task imports nothing that would answer the question itself.
+    imported = "'pipeline.jobs.frames' in __import__('sys').modules"
+    with scheduling.tracking_pool(2) as pool:
+        first = [pool.submit(eval, imported) for _ in range(2)]
+        parents = {pool.submit(os.getppid).result() for _ in range(4)}
+        part = pool.submit(scheduling._sample_range, path, 0, FRAMES, 10, keyframe_indices(path)).result()
+    assert all(future.result() for future in first)
+    assert os.getpid() not in parents and len(parents) == 1
+    assert same_frames(part[1], decoded[::10])
 
 
 def test_sampling_stops_each_keyframe_interval_at_its_last_sample():
