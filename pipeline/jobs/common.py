@@ -127,7 +127,7 @@ def _worker_initialiser() -> None:
 
 
 class WorkerPool(ProcessPoolExecutor):
-    """A spawn process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
+    """A process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
 
     The standard pool waits for running tasks on exit, which for a fit can be
     many seconds after the user asked to stop. Workers are started with Ctrl-C
@@ -138,11 +138,21 @@ class WorkerPool(ProcessPoolExecutor):
     def submit(self, fn, /, *args, **kwargs):
         if threading.current_thread() is not threading.main_thread():
             return super().submit(fn, *args, **kwargs)
+        forked = self._mp_context.get_start_method() == "forkserver"
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the pool starts its workers in submit
         try:
-            return super().submit(fn, *args, **kwargs)
+            if not forked:
+                return super().submit(fn, *args, **kwargs)
+            from multiprocessing import forkserver
+
+            forkserver.ensure_running()  # forked workers take the server's disposition of Ctrl-C
         finally:
             signal.signal(signal.SIGINT, previous)
+        # Submit waits for the server's imports (a second or more) before it forks a worker. A Ctrl-C
+        # meanwhile is raised once the worker is ours to stop: raised at once, it would leave the
+        # server to fork a worker for a process that has gone, which prints a traceback.
+        with deferred_interrupts():
+            return super().submit(fn, *args, **kwargs)
 
     def __exit__(self, exc_type, exc, traceback):
         if exc_type is None:
