@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -244,6 +250,42 @@ def test_cli_tracks_the_bundled_sample(tmp_path, capsys):
     assert seen.error_px.mean() <= SAMPLE_MEAN_PX
     assert np.percentile(seen.error_px, 95) <= SAMPLE_P95_PX
     assert np.percentile(seen[seen.station == 10].error_px, 95) <= SAMPLE_TIP_P95_PX
+
+
+def _fork_server_below(pid: int) -> bool:
+    """Whether a child of process ``pid`` is multiprocessing's fork server."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            if parent == pid and b"multiprocessing.forkserver" in (stat.parent / "cmdline").read_bytes():
+                return True
+    return False
+
+
+def test_ctrl_c_while_the_worker_pool_starts_is_one_line(tmp_path):
+    """Interrupted while the fork server imports the tracker (no worker forked yet: the wait in the
+    pool's submit), ``whip track`` on the sample split over workers stops with one line."""
+    config = tmp_path / "whip.toml"
+    config.write_text("[execution]\nmin_frames_per_worker = 0\n")
+    command = [sys.executable, "-m", "pipeline.cli", "track", str(REPO / "videos" / "sample.mp4")]
+    command += ["--calibration", str(REPO / "calibration" / "sample"), "--out", str(tmp_path / "out")]
+    child = subprocess.Popen(
+        [*command, "--config", str(config)],
+        cwd=REPO,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own group, so the signal reaches the server too, as a terminal's does
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as in a terminal
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and child.poll() is None and not _fork_server_below(child.pid):
+        time.sleep(0.01)
+    os.killpg(child.pid, signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert [line for line in err.splitlines() if not line.startswith("whip: ")] == [], err
+    assert not (tmp_path / "out" / "tracks.parquet").exists()
 
 
 def test_whip_starting_on_the_left_is_mirrored_to_positive_x(tmp_path, rod_reference, spec):
