@@ -11,7 +11,7 @@ import subprocess
 import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor
-from multiprocessing import get_context
+from multiprocessing import get_all_start_methods, get_context
 from pathlib import Path
 from typing import Any
 
@@ -127,7 +127,7 @@ def _worker_initialiser() -> None:
 
 
 class WorkerPool(ProcessPoolExecutor):
-    """A spawn process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
+    """A process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
 
     The standard pool waits for running tasks on exit, which for a fit can be
     many seconds after the user asked to stop. Workers are started with Ctrl-C
@@ -138,11 +138,21 @@ class WorkerPool(ProcessPoolExecutor):
     def submit(self, fn, /, *args, **kwargs):
         if threading.current_thread() is not threading.main_thread():
             return super().submit(fn, *args, **kwargs)
+        forked = self._mp_context.get_start_method() == "forkserver"
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the pool starts its workers in submit
         try:
-            return super().submit(fn, *args, **kwargs)
+            if not forked:
+                return super().submit(fn, *args, **kwargs)
+            from multiprocessing import forkserver
+
+            forkserver.ensure_running()  # forked workers take the server's disposition of Ctrl-C
         finally:
             signal.signal(signal.SIGINT, previous)
+        # Submit waits for the server's imports (a second or more) before it forks a worker. A Ctrl-C
+        # meanwhile is raised once the worker is ours to stop: raised at once, it would leave the
+        # server to fork a worker for a process that has gone, which prints a traceback.
+        with deferred_interrupts():
+            return super().submit(fn, *args, **kwargs)
 
     def __exit__(self, exc_type, exc, traceback):
         if exc_type is None:
@@ -157,6 +167,22 @@ class WorkerPool(ProcessPoolExecutor):
         return False
 
 
-def process_pool(workers: int) -> Executor:
-    """The default executor: ``workers`` fresh (spawned) processes, each single-threaded in OpenCV."""
-    return WorkerPool(max_workers=workers, mp_context=get_context("spawn"), initializer=_worker_initialiser)
+def process_pool(workers: int, *, preload: tuple[str, ...] = ()) -> Executor:
+    """The default executor: ``workers`` fresh processes, each single-threaded in OpenCV.
+
+    Spawned (each imports what its tasks need), or with ``preload`` forked
+    from multiprocessing's fork server, which imports those modules once for
+    all of them and for every later pool of this process: a worker then
+    starts in milliseconds, sharing the server's memory, instead of spending
+    about a second of CPU importing. The server only imports: no thread of
+    Python's, OpenCV's or FFmpeg's runs in it when it forks (the BLAS
+    libraries' pools, started on import, stop for a fork and restart after it),
+    so forking it is safe where forking this process might not be. It is
+    started once per process: the first ``preload`` given is the one it keeps.
+    Where there is no fork server (Windows), the workers are spawned.
+    """
+    method = "forkserver" if preload and "forkserver" in get_all_start_methods() else "spawn"
+    context = get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload(list(preload))
+    return WorkerPool(max_workers=workers, mp_context=context, initializer=_worker_initialiser)
