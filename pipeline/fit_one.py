@@ -139,12 +139,12 @@ def _held_damping_note(problem: FitProblem, refined: Refinement, threads: int) -
     test = score_test(refined.jacobian, refined.residual, 2 * refined.valid_count, held)
     if not test.rejected:
         return ()
-    # The same words for every order, so a sweep's fits say it once (notes are gathered without repeats).
+    # The same words for every order (orders can differ in which way they want it), so a sweep's fits
+    # say it once: notes are gathered without repeats.
     return (
-        f"the data reject the {law.name} law's damping at scale {scale:g}, which the fits held fixed "
-        f"(a score test at 95 %: they ask for {'less' if test.step < 0 else 'more'} damping), so K_theta "
-        "depends on that choice: fit the damping too (fit.fit_damping = true) or compare the laws "
-        "(whip process --study damping)",
+        f"the data reject the {law.name} law's damping at scale {scale:g}, which the fits held fixed (a "
+        "score test at 95 %), so K_theta depends on that choice: fit the damping too "
+        "(fit.fit_damping = true) or compare the laws (whip process --study damping)",
     )
 
 

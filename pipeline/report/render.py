@@ -35,7 +35,7 @@ def _markdown_block(block: tuple) -> str:
         return block[1]
     if kind == "verdict":
         return "\n\n".join([block[2], *block[3]])
-    if kind == "items":
+    if kind in ("items", "notes"):
         return "\n".join(f"- **{lead}** {text}" for lead, text in block[1])
     if kind == "nav":
         return " · ".join(f"[{title}](#{key})" for key, title in block[1])
@@ -64,8 +64,8 @@ h3{font-size:1rem;margin:1.2rem 0 .4rem}
 .verdict p{margin:.15rem 0}
 .reliable{background:#e8f5e9;border-left:5px solid #2e7d32}
 .unreliable{background:#ffebee;border-left:5px solid #c62828;font-weight:600}
-ul.summary{padding-left:1.2rem;margin:.3rem 0}
-ul.summary li{margin:.2rem 0}
+ul.summary,ul.notes{padding-left:1.2rem;margin:.3rem 0}
+ul.summary li,ul.notes li{margin:.2rem 0}
 nav{font-size:.9rem;margin:.5rem 0}
 nav a{margin-right:.9rem}
 table{border-collapse:collapse;font-size:.82rem;margin:.4rem 0 .8rem;max-width:100%}
@@ -106,11 +106,12 @@ def _html_block(block: tuple) -> str:
     if kind == "verdict":
         lines = "".join(f"<p>{html.escape(line)}</p>" for line in [block[2], *block[3]])
         return f"<div class='verdict {'reliable' if block[1] else 'unreliable'}'>{lines}</div>"
-    if kind == "items":
+    if kind in ("items", "notes"):
         items = "".join(
             f"<li><strong>{html.escape(lead)}</strong> {html.escape(text)}</li>" for lead, text in block[1]
         )
-        return f"<ul class='summary'>{items}</ul>"
+        # The summary's list and a section's notes look alike; the class tells the summary apart.
+        return f"<ul class='{'summary' if kind == 'items' else 'notes'}'>{items}</ul>"
     if kind == "nav":
         return (
             "<nav>"

@@ -171,7 +171,7 @@ def _start_blocks(fits: Sequence[FitResult], drive: dict | None = None) -> list[
         + "."
     )
     notes = list(dict.fromkeys(note for fit in fits for note in fit.notes))
-    return [("p", text)] + ([("items", [("Note:", note) for note in notes])] if notes else [])
+    return [("p", text)] + ([("notes", [("Note:", note) for note in notes])] if notes else [])
 
 
 def _damping_blocks(fits: Sequence[FitResult]) -> list[tuple]:

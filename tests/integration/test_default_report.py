@@ -134,3 +134,12 @@ def test_the_default_recording_has_no_mask(default_run):
 
     entities = {chunk.entity_path for chunk in RrdReader(default_run / "recording.rrd").stream()}
     assert "/video/mask" not in entities and "/video/tracked" in entities
+
+
+@pytest.mark.slow
+def test_the_default_run_says_the_data_reject_eq12s_held_coefficient(default_run):
+    """The sample is an undamped rod: Eq. 12 at its own coefficient is rejected, in the model's section."""
+    document = (default_run / "report.html").read_text()
+    notes = re.findall(r"<ul class='notes'>(.*?)</ul>", document, re.S)
+    assert any("reject the eq12 law" in block and "score test" in block for block in notes)
+    assert not any("score test" in item for item in summary_items(document))  # not in the summary's list

@@ -106,7 +106,7 @@ def test_difference_jacobian_matches_the_sensitivities_and_the_fit_does_not_move
 
 
 def test_a_held_damping_the_data_reject_is_noted_and_one_they_accept_is_not(spec, rng):
-    """Eq. 12's scale held at 1 on motion damped at 1 (no note) and at 0.3 (a note asking for less)."""
+    """Eq. 12's scale held at 1 on motion damped at 1 (no note) and at 0.3 (a note saying what to do)."""
     notes = {}
     for true_scale in (1.0, 0.3):
         t_s = np.arange(1, 121) / FPS
@@ -117,4 +117,4 @@ def test_a_held_damping_the_data_reject_is_noted_and_one_they_accept_is_not(spec
         )
         notes[true_scale] = [note for note in result.notes if "score test" in note]
     assert notes[1.0] == []
-    assert len(notes[0.3]) == 1 and "ask for less damping" in notes[0.3][0]
+    assert len(notes[0.3]) == 1 and "fit.fit_damping = true" in notes[0.3][0]
