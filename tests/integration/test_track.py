@@ -312,13 +312,29 @@ def test_cli_tracks_the_bundled_sample(tmp_path, capsys):
     assert np.percentile(seen[seen.station == 10].error_px, 95) <= SAMPLE_TIP_P95_PX
 
 
-def _fork_server_below(pid: int) -> bool:
-    """Whether a child of process ``pid`` is multiprocessing's fork server."""
+def _children_of(pid: int) -> list[tuple[int, bytes]]:
+    """The (pid, command line) of every child of process ``pid``."""
+    found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError, ValueError, IndexError):
             parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-            if parent == pid and b"multiprocessing.forkserver" in (stat.parent / "cmdline").read_bytes():
-                return True
+            if parent == pid:
+                found.append((int(stat.parent.name), (stat.parent / "cmdline").read_bytes()))
+    return found
+
+
+def _fork_server_below(pid: int) -> int | None:
+    """The pid of multiprocessing's fork server among the children of process ``pid``, or None."""
+    servers = [child for child, line in _children_of(pid) if b"multiprocessing.forkserver" in line]
+    return servers[0] if servers else None
+
+
+def _ignores_ctrl_c(pid: int) -> bool:
+    """Whether process ``pid`` ignores SIGINT now (its SigIgn mask in /proc)."""
+    with contextlib.suppress(OSError, StopIteration):
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+        mask = int(next(line.split()[1] for line in status if line.startswith("SigIgn:")), 16)
+        return bool(mask & (1 << (signal.SIGINT - 1)))
     return False
 
 
@@ -338,8 +354,15 @@ def test_ctrl_c_while_the_worker_pool_starts_is_one_line(tmp_path):
         start_new_session=True,  # its own group, so the signal reaches the server too, as a terminal's does
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as in a terminal
     )
+    # The pool ignores Ctrl-C for the instant it spawns the server (which must start ignoring it: its
+    # imports would print a traceback), then waits for the server's imports with Ctrl-C deferred: the
+    # signal is sent in that wait, once the server is up and the parent no longer ignores it.
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and child.poll() is None and not _fork_server_below(child.pid):
+    while (
+        time.monotonic() < deadline
+        and child.poll() is None
+        and not (_fork_server_below(child.pid) and not _ignores_ctrl_c(child.pid))
+    ):
         time.sleep(0.01)
     os.killpg(child.pid, signal.SIGINT)
     _, err = child.communicate(timeout=120)
