@@ -117,41 +117,68 @@ def _worker_initialiser() -> None:
 
     Ctrl-C reaches every process of the terminal's group: the workers ignore
     it and the parent, which alone decides, stops them (:class:`WorkerPool`).
-    Workers share the cores between them, so OpenCV's own thread pool would
-    only oversubscribe them.
+    A worker starts with Ctrl-C held (:func:`_ctrl_c_held`); once it ignores
+    it, it is let through again, so that what the worker runs starts as any
+    program would. Workers share the cores between them, so OpenCV's own
+    thread pool would only oversubscribe them.
     """
     import cv2
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # also drops a Ctrl-C held since the worker started
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     cv2.setNumThreads(1)
+
+
+@contextlib.contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """Ctrl-C held pending in this thread, and in the processes it starts, until the block ends.
+
+    A process started here begins with Ctrl-C blocked (a mask that a new
+    process inherits), so one pressed while it imports does not print its
+    traceback; it waits until the process ignores it (a worker, the fork
+    server), which drops it. Blocked rather than ignored in this process: a
+    Ctrl-C in the instant is delivered when the block ends, not lost. Where
+    there are no signal masks (Windows), it is ignored for the instant.
+    """
+    if not hasattr(signal, "pthread_sigmask"):
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+        return
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 class WorkerPool(ProcessPoolExecutor):
     """A process pool that, when left by an exception (Ctrl-C included), stops its workers at once.
 
     The standard pool waits for running tasks on exit, which for a fit can be
-    many seconds after the user asked to stop. Workers are started with Ctrl-C
-    ignored (a disposition a new process inherits), so that one pressed while a
-    worker is still importing does not print its traceback.
+    many seconds after the user asked to stop. Workers start with Ctrl-C held
+    (:func:`_ctrl_c_held`), so that one pressed while a worker is still
+    importing does not print its traceback.
     """
 
     def submit(self, fn, /, *args, **kwargs):
         if threading.current_thread() is not threading.main_thread():
             return super().submit(fn, *args, **kwargs)
-        forked = self._mp_context.get_start_method() == "forkserver"
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # the pool starts its workers in submit
-        try:
-            if not forked:
-                return super().submit(fn, *args, **kwargs)
+        # Submit starts the pool's processes and, with a fork server, waits for the server's imports
+        # (a second or more) before it forks a worker. A Ctrl-C meanwhile is raised once the processes
+        # are ours to stop: raised inside, it would leave a process half started (the server forking a
+        # worker for a parent that has gone prints a traceback).
+        with deferred_interrupts():
+            if self._mp_context.get_start_method() != "forkserver":
+                with _ctrl_c_held():  # spawned workers start holding it
+                    return super().submit(fn, *args, **kwargs)
             from multiprocessing import forkserver
 
-            forkserver.ensure_running()  # forked workers take the server's disposition of Ctrl-C
-        finally:
-            signal.signal(signal.SIGINT, previous)
-        # Submit waits for the server's imports (a second or more) before it forks a worker. A Ctrl-C
-        # meanwhile is raised once the worker is ours to stop: raised at once, it would leave the
-        # server to fork a worker for a process that has gone, which prints a traceback.
-        with deferred_interrupts():
+            with _ctrl_c_held():  # the server holds it, and so the workers it forks
+                forkserver.ensure_running()
             return super().submit(fn, *args, **kwargs)
 
     def __exit__(self, exc_type, exc, traceback):

@@ -329,15 +329,6 @@ def _fork_server_below(pid: int) -> int | None:
     return servers[0] if servers else None
 
 
-def _ignores_ctrl_c(pid: int) -> bool:
-    """Whether process ``pid`` ignores SIGINT now (its SigIgn mask in /proc)."""
-    with contextlib.suppress(OSError, StopIteration):
-        status = Path(f"/proc/{pid}/status").read_text().splitlines()
-        mask = int(next(line.split()[1] for line in status if line.startswith("SigIgn:")), 16)
-        return bool(mask & (1 << (signal.SIGINT - 1)))
-    return False
-
-
 def test_ctrl_c_while_the_worker_pool_starts_is_one_line(tmp_path):
     """Interrupted while the fork server imports the tracker (no worker forked yet: the wait in the
     pool's submit), ``whip track`` on the sample split over workers stops with one line."""
@@ -354,16 +345,11 @@ def test_ctrl_c_while_the_worker_pool_starts_is_one_line(tmp_path):
         start_new_session=True,  # its own group, so the signal reaches the server too, as a terminal's does
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as in a terminal
     )
-    # The pool ignores Ctrl-C for the instant it spawns the server (which must start ignoring it: its
-    # imports would print a traceback), then waits for the server's imports with Ctrl-C deferred: the
-    # signal is sent in that wait, once the server is up and the parent no longer ignores it.
+    # Sent as soon as the server exists: the pool holds Ctrl-C while it spawns the server, then defers it
+    # while the server imports; either way it must stop the run with one line.
     deadline = time.monotonic() + 120
-    while (
-        time.monotonic() < deadline
-        and child.poll() is None
-        and not (_fork_server_below(child.pid) and not _ignores_ctrl_c(child.pid))
-    ):
-        time.sleep(0.01)
+    while time.monotonic() < deadline and child.poll() is None and not _fork_server_below(child.pid):
+        time.sleep(0.005)
     os.killpg(child.pid, signal.SIGINT)
     _, err = child.communicate(timeout=120)
     assert child.returncode == 130, err
