@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[2]
 REFERENCE_NPZ = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
 # The same code on the same frames: only the order of floating-point sums could differ between processes.
 SAME_NUMBERS_RTOL = 1e-9
-GOOD = ("L1.00-r1", "L1.00-r2", "L1.00-r3")
+GOOD = ("L1.00-r1", "L1.00-r2")
 
 
 def seeded_cache(folder: Path, job: SynthStudyJob) -> Path:
@@ -64,8 +64,8 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> Path:
-    """``whip batch --synth`` (on its own local cluster) made small: three short videos of the 1 m whip;
-    then a corrupt file and a missing one added to its table.
+    """``whip batch --synth`` (on its own local cluster) made small: two short videos of the 1 m whip
+    (two, so that both workers run one); then a corrupt file and a missing one added to its table.
 
     Orders 1 and 4 (two orders: the sweep's orders are tasks of their own), damping off (the rod is
     undamped) and a 0.3 s window keep each video a few seconds; 0.4 s of footage keeps the whip off most
@@ -75,7 +75,7 @@ def study(tmp_path_factory) -> Path:
     small = functools.partial(
         SynthStudyJob,
         lengths_m=(1.0,),
-        repeats=3,
+        repeats=len(GOOD),
         duration_s=0.4,
         orders=(1, 4),
         window_s=0.3,
@@ -95,11 +95,11 @@ def study(tmp_path_factory) -> Path:
             "calibration": ["calibration"] * 2,
             "config": [table.config[0]] * 2,
             "length_m": [1.0, 1.0],
-            "repeat": [4, 5],
+            "repeat": [len(GOOD) + 1, len(GOOD) + 2],
         }
     )
     table = pd.concat([table, extra], ignore_index=True)
-    table["material"] = ["silicone", "silicone", "rubber", "rubber", "rubber"]
+    table["material"] = ["silicone", "rubber", "rubber", "rubber"]
     table.to_csv(folder / "videos.csv", index=False)
     return folder
 
@@ -176,7 +176,7 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     assert list(table.video) == [*two_orders, "corrupt", "missing"]  # the study table's order
     assert list(table.columns[:4]) == ["video", "length_m", "repeat", "material"]  # labels after the name
     fitted = table[table.status == RELIABLE]
-    assert fitted.order.tolist() == [1, 4] * 3 and fitted.success.all()
+    assert fitted.order.tolist() == [1, 4] * len(GOOD) and fitted.success.all()
     good = fitted[fitted.order == 4]
     assert good.preferred.all() and not fitted[fitted.order == 1].preferred.any()  # 4R: the smaller RMS
     csv_digits = 1e-8  # study.csv keeps 9 significant digits
@@ -197,7 +197,7 @@ def test_a_study_isolates_bad_videos_and_tables_every_video_and_order(first_run,
     html = (out / "study.html").read_text()
     assert html.count("data:image/png;base64,") >= 3 and "src='http" not in html  # self-contained
     manifest = json.loads((out / "study.json").read_text())
-    assert [v["status"] for v in manifest["videos"]] == [RELIABLE] * 3 + [ERROR] * 2
+    assert [v["status"] for v in manifest["videos"]] == [RELIABLE] * len(GOOD) + [ERROR] * 2
     assert all_files_whole(out)
     assert not (out / "corrupt").exists()  # a video refused on its input leaves no folder
 
@@ -241,7 +241,8 @@ def test_a_rerun_on_its_own_local_cluster_is_all_cache_hits(first_run, study, ca
     assert code == 1  # the corrupt and the missing video are not reliable
     captured = capsys.readouterr()
     assert "a local cluster of 2 worker processes" in captured.err
-    assert "whip: corrupt: error:" in captured.err and "3 of 5 videos reliable; 2 error" in captured.err
+    assert "whip: corrupt: error:" in captured.err
+    assert f"{len(GOOD)} of {len(GOOD) + 2} videos reliable; 2 error" in captured.err
     after = pd.read_csv(out / "study.csv")
     assert after[after.status == RELIABLE].cached.all()
     for name in GOOD:
