@@ -23,6 +23,7 @@ import numpy as np
 
 from pipeline.config import DAMPING_LAWS, FitParams
 from pipeline.fit_gauss_newton import LINE_SEARCH_TRIALS, Steps, below_resolution, gauss_newton
+from pipeline.fit_intervals import standard_errors
 from pipeline.fit_problem import (
     K_INDEX,
     SUCCESS_STATUSES,
@@ -221,6 +222,25 @@ class _GaussNewtonTerms:
             )
         return r, jacobian
 
+    def second_order_jacobian(self, z: np.ndarray, forward: np.ndarray) -> np.ndarray:
+        """J (2ST, 4) at ``z`` by second-order differences (:meth:`accurate`), kept as z's Jacobian.
+
+        A forward difference over h errs by about h / 2 times the residuals' curvature, so near the
+        optimum its Gauss-Newton step is off by a share of h: on the tracked sample (undamped, 69R and
+        89R) steps of 1.0-1.2e-4 decade, one standard error and just above RESOLUTION_STEP, each way
+        in turn, which IPOPT's line search then chased through the integrator's noise (8 to 11
+        iterations, 16 to 21 integrations, against 3 to 4 and 7 to 8 on the orders beside them). One
+        second-order Jacobian (one or two plain integrations) decides instead. ``forward`` (at z)
+        gives the standard errors that set its steps.
+        """
+        columns = forward[:, self.free]
+        r, _ = self.plain(z)
+        standard_error = standard_errors(columns, r, round(2.0 / self.scale))
+        _, jacobian = self.accurate(z, standard_error)
+        key = np.asarray(z, dtype=float).tobytes()
+        self._keep(self.jacobians, key, jacobian)
+        return jacobian
+
     def _difference_step(self, z: np.ndarray, index: int) -> float:
         """DIFFERENCE_STEP of entry ``index``, negative where a forward step would pass its upper bound."""
         step = DIFFERENCE_STEP[index]
@@ -378,14 +398,39 @@ class _Converged(_TermsCallback):
     def evaluate(self, arguments):
         z = np.asarray(arguments[0]).ravel()
         r, jacobian, _ = self.terms.at(z)
-        columns = jacobian[:, self.free]
+        step = self._step(z, jacobian, r)
+        if step is None:
+            return [0]
+        converged = below_resolution(self.terms, self.free, jacobian[:, self.free], r, step)
+        if not converged and self._within_difference_step(step):
+            jacobian = self.terms.second_order_jacobian(z, jacobian)
+            step = self._step(z, jacobian, r)
+            if step is None:
+                return [0]
+            converged = below_resolution(self.terms, self.free, jacobian[:, self.free], r, step)
+        self.terms.converged = converged
+        return [int(converged)]
+
+    def _step(self, z: np.ndarray, jacobian: np.ndarray, r: np.ndarray) -> np.ndarray | None:
+        """The Gauss-Newton step (F,) of the fitted entries from ``z`` within the bounds (None: singular)."""
         lower, upper = (bound[self.free] for bound in self.bounds)
         try:
-            step = np.clip(z[self.free] - np.linalg.lstsq(columns, r, rcond=None)[0], lower, upper)
+            solved = np.linalg.lstsq(jacobian[:, self.free], r, rcond=None)[0]
         except np.linalg.LinAlgError:
-            return [0]
-        self.terms.converged = below_resolution(self.terms, self.free, columns, r, step - z[self.free])
-        return [int(self.terms.converged)]
+            return None
+        return np.clip(z[self.free] - solved, lower, upper) - z[self.free]
+
+    def _within_difference_step(self, step: np.ndarray) -> bool:
+        """Whether a step by forward differences may be their own error: every entry within half its
+        DIFFERENCE_STEP h (see _GaussNewtonTerms.second_order_jacobian).
+
+        The step's error is about h / 2 times the ratio of the residuals' curvature term to J^T J,
+        which is Gauss-Newton's rate of convergence and below 1 wherever it converges: a longer step
+        is not the error alone, and IPOPT goes on without a second-order Jacobian.
+        """
+        if self.terms.method != "differences":
+            return False  # the sensitivities' Jacobian has no such error
+        return bool(np.all(np.abs(step) <= 0.5 * np.take(DIFFERENCE_STEP, self.free)))
 
 
 @dataclass(frozen=True, eq=False)
