@@ -267,7 +267,7 @@ def _holdout_rms(
     if until_s <= 0 or not windowed.valid[held].any():
         return math.nan
     problem = build_problem(
-        spec, order, windowed, simulation, initial=start.initial, drive=drive, fit_until_s=until_s
+        spec, order, windowed, simulation, initial=start.initial, drive=drive, fit_until_s=until_s, grid=False
     )
     refined = refine(problem, full.z[K_INDEX], params, start=full.z)
     distance = np.linalg.norm(refined.stations_m[held] - windowed.stations_m[held], axis=-1)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.config import DAMPING_LAWS, FitParams, SimulationParams, WhipSpec
 from pipeline.errors import PipelineError
 from pipeline.metrics import relative_error_percent, summarise
-from pipeline.prbm import build_model
+from pipeline.prbm import PrbmModel, build_model
 from pipeline.records import BaseDrive, GridPoint, InitialState, StationTracks
 from pipeline.simulate import initial_state_vector, make_simulator
 
@@ -37,6 +37,14 @@ K_INDEX, DAMPING_INDEX, OFFSET_INDEX, ANGLE_INDEX = range(Z_SIZE)
 OFFSET_UNIT_S = 1e-3
 ANGLE_UNIT_RAD = math.pi / 180.0
 
+
+GRID_TOLERANCE = 1e-4
+"""rtol and atol of the decade grid's integrations (the fit's own where looser). The grid only chooses
+where IPOPT starts, among values a decade apart: on the tracked sample (Tab. 2's 12 orders, undamped
+and under Eq. 12) each grid's best point was the same as at the fit's 1e-6, its objectives within 3e-3
+(undamped) and 1.3e-2 (Eq. 12) of theirs and its RMS errors within 4e-5 and 1.3e-4 m, and the start
+drawn from it (:func:`pipeline.fit_one._bracketed_start`) moved by at most 1.5e-3 and 4e-3 decade, for
+40 % less CPU time undamped (the dearest grids: 99R 7.7 s -> 4.5 s) and 20-50 % under Eq. 12."""
 
 StopRequested = Callable[[], bool]
 """Polled during long computations: True asks them to stop (they raise KeyboardInterrupt)."""
@@ -79,6 +87,9 @@ class FitProblem:
         The damping law.
     method : {"adams", "bdf-dae", "bdf-ode"}
         The integrator that runs (:func:`pipeline.simulate.default_method`).
+    grid_positions : casadi.Function or None
+        As :attr:`positions`, integrated at :data:`GRID_TOLERANCE`, for the decade grid (None: the
+        grid uses :attr:`positions`).
     """
 
     order: int
@@ -92,6 +103,7 @@ class FitProblem:
     mask: np.ndarray
     damping: str = "eq12"
     method: str = "bdf-ode"
+    grid_positions: ca.Function | None = None
 
     def residual_of(self, positions_m: np.ndarray) -> np.ndarray:
         """Masked residuals / L (2 S T,) of model stations (2S, T), in the order of :attr:`residuals`."""
@@ -107,6 +119,7 @@ def build_problem(
     initial: InitialState | None = None,
     drive: BaseDrive | None = None,
     fit_until_s: float | None = None,
+    grid: bool = True,
 ) -> FitProblem:
     """Set up the model, integrator and objective for one order.
 
@@ -120,6 +133,8 @@ def build_problem(
         The base angle over time, for ``simulation.base = "driven"``.
     fit_until_s : float, optional
         Only observations up to this time enter the residuals (the model's stations cover them all).
+    grid : bool
+        Also build :attr:`FitProblem.grid_positions` (a second integrator) for :func:`evaluate_grid`.
     """
     valid = observations.valid.copy()
     if fit_until_s is not None:
@@ -130,18 +145,9 @@ def build_problem(
     model = build_model(
         spec, order, damping=simulation.damping, station_s_m=observations.station_s_m, base=simulation.base
     )
-    simulator = make_simulator(model, observations.t_s, simulation, drive=drive)
     z = ca.MX.sym("z", Z_SIZE)
-    # In relative angles, adding the release angle to theta_0 turns the whole chain about the pivot.
-    turn = np.zeros(2 * model.n_links)
-    turn[0] = ANGLE_UNIT_RAD
-    x0 = ca.DM(initial_state_vector(model, initial, simulator.drive)) + ca.DM(turn) * z[ANGLE_INDEX]
-    states = simulator.integrator(x0=x0, p=ca.vertcat(z[K_INDEX], z[DAMPING_INDEX]))["xf"]
+    positions, method = _stations_of(model, z, observations.t_s, simulation, initial, drive)
     n_times = observations.t_s.size
-    # The states feed one mapped function only: CasADi integrates once more for every other use of
-    # them when it differentiates the graph.
-    offsets = ca.repmat(z[OFFSET_INDEX] * OFFSET_UNIT_S, 1, n_times)
-    positions = _shifted_stations(model).map(n_times)(states, offsets)
     # (T, S, 2) -> (2S, T), matching the interleaved x, y of model.stations.
     observed = np.nan_to_num(observations.stations_m.reshape(n_times, -1).T)
     mask = np.repeat(valid, 2, axis=1).T.astype(float)
@@ -158,8 +164,45 @@ def build_problem(
         observed_m=observed,
         mask=mask,
         damping=simulation.damping,
-        method=simulator.method,
+        method=method,
+        grid_positions=_grid_positions(model, observations.t_s, simulation, initial, drive) if grid else None,
     )
+
+
+def _stations_of(
+    model: PrbmModel,
+    z: ca.MX,
+    t_s: np.ndarray,
+    simulation: SimulationParams,
+    initial: InitialState | None,
+    drive: BaseDrive | None,
+) -> tuple[ca.MX, str]:
+    """The model's stations (2S, T) at ``t_s`` as an expression of z, and the integrator's method."""
+    simulator = make_simulator(model, t_s, simulation, drive=drive)
+    # In relative angles, adding the release angle to theta_0 turns the whole chain about the pivot.
+    turn = np.zeros(2 * model.n_links)
+    turn[0] = ANGLE_UNIT_RAD
+    x0 = ca.DM(initial_state_vector(model, initial, simulator.drive)) + ca.DM(turn) * z[ANGLE_INDEX]
+    states = simulator.integrator(x0=x0, p=ca.vertcat(z[K_INDEX], z[DAMPING_INDEX]))["xf"]
+    # The states feed one mapped function only: CasADi integrates once more for every other use of
+    # them when it differentiates the graph.
+    offsets = ca.repmat(z[OFFSET_INDEX] * OFFSET_UNIT_S, 1, t_s.size)
+    return _shifted_stations(model).map(t_s.size)(states, offsets), simulator.method
+
+
+def _grid_positions(
+    model: PrbmModel,
+    t_s: np.ndarray,
+    simulation: SimulationParams,
+    initial: InitialState | None,
+    drive: BaseDrive | None,
+) -> ca.Function:
+    """z -> model stations (2S, T) integrated at GRID_TOLERANCE (or the fit's own, where looser)."""
+    loose = replace(
+        simulation, rtol=max(simulation.rtol, GRID_TOLERANCE), atol=max(simulation.atol, GRID_TOLERANCE)
+    )
+    z = ca.MX.sym("z", Z_SIZE)
+    return ca.Function("grid_positions", [z], [_stations_of(model, z, t_s, loose, initial, drive)[0]])
 
 
 def _shifted_stations(model) -> ca.Function:
@@ -203,15 +246,17 @@ def evaluate_grid(
     """The objective and error summary at each grid value of log10 K_theta.
 
     ``rest`` holds the other entries of z (damping scale, release offset in ms, release angle in
-    degrees). The simulations run in ``threads`` threads of one CasADi map. If any of them fails,
-    each is run alone and the failed ones get an infinite objective.
+    degrees). The simulations run in ``threads`` threads of one CasADi map, at :data:`GRID_TOLERANCE`
+    when the problem has :attr:`FitProblem.grid_positions`. If any of them fails, each is run alone
+    and the failed ones get an infinite objective.
     """
     values = np.asarray(grid_log10, dtype=float)
     z = np.vstack([values, *(np.full_like(values, v) for v in rest)])
+    positions = problem.positions if problem.grid_positions is None else problem.grid_positions
     try:
-        columns: list[np.ndarray | None] = list(positions_at(problem, z, threads))
+        columns: list[np.ndarray | None] = list(positions_at(problem, z, threads, positions=positions))
     except RuntimeError:
-        columns = [_positions_or_none(problem, z[:, i]) for i in range(values.size)]
+        columns = [_positions_or_none(positions, z[:, i]) for i in range(values.size)]
     return tuple(
         _grid_point(problem, value, as_stations(column))
         if column is not None
@@ -220,8 +265,12 @@ def evaluate_grid(
     )
 
 
-def positions_at(problem: FitProblem, z: np.ndarray, threads: int = 1) -> list[np.ndarray]:
+def positions_at(
+    problem: FitProblem, z: np.ndarray, threads: int = 1, *, positions: ca.Function | None = None
+) -> list[np.ndarray]:
     """The model's stations (2S, T) at each column of ``z`` (4, m), simulated in ``threads`` threads.
+
+    ``positions`` is the function of z simulated (default :attr:`FitProblem.positions`).
 
     Raises
     ------
@@ -234,15 +283,15 @@ def positions_at(problem: FitProblem, z: np.ndarray, threads: int = 1) -> list[n
     # One thread: a serial map, so no C++ thread runs the integrator outside Python's own threads
     # (inside a Dask worker's task thread, a one-thread map ended once in an interpreter
     # SystemError; a serial map costs nothing there).
-    positions = problem.positions
+    positions = problem.positions if positions is None else positions
     mapped = positions.map(count, "thread", workers) if workers > 1 else positions.map(count)
     flat = np.asarray(mapped(z))
     return [flat[:, i * n_times : (i + 1) * n_times] for i in range(count)]
 
 
-def _positions_or_none(problem: FitProblem, z: np.ndarray) -> np.ndarray | None:
+def _positions_or_none(positions: ca.Function, z: np.ndarray) -> np.ndarray | None:
     try:
-        return np.asarray(problem.positions(z))
+        return np.asarray(positions(z))
     except RuntimeError:
         return None
 
