@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.config import FitParams, SimulationParams
 from pipeline.fit_one import fit_order
-from pipeline.fit_problem import build_problem, window
+from pipeline.fit_problem import build_problem, evaluate_grid, window
 from pipeline.fit_refine import _GaussNewtonTerms, refine
 from pipeline.prbm import build_model
 from pipeline.records import StationTracks, default_station_s_m
@@ -118,3 +118,27 @@ def test_a_held_damping_the_data_reject_is_noted_and_one_they_accept_is_not(spec
         notes[true_scale] = [note for note in result.notes if "score test" in note]
     assert notes[1.0] == []
     assert len(notes[0.3]) == 1 and "fit.fit_damping = true" in notes[0.3][0]
+
+
+# The grid at fit_problem.GRID_TOLERANCE against the fit's own 1e-6: on the tracked sample its objectives
+# moved by up to 3e-3 (undamped) and 1.3e-2 (Eq. 12) of themselves, while neighbouring decades differ by
+# factors; twice the larger.
+GRID_OBJECTIVE_REL = 3e-2
+
+
+@pytest.mark.parametrize("damping", ["eq12", "off"])
+def test_the_grid_at_its_looser_tolerance_picks_the_same_point(spec, rng, damping):
+    """The decade grid integrates at GRID_TOLERANCE: the same best point and nearly the same objectives
+    as integrating it at the fit's tolerance, on an exact model with camera noise."""
+    order, k_theta = 4, 10.0 ** rng.uniform(-3.0, 0.5)
+    params = FitParams(window_s=0.5)
+    observations = window(observed(spec, order, k_theta, rng, duration_s=0.5, damping=damping), 0.5)
+    simulation = SimulationParams(damping=damping)
+    loose = build_problem(spec, order, observations, simulation)
+    assert loose.grid_positions is not None
+    exact = build_problem(spec, order, observations, simulation, grid=False)
+    grids = [evaluate_grid(problem, params.grid_log10) for problem in (loose, exact)]
+    best = [min(grid, key=lambda point: point.objective).log10_k_theta for grid in grids]
+    assert best[0] == best[1]
+    objectives = [[point.objective for point in grid] for grid in grids]
+    np.testing.assert_allclose(objectives[0], objectives[1], rtol=GRID_OBJECTIVE_REL)
