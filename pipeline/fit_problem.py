@@ -40,11 +40,12 @@ ANGLE_UNIT_RAD = math.pi / 180.0
 
 GRID_TOLERANCE = 1e-4
 """rtol and atol of the decade grid's integrations (the fit's own where looser). The grid only chooses
-where IPOPT starts, among values a decade apart: on the tracked sample (Tab. 2's 12 orders, undamped
-and under Eq. 12) each grid's best point was the same as at the fit's 1e-6, its objectives within 3e-3
-(undamped) and 1.3e-2 (Eq. 12) of theirs and its RMS errors within 4e-5 and 1.3e-4 m, and the start
-drawn from it (:func:`pipeline.fit_one._bracketed_start`) moved by at most 1.5e-3 and 4e-3 decade, for
-40 % less CPU time undamped (the dearest grids: 99R 7.7 s -> 4.5 s) and 20-50 % under Eq. 12."""
+where IPOPT starts, among values a decade apart: on the tracked sample (Tab. 2's 12 orders, undamped,
+under Eq. 12 and the consistent law) each grid's best point was the same as at the fit's 1e-6, its
+objectives within 3e-3, 1.3e-2 and 7e-3 of theirs and its RMS errors within 4e-5, 1.3e-4 and 7e-5 m,
+and the start drawn from it (:func:`pipeline.fit_one._bracketed_start`) moved by at most 1.5e-3, 4e-3
+and 1.2e-4 decade, for 40 % less CPU time undamped (the dearest grids: 99R 7.7 s -> 4.5 s) and 20-60 %
+less damped."""
 
 StopRequested = Callable[[], bool]
 """Polled during long computations: True asks them to stop (they raise KeyboardInterrupt)."""
