@@ -4,7 +4,9 @@ IPOPT runs through CasADi, with exact gradients J^T r from the integrator's
 forward sensitivities and the Gauss-Newton Hessian J^T J, both from one
 integration per accepted point (:class:`_GaussNewtonTerms`), and stops at its
 own tests or once the next Gauss-Newton step is below resolution
-(:class:`_Converged`). A joint fit (the damping, a release offset or angle
+(:class:`_Converged`; a short step by forward differences is decided by a
+second-order Jacobian, since their error alone makes steps of about a
+standard error near the optimum). A joint fit (the damping, a release offset or angle
 with K_theta) first takes projected Gauss-Newton steps of its own
 (:func:`pipeline.fit_gauss_newton.gauss_newton`) on Jacobians by differences
 (second-order ones near the optimum, except with the DAE, whose stations are
@@ -230,8 +232,10 @@ class _GaussNewtonTerms:
         89R) steps of 1.0-1.2e-4 decade, one standard error and just above RESOLUTION_STEP, each way
         in turn, which IPOPT's line search then chased through the integrator's noise (8 to 11
         iterations, 16 to 21 integrations, against 3 to 4 and 7 to 8 on the orders beside them). One
-        second-order Jacobian (one or two plain integrations) decides instead. ``forward`` (at z)
-        gives the standard errors that set its steps.
+        second-order Jacobian (one or two plain integrations) decides instead: there 4 iterations
+        each, and every order's K_theta within 2e-4 decade of the forward-only fit's (both stop within
+        about RESOLUTION_STEP of the optimum: at 39R 1.2e-4 and 8e-5 decade from the vertex of f
+        sampled every 1e-4 decade). ``forward`` (at z) gives the standard errors that set its steps.
         """
         columns = forward[:, self.free]
         r, _ = self.plain(z)
