@@ -398,6 +398,37 @@ def fit_checks(
     ]
 
 
+def drive_check(fit: FitResult, shift_log10: float, sigma_rad: float) -> Check:
+    """Gate on a driven fit: its drive's uncertainty must not move K_theta beyond K_theta's own interval.
+
+    ``shift_log10`` is how far log10 K_theta moves with the drive off by its standard uncertainty
+    ``sigma_rad`` (:func:`pipeline.fit_drive.drive_shift`); the limit is the 95 % interval's half-width
+    about the estimate (the nearer side): beyond it, the drive's error alone would put K_theta outside
+    the interval the fit states, so the interval would not say how well K_theta is known.
+    """
+    order = fit.order
+    low, high = fit.interval_log10
+    half = min(fit.log10_k_theta - low, high - fit.log10_k_theta)
+    passed = bool(np.isfinite(shift_log10) and np.isfinite(half) and shift_log10 <= half)
+    percent = 100.0 * (10.0**shift_log10 - 1.0)
+    return Check(
+        "drive",
+        "fit",
+        passed,
+        shift_log10,
+        f"at most the 95 % interval's half-width ({half:.3g} decades)",
+        f"{order}R: the drive's uncertainty ({math.degrees(sigma_rad):.2f} deg) moves K_theta by "
+        f"{percent:.2g} %"
+        + (
+            ", within its own interval"
+            if passed
+            else f", more than its own 95 % interval ({100.0 * (10.0**half - 1.0):.2g} %): K_theta follows "
+            "the drive's error; measure the base better (an encoder, or the hub filmed larger and sharper)"
+        ),
+        order,
+    )
+
+
 def _worst_phase(model: StationTracks, observed: StationTracks, length_m: float) -> tuple[float, float]:
     """RMS / L of the worst tenth of the model's window and its centre time, s."""
     index = np.clip(np.searchsorted(observed.t_s, model.t_s - 1e-9), 0, observed.n_times - 1)

@@ -326,6 +326,15 @@ the spline's free end back by up to 0.8 degrees (13 of 24 clips' worst frame was
 a clip that ends at rest has no refresh to come either, and its last frames are then the only measure of
 its end (weights near zero left the end to the spline's extrapolation: 2-3 degrees off)."""
 
+REFRESH_NOISE_SIGMAS = 4.0
+"""A refresh moves a band's angle on by more than this many times one frame's noise (its robust spread,
+:func:`_frame_noise_rad`): a stale frame moves only by that noise, which beside a fit flattened by the
+stale frames themselves was as large as half the fit's step, so a stale tail was never found."""
+
+CARRY_MIN_FRAMES = 4
+"""The rate carried through a stale tail is the fit's secant over at least this many frames before the
+last refresh (one frame's step is the fit's own noise)."""
+
 EXPECTILE_ITERATIONS = 30
 
 
@@ -335,11 +344,50 @@ def _frame_noise_rad(angles_rad: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(second - np.median(second)))) / math.sqrt(6.0)
 
 
-def _trailing_stale(angles_rad: np.ndarray, fit_step_rad: np.ndarray) -> np.ndarray:
-    """(F,) bool: the frames after the last one that moved by a fit's step (:data:`STALE_SHARE_OF_STEP`)."""
-    moved = np.abs(np.diff(angles_rad, prepend=angles_rad[0])) >= STALE_SHARE_OF_STEP * fit_step_rad
+def _trailing_stale(
+    angles_rad: np.ndarray, fit_step_rad: np.ndarray, direction: np.ndarray, noise_rad: float
+) -> np.ndarray:
+    """(F,) bool: the frames after the last refresh, a frame that moved on in the ``direction`` (F,) the
+    arm turns by a share of the fit's step (:data:`STALE_SHARE_OF_STEP`) and by more than its noise
+    (:data:`REFRESH_NOISE_SIGMAS`)."""
+    forward = direction * np.diff(angles_rad, prepend=angles_rad[0])
+    moved = (forward >= STALE_SHARE_OF_STEP * fit_step_rad) & (forward > REFRESH_NOISE_SIGMAS * noise_rad)
     last = np.flatnonzero(moved)
     return np.arange(angles_rad.size) > (last[-1] if last.size else angles_rad.size)
+
+
+def _carried_tail(
+    t_s: np.ndarray,
+    angles_rad: np.ndarray,
+    fit_rad: np.ndarray,
+    stale: np.ndarray,
+    direction: float,
+    refreshes: np.ndarray,
+) -> np.ndarray:
+    """(F,) the fit with the frames after the last refresh (``stale``) no further behind than the rate
+    before it carries them, and no further ahead of their angle than the largest refresh seen.
+
+    After the last refresh no frame says where the arm went, only that it is at least where it was last
+    refreshed: the spline's free end, pulled back by them, flattens. The rate is the fit's own secant over
+    as many frames before the last refresh as the tail has (:data:`CARRY_MIN_FRAMES` at least), so it comes
+    from frames the refreshes kept up. The encoder refreshes a block once its change outgrows the
+    quantiser, so an arm that had gone on further than the largest catch-up seen would have been refreshed:
+    that bounds the carried line (a clip that ends at rest, whose tail is stale without motion).
+    """
+    if not stale.any() or stale.all():
+        return fit_rad
+    last = int(np.flatnonzero(~stale)[-1])
+    first = max(last - max(int(stale.sum()), CARRY_MIN_FRAMES), 0)
+    if first == last:
+        return fit_rad
+    rate = (fit_rad[last] - fit_rad[first]) / (t_s[last] - t_s[first])
+    if direction * rate <= 0:
+        return fit_rad
+    line = fit_rad[last] + rate * (t_s - t_s[last])
+    carried = np.where(stale & (direction * (line - fit_rad) > 0), line, fit_rad)
+    catch_up = float(np.max(refreshes)) if refreshes.size else 0.0
+    ceiling = angles_rad + direction * catch_up
+    return np.where(stale & (direction * (carried - ceiling) > 0), ceiling, carried)
 
 
 def _follow_leading(t_s: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
@@ -353,14 +401,21 @@ def _follow_leading(t_s: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         fit_step_rad = np.abs(rate) * step_s
         turning = fit_step_rad > TURNING_SHARE_OF_NOISE * noise_rad
         ahead = (angles_rad - spline(t_s)) * np.sign(rate) > 0
-        behind = np.where(_trailing_stale(angles_rad, fit_step_rad), TRAILING_STALE_WEIGHT, 1.0)
+        stale = _trailing_stale(angles_rad, fit_step_rad, np.sign(rate), noise_rad)
+        behind = np.where(stale, TRAILING_STALE_WEIGHT, 1.0)
         lead = np.where(ahead, LEAD_EXPECTILE, (1.0 - LEAD_EXPECTILE) * behind) * 2.0
         updated = np.where(turning, lead, 1.0)
         if np.array_equal(updated, weights):
             break
         weights = updated
         spline = make_smoothing_spline(t_s, angles_rad, w=weights)
-    return np.asarray(spline(t_s), float)
+    fit_rad, rate = np.asarray(spline(t_s), float), spline.derivative()(t_s)
+    stale = _trailing_stale(angles_rad, np.abs(rate) * step_s, np.sign(rate), noise_rad)
+    last = int(np.flatnonzero(~stale)[-1]) if (~stale).any() else 0
+    forward = np.sign(rate) * np.diff(angles_rad, prepend=angles_rad[0])
+    refreshed = ~stale & (forward >= STALE_SHARE_OF_STEP * np.abs(rate) * step_s) & (forward > 0)
+    direction = float(np.sign(rate[last]))
+    return _carried_tail(t_s, angles_rad, fit_rad, stale, direction, forward[refreshed])
 
 
 def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:

@@ -10,7 +10,8 @@ from pathlib import Path
 from pipeline import storage
 from pipeline.config import PAPER_ORDERS, Config
 from pipeline.fit import FitError, damping_study, sweep, window
-from pipeline.gates import Check, fit_checks
+from pipeline.fit_drive import drive_shift
+from pipeline.gates import Check, drive_check, fit_checks
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, read_json
 from pipeline.jobs.drive import base_drive_of, drive_summary
@@ -118,6 +119,10 @@ def _fit(
         checks += fit_checks(
             result, model, observations, config.whip, config.gates, window_s=fit_params.window_s
         )
+        if drive is not None and result.success:
+            shift = drive_shift(config.whip, observations, config.simulation, fit_params, result, drive)
+            if shift is not None:
+                checks.append(drive_check(result, shift.log10_k_theta, shift.sigma_rad))
     storage.write_table(results_dir.sweep, sweep_table(results))
     # Which fits belong to this run: a report never mixes in older fits of other orders.
     storage.write_json(

@@ -67,6 +67,7 @@ LAYERS = {
     "fit_refine": 7.8,  # IPOPT from the grid's best point
     "fit_start": 7.8,  # the model's start and a driven base's measured angle
     "fit_one": 7.9,  # the fit of one order: grid, IPOPT, result
+    "fit_drive": 7.9,  # how far a driven fit's K_theta moves with its drive off by its uncertainty
     "fit": 8,  # sweeps and the damping-law study; the fit's public names
     "gates": 8.5,  # footage checks and result gates, over tracks and fits
     "study": 8.7,  # a study's table of videos and its results table across them, over fits and gates
