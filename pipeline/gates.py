@@ -398,32 +398,40 @@ def fit_checks(
     ]
 
 
+DRIVEN_K_THETA_SHARE = 0.05
+"""The accuracy a driven fit's K_theta is held to (issue 18's target: within 5 % on a driven swing): a
+drive whose one-sigma error moves K_theta by no more than this is not what decides K_theta."""
+
+
 def drive_check(fit: FitResult, shift_log10: float, sigma_rad: float) -> Check:
-    """Gate on a driven fit: its drive's uncertainty must not move K_theta beyond K_theta's own interval.
+    """Gate on a driven fit: its drive's uncertainty must not move K_theta beyond what K_theta is known to.
 
     ``shift_log10`` is how far log10 K_theta moves with the drive off by its standard uncertainty
-    ``sigma_rad`` (:func:`pipeline.fit_drive.drive_shift`); the limit is the 95 % interval's half-width
-    about the estimate (the nearer side): beyond it, the drive's error alone would put K_theta outside
-    the interval the fit states, so the interval would not say how well K_theta is known.
+    ``sigma_rad`` (:func:`pipeline.fit_drive.drive_shift`). The limit is the larger of the fit's 95 %
+    interval's half-width (the nearer side) and :data:`DRIVEN_K_THETA_SHARE`: the interval is from the
+    residuals' scatter, which are correlated in time, so it is a lower bound (a rendered driven swing
+    fitted to 0.3 mm states +-0.4 % while its drive's 0.2 degrees move K_theta by 2 %); within the
+    driven target the drive's share is said, beyond both K_theta follows the drive's error.
     """
     order = fit.order
     low, high = fit.interval_log10
     half = min(fit.log10_k_theta - low, high - fit.log10_k_theta)
-    passed = bool(np.isfinite(shift_log10) and np.isfinite(half) and shift_log10 <= half)
+    limit = max(half, math.log10(1.0 + DRIVEN_K_THETA_SHARE)) if np.isfinite(half) else math.nan
+    passed = bool(np.isfinite(shift_log10) and np.isfinite(limit) and shift_log10 <= limit)
     percent = 100.0 * (10.0**shift_log10 - 1.0)
     return Check(
         "drive",
         "fit",
         passed,
         shift_log10,
-        f"at most the 95 % interval's half-width ({half:.3g} decades)",
-        f"{order}R: the drive's uncertainty ({math.degrees(sigma_rad):.2f} deg) moves K_theta by "
-        f"{percent:.2g} %"
+        f"at most {limit:.3g} decades (the 95 % interval's half-width, or {100 * DRIVEN_K_THETA_SHARE:g} %)",
+        f"{order}R: the drive's standard uncertainty ({math.degrees(sigma_rad):.2f} deg) moves K_theta by "
+        f"{percent:.2g} % (its 95 % interval: +-{100.0 * (10.0**half - 1.0):.2g} %)"
         + (
-            ", within its own interval"
+            ""
             if passed
-            else f", more than its own 95 % interval ({100.0 * (10.0**half - 1.0):.2g} %): K_theta follows "
-            "the drive's error; measure the base better (an encoder, or the hub filmed larger and sharper)"
+            else f", more than {100 * DRIVEN_K_THETA_SHARE:g} % and its interval: K_theta follows the "
+            "drive's error; measure the base better (an encoder, or the hub filmed larger and sharper)"
         ),
         order,
     )

@@ -774,20 +774,20 @@ def test_a_hub_that_cannot_be_measured_is_said_in_one_line(driven_clip, tmp_path
     assert not results.hub_drive.exists() and not results.fits_dir.exists()
 
 
-# The drive gate's failing side: a drive this uncertain moves K_theta at 29R by far more than its interval
-# on the rendered clip (the move is linear in the uncertainty: a tenth of it moved log10 K_theta by about
-# a tenth as much), while the clip's own drive (within HUB_LAGS_DEG of the truth) passes.
+# The drive gate's failing side: a drive this uncertain moves K_theta at 29R by far more than 5 %
+# on the rendered clip (0.2 deg moved it by 2.2 %, about linearly), while the clip's own drive (within
+# HUB_LAGS_DEG of the truth) passes.
 UNRELIABLE_DRIVE_DEG = 5.0
 
 
 @pytest.mark.slow
 def test_a_driven_fits_drive_uncertainty_is_gated(driven_clip, spec):
     """The drive gate on the rendered driven swing: its hub's drive (within half a degree of the truth)
-    moves K_theta by less than K_theta's 95 % interval under a one-sigma offset or scale, so the gate
+    moves K_theta by less than the driven target's 5 % under a one-sigma offset or scale, so the gate
     passes and the run is reliable; the same fit with the drive's uncertainty at UNRELIABLE_DRIVE_DEG
     fails it, with a one-line reason, and the verdict is then unreliable."""
     from pipeline.fit_drive import drive_shift, offset_drive, scaled_drive
-    from pipeline.gates import drive_check, verdict
+    from pipeline.gates import DRIVEN_K_THETA_SHARE, drive_check, verdict
     from pipeline.jobs.drive import read_hub_drive
     from pipeline.jobs.fit import read_tracks
     from pipeline.jobs.layout import ResultsDir
@@ -799,8 +799,7 @@ def test_a_driven_fits_drive_uncertainty_is_gated(driven_clip, spec):
     config = load_config(toml)
     drive = read_hub_drive(results)
     (fit,) = outcome.fits
-    low, high = fit.interval_log10
-    assert gate.value <= min(fit.log10_k_theta - low, high - fit.log10_k_theta)
+    assert 0 < gate.value <= math.log10(1.0 + DRIVEN_K_THETA_SHARE)
     sigma_rad = math.radians(UNRELIABLE_DRIVE_DEG)
     # The two ways the drive is changed: every angle sigma off, and the largest excursion sigma off.
     np.testing.assert_allclose(np.abs(offset_drive(drive, sigma_rad).angle_rad - drive.angle_rad), sigma_rad)
@@ -816,5 +815,6 @@ def test_a_driven_fits_drive_uncertainty_is_gated(driven_clip, spec):
     failed = drive_check(fit, shift.log10_k_theta, shift.sigma_rad)
     assert not failed.passed and "\n" not in failed.message
     assert "moves K_theta by" in failed.message and "measure the base better" in failed.message
+    assert failed.value > math.log10(1.0 + DRIVEN_K_THETA_SHARE)
     judged = verdict([], [failed], fit.order)
     assert not judged.reliable and judged.failed == (failed,)
