@@ -426,10 +426,12 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     base angle is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns
     and by ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames
     after the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the
-    weights stay the same; the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
+    weights stay the same; after the last refresh a band's fit is carried at the rate before it
+    (:func:`_carried_tail`); the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
     RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
-    number: neighbouring bands share blocks, so their compression errors are alike); the pivot's share is
-    added by :func:`hub_drive` (:func:`drive_uncertainty`).
+    number: neighbouring bands share blocks, so their compression errors are alike) and the bands'
+    disagreement at rest (:func:`rest_spread_rad`) in quadrature; the pivot's share is added by
+    :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -444,7 +446,26 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         )
     smooth = np.stack([_follow_leading(t_s, series) for series in bands])
     scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
-    return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=scatter_rad)
+    sigma_rad = math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=sigma_rad)
+
+
+def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
+    """The compression's floor at rest: the RMS over the bands of each band's mean angle over the frames
+    before release (t_s < 0) about the bands' mean of them, radians; 0 without such frames or bands.
+
+    At rest the arm is still and every band sees the same angle, so their disagreement is the encoder's
+    static error of a band, which no fit over time removes (the bands' mean was off by 0.2 to 0.47 degrees
+    at rest at CRF 18 to 28, bench_hub's scenes); it stays while the arm turns, so it is part of every
+    frame's uncertainty.
+    """
+    bands_rad = np.atleast_2d(np.asarray(bands_rad, float))
+    rest = np.asarray(t_s) < 0
+    if not rest.any() or bands_rad.shape[0] < 2:
+        return 0.0
+    turns = np.round((bands_rad[:, :1] - bands_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
+    at_rest = (bands_rad - turns)[:, rest].mean(axis=1)
+    return float(np.sqrt(np.mean((at_rest - at_rest.mean()) ** 2)))
 
 
 def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:

@@ -396,8 +396,8 @@ BANDS = 5
 def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     """A drive shown by five bands whose decoder refreshes each at its own frames: the drive from the bands
     (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
-    is the mean of the bands' own drives, its uncertainty their RMS about them; a band series whose length
-    differs from the times is refused."""
+    is the mean of the bands' own drives, its uncertainty their RMS about them and their spread at rest in
+    quadrature; a band series whose length differs from the times is refused."""
     from pipeline.hub import HubError, smooth_drive
 
     amplitude_rad, frequency_hz = _swing(rng)
@@ -417,9 +417,54 @@ def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     assert worst_deg < BANDS_SHARE_OF_ONE_SERIES * np.abs(np.degrees(one_series - truth)).max()
     each = np.stack([smooth_drive(t_s, band, source="test").angle_rad for band in bands])
     np.testing.assert_allclose(drive.angle_rad, each.mean(axis=0), rtol=0, atol=1e-12)
-    assert drive.sigma_rad == pytest.approx(float(np.sqrt(np.mean((bands - each) ** 2))), rel=1e-12)
+    # Its uncertainty: the bands' scatter about their fits and their disagreement at rest (before t = 0).
+    at_rest = bands[:, t_s < 0].mean(axis=1)
+    rest_rad = float(np.std(at_rest))
+    scatter_rad = float(np.sqrt(np.mean((bands - each) ** 2)))
+    assert rest_rad > 0
+    assert drive.sigma_rad == pytest.approx(math.hypot(scatter_rad, rest_rad), rel=1e-12)
     with pytest.raises(HubError, match="one time per frame"):
         smooth_drive(t_s[1:], bands, source="test")
+
+
+# A clip whose last STALE_TAIL_FRAMES frames no band refreshes (the encoder's end, seen on rendered clips
+# at CRF 21-28: 8-10 frames at 0.08 deg a frame) while the arm turns by TAIL_TURN_DEG over them, less than
+# the decoder's largest catch-up (a further turn would have been refreshed): the frames' own lag grows to
+# that turn plus the hold's own lag (0.8-1.1 deg), the drive carried through them at the rate before lags
+# by 0.41-0.51 of it (4 draws); a drive that flattens with them (the fit weighing them less, without the
+# carry) lagged by 0.99-1.04 of it.
+STALE_TAIL_FRAMES = 9
+TAIL_TURN_DEG = (0.4, 0.8)
+TAIL_SHARE_OF_LAG = 0.6
+
+
+def test_a_stale_tail_is_carried_at_the_rate_before_it(rng):
+    """Five bands shown by the lagging decoder, none refreshed over the clip's last frames while the arm
+    turns (TAIL_TURN_DEG): the drive over those frames does not flatten with them (it lags by well under
+    their own lag, TAIL_SHARE_OF_LAG)."""
+    from pipeline.hub import smooth_drive
+
+    t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
+    while True:  # a swing that turns by TAIL_TURN_DEG over the tail
+        amplitude_rad, frequency_hz = _swing(rng)
+        hub, _ = _hub(amplitude_rad, frequency_hz)
+        truth = np.array([hub(max(t, 0.0)) for t in t_s])
+        turn_deg = abs(math.degrees(truth[-1] - truth[-1 - STALE_TAIL_FRAMES]))
+        if TAIL_TURN_DEG[0] < turn_deg < TAIL_TURN_DEG[1]:
+            break
+    bands = np.stack(
+        [
+            _lagging(truth, rng, refresh_rad=math.radians(0.6), noise_rad=math.radians(0.05))
+            for _ in range(BANDS)
+        ]
+    )
+    held = bands[:, -1 - STALE_TAIL_FRAMES]
+    tail = slice(-STALE_TAIL_FRAMES, None)
+    bands[:, tail] = held[:, None] + rng.normal(0.0, math.radians(0.05), (BANDS, STALE_TAIL_FRAMES))
+    lag_deg = np.abs(np.degrees(bands.mean(axis=0) - truth))[tail].max()
+    drive = smooth_drive(t_s, bands, source="test")
+    worst_deg = np.abs(np.degrees(drive.angle_rad - truth))[tail].max()
+    assert lag_deg > TAIL_TURN_DEG[0] and worst_deg < TAIL_SHARE_OF_LAG * lag_deg
 
 
 # The pivot's share of the hub's uncertainty: the measured turn of the arm's angle when the pivot is moved
