@@ -398,7 +398,7 @@ def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
     is the mean of the bands' own drives, its uncertainty their RMS about them and their spread at rest in
     quadrature; a band series whose length differs from the times is refused."""
-    from pipeline.hub import HubError, smooth_drive
+    from pipeline.hub import WORST_FRAME_COVERAGE, HubError, smooth_drive
 
     amplitude_rad, frequency_hz = _swing(rng)
     t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
@@ -422,7 +422,8 @@ def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     rest_rad = float(np.std(at_rest))
     scatter_rad = float(np.sqrt(np.mean((bands - each) ** 2)))
     assert rest_rad > 0
-    assert drive.sigma_rad == pytest.approx(math.hypot(scatter_rad, rest_rad), rel=1e-12)
+    expanded = WORST_FRAME_COVERAGE * math.hypot(scatter_rad, rest_rad)
+    assert drive.sigma_rad == pytest.approx(expanded, rel=1e-12)
     with pytest.raises(HubError, match="one time per frame"):
         smooth_drive(t_s[1:], bands, source="test")
 
