@@ -18,7 +18,7 @@ the worst frame's error over the clips (the
 target is the issue's half degree in every frame), the median clip's worst
 frame, and the error at rest (before release: compression's own, which no fit
 over time removes); the drive's standard uncertainty from the footage (the
-frames' scatter about it, ``BaseDrive.sigma_rad``), median and the largest
+frames' scatter about it and the bands' spread at rest, ``BaseDrive.sigma_rad``), median and the largest
 ratio of a clip's worst frame to it; and the leading fit's worst frame when the
 pivot is off by 0.3 px in a random direction (a pivot found from the whip's
 motion is known to about that), beside the pivot's share of the uncertainty

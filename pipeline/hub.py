@@ -23,22 +23,25 @@ Angles are absolute, from the world x axis, counter-clockwise positive.
 
 Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
-leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
-frames after the last refresh (:func:`smooth_drive`). The blocks along the arm refresh at different
-frames, so each band is followed on its own. Measured on 84 rendered clips
-(``benchmarks/bench_hub.py``'s scenes, seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst
-frame / the median clip's worst frame with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24:
-0.82 / 0.36; 25-28: 1.26 / 0.60; with the pivot 0.3 px off and the rim's centre: 0.57 / 0.27,
-1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and 23 of 27 clips beyond half a degree). The issue's
-half degree is not held in every clip at any CRF. The worst frames are mostly the last: over the last
-8-10 frames no band is refreshed, the lag grows by one step a frame, and the spline's free end follows it.
+leads; the smoothing therefore follows the frames that lead where the arm turns, weighs less the stale
+frames after the last refresh, and carries the fit through them at the rate before it
+(:func:`smooth_drive`, :func:`_carried_tail`). The blocks along the arm refresh at different frames, so
+each band is followed on its own. Measured on 77 rendered clips (``benchmarks/bench_hub.py``'s scenes,
+seeds 1, 101, 201 and 301), the worst frame / the median clip's worst frame with the exact pivot, at CRF
+18-20: 0.40 / 0.20 degrees; 21-24: 0.75 / 0.33; 25-28: 1.26 / 0.60; with the pivot 0.3 px off and the
+rim's centre: 0.50 / 0.27, 0.93 / 0.44, 1.54 / 0.63 (0 of 31, 8 of 21 and 22 of 25 clips beyond half a
+degree). The issue's half degree is held at CRF 18-20 only. What is left is the refreshes' own shortfall
+(a refreshed frame still 0.3-0.7 degrees behind at CRF 25-28, which no frame shows) and the floor at
+rest (0.2-0.5 degrees).
 
-Uncertainty (:func:`drive_uncertainty`): the bands' frames' RMS about their own fits (a clip's worst frame
-was up to 3.4, 6.4 and 4.6 times it at CRF 18-20, 21-24 and 25-28 with the exact pivot, 1.0-1.9 times in
-the median) and the pivot's share: a pivot d pixels off across the arm turns the measure by about d / r
-at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
-(:func:`pivot_sensitivity_rad_per_px`); with both, the worst frame was up to 1.8, 4.2 and 4.1 times the
-whole.
+Uncertainty (:func:`smooth_drive`, :func:`drive_uncertainty`): the bands' frames' RMS about their own fits
+and the bands' disagreement at rest (:func:`rest_spread_rad`) in quadrature, times
+:data:`WORST_FRAME_COVERAGE`, and the pivot's share: a pivot d pixels off across the arm turns the measure
+by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
+(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 92 % of the 77 clips
+with the exact pivot and 94 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
+21-24, 88 % and 88 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
+times it.
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
