@@ -26,22 +26,22 @@ quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees 
 leads; the smoothing therefore follows the frames that lead where the arm turns, weighs less the stale
 frames after the last refresh, and carries the fit through them at the rate before it
 (:func:`smooth_drive`, :func:`_carried_tail`). The blocks along the arm refresh at different frames, so
-each band is followed on its own. Measured on 77 rendered clips (``benchmarks/bench_hub.py``'s scenes,
-seeds 1, 101, 201 and 301), the worst frame / the median clip's worst frame with the exact pivot, at CRF
-18-20: 0.40 / 0.20 degrees; 21-24: 0.75 / 0.33; 25-28: 1.26 / 0.60; with the pivot 0.3 px off and the
-rim's centre: 0.50 / 0.27, 0.93 / 0.44, 1.54 / 0.63 (0 of 31, 8 of 21 and 22 of 25 clips beyond half a
-degree). The issue's half degree is held at CRF 18-20 only. What is left is the refreshes' own shortfall
-(a refreshed frame still 0.3-0.7 degrees behind at CRF 25-28, which no frame shows) and the floor at
-rest (0.2-0.5 degrees).
+each band is followed on its own. Measured on 79 rendered clips (``benchmarks/bench_hub.py``'s scenes,
+seeds 1-24, 101-119, 201-224 and 301-312), the worst frame / the median clip's worst frame with the
+exact pivot, at CRF 18-20: 0.40 / 0.20 degrees; 21-24: 0.75 / 0.33; 25-28: 1.26 / 0.60; with the pivot
+0.3 px off and the rim's centre: 0.50 / 0.27, 0.93 / 0.44, 1.54 / 0.63 (0 of 32, 8 of 21 and 23 of 26
+clips beyond half a degree). The issue's half degree is held at CRF 18-20 only. What is left is the
+refreshes' own shortfall (a refreshed frame still 0.3-0.7 degrees behind at CRF 25-28, which no frame
+shows) and the floor at rest (0.2-0.5 degrees).
 
 Uncertainty (:func:`smooth_drive`, :func:`drive_uncertainty`): the bands' frames' RMS about their own fits
 and the bands' disagreement at rest (:func:`rest_spread_rad`) in quadrature, times
 :data:`WORST_FRAME_COVERAGE`, and the pivot's share: a pivot d pixels off across the arm turns the measure
 by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
-(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 92 % of the 77 clips
-with the exact pivot and 94 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
-21-24, 88 % and 88 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
-times it.
+(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 91 % of the 79 clips
+with the exact pivot and 92 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
+21-24, 85 % and 85 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
+times it (71 % within two, exact pivot).
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
@@ -458,9 +458,10 @@ WORST_FRAME_COVERAGE = 1.1
 """The frames' scatter and the bands' disagreement at rest, in quadrature, times this is the drive's stated
 standard uncertainty: chosen so that a clip's worst frame is within two of it (the 95 % a user reads into
 two sigmas) on every clip of bench_hub's seed 1 (24 clips, CRF 18-28, exact pivot; 1.0 left it at 2.19).
-Checked on 28 clips of seeds 101-124 and 201-224: 89 % within two (80 % at CRF 25-28, up to 3.4), 93 % with
-the pivot 0.3 px off and the rim's centre. The scatter alone left a clip's worst frame at up to 3.4, 2.4
-and 4.7 times it at CRF 18-20, 21-24 and 25-28 (27 % of clips beyond two)."""
+Checked on 55 clips of seeds 101-119, 201-224 and 301-312: 87 % within two (78 % at CRF 25-28, up to 3.4),
+89 % with the pivot 0.3 px off and the rim's centre; on 8 unseen clips of seed 501, all within two. The
+scatter alone left a clip's worst frame at up to 3.4, 2.4 and 4.7 times it at CRF 18-20, 21-24 and 25-28 (27
+% of clips beyond two)."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
