@@ -460,8 +460,8 @@ standard uncertainty: chosen so that a clip's worst frame is within two of it (t
 two sigmas) on every clip of bench_hub's seed 1 (24 clips, CRF 18-28, exact pivot; 1.0 left it at 2.19).
 Checked on 55 clips of seeds 101-119, 201-224 and 301-312: 87 % within two (78 % at CRF 25-28, up to 3.4),
 89 % with the pivot 0.3 px off and the rim's centre; on 8 unseen clips of seed 501, all within two. The
-scatter alone left a clip's worst frame at up to 3.4, 2.4 and 4.7 times it at CRF 18-20, 21-24 and 25-28 (27
-% of clips beyond two)."""
+scatter alone left a clip's worst frame at up to 5.7 times it (71 % of the 79 clips within two, exact
+pivot)."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
