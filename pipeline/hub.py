@@ -23,22 +23,25 @@ Angles are absolute, from the world x axis, counter-clockwise positive.
 
 Compression: H.264 refreshes the blocks of a slowly turning arm only once its change outgrows the
 quantiser, so the decoded arm lags the truth in a sawtooth of up to 1.5 degrees (at CRF 28) and seldom
-leads; the smoothing therefore follows the frames that lead where the arm turns, and weighs less the stale
-frames after the last refresh (:func:`smooth_drive`). The blocks along the arm refresh at different
-frames, so each band is followed on its own. Measured on 84 rendered clips
-(``benchmarks/bench_hub.py``'s scenes, seeds 1, 101, 201 (24 clips each) and 301 (12)), the worst
-frame / the median clip's worst frame with the exact pivot, at CRF 18-20: 0.43 / 0.20 degrees; 21-24:
-0.82 / 0.36; 25-28: 1.26 / 0.60; with the pivot 0.3 px off and the rim's centre: 0.57 / 0.27,
-1.08 / 0.47, 1.55 / 0.64 (2 of 33, 10 of 24 and 23 of 27 clips beyond half a degree). The issue's
-half degree is not held in every clip at any CRF. The worst frames are mostly the last: over the last
-8-10 frames no band is refreshed, the lag grows by one step a frame, and the spline's free end follows it.
+leads; the smoothing therefore follows the frames that lead where the arm turns, weighs less the stale
+frames after the last refresh, and carries the fit through them at the rate before it
+(:func:`smooth_drive`, :func:`_carried_tail`). The blocks along the arm refresh at different frames, so
+each band is followed on its own. Measured on 79 rendered clips (``benchmarks/bench_hub.py``'s scenes,
+seeds 1-24, 101-119, 201-224 and 301-312), the worst frame / the median clip's worst frame with the
+exact pivot, at CRF 18-20: 0.40 / 0.20 degrees; 21-24: 0.75 / 0.33; 25-28: 1.26 / 0.60; with the pivot
+0.3 px off and the rim's centre: 0.50 / 0.27, 0.93 / 0.44, 1.54 / 0.63 (0 of 32, 8 of 21 and 23 of 26
+clips beyond half a degree). The issue's half degree is held at CRF 18-20 only. What is left is the
+refreshes' own shortfall (a refreshed frame still 0.3-0.7 degrees behind at CRF 25-28, which no frame
+shows) and the floor at rest (0.2-0.5 degrees).
 
-Uncertainty (:func:`drive_uncertainty`): the bands' frames' RMS about their own fits (a clip's worst frame
-was up to 3.4, 6.4 and 4.6 times it at CRF 18-20, 21-24 and 25-28 with the exact pivot, 1.0-1.9 times in
-the median) and the pivot's share: a pivot d pixels off across the arm turns the measure by about d / r
-at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
-(:func:`pivot_sensitivity_rad_per_px`); with both, the worst frame was up to 1.8, 4.2 and 4.1 times the
-whole.
+Uncertainty (:func:`smooth_drive`, :func:`drive_uncertainty`): the bands' frames' RMS about their own fits
+and the bands' disagreement at rest (:func:`rest_spread_rad`) in quadrature, times
+:data:`WORST_FRAME_COVERAGE`, and the pivot's share: a pivot d pixels off across the arm turns the measure
+by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
+(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 91 % of the 79 clips
+with the exact pivot and 92 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
+21-24, 85 % and 85 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
+times it (71 % within two, exact pivot).
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
@@ -326,6 +329,15 @@ the spline's free end back by up to 0.8 degrees (13 of 24 clips' worst frame was
 a clip that ends at rest has no refresh to come either, and its last frames are then the only measure of
 its end (weights near zero left the end to the spline's extrapolation: 2-3 degrees off)."""
 
+REFRESH_NOISE_SIGMAS = 4.0
+"""A refresh moves a band's angle on by more than this many times one frame's noise (its robust spread,
+:func:`_frame_noise_rad`): a stale frame moves only by that noise, which beside a fit flattened by the
+stale frames themselves was as large as half the fit's step, so a stale tail was never found."""
+
+CARRY_MIN_FRAMES = 4
+"""The rate carried through a stale tail is the fit's secant over at least this many frames before the
+last refresh (one frame's step is the fit's own noise)."""
+
 EXPECTILE_ITERATIONS = 30
 
 
@@ -335,11 +347,50 @@ def _frame_noise_rad(angles_rad: np.ndarray) -> float:
     return 1.4826 * float(np.median(np.abs(second - np.median(second)))) / math.sqrt(6.0)
 
 
-def _trailing_stale(angles_rad: np.ndarray, fit_step_rad: np.ndarray) -> np.ndarray:
-    """(F,) bool: the frames after the last one that moved by a fit's step (:data:`STALE_SHARE_OF_STEP`)."""
-    moved = np.abs(np.diff(angles_rad, prepend=angles_rad[0])) >= STALE_SHARE_OF_STEP * fit_step_rad
+def _trailing_stale(
+    angles_rad: np.ndarray, fit_step_rad: np.ndarray, direction: np.ndarray, noise_rad: float
+) -> np.ndarray:
+    """(F,) bool: the frames after the last refresh, a frame that moved on in the ``direction`` (F,) the
+    arm turns by a share of the fit's step (:data:`STALE_SHARE_OF_STEP`) and by more than its noise
+    (:data:`REFRESH_NOISE_SIGMAS`)."""
+    forward = direction * np.diff(angles_rad, prepend=angles_rad[0])
+    moved = (forward >= STALE_SHARE_OF_STEP * fit_step_rad) & (forward > REFRESH_NOISE_SIGMAS * noise_rad)
     last = np.flatnonzero(moved)
     return np.arange(angles_rad.size) > (last[-1] if last.size else angles_rad.size)
+
+
+def _carried_tail(
+    t_s: np.ndarray,
+    angles_rad: np.ndarray,
+    fit_rad: np.ndarray,
+    stale: np.ndarray,
+    direction: float,
+    refreshes: np.ndarray,
+) -> np.ndarray:
+    """(F,) the fit with the frames after the last refresh (``stale``) no further behind than the rate
+    before it carries them, and no further ahead of their angle than the largest refresh seen.
+
+    After the last refresh no frame says where the arm went, only that it is at least where it was last
+    refreshed: the spline's free end, pulled back by them, flattens. The rate is the fit's own secant over
+    as many frames before the last refresh as the tail has (:data:`CARRY_MIN_FRAMES` at least), so it comes
+    from frames the refreshes kept up. The encoder refreshes a block once its change outgrows the
+    quantiser, so an arm that had gone on further than the largest catch-up seen would have been refreshed:
+    that bounds the carried line (a clip that ends at rest, whose tail is stale without motion).
+    """
+    if not stale.any() or stale.all():
+        return fit_rad
+    last = int(np.flatnonzero(~stale)[-1])
+    first = max(last - max(int(stale.sum()), CARRY_MIN_FRAMES), 0)
+    if first == last:
+        return fit_rad
+    rate = (fit_rad[last] - fit_rad[first]) / (t_s[last] - t_s[first])
+    if direction * rate <= 0:
+        return fit_rad
+    line = fit_rad[last] + rate * (t_s - t_s[last])
+    carried = np.where(stale & (direction * (line - fit_rad) > 0), line, fit_rad)
+    catch_up = float(np.max(refreshes)) if refreshes.size else 0.0
+    ceiling = angles_rad + direction * catch_up
+    return np.where(stale & (direction * (carried - ceiling) > 0), ceiling, carried)
 
 
 def _follow_leading(t_s: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
@@ -353,14 +404,21 @@ def _follow_leading(t_s: np.ndarray, angles_rad: np.ndarray) -> np.ndarray:
         fit_step_rad = np.abs(rate) * step_s
         turning = fit_step_rad > TURNING_SHARE_OF_NOISE * noise_rad
         ahead = (angles_rad - spline(t_s)) * np.sign(rate) > 0
-        behind = np.where(_trailing_stale(angles_rad, fit_step_rad), TRAILING_STALE_WEIGHT, 1.0)
+        stale = _trailing_stale(angles_rad, fit_step_rad, np.sign(rate), noise_rad)
+        behind = np.where(stale, TRAILING_STALE_WEIGHT, 1.0)
         lead = np.where(ahead, LEAD_EXPECTILE, (1.0 - LEAD_EXPECTILE) * behind) * 2.0
         updated = np.where(turning, lead, 1.0)
         if np.array_equal(updated, weights):
             break
         weights = updated
         spline = make_smoothing_spline(t_s, angles_rad, w=weights)
-    return np.asarray(spline(t_s), float)
+    fit_rad, rate = np.asarray(spline(t_s), float), spline.derivative()(t_s)
+    stale = _trailing_stale(angles_rad, np.abs(rate) * step_s, np.sign(rate), noise_rad)
+    last = int(np.flatnonzero(~stale)[-1]) if (~stale).any() else 0
+    forward = np.sign(rate) * np.diff(angles_rad, prepend=angles_rad[0])
+    refreshed = ~stale & (forward >= STALE_SHARE_OF_STEP * np.abs(rate) * step_s) & (forward > 0)
+    direction = float(np.sign(rate[last]))
+    return _carried_tail(t_s, angles_rad, fit_rad, stale, direction, forward[refreshed])
 
 
 def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> BaseDrive:
@@ -371,10 +429,13 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     base angle is), fitted by asymmetric least squares (an expectile, :data:`LEAD_EXPECTILE`) where it turns
     and by ordinary least squares where it rests (:data:`TURNING_SHARE_OF_NOISE`), with the stale frames
     after the last refresh weighed less behind it (:data:`TRAILING_STALE_WEIGHT`), reweighted until the
-    weights stay the same; the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
+    weights stay the same; after the last refresh a band's fit is carried at the rate before it
+    (:func:`_carried_tail`); the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
     RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
-    number: neighbouring bands share blocks, so their compression errors are alike); the pivot's share is
-    added by :func:`hub_drive` (:func:`drive_uncertainty`).
+    number: neighbouring bands share blocks, so their compression errors are alike) and the bands'
+    disagreement at rest (:func:`rest_spread_rad`) in quadrature, times :data:`WORST_FRAME_COVERAGE`
+    (the worst frame within two of it); the pivot's share is added by
+    :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -389,7 +450,36 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         )
     smooth = np.stack([_follow_leading(t_s, series) for series in bands])
     scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
-    return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=scatter_rad)
+    sigma_rad = WORST_FRAME_COVERAGE * math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=sigma_rad)
+
+
+WORST_FRAME_COVERAGE = 1.1
+"""The frames' scatter and the bands' disagreement at rest, in quadrature, times this is the drive's stated
+standard uncertainty: chosen so that a clip's worst frame is within two of it (the 95 % a user reads into
+two sigmas) on every clip of bench_hub's seed 1 (24 clips, CRF 18-28, exact pivot; 1.0 left it at 2.19).
+Checked on 55 clips of seeds 101-119, 201-224 and 301-312: 87 % within two (78 % at CRF 25-28, up to 3.4),
+89 % with the pivot 0.3 px off and the rim's centre; on 8 unseen clips of seed 501, all within two. The
+scatter alone left a clip's worst frame at up to 5.7 times it (71 % of the 79 clips within two, exact
+pivot)."""
+
+
+def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
+    """The compression's floor at rest: the RMS over the bands of each band's mean angle over the frames
+    before release (t_s < 0) about the bands' mean of them, radians; 0 without such frames or bands.
+
+    At rest the arm is still and every band sees the same angle, so their disagreement is the encoder's
+    static error of a band, which no fit over time removes (the bands' mean was off by 0.2 to 0.47 degrees
+    at rest at CRF 18 to 28, bench_hub's scenes); it stays while the arm turns, so it is part of every
+    frame's uncertainty.
+    """
+    bands_rad = np.atleast_2d(np.asarray(bands_rad, float))
+    rest = np.asarray(t_s) < 0
+    if not rest.any() or bands_rad.shape[0] < 2:
+        return 0.0
+    turns = np.round((bands_rad[:, :1] - bands_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
+    at_rest = (bands_rad - turns)[:, rest].mean(axis=1)
+    return float(np.sqrt(np.mean((at_rest - at_rest.mean()) ** 2)))
 
 
 def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:
