@@ -319,7 +319,7 @@ def _segment(
         return None
     drawn, colours = None, None
     if whip_bgr is not None and frame.ndim == 3:
-        colours = _Colours(frame, matched, np.asarray(whip_bgr, np.float32), low_image)
+        colours = _Colours(frame, matched, np.asarray(whip_bgr, np.float32), low_image, params.low_factor)
         chosen, drawn = _across_gaps(
             candidates, contrast, chosen, pivot_px, whip_width_px, params.pivot_radius_px, high, colours
         )
@@ -415,22 +415,34 @@ GAP_MAX_WIDTHS = 20.0
 GAP_AXIS_WIDTHS = 3.0
 # A whip crosses few such bands between its pivot and its tip.
 MAX_GAPS = 8
-# Where no piece follows, the steps from the far end that are the whip (GAP_SHARE), before the first
-# that is not, are its faint end: a fast tip's smear over a wall of nearly its colour, or one whose
-# faint edge compression wiped out of the foreground. They are kept (at least TAIL_STEPS of them, so a
-# pixel of a sharp tip's soft edge is not a tail) and the search ends there.
+# Where no piece follows, the steps from the far end that are the whip, before the first that is not,
+# are its faint end: a fast tip's smear over a wall of nearly its colour, or one whose faint edge
+# compression wiped out of the foreground. They are kept (at least TAIL_STEPS of them, so a pixel of a
+# sharp tip's soft edge is not a tail) and the search ends there.
 TAIL_STEPS = 2
+# A faint end's step is the whip where its share is above GAP_SHARE, or, below it, above what the
+# wall's own noise gives there: TAIL_NOISE_FACTOR times the share of the noise level (the low
+# threshold over its factor: the frame's noise, never below the threshold's floor) over |C - B|. That
+# level is the median over channels' largest deviation, above one sigma of the share (which projects on
+# one direction of three), and the mean over three pixels across has a sigma of 1 / sqrt 3 of it, so the
+# wall passes at over 5 sigma. It is measured, not a share for every clip: where the wall is quiet and
+# far from the whip's colour, a smear at a fifth of the whip's colour is plainly the whip; over a noisy
+# wall or one near the whip's colour the level rises to GAP_SHARE and above (the faint steps count as
+# misses for the gap's search, which is unchanged).
+TAIL_NOISE_FACTOR = 3.0
 
 
 @dataclass(frozen=True)
 class _Colours:
     """What the gap-following needs of a searched frame: the frame, the gain-matched background, the
-    whip's colour (3,) and the low threshold (a (H, W) uint8 image or a number)."""
+    whip's colour (3,), the low threshold (a (H, W) uint8 image or a number) and its factor over the
+    noise level (``SegmentParams.low_factor``)."""
 
     frame: np.ndarray
     matched: np.ndarray
     whip_bgr: np.ndarray
     low: np.ndarray | float
+    low_factor: float
 
 
 def _across_gaps(
@@ -493,6 +505,7 @@ def _rejoined(
         colours.matched[window],
         colours.whip_bgr,
         colours.low[window] if isinstance(colours.low, np.ndarray) else colours.low,
+        colours.low_factor,
     )
     (joined, (left, top, _, _)), _ = _across_gaps(
         cored, crop, chosen, pivot_px, whip_width_px, params.pivot_radius_px, low, cropped
@@ -524,11 +537,12 @@ def _end_and_axis(
     return end, axis
 
 
-def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The whip's share (N,) of the pixels (xs, ys) (N,) int, as :func:`_shares` defines it (0 where the
     colour is off the wall-to-whip mix by more than the low threshold: something else, such as a dark
-    pole in front of a wall the whip is darker than too), and whether the wall there is within the low
-    threshold of the whip's colour (N,) bool: no sign of the whip there either way."""
+    pole in front of a wall the whip is darker than too), whether the wall there is within the low
+    threshold of the whip's colour (N,) bool: no sign of the whip there either way, and the share the
+    wall's noise amounts to there (N,) (the noise level over |C - B|, see TAIL_NOISE_FACTOR)."""
     wall = colours.matched[ys, xs].astype(np.float32)
     towards = colours.whip_bgr.astype(np.float32) - wall
     difference = colours.frame[ys, xs].astype(np.float32) - wall
@@ -537,7 +551,8 @@ def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.nda
     share = np.einsum("ij,ij->i", difference, towards) / norm2
     off = np.abs(difference - np.clip(share, 0.0, 1.0)[:, None] * towards).max(axis=1) > low
     blind = np.abs(towards).max(axis=1) <= low
-    return np.where(off, 0.0, share), blind & ~off
+    noise_share = (low / colours.low_factor) / np.sqrt(norm2)
+    return np.where(off, 0.0, share), blind & ~off, noise_share
 
 
 def _gap_path(
@@ -568,7 +583,7 @@ def _gap_path(
         xs, ys = np.round(points).astype(int).T
         if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
             break
-        share, blind = _share_at(colours, xs, ys)
+        share, blind, noise_share = _share_at(colours, xs, ys)
         # Three pixels across (the whip is wider): their mean's noise is the share's over sqrt 3.
         share = np.convolve(share, np.full(3, 1.0 / 3.0), mode="same")
         best = int(np.argmax(share))
@@ -577,6 +592,11 @@ def _gap_path(
                 tail += 1
             missed = 0
             # Follow the whip across: a bend moves its centre by under a pixel a step.
+            lateral += float(np.clip(across[best], -1.0, 1.0))
+        elif tail == len(path) - 1 and share[best] >= _faint_level(noise_share)[best]:
+            # Still the faint end (a miss for the gap's search): followed across as the whip is.
+            tail += 1
+            missed += 1
             lateral += float(np.clip(across[best], -1.0, 1.0))
         elif blind[centre]:
             blind_px += 1
@@ -608,6 +628,17 @@ def _gap_path(
 _SHARE_ROUNDING = 1e-9
 
 
+def _faint_level(noise_share: np.ndarray) -> np.ndarray:
+    """The share (..., A) a faint end's step needs at each of A pixels across, from the noise's share
+    there (..., A): TAIL_NOISE_FACTOR times its mean over the same three pixels as the step's share."""
+    mean = noise_share.copy()  # three pixels across, the end ones over the two (or one) they have
+    mean[..., 1:] += noise_share[..., :-1]
+    mean[..., :-1] += noise_share[..., 1:]
+    count = np.full(noise_share.shape[-1], 3.0)
+    count[0] = count[-1] = 2.0
+    return TAIL_NOISE_FACTOR * mean / count
+
+
 def _nothing_ahead(
     candidates: np.ndarray,
     chosen: tuple[np.ndarray, tuple[int, int, int, int]],
@@ -634,7 +665,7 @@ def _nothing_ahead(
     height, width = candidates.shape
     if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
         return False
-    share, blind = _share_at(colours, xs.ravel(), ys.ravel())
+    share, blind, noise_share = _share_at(colours, xs.ravel(), ys.ravel())
     share = share.reshape(xs.shape)
     mean_share = share.copy()  # three pixels across, zero beyond the ends, as np.convolve's "same"
     mean_share[:, 1:] += share[:, :-1]
@@ -642,6 +673,9 @@ def _nothing_ahead(
     mean_share /= 3.0
     centre = across.size // 2
     if mean_share.max() >= GAP_SHARE - _SHARE_ROUNDING or blind.reshape(xs.shape)[:, centre].any():
+        return False
+    # A faint end starts at the first step: the search would follow it.
+    if np.any(mean_share[0] >= _faint_level(noise_share.reshape(xs.shape)[0]) - _SHARE_ROUNDING):
         return False
     mask, (x0, y0, _, _) = chosen
     x, y = xs[:, centre], ys[:, centre]

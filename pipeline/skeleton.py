@@ -91,12 +91,23 @@ class Centreline:
     tip_strays : bool
         The centreline's end leaves the continuation of the whip before it
         (:func:`end_strays`): the tip's position is ambiguous.
+    tip_span_px : float
+        How far across the whip's end its contrast stays above SMEAR_LEVEL of
+        its peak, measured on a window SMEAR_HALF_WIDTHS whip widths either
+        side whether or not the ridge search saw a smear (:func:`end_run`),
+        pixels; NaN if not measured.
+    tip_offset_px : float
+        How far the centreline's end lies across from the centre of that
+        run, pixels (NaN if not measured): the whip at mid-exposure is the
+        smear's centre, so a tip off it sits towards one end of the smear.
     """
 
     points_px: np.ndarray
     tip_at_border: bool
     tip_width_px: float
     tip_strays: bool = False
+    tip_span_px: float = float("nan")
+    tip_offset_px: float = float("nan")
 
 
 def pivot_path(
@@ -478,6 +489,44 @@ def end_strays(points_px: np.ndarray, width_px: float) -> bool:
     return abs(float((points_px[-1] - continued) @ normal)) > FREE_END_SLACK_WIDTHS * width_px
 
 
+# The run across the whip's end is measured over this stretch before the visible end, in whip widths:
+# from half a width back (nearer, the profile fades with the end itself) to two and a half (the last two
+# widths, as the ridge's spread is taken).
+END_RUN_WIDTHS = (0.5, 2.5)
+
+
+def end_run(
+    points_px: np.ndarray, contrast: np.ndarray, width_px: float, step_px: float
+) -> tuple[float, float]:
+    """The run across the whip's end above SMEAR_LEVEL of its peak: its width, and how far the
+    centreline lies across from its centre (signed, along the normal), pixels; medians over the cross
+    profiles every ``step_px`` of the END_RUN_WIDTHS stretch of the centreline (P, 2) (crop pixels) of
+    ``contrast``; NaN, NaN when the centreline is too short.
+
+    Unlike the ridge search's spread, this does not wait for a profile to be above half its peak at
+    both ends of the usual window: a centreline lying off a smear's centre (its mask lopsided, as a
+    faint smear's is on a textured wall) has only one end of that window inside the smear.
+    """
+    s = arc_length(points_px)
+    back = s[-1] - np.arange(END_RUN_WIDTHS[0] * width_px, END_RUN_WIDTHS[1] * width_px, step_px)
+    back = back[back > 0.0]
+    if back.size == 0:
+        return float("nan"), float("nan")
+    centre = np.column_stack([np.interp(back, s, points_px[:, axis]) for axis in range(2)])
+    ahead = np.column_stack([np.interp(back + step_px, s, points_px[:, axis]) for axis in range(2)])
+    tangent = ahead - centre
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-12)
+    normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    offsets, profile = _profiles(centre, normal, contrast, SMEAR_HALF_WIDTHS * width_px)
+    run, _ = _runs(profile, SMEAR_LEVEL * profile.max(axis=1))
+    spacing = offsets[1] - offsets[0]
+    first = np.argmax(run, axis=1)
+    last = run.shape[1] - 1 - np.argmax(run[:, ::-1], axis=1)
+    span = (last - first + 1) * spacing
+    middle = 0.5 * (offsets[first] + offsets[last])
+    return float(np.median(span)), float(np.median(-middle))
+
+
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
     """Pull the first tip's straight extension onto the ridge too, and extend again.
 
@@ -566,10 +615,13 @@ def centreline(
     steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
     tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
     points_px = np.vstack([curve, tail]) + offset
+    span_px, offset_px = end_run(points_px - offset, contrast, width_px, params.sample_step_px)
     return Centreline(
         points_px=points_px,
         tip_at_border=at_border,
         tip_width_px=tip_spread_px,
         # A tip smeared wide was extended straight already, from the smear's centre before it.
         tip_strays=not smeared and end_strays(points_px, width_px),
+        tip_span_px=span_px,
+        tip_offset_px=offset_px,
     )

@@ -40,6 +40,11 @@ USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
 # visible end falls short and the last segment's direction across the smear sends the tip several
 # pixels off. On sharp footage the visible end is within a fifth of a width of s = L.
 MAX_TIP_GAP_WIDTHS = 1.0
+# A tip is the centre of its smear (the whip at mid-exposure). The ridge across a sharp whip, or a smear
+# seen whole, is centred to a fraction of a pixel; a centreline end farther than half a whip width from
+# the centre of the run across it lies towards one side of the smear (its mask lopsided where the smear
+# is faint), and the whip there is not where the tip is placed.
+TIP_OFF_CENTRE_WIDTHS = 0.5
 
 
 @dataclass(frozen=True)
@@ -99,6 +104,10 @@ class FrameTrack:
         The centreline's end strays from the whip's continuation
         (:func:`pipeline.skeleton.end_strays`): the tip station (s = L) is
         kept in the table but not valid, and the fit uses the other ten.
+    tip_span_px, tip_offset_px : float
+        The run across the whip's end above a quarter of its peak, pixels, and
+        how far the centreline's end lies across from its centre, pixels
+        (:func:`pipeline.skeleton.end_run`; NaN if not measured).
     """
 
     stations_px: np.ndarray
@@ -107,6 +116,8 @@ class FrameTrack:
     quality: str
     tip_smear_px: float = float("nan")
     tip_ambiguous: bool = False
+    tip_span_px: float = float("nan")
+    tip_offset_px: float = float("nan")
 
 
 def prepare(
@@ -261,7 +272,16 @@ def _measure(
     seen = np.all(np.isfinite(stations_m), axis=1)
     if seen.any():
         stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
-    return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px, line.tip_strays)
+    return FrameTrack(
+        stations_px,
+        stations_m,
+        length_m,
+        quality,
+        line.tip_width_px,
+        line.tip_strays,
+        line.tip_span_px,
+        line.tip_offset_px,
+    )
 
 
 def _tip_unseen(length_m: float, spec: WhipSpec) -> bool:
@@ -429,7 +449,7 @@ def finish(
     valid = np.all(np.isfinite(stations_m), axis=2) & usable[:, None]
     # Where the tip cannot be told, its station stays in the table for inspection but is not valid.
     valid[:, -1] &= ~np.array([f.tip_ambiguous for f in frames])
-    valid[:, -1] &= ~_smear_unseen(frames, stations_px[:, -1], context.whip_width_px, fps, exposure_s)
+    valid[:, -1] &= ~_smear_unseen(frames, stations_px, context.whip_width_px, fps, exposure_s)
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),
@@ -445,29 +465,40 @@ def finish(
 
 
 def _smear_unseen(
-    frames: Sequence[FrameTrack], tip_px: np.ndarray, whip_width_px: float, fps: float, exposure_s: float
+    frames: Sequence[FrameTrack], stations_px: np.ndarray, whip_width_px: float, fps: float, exposure_s: float
 ) -> np.ndarray:
-    """Which frames' tip (F, 2) pixels sits in a smear mostly unseen, so that where in it the whip was at
-    mid-exposure cannot be told, (F,) bool (all False when the exposure is unknown, ``exposure_s`` 0).
+    """Which frames' tip sits where in its smear the whip was at mid-exposure cannot be told, (F,) bool,
+    from the stations (F, 11, 2) pixels (all False when the exposure is unknown, ``exposure_s`` 0).
 
-    In one exposure the tip moves b = its speed x the exposure, and its smear spans b + w / 2 across
-    above a quarter of its peak (a whip w wide, :class:`BlurReport`); where the wall is of nearly the
-    whip's colour, or compression wipes the smear's faint edge out, less of it is measured
-    (``FrameTrack.tip_smear_px``), and the centreline's end sits in the part seen, the smear's centre
-    anywhere within half of what is not. Beyond MAX_TIP_GAP_WIDTHS whip widths that is a guess, as a
-    tip placed that far past the visible end is. The speed is the tracked tip's, between the nearest
-    frames where it was placed (a tip a few pixels off changes a smear of several widths little).
+    In one exposure the tip moves b = its speed across the whip x the exposure (motion along the whip
+    only lengthens the smear's end), and its smear spans b + w / 2 across above a quarter of its peak (a
+    whip w wide, :class:`BlurReport`). The run measured across the end (``FrameTrack.tip_span_px``)
+    tells two ways the tip can be wrong:
+    - less of the smear is seen than that (the wall nearly the whip's colour, or compression wiping the
+      smear's faint edge out), and the whip's centre is anywhere within half of what is not: beyond
+      MAX_TIP_GAP_WIDTHS whip widths a guess, as a tip placed that far past the visible end is;
+    - the centreline's end lies off the centre of the run seen (``FrameTrack.tip_offset_px``) by more
+      than TIP_OFF_CENTRE_WIDTHS whip widths: it followed one side of the smear (a lopsided mask), not
+      the whip at mid-exposure.
+    The speed is the tracked tip's, between the nearest frames where it was placed (a tip a few pixels
+    off changes a smear of several widths little), across the chord from the station before it.
     """
     unseen = np.zeros(len(frames), bool)
-    placed = np.flatnonzero(np.all(np.isfinite(tip_px), axis=1))
+    tip_px = stations_px[:, -1]
+    placed = np.flatnonzero(np.all(np.isfinite(stations_px[:, -2:]), axis=(1, 2)))
     if exposure_s <= 0 or placed.size < 2:
         return unseen
     velocity_px = np.gradient(tip_px[placed], placed, axis=0)  # per frame, central where both sides exist
-    blur_px = np.hypot(*velocity_px.T) * fps * exposure_s
-    smear_px = np.array([frame.tip_smear_px for frame in frames])[placed]
-    expected_px = blur_px + 0.5 * whip_width_px
-    # NaN (no smear measured) compares false: nothing measured is left as the centreline placed it.
-    unseen[placed] = 0.5 * (expected_px - smear_px) > MAX_TIP_GAP_WIDTHS * whip_width_px
+    chord_px = tip_px[placed] - stations_px[placed, -2]
+    along = chord_px / np.maximum(np.hypot(*chord_px.T), 1e-12)[:, None]
+    across_px = np.abs(velocity_px[:, 0] * along[:, 1] - velocity_px[:, 1] * along[:, 0])
+    expected_px = across_px * fps * exposure_s + 0.5 * whip_width_px
+    span_px = np.array([frame.tip_span_px for frame in frames])[placed]
+    offset_px = np.array([frame.tip_offset_px for frame in frames])[placed]
+    # NaN (nothing measured) compares false: such a tip is left as the centreline placed it.
+    unseen[placed] = (0.5 * (expected_px - span_px) > MAX_TIP_GAP_WIDTHS * whip_width_px) | (
+        np.abs(offset_px) > TIP_OFF_CENTRE_WIDTHS * whip_width_px
+    )
     return unseen
 
 

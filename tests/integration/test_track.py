@@ -39,6 +39,7 @@ from pipeline.synthetic import (
 from pipeline.tables import station_table
 from pipeline.track import (
     MAX_TIP_GAP_WIDTHS,
+    TIP_OFF_CENTRE_WIDTHS,
     FrameTrack,
     TrackError,
     _smear_unseen,
@@ -608,30 +609,57 @@ def test_a_visible_end_over_a_whip_width_short_of_the_tip_is_not_a_whole_whip(rn
         assert _tip_unseen(end_m - 1.1 * gap_m, spec)
 
 
-def _frames_with_smear(smear_px: np.ndarray) -> list[FrameTrack]:
-    """Whole frames (no stations needed) whose tip smear measured ``smear_px`` (F,) pixels across."""
+def _smearing(
+    blur_px: np.ndarray, span_px: np.ndarray, offset_px: float = 0.0, *, along_whip: bool = False
+) -> tuple[list[FrameTrack], np.ndarray]:
+    """Whole frames whose tip moves ``blur_px`` (F,) pixels a frame, across the whip (or along it), the run
+    across its end measured ``span_px`` (F,) wide with the tip ``offset_px`` off its centre, and the
+    ridge's spread that of a sharp whip (it saw no smear); and their stations (F, 11, 2) pixels."""
+    frames = len(blur_px)
+    stations_px = np.full((frames, 11, 2), np.nan)
+    travel = np.cumsum(blur_px)
+    if along_whip:  # the whip lies along x, and so does the motion
+        stations_px[:, -1] = np.column_stack([200.0 + travel, np.full(frames, 100.0)])
+        stations_px[:, -2] = stations_px[:, -1] - (50.0, 0.0)
+    else:  # the whip hangs along y, the tip moves along x
+        stations_px[:, -1] = np.column_stack([travel, np.full(frames, 100.0)])
+        stations_px[:, -2] = stations_px[:, -1] - (0.0, 50.0)
     missing = np.full((11, 2), np.nan)
-    return [FrameTrack(missing, missing, 1.0, QUALITY_OK, float(smear)) for smear in smear_px]
+    tracked = [
+        FrameTrack(missing, missing, 1.0, QUALITY_OK, tip_span_px=float(span), tip_offset_px=offset_px)
+        for span in span_px
+    ]
+    return tracked, stations_px
 
 
-def test_a_tip_in_a_smear_mostly_unseen_is_not_valid(rng):
-    """A tip moving b px in one exposure smears b + w / 2 across: measured that wide, its centre is the
-    whip at mid-exposure; measured as narrow as the sharp whip, the whip was anywhere within half the
-    unseen part of it, beyond MAX_TIP_GAP_WIDTHS whip widths a guess. Whatever the whip and the speed."""
+def test_a_tip_is_not_valid_where_its_smear_is_mostly_unseen_or_it_lies_off_the_smears_centre(rng):
+    """A tip moving b px across the whip in one exposure smears b + w / 2 across. Measured that wide, with
+    the tip at its centre, the tip is the whip at mid-exposure and valid, whether or not the ridge search
+    saw a smear (before, a tip whose ridge saw none was rejected for a smear mostly unseen); measured as
+    narrow as the sharp whip, the whip was anywhere within half the unseen part, beyond
+    MAX_TIP_GAP_WIDTHS whip widths a guess; off the centre of the run seen by more than
+    TIP_OFF_CENTRE_WIDTHS whip widths, the tip followed one side of the smear. Motion along the whip
+    widens nothing across it. Whatever the whip and the speed."""
     for _ in range(20):
         width_px = float(rng.uniform(3.0, 12.0))
         fps = float(rng.uniform(120.0, 960.0))
         limit_px = 2.0 * MAX_TIP_GAP_WIDTHS * width_px  # the unseen part of the smear that is a guess
         # Blur per frame, exposure a full frame: half the frames well within, half well beyond the limit.
         blur_px = width_px + limit_px * np.repeat([0.5, 1.5], 5)
-        tip_px = np.column_stack([np.cumsum(blur_px), np.full(blur_px.size, 100.0)])
-        seen_whole = _frames_with_smear(blur_px + 0.5 * width_px)
-        seen_sharp = _frames_with_smear(np.full(blur_px.size, width_px))
-        assert not _smear_unseen(seen_whole, tip_px, width_px, fps, 1.0 / fps).any()
-        unseen = _smear_unseen(seen_sharp, tip_px, width_px, fps, 1.0 / fps)
+        sharp_px = np.full(blur_px.size, width_px)
+        whole = _smearing(blur_px, blur_px + 0.5 * width_px)
+        assert not _smear_unseen(*whole, width_px, fps, 1.0 / fps).any()
+        unseen = _smear_unseen(*_smearing(blur_px, sharp_px), width_px, fps, 1.0 / fps)
         # The end frames' speeds are one-sided; the middle ones mix both halves' steps.
         assert not unseen[:3].any() and unseen[-3:].all()
-        assert not _smear_unseen(seen_sharp, tip_px, width_px, fps, 0.0).any()  # the exposure unknown
+        assert not _smear_unseen(*_smearing(blur_px, sharp_px), width_px, fps, 0.0).any()  # exposure unknown
+        along = _smearing(blur_px, sharp_px, along_whip=True)
+        assert not _smear_unseen(*along, width_px, fps, 1.0 / fps).any()
+        for side in (-1.0, 1.0):
+            near = _smearing(blur_px, blur_px + 0.5 * width_px, side * 0.8 * TIP_OFF_CENTRE_WIDTHS * width_px)
+            off = _smearing(blur_px, blur_px + 0.5 * width_px, side * 1.2 * TIP_OFF_CENTRE_WIDTHS * width_px)
+            assert not _smear_unseen(*near, width_px, fps, 1.0 / fps).any()
+            assert _smear_unseen(*off, width_px, fps, 1.0 / fps).all()
 
 
 # ---------------------------------------------------------------- a smeared tip at the bottom of the swing

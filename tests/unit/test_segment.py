@@ -326,3 +326,38 @@ def test_a_whip_crossing_a_band_of_its_own_colour_is_found_beyond_it(band_clip):
         reach_px = np.hypot(*(np.column_stack([columns, rows]) + seg.offset_px - context.pivot_px).T).max()
         tip_px = np.hypot(*(truth.stations_px[index, -1] - context.pivot_px))
         assert reach_px >= BAND_REACH_SHARE * tip_px, (index, reach_px / tip_px)
+
+
+def _faint_end_frame(rng: np.random.Generator, noise_sigma: float, share: float):
+    """A whip whose last 25 px (five widths) lie over a wall near its colour, smeared to ``share`` of its
+    colour there, on a wall with Gaussian noise ``noise_sigma`` grey levels; the frame and background."""
+    whip = np.array([60.0, 70.0, 180.0])
+    wall = np.tile(np.array([175.0, 170.0, 163.0]), (120, 200, 1))
+    wall[:, 140:] = whip + 18.0  # not blind (18 > the low threshold), but the smear's contrast is under it
+    image = wall.copy()
+    image[58:63, 20:150] = whip
+    image[58:63, 150:175] = wall[58:63, 150:175] + share * (whip - wall[58:63, 150:175])
+    image += rng.normal(0.0, noise_sigma, image.shape)
+    background = wall.round().astype(np.uint8)
+    return np.clip(image, 0, 255).round().astype(np.uint8), background, whip
+
+
+def _mask_end_px(seg) -> int:
+    return int(seg.offset_px[0] + np.flatnonzero(seg.mask.any(axis=0)).max())
+
+
+def test_a_faint_end_below_a_third_of_the_whips_colour_is_kept_where_the_wall_is_quiet(rng):
+    """The same faint end at a quarter of the whip's colour (under GAP_SHARE, a third): over a quiet wall
+    the noise there amounts to a share of 0.06, so a quarter is plainly the whip and the mask reaches the
+    end (before, it stopped at x = 150), no farther; over a wall whose noise amounts to a quarter there,
+    it is not told from the wall, and the mask stops where the contrast does."""
+    image, background, whip = _faint_end_frame(rng, 0.5, 0.25)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert seg is not None
+    assert 175 - TAIL_END_TOL_PX <= _mask_end_px(seg) <= 175 + TAIL_END_TOL_PX
+    # Noise of sigma 6: its level (the frame's median contrast, about 7 grey levels) amounts to a share of
+    # about 0.24 over |C - B| = 18 sqrt 3, and three times that is far above a quarter.
+    image, background, whip = _faint_end_frame(rng, 6.0, 0.25)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert seg is not None
+    assert _mask_end_px(seg) < 175 - TAIL_END_TOL_PX

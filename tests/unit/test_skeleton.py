@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, pivot_path
+from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, end_run, pivot_path
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
@@ -167,3 +167,24 @@ def test_a_smeared_rod_is_followed_at_the_smears_centre(smear_px):
     assert np.abs(line.points_px[:, 1] - 80.0).max() < SMEAR_CENTRE_TOL_PX
     # Above a quarter of its peak a smear b wide of a whip w wide spans b + w / 2.
     assert line.tip_width_px == pytest.approx(smear_px + 2.5, rel=0.15)
+
+
+# The run across the end is found to the profiles' sampling (half a pixel) at either of its ends; its
+# centre to half of that over the median of several profiles.
+END_SPAN_TOL_PX = 1.0
+END_OFFSET_TOL_PX = 0.5
+
+
+@pytest.mark.parametrize("smear_px", [15.0, 25.0])
+@pytest.mark.parametrize("off_px", [0.0, 3.0, -5.0])
+def test_the_run_across_the_end_spans_the_smear_and_tells_a_tip_off_its_centre(smear_px, off_px):
+    """Across a smear b wide of a whip w wide, the contrast stays above a quarter of its peak over
+    b + w / 2, wherever the centreline lies in it: on the smear's centre, or off it towards one side
+    (where the ridge search, whose window then has one end outside the smear, sees no smear at all);
+    and the centreline's offset from the run's centre is where it lies."""
+    image, background = _smeared_rod(5.0, smear_px)
+    contrast = cv2.absdiff(image, background)[..., 0].astype(np.float32)
+    points = np.column_stack([np.arange(15.0, 197.0, 2.0), np.full(91, 80.0 + off_px)])
+    span_px, offset_px = end_run(points, contrast, 5.0, PARAMS.sample_step_px)
+    assert span_px == pytest.approx(smear_px + 2.5, abs=END_SPAN_TOL_PX)
+    assert offset_px == pytest.approx(off_px, abs=END_OFFSET_TOL_PX)
