@@ -203,6 +203,7 @@ def segment_frame(
     seed_radius_px: float | None = None,
     whip_bgr: np.ndarray | None = None,
     within_roi: bool = False,
+    faint_end: bool = False,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -233,6 +234,9 @@ def segment_frame(
     within_roi : bool
         Keep to ``roi`` even where the whip leaves it (only the part of the
         whip inside is wanted, e.g. its base near the pivot).
+    faint_end : bool
+        Follow the whip's faint end down to the wall's own noise (see
+        TAIL_NOISE_FACTOR): for a frame whose visible end stopped short.
 
     Returns
     -------
@@ -253,6 +257,7 @@ def segment_frame(
             params,
             _noise_window(noise, roi),
             whip_bgr,
+            faint_end,
         )
         if found is not None:
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
@@ -263,7 +268,9 @@ def segment_frame(
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
         elif within_roi:
             return None
-    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr)
+    return _segment(
+        bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, faint_end
+    )
 
 
 def _noise_window(noise: NoiseMap | None, roi: tuple[int, int, int, int]) -> NoiseMap | None:
@@ -300,6 +307,7 @@ def _segment(
     params: SegmentParams,
     noise: NoiseMap | None = None,
     whip_bgr: np.ndarray | None = None,
+    faint_end: bool = False,
 ) -> Segmentation | None:
     matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
     contrast = _contrast(frame, matched)
@@ -319,7 +327,9 @@ def _segment(
         return None
     drawn, colours = None, None
     if whip_bgr is not None and frame.ndim == 3:
-        colours = _Colours(frame, matched, np.asarray(whip_bgr, np.float32), low_image, params.low_factor)
+        colours = _Colours(
+            frame, matched, np.asarray(whip_bgr, np.float32), low_image, params.low_factor, faint_end
+        )
         chosen, drawn = _across_gaps(
             candidates, contrast, chosen, pivot_px, whip_width_px, params.pivot_radius_px, high, colours
         )
@@ -420,29 +430,33 @@ MAX_GAPS = 8
 # compression wiped out of the foreground. They are kept (at least TAIL_STEPS of them, so a pixel of a
 # sharp tip's soft edge is not a tail) and the search ends there.
 TAIL_STEPS = 2
-# A faint end's step is the whip where its share is above GAP_SHARE, or, below it, above what the
-# wall's own noise gives there: TAIL_NOISE_FACTOR times the share of the noise level (the low
-# threshold over its factor: the frame's noise, never below the threshold's floor) over |C - B|. That
-# level is the median over channels' largest deviation, above one sigma of the share (which projects on
-# one direction of three), and the mean over three pixels across has a sigma of 1 / sqrt 3 of it, so the
-# wall passes at over 5 sigma. It is measured, not a share for every clip: where the wall is quiet and
-# far from the whip's colour, a smear at a fifth of the whip's colour is plainly the whip; over a noisy
-# wall or one near the whip's colour the level rises to GAP_SHARE and above (the faint steps count as
-# misses for the gap's search, which is unchanged).
+# Asked for (``faint_end``), a faint end's step is the whip where its share is above GAP_SHARE, or,
+# below it, above what the wall's own noise gives there: TAIL_NOISE_FACTOR times the share of the noise
+# level (the low threshold over its factor: the frame's noise, never below the threshold's floor) over
+# |C - B|. That level is the median over channels' largest deviation, above one sigma of the share
+# (which projects on one direction of three), and the mean over three pixels across has a sigma of
+# 1 / sqrt 3 of it, so the wall's noise passes at over 5 sigma: measured, not one share for every clip.
+# The faint steps count as misses for the gap's search, which is unchanged. It is asked for only where
+# the visible end stops short of the whip's length (the tracker searches such a frame again): the noise
+# is measured where the whip is absent, and misses the ringing compression puts beside the whip, so over
+# a plain wall far from the whip's colour (a noise share of 0.01) it follows that ringing past a sharp
+# tip's end (rendered CRF 28: the visible end 1.5 widths past L, tips 0.2 -> 4.7 px off).
 TAIL_NOISE_FACTOR = 3.0
 
 
 @dataclass(frozen=True)
 class _Colours:
     """What the gap-following needs of a searched frame: the frame, the gain-matched background, the
-    whip's colour (3,), the low threshold (a (H, W) uint8 image or a number) and its factor over the
-    noise level (``SegmentParams.low_factor``)."""
+    whip's colour (3,), the low threshold (a (H, W) uint8 image or a number), its factor over the
+    noise level (``SegmentParams.low_factor``), and whether a faint end's steps below GAP_SHARE are
+    followed (see TAIL_NOISE_FACTOR)."""
 
     frame: np.ndarray
     matched: np.ndarray
     whip_bgr: np.ndarray
     low: np.ndarray | float
     low_factor: float
+    faint_end: bool = False
 
 
 def _across_gaps(
@@ -506,6 +520,7 @@ def _rejoined(
         colours.whip_bgr,
         colours.low[window] if isinstance(colours.low, np.ndarray) else colours.low,
         colours.low_factor,
+        colours.faint_end,
     )
     (joined, (left, top, _, _)), _ = _across_gaps(
         cored, crop, chosen, pivot_px, whip_width_px, params.pivot_radius_px, low, cropped
@@ -593,7 +608,7 @@ def _gap_path(
             missed = 0
             # Follow the whip across: a bend moves its centre by under a pixel a step.
             lateral += float(np.clip(across[best], -1.0, 1.0))
-        elif tail == len(path) - 1 and share[best] >= _faint_level(noise_share)[best]:
+        elif colours.faint_end and tail == len(path) - 1 and share[best] >= _faint_level(noise_share)[best]:
             # Still the faint end (a miss for the gap's search): followed across as the whip is.
             tail += 1
             missed += 1
@@ -675,7 +690,9 @@ def _nothing_ahead(
     if mean_share.max() >= GAP_SHARE - _SHARE_ROUNDING or blind.reshape(xs.shape)[:, centre].any():
         return False
     # A faint end starts at the first step: the search would follow it.
-    if np.any(mean_share[0] >= _faint_level(noise_share.reshape(xs.shape)[0]) - _SHARE_ROUNDING):
+    if colours.faint_end and np.any(
+        mean_share[0] >= _faint_level(noise_share.reshape(xs.shape)[0]) - _SHARE_ROUNDING
+    ):
         return False
     mask, (x0, y0, _, _) = chosen
     x, y = xs[:, centre], ys[:, centre]

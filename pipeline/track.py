@@ -108,6 +108,9 @@ class FrameTrack:
         The run across the whip's end above a quarter of its peak, pixels, and
         how far the centreline's end lies across from its centre, pixels
         (:func:`pipeline.skeleton.end_run`; NaN if not measured).
+    tip_short : bool
+        The whole whip was seen but for its end, which stops over
+        MAX_TIP_GAP_WIDTHS whip widths short of s = L (quality occluded).
     """
 
     stations_px: np.ndarray
@@ -118,6 +121,7 @@ class FrameTrack:
     tip_ambiguous: bool = False
     tip_span_px: float = float("nan")
     tip_offset_px: float = float("nan")
+    tip_short: bool = False
 
 
 def prepare(
@@ -214,6 +218,9 @@ def track_frame(
     found = _measure(frame, context, params, window)
     if window is not None and found.quality != QUALITY_OK:
         found = _measure(frame, context, params, None)
+    if found.tip_short:  # the whip's faint end followed down to the wall's noise (kept if whole then)
+        faint = _measure(frame, context, params, None, faint_end=True)
+        found = faint if faint.quality == QUALITY_OK else found
     return found
 
 
@@ -222,8 +229,11 @@ def _measure(
     context: TrackContext,
     params: TrackParams,
     roi: tuple[int, int, int, int] | None,
+    *,
+    faint_end: bool = False,
 ) -> FrameTrack:
-    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None)."""
+    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None);
+    ``faint_end`` as for :func:`pipeline.segment.segment_frame`."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -238,6 +248,7 @@ def _measure(
         noise=context.noise,
         seed_radius_px=context.seed_radius_px,
         whip_bgr=context.whip_bgr,
+        faint_end=faint_end,
     )
     if seg is None:
         return not_found
@@ -262,7 +273,8 @@ def _measure(
         touches_wide=seg.touches_wide,
         params=params.stations,
     )
-    if quality == QUALITY_OK and _tip_unseen(length_m, spec):
+    tip_short = quality == QUALITY_OK and _tip_unseen(length_m, spec)
+    if tip_short:
         quality = QUALITY_OCCLUDED  # the tip's end is not seen: the stations reach only what is
     # A whole whip reaches s = L even when measured a little short; a part of one reaches what is seen
     # (a rounded tip's cap is the whip's end only when the whole whip is seen).
@@ -281,6 +293,7 @@ def _measure(
         line.tip_strays,
         line.tip_span_px,
         line.tip_offset_px,
+        tip_short,
     )
 
 

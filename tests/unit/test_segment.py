@@ -347,17 +347,20 @@ def _mask_end_px(seg) -> int:
 
 
 def test_a_faint_end_below_a_third_of_the_whips_colour_is_kept_where_the_wall_is_quiet(rng):
-    """The same faint end at a quarter of the whip's colour (under GAP_SHARE, a third): over a quiet wall
-    the noise there amounts to a share of 0.06, so a quarter is plainly the whip and the mask reaches the
-    end (before, it stopped at x = 150), no farther; over a wall whose noise amounts to a quarter there,
-    it is not told from the wall, and the mask stops where the contrast does."""
+    """The same faint end at a quarter of the whip's colour (under GAP_SHARE, a third), asked for as the
+    tracker asks for it where the visible end stopped short: over a quiet wall the noise there amounts
+    to a share of 0.06, so a quarter is plainly the whip and the mask reaches the end (before, and
+    unasked, it stops at x = 150), no farther; over a wall whose noise amounts to a quarter there, it is
+    not told from the wall, and the mask stops where the contrast does."""
     image, background, whip = _faint_end_frame(rng, 0.5, 0.25)
-    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip, faint_end=True)
     assert seg is not None
     assert 175 - TAIL_END_TOL_PX <= _mask_end_px(seg) <= 175 + TAIL_END_TOL_PX
+    unasked = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    assert unasked is not None and _mask_end_px(unasked) < 175 - TAIL_END_TOL_PX
     # Noise of sigma 6: its level (the frame's median contrast, about 7 grey levels) amounts to a share of
     # about 0.24 over |C - B| = 18 sqrt 3, and three times that is far above a quarter.
     image, background, whip = _faint_end_frame(rng, 6.0, 0.25)
-    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip)
+    seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip, faint_end=True)
     assert seg is not None
     assert _mask_end_px(seg) < 175 - TAIL_END_TOL_PX
