@@ -41,9 +41,11 @@ USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
 # pixels off. On sharp footage the visible end is within a fifth of a width of s = L.
 MAX_TIP_GAP_WIDTHS = 1.0
 # A tip is the centre of its smear (the whip at mid-exposure). The ridge across a sharp whip, or a smear
-# seen whole, is centred to a fraction of a pixel; a centreline end farther than half a whip width from
-# the centre of the run across it lies towards one side of the smear (its mask lopsided where the smear
-# is faint), and the whip there is not where the tip is placed.
+# seen whole, is centred to a fraction of a pixel; a tip that may be farther than half a whip width from
+# that centre (off the centre of the run seen across its end, or with so much of the smear unseen) is
+# not told. Half a width, not MAX_TIP_GAP_WIDTHS' whole one: a tip's error across the whip counts in
+# full, and on rendered 1/240 s CRF 28 clips a whole width let tips 4-5 px off stay valid (seed 7 b2:
+# tip p95 3.17 px, 2.91 at half a width, 3 of 94 accurate tips more rejected).
 TIP_OFF_CENTRE_WIDTHS = 0.5
 
 
@@ -488,11 +490,11 @@ def _smear_unseen(
     whip w wide, :class:`BlurReport`). The run measured across the end (``FrameTrack.tip_span_px``)
     tells two ways the tip can be wrong:
     - less of the smear is seen than that (the wall nearly the whip's colour, or compression wiping the
-      smear's faint edge out), and the whip's centre is anywhere within half of what is not: beyond
-      MAX_TIP_GAP_WIDTHS whip widths a guess, as a tip placed that far past the visible end is;
-    - the centreline's end lies off the centre of the run seen (``FrameTrack.tip_offset_px``) by more
-      than TIP_OFF_CENTRE_WIDTHS whip widths: it followed one side of the smear (a lopsided mask), not
-      the whip at mid-exposure.
+      smear's faint edge out), and the whip's centre is anywhere within half of what is not of the
+      centre of what is;
+    - the centreline's end lies off the centre of the run seen (``FrameTrack.tip_offset_px``): it
+      followed one side of the smear (a lopsided mask), not the whip at mid-exposure;
+    either farther than TIP_OFF_CENTRE_WIDTHS whip widths.
     The speed is the tracked tip's, between the nearest frames where it was placed (a tip a few pixels
     off changes a smear of several widths little), across the chord from the station before it.
     """
@@ -509,7 +511,7 @@ def _smear_unseen(
     span_px = np.array([frame.tip_span_px for frame in frames])[placed]
     offset_px = np.array([frame.tip_offset_px for frame in frames])[placed]
     # NaN (nothing measured) compares false: such a tip is left as the centreline placed it.
-    unseen[placed] = (0.5 * (expected_px - span_px) > MAX_TIP_GAP_WIDTHS * whip_width_px) | (
+    unseen[placed] = (0.5 * (expected_px - span_px) > TIP_OFF_CENTRE_WIDTHS * whip_width_px) | (
         np.abs(offset_px) > TIP_OFF_CENTRE_WIDTHS * whip_width_px
     )
     return unseen

@@ -636,16 +636,16 @@ def test_a_tip_is_not_valid_where_its_smear_is_mostly_unseen_or_it_lies_off_the_
     """A tip moving b px across the whip in one exposure smears b + w / 2 across. Measured that wide, with
     the tip at its centre, the tip is the whip at mid-exposure and valid, whether or not the ridge search
     saw a smear (before, a tip whose ridge saw none was rejected for a smear mostly unseen); measured as
-    narrow as the sharp whip, the whip was anywhere within half the unseen part, beyond
-    MAX_TIP_GAP_WIDTHS whip widths a guess; off the centre of the run seen by more than
-    TIP_OFF_CENTRE_WIDTHS whip widths, the tip followed one side of the smear. Motion along the whip
+    narrow as the sharp whip, the whip was anywhere within half the unseen part; off the centre of the
+    run seen, the tip followed one side of the smear: either beyond TIP_OFF_CENTRE_WIDTHS whip widths
+    is not told. Motion along the whip
     widens nothing across it. Whatever the whip and the speed."""
     for _ in range(20):
         width_px = float(rng.uniform(3.0, 12.0))
         fps = float(rng.uniform(120.0, 960.0))
-        limit_px = 2.0 * MAX_TIP_GAP_WIDTHS * width_px  # the unseen part of the smear that is a guess
+        limit_px = 2.0 * TIP_OFF_CENTRE_WIDTHS * width_px  # the unseen part of the smear that is a guess
         # Blur per frame, exposure a full frame: half the frames well within, half well beyond the limit.
-        blur_px = width_px + limit_px * np.repeat([0.5, 1.5], 5)
+        blur_px = 0.5 * width_px + limit_px * np.repeat([0.5, 1.5], 5)
         sharp_px = np.full(blur_px.size, width_px)
         whole = _smearing(blur_px, blur_px + 0.5 * width_px)
         assert not _smear_unseen(*whole, width_px, fps, 1.0 / fps).any()
