@@ -21,7 +21,8 @@ integration tests draw theirs (``draw_scene`` in tests/integration/
 test_track.py), and its numbers are the tests' ``scene_accuracy``: post-release
 frames flagged ok, their valid stations 0-10, pixel distance to the rendered truth;
 "tip valid" is the share of those frames whose tip station is valid (a tip whose
-position cannot be told is kept out of the fit). Unlike
+position cannot be told is kept out of the fit), and beside it how many tips were kept out and how
+many of those were within the row's tip p95 target of the truth all the same. Unlike
 the tests, the release falls at a random instant within its frame. Pivot error:
 the centre of rotation fitted from the motion vs the true pivot pixel (even
 where ``pivot_mm`` overrides it). Release error: the median over frames of
@@ -102,6 +103,9 @@ class Row:
     tip_errors_px: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ok_frames: tuple[int, int] = (0, 0)
     flags: str = ""  # how the post-release frames not flagged ok are flagged, with their counts
+    # Tips of ok frames kept out as not valid, and how many of them were within the row's tip p95 target
+    # of the truth anyway (accurate tips a flag rejected).
+    rejected_tips: tuple[int, int] = (0, 0)
 
 
 def load_reference() -> ReferenceMotion:
@@ -123,6 +127,11 @@ def measure(row: Row, outcome: TrackOutcome, truth: pd.DataFrame, fps: float) ->
     both = joined(station_table(outcome.tracks.stations), truth)
     row.numbers = scene_accuracy(both)
     post = both[both.t_s_true >= 0]
+    tips = post[(post.quality == QUALITY_OK) & (post.station == 10)]
+    rejected = tips[~tips.valid]
+    bound_px = TARGETS[row.kind]["tip_p95"]
+    within = int((rejected.error_px <= bound_px).sum()) if bound_px is not None else 0
+    row.rejected_tips = (len(rejected), within)
     ok = post[(post.quality == QUALITY_OK) & post.valid]
     row.errors_px = ok.error_px.to_numpy()
     row.tip_errors_px = ok[ok.station == 10].error_px.to_numpy()
@@ -277,7 +286,7 @@ def print_scenes(rows: list[Row]) -> None:
         print(
             f"| {row.label} | {row.wall} | {row.whip} | {row.tip} | {row.crf} "
             + "".join(f"| {cell(key, n[key])} " for key in ("mean", "p95", "tip_p95"))
-            + f"| {cell('ok', n['tip_valid'])} "
+            + f"| {cell('ok', n['tip_valid'])} ({row.rejected_tips[0]} out, {row.rejected_tips[1]} within target) "
             + f"| {cell('ok', n['ok'])}{f' ({row.flags})' if row.flags else ''} "
             + f"| {pivot} | {row.pivot_source} | {cell('release', n['release'])} | {row.seconds:.0f} "
             f"| {'pass' if not missed else 'FAIL: ' + ', '.join(missed)} |"
