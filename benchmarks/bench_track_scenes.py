@@ -279,6 +279,7 @@ def print_scenes(rows: list[Row]) -> None:
             )
             continue
         n = row.numbers
+        out, within = row.rejected_tips
         missed = misses(n, TARGETS[row.kind])
         pivot = cell("pivot", n["pivot"])
         if np.isfinite(row.pivot_sigma_px):
@@ -286,7 +287,7 @@ def print_scenes(rows: list[Row]) -> None:
         print(
             f"| {row.label} | {row.wall} | {row.whip} | {row.tip} | {row.crf} "
             + "".join(f"| {cell(key, n[key])} " for key in ("mean", "p95", "tip_p95"))
-            + f"| {cell('ok', n['tip_valid'])} ({row.rejected_tips[0]} out, {row.rejected_tips[1]} within target) "
+            + f"| {cell('ok', n['tip_valid'])} ({out} out, {within} within target) "
             + f"| {cell('ok', n['ok'])}{f' ({row.flags})' if row.flags else ''} "
             + f"| {pivot} | {row.pivot_source} | {cell('release', n['release'])} | {row.seconds:.0f} "
             f"| {'pass' if not missed else 'FAIL: ' + ', '.join(missed)} |"
