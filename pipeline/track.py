@@ -214,7 +214,12 @@ def track_frame(
     the whip's smear and halo fill more of than they do the frame's (on
     rendered CRF 28 footage a grey level more, thresholds 15-27 % higher), and
     can break a faint tip off a whip that the whole frame shows whole; the
-    piece left touches no edge of the window to call for a wider search.
+    piece left touches no edge of the window to call for a wider search. A
+    whip seen whole but for its end (stopping over MAX_TIP_GAP_WIDTHS short
+    of s = L) is searched for again with its faint end followed down to the
+    wall's own noise (:data:`pipeline.segment.TAIL_NOISE_FACTOR`), kept if
+    whole then: asked of every frame, that level follows compression's
+    ringing past sharp tips.
     """
     window = search_window(previous, context)
     found = _measure(frame, context, params, window)
