@@ -40,6 +40,13 @@ USABLE_QUALITIES = (QUALITY_OK, QUALITY_OCCLUDED, QUALITY_TRUNCATED)
 # visible end falls short and the last segment's direction across the smear sends the tip several
 # pixels off. On sharp footage the visible end is within a fifth of a width of s = L.
 MAX_TIP_GAP_WIDTHS = 1.0
+# A tip is the centre of its smear (the whip at mid-exposure). The ridge across a sharp whip, or a smear
+# seen whole, is centred to a fraction of a pixel; a tip that may be farther than half a whip width from
+# that centre (off the centre of the run seen across its end, or with so much of the smear unseen) is
+# not told. Half a width, not MAX_TIP_GAP_WIDTHS' whole one: a tip's error across the whip counts in
+# full, and on rendered 1/240 s CRF 28 clips a whole width let tips 4-5 px off stay valid (seed 7 b2:
+# tip p95 3.17 px, 2.91 at half a width, 3 of 94 accurate tips more rejected).
+TIP_OFF_CENTRE_WIDTHS = 0.5
 
 
 @dataclass(frozen=True)
@@ -99,6 +106,13 @@ class FrameTrack:
         The centreline's end strays from the whip's continuation
         (:func:`pipeline.skeleton.end_strays`): the tip station (s = L) is
         kept in the table but not valid, and the fit uses the other ten.
+    tip_span_px, tip_offset_px : float
+        The run across the whip's end above a quarter of its peak, pixels, and
+        how far the centreline's end lies across from its centre, pixels
+        (:func:`pipeline.skeleton.end_run`; NaN if not measured).
+    tip_short : bool
+        The whole whip was seen but for its end, which stops over
+        MAX_TIP_GAP_WIDTHS whip widths short of s = L (quality occluded).
     """
 
     stations_px: np.ndarray
@@ -107,6 +121,9 @@ class FrameTrack:
     quality: str
     tip_smear_px: float = float("nan")
     tip_ambiguous: bool = False
+    tip_span_px: float = float("nan")
+    tip_offset_px: float = float("nan")
+    tip_short: bool = False
 
 
 def prepare(
@@ -197,12 +214,20 @@ def track_frame(
     the whip's smear and halo fill more of than they do the frame's (on
     rendered CRF 28 footage a grey level more, thresholds 15-27 % higher), and
     can break a faint tip off a whip that the whole frame shows whole; the
-    piece left touches no edge of the window to call for a wider search.
+    piece left touches no edge of the window to call for a wider search. A
+    whip seen whole but for its end (stopping over MAX_TIP_GAP_WIDTHS short
+    of s = L) is searched for again with its faint end followed down to the
+    wall's own noise (:data:`pipeline.segment.TAIL_NOISE_FACTOR`), kept if
+    whole then: asked of every frame, that level follows compression's
+    ringing past sharp tips.
     """
     window = search_window(previous, context)
     found = _measure(frame, context, params, window)
     if window is not None and found.quality != QUALITY_OK:
         found = _measure(frame, context, params, None)
+    if found.tip_short:  # the whip's faint end followed down to the wall's noise (kept if whole then)
+        faint = _measure(frame, context, params, None, faint_end=True)
+        found = faint if faint.quality == QUALITY_OK else found
     return found
 
 
@@ -211,8 +236,11 @@ def _measure(
     context: TrackContext,
     params: TrackParams,
     roi: tuple[int, int, int, int] | None,
+    *,
+    faint_end: bool = False,
 ) -> FrameTrack:
-    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None)."""
+    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None);
+    ``faint_end`` as for :func:`pipeline.segment.segment_frame`."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -227,6 +255,7 @@ def _measure(
         noise=context.noise,
         seed_radius_px=context.seed_radius_px,
         whip_bgr=context.whip_bgr,
+        faint_end=faint_end,
     )
     if seg is None:
         return not_found
@@ -251,7 +280,8 @@ def _measure(
         touches_wide=seg.touches_wide,
         params=params.stations,
     )
-    if quality == QUALITY_OK and _tip_unseen(length_m, spec):
+    tip_short = quality == QUALITY_OK and _tip_unseen(length_m, spec)
+    if tip_short:
         quality = QUALITY_OCCLUDED  # the tip's end is not seen: the stations reach only what is
     # A whole whip reaches s = L even when measured a little short; a part of one reaches what is seen
     # (a rounded tip's cap is the whip's end only when the whole whip is seen).
@@ -261,7 +291,17 @@ def _measure(
     seen = np.all(np.isfinite(stations_m), axis=1)
     if seen.any():
         stations_px[seen] = _pixels_at(points_px, s_m, station_s_m[seen])
-    return FrameTrack(stations_px, stations_m, length_m, quality, line.tip_width_px, line.tip_strays)
+    return FrameTrack(
+        stations_px,
+        stations_m,
+        length_m,
+        quality,
+        line.tip_width_px,
+        line.tip_strays,
+        line.tip_span_px,
+        line.tip_offset_px,
+        tip_short,
+    )
 
 
 def _tip_unseen(length_m: float, spec: WhipSpec) -> bool:
@@ -429,7 +469,7 @@ def finish(
     valid = np.all(np.isfinite(stations_m), axis=2) & usable[:, None]
     # Where the tip cannot be told, its station stays in the table for inspection but is not valid.
     valid[:, -1] &= ~np.array([f.tip_ambiguous for f in frames])
-    valid[:, -1] &= ~_smear_unseen(frames, stations_px[:, -1], context.whip_width_px, fps, exposure_s)
+    valid[:, -1] &= ~_smear_unseen(frames, stations_px, context.whip_width_px, fps, exposure_s)
     tracks = StationTracks(
         t_s=frame_time_s - release.time_s,
         station_s_m=default_station_s_m(context.spec.length_m),
@@ -445,29 +485,40 @@ def finish(
 
 
 def _smear_unseen(
-    frames: Sequence[FrameTrack], tip_px: np.ndarray, whip_width_px: float, fps: float, exposure_s: float
+    frames: Sequence[FrameTrack], stations_px: np.ndarray, whip_width_px: float, fps: float, exposure_s: float
 ) -> np.ndarray:
-    """Which frames' tip (F, 2) pixels sits in a smear mostly unseen, so that where in it the whip was at
-    mid-exposure cannot be told, (F,) bool (all False when the exposure is unknown, ``exposure_s`` 0).
+    """Which frames' tip sits where in its smear the whip was at mid-exposure cannot be told, (F,) bool,
+    from the stations (F, 11, 2) pixels (all False when the exposure is unknown, ``exposure_s`` 0).
 
-    In one exposure the tip moves b = its speed x the exposure, and its smear spans b + w / 2 across
-    above a quarter of its peak (a whip w wide, :class:`BlurReport`); where the wall is of nearly the
-    whip's colour, or compression wipes the smear's faint edge out, less of it is measured
-    (``FrameTrack.tip_smear_px``), and the centreline's end sits in the part seen, the smear's centre
-    anywhere within half of what is not. Beyond MAX_TIP_GAP_WIDTHS whip widths that is a guess, as a
-    tip placed that far past the visible end is. The speed is the tracked tip's, between the nearest
-    frames where it was placed (a tip a few pixels off changes a smear of several widths little).
+    In one exposure the tip moves b = its speed across the whip x the exposure (motion along the whip
+    only lengthens the smear's end), and its smear spans b + w / 2 across above a quarter of its peak (a
+    whip w wide, :class:`BlurReport`). The run measured across the end (``FrameTrack.tip_span_px``)
+    tells two ways the tip can be wrong:
+    - less of the smear is seen than that (the wall nearly the whip's colour, or compression wiping the
+      smear's faint edge out), and the whip's centre is anywhere within half of what is not of the
+      centre of what is;
+    - the centreline's end lies off the centre of the run seen (``FrameTrack.tip_offset_px``): it
+      followed one side of the smear (a lopsided mask), not the whip at mid-exposure;
+    either farther than TIP_OFF_CENTRE_WIDTHS whip widths.
+    The speed is the tracked tip's, between the nearest frames where it was placed (a tip a few pixels
+    off changes a smear of several widths little), across the chord from the station before it.
     """
     unseen = np.zeros(len(frames), bool)
-    placed = np.flatnonzero(np.all(np.isfinite(tip_px), axis=1))
+    tip_px = stations_px[:, -1]
+    placed = np.flatnonzero(np.all(np.isfinite(stations_px[:, -2:]), axis=(1, 2)))
     if exposure_s <= 0 or placed.size < 2:
         return unseen
     velocity_px = np.gradient(tip_px[placed], placed, axis=0)  # per frame, central where both sides exist
-    blur_px = np.hypot(*velocity_px.T) * fps * exposure_s
-    smear_px = np.array([frame.tip_smear_px for frame in frames])[placed]
-    expected_px = blur_px + 0.5 * whip_width_px
-    # NaN (no smear measured) compares false: nothing measured is left as the centreline placed it.
-    unseen[placed] = 0.5 * (expected_px - smear_px) > MAX_TIP_GAP_WIDTHS * whip_width_px
+    chord_px = tip_px[placed] - stations_px[placed, -2]
+    along = chord_px / np.maximum(np.hypot(*chord_px.T), 1e-12)[:, None]
+    across_px = np.abs(velocity_px[:, 0] * along[:, 1] - velocity_px[:, 1] * along[:, 0])
+    expected_px = across_px * fps * exposure_s + 0.5 * whip_width_px
+    span_px = np.array([frame.tip_span_px for frame in frames])[placed]
+    offset_px = np.array([frame.tip_offset_px for frame in frames])[placed]
+    # NaN (nothing measured) compares false: such a tip is left as the centreline placed it.
+    unseen[placed] = (0.5 * (expected_px - span_px) > TIP_OFF_CENTRE_WIDTHS * whip_width_px) | (
+        np.abs(offset_px) > TIP_OFF_CENTRE_WIDTHS * whip_width_px
+    )
     return unseen
 
 
