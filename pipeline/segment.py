@@ -97,7 +97,9 @@ def noise_map(frames: Sequence[np.ndarray], background: np.ndarray, params: Segm
     median = background_model(contrasts).astype(np.float32)
     level = np.asarray(cv2.blur(median, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX)), np.float32)
     low_px, high_px = _scaled_thresholds(level, params, 1.0)
-    return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5), low_px=low_px, high_px=high_px)
+    return NoiseMap(
+        level=level, median=quantile(level[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5), low_px=low_px, high_px=high_px
+    )
 
 
 def _scaled_thresholds(
@@ -121,10 +123,66 @@ def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 def _gain(frame: np.ndarray, background: np.ndarray) -> float:
     """The frame's brightness relative to the background: median ratio over a sparse grid."""
-    sample_frame = frame[::8, ::8].astype(np.float32)
-    sample_back = background[::8, ::8].astype(np.float32)
+    return _sampled_gain(frame[::8, ::8], background[::8, ::8])
+
+
+def _sampled_gain(frame_px: np.ndarray, background_px: np.ndarray) -> float:
+    """Median ratio of the pixels ``frame_px`` to ``background_px`` (same shape), where the background is
+    bright enough for a ratio to mean something."""
+    sample_frame = frame_px.astype(np.float32)
+    sample_back = background_px.astype(np.float32)
     bright = sample_back > 20
     return quantile(sample_frame[bright] / sample_back[bright], 0.5) if bright.any() else 1.0
+
+
+# The sparse grid the whole frame's gain (every 8th pixel) and typical contrast (every 4th) are taken on.
+_LEVEL_STEP = 4
+
+
+@dataclass(frozen=True)
+class FrameLevels:
+    """A whole frame's brightness and noise scale, for searching a window of it as the whole frame would.
+
+    Attributes
+    ----------
+    gain : float
+        The frame's brightness relative to the background (:func:`_gain` over the whole frame).
+    observed : float
+        The median contrast to the gain-matched background over the whole frame's sparse grid, grey
+        levels (the thresholds scale with it, :func:`_thresholds`).
+    """
+
+    gain: float
+    observed: float
+
+
+def frame_levels(frame: np.ndarray | PlanarFrame, background: np.ndarray) -> FrameLevels:
+    """The gain and median contrast of the whole ``frame`` as a whole-frame search measures them, from
+    its sparse grid only (a sixteenth of the pixels: a window searched with them is thresholded as the
+    whole frame would be, at a tenth of a whole-frame search's cost)."""
+    grid = _grid_pixels(frame, _LEVEL_STEP)
+    back = background[::_LEVEL_STEP, ::_LEVEL_STEP]
+    gain = _sampled_gain(grid[::2, ::2], back[::2, ::2])  # every 8th pixel, as _gain takes them
+    contrast = _contrast(grid, cv2.convertScaleAbs(back, alpha=gain))
+    return FrameLevels(gain=gain, observed=quantile(contrast, 0.5))
+
+
+def _grid_pixels(frame: np.ndarray | PlanarFrame, step: int) -> np.ndarray:
+    """The pixels ``frame[::step, ::step]`` (even ``step``), converted from a PlanarFrame as its whole
+    conversion would give them: each pixel is its own luma and its 2 x 2 block's chroma, so the grid's
+    luma, each repeated over a 2 x 2 block, with the chroma of its blocks converts to the same pixels."""
+    if not isinstance(frame, PlanarFrame):
+        return frame[::step, ::step]
+    luma = frame.luma[::step, ::step]
+    half = step // 2
+    doubled = np.repeat(np.repeat(luma, 2, axis=0), 2, axis=1)
+    rows, columns = doubled.shape
+    packed = np.empty((rows * 3 // 2, columns), np.uint8)
+    packed[:rows] = doubled
+    chroma = packed[rows:].reshape(2, -1)
+    chroma[0] = frame.chroma_blue[::half, ::half].ravel()
+    chroma[1] = frame.chroma_red[::half, ::half].ravel()
+    return cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_I420)[::2, ::2]
 
 
 def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
@@ -243,8 +301,13 @@ def segment_frame(
     height, width = frame.shape[:2]
     if seed_radius_px is not None:
         params = replace(params, pivot_radius_px=max(params.pivot_radius_px, float(seed_radius_px)))
+    levels = None
     if roi is not None:
         x0, y0, x1, y1 = roi
+        # Thresholded as the whole frame is (its gain and noise scale, not the window's own: the whip's
+        # smear and halo fill more of a window than of the frame), so that a whip inside the window is
+        # segmented as the whole frame would segment it. A window kept to (within_roi) is its own frame.
+        levels = None if within_roi else frame_levels(frame, background)
         found = _segment(
             bgr_pixels(frame, roi),
             background[y0:y1, x0:x1],
@@ -253,6 +316,7 @@ def segment_frame(
             params,
             _noise_window(noise, roi),
             whip_bgr,
+            levels,
         )
         if found is not None:
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
@@ -263,7 +327,7 @@ def segment_frame(
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
         elif within_roi:
             return None
-    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr)
+    return _segment(bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, levels)
 
 
 def _noise_window(noise: NoiseMap | None, roi: tuple[int, int, int, int]) -> NoiseMap | None:
@@ -300,10 +364,15 @@ def _segment(
     params: SegmentParams,
     noise: NoiseMap | None = None,
     whip_bgr: np.ndarray | None = None,
+    levels: FrameLevels | None = None,
 ) -> Segmentation | None:
-    matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
+    """The whip in ``frame`` (a window of a frame, or all of it): see :func:`segment_frame`. ``levels``
+    are the whole frame's (else the searched pixels' own)."""
+    gain = _gain(frame, background) if levels is None else levels.gain
+    matched = cv2.convertScaleAbs(background, alpha=gain)
     contrast = _contrast(frame, matched)
-    low_image, low, high_image, high = _thresholds(contrast, noise, params)
+    observed = None if levels is None else levels.observed
+    low_image, low, high_image, high = _thresholds(contrast, noise, params, observed)
     foreground = _above(contrast, low_image)
 
     def solid() -> np.ndarray:
@@ -715,19 +784,26 @@ def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
 
 
 def _thresholds(
-    contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
+    contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams, observed: float | None = None
 ) -> tuple[np.ndarray | float, float, np.ndarray | float, float]:
     """The low and high thresholds, each per pixel with a noise map (else one value) and its typical value.
 
     With a map, a frame noisier than the samples the map came from (a
     keyframe coded otherwise, a darker spell) scales it up, never down.
+    ``observed`` is the whole frame's median contrast (:class:`FrameLevels`)
+    when ``contrast`` is a window of it; else it is ``contrast``'s own.
     """
-    observed = quantile(contrast[::4, ::4], 0.5)
+    whole_frame = observed is not None
+    if observed is None:
+        observed = quantile(contrast[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5)
     if noise is None:
         low = max(params.min_contrast, params.low_factor * observed)
         high = max(2.0 * params.min_contrast, params.high_factor * observed)
         return low, low, high, high
-    expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
+    # The frame's contrast against the frame's typical noise (the map's median over the same grid), a
+    # window's against the window's.
+    typical = noise.median if whole_frame else quantile(noise.level[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5)
+    expected = max(typical, 0.5)
     scale = max(1.0, observed / expected)
     if scale > 1.0:
         low_image, high_image = _scaled_thresholds(noise.level, params, scale)

@@ -191,19 +191,12 @@ def track_frame(
     whip is seen (quality ok), all of them are placed, the tip at s = L; in
     others only those up to the end of what is seen.
 
-    The window near ``previous`` only saves time: its result is kept when it
-    holds the whole whip (quality ok). Anything less is decided on the whole
-    frame: the window's thresholds scale with its own median contrast, which
-    the whip's smear and halo fill more of than they do the frame's (on
-    rendered CRF 28 footage a grey level more, thresholds 15-27 % higher), and
-    can break a faint tip off a whip that the whole frame shows whole; the
-    piece left touches no edge of the window to call for a wider search.
+    The window near ``previous`` only saves time: it is thresholded as the whole
+    frame is (the frame's gain and noise scale, :func:`pipeline.segment.frame_levels`),
+    and the whole frame is searched when the whip reaches the window's edge, so
+    its result is the whole frame's whatever the frame's quality.
     """
-    window = search_window(previous, context)
-    found = _measure(frame, context, params, window)
-    if window is not None and found.quality != QUALITY_OK:
-        found = _measure(frame, context, params, None)
-    return found
+    return _measure(frame, context, params, search_window(previous, context))
 
 
 def _measure(
