@@ -123,7 +123,7 @@ def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 def _gain(frame: np.ndarray, background: np.ndarray) -> float:
     """The frame's brightness relative to the background: median ratio over a sparse grid."""
-    return _sampled_gain(frame[::8, ::8], background[::8, ::8])
+    return _sampled_gain(_every(frame, 8), _every(background, 8))
 
 
 def _sampled_gain(frame_px: np.ndarray, background_px: np.ndarray) -> float:
@@ -159,12 +159,21 @@ class FrameLevels:
 def frame_levels(frame: np.ndarray | PlanarFrame, background: np.ndarray) -> FrameLevels:
     """The gain and median contrast of the whole ``frame`` as a whole-frame search measures them, from
     its sparse grid only (a sixteenth of the pixels: a window searched with them is thresholded as the
-    whole frame would be, at a tenth of a whole-frame search's cost)."""
+    whole frame would be, for a fraction of a whole-frame search's cost)."""
     grid = _grid_pixels(frame, _LEVEL_STEP)
-    back = background[::_LEVEL_STEP, ::_LEVEL_STEP]
-    gain = _sampled_gain(grid[::2, ::2], back[::2, ::2])  # every 8th pixel, as _gain takes them
+    back = _every(background, _LEVEL_STEP)
+    gain = _sampled_gain(_every(grid, 2), _every(back, 2))  # every 8th pixel, as _gain takes them
     contrast = _contrast(grid, cv2.convertScaleAbs(back, alpha=gain))
-    return FrameLevels(gain=gain, observed=quantile(contrast, 0.5))
+    return FrameLevels(gain=gain, observed=_median_uint8(contrast))
+
+
+def _every(image: np.ndarray, step: int) -> np.ndarray:
+    """``image[::step, ::step]`` as a contiguous array (cv2 copies a strided one slowly, pixel by pixel)."""
+    height, width = image.shape[:2]
+    if height % step or width % step:
+        return np.ascontiguousarray(image[::step, ::step])
+    # Nearest-neighbour resizing by a whole factor takes every step-th pixel, from the first.
+    return cv2.resize(image, (width // step, height // step), interpolation=cv2.INTER_NEAREST)
 
 
 def _grid_pixels(frame: np.ndarray | PlanarFrame, step: int) -> np.ndarray:
@@ -172,17 +181,28 @@ def _grid_pixels(frame: np.ndarray | PlanarFrame, step: int) -> np.ndarray:
     conversion would give them: each pixel is its own luma and its 2 x 2 block's chroma, so the grid's
     luma, each repeated over a 2 x 2 block, with the chroma of its blocks converts to the same pixels."""
     if not isinstance(frame, PlanarFrame):
-        return frame[::step, ::step]
-    luma = frame.luma[::step, ::step]
-    half = step // 2
-    doubled = np.repeat(np.repeat(luma, 2, axis=0), 2, axis=1)
+        return _every(frame, step)
+    luma = _every(frame.luma, step)
+    doubled = cv2.resize(luma, (2 * luma.shape[1], 2 * luma.shape[0]), interpolation=cv2.INTER_NEAREST)
     rows, columns = doubled.shape
     packed = np.empty((rows * 3 // 2, columns), np.uint8)
     packed[:rows] = doubled
     chroma = packed[rows:].reshape(2, -1)
-    chroma[0] = frame.chroma_blue[::half, ::half].ravel()
-    chroma[1] = frame.chroma_red[::half, ::half].ravel()
-    return cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_I420)[::2, ::2]
+    chroma[0] = _every(frame.chroma_blue, step // 2).ravel()
+    chroma[1] = _every(frame.chroma_red, step // 2).ravel()
+    return _every(cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_I420), 2)
+
+
+def _median_uint8(values: np.ndarray) -> float:
+    """:func:`pipeline.numerics.quantile` (0.5) of uint8 ``values``, from their histogram: the same
+    number, without sorting."""
+    cumulative = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    position = 0.5 * (values.size - 1)
+    below = int(position)
+    above = min(below + 1, values.size - 1)
+    # The k-th smallest value (from 0) is the first whose cumulative count exceeds k.
+    low, high = np.searchsorted(cumulative, [below, above], side="right")
+    return float(low) + (position - below) * (float(high) - float(low))
 
 
 def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
@@ -795,7 +815,7 @@ def _thresholds(
     """
     whole_frame = observed is not None
     if observed is None:
-        observed = quantile(contrast[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5)
+        observed = _median_uint8(contrast[::_LEVEL_STEP, ::_LEVEL_STEP])
     if noise is None:
         low = max(params.min_contrast, params.low_factor * observed)
         high = max(2.0 * params.min_contrast, params.high_factor * observed)
