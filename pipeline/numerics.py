@@ -39,5 +39,9 @@ def quantile(values: np.ndarray, fraction: float) -> float:
     position = fraction * (flat.size - 1)
     below = int(position)
     above = min(below + 1, flat.size - 1)
-    part = np.partition(flat, [below, above] if above != below else below)
-    return float(part[below]) + (position - below) * (float(part[above]) - float(part[below]))
+    # One partition: everything after ``below`` is at least its value, so the next order statistic is
+    # their least. (Asking np.partition for both is several times slower on values with many ties.)
+    part = np.partition(flat, below)
+    low = float(part[below])
+    high = float(part[below + 1 :].min()) if above != below else low
+    return low + (position - below) * (high - low)
