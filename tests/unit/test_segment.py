@@ -10,13 +10,16 @@ from hypothesis import strategies as st
 
 from pipeline.config import ConfigError, SegmentParams
 from pipeline.numerics import quantile
+from pipeline.records import PlanarFrame
 from pipeline.segment import (
     SegmentError,
     _could_be_wide,
+    _gain,
     _opened,
     _wide_diameter_px,
     background_model,
     contrast_image,
+    frame_levels,
     noise_map,
     segment_frame,
     uncut_radius_px,
@@ -326,3 +329,50 @@ def test_a_whip_crossing_a_band_of_its_own_colour_is_found_beyond_it(band_clip):
         reach_px = np.hypot(*(np.column_stack([columns, rows]) + seg.offset_px - context.pivot_px).T).max()
         tip_px = np.hypot(*(truth.stations_px[index, -1] - context.pivot_px))
         assert reach_px >= BAND_REACH_SHARE * tip_px, (index, reach_px / tip_px)
+
+
+@pytest.mark.parametrize("size", [(160, 120), (162, 118)])  # (W, H): a whole number of grid cells, and not
+def test_a_frames_levels_are_those_a_whole_frame_search_measures(rng, size):
+    """The gain and median contrast from the frame's sparse grid (a PlanarFrame converted there only) are
+    the numbers that the whole frame's conversion gives, exactly: a window thresholded with them is
+    thresholded as the whole frame is."""
+    width, height = size
+    planes = PlanarFrame(
+        luma=rng.integers(16, 236, (height, width), dtype=np.uint8),
+        chroma_blue=rng.integers(16, 240, (height // 2, width // 2), dtype=np.uint8),
+        chroma_red=rng.integers(16, 240, (height // 2, width // 2), dtype=np.uint8),
+    )
+    background = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    whole = planes.bgr()
+    for frame in (planes, whole):
+        levels = frame_levels(frame, background)
+        assert levels.gain == _gain(whole, background)
+        assert levels.observed == quantile(contrast_image(whole, background)[::4, ::4], 0.5)
+
+
+def test_a_window_is_segmented_as_the_whole_frame(rng):
+    """A window the rod fills a third of has a higher median contrast than the frame: thresholded with its
+    own, the rod's faint edge is cut (a different threshold and mask); with the frame's, the window's
+    result is the whole frame's, pixel for pixel."""
+    nodes = np.array([PIVOT, TIP])
+    image, background = rod_image(nodes, width_px=5.0, rod=40.0)
+    sigma = np.ones((120, 200)) * 3.0
+    samples = _noisy_frames(rng, background.astype(float), sigma, 31)
+    noise = noise_map(samples, background_model(samples), PARAMS)
+    frame = _noisy_frames(rng, image.astype(float), sigma, 1)[0]
+    roi = (5, 52, 195, 68)
+
+    def searched(**options):
+        seg = segment_frame(frame, background, PIVOT, 5.0, PARAMS, noise=noise, **options)
+        assert seg is not None
+        mask = np.zeros((120, 200), bool)
+        x0, y0 = seg.offset_px
+        mask[y0 : y0 + seg.mask.shape[0], x0 : x0 + seg.mask.shape[1]] = seg.mask
+        return seg.threshold, mask
+
+    whole_threshold, whole_mask = searched()
+    window_threshold, window_mask = searched(roi=roi)
+    own_threshold, _ = searched(roi=roi, within_roi=True)  # a window kept to is its own frame
+    assert own_threshold > whole_threshold
+    assert window_threshold == whole_threshold
+    np.testing.assert_array_equal(window_mask, whole_mask)
