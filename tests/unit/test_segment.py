@@ -95,6 +95,9 @@ def test_bad_parameters_are_named():
 def test_quantile_is_numpys(size, fraction, seed):
     values = np.random.default_rng(seed).normal(size=size).astype(np.float32)
     assert quantile(values, fraction) == pytest.approx(float(np.quantile(values, fraction)), abs=1e-6)
+    # Many ties (uint8 contrasts, gains of whole grey levels): the order statistics either side are exact.
+    tied = np.random.default_rng(seed).integers(0, 6, size=size).astype(np.uint8)
+    assert quantile(tied, fraction) == pytest.approx(float(np.quantile(tied, fraction)), abs=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
