@@ -281,6 +281,7 @@ def segment_frame(
     seed_radius_px: float | None = None,
     whip_bgr: np.ndarray | None = None,
     within_roi: bool = False,
+    frame_thresholds: bool = False,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -311,6 +312,11 @@ def segment_frame(
     within_roi : bool
         Keep to ``roi`` even where the whip leaves it (only the part of the
         whip inside is wanted, e.g. its base near the pivot).
+    frame_thresholds : bool
+        Threshold ``roi`` as the whole frame is (its gain and noise scale,
+        :func:`frame_levels`), not by the window's own median contrast: the
+        result is then the whole frame's wherever the whip stays inside the
+        window (and ``within_roi`` is False).
 
     Returns
     -------
@@ -324,10 +330,8 @@ def segment_frame(
     levels = None
     if roi is not None:
         x0, y0, x1, y1 = roi
-        # Thresholded as the whole frame is (its gain and noise scale, not the window's own: the whip's
-        # smear and halo fill more of a window than of the frame), so that a whip inside the window is
-        # segmented as the whole frame would segment it. A window kept to (within_roi) is its own frame.
-        levels = None if within_roi else frame_levels(frame, background)
+        # A window kept to (within_roi) is its own frame.
+        levels = frame_levels(frame, background) if frame_thresholds and not within_roi else None
         found = _segment(
             bgr_pixels(frame, roi),
             background[y0:y1, x0:x1],

@@ -191,12 +191,25 @@ def track_frame(
     whip is seen (quality ok), all of them are placed, the tip at s = L; in
     others only those up to the end of what is seen.
 
-    The window near ``previous`` only saves time: it is thresholded as the whole
-    frame is (the frame's gain and noise scale, :func:`pipeline.segment.frame_levels`),
-    and the whole frame is searched when the whip reaches the window's edge, so
-    its result is the whole frame's whatever the frame's quality.
+    The window near ``previous`` only saves time: its result is kept when it
+    holds the whole whip (quality ok). Anything less is decided as the whole
+    frame decides it: the window's thresholds scale with its own median
+    contrast, which the whip's smear and halo fill more of than they do the
+    frame's (on rendered CRF 28 footage a grey level more, thresholds 15-27 %
+    higher), and can break a faint tip off a whip that the whole frame shows
+    whole; the piece left touches no edge of the window to call for a wider
+    search. So the window is searched again with the whole frame's gain and
+    noise scale (:func:`pipeline.segment.frame_levels`), which gives the whole
+    frame's result (the whole frame is searched where the whip reaches the
+    window's edge) for a window's cost. (The frame's thresholds for every
+    frame were tried: lower on most windows, they let compression noise
+    lengthen smeared tips on CRF 28 footage.)
     """
-    return _measure(frame, context, params, search_window(previous, context))
+    window = search_window(previous, context)
+    found = _measure(frame, context, params, window)
+    if window is not None and found.quality != QUALITY_OK:
+        found = _measure(frame, context, params, window, frame_thresholds=True)
+    return found
 
 
 def _measure(
@@ -204,8 +217,11 @@ def _measure(
     context: TrackContext,
     params: TrackParams,
     roi: tuple[int, int, int, int] | None,
+    *,
+    frame_thresholds: bool = False,
 ) -> FrameTrack:
-    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None)."""
+    """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None);
+    with ``frame_thresholds``, ``roi`` is thresholded as the whole frame is."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -220,6 +236,7 @@ def _measure(
         noise=context.noise,
         seed_radius_px=context.seed_radius_px,
         whip_bgr=context.whip_bgr,
+        frame_thresholds=frame_thresholds,
     )
     if seg is None:
         return not_found

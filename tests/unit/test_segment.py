@@ -355,8 +355,8 @@ def test_a_frames_levels_are_those_a_whole_frame_search_measures(rng, size):
 
 def test_a_window_is_segmented_as_the_whole_frame(rng):
     """A window the rod fills a third of has a higher median contrast than the frame: thresholded with its
-    own, the rod's faint edge is cut (a different threshold and mask); with the frame's, the window's
-    result is the whole frame's, pixel for pixel."""
+    own, its threshold is higher; with the frame's, the window's result is the whole frame's, pixel for
+    pixel."""
     nodes = np.array([PIVOT, TIP])
     image, background = rod_image(nodes, width_px=5.0, rod=40.0)
     sigma = np.ones((120, 200)) * 3.0
@@ -374,8 +374,8 @@ def test_a_window_is_segmented_as_the_whole_frame(rng):
         return seg.threshold, mask
 
     whole_threshold, whole_mask = searched()
-    window_threshold, window_mask = searched(roi=roi)
-    own_threshold, _ = searched(roi=roi, within_roi=True)  # a window kept to is its own frame
+    window_threshold, window_mask = searched(roi=roi, frame_thresholds=True)
+    own_threshold, _ = searched(roi=roi)
     assert own_threshold > whole_threshold
     assert window_threshold == whole_threshold
     np.testing.assert_array_equal(window_mask, whole_mask)
