@@ -97,7 +97,9 @@ def noise_map(frames: Sequence[np.ndarray], background: np.ndarray, params: Segm
     median = background_model(contrasts).astype(np.float32)
     level = np.asarray(cv2.blur(median, (NOISE_SMOOTHING_PX, NOISE_SMOOTHING_PX)), np.float32)
     low_px, high_px = _scaled_thresholds(level, params, 1.0)
-    return NoiseMap(level=level, median=quantile(level[::4, ::4], 0.5), low_px=low_px, high_px=high_px)
+    return NoiseMap(
+        level=level, median=quantile(level[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5), low_px=low_px, high_px=high_px
+    )
 
 
 def _scaled_thresholds(
@@ -121,10 +123,86 @@ def contrast_image(frame: np.ndarray, background: np.ndarray) -> np.ndarray:
 
 def _gain(frame: np.ndarray, background: np.ndarray) -> float:
     """The frame's brightness relative to the background: median ratio over a sparse grid."""
-    sample_frame = frame[::8, ::8].astype(np.float32)
-    sample_back = background[::8, ::8].astype(np.float32)
+    return _sampled_gain(_every(frame, 8), _every(background, 8))
+
+
+def _sampled_gain(frame_px: np.ndarray, background_px: np.ndarray) -> float:
+    """Median ratio of the pixels ``frame_px`` to ``background_px`` (same shape), where the background is
+    bright enough for a ratio to mean something."""
+    sample_frame = frame_px.astype(np.float32)
+    sample_back = background_px.astype(np.float32)
     bright = sample_back > 20
     return quantile(sample_frame[bright] / sample_back[bright], 0.5) if bright.any() else 1.0
+
+
+# The sparse grid the whole frame's gain (every 8th pixel) and typical contrast (every 4th) are taken on.
+_LEVEL_STEP = 4
+
+
+@dataclass(frozen=True)
+class FrameLevels:
+    """A whole frame's brightness and noise scale, for searching a window of it as the whole frame would.
+
+    Attributes
+    ----------
+    gain : float
+        The frame's brightness relative to the background (:func:`_gain` over the whole frame).
+    observed : float
+        The median contrast to the gain-matched background over the whole frame's sparse grid, grey
+        levels (the thresholds scale with it, :func:`_thresholds`).
+    """
+
+    gain: float
+    observed: float
+
+
+def frame_levels(frame: np.ndarray | PlanarFrame, background: np.ndarray) -> FrameLevels:
+    """The gain and median contrast of the whole ``frame`` as a whole-frame search measures them, from
+    its sparse grid only (a sixteenth of the pixels: a window searched with them is thresholded as the
+    whole frame would be, for a fraction of a whole-frame search's cost)."""
+    grid = _grid_pixels(frame, _LEVEL_STEP)
+    back = _every(background, _LEVEL_STEP)
+    gain = _sampled_gain(_every(grid, 2), _every(back, 2))  # every 8th pixel, as _gain takes them
+    contrast = _contrast(grid, cv2.convertScaleAbs(back, alpha=gain))
+    return FrameLevels(gain=gain, observed=_median_uint8(contrast))
+
+
+def _every(image: np.ndarray, step: int) -> np.ndarray:
+    """``image[::step, ::step]`` as a contiguous array (cv2 copies a strided one slowly, pixel by pixel)."""
+    height, width = image.shape[:2]
+    if height % step or width % step:
+        return np.ascontiguousarray(image[::step, ::step])
+    # Nearest-neighbour resizing by a whole factor takes every step-th pixel, from the first.
+    return cv2.resize(image, (width // step, height // step), interpolation=cv2.INTER_NEAREST)
+
+
+def _grid_pixels(frame: np.ndarray | PlanarFrame, step: int) -> np.ndarray:
+    """The pixels ``frame[::step, ::step]`` (even ``step``), converted from a PlanarFrame as its whole
+    conversion would give them: each pixel is its own luma and its 2 x 2 block's chroma, so the grid's
+    luma, each repeated over a 2 x 2 block, with the chroma of its blocks converts to the same pixels."""
+    if not isinstance(frame, PlanarFrame):
+        return _every(frame, step)
+    luma = _every(frame.luma, step)
+    doubled = cv2.resize(luma, (2 * luma.shape[1], 2 * luma.shape[0]), interpolation=cv2.INTER_NEAREST)
+    rows, columns = doubled.shape
+    packed = np.empty((rows * 3 // 2, columns), np.uint8)
+    packed[:rows] = doubled
+    chroma = packed[rows:].reshape(2, -1)
+    chroma[0] = _every(frame.chroma_blue, step // 2).ravel()
+    chroma[1] = _every(frame.chroma_red, step // 2).ravel()
+    return _every(cv2.cvtColor(packed, cv2.COLOR_YUV2BGR_I420), 2)
+
+
+def _median_uint8(values: np.ndarray) -> float:
+    """:func:`pipeline.numerics.quantile` (0.5) of uint8 ``values``, from their histogram: the same
+    number, without sorting."""
+    cumulative = np.cumsum(np.bincount(values.ravel(), minlength=256))
+    position = 0.5 * (values.size - 1)
+    below = int(position)
+    above = min(below + 1, values.size - 1)
+    # The k-th smallest value (from 0) is the first whose cumulative count exceeds k.
+    low, high = np.searchsorted(cumulative, [below, above], side="right")
+    return float(low) + (position - below) * (float(high) - float(low))
 
 
 def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
@@ -204,6 +282,7 @@ def segment_frame(
     whip_bgr: np.ndarray | None = None,
     within_roi: bool = False,
     faint_end: bool = False,
+    frame_thresholds: bool = False,
 ) -> Segmentation | None:
     """Find the whip in ``frame``: the foreground component that reaches the pivot.
 
@@ -237,6 +316,11 @@ def segment_frame(
     faint_end : bool
         Follow the whip's faint end down to the wall's own noise (see
         TAIL_NOISE_FACTOR): for a frame whose visible end stopped short.
+    frame_thresholds : bool
+        Threshold ``roi`` as the whole frame is (its gain and noise scale,
+        :func:`frame_levels`), not by the window's own median contrast: the
+        result is then the whole frame's wherever the whip stays inside the
+        window (and ``within_roi`` is False).
 
     Returns
     -------
@@ -247,8 +331,11 @@ def segment_frame(
     height, width = frame.shape[:2]
     if seed_radius_px is not None:
         params = replace(params, pivot_radius_px=max(params.pivot_radius_px, float(seed_radius_px)))
+    levels = None
     if roi is not None:
         x0, y0, x1, y1 = roi
+        # A window kept to (within_roi) is its own frame.
+        levels = frame_levels(frame, background) if frame_thresholds and not within_roi else None
         found = _segment(
             bgr_pixels(frame, roi),
             background[y0:y1, x0:x1],
@@ -258,6 +345,7 @@ def segment_frame(
             _noise_window(noise, roi),
             whip_bgr,
             faint_end,
+            levels,
         )
         if found is not None:
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
@@ -269,7 +357,7 @@ def segment_frame(
         elif within_roi:
             return None
     return _segment(
-        bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, faint_end
+        bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, faint_end, levels
     )
 
 
@@ -308,10 +396,15 @@ def _segment(
     noise: NoiseMap | None = None,
     whip_bgr: np.ndarray | None = None,
     faint_end: bool = False,
+    levels: FrameLevels | None = None,
 ) -> Segmentation | None:
-    matched = cv2.convertScaleAbs(background, alpha=_gain(frame, background))
+    """The whip in ``frame`` (a window of a frame, or all of it): see :func:`segment_frame`. ``levels``
+    are the whole frame's (else the searched pixels' own)."""
+    gain = _gain(frame, background) if levels is None else levels.gain
+    matched = cv2.convertScaleAbs(background, alpha=gain)
     contrast = _contrast(frame, matched)
-    low_image, low, high_image, high = _thresholds(contrast, noise, params)
+    observed = None if levels is None else levels.observed
+    low_image, low, high_image, high = _thresholds(contrast, noise, params, observed)
     foreground = _above(contrast, low_image)
 
     def solid() -> np.ndarray:
@@ -766,19 +859,26 @@ def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
 
 
 def _thresholds(
-    contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams
+    contrast: np.ndarray, noise: NoiseMap | None, params: SegmentParams, observed: float | None = None
 ) -> tuple[np.ndarray | float, float, np.ndarray | float, float]:
     """The low and high thresholds, each per pixel with a noise map (else one value) and its typical value.
 
     With a map, a frame noisier than the samples the map came from (a
     keyframe coded otherwise, a darker spell) scales it up, never down.
+    ``observed`` is the whole frame's median contrast (:class:`FrameLevels`)
+    when ``contrast`` is a window of it; else it is ``contrast``'s own.
     """
-    observed = quantile(contrast[::4, ::4], 0.5)
+    whole_frame = observed is not None
+    if observed is None:
+        observed = _median_uint8(contrast[::_LEVEL_STEP, ::_LEVEL_STEP])
     if noise is None:
         low = max(params.min_contrast, params.low_factor * observed)
         high = max(2.0 * params.min_contrast, params.high_factor * observed)
         return low, low, high, high
-    expected = max(quantile(noise.level[::4, ::4], 0.5), 0.5)
+    # The frame's contrast against the frame's typical noise (the map's median over the same grid), a
+    # window's against the window's.
+    typical = noise.median if whole_frame else quantile(noise.level[::_LEVEL_STEP, ::_LEVEL_STEP], 0.5)
+    expected = max(typical, 0.5)
     scale = max(1.0, observed / expected)
     if scale > 1.0:
         low_image, high_image = _scaled_thresholds(noise.level, params, scale)

@@ -209,22 +209,28 @@ def track_frame(
     others only those up to the end of what is seen.
 
     The window near ``previous`` only saves time: its result is kept when it
-    holds the whole whip (quality ok). Anything less is decided on the whole
-    frame: the window's thresholds scale with its own median contrast, which
-    the whip's smear and halo fill more of than they do the frame's (on
-    rendered CRF 28 footage a grey level more, thresholds 15-27 % higher), and
-    can break a faint tip off a whip that the whole frame shows whole; the
-    piece left touches no edge of the window to call for a wider search. A
-    whip seen whole but for its end (stopping over MAX_TIP_GAP_WIDTHS short
-    of s = L) is searched for again with its faint end followed down to the
-    wall's own noise (:data:`pipeline.segment.TAIL_NOISE_FACTOR`), kept if
-    whole then: asked of every frame, that level follows compression's
-    ringing past sharp tips.
+    holds the whole whip (quality ok). Anything less is decided as the whole
+    frame decides it: the window's thresholds scale with its own median
+    contrast, which the whip's smear and halo fill more of than they do the
+    frame's (on rendered CRF 28 footage a grey level more, thresholds 15-27 %
+    higher), and can break a faint tip off a whip that the whole frame shows
+    whole; the piece left touches no edge of the window to call for a wider
+    search. So the window is searched again with the whole frame's gain and
+    noise scale (:func:`pipeline.segment.frame_levels`), which gives the whole
+    frame's result (the whole frame is searched where the whip reaches the
+    window's edge) for a window's cost. (The frame's thresholds for every
+    frame were tried: lower on most windows, they let compression noise
+    lengthen smeared tips on CRF 28 footage.) A whip seen whole but for its
+    end (stopping over MAX_TIP_GAP_WIDTHS short of s = L) is searched for
+    again over the whole frame with its faint end followed down to the wall's
+    own noise (:data:`pipeline.segment.TAIL_NOISE_FACTOR`), kept if whole
+    then: asked of every frame, that level follows compression's ringing past
+    sharp tips.
     """
     window = search_window(previous, context)
     found = _measure(frame, context, params, window)
     if window is not None and found.quality != QUALITY_OK:
-        found = _measure(frame, context, params, None)
+        found = _measure(frame, context, params, window, frame_thresholds=True)
     if found.tip_short:  # the whip's faint end followed down to the wall's noise (kept if whole then)
         faint = _measure(frame, context, params, None, faint_end=True)
         found = faint if faint.quality == QUALITY_OK else found
@@ -238,9 +244,11 @@ def _measure(
     roi: tuple[int, int, int, int] | None,
     *,
     faint_end: bool = False,
+    frame_thresholds: bool = False,
 ) -> FrameTrack:
     """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None);
-    ``faint_end`` as for :func:`pipeline.segment.segment_frame`."""
+    ``faint_end`` as for :func:`pipeline.segment.segment_frame`; with ``frame_thresholds``, ``roi`` is
+    thresholded as the whole frame is."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -256,6 +264,7 @@ def _measure(
         seed_radius_px=context.seed_radius_px,
         whip_bgr=context.whip_bgr,
         faint_end=faint_end,
+        frame_thresholds=frame_thresholds,
     )
     if seg is None:
         return not_found

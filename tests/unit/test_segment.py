@@ -10,13 +10,16 @@ from hypothesis import strategies as st
 
 from pipeline.config import ConfigError, SegmentParams
 from pipeline.numerics import quantile
+from pipeline.records import PlanarFrame
 from pipeline.segment import (
     SegmentError,
     _could_be_wide,
+    _gain,
     _opened,
     _wide_diameter_px,
     background_model,
     contrast_image,
+    frame_levels,
     noise_map,
     segment_frame,
     uncut_radius_px,
@@ -92,6 +95,9 @@ def test_bad_parameters_are_named():
 def test_quantile_is_numpys(size, fraction, seed):
     values = np.random.default_rng(seed).normal(size=size).astype(np.float32)
     assert quantile(values, fraction) == pytest.approx(float(np.quantile(values, fraction)), abs=1e-6)
+    # Many ties (uint8 contrasts, gains of whole grey levels): the order statistics either side are exact.
+    tied = np.random.default_rng(seed).integers(0, 6, size=size).astype(np.uint8)
+    assert quantile(tied, fraction) == pytest.approx(float(np.quantile(tied, fraction)), abs=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
@@ -364,3 +370,50 @@ def test_a_faint_end_below_a_third_of_the_whips_colour_is_kept_where_the_wall_is
     seg = segment_frame(image, background, PIVOT, 5.0, PARAMS, whip_bgr=whip, faint_end=True)
     assert seg is not None
     assert _mask_end_px(seg) < 175 - TAIL_END_TOL_PX
+
+
+@pytest.mark.parametrize("size", [(160, 120), (162, 118)])  # (W, H): a whole number of grid cells, and not
+def test_a_frames_levels_are_those_a_whole_frame_search_measures(rng, size):
+    """The gain and median contrast from the frame's sparse grid (a PlanarFrame converted there only) are
+    the numbers that the whole frame's conversion gives, exactly: a window thresholded with them is
+    thresholded as the whole frame is."""
+    width, height = size
+    planes = PlanarFrame(
+        luma=rng.integers(16, 236, (height, width), dtype=np.uint8),
+        chroma_blue=rng.integers(16, 240, (height // 2, width // 2), dtype=np.uint8),
+        chroma_red=rng.integers(16, 240, (height // 2, width // 2), dtype=np.uint8),
+    )
+    background = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    whole = planes.bgr()
+    for frame in (planes, whole):
+        levels = frame_levels(frame, background)
+        assert levels.gain == _gain(whole, background)
+        assert levels.observed == quantile(contrast_image(whole, background)[::4, ::4], 0.5)
+
+
+def test_a_window_is_segmented_as_the_whole_frame(rng):
+    """A window the rod fills a third of has a higher median contrast than the frame: thresholded with its
+    own, its threshold is higher; with the frame's, the window's result is the whole frame's, pixel for
+    pixel."""
+    nodes = np.array([PIVOT, TIP])
+    image, background = rod_image(nodes, width_px=5.0, rod=40.0)
+    sigma = np.ones((120, 200)) * 3.0
+    samples = _noisy_frames(rng, background.astype(float), sigma, 31)
+    noise = noise_map(samples, background_model(samples), PARAMS)
+    frame = _noisy_frames(rng, image.astype(float), sigma, 1)[0]
+    roi = (5, 52, 195, 68)
+
+    def searched(**options):
+        seg = segment_frame(frame, background, PIVOT, 5.0, PARAMS, noise=noise, **options)
+        assert seg is not None
+        mask = np.zeros((120, 200), bool)
+        x0, y0 = seg.offset_px
+        mask[y0 : y0 + seg.mask.shape[0], x0 : x0 + seg.mask.shape[1]] = seg.mask
+        return seg.threshold, mask
+
+    whole_threshold, whole_mask = searched()
+    window_threshold, window_mask = searched(roi=roi, frame_thresholds=True)
+    own_threshold, _ = searched(roi=roi)
+    assert own_threshold > whole_threshold
+    assert window_threshold == whole_threshold
+    np.testing.assert_array_equal(window_mask, whole_mask)
