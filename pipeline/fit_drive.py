@@ -119,7 +119,9 @@ def drive_shift(
     z = fitted_z(fit, release_rad)
 
     def problem_for(given: BaseDrive):
-        return build_problem(spec, fit.order, windowed, simulation, initial=start.initial, drive=given)
+        return build_problem(
+            spec, fit.order, windowed, simulation, initial=start.initial, drive=given, grid=False
+        )
 
     problem = problem_for(drive)
     free = free_indices(params, problem.damping)

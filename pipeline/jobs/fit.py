@@ -120,7 +120,8 @@ def _fit(
             result, model, observations, config.whip, config.gates, window_s=fit_params.window_s
         )
         if drive is not None and result.success:
-            shift = drive_shift(config.whip, observations, config.simulation, fit_params, result, drive)
+            with deferred_interrupts():  # Ctrl-C waits for the integrations (CasADi would dump its inputs)
+                shift = drive_shift(config.whip, observations, config.simulation, fit_params, result, drive)
             if shift is not None:
                 checks.append(drive_check(result, shift.log10_k_theta, shift.sigma_rad))
     storage.write_table(results_dir.sweep, sweep_table(results))
