@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import __version__, storage
-from pipeline.jobs.common import log
+from pipeline.jobs.common import code_digest, log
 from pipeline.jobs.layout import ResultsDir
 
 STAGES = ("calibrate", "track", "hub", "fit", "study", "report")
@@ -20,8 +20,8 @@ motor's hub, ``study`` only with ``--study``)."""
 
 
 def content_key(*parts: object) -> str:
-    """A content key: SHA-256 of the JSON of ``parts`` and the package version, 16 hex digits."""
-    text = json.dumps([__version__, *parts], sort_keys=True, default=str)
+    """A content key: SHA-256 of the JSON of ``parts``, the package version and its code, 16 hex digits."""
+    text = json.dumps([__version__, code_digest(), *parts], sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

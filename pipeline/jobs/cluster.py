@@ -28,6 +28,7 @@ from typing import Any
 
 from pipeline import __version__
 from pipeline.errors import PipelineError
+from pipeline.jobs.common import code_identity
 
 log = logging.getLogger("whip")
 
@@ -161,7 +162,7 @@ def _ignore_interrupts() -> None:
 
 
 def _worker_version() -> str:
-    return __version__
+    return code_identity()
 
 
 def _prepare_worker(*, local: bool) -> None:
@@ -218,12 +219,13 @@ def _check_workers(client: Any, scheduler: str) -> None:
             f"{scheduler}: a worker cannot run whip-pipeline ({type(error).__name__}: {one_line(error)}); "
             f"install whip-pipeline {__version__} on every worker"
         ) from None
-    wrong = {address: version for address, version in versions.items() if version != __version__}
+    client_version = code_identity()
+    wrong = {address: version for address, version in versions.items() if version != client_version}
     if wrong:
         address, version = next(iter(wrong.items()))
         raise ClusterError(
-            f"{scheduler}: worker {address} has whip-pipeline {version}, this client {__version__}; install "
-            "the same version on every worker"
+            f"{scheduler}: worker {address} has whip-pipeline {version}, this client {client_version}; "
+            "install the same version (the same sources) on every worker"
         )
 
 

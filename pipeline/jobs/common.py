@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
 import logging
 import platform
@@ -74,11 +76,40 @@ def git_revision() -> str | None:
     return (completed.stdout.strip() or None) if completed.returncode == 0 else None
 
 
+def sources_digest(root: Path) -> str:
+    """SHA-256 of the Python sources under ``root`` (each module's path and bytes), 16 hex digits."""
+    digest = hashlib.sha256()
+    for module in sorted(Path(root).rglob("*.py")):
+        digest.update(module.relative_to(root).as_posix().encode())
+        digest.update(b"\0")
+        digest.update(module.read_bytes())
+        digest.update(b"\0")
+    return digest.hexdigest()[:16]
+
+
+@functools.cache
+def code_digest() -> str:
+    """The digest of this package's sources (:func:`sources_digest`), read once per process.
+
+    Stage caches and cluster workers are matched on it as well as on the version: the version
+    changes with a release, the sources with every commit of a working copy, and a result cached by
+    other code must be recomputed (a folder tracked before a ``git pull`` would otherwise keep its
+    old tracks). About a hundred small files: a few milliseconds.
+    """
+    return sources_digest(Path(__file__).resolve().parent.parent)
+
+
+def code_identity() -> str:
+    """The version and the sources' digest, as a worker states them: ``0.1.0 (code 1a2b...)``."""
+    return f"{__version__} (code {code_digest()})"
+
+
 def manifest(config: Config, *, inputs: dict[str, str], timings_s: dict[str, float], extra: dict) -> dict:
     """The reproducibility record written beside every result."""
     return {
         "package": "whip-pipeline",
         "version": __version__,
+        "code_sha256": code_digest(),
         "git_revision": git_revision(),
         "python": platform.python_version(),
         "config": config_to_mapping(config),
