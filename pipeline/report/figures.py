@@ -21,6 +21,8 @@ from pipeline.report.style import (
     ERROR_LABEL,
     FIGURE_WIDTH_IN,
     INSTANT_TOLERANCE_S,
+    MEAN_ERROR_LABEL,
+    TIME_LABEL,
     Figure,
     _finish,
     _instant_colours,
@@ -32,6 +34,7 @@ from pipeline.report.style import (
     _whip_axes,
     legend_outside,
     plain_log_ticks,
+    power_of_ten,
 )
 from pipeline.report.words import _argmax_2d, _list_of_times, _order_list, _sci
 
@@ -62,7 +65,7 @@ def figure_positions(
     plt = _pyplot()
     handles = []
     for colour, row in zip(plt.cm.viridis(np.linspace(0, 1, max(rows.size, 1))), rows, strict=False):
-        label = f"$t$ = {t_s[row]:.1f} s"
+        label = f"t = {t_s[row]:.1f} s"
         _plot(axes, *stations_m[row].T, label, "-o", color=colour, markersize=2.5, lw=1.4)
         handles.append(_key(colour, label, marker="o", markersize=3))
     _whip_axes(axes)
@@ -106,7 +109,7 @@ def figure_observed_vs_model(
             continue
         _plot(axes, *observed_m[row].T, f"observed {time:.1f} s", "o", color=colour, markersize=4)
         _plot(axes, *model_m[row].T, f"model {time:.1f} s", "-", color=colour, lw=1.6)
-        handles.append(_key(colour, f"$t$ = {time:.1f} s", lw=1.6))
+        handles.append(_key(colour, f"t = {time:.1f} s", lw=1.6))
         drawn_at.append(time)
     handles += [
         _key("0.4", "observed (dots)", marker="o", linestyle="none", markersize=4),
@@ -141,7 +144,7 @@ def figure_station_errors(
     handles = []
     for colour, row, time in zip(_instant_colours(len(times_s)), at, times_s, strict=True):
         _plot(axes, np.arange(row.size), row, f"{time:.1f} s", "-o", color=colour, markersize=3)
-        handles.append(_key(colour, f"$t$ = {time:.1f} s", marker="o", markersize=3))
+        handles.append(_key(colour, f"t = {time:.1f} s", marker="o", markersize=3))
     _station_axis(axes, last=at.shape[1] - 1)
     axes.set_ylabel(ERROR_LABEL)
     title = f"Fig. 5: {order}R, relative error of each station at the paper's instants"
@@ -176,7 +179,7 @@ def figure_grid(fit: FitResult) -> Figure:
     ):
         station = np.arange(value.size)
         keep = np.isfinite(value) & (value > 0)
-        label = f"$K_\\theta = 10^{{{point.log10_k_theta:.0f}}}$"
+        label = power_of_ten(point.log10_k_theta)
         _plot(axes, station[keep], value[keep], label, "-o", color=colour, markersize=3)
         handles.append(_key(colour, label, marker="o", markersize=3))
     axes.set_yscale("log")
@@ -184,10 +187,10 @@ def figure_grid(fit: FitResult) -> Figure:
     count = max((v.size for v in values), default=11)
     _station_axis(axes, first=1, last=count - 1)
     axes.set_xlim(0.5, count - 0.5)
-    axes.set_ylabel("mean over time of $e_k$ (% of L)")
+    axes.set_ylabel(MEAN_ERROR_LABEL)
     title = f"Figs. 6-7: {fit.order}R, mean error per station for each $K_\\theta$ of the decade grid"
     axes.set_title(title, fontsize=10)
-    legend_outside(axes, handles, title="grid point")
+    legend_outside(axes, handles, title="grid point $K_\\theta$")
     best = min(points, key=lambda p: p.objective) if points else None
     caption = (
         f"For each K_theta of the paper's decade grid, the {fit.order}R model's error at each station, "
@@ -216,7 +219,7 @@ def figure_orders(errors: pd.DataFrame, colours: dict[int, str]) -> Figure:
         _plot(axes, np.arange(mean.size), mean, f"{order}R", "-o", color=colours[order], markersize=3)
         handles.append(_key(colours[order], f"{order}R", marker="o", markersize=3))
     _station_axis(axes, last=max((m.size for m in means.values()), default=11) - 1)
-    axes.set_ylabel("mean over time of $e_k$ (% of L)")
+    axes.set_ylabel(MEAN_ERROR_LABEL)
     title = "Fig. 8: every order at its fitted $K_\\theta$, mean error per station"
     axes.set_title(title, fontsize=10)
     legend_outside(axes, handles, title="order")
@@ -255,7 +258,7 @@ def figure_over_time(errors: pd.DataFrame, colours: dict[int, str]) -> Figure:
         _key("0.3", "average over stations", lw=1.6),
         _key("0.6", f"the paper's {PAPER_PREFERRED_ORDER}R (its footage)", lw=0.9),
     ]
-    axes.set_xlabel("time from release $t$ (s)")
+    axes.set_xlabel(TIME_LABEL)
     axes.set_ylabel(ERROR_LABEL)
     axes.set_ylim(bottom=0)
     axes.grid(alpha=0.3)
@@ -296,7 +299,7 @@ def figure_objective(fits: Sequence[FitResult], colours: dict[int, str]) -> Figu
             markeredgecolor="k",
             markeredgewidth=0.5,
         )
-        handles.append(_key(colours[fit.order], f"{fit.order}R: $K_\\theta$ = {_sci(fit.k_theta)}", lw=1.0))
+        handles.append(_key(colours[fit.order], f"{fit.order}R: {_sci(fit.k_theta)}", lw=1.0))
     handles.append(_key("0.3", "IPOPT's optimum", marker="*", linestyle="none", markersize=10))
     axes.set_yscale("log")
     plain_log_ticks(axes)
@@ -305,7 +308,7 @@ def figure_objective(fits: Sequence[FitResult], colours: dict[int, str]) -> Figu
     axes.grid(alpha=0.3)
     title = "The least-squares objective against $\\log_{10} K_\\theta$"
     axes.set_title(title, fontsize=10)
-    legend_outside(axes, handles)
+    legend_outside(axes, handles, title="order: fitted $K_\\theta$")
     caption = (
         "The objective the fit minimises, on the decade grid (dots) and at IPOPT's optimum (star), per "
         "order. Look for a clear valley around each star: a flat curve means the data hardly constrain "
@@ -331,7 +334,7 @@ def figure_against_truth(
         worst = maximum_error_percent(distance)
     _plot(axes, t_s, mean, "mean", "-", color="#1f77b4", lw=1.5)
     _plot(axes, t_s, worst, "maximum", "--", color="#1f77b4", lw=1.0)
-    axes.set_xlabel("time from release $t$ (s)")
+    axes.set_xlabel(TIME_LABEL)
     axes.set_ylabel(unit)
     axes.set_ylim(bottom=0)
     axes.grid(alpha=0.3)

@@ -183,15 +183,27 @@ def plain_log_ticks(axes) -> None:
 def _whip_axes(axes) -> None:
     axes.plot([0], [0], "ks", markersize=6, zorder=5)  # the pivot O
     axes.set_aspect("equal")
-    axes.set_xlabel("$x$ (m)")
-    axes.set_ylabel("$y$ (m)")
+    axes.set_xlabel("x (m)")
+    axes.set_ylabel("y (m)")
     axes.grid(alpha=0.3)
 
 
 def _station_axis(axes, *, first: int = 0, last: int = 10) -> None:
-    axes.set_xlabel("station $k$ (0 = pivot, 10 = tip; $s_k = kL/10$)")
+    axes.set_xlabel("station k (0 = pivot, 10 = tip; sₖ = kL/10)")
     axes.set_xticks(range(first, last + 1))
     axes.grid(alpha=0.3)
 
 
-ERROR_LABEL = "relative error $e_k = |p_{model} - p_{obs}| / L$ (%)"
+# Labels drawn on many figures and legend entries are plain Unicode (DejaVu Sans, matplotlib's own font,
+# has the sub- and superscripts): matplotlib parses a mathtext string again at every draw once its small
+# cache (50 strings) is full, which cost a third of a report's CPU with every label in mathtext. Mathtext
+# stays where Unicode has no glyph (K_theta's subscript theta), in strings drawn once per figure.
+ERROR_LABEL = "relative error e\u2096 = |model \u2212 observed| / L (%)"
+MEAN_ERROR_LABEL = "mean over time of e\u2096 (% of L)"
+TIME_LABEL = "time from release t (s)"
+_SUPERSCRIPTS = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def power_of_ten(exponent: float) -> str:
+    """``10⁻³`` for -3: a decade as plain text (rounded to an integer exponent)."""
+    return "10" + str(round(exponent)).translate(_SUPERSCRIPTS)

@@ -23,6 +23,7 @@ from pipeline.jobs.report import ReportJob, report_inputs, run_report
 from pipeline.jobs.track import TrackJob, run_track
 from pipeline.metrics import PAPER_TIMES_S
 from pipeline.records import StationTracks
+from pipeline.report.style import power_of_ten
 from pipeline.rerun_log import MASK_CLASS, QUALITY_CLASSES, TRUTH_CLASS, model_class
 from pipeline.tables import SWEEP_COLUMNS
 from tests.report_html import html_tables, markdown_tables, row, summary_items
@@ -107,11 +108,11 @@ def test_every_figure_draws_its_data(results, built):
         assert drawn["fig4_observed_vs_model.png"][f"model {time:.1f} s"] == 11
         assert drawn["fig5_station_errors.png"][f"{time:.1f} s"] == valid
     instants = np.arange(0.0, model_t[-1] + 1e-9, 0.1)
-    assert drawn["fig3_model_positions.png"] == {f"$t$ = {t:.1f} s": 11 for t in instants}
+    assert drawn["fig3_model_positions.png"] == {f"t = {t:.1f} s": 11 for t in instants}
     for order, fit in fits.items():
         for point in fit["grid"]:
             positive = sum(1 for v in point["station_mean_percent"] if np.isfinite(v) and v > 0)
-            label = f"$K_\\theta = 10^{{{point['log10_k_theta']:.0f}}}$"
+            label = power_of_ten(point["log10_k_theta"])
             assert drawn[f"fig6_7_grid_N{order}.png"][label] == positive == 10  # all but the pivot
         finite = sum(1 for g in fit["grid"] if np.isfinite(g["objective"]) and g["objective"] > 0)
         assert drawn["objective.png"][f"{order}R grid"] == finite == len(fit["grid"])
