@@ -14,6 +14,11 @@ EXIT_USAGE = 2  # argparse's own code for bad arguments
 EXIT_BUG = 3  # anything unexpected
 EXIT_INTERRUPTED = 130
 
+NO_FIGURES_HELP = (
+    "write the report without its figures: the same text, tables and verdict in a fraction of the time "
+    "(drawing is most of a report's); whip report draws them later"
+)
+
 log = logging.getLogger("whip")
 
 

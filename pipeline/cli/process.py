@@ -6,7 +6,7 @@ import argparse
 import shlex
 from pathlib import Path
 
-from pipeline.cli.common import EXIT_ERROR, EXIT_OK, config_for, order_list, warn
+from pipeline.cli.common import EXIT_ERROR, EXIT_OK, NO_FIGURES_HELP, config_for, order_list, warn
 from pipeline.cli.display import progress_bar, stage_line
 from pipeline.cli.printing import print_fits, print_not_converged, print_verdict
 from pipeline.config import STUDIES
@@ -33,6 +33,7 @@ def add(subparsers, common: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, help="results folder (default results/<video stem>)"
     )
     parser.add_argument("--no-recording", action="store_true", help="skip the rerun recording")
+    parser.add_argument("--no-figures", action="store_true", help=NO_FIGURES_HELP)
     parser.add_argument(
         "--study",
         action="append",
@@ -54,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
             orders=args.orders,
             results_dir=args.out,
             recording=not args.no_recording,
+            figures=not args.no_figures,
             config_file=args.config,
             studies=tuple(dict.fromkeys(args.study)),
         ),

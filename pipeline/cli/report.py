@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipeline.cli.common import EXIT_ERROR, EXIT_OK, config_for
+from pipeline.cli.common import EXIT_ERROR, EXIT_OK, NO_FIGURES_HELP, config_for
 from pipeline.cli.display import progress_bar
 from pipeline.cli.printing import print_verdict
 
@@ -30,6 +30,7 @@ def _add_report(subparsers, common: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--recording", action="store_true", help="also rebuild recording.rrd (needs the video)"
     )
+    parser.add_argument("--no-figures", action="store_true", help=NO_FIGURES_HELP)
     parser.add_argument("--config", type=Path, default=None, help="whip.toml")
     parser.set_defaults(handler=run)
 
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from pipeline.jobs.report import ReportJob, run_report
 
     outcome = run_report(
-        ReportJob(args.results, refit=args.refit, recording=args.recording),
+        ReportJob(args.results, refit=args.refit, recording=args.recording, figures=not args.no_figures),
         config_for(args),
         progress=progress_bar("report"),
     )

@@ -41,6 +41,8 @@ class ProcessJob:
         The results folder (default ``results/<video stem>``).
     recording : bool
         Also write the rerun recording.
+    figures : bool
+        Draw the report's figures (False: the same text, tables and verdict without them).
     config_file : Path or None
         The whip.toml the config came from, hashed into the manifest (never re-read).
     studies : tuple of str
@@ -53,6 +55,7 @@ class ProcessJob:
     orders: tuple[int, ...] | None = None
     results_dir: Path | None = None
     recording: bool = True
+    figures: bool = True
     config_file: Path | None = None
     studies: tuple[str, ...] = ()
 
@@ -225,13 +228,15 @@ def _process(
         move_aside(results, results.damping_study)  # a study of an earlier run's settings
 
     studied = [study_key] if study_key else []
-    report_key = content_key("report", fit_key, *studied, job.recording and parts["recording"])
+    report_key = content_key("report", fit_key, *studied, job.recording and parts["recording"], job.figures)
     cache.stage(
         "report",
         report_key,
         report_outputs(results, job.recording),
         lambda: run_report(
-            ReportJob(results.root, recording=job.recording), config, progress=progress_for("report")
+            ReportJob(results.root, recording=job.recording, figures=job.figures),
+            config,
+            progress=progress_for("report"),
         ),
     )
     if not job.recording and results.recording.exists():

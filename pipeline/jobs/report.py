@@ -43,11 +43,14 @@ class ReportJob:
         Re-run the fits first.
     recording : bool
         Also rebuild recording.rrd (needs the video).
+    figures : bool
+        Draw the figures (False: the report's text, tables and verdict without them, much faster).
     """
 
     results_dir: Path
     refit: bool = False
     recording: bool = False
+    figures: bool = True
 
 
 @dataclass(frozen=True)
@@ -144,7 +147,7 @@ def _report(job: ReportJob, config: Config, results: ResultsDir, progress: Progr
     progress(0, steps)
     inputs = report_inputs(results, config)
     progress(1, steps)
-    built = report.build_report(inputs)
+    built = report.build_report(inputs, figures=job.figures)
     progress(2, steps)
     figures = []
     for name, figure in built.figures.items():

@@ -86,14 +86,18 @@ __all__ = [
 ]
 
 
-def build_report(inputs: ReportInputs) -> Report:
-    """Tables, figures and the report text, from the saved results alone."""
+def build_report(inputs: ReportInputs, *, figures: bool = True) -> Report:
+    """Tables, figures and the report text, from the saved results alone.
+
+    With ``figures=False`` no figure is drawn (matplotlib's drawing is most of a report's time): the
+    text, tables and verdict are the same, and the figures' section says how to draw them.
+    """
     errors = error_table(inputs)
     sweep = sweep_table(inputs.fits)
     preferred = inputs.verdict.preferred_order or best_order(inputs.fits)
     colours = order_colours([fit.order for fit in inputs.fits] or [1])
-    figures, missing = _figures(inputs, errors, preferred, colours)
-    truth = _truth_comparison(inputs, preferred)
+    drawn, missing = _figures(inputs, errors, preferred, colours) if figures else (None, [])
+    truth = _truth_comparison(inputs, preferred, draw=figures)
     summary = _summary(inputs, errors, preferred, truth)
     blocks: list[tuple] = [("h1", f"whip-pipeline report: {inputs.name}")]
     blocks += verdict_blocks(inputs.verdict)
@@ -101,18 +105,18 @@ def build_report(inputs: ReportInputs) -> Report:
     blocks += [("h2", "Summary", "summary"), ("items", summary), ("nav", sections)]
     blocks += _fits_blocks(inputs, errors, preferred)
     blocks += _paper_blocks(inputs, errors, preferred)
-    study_figure = None if inputs.damping_study is None else figure_damping_study(inputs.damping_study)
-    blocks += damping_study_blocks(inputs.damping_study, study_figure)
+    study = inputs.damping_study
+    study_figure = None if study is None or not figures else figure_damping_study(study)
+    blocks += damping_study_blocks(study, study_figure)
     blocks += _gates_blocks(inputs.verdict)
-    blocks += _figure_blocks(figures, missing, truth)
-    calibration = figure_calibration(inputs.camera)
+    blocks += _figure_blocks(drawn, missing, truth)
+    calibration = figure_calibration(inputs.camera) if figures else None
     blocks += _calibration_blocks(inputs, calibration)
     blocks += _provenance_blocks(inputs)
-    every_figure = {**figures, **{f.name: f for f in (truth.figures if truth is not None else ())}}
-    if not calibration.empty:
-        every_figure[calibration.name] = calibration
-    if study_figure is not None and not study_figure.empty:
-        every_figure[study_figure.name] = study_figure
+    every_figure = {**(drawn or {}), **{f.name: f for f in (truth.figures if truth is not None else ())}}
+    for extra in (calibration, study_figure):
+        if extra is not None and not extra.empty:
+            every_figure[extra.name] = extra
     return Report(
         markdown=_to_markdown(blocks),
         html=_to_html(blocks, inputs.name),

@@ -84,7 +84,9 @@ class TruthComparison:
     model_rms_mm: float | None
 
 
-def _truth_comparison(inputs: ReportInputs, preferred: int | None) -> TruthComparison | None:
+def _truth_comparison(
+    inputs: ReportInputs, preferred: int | None, *, draw: bool = True
+) -> TruthComparison | None:
     truth, tracks = inputs.truth, inputs.tracks
     if truth is None or tracks.frame is None or truth.frame is None or tracks.stations_px is None:
         return None
@@ -97,24 +99,27 @@ def _truth_comparison(inputs: ReportInputs, preferred: int | None) -> TruthCompa
     seen = np.isfinite(distance).any(axis=1)
     mean_px = float(np.nanmean(distance)) if seen.any() else math.nan
     p95_px = float(np.nanpercentile(distance, 95)) if seen.any() else math.nan
-    figures = [
-        figure_against_truth(
-            "tracked_vs_truth.png",
-            "Tracked stations against the rendered truth",
-            tracks.t_s[known][seen],
-            distance[seen],
-            "distance from the truth (px)",
-            f"The video is synthetic, so the true stations are known: the tracked stations' distance from "
-            f"them, mean {mean_px:.2f} px and 95th percentile {p95_px:.2f} px over every valid station. Look "
-            "for spikes: frames where the tracker's centreline left the whip.",
+    figures: list[Figure] = []
+    if draw:
+        figures.append(
+            figure_against_truth(
+                "tracked_vs_truth.png",
+                "Tracked stations against the rendered truth",
+                tracks.t_s[known][seen],
+                distance[seen],
+                "distance from the truth (px)",
+                f"The video is synthetic, so the true stations are known: the tracked stations' distance "
+                f"from them, mean {mean_px:.2f} px and 95th percentile {p95_px:.2f} px over every valid "
+                "station. Look for spikes: frames where the tracker's centreline left the whip.",
+            )
         )
-    ]
     model_rms_mm = None
     if preferred is not None and preferred in inputs.models:
         model = inputs.models[preferred]
         index = np.clip(np.searchsorted(truth.t_s, model.t_s - 1e-9), 0, truth.n_times - 1)
         distance_mm = 1000 * np.linalg.norm(model.stations_m - truth.stations_m[index], axis=-1)
         model_rms_mm = float(np.sqrt(np.nanmean(distance_mm**2)))
+    if draw and model_rms_mm is not None:
         figures.append(
             figure_against_truth(
                 "model_vs_reference.png",
@@ -138,9 +143,18 @@ def _truth_comparison(inputs: ReportInputs, preferred: int | None) -> TruthCompa
     return TruthComparison(tuple(f for f in figures if not f.empty), sentence, mean_px, model_rms_mm)
 
 
+NOT_DRAWN = (
+    "Not drawn: this run was asked for no figures (--no-figures); `whip report RESULTS` draws them from "
+    "the saved results."
+)
+
+
 def _figure_blocks(
-    figures: dict[str, Figure], missing: list[str], truth: TruthComparison | None
+    figures: dict[str, Figure] | None, missing: list[str], truth: TruthComparison | None
 ) -> list[tuple]:
+    """The figures' section; ``figures`` None when none were asked for."""
+    if figures is None:
+        return [("h2", "Figures", "figures"), ("p", NOT_DRAWN)]
     blocks: list[tuple] = [
         ("h2", "Figures", "figures"),
         ("p", "The paper's Figs. 3-9 redrawn from this run, one colour per order throughout."),

@@ -103,7 +103,7 @@ def test_high_speed_footage_declared_at_its_playback_rate_is_refused_with_the_fi
     assert any("set [video] fps" in line for line in stderr_lines(capsys))
     fixed = tmp_path / "fixed.toml"
     fixed.write_text(FAST + "[video]\nfps = 240.0\n")
-    assert run(scene, video, tmp_path / "fixed", config=fixed) == 0
+    assert run(scene, video, tmp_path / "fixed", "--no-figures", config=fixed) == 0
     assert model_error_against_truth_m(tmp_path / "fixed", scene["truth"]) < RELIABLE_MODEL_ERROR_M
 
 
@@ -156,7 +156,7 @@ def test_other_pixel_formats_are_tracked_like_4_2_0(scene, tmp_path, pixel_forma
             converted = av.VideoFrame.from_ndarray(frame, format="bgr24").reformat(format=pixel_format)
             container.mux(stream.encode(converted))
         container.mux(stream.encode(None))
-    assert run(scene, video, tmp_path / "out", "--no-recording") == 0
+    assert run(scene, video, tmp_path / "out", "--no-recording", "--no-figures") == 0
     assert model_error_against_truth_m(tmp_path / "out", scene["truth"]) < RELIABLE_MODEL_ERROR_M
 
 
@@ -215,24 +215,28 @@ def test_a_stale_lock_is_taken_over_with_a_message(scene, tmp_path, capsys):
     gone.wait()
     out = tmp_path / "stale"
     lock(out, gone.pid)
-    assert run(scene, scene["folder"] / "clip.mp4", out, "--no-recording") == 0
+    assert run(scene, scene["folder"] / "clip.mp4", out, "--no-recording", "--no-figures") == 0
     assert any("took over the lock" in line for line in stderr_lines(capsys))
     assert not (out / "whip.lock").exists()
 
 
 def test_repeated_orders_are_fitted_once(scene, tmp_path, capsys):
     out = tmp_path / "twice"
-    assert run(scene, scene["folder"] / "clip.mp4", out, "--orders", "4,4", "--no-recording") == 0
+    assert (
+        run(scene, scene["folder"] / "clip.mp4", out, "--orders", "4,4", "--no-recording", "--no-figures")
+        == 0
+    )
     assert capsys.readouterr().out.count("\n    4  ") == 1
     assert list(pd.read_csv(out / "sweep.csv").order) == [4]
 
 
 def test_fit_then_process_never_mixes_two_runs(scene, tmp_path, capsys):
     out = tmp_path / "mixed"
-    assert run(scene, scene["folder"] / "clip.mp4", out, "--orders", "1,4", "--no-recording") == 0
+    lean = ("--no-recording", "--no-figures")  # what is checked is in the tables and the manifest
+    assert run(scene, scene["folder"] / "clip.mp4", out, "--orders", "1,4", *lean) == 0
     assert main(["fit", str(out), "--orders", "1,4,9", "--config", str(scene["folder"] / "fast.toml")]) == 0
     capsys.readouterr()
-    assert run(scene, scene["folder"] / "clip.mp4", out, "--orders", "1,4", "--no-recording") == 0
+    assert run(scene, scene["folder"] / "clip.mp4", out, "--orders", "1,4", *lean) == 0
     printed = capsys.readouterr().out
     assert "\n    9  " not in printed
     manifest = json.loads((out / "manifest.json").read_text())

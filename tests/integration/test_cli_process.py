@@ -112,11 +112,12 @@ def test_sample_end_to_end_then_cached_then_refit_only(tmp_path, fast_config, ca
 
 def test_a_copied_results_folder_keeps_its_cache(tmp_path, clip, fast_config):
     folder = tmp_path / "first"
-    assert process(clip / "clip.mp4", clip / "camera.json", folder, "--config", str(fast_config)) == 0
+    options = ("--config", str(fast_config), "--no-figures")
+    assert process(clip / "clip.mp4", clip / "camera.json", folder, *options) == 0
     moved = tmp_path / "elsewhere" / "copy"
     shutil.copytree(folder, moved)
     shutil.rmtree(folder)
-    assert process(clip / "clip.mp4", clip / "camera.json", moved, "--config", str(fast_config)) == 0
+    assert process(clip / "clip.mp4", clip / "camera.json", moved, *options) == 0
     assert all(json.loads((moved / "manifest.json").read_text())["cache_hits"].values())
 
 
@@ -287,7 +288,8 @@ def test_solver_failure_is_reported_and_flagged(tmp_path, clip, capsys):
 def test_a_failed_write_keeps_the_earlier_results(tmp_path, clip, fast_config, monkeypatch, capsys):
     """An earlier complete result stays byte for byte when a later run fails while writing its tracks."""
     out = tmp_path / "clip"
-    assert process(clip / "clip.mp4", clip / "camera.json", out, "--config", str(fast_config)) == 0
+    options = ("--config", str(fast_config), "--no-figures")
+    assert process(clip / "clip.mp4", clip / "camera.json", out, *options) == 0
     earlier = snapshot(out)
     (out / "cache.json").unlink()  # force the next run to recompute (and so to write)
 
@@ -295,7 +297,7 @@ def test_a_failed_write_keeps_the_earlier_results(tmp_path, clip, fast_config, m
         raise storage.StorageError(f"cannot write to {Path(path).parent}: No space left on device")
 
     monkeypatch.setattr(storage, "write_table", full_disk)
-    assert process(clip / "clip.mp4", clip / "camera.json", out, "--config", str(fast_config)) == 1
+    assert process(clip / "clip.mp4", clip / "camera.json", out, *options) == 1
     assert "No space left" in one_line_error(capsys)
     now = snapshot(out)
     assert {k: v for k, v in now.items() if k != "cache.json"} == {

@@ -293,12 +293,31 @@ def test_the_report_states_its_configuration_and_provenance(results):
     assert "Damping law: off (no damping)." in markdown and "<details><summary>" in markdown
 
 
-def test_regenerating_gives_the_same_tables(results, tmp_path):
+def sections(markdown: str) -> dict[str, str]:
+    """A report.md's sections by heading (the text before the first heading under "")."""
+    head, *rest = markdown.split("\n## ")
+    return {"": head, **{part.split("\n", 1)[0]: part for part in rest}}
+
+
+def test_without_figures_the_same_report_then_regenerating_gives_the_same_files(results, tmp_path, capsys):
     out, _, _ = results
     copy = tmp_path / "again"
     shutil.copytree(out, copy)
     (copy / "errors.csv").unlink()
-    run_report(ReportJob(copy), load_config(out.parent / "fast.toml"))
+    config = out.parent / "fast.toml"
+    assert main(["report", str(copy), "--no-figures", "--config", str(config)]) == 0
+    assert "figures         0 in" in capsys.readouterr().out
+    assert not list((copy / "figures").glob("*.png"))  # the earlier figures are set aside, not left stale
+    for name in ("errors.csv", "sweep.csv", "verdict.json"):
+        assert (copy / name).read_bytes() == (out / name).read_bytes(), name
+    lean, full = sections((copy / "report.md").read_text()), sections((out / "report.md").read_text())
+    assert lean.keys() == full.keys()
+    for heading in lean.keys() - {"Figures", "Calibration"}:
+        assert lean[heading] == full[heading], heading
+    assert "Not drawn" in lean["Figures"] and "whip report" in lean["Figures"] and "![" not in lean["Figures"]
+    assert full["Calibration"].startswith(lean["Calibration"].rstrip()) and "![" not in lean["Calibration"]
+
+    run_report(ReportJob(copy), load_config(config))
     for name in ("errors.csv", "sweep.csv", "report.md", "report.html", "figures/fig4_observed_vs_model.png"):
         assert (copy / name).read_bytes() == (out / name).read_bytes(), name
 
