@@ -70,46 +70,6 @@ def clip(tmp_path_factory, rod_reference):
     return folder
 
 
-def test_sample_end_to_end_then_cached_then_refit_only(tmp_path, fast_config, capsys, monkeypatch):
-    monkeypatch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
-    folder = tmp_path / "sample"
-    assert main(["process", "--out", str(folder), "--config", str(fast_config)]) == 0
-    captured = capsys.readouterr()
-    assert "report.html" in captured.out and any(status in captured.out for status in SUCCESS_STATUSES)
-    assert "verdict         reliable" in captured.out
-    for stage in ("calibrate", "track", "fit", "report"):
-        assert f"whip: {stage}" in captured.err  # a plain line per stage when not on a terminal
-    for name in (
-        "report.html",
-        "report.md",
-        "recording.rrd",
-        "tracks.parquet",
-        "fits/N4.json",
-        "verdict.json",
-    ):
-        assert (folder / name).is_file(), name
-    first = json.loads((folder / "manifest.json").read_text())
-    assert not any(first["cache_hits"].values()) and first["verdict"]["reliable"] is True
-    assert str(SAMPLE.relative_to(REPO)) in first["inputs_sha256"]
-    assert str(fast_config) in first["inputs_sha256"]
-    before = snapshot(folder)
-
-    assert main(["process", "--out", str(folder), "--config", str(fast_config)]) == 0
-    second = json.loads((folder / "manifest.json").read_text())
-    assert all(second["cache_hits"].values())
-    after = snapshot(folder)
-    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
-        k: v for k, v in before.items() if k != "manifest.json"
-    }  # a cached run rewrites nothing but its manifest
-
-    refit = tmp_path / "refit.toml"
-    refit.write_text(FAST.replace("window_s = 0.3", "window_s = 0.25"))
-    assert main(["process", "--out", str(folder), "--config", str(refit)]) == 0
-    third = json.loads((folder / "manifest.json").read_text())
-    assert third["cache_hits"] == {"calibrate": True, "track": True, "fit": False, "report": False}
-    assert all_files_whole(folder)
-
-
 def test_a_copied_results_folder_keeps_its_cache(tmp_path, clip, fast_config):
     folder = tmp_path / "first"
     options = ("--config", str(fast_config), "--no-figures")
@@ -132,7 +92,7 @@ def interrupt_during(tmp_path: Path, config: Path, stage_done: str, delay_s: flo
         "--config",
         str(config),
     ]
-    command += ["--orders", orders, "--no-recording"]
+    command += ["--orders", orders, "--no-recording", "--no-figures"]
     child = subprocess.Popen(
         command,
         cwd=REPO,
@@ -322,12 +282,32 @@ def test_debug_goes_before_or_after_the_command(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_the_readmes_default_run_against_the_rendered_truth(tmp_path, monkeypatch, capsys):
-    """``whip process`` exactly as the README's first command runs it: reliable, and right where it can be."""
-    monkeypatch.chdir(REPO)
+def test_the_readmes_default_run_against_the_rendered_truth_then_cached_then_refit_only(
+    tmp_path, monkeypatch, capsys
+):
+    """``whip process`` exactly as the README's first command runs it: reliable, and right where it can be;
+    run again, it is all cache hits and rewrites nothing; with only ``[fit]`` changed, it re-fits without
+    tracking again."""
+    monkeypatch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
     folder = tmp_path / "sample"
     assert main(["process", "--out", str(folder)]) == 0
-    assert "verdict         reliable" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "verdict         reliable" in captured.out
+    assert "report.html" in captured.out and any(status in captured.out for status in SUCCESS_STATUSES)
+    for stage in ("calibrate", "track", "fit", "report"):
+        assert f"whip: {stage}" in captured.err  # a plain line per stage when not on a terminal
+    for name in (
+        "report.html",
+        "report.md",
+        "recording.rrd",
+        "tracks.parquet",
+        "fits/N4.json",
+        "verdict.json",
+    ):
+        assert (folder / name).is_file(), name
+    first = json.loads((folder / "manifest.json").read_text())
+    assert not any(first["cache_hits"].values()) and first["verdict"]["reliable"] is True
+    assert str(SAMPLE.relative_to(REPO)) in first["inputs_sha256"]
     truth = pd.read_parquet(REPO / "videos" / "sample.truth.parquet")
     tracks = pd.read_parquet(folder / "tracks.parquet")
     both = tracks.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
@@ -351,3 +331,21 @@ def test_the_readmes_default_run_against_the_rendered_truth(tmp_path, monkeypatc
         # distance from the tracks to within that: the fit is what it says it is.
         assert abs(truth_rms - fit["rms_m"]) < 0.002, (order, truth_rms, fit["rms_m"])
         assert fit["success"] and fit["rms_m"] < 0.05  # the gate, from the numbers themselves
+    before = snapshot(folder)
+
+    assert main(["process", "--out", str(folder)]) == 0
+    second = json.loads((folder / "manifest.json").read_text())
+    assert all(second["cache_hits"].values())
+    after = snapshot(folder)
+    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
+        k: v for k, v in before.items() if k != "manifest.json"
+    }  # a cached run rewrites nothing but its manifest
+
+    refit = tmp_path / "refit.toml"
+    refit.write_text("[fit]\norders = [4]\n")
+    assert main(["process", "--out", str(folder), "--config", str(refit)]) == 0
+    third = json.loads((folder / "manifest.json").read_text())
+    assert third["cache_hits"] == {"calibrate": True, "track": True, "fit": False, "report": False}
+    assert str(refit) in third["inputs_sha256"]
+    assert json.loads((folder / "fits" / "index.json").read_text())["orders"] == [4]
+    assert all_files_whole(folder)
