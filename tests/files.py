@@ -18,3 +18,8 @@ def all_files_whole(folder: Path) -> bool:
         elif path.suffix == ".parquet":
             pd.read_parquet(path)
     return True
+
+
+def snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` (relative path -> bytes)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}

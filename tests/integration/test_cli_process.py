@@ -13,26 +13,19 @@ from pathlib import Path
 
 import av
 import numpy as np
-import pandas as pd
 import pytest
 
 from pipeline import storage
 from pipeline.camera_json import camera_to_json
 from pipeline.cli import main
-from pipeline.fit import SUCCESS_STATUSES
 from pipeline.synthetic import SceneParams, render_whip_video, scene_camera
 from pipeline.video import write_video
-from tests.files import all_files_whole
+from tests.files import all_files_whole, snapshot
 
 REPO = Path(__file__).resolve().parents[2]
 SAMPLE = REPO / "videos" / "sample.mp4"
 CALIBRATION = REPO / "calibration" / "sample"
 FAST = '[fit]\nwindow_s = 0.3\norders = [4]\n[simulation]\ndamping = "off"\n[execution]\nworkers = 1\n'
-
-
-def snapshot(folder: Path) -> dict[str, bytes]:
-    """Every file under ``folder`` (relative path -> bytes)."""
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def process(video: Path, calibration: Path, out: Path, *options: str) -> int:
@@ -279,73 +272,3 @@ def test_debug_goes_before_or_after_the_command(tmp_path, capsys):
     for argv in (["--debug", "fit", str(tmp_path)], ["fit", str(tmp_path), "--debug"]):
         assert main(argv) == 1
         assert "Traceback" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_the_readmes_default_run_against_the_rendered_truth_then_cached_then_refit_only(
-    tmp_path, monkeypatch, capsys
-):
-    """``whip process`` exactly as the README's first command runs it: reliable, and right where it can be;
-    run again, it is all cache hits and rewrites nothing; with only ``[fit]`` changed, it re-fits without
-    tracking again."""
-    monkeypatch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
-    folder = tmp_path / "sample"
-    assert main(["process", "--out", str(folder)]) == 0
-    captured = capsys.readouterr()
-    assert "verdict         reliable" in captured.out
-    assert "report.html" in captured.out and any(status in captured.out for status in SUCCESS_STATUSES)
-    for stage in ("calibrate", "track", "fit", "report"):
-        assert f"whip: {stage}" in captured.err  # a plain line per stage when not on a terminal
-    for name in (
-        "report.html",
-        "report.md",
-        "recording.rrd",
-        "tracks.parquet",
-        "fits/N4.json",
-        "verdict.json",
-    ):
-        assert (folder / name).is_file(), name
-    first = json.loads((folder / "manifest.json").read_text())
-    assert not any(first["cache_hits"].values()) and first["verdict"]["reliable"] is True
-    assert str(SAMPLE.relative_to(REPO)) in first["inputs_sha256"]
-    truth = pd.read_parquet(REPO / "videos" / "sample.truth.parquet")
-    tracks = pd.read_parquet(folder / "tracks.parquet")
-    both = tracks.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
-    seen = both[both.valid]
-    # The tracker on the sample: mean 0.25 px, p95 0.74 px; held to the accuracy targets of rendered footage.
-    assert np.hypot(seen.x_px - seen.x_px_true, seen.y_px - seen.y_px_true).mean() <= 0.5
-    orders = json.loads((folder / "fits" / "index.json").read_text())["orders"]
-    assert orders == [1, 4, 9, 19]
-    for order in orders:
-        fit = json.loads((folder / "fits" / f"N{order}.json").read_text())
-        model = pd.read_parquet(folder / "fits" / f"N{order}.model.parquet")
-        frames = (
-            tracks.drop_duplicates("frame").set_index(np.round(tracks.drop_duplicates("frame").t_s, 9)).frame
-        )
-        model = model.assign(frame=frames.loc[np.round(model.t_s, 9)].to_numpy())
-        paired = model.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
-        truth_rms = np.sqrt(
-            np.mean((paired.x_m - paired.x_m_true) ** 2 + (paired.y_m - paired.y_m_true) ** 2)
-        )
-        # The tracks are within about 1 mm of the truth, so the model's distance from the truth is its
-        # distance from the tracks to within that: the fit is what it says it is.
-        assert abs(truth_rms - fit["rms_m"]) < 0.002, (order, truth_rms, fit["rms_m"])
-        assert fit["success"] and fit["rms_m"] < 0.05  # the gate, from the numbers themselves
-    before = snapshot(folder)
-
-    assert main(["process", "--out", str(folder)]) == 0
-    second = json.loads((folder / "manifest.json").read_text())
-    assert all(second["cache_hits"].values())
-    after = snapshot(folder)
-    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
-        k: v for k, v in before.items() if k != "manifest.json"
-    }  # a cached run rewrites nothing but its manifest
-
-    refit = tmp_path / "refit.toml"
-    refit.write_text("[fit]\norders = [4]\n")
-    assert main(["process", "--out", str(folder), "--config", str(refit)]) == 0
-    third = json.loads((folder / "manifest.json").read_text())
-    assert third["cache_hits"] == {"calibrate": True, "track": True, "fit": False, "report": False}
-    assert str(refit) in third["inputs_sha256"]
-    assert json.loads((folder / "fits" / "index.json").read_text())["orders"] == [4]
-    assert all_files_whole(folder)

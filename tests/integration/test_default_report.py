@@ -2,17 +2,23 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
+import shutil
+from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline.cli import main
 from pipeline.config import Config
+from pipeline.fit import SUCCESS_STATUSES
 from tests.browser import check_page, chromium
+from tests.files import all_files_whole, snapshot
 from tests.report_html import summary_items
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,13 +36,20 @@ TWO_DECIMALS = 0.005 + 1e-9
 
 
 @pytest.fixture(scope="module")
-def default_run(tmp_path_factory):
-    """``whip process`` with no options (the README's first command), into a temporary results folder."""
+def default_printed(tmp_path_factory):
+    """``whip process`` with no options (the README's first command), into a temporary results folder:
+    the folder, and what the run printed on stdout and stderr."""
     out = tmp_path_factory.mktemp("default") / "sample"
-    with pytest.MonkeyPatch.context() as patch:
+    printed, said = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, redirect_stdout(printed), redirect_stderr(said):
         patch.chdir(REPO)  # the sample is found relative to the working directory, as in the README
         assert main(["process", "--out", str(out)]) == 0
-    return out
+    return out, printed.getvalue(), said.getvalue()
+
+
+@pytest.fixture(scope="module")
+def default_run(default_printed):
+    return default_printed[0]
 
 
 def _preferred_fit(out: Path) -> dict:
@@ -143,3 +156,67 @@ def test_the_default_run_says_the_data_reject_eq12s_held_coefficient(default_run
     notes = re.findall(r"<ul class='notes'>(.*?)</ul>", document, re.S)
     assert any("reject the eq12 law" in block and "score test" in block for block in notes)
     assert not any("score test" in item for item in summary_items(document))  # not in the summary's list
+
+
+@pytest.mark.slow
+def test_the_default_run_is_right_against_the_rendered_truth_then_cached_then_refit_only(
+    default_printed, tmp_path, monkeypatch
+):
+    """The README's default run: reliable, and right where it can be; run again, it is all cache hits and
+    rewrites nothing; with only ``[fit]`` changed, it re-fits without tracking again (on a copy of the
+    folder, which keeps its cache, so the other tests read the first run)."""
+    first_run, out, err = default_printed
+    assert "verdict         reliable" in out
+    assert "report.html" in out and any(status in out for status in SUCCESS_STATUSES)
+    for stage in ("calibrate", "track", "fit", "report"):
+        assert f"whip: {stage}" in err  # a plain line per stage when not on a terminal
+    written = ("report.html", "report.md", "recording.rrd", "tracks.parquet", "fits/N4.json", "verdict.json")
+    for name in written:
+        assert (first_run / name).is_file(), name
+    first = json.loads((first_run / "manifest.json").read_text())
+    assert not any(first["cache_hits"].values()) and first["verdict"]["reliable"] is True
+    assert "videos/sample.mp4" in first["inputs_sha256"]
+    folder = tmp_path / "sample"
+    shutil.copytree(first_run, folder)
+    monkeypatch.chdir(REPO)
+    truth = pd.read_parquet(REPO / "videos" / "sample.truth.parquet")
+    tracks = pd.read_parquet(folder / "tracks.parquet")
+    both = tracks.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
+    seen = both[both.valid]
+    # The tracker on the sample: mean 0.25 px, p95 0.74 px; held to the accuracy targets of rendered footage.
+    assert np.hypot(seen.x_px - seen.x_px_true, seen.y_px - seen.y_px_true).mean() <= 0.5
+    orders = json.loads((folder / "fits" / "index.json").read_text())["orders"]
+    assert orders == [1, 4, 9, 19]
+    for order in orders:
+        fit = json.loads((folder / "fits" / f"N{order}.json").read_text())
+        model = pd.read_parquet(folder / "fits" / f"N{order}.model.parquet")
+        frames = (
+            tracks.drop_duplicates("frame").set_index(np.round(tracks.drop_duplicates("frame").t_s, 9)).frame
+        )
+        model = model.assign(frame=frames.loc[np.round(model.t_s, 9)].to_numpy())
+        paired = model.merge(truth, on=["frame", "station"], suffixes=("", "_true"))
+        truth_rms = np.sqrt(
+            np.mean((paired.x_m - paired.x_m_true) ** 2 + (paired.y_m - paired.y_m_true) ** 2)
+        )
+        # The tracks are within about 1 mm of the truth, so the model's distance from the truth is its
+        # distance from the tracks to within that: the fit is what it says it is.
+        assert abs(truth_rms - fit["rms_m"]) < 0.002, (order, truth_rms, fit["rms_m"])
+        assert fit["success"] and fit["rms_m"] < 0.05  # the gate, from the numbers themselves
+    before = snapshot(folder)
+
+    assert main(["process", "--out", str(folder)]) == 0
+    second = json.loads((folder / "manifest.json").read_text())
+    assert all(second["cache_hits"].values())
+    after = snapshot(folder)
+    assert {k: v for k, v in after.items() if k != "manifest.json"} == {
+        k: v for k, v in before.items() if k != "manifest.json"
+    }  # a cached run rewrites nothing but its manifest
+
+    refit = tmp_path / "refit.toml"
+    refit.write_text("[fit]\norders = [4]\n")
+    assert main(["process", "--out", str(folder), "--config", str(refit)]) == 0
+    third = json.loads((folder / "manifest.json").read_text())
+    assert third["cache_hits"] == {"calibrate": True, "track": True, "fit": False, "report": False}
+    assert str(refit) in third["inputs_sha256"]
+    assert json.loads((folder / "fits" / "index.json").read_text())["orders"] == [4]
+    assert all_files_whole(folder)

@@ -155,7 +155,7 @@ def test_the_pivots_uncertainty_is_said_when_tracking_gives_it(built):
     inputs, rebuilt = built
     assert inputs.anchor.pivot_sigma_px is None and " px, " not in rebuilt.summary[0]
     sigma = replace(inputs, anchor=replace(inputs.anchor, pivot_sigma_px=0.4))
-    filmed = report.build_report(sigma).summary[0]
+    filmed = report.build_report(sigma, figures=False).summary[0]
     pixel_mm = float(re.search(r"where a pixel spans ([\d.]+) mm", filmed)[1])
     assert f"(to 0.40 px, {0.4 * pixel_mm:.2f} mm)" in filmed
 
@@ -329,7 +329,7 @@ def test_sweep_csv_has_one_layout_whichever_command_wrote_it_last(results, tmp_p
     config = str(out.parent / "fast.toml")
     assert main(["fit", str(copy), "--orders", "1,4", "--config", config]) == 0
     after_fit = pd.read_csv(copy / "sweep.csv")
-    assert main(["report", str(copy), "--config", config]) == 0
+    assert main(["report", str(copy), "--no-figures", "--config", config]) == 0
     after_report = pd.read_csv(copy / "sweep.csv")
     assert list(after_fit.columns) == [c.name for c in SWEEP_COLUMNS] == list(after_report.columns)
     pd.testing.assert_frame_equal(after_fit, after_report)
