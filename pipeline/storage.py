@@ -132,3 +132,12 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: stream.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def user_cache_dir(name: str) -> Path:
+    """A folder of the user's cache for ``name``: ``$WHIP_CACHE_DIR/name``, else
+    ``$XDG_CACHE_HOME/whip-pipeline/name``, else ``~/.cache/whip-pipeline/name`` (not created)."""
+    if os.environ.get("WHIP_CACHE_DIR"):
+        return Path(os.environ["WHIP_CACHE_DIR"]) / name
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "whip-pipeline" / name

@@ -59,6 +59,7 @@ from pipeline.config import CalibrationParams
 
 __all__ = [
     "CHARUCO_PIXELS_PER_SQUARE",
+    "DETECTION_SETTINGS",
     "MIN_PARTIAL_POINTS",
     "PATTERNS",
     "SUBPIX_CRITERIA",
@@ -71,6 +72,7 @@ __all__ = [
     "aruco_dictionaries",
     "charuco_board",
     "detect_board",
+    "detection_settings",
     "grid_spacing_px",
     "label_relabellings",
     "orient_grid",
@@ -188,6 +190,16 @@ class BoardSpec:
     def resized(self, columns: int, rows: int) -> BoardSpec:
         """The same board with another pattern size (for suggestions)."""
         return replace(self, columns=columns, rows=rows)
+
+
+DETECTION_SETTINGS = ("subpix_window_fraction", "subpix_window_px")
+"""The fields of :class:`pipeline.config.CalibrationParams` that :func:`detect_board` reads (every other
+setting leaves a photo's points as they are; a test scans the detectors' sources for any other)."""
+
+
+def detection_settings(params: CalibrationParams) -> dict[str, object]:
+    """The settings a detection depends on, by name (a cache's key)."""
+    return {name: getattr(params, name) for name in DETECTION_SETTINGS}
 
 
 def detect_board(

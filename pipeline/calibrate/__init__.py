@@ -67,6 +67,7 @@ from pipeline.calibrate.uncertainty import (
 )
 from pipeline.calibrate.views import (
     FALLBACK_PROBES,
+    Detector,
     _check_sizes,
     _detect_views,
     _too_few_message,
@@ -122,6 +123,7 @@ def calibrate_camera(
     params: CalibrationParams | None = None,
     swing_radius_m: float | None = None,
     progress: Callable[[int, int | None], None] | None = None,
+    detect: Detector | None = None,
 ) -> Calibration:
     """Calibrate intrinsics from board views and, optionally, the swing plane.
 
@@ -138,6 +140,9 @@ def calibrate_camera(
         coverage warning) and the check of the board's unit against the image.
     progress : callable (done, total), optional
         Called as the views are searched for the board (the stage's long part).
+    detect : callable (gray, board, params, tries) -> Detection or None, optional
+        Finds one view's points (default :func:`pipeline.boards.detect_board`); the job layer passes
+        one that remembers each photo's points on disk.
 
     Returns
     -------
@@ -156,7 +161,7 @@ def calibrate_camera(
             f"no calibration views: put {params.min_views} or more photos of the board in views/"
         )
     image_size = _check_sizes(views)
-    detections, rejected = _detect_views(views, board, params, progress)
+    detections, rejected = _detect_views(views, board, params, progress, detect)
     if len(detections) < params.min_views:
         raise CalibrationError(_too_few_message(views, len(detections), rejected, board, params))
     kept, dropped = _drop_outlier_views(board, detections, image_size, params)

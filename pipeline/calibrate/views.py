@@ -9,7 +9,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from pipeline.boards import BoardSpec, Detection, detect_board
+from pipeline.boards import BoardSpec, Detection, Tries, detect_board
 from pipeline.calibrate.fitting import CalibrationError
 from pipeline.config import CalibrationParams
 
@@ -80,12 +80,20 @@ def _check_sizes(views: Mapping[str, np.ndarray]) -> tuple[int, int]:
 
 FALLBACK_PROBES = 3  # views the slower detectors try when the fast one found the board in none
 
+Detector = Callable[[np.ndarray, BoardSpec, CalibrationParams, Tries], Detection | None]
+"""``detect(gray, board, params, tries)``: one view's points, or None (:func:`detect_board`'s contract)."""
+
+
+def _detect_board(gray: np.ndarray, board: BoardSpec, params: CalibrationParams, tries: Tries):
+    return detect_board(gray, board, params, tries=tries)
+
 
 def _detect_views(
     views: Mapping[str, np.ndarray],
     board: BoardSpec,
     params: CalibrationParams,
     progress: Callable[[int, int | None], None] | None = None,
+    detect: Detector | None = None,
 ) -> tuple[dict[str, Detection], list[tuple[str, str]]]:
     """Every view's points: the fast detector on all, then the slower fallbacks on those it missed.
 
@@ -94,10 +102,11 @@ def _detect_views(
     none of them, and trying every detector on every view would take seconds
     per view before saying so.
     """
+    detect = detect or _detect_board
     names = sorted(views, key=natural_key)
     found: dict[str, Detection] = {}
     for index, name in enumerate(names):
-        detection = detect_board(views[name], board, params, tries="first")
+        detection = detect(views[name], board, params, "first")
         if detection is not None:
             found[name] = detection
         if progress is not None:
@@ -108,7 +117,7 @@ def _detect_views(
             break
         if progress is not None:  # the slower detectors on the views the fast one missed
             progress(len(names) + index, len(names) + len(missed))
-        detection = detect_board(views[name], board, params, tries="fallback")
+        detection = detect(views[name], board, params, "fallback")
         if detection is not None:
             found[name] = detection
     if progress is not None and missed:

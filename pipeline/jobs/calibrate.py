@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import contextlib
+import hashlib
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -10,12 +13,14 @@ import numpy as np
 
 from pipeline import storage
 from pipeline.board_toml import board_from_toml
-from pipeline.boards import BoardError, BoardSpec
+from pipeline.boards import BoardError, BoardSpec, Detection, Tries, detect_board, detection_settings
 from pipeline.calibrate import CalibrationError, calibrate_camera
+from pipeline.calibrate.views import Detector
 from pipeline.camera import CameraError, CameraModel, anchor_at, pivot_pixel, pixel_size_m
 from pipeline.camera_json import camera_from_json, camera_to_json
-from pipeline.config import Config
-from pipeline.jobs.common import Progress, read_json
+from pipeline.config import CalibrationParams, Config
+from pipeline.jobs.cache import content_key
+from pipeline.jobs.common import Progress, log, read_json
 from pipeline.jobs.layout import CalibrationFolder
 
 
@@ -69,6 +74,53 @@ def read_gray(path: Path) -> np.ndarray:
     return image
 
 
+def detection_cache_dir() -> Path:
+    """Where each photo's board points are kept between runs (the user's cache, ``detections/``)."""
+    return storage.user_cache_dir("detections")
+
+
+def remembering_detector(directory: Path) -> Detector:
+    """A board detector that keeps each photo's result (points, or not found) in ``directory``.
+
+    Finding the board is most of a calibration's time (``findChessboardCornersSB`` takes a quarter of
+    a second or more a photo, the fallbacks seconds on a miss), and a calibration is run again on the
+    same photos whenever a setting changes. The key is the image's pixels, the board, the settings
+    detection reads (:data:`pipeline.boards.DETECTION_SETTINGS`) and the package's code
+    (:func:`pipeline.jobs.cache.content_key`), so a result is reused only where detecting again would
+    give the same. A cache that cannot be read or written costs a detection, never an error.
+    """
+
+    def detect(gray: np.ndarray, board: BoardSpec, params: CalibrationParams, tries: Tries):
+        pixels = hashlib.sha256(np.ascontiguousarray(gray).tobytes()).hexdigest()
+        settings = detection_settings(params)
+        key = content_key("detection", pixels, gray.shape, asdict(board), settings, tries)
+        path = directory / f"{key}.json"
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, BoardError):
+            return _detection_from_json(json.loads(path.read_text(encoding="utf-8")))
+        detection = detect_board(gray, board, params, tries=tries)
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            storage.write_json(path, _detection_to_json(detection))
+        except (OSError, storage.StorageError) as error:
+            log.debug("board detections not cached: %s", error)
+        return detection
+
+    return detect
+
+
+def _detection_to_json(detection: Detection | None) -> dict:
+    if detection is None:
+        return {"found": False}
+    points = {"image_px": detection.image_px.tolist(), "ids": detection.ids.tolist()}
+    return {"found": True, **points, "window_px": detection.window_px}
+
+
+def _detection_from_json(saved: dict) -> Detection | None:
+    if saved["found"] is False:
+        return None
+    return Detection(np.asarray(saved["image_px"], float), np.asarray(saved["ids"]), int(saved["window_px"]))
+
+
 def run_calibrate(job: CalibrateJob, config: Config, *, progress: Progress | None = None) -> CalibrateOutcome:
     """Calibrate from the folder's photos with ``config.calibrate``; write camera.json.
 
@@ -93,6 +145,7 @@ def run_calibrate(job: CalibrateJob, config: Config, *, progress: Progress | Non
         params=config.calibrate,
         swing_radius_m=config.whip.length_m,
         progress=progress,
+        detect=remembering_detector(detection_cache_dir()),
     )
     camera_path = Path(job.out) if job.out is not None else folder.camera
     storage.write_json(camera_path, camera_to_json(calibration.camera))

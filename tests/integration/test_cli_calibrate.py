@@ -1,13 +1,17 @@
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from pipeline.board_toml import board_from_toml
 from pipeline.cli import EXIT_ERROR, EXIT_OK, main
-from pipeline.jobs.calibrate import load_camera
+from pipeline.config import CalibrationParams
+from pipeline.jobs import calibrate as calibrate_job
+from pipeline.jobs.calibrate import load_camera, remembering_detector
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "opencv-left"
 BOARD_TOML = 'pattern = "chessboard"\ncolumns = 9\nrows = 6\nsquare_mm = 25.0\n'
@@ -156,3 +160,38 @@ def test_calibration_says_its_progress_view_by_view_to_the_end(tmp_path):
     assert calls[:14] == [(done, 14) for done in range(1, 15)]
     missed = calls[-1][0] - 14
     assert missed >= 1 and calls[14:] == [(done, 14 + missed) for done in range(14, 15 + missed)]
+
+
+def test_each_photos_board_points_are_remembered_and_found_again_only_when_the_photo_changes(
+    tmp_path, monkeypatch
+):
+    calls, detect_board = [], calibrate_job.detect_board
+
+    def counting(gray, board, params, *, tries):
+        calls.append(tries)
+        return detect_board(gray, board, params, tries=tries)
+
+    monkeypatch.setattr(calibrate_job, "detect_board", counting)
+    detect = remembering_detector(tmp_path / "cache")
+    board, params = board_from_toml(BOARD_TOML), CalibrationParams()
+    photo = cv2.imread(str(DATA / "left02.jpg"), cv2.IMREAD_GRAYSCALE)  # found by the fast detector
+    first = detect(photo, board, params, "first")
+    again = detect(photo, board, params, "first")
+    assert len(calls) == 1 and first is not None and again is not None
+    assert np.array_equal(again.image_px, first.image_px) and np.array_equal(again.ids, first.ids)
+    assert again.window_px == first.window_px  # the very points, to the last bit
+    changed = photo.copy()
+    changed[0, 0] ^= 1  # one pixel's lowest bit: another photo
+    detect(changed, board, params, "first")
+    detect(photo, board_from_toml(BOARD_TOML.replace("25.0", "24.0")), params, "first")  # another board
+    assert len(calls) == 3
+    detect(photo, board, replace(params, plane_error_warning_mm=0.001), "first")  # not a detection's setting
+    assert len(calls) == 3
+    detect(photo, board, replace(params, subpix_window_px=params.subpix_window_px + 2), "first")
+    assert len(calls) == 4
+    blank = np.full_like(photo, 128)
+    assert detect(blank, board, params, "first") is None and detect(blank, board, params, "first") is None
+    assert len(calls) == 5  # not found is remembered too
+    for saved in (tmp_path / "cache").glob("*.json"):
+        saved.write_text("{damaged")
+    assert detect(photo, board, params, "first") is not None and len(calls) == 6  # found again, no error

@@ -6,7 +6,8 @@ parameters and board poses drawn at random over wide ranges, optical blur,
 sensor noise and uneven lighting.
 """
 
-from dataclasses import replace
+import re
+from dataclasses import fields, replace
 from pathlib import Path
 
 import cv2
@@ -14,9 +15,10 @@ import numpy as np
 import pytest
 import skimage.data
 
+import pipeline.boards
 from pipeline.board_scenes import board_view_poses, random_board_poses, render_boards, rotation_from_euler
 from pipeline.board_toml import board_from_toml, board_to_toml
-from pipeline.boards import BoardError, BoardSpec, Detection, detect_board
+from pipeline.boards import DETECTION_SETTINGS, BoardError, BoardSpec, Detection, detect_board
 from pipeline.calibrate import (
     CalibrationError,
     calibrate_camera,
@@ -574,3 +576,11 @@ def test_calibration_figure_draws_a_calibrated_and_a_given_camera(opencv_default
     assert image is not None and image.shape[1] > 1000 and image.std() > 10
     assert "views covering" not in calibrated.caption and "coverage panel" in calibrated.caption
     assert figure_calibration(given).empty  # a camera given, not calibrated here: nothing to draw
+
+
+def test_board_detection_reads_only_the_settings_its_cache_key_holds():
+    """The job layer remembers each photo's points under DETECTION_SETTINGS: a detector reading any other
+    calibration setting would have it reuse points that setting would change."""
+    sources = "\n".join(path.read_text() for path in Path(pipeline.boards.__file__).parent.glob("*.py"))
+    read = {field.name for field in fields(CalibrationParams) if re.search(rf"\.{field.name}\b", sources)}
+    assert read == set(DETECTION_SETTINGS)
