@@ -437,6 +437,48 @@ def drive_check(fit: FitResult, shift_log10: float, sigma_rad: float) -> Check:
     )
 
 
+DRIVE_TARGET_DEG = 0.5
+"""Issue 18's target for a base angle from the footage: within this in every frame. A drive whose stated
+95 % bound (:data:`DRIVE_COVERAGE_SIGMAS` standard uncertainties) is wider cannot claim it."""
+
+DRIVE_COVERAGE_SIGMAS = 2.0
+"""Standard uncertainties a user reads as the 95 % bound; the hub's stated uncertainty is set so that a
+clip's worst frame is within this many of it (:data:`pipeline.hub.BAND_SPREAD_COVERAGE`)."""
+
+
+def drive_accuracy_check(sigma_rad: float, pivot_sigma_rad: float | None = None) -> Check:
+    """Said (advisory) when a measured drive's 95 % bound exceeds :data:`DRIVE_TARGET_DEG`.
+
+    ``sigma_rad`` is the drive's whole standard uncertainty and ``pivot_sigma_rad`` the pivot's share of it
+    (None when not estimated). The fit may still pass :func:`drive_check` (K_theta moved by less than its
+    interval or 5 %); this says the angle itself is not known to the issue's half degree, and how to get it:
+    an encoder's angles, footage compressed less, or a pivot known better when its share dominates.
+    """
+    bound_deg = DRIVE_COVERAGE_SIGMAS * math.degrees(sigma_rad)
+    passed = bool(bound_deg <= DRIVE_TARGET_DEG)
+    pivot_deg = None if pivot_sigma_rad is None else DRIVE_COVERAGE_SIGMAS * math.degrees(pivot_sigma_rad)
+    if pivot_deg is not None and pivot_deg > DRIVE_TARGET_DEG:
+        fix = f"the pivot measured on the board (board.toml's pivot_mm; its share is +-{pivot_deg:.2f} deg)"
+    else:
+        fix = "footage compressed less (a lower CRF or a higher bitrate)"
+    return Check(
+        "drive_accuracy",
+        "fit",
+        passed,
+        bound_deg,
+        f"at most {DRIVE_TARGET_DEG:g} deg ({DRIVE_COVERAGE_SIGMAS:g} sigma)",
+        f"the drive measured from the footage is known to +-{bound_deg:.2f} deg "
+        f"({DRIVE_COVERAGE_SIGMAS:g} sigma)"
+        + (
+            ""
+            if passed
+            else f", more than the {DRIVE_TARGET_DEG:g} deg the base angle is held to (the fit follows "
+            f"its error): give the encoder's angles ([fit] encoder_csv), or {fix}"
+        ),
+        advisory=True,
+    )
+
+
 def _worst_phase(model: StationTracks, observed: StationTracks, length_m: float) -> tuple[float, float]:
     """RMS / L of the worst tenth of the model's window and its centre time, s."""
     index = np.clip(np.searchsorted(observed.t_s, model.t_s - 1e-9), 0, observed.n_times - 1)

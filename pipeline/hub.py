@@ -432,10 +432,10 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     weights stay the same; after the last refresh a band's fit is carried at the rate before it
     (:func:`_carried_tail`); the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
     RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
-    number: neighbouring bands share blocks, so their compression errors are alike) and the bands'
-    disagreement at rest (:func:`rest_spread_rad`) in quadrature, times :data:`WORST_FRAME_COVERAGE`
-    (the worst frame within two of it); the pivot's share is added by
-    :func:`hub_drive` (:func:`drive_uncertainty`).
+    number: neighbouring bands share blocks, so their compression errors are alike), the bands'
+    disagreement at rest (:func:`rest_spread_rad`) and their smoothed series' disagreement over the clip
+    (:func:`band_spread_rad`) times :data:`BAND_SPREAD_COVERAGE`, in quadrature (the worst frame within two
+    of it); the pivot's share is added by :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -450,18 +450,21 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         )
     smooth = np.stack([_follow_leading(t_s, series) for series in bands])
     scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
-    sigma_rad = WORST_FRAME_COVERAGE * math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    compression_rad = BAND_SPREAD_COVERAGE * band_spread_rad(smooth)
+    sigma_rad = math.hypot(scatter_rad, rest_spread_rad(t_s, bands), compression_rad)
     return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=sigma_rad)
 
 
-WORST_FRAME_COVERAGE = 1.1
-"""The frames' scatter and the bands' disagreement at rest, in quadrature, times this is the drive's stated
-standard uncertainty: chosen so that a clip's worst frame is within two of it (the 95 % a user reads into
-two sigmas) on every clip of bench_hub's seed 1 (24 clips, CRF 18-28, exact pivot; 1.0 left it at 2.19).
-Checked on 55 clips of seeds 101-119, 201-224 and 301-312: 87 % within two (78 % at CRF 25-28, up to 3.4),
-89 % with the pivot 0.3 px off and the rim's centre; on 8 unseen clips of seed 501, all within two. The
-scatter alone left a clip's worst frame at up to 5.7 times it (71 % of the 79 clips within two, exact
-pivot)."""
+BAND_SPREAD_COVERAGE = 1.35
+"""Weight of the bands' disagreement (:func:`band_spread_rad`) in the drive's stated standard uncertainty,
+beside the frames' scatter about their fits and the bands' disagreement at rest (each at its own size).
+The compression's share that neither of those shows: a refreshed frame still short of the truth by a
+share of the quantiser's step, which no frame reveals; but the encoder's blocks along the arm are
+refreshed at different frames and carry different shortfalls, so the bands' smoothed series disagree by
+about as much, a measure in the footage itself that grows with the compression (median over bench_hub's
+seed 1: 0.09 degrees at CRF 18-20, 0.17 at 21-24, 0.27 at 25-28). Chosen on seed 1's 24 clips (exact
+pivot) as the least weight whose one-sided 95 % prediction bound of a new clip's log(worst frame /
+sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band: 1.32, rounded up."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
@@ -480,6 +483,21 @@ def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
     turns = np.round((bands_rad[:, :1] - bands_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
     at_rest = (bands_rad - turns)[:, rest].mean(axis=1)
     return float(np.sqrt(np.mean((at_rest - at_rest.mean()) ** 2)))
+
+
+def band_spread_rad(smooth_rad: np.ndarray) -> float:
+    """The bands' disagreement over the clip: the RMS over bands and frames of each band's smoothed series
+    (B, F) about the bands' mean (on the first band's turn), radians; 0 for one band.
+
+    Each band sees the same arm, so their smoothed series differ only by their own errors: the encoder's
+    shortfall at the blocks each band lies in, and the static error at rest (:func:`rest_spread_rad`).
+    """
+    smooth_rad = np.atleast_2d(np.asarray(smooth_rad, float))
+    if smooth_rad.shape[0] < 2:
+        return 0.0
+    turns = np.round((smooth_rad[:, :1] - smooth_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
+    aligned = smooth_rad - turns
+    return float(np.sqrt(np.mean((aligned - aligned.mean(axis=0)) ** 2)))
 
 
 def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:

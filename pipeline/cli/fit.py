@@ -35,6 +35,9 @@ def run(args: argparse.Namespace) -> int:
     )
     for note in fit_notes(outcome.results):
         warn(note)
+    for check in outcome.checks:  # what is said without deciding (the drive's accuracy)
+        if check.advisory and not check.passed:
+            warn(check.message)
     print_fits(outcome.results)
     print(f"sweep           {outcome.sweep_path}")
     if outcome.failed:

@@ -23,12 +23,12 @@ from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
 from pipeline.hub import (
+    BAND_SPREAD_COVERAGE,
     CARRY_MIN_FRAMES,
     REFRESH_NOISE_SIGMAS,
     RING_BANDS,
     RING_FROM,
     RING_TO,
-    WORST_FRAME_COVERAGE,
     HubError,
     band_angles_rad,
     bands_mean_rad,
@@ -170,14 +170,14 @@ def hub_key(results: ResultsDir, config: Config) -> str:
     hashes = [storage.file_sha256(path) for path in files]
     # The measure's own rings and smoothing in the key: a folder measured before the arm was split into
     # bands of rings, or before a stale tail was carried and the uncertainty took the bands' spread at
-    # rest (same package version), is measured again rather than reused.
+    # rest or its bands' spread (same package version), is measured again rather than reused.
     method = {
         "ring_from": RING_FROM,
         "ring_to": RING_TO,
         "ring_bands": RING_BANDS,
         "refresh_noise_sigmas": REFRESH_NOISE_SIGMAS,
         "carry_min_frames": CARRY_MIN_FRAMES,
-        "worst_frame_coverage": WORST_FRAME_COVERAGE,
+        "band_spread_coverage": BAND_SPREAD_COVERAGE,
     }
     return content_key("hub", *hashes, video_sha256, asdict(config.hub), method)
 

@@ -11,7 +11,7 @@ from pipeline import storage
 from pipeline.config import PAPER_ORDERS, Config
 from pipeline.fit import FitError, damping_study, sweep, window
 from pipeline.fit_drive import drive_shift
-from pipeline.gates import Check, drive_check, fit_checks
+from pipeline.gates import Check, drive_accuracy_check, drive_check, fit_checks
 from pipeline.jobs.cache import StageCache
 from pipeline.jobs.common import Progress, deferred_interrupts, process_pool, read_json
 from pipeline.jobs.drive import base_drive_of, drive_summary
@@ -106,6 +106,8 @@ def _fit(
             )
     window_obs = window(observations, fit_params.window_s)
     checks: list[Check] = []
+    if drive is not None and drive.sigma_rad is not None:  # a drive measured from the footage
+        checks.append(drive_accuracy_check(drive.sigma_rad, drive.pivot_sigma_rad))
     for result in results:
         storage.write_json(results_dir.fit(result.order), result.to_json())
         if result.model_stations_m is None:

@@ -396,9 +396,10 @@ BANDS = 5
 def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     """A drive shown by five bands whose decoder refreshes each at its own frames: the drive from the bands
     (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
-    is the mean of the bands' own drives, its uncertainty their RMS about them and their spread at rest in
-    quadrature; a band series whose length differs from the times is refused."""
-    from pipeline.hub import WORST_FRAME_COVERAGE, HubError, smooth_drive
+    is the mean of the bands' own drives, its uncertainty their RMS about them, their spread at rest and the
+    weighted spread of their drives about their mean in quadrature; a band series whose length differs from
+    the times is refused."""
+    from pipeline.hub import BAND_SPREAD_COVERAGE, HubError, smooth_drive
 
     amplitude_rad, frequency_hz = _swing(rng)
     t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
@@ -417,12 +418,14 @@ def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     assert worst_deg < BANDS_SHARE_OF_ONE_SERIES * np.abs(np.degrees(one_series - truth)).max()
     each = np.stack([smooth_drive(t_s, band, source="test").angle_rad for band in bands])
     np.testing.assert_allclose(drive.angle_rad, each.mean(axis=0), rtol=0, atol=1e-12)
-    # Its uncertainty: the bands' scatter about their fits and their disagreement at rest (before t = 0).
+    # Its uncertainty: the bands' scatter about their fits, their disagreement at rest (before t = 0) and
+    # their own drives' disagreement over the clip.
     at_rest = bands[:, t_s < 0].mean(axis=1)
     rest_rad = float(np.std(at_rest))
     scatter_rad = float(np.sqrt(np.mean((bands - each) ** 2)))
-    assert rest_rad > 0
-    expanded = WORST_FRAME_COVERAGE * math.hypot(scatter_rad, rest_rad)
+    spread_rad = float(np.sqrt(np.mean((each - each.mean(axis=0)) ** 2)))
+    assert rest_rad > 0 and spread_rad > 0
+    expanded = math.hypot(scatter_rad, rest_rad, BAND_SPREAD_COVERAGE * spread_rad)
     assert drive.sigma_rad == pytest.approx(expanded, rel=1e-12)
     with pytest.raises(HubError, match="one time per frame"):
         smooth_drive(t_s[1:], bands, source="test")
@@ -864,3 +867,68 @@ def test_a_driven_fits_drive_uncertainty_is_gated(driven_clip, spec):
     assert failed.value > math.log10(1.0 + DRIVEN_K_THETA_SHARE)
     judged = verdict([], [failed], fit.order)
     assert not judged.reliable and judged.failed == (failed,)
+
+
+def test_a_drive_known_worse_than_half_a_degree_is_said_in_one_line(rng):
+    """The drive's accuracy check: said (advisory, never deciding) when twice the drive's standard
+    uncertainty exceeds the half degree a base angle is held to, in one line naming the encoder's file and
+    less compression, or the board's pivot when the pivot's share alone exceeds it; passed within it."""
+    from pipeline.gates import DRIVE_COVERAGE_SIGMAS, DRIVE_TARGET_DEG, drive_accuracy_check, verdict
+
+    limit_rad = math.radians(DRIVE_TARGET_DEG) / DRIVE_COVERAGE_SIGMAS
+    within = drive_accuracy_check(rng.uniform(0.05, 0.99) * limit_rad, None)
+    assert within.passed and within.advisory
+    sigma_rad = rng.uniform(1.01, 4.0) * limit_rad
+    said = drive_accuracy_check(sigma_rad, rng.uniform(0.0, 0.99) * limit_rad)
+    assert not said.passed and said.advisory and "\n" not in said.message
+    assert said.value == pytest.approx(DRIVE_COVERAGE_SIGMAS * math.degrees(sigma_rad), rel=1e-12)
+    assert "[fit] encoder_csv" in said.message and "compressed less" in said.message
+    pivot = drive_accuracy_check(sigma_rad, rng.uniform(1.01, sigma_rad / limit_rad) * limit_rad)
+    assert not pivot.passed and "pivot_mm" in pivot.message and "[fit] encoder_csv" in pivot.message
+    judged = verdict([], [said], 29)
+    assert judged.reliable and judged.notes == (said,)
+
+
+# The fixture's clip compressed again at the top of bench_hub's range (CRF 28): its drive's stated
+# uncertainty then exceeds the half degree (bench_hub's clips at CRF 25-28: median sigma about 0.5 deg).
+RECOMPRESSED_CRF = 28
+
+
+@pytest.mark.slow
+def test_a_compressed_hubs_drive_says_it_cannot_give_half_a_degree(driven_clip, spec, tmp_path):
+    """``whip process``'s verdict on the rendered driven swing carries the drive's accuracy check, at twice
+    the drive's stated uncertainty. The same clip compressed again at RECOMPRESSED_CRF: the hub's drive
+    states an uncertainty whose 95 % bound exceeds half a degree, its worst frame against the truth is
+    within that bound, and the check says so in one line naming the encoder's file."""
+    from pipeline import storage
+    from pipeline.gates import DRIVE_COVERAGE_SIGMAS, DRIVE_TARGET_DEG, drive_accuracy_check
+    from pipeline.jobs.drive import measure_hub
+    from pipeline.jobs.layout import ResultsDir, truth_files
+    from pipeline.reference import base_angle_rad
+    from pipeline.video import FrameReader, write_video
+
+    video, _, toml, reference, scene, outcome = driven_clip
+    (check,) = [c for c in outcome.verdict.checks if c.name == "drive_accuracy"]
+    source = ResultsDir(outcome.results_dir)
+    sigma_deg = math.degrees(float(storage.read_table(source.hub_drive).sigma_rad.iloc[0]))
+    assert check.value == pytest.approx(DRIVE_COVERAGE_SIGMAS * sigma_deg, rel=1e-12)
+    assert check.advisory and check.passed == (check.value <= DRIVE_TARGET_DEG)
+
+    results = ResultsDir(tmp_path / "compressed")
+    results.root.mkdir()
+    for name in ("tracks", "camera", "anchor"):
+        storage.write_bytes(getattr(results, name), getattr(source, name).read_bytes())
+    compressed = tmp_path / "compressed.mp4"
+    write_video(compressed, FrameReader(video), scene.fps, crf=RECOMPRESSED_CRF)
+    info = json.loads(source.track_info.read_text())
+    info["video"]["path"] = str(compressed)
+    storage.write_json(results.track_info, info)
+    drive = measure_hub(results, load_config(toml))
+    assert drive.sigma_rad is not None
+    said = drive_accuracy_check(drive.sigma_rad, drive.pivot_sigma_rad)
+    assert not said.passed and "\n" not in said.message and "[fit] encoder_csv" in said.message
+    truth = storage.read_table(truth_files(video)[0]).drop_duplicates("frame").sort_values("frame")
+    tracked = storage.read_table(results.hub_drive)
+    assert np.array_equal(tracked.frame, truth.frame)
+    error_rad = tracked.angle_rad.to_numpy() - base_angle_rad(spec, reference, truth.t_s.to_numpy())
+    assert np.abs(error_rad).max() <= DRIVE_COVERAGE_SIGMAS * drive.sigma_rad
