@@ -18,9 +18,10 @@ the worst frame's error over the clips (the
 target is the issue's half degree in every frame), the median clip's worst
 frame, and the error at rest (before release: compression's own, which no fit
 over time removes); the drive's standard uncertainty from the footage (the
-frames' scatter about it and the bands' spread at rest, ``BaseDrive.sigma_rad``), median and the largest
-ratio of a clip's worst frame to it; and the leading fit's worst frame when the
-pivot is off by 0.3 px in a random direction (a pivot found from the whip's
+frames' scatter about it, the bands' spread at rest and their smoothed series' disagreement,
+``BaseDrive.sigma_rad``), median, the largest ratio of a clip's worst frame to it and the share of clips
+whose worst frame is within two of it (the 95 % a user reads into two sigmas); and the leading fit's worst
+frame when the pivot is off by 0.3 px in a random direction (a pivot found from the whip's
 motion is known to about that), beside the pivot's share of the uncertainty
 that ``pipeline.hub.drive_uncertainty`` reports for it; and the same with the
 pivot combined with the hub's centre from its rim (``pipeline.hub.combined_anchor``), for the
@@ -176,8 +177,10 @@ def main() -> None:
     print(
         "| CRF | clips | centred fit: worst / median | one series: worst / median "
         "| leading fit per band: worst / median | at rest: worst "
-        f"| sigma: median, worst frame / sigma | pivot {PIVOT_OFF_PX} px off: worst (its sigma) "
-        "| + rim: worst / median (sigma), worst frame / whole sigma | exact pivot + rim: worst / median |"
+        "| sigma: median, worst frame / sigma, within 2 sigma "
+        f"| pivot {PIVOT_OFF_PX} px off: worst (its sigma) "
+        "| + rim: worst / median (sigma), worst frame / whole sigma (within 2) "
+        "| exact pivot + rim: worst / median |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for low, high in BANDS:
@@ -192,13 +195,15 @@ def main() -> None:
         sigma = np.median([row["sigma_deg"] for row in band])
         combined_sigma = np.median([row["combined_off_sigma_deg"] for row in band])
         ratio = max(row["lead_deg"] / row["sigma_deg"] for row in band)
+        within = np.mean([row["lead_deg"] <= 2 * row["sigma_deg"] for row in band])
+        within_combined = np.mean([row["combined_off_ratio"] <= 2 for row in band])
         print(
             f"| {low}-{high} | {len(band)} | {stat('centred_deg')} | {stat('one_series_deg')} | "
             f"{stat('lead_deg')} | "
-            f"{max(row['rest_deg'] for row in band):.2f} | {sigma:.2f}, {ratio:.1f} | "
+            f"{max(row['rest_deg'] for row in band):.2f} | {sigma:.2f}, {ratio:.1f}, {within:.0%} | "
             f"{max(row['pivot_off_deg'] for row in band):.2f} ({band[0]['pivot_sigma_deg']:.2f}) | "
             f"{stat('combined_off_deg')} ({combined_sigma:.2f}), "
-            f"{max(row['combined_off_ratio'] for row in band):.1f} | "
+            f"{max(row['combined_off_ratio'] for row in band):.1f} ({within_combined:.0%} within 2) | "
             f"{stat('combined_exact_deg')} |"
         )
 

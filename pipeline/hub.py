@@ -462,7 +462,7 @@ The compression's share that neither of those shows: a refreshed frame still sho
 share of the quantiser's step, which no frame reveals; but the encoder's blocks along the arm are
 refreshed at different frames and carry different shortfalls, so the bands' smoothed series disagree by
 about as much, a measure in the footage itself that grows with the compression (median over bench_hub's
-seed 1: 0.09 degrees at CRF 18-20, 0.17 at 21-24, 0.27 at 25-28). Chosen on seed 1's 24 clips (exact
+seed 1: 0.11 degrees at CRF 18-20, 0.17 at 21-24, 0.31 at 25-28). Chosen on seed 1's 24 clips (exact
 pivot) as the least weight whose one-sided 95 % prediction bound of a new clip's log(worst frame /
 sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band: 1.32, rounded up."""
 
