@@ -432,10 +432,11 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     weights stay the same; after the last refresh a band's fit is carried at the rate before it
     (:func:`_carried_tail`); the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
     RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
-    number: neighbouring bands share blocks, so their compression errors are alike), the bands'
-    disagreement at rest (:func:`rest_spread_rad`) and their smoothed series' disagreement over the clip
-    (:func:`band_spread_rad`) times :data:`BAND_SPREAD_COVERAGE`, in quadrature (the worst frame within two
-    of it); the pivot's share is added by :func:`hub_drive` (:func:`drive_uncertainty`).
+    number: neighbouring bands share blocks, so their compression errors are alike) and the bands'
+    disagreement at rest (:func:`rest_spread_rad`) in quadrature, times :data:`FRAME_SCATTER_SHARE`, and
+    the bands' smoothed series' disagreement over the clip (:func:`band_spread_rad`) times
+    :data:`BAND_SPREAD_COVERAGE`, in quadrature (the worst frame within two of it); the pivot's share is
+    added by :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -450,21 +451,28 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         )
     smooth = np.stack([_follow_leading(t_s, series) for series in bands])
     scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
-    compression_rad = BAND_SPREAD_COVERAGE * band_spread_rad(smooth)
-    sigma_rad = math.hypot(scatter_rad, rest_spread_rad(t_s, bands), compression_rad)
+    frames_rad = FRAME_SCATTER_SHARE * math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    sigma_rad = math.hypot(frames_rad, BAND_SPREAD_COVERAGE * band_spread_rad(smooth))
     return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=sigma_rad)
 
 
-BAND_SPREAD_COVERAGE = 1.35
-"""Weight of the bands' disagreement (:func:`band_spread_rad`) in the drive's stated standard uncertainty,
-beside the frames' scatter about their fits and the bands' disagreement at rest (each at its own size).
-The compression's share that neither of those shows: a refreshed frame still short of the truth by a
-share of the quantiser's step, which no frame reveals; but the encoder's blocks along the arm are
+FRAME_SCATTER_SHARE = 0.5
+"""Weight of the frames' scatter about their fits and the bands' disagreement at rest in the drive's stated
+standard uncertainty. The frames' scatter is mostly the encoder's sawtooth, which the leading fit sees past,
+so at full weight it overstated a clean clip's error (the worst frame a median 0.75 of the uncertainty at
+CRF 18-20 against 1.2 at 25-28, bench_hub's seed 1); least squares of the worst frames on the three terms
+gave it no weight at all. Half is kept so that bands that happen to agree still state the frames' noise."""
+
+BAND_SPREAD_COVERAGE = 1.7
+"""Weight of the bands' disagreement (:func:`band_spread_rad`) in the drive's stated standard uncertainty.
+The compression's share that the frames' scatter does not show: a refreshed frame is still short of the
+truth by a share of the quantiser's step, which no frame reveals; but the encoder's blocks along the arm are
 refreshed at different frames and carry different shortfalls, so the bands' smoothed series disagree by
 about as much, a measure in the footage itself that grows with the compression (median over bench_hub's
 seed 1: 0.11 degrees at CRF 18-20, 0.17 at 21-24, 0.31 at 25-28). Chosen on seed 1's 24 clips (exact
-pivot) as the least weight whose one-sided 95 % prediction bound of a new clip's log(worst frame /
-sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band: 1.32, rounded up."""
+pivot, :data:`FRAME_SCATTER_SHARE` given) as the least weight whose one-sided 95 % prediction bound of a
+new clip's log(worst frame / sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band:
+1.69, rounded up."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:

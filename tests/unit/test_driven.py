@@ -396,10 +396,10 @@ BANDS = 5
 def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     """A drive shown by five bands whose decoder refreshes each at its own frames: the drive from the bands
     (smooth_drive of (B, F)) lags less than the leading fit of the bands' mean and within LEAD_FOLLOWS_DEG; it
-    is the mean of the bands' own drives, its uncertainty their RMS about them, their spread at rest and the
-    weighted spread of their drives about their mean in quadrature; a band series whose length differs from
-    the times is refused."""
-    from pipeline.hub import BAND_SPREAD_COVERAGE, HubError, smooth_drive
+    is the mean of the bands' own drives, its uncertainty their RMS about them and their spread at rest (a
+    share of them), and the spread of their drives about their mean (weighted), in quadrature; a band series
+    whose length differs from the times is refused."""
+    from pipeline.hub import BAND_SPREAD_COVERAGE, FRAME_SCATTER_SHARE, HubError, smooth_drive
 
     amplitude_rad, frequency_hz = _swing(rng)
     t_s = np.arange(-4, round(0.3 * FPS_HUB)) / FPS_HUB
@@ -425,7 +425,8 @@ def test_bands_refreshed_apart_are_each_followed_before_their_mean(rng):
     scatter_rad = float(np.sqrt(np.mean((bands - each) ** 2)))
     spread_rad = float(np.sqrt(np.mean((each - each.mean(axis=0)) ** 2)))
     assert rest_rad > 0 and spread_rad > 0
-    expanded = math.hypot(scatter_rad, rest_rad, BAND_SPREAD_COVERAGE * spread_rad)
+    frames_rad = FRAME_SCATTER_SHARE * math.hypot(scatter_rad, rest_rad)
+    expanded = math.hypot(frames_rad, BAND_SPREAD_COVERAGE * spread_rad)
     assert drive.sigma_rad == pytest.approx(expanded, rel=1e-12)
     with pytest.raises(HubError, match="one time per frame"):
         smooth_drive(t_s[1:], bands, source="test")
@@ -727,6 +728,7 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     following it finds K_theta = 1 within 5 %; the fit, the report and the manifest say where the drive came
     from, and a second run takes every stage from the cache."""
     from pipeline import storage
+    from pipeline.hub import FRAME_SCATTER_SHARE
     from pipeline.jobs.drive import HUB_COLUMNS, HUB_SIGMA_COLUMNS
     from pipeline.jobs.layout import ResultsDir, truth_files
     from pipeline.jobs.process import ProcessJob, run_process
@@ -755,13 +757,14 @@ def test_a_rendered_driven_swing_is_fitted_through_whip_process(driven_clip, spe
     assert "hub_drive.csv" in results.report_markdown.read_text()
     document = storage.read_table(results.hub_drive)
     assert set(document.columns) >= {*HUB_COLUMNS, *HUB_SIGMA_COLUMNS}
-    # The drive's uncertainty: the bands' frames' RMS about their own fits (the pivot is the board's, its
-    # uncertainty unknown). The CSV holds the bands' mean (measured_rad) and the fits' mean (angle_rad),
-    # whose difference is the mean of the bands' residuals: its RMS is at most theirs (Cauchy-Schwarz).
+    # The drive's uncertainty: at least a share of the bands' frames' RMS about their own fits (the pivot is
+    # the board's, its uncertainty unknown). The CSV holds the bands' mean (measured_rad) and the fits'
+    # mean (angle_rad), whose difference is the mean of the bands' residuals: its RMS is at most theirs
+    # (Cauchy-Schwarz).
     sigma_rad = float(document.sigma_rad.iloc[0])
     np.testing.assert_allclose(document.sigma_rad, sigma_rad, rtol=0)  # one value in every row
     scatter_rad = np.sqrt(np.mean((document.measured_rad - document.angle_rad) ** 2))
-    assert 0 < scatter_rad <= sigma_rad * (1 + CSV_DIGITS_REL)
+    assert 0 < FRAME_SCATTER_SHARE * scatter_rad <= sigma_rad * (1 + CSV_DIGITS_REL)
     assert document.pivot_sigma_rad.isna().all()
     manifest = json.loads(results.manifest.read_text())
     assert "hub" in manifest["stage_keys"] and "hub_drive.csv" in manifest["drive"]["source"]
