@@ -472,8 +472,8 @@ def drive_accuracy_check(sigma_rad: float, pivot_sigma_rad: float | None = None)
         + (
             ""
             if passed
-            else f", more than the {DRIVE_TARGET_DEG:g} deg the base angle is held to (the fit follows "
-            f"its error): give the encoder's angles ([fit] encoder_csv), or {fix}"
+            else f", more than the {DRIVE_TARGET_DEG:g} deg the base angle is held to: give the encoder's "
+            f"angles ([fit] encoder_csv), or {fix}"
         ),
         advisory=True,
     )
