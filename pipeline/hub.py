@@ -35,13 +35,17 @@ refreshes' own shortfall (a refreshed frame still 0.3-0.7 degrees behind at CRF 
 shows) and the floor at rest (0.2-0.5 degrees).
 
 Uncertainty (:func:`smooth_drive`, :func:`drive_uncertainty`): the bands' frames' RMS about their own fits
-and the bands' disagreement at rest (:func:`rest_spread_rad`) in quadrature, times
-:data:`WORST_FRAME_COVERAGE`, and the pivot's share: a pivot d pixels off across the arm turns the measure
+and the bands' disagreement at rest (:func:`rest_spread_rad`), a share of them
+(:data:`FRAME_SCATTER_SHARE`), the bands' smoothed series' disagreement over the clip
+(:func:`band_spread_rad`, weighted by :data:`BAND_SPREAD_COVERAGE`: the compression's share, which grows
+with it), and the pivot's share, in quadrature: a pivot d pixels off across the arm turns the measure
 by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
-(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 91 % of the 79 clips
-with the exact pivot and 92 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
-21-24, 85 % and 85 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
-times it (71 % within two, exact pivot).
+(:func:`pivot_sensitivity_rad_per_px`). On the same 79 clips a clip's worst frame was within two of it on
+100 %, 95 % and 96 % of the clips at CRF 18-20, 21-24 and 25-28 with the exact pivot (median sigma 0.23,
+0.32 and 0.50 degrees), and 100 %, 90 % and 92 % with the pivot off and the rim; the frames' scatter and
+the rest spread alone (times 1.1) gave 97 %, 90 % and 85 % (median sigma 0.26, 0.34 and 0.42). Every clip
+beyond two sigmas had its worst frame at the clip's last: the fit's free end, which the stale tail's length
+or the carry's size did not foretell.
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from

@@ -900,9 +900,10 @@ RECOMPRESSED_CRF = 28
 @pytest.mark.slow
 def test_a_compressed_hubs_drive_says_it_cannot_give_half_a_degree(driven_clip, spec, tmp_path):
     """``whip process``'s verdict on the rendered driven swing carries the drive's accuracy check, at twice
-    the drive's stated uncertainty. The same clip compressed again at RECOMPRESSED_CRF: the hub's drive
-    states an uncertainty whose 95 % bound exceeds half a degree, its worst frame against the truth is
-    within that bound, and the check says so in one line naming the encoder's file."""
+    the drive's stated uncertainty, among the notes it prints when over half a degree. The same clip
+    compressed again at RECOMPRESSED_CRF: the hub's drive states an uncertainty whose 95 % bound exceeds half
+    a degree, its worst frame against the truth is within that bound, and the check says so in one line
+    naming the encoder's file."""
     from pipeline import storage
     from pipeline.gates import DRIVE_COVERAGE_SIGMAS, DRIVE_TARGET_DEG, drive_accuracy_check
     from pipeline.jobs.drive import measure_hub
@@ -916,6 +917,7 @@ def test_a_compressed_hubs_drive_says_it_cannot_give_half_a_degree(driven_clip, 
     sigma_deg = math.degrees(float(storage.read_table(source.hub_drive).sigma_rad.iloc[0]))
     assert check.value == pytest.approx(DRIVE_COVERAGE_SIGMAS * sigma_deg, rel=1e-12)
     assert check.advisory and check.passed == (check.value <= DRIVE_TARGET_DEG)
+    assert (check in outcome.verdict.notes) == (not check.passed)  # whip process says it
 
     results = ResultsDir(tmp_path / "compressed")
     results.root.mkdir()
