@@ -43,9 +43,10 @@ by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2
 (:func:`pivot_sensitivity_rad_per_px`). On the same 79 clips a clip's worst frame was within two of it on
 100 %, 95 % and 96 % of the clips at CRF 18-20, 21-24 and 25-28 with the exact pivot (median sigma 0.23,
 0.32 and 0.50 degrees), and 100 %, 90 % and 92 % with the pivot off and the rim; the frames' scatter and
-the rest spread alone (times 1.1) gave 97 %, 90 % and 85 % (median sigma 0.26, 0.34 and 0.42). Every clip
-beyond two sigmas had its worst frame at the clip's last: the fit's free end, which the stale tail's length
-or the carry's size did not foretell.
+the rest spread alone (times 1.1) gave 97 %, 90 % and 85 % (median sigma 0.26, 0.34 and 0.42). On 16
+clips of a seed never seen before (601), 1 / 5 / 10 at those CRF: 100 %, 100 % and 80 % (before: 100 %,
+100 %, 70 %; with the pivot off and the rim 100 % in all). Every clip beyond two sigmas had its worst frame
+at the clip's last: the fit's free end, which the stale tail's length or the carry's size did not foretell.
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
