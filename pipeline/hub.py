@@ -35,13 +35,18 @@ refreshes' own shortfall (a refreshed frame still 0.3-0.7 degrees behind at CRF 
 shows) and the floor at rest (0.2-0.5 degrees).
 
 Uncertainty (:func:`smooth_drive`, :func:`drive_uncertainty`): the bands' frames' RMS about their own fits
-and the bands' disagreement at rest (:func:`rest_spread_rad`) in quadrature, times
-:data:`WORST_FRAME_COVERAGE`, and the pivot's share: a pivot d pixels off across the arm turns the measure
+and the bands' disagreement at rest (:func:`rest_spread_rad`), a share of them
+(:data:`FRAME_SCATTER_SHARE`), the bands' smoothed series' disagreement over the clip
+(:func:`band_spread_rad`, weighted by :data:`BAND_SPREAD_COVERAGE`: the compression's share, which grows
+with it), and the pivot's share, in quadrature: a pivot d pixels off across the arm turns the measure
 by about d / r at ring radius r, 4.4 degrees a pixel on a 5 cm hub filmed at 2.2 mm a pixel
-(:func:`pivot_sensitivity_rad_per_px`). A clip's worst frame was within two of it on 91 % of the 79 clips
-with the exact pivot and 92 % with the pivot off and the rim (97 % and 100 % at CRF 18-20, 90 % and 90 % at
-21-24, 85 % and 85 % at 25-28; up to 3.4 times it); with the scatter alone it was up to 3.4, 6.4 and 4.6
-times it (71 % within two, exact pivot).
+(:func:`pivot_sensitivity_rad_per_px`). On the same 79 clips a clip's worst frame was within two of it on
+100 %, 95 % and 96 % of the clips at CRF 18-20, 21-24 and 25-28 with the exact pivot (median sigma 0.23,
+0.32 and 0.50 degrees), and 100 %, 90 % and 92 % with the pivot off and the rim; the frames' scatter and
+the rest spread alone (times 1.1) gave 97 %, 90 % and 85 % (median sigma 0.26, 0.34 and 0.42). On 16
+clips of a seed never seen before (601), 1 / 5 / 10 at those CRF: 100 %, 100 % and 80 % (before: 100 %,
+100 %, 70 %; with the pivot off and the rim 100 % in all). Every clip beyond two sigmas had its worst frame
+at the clip's last: the fit's free end, which the stale tail's length or the carry's size did not foretell.
 
 Centre: the arm is measured about the pivot combined with the disc's centre from its rim
 (:func:`rim_centre`: a circle fitted to the rim's edge in every frame, their median, its uncertainty from
@@ -433,9 +438,10 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
     (:func:`_carried_tail`); the drive is the bands' mean. Its standard uncertainty (``sigma_rad``) is the
     RMS of the bands' frames about their own smoothed series (not divided by the square root of the bands'
     number: neighbouring bands share blocks, so their compression errors are alike) and the bands'
-    disagreement at rest (:func:`rest_spread_rad`) in quadrature, times :data:`WORST_FRAME_COVERAGE`
-    (the worst frame within two of it); the pivot's share is added by
-    :func:`hub_drive` (:func:`drive_uncertainty`).
+    disagreement at rest (:func:`rest_spread_rad`) in quadrature, times :data:`FRAME_SCATTER_SHARE`, and
+    the bands' smoothed series' disagreement over the clip (:func:`band_spread_rad`) times
+    :data:`BAND_SPREAD_COVERAGE`, in quadrature (the worst frame within two of it); the pivot's share is
+    added by :func:`hub_drive` (:func:`drive_uncertainty`).
 
     Raises
     ------
@@ -450,18 +456,28 @@ def smooth_drive(t_s: np.ndarray, angles_rad: np.ndarray, *, source: str) -> Bas
         )
     smooth = np.stack([_follow_leading(t_s, series) for series in bands])
     scatter_rad = float(np.sqrt(np.mean((bands - smooth) ** 2)))
-    sigma_rad = WORST_FRAME_COVERAGE * math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    frames_rad = FRAME_SCATTER_SHARE * math.hypot(scatter_rad, rest_spread_rad(t_s, bands))
+    sigma_rad = math.hypot(frames_rad, BAND_SPREAD_COVERAGE * band_spread_rad(smooth))
     return BaseDrive(t_s, bands_mean_rad(smooth), source, sigma_rad=sigma_rad)
 
 
-WORST_FRAME_COVERAGE = 1.1
-"""The frames' scatter and the bands' disagreement at rest, in quadrature, times this is the drive's stated
-standard uncertainty: chosen so that a clip's worst frame is within two of it (the 95 % a user reads into
-two sigmas) on every clip of bench_hub's seed 1 (24 clips, CRF 18-28, exact pivot; 1.0 left it at 2.19).
-Checked on 55 clips of seeds 101-119, 201-224 and 301-312: 87 % within two (78 % at CRF 25-28, up to 3.4),
-89 % with the pivot 0.3 px off and the rim's centre; on 8 unseen clips of seed 501, all within two. The
-scatter alone left a clip's worst frame at up to 5.7 times it (71 % of the 79 clips within two, exact
-pivot)."""
+FRAME_SCATTER_SHARE = 0.5
+"""Weight of the frames' scatter about their fits and the bands' disagreement at rest in the drive's stated
+standard uncertainty. The frames' scatter is mostly the encoder's sawtooth, which the leading fit sees past,
+so at full weight it overstated a clean clip's error (the worst frame a median 0.75 of the uncertainty at
+CRF 18-20 against 1.2 at 25-28, bench_hub's seed 1); least squares of the worst frames on the three terms
+gave it no weight at all. Half is kept so that bands that happen to agree still state the frames' noise."""
+
+BAND_SPREAD_COVERAGE = 1.7
+"""Weight of the bands' disagreement (:func:`band_spread_rad`) in the drive's stated standard uncertainty.
+The compression's share that the frames' scatter does not show: a refreshed frame is still short of the
+truth by a share of the quantiser's step, which no frame reveals; but the encoder's blocks along the arm are
+refreshed at different frames and carry different shortfalls, so the bands' smoothed series disagree by
+about as much, a measure in the footage itself that grows with the compression (median over bench_hub's
+seed 1: 0.11 degrees at CRF 18-20, 0.17 at 21-24, 0.31 at 25-28). Chosen on seed 1's 24 clips (exact
+pivot, :data:`FRAME_SCATTER_SHARE` given) as the least weight whose one-sided 95 % prediction bound of a
+new clip's log(worst frame / sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band:
+1.69, rounded up."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
@@ -480,6 +496,21 @@ def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
     turns = np.round((bands_rad[:, :1] - bands_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
     at_rest = (bands_rad - turns)[:, rest].mean(axis=1)
     return float(np.sqrt(np.mean((at_rest - at_rest.mean()) ** 2)))
+
+
+def band_spread_rad(smooth_rad: np.ndarray) -> float:
+    """The bands' disagreement over the clip: the RMS over bands and frames of each band's smoothed series
+    (B, F) about the bands' mean (on the first band's turn), radians; 0 for one band.
+
+    Each band sees the same arm, so their smoothed series differ only by their own errors: the encoder's
+    shortfall at the blocks each band lies in, and the static error at rest (:func:`rest_spread_rad`).
+    """
+    smooth_rad = np.atleast_2d(np.asarray(smooth_rad, float))
+    if smooth_rad.shape[0] < 2:
+        return 0.0
+    turns = np.round((smooth_rad[:, :1] - smooth_rad[:1, :1]) / (2 * math.pi)) * 2 * math.pi
+    aligned = smooth_rad - turns
+    return float(np.sqrt(np.mean((aligned - aligned.mean(axis=0)) ** 2)))
 
 
 def pivot_sensitivity_rad_per_px(camera: CameraModel, anchor: Anchor, *, radius_m: float) -> float:
