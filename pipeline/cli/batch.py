@@ -42,6 +42,12 @@ def add(subparsers, common: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-recording", action="store_true", help="skip each video's rerun recording")
     parser.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="write each video's report without its figures (the same text, tables and verdict, in a "
+        "fraction of the time; whip report draws them later)",
+    )
+    parser.add_argument(
         "--scheduler", default=None, metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://head:8786"
     )
     parser.add_argument(
@@ -86,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
                 orders=args.orders,
                 out=args.out,
                 recording=not args.no_recording,
+                figures=not args.no_figures,
                 scheduler=args.scheduler,
                 workers=args.workers,
                 dashboard=args.dashboard,

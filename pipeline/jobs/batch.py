@@ -101,6 +101,8 @@ class BatchJob:
         The study's results folder (default ``results/<study name>``).
     recording : bool
         Write each video's rerun recording.
+    figures : bool
+        Draw each video's report figures (False: its text, tables and verdict only).
     scheduler : str, optional
         Address of a running Dask scheduler; None starts a local cluster.
     workers : int, optional
@@ -115,6 +117,7 @@ class BatchJob:
     orders: tuple[int, ...] | None = None
     out: Path | None = None
     recording: bool = True
+    figures: bool = True
     scheduler: str | None = None
     workers: int | None = None
     dashboard: str | None = None
@@ -166,6 +169,7 @@ def _tasks(
             orders=job.orders,
             results_dir=results_dir,
             recording=job.recording,
+            figures=job.figures,
             config_file=video.config or (Path(job.config_file).absolute() if job.config_file else None),
         )
         tasks.append(VideoTask(video.name, process_job, own, topic, results_dir))

@@ -37,6 +37,7 @@ REFERENCE_NPZ = REPO / "tests" / "data" / "reference" / "rod_0p6s.npz"
 # The same code on the same frames: only the order of floating-point sums could differ between processes.
 SAME_NUMBERS_RTOL = 1e-9
 GOOD = ("L1.00-r1", "L1.00-r2")
+LEAN = ("--no-recording", "--no-figures")  # what the comparisons read is in the tables
 
 
 def seeded_cache(folder: Path, job: SynthStudyJob) -> Path:
@@ -212,10 +213,7 @@ def test_each_video_equals_whip_process_on_it_alone(first_run, study, tmp_path, 
             "--calibration",
             str(study / "calibration"),
         ]
-        assert (
-            main([*arguments, "--config", str(study / "whip.toml"), "--out", str(alone), "--no-recording"])
-            == 0
-        )
+        assert main([*arguments, "--config", str(study / "whip.toml"), "--out", str(alone), *LEAN]) == 0
         batch, single = numbers(out / name), numbers(alone)
         for key, value in single.items():
             assert batch[key] == pytest.approx(value, rel=SAME_NUMBERS_RTOL), (name, key)

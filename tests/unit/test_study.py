@@ -407,3 +407,19 @@ def test_an_interval_thousands_of_decades_wide_is_infinite_and_plotted_without_a
     assert first.e_equivalent_high95_pa == math.inf
     html = build_study_html(table, name="s", label_names=study.label_names)  # warnings are errors here
     assert html.count("data:image/png;base64,") == 3
+
+
+def test_each_videos_job_carries_the_studys_recording_and_figures_choices(tmp_path):
+    from pipeline.jobs.batch import BatchJob, _tasks
+    from pipeline.jobs.layout import StudyDir
+
+    folder = tmp_path / "takes"
+    folder.mkdir()
+    for name in ("a.mp4", "b.mp4"):
+        (folder / name).write_bytes(b"")
+    study = read_study(folder, calibration=tmp_path / "camera.json")
+    for recording, figures in ((True, True), (False, False), (True, False)):
+        job = BatchJob(study=folder, out=tmp_path / "out", recording=recording, figures=figures)
+        tasks, refused = _tasks(study, job, Config(), StudyDir(tmp_path / "out"), "topic")
+        assert not refused and [task.job.results_dir.name for task in tasks] == ["a", "b"]
+        assert {(task.job.recording, task.job.figures) for task in tasks} == {(recording, figures)}
