@@ -146,6 +146,9 @@ def _finish(figure, name: str, title: str, caption: str) -> Figure:
     with plt.rc_context({"svg.hashsalt": SVG_SALT}):
         png, svg = io.BytesIO(), io.BytesIO()
         figure.savefig(png, format="png", dpi=PNG_DPI)
+        # The layout the PNG's draw found, kept for the SVG (positions are fractions of the figure, the
+        # same at any resolution): constrained layout would measure every text again (8 % of a report).
+        figure.set_layout_engine("none")
         figure.savefig(svg, format="svg", metadata={"Date": None})
     plt.close(figure)
     return Figure(name, png.getvalue(), svg.getvalue(), title, caption, drawn, colours)
