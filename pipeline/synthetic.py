@@ -278,14 +278,18 @@ def _distance_to_polyline(points: np.ndarray, nodes: np.ndarray, *, rounded_end:
     _, node_index = cKDTree(nodes).query(points, k=nearest)
     node_index = node_index.reshape(len(points), nearest)
     segment = np.concatenate([node_index - 1, node_index], axis=1).clip(0, len(nodes) - 2)
-    start, end = nodes[segment], nodes[segment + 1]
-    direction = end - start
-    length2 = np.maximum(np.sum(direction**2, axis=-1), 1e-18)
-    relative = points[:, None, :] - start
-    along_raw = np.sum(relative * direction, axis=-1) / length2
+    # Each segment's direction and squared length once, gathered per candidate; x and y apart, the
+    # same floating-point operations in the same order as summing the last axis (bit for bit), without
+    # (P, 8, 2) temporaries: the renderer's largest cost.
+    directions = nodes[1:] - nodes[:-1]
+    lengths2 = np.maximum(directions[:, 0] ** 2 + directions[:, 1] ** 2, 1e-18)
+    start, length2 = nodes[segment], lengths2[segment]
+    dx, dy = directions[segment, 0], directions[segment, 1]
+    rx, ry = points[:, None, 0] - start[..., 0], points[:, None, 1] - start[..., 1]
+    along_raw = (rx * dx + ry * dy) / length2
     along = np.clip(along_raw, 0.0, 1.0)
-    offset = relative - along[..., None] * direction
-    squared = np.sum(offset**2, axis=-1)
+    ox, oy = rx - along * dx, ry - along * dy
+    squared = ox * ox + oy * oy
     beyond = (segment == 0) & (along_raw < 0.0)
     if not rounded_end:
         beyond |= (segment == len(nodes) - 2) & (along_raw > 1.0)
