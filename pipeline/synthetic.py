@@ -13,6 +13,8 @@ jobs' work. Calibration boards are rendered by :mod:`pipeline.board_scenes`.
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 
@@ -195,6 +197,30 @@ def release_frame(params: SceneParams) -> int:
     return params.still_frames + (1 if params.release_phase > 0.5 else 0)
 
 
+def _plane_map(camera: CameraModel, anchor: Anchor) -> np.ndarray:
+    """Every pixel's point in the swing plane, (H, W, 2) metres (NaN off the plane), read-only.
+
+    Remembered for the last few cameras (by their pickled bytes, a few kilobytes): undistorting every
+    pixel costs about a second, and a study or a test renders many videos through one camera.
+    """
+    key = hashlib.sha256(pickle.dumps((camera, anchor))).hexdigest()
+    found = _PLANE_MAPS.get(key)
+    if found is None:
+        width, height = camera.image_size
+        rows, columns = np.mgrid[0:height, 0:width]
+        pixels = np.c_[columns.ravel(), rows.ravel()].astype(np.float64)
+        found = pixel_to_world(camera, anchor, pixels).reshape(height, width, 2)
+        found.setflags(write=False)
+        if len(_PLANE_MAPS) >= PLANE_MAPS_KEPT:
+            _PLANE_MAPS.pop(next(iter(_PLANE_MAPS)))  # the oldest
+        _PLANE_MAPS[key] = found
+    return found
+
+
+PLANE_MAPS_KEPT = 4  # 15 MB each at 1280x720
+_PLANE_MAPS: dict[str, np.ndarray] = {}
+
+
 class _Scene:
     """Per-pixel plane coordinates, the static background and the hub, computed once."""
 
@@ -206,10 +232,7 @@ class _Scene:
         params: SceneParams,
         rng: np.random.Generator,
     ):
-        width, height = camera.image_size
-        rows, columns = np.mgrid[0:height, 0:width]
-        pixels = np.c_[columns.ravel(), rows.ravel()].astype(np.float64)
-        self.world_m = pixel_to_world(camera, anchor, pixels).reshape(height, width, 2)
+        self.world_m = _plane_map(camera, anchor)
         self.anchor = anchor
         step = np.linalg.norm(np.diff(self.world_m, axis=1), axis=-1)
         self.pixel_m = float(np.nanmedian(step))
