@@ -656,6 +656,170 @@ def ode_newton_jacobian(model: PrbmModel) -> ca.Function:
     return ca.Function("prbm_ode_newton_jacobian", inputs, [jacobian], names, ["jac"])
 
 
+def _armature_inward_step() -> ca.Function:
+    """One link of the inward pass of :func:`implicit_stage_update`'s solve (no velocities, no gravity).
+
+    ``(ia[6], pa[3], torque, armature, rho[2], parent_ia[6], parent_pa[3]) -> (parent_ia[6],
+    parent_pa[3], coefficients[5])``, as :func:`_inward_step` but for a joint with an armature (a
+    diagonal term added to the mass matrix in relative angles): D = IA_00 + armature, so the
+    articulated inertia passed on keeps a moment row and column. ``rho = (-r_y, r_x)``, r the lever
+    of the joint from the parent's joint; the coefficients ``[U (3), 1 / D, u]`` as
+    :func:`_outward_step` takes them.
+    """
+    ia, pa = ca.SX.sym("ia", 6), ca.SX.sym("pa", 3)
+    torque, armature, rho = ca.SX.sym("torque"), ca.SX.sym("armature"), ca.SX.sym("rho", 2)
+    parent_ia, parent_pa = ca.SX.sym("parent_ia", 6), ca.SX.sym("parent_pa", 3)
+    column = ia[:3]  # U = IA s, s the joint's axis (the moment entry)
+    inv_d = 1.0 / (ia[0] + armature)
+    u_term = torque - pa[0]
+    # Ia = IA - U U^T / D (entries 00, 01, 02, 11, 12, 22); pa' = pA + U u / D.
+    reduced = ia - inv_d * ca.vertcat(
+        column[0] * column, column[1] * column[1], column[1] * column[2], column[2] * column[2]
+    )
+    passed = pa + (u_term * inv_d) * column
+    moment, force, block = reduced[0], reduced[1:3], reduced[3:]
+    block_rho = ca.vertcat(block[0] * rho[0] + block[1] * rho[1], block[1] * rho[0] + block[2] * rho[1])
+    # X^T Ia X with X = [[1, 0], [rho, I]]: [[a + 2 rho.b + rho^T B rho, (b + B rho)^T], [b + B rho, B]].
+    new_ia = parent_ia + ca.vertcat(
+        moment + 2.0 * ca.dot(rho, force) + ca.dot(rho, block_rho), force + block_rho, block
+    )
+    new_pa = parent_pa + ca.vertcat(passed[0] + ca.dot(rho, passed[1:]), passed[1:])
+    coefficients = ca.vertcat(column, inv_d, u_term)
+    return ca.Function(
+        "armature_inward",
+        [ia, pa, torque, armature, rho, parent_ia, parent_pa],
+        [new_ia, new_pa, coefficients],
+    )
+
+
+def _armature_solve(
+    cos_q: ca.SX,
+    sin_q: ca.SX,
+    torque: ca.SX,
+    armature: ca.SX,
+    extra_inertia: ca.SX,
+    *,
+    length_m: float,
+    mass_kg: float,
+    inertia_kg_m2: float,
+) -> ca.SX:
+    """(n,) ``(M + diag(armature) + C^T diag(extra_inertia) C)^-1 torque`` in O(n).
+
+    M is the chain's mass matrix in relative angles at the absolute angles whose cosines and
+    sines are given, C the (lower-triangular, all ones) map from relative to absolute angles.
+    The articulated-body algorithm with no velocities and no gravity: a diagonal term in
+    relative angles is a joint armature, one in absolute angles extra inertia of a link.
+    """
+    n_links = cos_q.numel()
+    half = 0.5 * length_m
+    ones = ca.SX.ones(n_links)
+    rigid_ia = ca.horzcat(
+        (inertia_kg_m2 + mass_kg * half**2) * ones + extra_inertia,
+        -mass_kg * half * sin_q,
+        mass_kg * half * cos_q,
+        mass_kg * ones,
+        ca.SX.zeros(n_links),
+        mass_kg * ones,
+    ).T
+    rho = ca.horzcat(-length_m * sin_q, length_m * cos_q).T  # column j: rho of joint j + 1
+    lever = ca.horzcat(length_m * cos_q, length_m * sin_q).T
+    inward = _armature_inward_step()
+    art_ia, art_pa = rigid_ia[:, n_links - 1], ca.SX.zeros(3)
+    coefficients: list = [None] * n_links
+    for j in range(n_links - 1, 0, -1):
+        art_ia, art_pa, coefficients[j] = inward(
+            art_ia, art_pa, torque[j], armature[j], rho[:, j - 1], rigid_ia[:, j - 1], ca.SX.zeros(3)
+        )
+    outward = _outward_step()
+    accelerations = [(torque[0] - art_pa[0]) / (art_ia[0] + armature[0])]
+    acc = ca.vertcat(accelerations[0], 0.0, 0.0)
+    for j in range(1, n_links):
+        joint_acc, acc = outward(acc, lever[:, j - 1], 0.0, coefficients[j])
+        accelerations.append(joint_acc)
+    return ca.vertcat(*accelerations)
+
+
+def _torque_residual(
+    q: ca.SX, w: ca.SX, alpha: ca.SX, geometry: dict
+) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Joint torques (n,) the motion (q, w, alpha) needs, by Newton-Euler from the tip, N m.
+
+    Absolute angles, rates and accelerations. Also returns cos q, sin q and the sums
+    (n,) ``f_i + f_{i+1}`` of the forces (N, x and y) at each link's two joints, f_i that of
+    link i - 1 on link i.
+    """
+    length_m, mass_kg = geometry["length_m"], geometry["mass_kg"]
+    cos_q, sin_q = ca.cos(q), ca.sin(q)
+    w2 = w**2
+    t_x, t_y = -alpha * sin_q - w2 * cos_q, alpha * cos_q - w2 * sin_q
+    a_x, a_y = _shift_down(ca.cumsum(length_m * t_x)), _shift_down(ca.cumsum(length_m * t_y))
+    centre_x = a_x + 0.5 * length_m * t_x
+    centre_y = a_y + 0.5 * length_m * t_y + geometry["gravity_m_s2"]
+    # Newton from the tip: f_i = sum over links k >= i of m (a_centre,k + g y).
+    f_x = mass_kg * ca.cumsum(centre_x[::-1])[::-1]
+    f_y = mass_kg * ca.cumsum(centre_y[::-1])[::-1]
+    both_x, both_y = f_x + _shift_up(f_x), f_y + _shift_up(f_y)
+    # Euler about each centre: I alpha_i = tau_i - tau_{i+1} - (l/2) e_i x (f_i + f_{i+1}).
+    moment = geometry["inertia_kg_m2"] * alpha + 0.5 * length_m * (cos_q * both_y - sin_q * both_x)
+    return ca.cumsum(moment[::-1])[::-1], cos_q, sin_q, both_x, both_y
+
+
+def implicit_stage_update(model: PrbmModel) -> ca.Function:
+    """One simplified-Newton update of a stage of a diagonally implicit Runge-Kutta step.
+
+    ``(theta_known[n], rate_known[n], accel[n], p[2], h_gamma) -> accel_next[n]`` for an undamped
+    model with a free base, in relative angles (rad), rates (rad/s) and accelerations (rad/s^2).
+    The stage's rates and angles are ``rate = rate_known + h_gamma accel`` and ``theta =
+    theta_known + h_gamma rate`` (h the step, gamma the method's diagonal coefficient); the stage
+    equation is that ``accel`` is the chain's acceleration there. One update is
+    ``accel - J^-1 R(accel)``: R the joint torques the motion needs less the springs' (Newton-Euler
+    from the tip, O(n)), J its derivative by accel with the terms that make the chain stiff,
+    ``M + c K + c C^T G C``, c = h_gamma^2: M the mass matrix, K the springs (diagonal in relative
+    angles), G each link's stiffness from the tension along it (diagonal in absolute angles, zero
+    where a link is compressed). Both diagonals enter the articulated-body algorithm as an armature
+    and as link inertia, so the update costs O(n) (:func:`_armature_solve`). It leaves out the
+    derivatives by the rates and of M by the angles, which h_gamma makes small against J.
+
+    Raises
+    ------
+    ModelError
+        For a damped model or a driven base (their stage equations are not these).
+    """
+    if not model.is_undamped or model.base != "free":
+        raise ModelError("implicit_stage_update: expected an undamped model with a free base")
+    n_links, spec = model.n_links, model.spec
+    geometry = _geometry(spec, model.order, model.base)
+    theta_known, rate_known = ca.SX.sym("theta_known", n_links), ca.SX.sym("rate_known", n_links)
+    accel, p, h_gamma = ca.SX.sym("accel", n_links), ca.SX.sym("p", 2), ca.SX.sym("h_gamma")
+    stiffness = 10 ** p[0] * spring_stiffness_n_m(spec, model.order, 1.0)
+    rate = rate_known + h_gamma * accel
+    theta = theta_known + h_gamma * rate
+    needed, cos_q, sin_q, both_x, both_y = _torque_residual(
+        ca.cumsum(theta), ca.cumsum(rate), ca.cumsum(accel), geometry
+    )
+    residual = needed - _joint_torques(theta, rate, stiffness, 0.0)
+    c = h_gamma**2
+    tension = ca.fmax(-0.5 * geometry["length_m"] * (cos_q * both_x + sin_q * both_y), 0.0)
+    armature = ca.vertcat(0.0, c * stiffness * ca.SX.ones(n_links - 1))
+    correction = _armature_solve(
+        cos_q,
+        sin_q,
+        residual,
+        armature,
+        c * tension,
+        length_m=geometry["length_m"],
+        mass_kg=geometry["mass_kg"],
+        inertia_kg_m2=geometry["inertia_kg_m2"],
+    )
+    return ca.Function(
+        "prbm_stage_update",
+        [theta_known, rate_known, accel, p, h_gamma],
+        [accel - correction],
+        ["theta_known", "rate_known", "accel", "p", "h_gamma"],
+        ["accel_next"],
+    )
+
+
 def _checked_stations(spec: WhipSpec, station_s_m: np.ndarray | None) -> np.ndarray:
     stations = default_station_s_m(spec.length_m) if station_s_m is None else np.asarray(station_s_m, float)
     if (

@@ -116,16 +116,49 @@ from scipy.interpolate import CubicSpline
 
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
-from pipeline.prbm import PrbmModel, absolute_from_state, ode_newton_jacobian, state_from_absolute
+from pipeline.prbm import (
+    PrbmModel,
+    absolute_from_state,
+    implicit_stage_update,
+    ode_newton_jacobian,
+    state_from_absolute,
+)
 from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, StationTracks, frozen_array
 
-Method = Literal["adams", "bdf-dae", "bdf-ode"]
+Method = Literal["adams", "bdf-dae", "bdf-ode", "sdirk"]
 """Integration method (module docstring)."""
 
 DAE_MIN_LINKS = 45
 """Smallest damped chain integrated as the banded DAE rather than the dense ODE: between the 40 links (39R)
 where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five times the compile time
 (module docstring)."""
+
+SDIRK_MIN_LINKS = 40
+"""Smallest undamped chain integrated by the fixed-step SDIRK rather than Adams: its cost grows as the
+number of links, Adams' (stepping at the zigzag mode's time scale) about as its square (module
+docstring)."""
+
+SDIRK_MIN_TOLERANCE = 1e-6
+"""The SDIRK serves only tolerances at least this loose (the defaults): its error, at most 2e-5 m, is
+fixed by its step, and tighter tolerances ask for Adams' accuracy."""
+
+SDIRK_STEPS_PER_PENDULUM_TIME = 512
+"""Steps of the SDIRK per sqrt(L / g) (6.2e-4 s for a 1 m whip): fine enough for the tip's crack of the
+softest chains (99R, K_theta = 1e-4: 2e-5 m; at 341 steps, 1.1e-4 m)."""
+
+SDIRK_ITERATIONS = 4
+"""Simplified-Newton updates of each SDIRK stage (99R, K_theta = 1e-4: 3 updates left 1.5e-4 m)."""
+
+SDIRK_GAMMA = 0.25
+SDIRK_TABLEAU = (
+    (0.25,),
+    (0.5, 0.25),
+    (17 / 50, -1 / 25, 0.25),
+    (371 / 1360, -137 / 2720, 15 / 544, 0.25),
+    (25 / 24, -49 / 48, 125 / 16, -85 / 12, 0.25),
+)
+"""Hairer and Wanner's SDIRK4 (Solving ODEs II, Table IV.6.5): five stages, order 4, L-stable and stiffly
+accurate (the last stage is the step's result)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
@@ -175,7 +208,7 @@ class Simulator:
     trajectory : casadi.Function
         ``(x0[2n], p[2]) -> xy[2S, T]``: station positions at every output
         time, differentiable with respect to ``p`` and ``x0``.
-    method : {"adams", "bdf-dae", "bdf-ode"}
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk"}
         Which integrator runs (module docstring).
     compiled : bool
         Whether the model's equations run as compiled C.
@@ -205,10 +238,13 @@ def _check_times(t_s: np.ndarray) -> np.ndarray:
     return times
 
 
-def default_method(model: PrbmModel) -> Method:
-    """Adams without damping, else BDF on the DAE for long chains and on the ODE for short ones."""
+def default_method(model: PrbmModel, params: SimulationParams | None = None) -> Method:
+    """Without damping the SDIRK for long free chains at the default tolerances (or looser), else
+    Adams; with damping BDF on the DAE for long chains and on the ODE for short ones."""
     if model.is_undamped:
-        return "adams"
+        params = SimulationParams() if params is None else params
+        loose = min(params.rtol, params.atol) >= SDIRK_MIN_TOLERANCE
+        return "sdirk" if _sdirk_applies(model) and model.n_links >= SDIRK_MIN_LINKS and loose else "adams"
     return "bdf-dae" if model.n_links >= DAE_MIN_LINKS else "bdf-ode"
 
 
@@ -581,6 +617,9 @@ def _integrator(
     """
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     oracle_p = p if drive_p is None else ca.vertcat(p, ca.DM(drive_p))
+    if method == "sdirk":
+        xf, is_compiled = _sdirk_states(model, times, x0, oracle_p, compiled)
+        return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
     options = _integrator_options(params, method)
     if method == "bdf-ode":
         xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p, compiled)
@@ -591,6 +630,71 @@ def _integrator(
         states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
         xf = ca.mtimes(_differences(model.n_links), states)
     return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+
+
+def _sdirk_applies(model: PrbmModel) -> bool:
+    """Whether the SDIRK can integrate ``model``: its stage update is that of an undamped free chain."""
+    return model.is_undamped and model.base == "free"
+
+
+def _sdirk_step(model: PrbmModel) -> ca.Function:
+    """``(x[2n], p[2], h) -> x[2n]``: one step of :data:`SDIRK_TABLEAU` in the public state.
+
+    Each stage's accelerations start from the previous stage's (the first from the chain's
+    acceleration at the step's start) and take :data:`SDIRK_ITERATIONS` simplified-Newton updates
+    (:func:`pipeline.prbm.implicit_stage_update`): a fixed amount of work, so the states are smooth
+    functions of the parameters (the fit's difference quotients need that).
+    """
+    n_links = model.n_links
+    update = implicit_stage_update(model)
+    x, p, h = ca.MX.sym("x", 2 * n_links), ca.MX.sym("p", 2), ca.MX.sym("h")
+    theta, rate = x[:n_links], x[n_links:]
+    accel = model.ode(x, p)[n_links:]
+    stage_accels: list[ca.MX] = []
+    stage_rates: list[ca.MX] = []
+    for row in SDIRK_TABLEAU:
+        earlier = row[:-1]  # the coefficients of the stages before this one (its own is SDIRK_GAMMA)
+        rate_known = rate + h * sum(_weighted(earlier, stage_accels), ca.MX.zeros(n_links))
+        theta_known = theta + h * sum(_weighted(earlier, stage_rates), ca.MX.zeros(n_links))
+        for _ in range(SDIRK_ITERATIONS):
+            accel = update(theta_known, rate_known, accel, p, SDIRK_GAMMA * h)
+        stage_accels.append(accel)
+        stage_rates.append(rate_known + SDIRK_GAMMA * h * accel)
+    # Stiffly accurate: the last stage is the step's result.
+    new_theta = theta_known + SDIRK_GAMMA * h * stage_rates[-1]
+    return ca.Function("prbm_sdirk_step", [x, p, h], [ca.vertcat(new_theta, stage_rates[-1])])
+
+
+def _weighted(coefficients: tuple[float, ...], values: list[ca.MX]) -> list[ca.MX]:
+    return [a * value for a, value in zip(coefficients, values, strict=True)]
+
+
+def sdirk_steps(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The SDIRK's steps from t = 0 over ``times``: (M,) step lengths, s, and (T,) the index of the step
+    ending at each output time (-1 for an output at t = 0).
+
+    Each output interval is cut into equal steps of at most sqrt(L / g) /
+    :data:`SDIRK_STEPS_PER_PENDULUM_TIME`.
+    """
+    longest_s = math.sqrt(model.spec.length_m / model.spec.gravity_m_s2) / SDIRK_STEPS_PER_PENDULUM_TIME
+    lengths = np.diff(np.concatenate([[0.0], times]))
+    counts = np.where(lengths > 0, np.ceil(lengths / longest_s - 1e-9), 0).astype(int)
+    steps = np.repeat(lengths[counts > 0] / counts[counts > 0], counts[counts > 0])
+    return steps, np.cumsum(counts) - 1
+
+
+def _sdirk_states(
+    model: PrbmModel, times: np.ndarray, x0: ca.MX, p: ca.MX, compiled: bool
+) -> tuple[ca.MX, bool]:
+    """States (2n, T) in the public state from the fixed-step SDIRK, and whether it runs compiled C."""
+    step = _sdirk_step(model)
+    external = compiled_oracle(step, jacobian=None) if compiled else None
+    lengths_s, ends = sdirk_steps(model, times)
+    if lengths_s.size == 0:  # one output, at t = 0
+        return x0, external is not None
+    steps = (external or step).mapaccum("prbm_sdirk_steps", lengths_s.size)
+    states = steps(x0, ca.repmat(p, 1, lengths_s.size), ca.DM(lengths_s).T)
+    return ca.horzcat(*(x0 if end < 0 else states[:, int(end)] for end in ends)), external is not None
 
 
 @dataclass(frozen=True)
@@ -664,7 +768,7 @@ def make_simulator(
         at t = 0.
     params : SimulationParams, optional
         Tolerances and step budget; defaults as in :class:`SimulationParams`.
-    method : {"adams", "bdf-dae", "bdf-ode"}, optional
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk"}, optional
         Integrator; default :func:`default_method`.
     compiled : bool, optional
         Run the model's equations as compiled C; default for models of
@@ -681,9 +785,13 @@ def make_simulator(
     """
     params = SimulationParams() if params is None else params
     times = _check_times(t_s)
-    method = default_method(model) if method is None else method
+    method = default_method(model, params) if method is None else method
     if method not in get_args(Method):
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
+    if method == "sdirk" and not _sdirk_applies(model):
+        raise SimulationError(
+            "method 'sdirk': expected an undamped model with a free base; use 'adams' or a BDF method"
+        )
     profile = _drive_profile_for(model, drive, times)
     if compiled is None:
         compiled = (
@@ -753,7 +861,7 @@ def initial_state_vector(
     return state_from_absolute(angles, rates)
 
 
-_SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES"}
+_SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES", "sdirk": "SDIRK"}
 
 
 def run(
