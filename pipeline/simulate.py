@@ -133,10 +133,11 @@ DAE_MIN_LINKS = 45
 where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five times the compile time
 (module docstring)."""
 
-SDIRK_MIN_LINKS = 40
-"""Smallest undamped chain integrated by the fixed-step SDIRK rather than Adams: its cost grows as the
-number of links, Adams' (stepping at the zigzag mode's time scale) about as its square (module
-docstring)."""
+SDIRK_MIN_LINKS = 45
+"""Smallest undamped chain integrated by the fixed-step SDIRK rather than Adams, between the 40 links
+(39R) where it takes 1.1x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.75x: its cost
+grows as the number of links, Adams' (stepping at the zigzag mode's time scale) about as its square
+(module docstring)."""
 
 SDIRK_MIN_TOLERANCE = 1e-6
 """The SDIRK serves only tolerances at least this loose (the defaults): its error, at most 2e-5 m, is

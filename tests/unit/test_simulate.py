@@ -11,9 +11,18 @@ import scipy.linalg
 import scipy.optimize
 
 from pipeline.config import SimulationParams, WhipSpec
-from pipeline.prbm import build_model, state_from_absolute
+from pipeline.prbm import build_model, implicit_stage_update, state_from_absolute
 from pipeline.records import InitialState
-from pipeline.simulate import SimulationError, make_simulator, parameter_vector, run, simulate
+from pipeline.simulate import (
+    SDIRK_ITERATIONS,
+    SDIRK_MIN_LINKS,
+    SimulationError,
+    default_method,
+    make_simulator,
+    parameter_vector,
+    run,
+    simulate,
+)
 from tests.casadi_prbm import CasadiPrbm
 from tests.numpy_prbm import NumpyPrbm
 
@@ -26,6 +35,16 @@ DEFAULT_ACCURACY_M = 1e-5  # default tolerances: stations within 10 um of a conv
 # 1e-4..100; the error moves with the output grid); about twice that leaves room for another grid and
 # platform.
 ADAMS_DEFAULT_ACCURACY_M = 3e-6
+# The fixed-step SDIRK against the independent model on short chains: its truncation error there is at
+# most 1e-8 m over 1 s (measured 9e-9 m at 4R, K_theta = 100; 1e-10 m at K_theta <= 1); ten times that.
+SDIRK_AGREEMENT_M = 1e-7
+# One stage update with no step (h gamma = 0) is an exact Newton step on a residual linear in the
+# accelerations: it lands on the chain's acceleration up to rounding (relative to the largest entry).
+STAGE_UPDATE_EXACT_REL = 1e-9
+# SDIRK_ITERATIONS updates from a zero guess, 9R at K_theta = 100 with h gamma = 2.5e-3 (four times the
+# SDIRK's own, so the springs' armature matters: c K / (m l^2) is about 0.5): measured 3e-10 of the
+# stage's size; a Newton matrix without the springs would not converge there at all.
+STAGE_UPDATE_CONVERGED_REL = 1e-6
 CONVERGENCE_OF_L = 0.005  # 19R and 99R within 0.5 % of L at K_theta = 1: the PRBM converges with N
 
 
@@ -255,6 +274,11 @@ def cache(tmp_path, monkeypatch):
 
 def test_default_method_follows_damping_and_size(spec):
     assert make_simulator(build_model(spec, 4, damping="off"), np.array([0.1])).method == "adams"
+    long_order = SDIRK_MIN_LINKS - 1  # the shortest chain the SDIRK takes
+    assert default_method(build_model(spec, long_order, damping="off")) == "sdirk"
+    assert default_method(build_model(spec, long_order - 1, damping="off")) == "adams"
+    assert default_method(build_model(spec, long_order, damping="off"), TIGHT) == "adams"
+    assert default_method(build_model(spec, long_order, damping="off", base="driven")) == "adams"
     assert make_simulator(build_model(spec, 4), np.array([0.1])).method == "bdf-ode"
     assert make_simulator(build_model(spec, 19), np.array([0.1])).method == "bdf-ode"
     assert make_simulator(build_model(spec, 39, damping="consistent"), np.array([0.1])).method == "bdf-ode"
@@ -284,6 +308,90 @@ def test_compiled_and_virtual_machine_agree(spec, cache, method):
     assert compiled.compiled and not interpreted.compiled
     a, b = run(compiled, 1e-2).stations_m, run(interpreted, 1e-2).stations_m
     np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def _relative_accelerations(ref: NumpyPrbm, theta: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """The independent model's joint accelerations (relative angles) at relative angles and rates."""
+    cumulative = np.tril(np.ones((ref.n, ref.n)))
+    absolute = ref.rhs(0.0, np.concatenate([cumulative @ theta, cumulative @ rate]))[ref.n :]
+    return np.diff(absolute, prepend=0.0)
+
+
+def test_stage_update_without_a_step_lands_on_the_chain_acceleration(spec, rng):
+    order, k_theta = 9, 1.0
+    update = implicit_stage_update(build_model(spec, order, damping="off"))
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    theta = np.concatenate([[-0.5], rng.uniform(-0.1, 0.1, order)])
+    rate = rng.uniform(-2, 2, order + 1)
+    guess = rng.normal(0.0, 100.0, order + 1)
+    expected = _relative_accelerations(ref, theta, rate)
+    landed = np.asarray(update(theta, rate, guess, parameter_vector(k_theta, 0.0), 0.0)).ravel()
+    assert np.abs(landed - expected).max() < STAGE_UPDATE_EXACT_REL * np.abs(expected).max()
+
+
+def test_stage_updates_converge_to_the_implicit_stage(spec, rng):
+    order, k_theta, h_gamma = 9, 100.0, 2.5e-3
+    update = implicit_stage_update(build_model(spec, order, damping="off"))
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    theta_known = np.concatenate([[-0.5], rng.uniform(-0.05, 0.05, order)])
+    rate_known = rng.uniform(-1, 1, order + 1)
+
+    def stage_residual(accel):
+        rate = rate_known + h_gamma * accel
+        return accel - _relative_accelerations(ref, theta_known + h_gamma * rate, rate)
+
+    stage = scipy.optimize.fsolve(stage_residual, np.zeros(order + 1), xtol=1e-13)
+    assert np.abs(stage_residual(stage)).max() < 1e-9 * np.abs(stage).max()  # the independent solution
+    accel = np.zeros(order + 1)
+    for _ in range(SDIRK_ITERATIONS):
+        accel = np.asarray(update(theta_known, rate_known, accel, parameter_vector(k_theta, 0.0), h_gamma))
+        accel = accel.ravel()
+    assert np.abs(accel - stage).max() < STAGE_UPDATE_CONVERGED_REL * np.abs(stage).max()
+
+
+@pytest.mark.parametrize(("order", "k_theta"), [(1, 1e-3), (4, 1e-4), (4, 100.0)])
+def test_sdirk_agrees_with_independent_numpy_model(spec, order, k_theta):
+    # Uneven output times, the first after release: the steps are cut to each output interval.
+    t_s = np.array([0.013, 0.05, 0.2, 0.21, 0.5, 0.77, 1.0])
+    model = build_model(spec, order, damping="off")
+    simulator = make_simulator(model, t_s, method="sdirk")
+    assert simulator.method == "sdirk"
+    ref = NumpyPrbm(order, k_theta, **_spec_kwargs(spec))
+    expected = numpy_stations(ref, ref.simulate(t_s), model.station_s_m)
+    result = run(simulator, k_theta, damping_scale=0.0)
+    assert np.linalg.norm(result.stations_m - expected, axis=-1).max() < SDIRK_AGREEMENT_M
+
+
+def test_sdirk_sensitivities_match_finite_differences(spec):
+    # A fixed amount of work per step: the stations are smooth in the parameters (the fit's differences).
+    model = build_model(spec, 4, damping="off")
+    simulator = make_simulator(model, np.linspace(0, 0.5, 11), method="sdirk")
+    x0 = state_from_absolute(np.full(5, -0.3), np.zeros(5))
+    p = parameter_vector(1e-2, 0.0)
+    analytic = _station_jacobian(simulator, x0, p)[:, 0]
+    numeric = _finite_differences(simulator, x0, p, 1e-5)[:, 0]
+    assert np.abs(numeric).max() > 1e-3
+    np.testing.assert_allclose(analytic, numeric, atol=1e-7 * np.abs(numeric).max())
+
+
+def test_sdirk_compiled_and_virtual_machine_agree(spec, cache):
+    model = build_model(spec, 4, damping="off")
+    t_s = np.linspace(0, 0.5, 11)
+    compiled = make_simulator(model, t_s, method="sdirk", compiled=True)
+    interpreted = make_simulator(model, t_s, method="sdirk", compiled=False)
+    assert compiled.compiled and not interpreted.compiled
+    a, b = (
+        run(compiled, 1e-2, damping_scale=0.0).stations_m,
+        run(interpreted, 1e-2, damping_scale=0.0).stations_m,
+    )
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+@pytest.mark.parametrize(("damping", "base"), [("eq12", "free"), ("off", "driven")])
+def test_sdirk_refuses_models_it_cannot_integrate(spec, damping, base):
+    model = build_model(spec, 4, damping=damping, base=base)
+    with pytest.raises(SimulationError, match="sdirk"):
+        make_simulator(model, np.array([0.1]), method="sdirk")
 
 
 def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
