@@ -143,12 +143,18 @@ SDIRK_MIN_TOLERANCE = 1e-6
 """The SDIRK serves only tolerances at least this loose (the defaults): its error, at most 2e-5 m, is
 fixed by its step, and tighter tolerances ask for Adams' accuracy."""
 
-SDIRK_STEPS_PER_PENDULUM_TIME = 512
-"""Steps of the SDIRK per sqrt(L / g) (6.2e-4 s for a 1 m whip): fine enough for the tip's crack of the
-softest chains (99R, K_theta = 1e-4: 2e-5 m; at 341 steps, 1.1e-4 m)."""
+SDIRK_STEPS_PER_PENDULUM_TIME = 768
+"""Steps of the SDIRK per sqrt(L / g) (4.2e-4 s for a 1 m whip). What sets it: an observed start (the
+fit's default) has kinks between links that excite every mode up to the zigzag, and the SDIRK damps
+those it does not resolve (module docstring): on the bundled sample at 99R (K_theta = 0.99) the stations
+then stay within 6.8e-5 m of a converged solution (1.3e-4 m at 512 steps, 2.5e-5 m at 2048: the error
+falls about as the step) and the fitted K_theta lies 0.76 half-widths of Adams' 95 % interval from
+Adams' (1.8 at 512 steps). The tip's crack of the softest chains needs less (99R, K_theta = 1e-4:
+1.8e-5 m)."""
 
-SDIRK_ITERATIONS = 4
-"""Simplified-Newton updates of each SDIRK stage (99R, K_theta = 1e-4: 3 updates left 1.5e-4 m)."""
+SDIRK_ITERATIONS = 3
+"""Simplified-Newton updates of each SDIRK stage: at 768 steps per sqrt(L / g), 3 leave 1.8e-5 m at 99R,
+K_theta = 1e-4 (at 512 steps 3 left 1.5e-4 m and 4 2e-5 m)."""
 
 SDIRK_GAMMA = 0.25
 SDIRK_TABLEAU = (

@@ -36,14 +36,14 @@ DEFAULT_ACCURACY_M = 1e-5  # default tolerances: stations within 10 um of a conv
 # platform.
 ADAMS_DEFAULT_ACCURACY_M = 3e-6
 # The fixed-step SDIRK against the independent model on short chains: its truncation error there is at
-# most 1e-8 m over 1 s (measured 9e-9 m at 4R, K_theta = 100; 1e-10 m at K_theta <= 1); ten times that.
-SDIRK_AGREEMENT_M = 1e-7
+# most 2e-9 m over 1 s (measured 1.9e-9 m at 4R, K_theta = 100; 2e-10 m at K_theta <= 1); ten times that.
+SDIRK_AGREEMENT_M = 2e-8
 # One stage update with no step (h gamma = 0) is an exact Newton step on a residual linear in the
 # accelerations: it lands on the chain's acceleration up to rounding (relative to the largest entry).
 STAGE_UPDATE_EXACT_REL = 1e-9
-# SDIRK_ITERATIONS updates from a zero guess, 9R at K_theta = 100 with h gamma = 2.5e-3 (four times the
-# SDIRK's own, so the springs' armature matters: c K / (m l^2) is about 0.5): measured 3e-10 of the
-# stage's size; a Newton matrix without the springs would not converge there at all.
+# SDIRK_ITERATIONS updates from a zero guess, 9R at K_theta = 100 with h gamma = 2.5e-3 (about twenty
+# times the SDIRK's own, so the springs' armature matters: c K / (m l^2) is about 0.5): measured 2e-8 of
+# the stage's size (each update gains 50-90x); without the springs' armature the updates diverge there.
 STAGE_UPDATE_CONVERGED_REL = 1e-6
 CONVERGENCE_OF_L = 0.005  # 19R and 99R within 0.5 % of L at K_theta = 1: the PRBM converges with N
 
