@@ -12,7 +12,11 @@ repeats interleaved:
   compiles when the library is not cached yet, is reported apart);
 * independent: a second CasADi formulation sharing no code with
   ``pipeline.prbm`` (``tests/casadi_prbm.py``: absolute angles, O(N)
-  Newton-Euler recursion, CVODES with its default options).
+  Newton-Euler recursion, CVODES with its default options);
+* adams (undamped rows whose default is another method, the fixed-step
+  SDIRK): CVODES Adams, the undamped default before it, with its error and
+  the default's against a converged solution (Adams at rtol = atol = 1e-10)
+  in a table of their own.
 
 Run times are those of the integrator call alone (the same work for all
 three: states at every output time), each run timed by both the wall clock
@@ -108,6 +112,11 @@ class Case:
             lambda: independent.integrator(t_s, rtol=params.rtol, atol=params.atol)
         )
         self.reference = independent
+        self.adams = None
+        if damping == "off" and self.simulator.method != "adams":
+            self.adams = make_simulator(self.simulator.model, t_s, params, method="adams")
+            converged = SimulationParams(rtol=1e-10, atol=1e-10, max_num_steps=10**7)
+            self.converged = make_simulator(self.simulator.model, t_s, converged, method="adams")
 
     @staticmethod
     def _legacy(spec, order, damping, t_s, params):
@@ -119,11 +128,25 @@ class Case:
         n = self.order + 1
         p = parameter_vector(k_theta, scale)
         x0 = state_from_absolute(np.zeros(n), np.zeros(n))
-        return {
+        runners = {
             "before": lambda: np.asarray(self.legacy(x0=x0, p=p)["xf"]),
             "after": lambda: np.asarray(self.simulator.integrator(x0=x0, p=p)["xf"]),
             "independent": lambda: np.asarray(self.independent(x0=np.zeros(2 * n), p=p)["xf"]),
         }
+        if self.adams is not None:
+            adams = self.adams
+            runners["adams"] = lambda: np.asarray(adams.integrator(x0=x0, p=p)["xf"])
+        return runners
+
+    def converged_error_m(self, states: np.ndarray, k_theta: float) -> float:
+        """Largest distance of the stations of ``states`` (2n, T) from the converged solution's, metres."""
+        p = parameter_vector(k_theta, 0.0)
+        n = self.order + 1
+        converged = np.asarray(self.converged.integrator(x0=np.zeros(2 * n), p=p)["xf"])
+        stations = self.simulator.model.stations.map(states.shape[1])
+        # (2S, T), x and y interleaved
+        difference = np.asarray(stations(states)) - np.asarray(stations(converged))
+        return float(np.linalg.norm(difference.reshape(-1, 2, states.shape[1]), axis=1).max())
 
     def agreement_m(self, after_states: np.ndarray, independent_states: np.ndarray) -> float:
         """Largest distance between the stations of "after" and "independent", metres."""
@@ -163,6 +186,7 @@ class Row:
     run_cpu_s: dict[str, float]
     spread: float
     agreement_m: float
+    converged_m: dict[str, float] | None = None  # undamped rows with an Adams baseline
 
 
 def measure(case: Case, k_theta: float, repeats: int) -> Row:
@@ -187,7 +211,10 @@ def measure(case: Case, k_theta: float, repeats: int) -> Row:
     agreement = case.agreement_m(last["after"], last["independent"])
     best = {name: min(values) for name, values in times.items()}
     best_cpu = {name: min(values) for name, values in cpu_times.items()}
-    return Row(case.order, case.damping, k_theta, case, best, best_cpu, spread, agreement)
+    converged = None
+    if case.adams is not None:
+        converged = {name: case.converged_error_m(last[name], k_theta) for name in ("after", "adams")}
+    return Row(case.order, case.damping, k_theta, case, best, best_cpu, spread, agreement, converged)
 
 
 HEADER = (
@@ -211,6 +238,27 @@ def print_row(row: Row) -> None:
         f"{row.spread:>5.0%} {row.agreement_m:>8.1e} {method:>10} {case.compile_s:>9.2f}",
         flush=True,
     )
+
+
+def print_adams_baseline(rows: list[Row]) -> None:
+    """Undamped rows whose default is not Adams: the default against Adams, the undamped default before."""
+    baseline = [row for row in rows if row.converged_m is not None]
+    if not baseline:
+        return
+    print("\nundamped: the default against CVODES Adams (the default before), same runs; error = largest")
+    print("station distance from a converged solution (Adams, rtol = atol = 1e-10), metres")
+    print(
+        f"{'N':>3} {'K_th':>6} {'method':>8} | {'wall':>7} {'CPU':>7} {'error m':>8} | {'Adams wall':>10} "
+        f"{'CPU':>7} {'error m':>8} | {'CPU x':>6}"
+    )
+    for row in baseline:
+        assert row.converged_m is not None  # for mypy: filtered above
+        print(
+            f"{row.order:>3} {row.k_theta:>6g} {row.case.simulator.method:>8} | {row.run_s['after']:>7.4f} "
+            f"{row.run_cpu_s['after']:>7.4f} {row.converged_m['after']:>8.1e} | {row.run_s['adams']:>10.4f} "
+            f"{row.run_cpu_s['adams']:>7.4f} {row.converged_m['adams']:>8.1e} | "
+            f"{row.run_cpu_s['adams'] / row.run_cpu_s['after']:>5.2f}x"
+        )
 
 
 def print_targets(rows: list[Row]) -> None:
@@ -290,6 +338,7 @@ def main() -> None:
     spreads = [row.spread for row in rows]
     print(f"\nspread of repeats: median {statistics.median(spreads):.0%}, worst {max(spreads):.0%}")
     print("1st build: the first build of the model in this process (compiles when not cached)")
+    print_adams_baseline(rows)
     print_targets(rows)
     if sensitivity_rows:
         print("\nforward sensitivities, d stations / d log10 K_theta (one integration)")

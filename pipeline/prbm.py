@@ -797,7 +797,7 @@ def implicit_stage_update(model: PrbmModel) -> ca.Function:
     needed, cos_q, sin_q, both_x, both_y = _torque_residual(
         ca.cumsum(theta), ca.cumsum(rate), ca.cumsum(accel), geometry
     )
-    residual = needed - _joint_torques(theta, rate, stiffness, 0.0)
+    residual = needed - _joint_torques(theta, rate, stiffness, ca.SX(0.0))
     c = h_gamma**2
     tension = ca.fmax(-0.5 * geometry["length_m"] * (cos_q * both_x + sin_q * both_y), 0.0)
     armature = ca.vertcat(0.0, c * stiffness * ca.SX.ones(n_links - 1))
