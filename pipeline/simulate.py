@@ -24,9 +24,9 @@ the size of the chain and the tolerances:
     observed start, whose kinks between links excite every mode, 6.8e-5 m at
     99R (Adams: 1.2e-7 m), and the fitted K_theta moves by 1.7e-4 decade (0.76
     of its 95 % half-width). CPU time for 1 s at 99R, K_theta = 1: 0.28 s
-    against Adams' 0.72 s; at 49R 0.14 s against 0.16 s; but at K_theta <=
-    1e-2, where Adams' steps are long, Adams is 2-4x faster (99R: 0.07-0.11 s),
-    and at 10 it is 13x slower. Tolerances tighter than the defaults
+    against Adams' 0.68 s; at 49R 0.14 s against 0.17 s (load 6 on 2 cores);
+    but at K_theta <= 1e-2, where Adams' steps are long, Adams is 2.5-4x
+    faster (99R: 0.07-0.11 s), and at 10 it is 13x slower (3.6 s). Tolerances tighter than the defaults
     (:data:`SDIRK_MIN_TOLERANCE`) ask for Adams. Rejected: CasADi's
     ``collocation`` integrator (Radau, 400 elements: 1e-5 m at 19R but 0.7 s
     there in the virtual machine, 30x Adams; a full Newton step and a sparse
@@ -172,7 +172,7 @@ where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five
 
 SDIRK_MIN_LINKS = 45
 """Smallest undamped chain integrated by the fixed-step SDIRK rather than Adams, between the 40 links
-(39R) where it takes 1.1x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.75x: its cost
+(39R) where it takes 1.3x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.84x: its cost
 grows as the number of links, Adams' (stepping at the zigzag mode's time scale) about as its square
 (module docstring)."""
 
