@@ -93,7 +93,8 @@ For models of :data:`COMPILE_MIN_LINKS` links or more, the right-hand
 side, its Jacobian (BDF) and its first and
 second forward derivatives (for sensitivities) are generated as C by
 CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
-``cc``) and loaded as CasADi external functions: several times faster than
+``cc``) and loaded as CasADi external functions (for the SDIRK, its whole
+step and the step's forward derivative): several times faster than
 CasADi's virtual machine (the dense ODE from :data:`ODE_COMPILE_MIN_LINKS`
 to below :data:`DAE_MIN_LINKS` links, where it is the default: its C grows
 faster than the DAE's). Libraries are cached in ``$WHIP_CACHE_DIR``
@@ -519,7 +520,8 @@ def compiled_oracle(oracle: ca.Function, *, jacobian: NewtonJacobian | None) -> 
     Parameters
     ----------
     oracle : casadi.Function
-        A DAE in CasADi's integrator oracle scheme.
+        A DAE in CasADi's integrator oracle scheme, or the SDIRK's step (any Function whose
+        forward derivative is wanted beside it).
     jacobian : NewtonJacobian or None
         For an implicit (Newton) integrator, the Jacobian blocks it
         factorises: the library then also holds them and the second
@@ -713,7 +715,7 @@ def _weighted(coefficients: tuple[float, ...], values: list[ca.MX]) -> list[ca.M
     return [a * value for a, value in zip(coefficients, values, strict=True)]
 
 
-def sdirk_steps(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sdirk_steps(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The SDIRK's steps from t = 0 over ``times``: (M,) step lengths, s, and (T,) the index of the step
     ending at each output time (-1 for an output at t = 0).
 
@@ -722,7 +724,8 @@ def sdirk_steps(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.nda
     """
     longest_s = math.sqrt(model.spec.length_m / model.spec.gravity_m_s2) / SDIRK_STEPS_PER_PENDULUM_TIME
     lengths = np.diff(np.concatenate([[0.0], times]))
-    counts = np.where(lengths > 0, np.ceil(lengths / longest_s - 1e-9), 0).astype(int)
+    # At least one step for every interval after the first (the times increase strictly).
+    counts = np.where(lengths > 0, np.maximum(np.ceil(lengths / longest_s - 1e-9), 1), 0).astype(int)
     steps = np.repeat(lengths[counts > 0] / counts[counts > 0], counts[counts > 0])
     return steps, np.cumsum(counts) - 1
 
@@ -733,7 +736,7 @@ def _sdirk_states(
     """States (2n, T) in the public state from the fixed-step SDIRK, and whether it runs compiled C."""
     step = _sdirk_step(model)
     external = compiled_oracle(step, jacobian=None) if compiled else None
-    lengths_s, ends = sdirk_steps(model, times)
+    lengths_s, ends = _sdirk_steps(model, times)
     if lengths_s.size == 0:  # one output, at t = 0
         return x0, external is not None
     steps = (external or step).mapaccum("prbm_sdirk_steps", lengths_s.size)
