@@ -4,7 +4,11 @@ Three SUNDIALS integrators through CasADi and a fixed-step implicit
 Runge-Kutta method, chosen by :func:`default_method` from the damping law,
 the size of the chain and the tolerances:
 
-``"sdirk"`` (undamped free chains of :data:`SDIRK_MIN_LINKS` links or more, at the default tolerances)
+``"adams-sdirk"`` (undamped free chains of :data:`SDIRK_MIN_LINKS` links or more, default tolerances)
+    ``"adams"`` below K_theta = :data:`SDIRK_MIN_K_THETA`, ``"sdirk"`` from it,
+    chosen inside the integrator Function from its parameter (the fit varies
+    K_theta inside one Function): each where it is the faster and accurate.
+``"sdirk"``
     Hairer and Wanner's SDIRK4 (:data:`SDIRK_TABLEAU`: five stages, order 4,
     L-stable) with a fixed step (:data:`SDIRK_STEPS_PER_PENDULUM_TIME`), in
     relative angles. It does not resolve the highest chain modes: those whose
@@ -19,14 +23,17 @@ the size of the chain and the tolerances:
     depends on the solution, so the stations are smooth in the parameters
     (the fit's difference quotients). Measured against a converged solution
     (Adams at rtol = atol = 1e-10), 1 s from the straight start, K_theta =
-    1e-4 to 10: at most 1.8e-5 m at 49R to 99R (the tip's crack of the softest
-    chain, 99R at 1e-4), 3e-7 m at K_theta >= 1e-2; from the bundled sample's
+    1e-8 to 100: at most 3.5e-5 m at 49R to 99R (the tip's crack of the
+    softest chains, 99R at 1e-8; 1.8e-5 m at 1e-4), 5e-7 m at K_theta >= 1e-2;
+    but after a soft chain's second crack (beyond 1 s for a whip shorter
+    than 1 m, or a longer window) millimetres (:data:`SDIRK_MIN_K_THETA`); from the bundled sample's
     observed start, whose kinks between links excite every mode, 6.8e-5 m at
     99R (Adams: 1.2e-7 m), and the fitted K_theta moves by 1.7e-4 decade (0.76
     of its 95 % half-width). CPU time for 1 s at 99R, K_theta = 1: 0.28 s
     against Adams' 0.68 s; at 49R 0.14 s against 0.17 s (load 6 on 2 cores);
     but at K_theta <= 1e-2, where Adams' steps are long, Adams is 2.5-4x
-    faster (99R: 0.07-0.11 s), and at 10 it is 13x slower (3.6 s). Tolerances tighter than the defaults
+    faster (99R: 0.07-0.11 s), hence ``"adams-sdirk"``; at 10 Adams is 13x
+    slower (3.6 s), at 100 47x (13 s). Tolerances tighter than the defaults
     (:data:`SDIRK_MIN_TOLERANCE`) ask for Adams. Rejected: CasADi's
     ``collocation`` integrator (Radau, 400 elements: 1e-5 m at 19R but 0.7 s
     there in the virtual machine, 30x Adams; a full Newton step and a sparse
@@ -163,7 +170,7 @@ from pipeline.prbm import (
 )
 from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, StationTracks, frozen_array
 
-Method = Literal["adams", "bdf-dae", "bdf-ode", "sdirk"]
+Method = Literal["adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"]
 """Integration method (module docstring)."""
 
 DAE_MIN_LINKS = 45
@@ -176,6 +183,14 @@ SDIRK_MIN_LINKS = 45
 (39R) where it takes 1.3x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.84x: its cost
 grows as the number of links, Adams' (stepping at the zigzag mode's time scale) about as its square
 (module docstring)."""
+
+SDIRK_MIN_K_THETA = 0.1
+"""Where ``"adams-sdirk"`` switches: Adams below this K_theta, the SDIRK from it. Softer chains crack
+again after their first swing (1.4 s sqrt(L / 1 m) after release) and the SDIRK, damping what it does not
+resolve, then errs by millimetres (L = 0.5 m, 49R, K_theta = 1e-3: 1.1e-3 m at 1 s, Adams 4e-6 m; 1 m,
+99R, K_theta = 1e-2 over 2 s: 5.6e-2 m, Adams 4.5e-3 m); from K_theta = 0.1 it stays within 8.3e-7 m
+there (Adams 1.3e-7 m); and Adams is the faster below (99R: 0.33 s against 0.28 s at 0.1, 0.11 s
+against 0.28 s at 1e-2)."""
 
 SDIRK_MIN_TOLERANCE = 1e-6
 """The SDIRK serves only tolerances at least this loose (the defaults): its error, at most 2e-5 m, is
@@ -253,7 +268,7 @@ class Simulator:
     trajectory : casadi.Function
         ``(x0[2n], p[2]) -> xy[2S, T]``: station positions at every output
         time, differentiable with respect to ``p`` and ``x0``.
-    method : {"adams", "bdf-dae", "bdf-ode", "sdirk"}
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"}
         Which integrator runs (module docstring).
     compiled : bool
         Whether the model's equations run as compiled C.
@@ -289,7 +304,8 @@ def default_method(model: PrbmModel, params: SimulationParams | None = None) -> 
     if model.is_undamped:
         params = SimulationParams() if params is None else params
         loose = min(params.rtol, params.atol) >= SDIRK_MIN_TOLERANCE
-        return "sdirk" if _sdirk_applies(model) and model.n_links >= SDIRK_MIN_LINKS and loose else "adams"
+        long_free = _sdirk_applies(model) and model.n_links >= SDIRK_MIN_LINKS
+        return "adams-sdirk" if long_free and loose else "adams"
     return "bdf-dae" if model.n_links >= DAE_MIN_LINKS else "bdf-ode"
 
 
@@ -663,19 +679,37 @@ def _integrator(
     """
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     oracle_p = p if drive_p is None else ca.vertcat(p, ca.DM(drive_p))
+    if method == "adams-sdirk":
+        # Only the branch taken runs (short-circuiting); the stations jump by the SDIRK's error at the switch.
+        adams, adams_compiled = _public_states(model, times, params, "adams", compiled, x0, oracle_p)
+        sdirk, sdirk_compiled = _public_states(model, times, params, "sdirk", compiled, x0, oracle_p)
+        xf = ca.if_else(p[0] >= math.log10(SDIRK_MIN_K_THETA), sdirk, adams, True)
+        is_compiled = adams_compiled and sdirk_compiled
+    else:
+        xf, is_compiled = _public_states(model, times, params, method, compiled, x0, oracle_p)
+    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+
+
+def _public_states(
+    model: PrbmModel,
+    times: np.ndarray,
+    params: SimulationParams,
+    method: Method,
+    compiled: bool,
+    x0: ca.MX,
+    oracle_p: ca.MX,
+) -> tuple[ca.MX, bool]:
+    """States (2n, T) in the public state from one method, and whether it runs compiled C."""
     if method == "sdirk":
-        xf, is_compiled = _sdirk_states(model, times, x0, oracle_p, compiled)
-        return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+        return _sdirk_states(model, times, x0, oracle_p, compiled)
     options = _integrator_options(params, method)
     if method == "bdf-ode":
-        xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p, compiled)
-    else:
-        # The DAE and the Adams ODE integrate absolute angles and rates.
-        x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
-        states_of = _dae_states if method == "bdf-dae" else _adams_states
-        states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
-        xf = ca.mtimes(_differences(model.n_links), states)
-    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+        return _dense_ode_states(model, times, options, x0, oracle_p, compiled)
+    # The DAE and the Adams ODE integrate absolute angles and rates.
+    x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
+    states_of = _dae_states if method == "bdf-dae" else _adams_states
+    states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
+    return ca.mtimes(_differences(model.n_links), states), is_compiled
 
 
 def _sdirk_applies(model: PrbmModel) -> bool:
@@ -815,7 +849,7 @@ def make_simulator(
         at t = 0.
     params : SimulationParams, optional
         Tolerances and step budget; defaults as in :class:`SimulationParams`.
-    method : {"adams", "bdf-dae", "bdf-ode", "sdirk"}, optional
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"}, optional
         Integrator; default :func:`default_method`.
     compiled : bool, optional
         Run the model's equations as compiled C; default for models of
@@ -835,9 +869,9 @@ def make_simulator(
     method = default_method(model, params) if method is None else method
     if method not in get_args(Method):
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
-    if method == "sdirk" and not _sdirk_applies(model):
+    if method in ("sdirk", "adams-sdirk") and not _sdirk_applies(model):
         raise SimulationError(
-            "method 'sdirk': expected an undamped model with a free base; use 'adams' or a BDF method"
+            f"method {method!r}: expected an undamped model with a free base; use 'adams' or a BDF method"
         )
     profile = _drive_profile_for(model, drive, times)
     if compiled is None:
@@ -908,7 +942,13 @@ def initial_state_vector(
     return state_from_absolute(angles, rates)
 
 
-_SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES", "sdirk": "SDIRK"}
+_SOLVER_NAMES = {
+    "adams": "CVODES",
+    "bdf-dae": "IDAS",
+    "bdf-ode": "CVODES",
+    "sdirk": "SDIRK",
+    "adams-sdirk": "CVODES or the SDIRK",
+}
 
 
 def run(

@@ -15,6 +15,7 @@ from pipeline.prbm import build_model, implicit_stage_update, state_from_absolut
 from pipeline.records import InitialState
 from pipeline.simulate import (
     SDIRK_ITERATIONS,
+    SDIRK_MIN_K_THETA,
     SDIRK_MIN_LINKS,
     SimulationError,
     default_method,
@@ -275,7 +276,7 @@ def cache(tmp_path, monkeypatch):
 def test_default_method_follows_damping_and_size(spec):
     assert make_simulator(build_model(spec, 4, damping="off"), np.array([0.1])).method == "adams"
     long_order = SDIRK_MIN_LINKS - 1  # the shortest chain the SDIRK takes
-    assert default_method(build_model(spec, long_order, damping="off")) == "sdirk"
+    assert default_method(build_model(spec, long_order, damping="off")) == "adams-sdirk"
     assert default_method(build_model(spec, long_order - 1, damping="off")) == "adams"
     assert default_method(build_model(spec, long_order, damping="off"), TIGHT) == "adams"
     assert default_method(build_model(spec, long_order, damping="off", base="driven")) == "adams"
@@ -387,11 +388,25 @@ def test_sdirk_compiled_and_virtual_machine_agree(spec, cache):
     np.testing.assert_allclose(a, b, atol=1e-12)
 
 
+@pytest.mark.parametrize("method", ["sdirk", "adams-sdirk"])
 @pytest.mark.parametrize(("damping", "base"), [("eq12", "free"), ("off", "driven")])
-def test_sdirk_refuses_models_it_cannot_integrate(spec, damping, base):
+def test_sdirk_refuses_models_it_cannot_integrate(spec, damping, base, method):
     model = build_model(spec, 4, damping=damping, base=base)
     with pytest.raises(SimulationError, match="sdirk"):
-        make_simulator(model, np.array([0.1]), method="sdirk")
+        make_simulator(model, np.array([0.1]), method=method)
+
+
+def test_adams_sdirk_runs_adams_below_its_switch_and_the_sdirk_from_it(spec):
+    model = build_model(spec, 2, damping="off")
+    t_s = np.linspace(0, 0.3, 7)
+    switched = make_simulator(model, t_s, method="adams-sdirk")
+    for k_theta, method in ((0.5 * SDIRK_MIN_K_THETA, "adams"), (SDIRK_MIN_K_THETA, "sdirk")):
+        alone = make_simulator(model, t_s, method=method)
+        expected = run(alone, k_theta, damping_scale=0.0).stations_m
+        np.testing.assert_array_equal(run(switched, k_theta, damping_scale=0.0).stations_m, expected)
+        # Differentiated through the switch, as the fit's sensitivities would be.
+        x0, p = np.zeros(2 * model.n_links), parameter_vector(k_theta, 0.0)
+        np.testing.assert_array_equal(_station_jacobian(switched, x0, p), _station_jacobian(alone, x0, p))
 
 
 def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
