@@ -400,13 +400,19 @@ def test_adams_sdirk_runs_adams_below_its_switch_and_the_sdirk_from_it(spec):
     model = build_model(spec, 2, damping="off")
     t_s = np.linspace(0, 0.3, 7)
     switched = make_simulator(model, t_s, method="adams-sdirk")
+    # Through the switch CVODES' forward sensitivities (default tolerances) are asked for in another batch of
+    # directions, which moves them within its error control: measured 3e-5 of the largest; the SDIRK's are
+    # the same operations.
+    derivative_rel = {"adams": 1e-4, "sdirk": 0.0}
     for k_theta, method in ((0.5 * SDIRK_MIN_K_THETA, "adams"), (SDIRK_MIN_K_THETA, "sdirk")):
         alone = make_simulator(model, t_s, method=method)
         expected = run(alone, k_theta, damping_scale=0.0).stations_m
         np.testing.assert_array_equal(run(switched, k_theta, damping_scale=0.0).stations_m, expected)
         # Differentiated through the switch, as the fit's sensitivities would be.
         x0, p = np.zeros(2 * model.n_links), parameter_vector(k_theta, 0.0)
-        np.testing.assert_array_equal(_station_jacobian(switched, x0, p), _station_jacobian(alone, x0, p))
+        jacobian = _station_jacobian(alone, x0, p)
+        difference = np.abs(_station_jacobian(switched, x0, p) - jacobian).max()
+        assert difference <= derivative_rel[method] * np.abs(jacobian).max()
 
 
 def test_bdf_dae_agrees_with_the_dense_ode_at_high_order(spec):
