@@ -209,6 +209,9 @@ SDIRK_ITERATIONS = 3
 """Simplified-Newton updates of each SDIRK stage: at 768 steps per sqrt(L / g), 3 leave 1.8e-5 m at 99R,
 K_theta = 1e-4 (at 512 steps 3 left 1.5e-4 m and 4 2e-5 m)."""
 
+SDIRK_SEGMENT_STEPS = 64
+"""Most steps of a segment of the SDIRK's step loop (:func:`_sdirk_segments`)."""
+
 SDIRK_GAMMA = 0.25
 SDIRK_TABLEAU = (
     (0.25,),
@@ -749,19 +752,35 @@ def _weighted(coefficients: tuple[float, ...], values: list[ca.MX]) -> list[ca.M
     return [a * value for a, value in zip(coefficients, values, strict=True)]
 
 
-def _sdirk_steps(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The SDIRK's steps from t = 0 over ``times``: (M,) step lengths, s, and (T,) the index of the step
-    ending at each output time (-1 for an output at t = 0).
+def _sdirk_segments(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The SDIRK's steps from t = 0 over ``times``, in segments of equal numbers of steps.
 
     Each output interval is cut into equal steps of at most sqrt(L / g) /
-    :data:`SDIRK_STEPS_PER_PENDULUM_TIME`.
+    :data:`SDIRK_STEPS_PER_PENDULUM_TIME`, and its steps into segments of at most
+    :data:`SDIRK_SEGMENT_STEPS`, padded with steps of zero length (which return their state).
+
+    Returns
+    -------
+    lengths_s : (G, B) float64
+        Each segment's step lengths, seconds (B the most steps any segment takes).
+    ends : (T,) int
+        The segment whose end is each output time (-1 for an output at t = 0).
     """
     longest_s = math.sqrt(model.spec.length_m / model.spec.gravity_m_s2) / SDIRK_STEPS_PER_PENDULUM_TIME
-    lengths = np.diff(np.concatenate([[0.0], times]))
+    intervals_s = np.diff(np.concatenate([[0.0], times]))
     # At least one step for every interval after the first (the times increase strictly).
-    counts = np.where(lengths > 0, np.maximum(np.ceil(lengths / longest_s - 1e-9), 1), 0).astype(int)
-    steps = np.repeat(lengths[counts > 0] / counts[counts > 0], counts[counts > 0])
-    return steps, np.cumsum(counts) - 1
+    counts = np.where(intervals_s > 0, np.maximum(np.ceil(intervals_s / longest_s - 1e-9), 1), 0).astype(int)
+    width = int(min(max(counts.max(), 1), SDIRK_SEGMENT_STEPS))
+    rows: list[np.ndarray] = []
+    ends = []
+    for interval_s, count in zip(intervals_s, counts, strict=True):
+        steps = np.full(count, interval_s / max(count, 1))
+        for first in range(0, count, width):
+            row = np.zeros(width)
+            row[: steps[first : first + width].size] = steps[first : first + width]
+            rows.append(row)
+        ends.append(len(rows) - 1)
+    return np.array(rows).reshape(-1, width), np.array(ends)
 
 
 def _sdirk_states(
@@ -770,11 +789,19 @@ def _sdirk_states(
     """States (2n, T) in the public state from the fixed-step SDIRK, and whether it runs compiled C."""
     step = _sdirk_step(model)
     external = compiled_oracle(step, jacobian=None) if compiled else None
-    lengths_s, ends = _sdirk_steps(model, times)
+    lengths_s, ends = _sdirk_segments(model, times)
     if lengths_s.size == 0:  # one output, at t = 0
         return x0, external is not None
-    steps = (external or step).mapaccum("prbm_sdirk_steps", lengths_s.size)
-    states = steps(x0, ca.repmat(p, 1, lengths_s.size), ca.DM(lengths_s).T)
+    # A loop over segments of a loop over steps: CasADi builds a mapaccum over a few hundred segments
+    # in milliseconds, one over thousands of steps in a tenth of a second (99R, 1 s).
+    count, width = lengths_s.shape
+    x, h, p_segment = ca.MX.sym("x", x0.numel()), ca.MX.sym("h", 1, width), ca.MX.sym("p", p.numel())
+    steps = (external or step).mapaccum("prbm_sdirk_segment_steps", width)
+    segment_end = steps(x, ca.repmat(p_segment, 1, width), h)[:, -1]
+    segment = ca.Function("prbm_sdirk_segment", [x, p_segment, h], [segment_end])
+    states = segment.mapaccum("prbm_sdirk_segments", count)(
+        x0, ca.repmat(p, 1, count), ca.DM(lengths_s.ravel()).T
+    )
     return ca.horzcat(*(x0 if end < 0 else states[:, int(end)] for end in ends)), external is not None
 
 
