@@ -7,45 +7,51 @@ the size of the chain and the tolerances:
 ``"adams-sdirk"`` (undamped free chains of :data:`SDIRK_MIN_LINKS` links or more, default tolerances)
     ``"adams"`` below K_theta = :data:`SDIRK_MIN_K_THETA`, ``"sdirk"`` from it,
     chosen inside the integrator Function from its parameter (the fit varies
-    K_theta inside one Function): each where it is the faster and accurate.
+    K_theta inside one Function): each where it is accurate and, at 99R, the
+    faster. The bundled sample's 99R undamped fit: 9.4 s against 36 s with
+    Adams alone (load 4-6 on 2 cores), K_theta 1.7e-4 decade from Adams' (0.76
+    of its 95 % half-width, inside its interval).
 ``"sdirk"``
     Hairer and Wanner's SDIRK4 (:data:`SDIRK_TABLEAU`: five stages, order 4,
     L-stable) with a fixed step (:data:`SDIRK_STEPS_PER_PENDULUM_TIME`), in
     relative angles. It does not resolve the highest chain modes: those whose
     period is shorter than a few steps it damps within a few steps, whatever
-    K_theta, so its cost does not follow K_theta (the fit varies it inside one
-    Function). Each stage's accelerations take :data:`SDIRK_ITERATIONS`
-    simplified-Newton updates (:func:`pipeline.prbm.implicit_stage_update`):
-    the residual is the joint torques the motion needs (Newton-Euler, O(N)),
-    the Newton matrix M + c K + c C^T G C (mass matrix, springs, tension
-    along the links) is solved in O(N) by the articulated-body algorithm with
-    joint armatures and extra link inertias, and no iteration count or step
-    depends on the solution, so the stations are smooth in the parameters
-    (the fit's difference quotients). Measured against a converged solution
-    (Adams at rtol = atol = 1e-10), 1 s from the straight start, K_theta =
-    1e-8 to 100: at most 3.5e-5 m at 49R to 99R (the tip's crack of the
-    softest chains, 99R at 1e-8; 1.8e-5 m at 1e-4), 5e-7 m at K_theta >= 1e-2;
-    but after a soft chain's second crack (beyond 1 s for a whip shorter
-    than 1 m, or a longer window) millimetres (:data:`SDIRK_MIN_K_THETA`); from the bundled sample's
-    observed start, whose kinks between links excite every mode, 6.8e-5 m at
-    99R (Adams: 1.2e-7 m), and the fitted K_theta moves by 1.7e-4 decade (0.76
-    of its 95 % half-width). CPU time for 1 s at 99R, K_theta = 1: 0.28 s
-    against Adams' 0.68 s; at 49R 0.14 s against 0.17 s (load 6 on 2 cores);
-    but at K_theta <= 1e-2, where Adams' steps are long, Adams is 2.5-4x
-    faster (99R: 0.07-0.11 s), hence ``"adams-sdirk"``; at 10 Adams is 13x
-    slower (3.6 s), at 100 47x (13 s). Tolerances tighter than the defaults
-    (:data:`SDIRK_MIN_TOLERANCE`) ask for Adams. Rejected: CasADi's
-    ``collocation`` integrator (Radau, 400 elements: 1e-5 m at 19R but 0.7 s
-    there in the virtual machine, 30x Adams; a full Newton step and a sparse
-    factorisation at every iteration of every element, its Newton failing at
-    K_theta = 10); IDAS (BDF) on the DAE, undamped: 1.9 s (K_theta = 1) and
-    4.8 s (10) at 99R, rtol 1e-6, as BDF orders 3 to 5 are unstable near the
-    imaginary axis (max order 3: 5.0 s and 19 s); IDAS at max order 2 (A-stable
-    BDF2): 0.37 s at rtol 3e-5 with 7e-5 m, 0.6 s at 1e-5, order 2 needing
-    7000 steps. Kept from the trials: the tension term of the Newton matrix
-    (99R, K_theta = 1e-4, 1.25e-3 s steps, 3 updates: 1.4e-3 m with it, 2.2e-3 m
-    without), and one function for the residual and the solve, which share
-    the angles' sines and cosines (1.5x less CPU time than two).
+    K_theta, so its cost does not follow K_theta. Each stage's accelerations
+    take :data:`SDIRK_ITERATIONS` simplified-Newton updates
+    (:func:`pipeline.prbm.implicit_stage_update`): the residual is the joint
+    torques the motion needs (Newton-Euler, O(N)); the Newton matrix M + c K
+    + c C^T G C (mass matrix, springs, tension along the links) is solved in
+    O(N) by the articulated-body algorithm with joint armatures and extra
+    link inertias; no iteration count or step depends on the solution, so
+    the stations are smooth in the parameters (the fit's difference
+    quotients).
+
+    Measured against a converged solution (Adams at rtol = atol = 1e-10),
+    1 s from the straight start, 49R to 99R: at most 3.5e-5 m for K_theta =
+    1e-8 to 100 (the tip's crack of the softest chains: 99R at 1e-8; 1.8e-5 m
+    at 1e-4), 5e-7 m from K_theta = 1e-2. From the bundled sample's observed
+    start, whose kinks between links excite every mode, 6.8e-5 m at 99R
+    (Adams: 1.2e-7 m). After a soft chain's second crack (within 1 s for a
+    whip shorter than 1 m, or in a longer window), millimetres: hence
+    :data:`SDIRK_MIN_K_THETA`. CPU time for 1 s, K_theta = 1: 0.28 s at 99R
+    against Adams' 0.68-0.74 s, 0.14 s at 49R against 0.17 s (load 4-6 on 2
+    cores); at 10 Adams takes 13x as long (3.6 s at 99R), at 100 47x (13 s);
+    at K_theta <= 1e-2, where Adams' steps are long, it takes 2.5-4x less
+    (99R: 0.07-0.11 s). Tolerances tighter than the defaults
+    (:data:`SDIRK_MIN_TOLERANCE`) ask for Adams.
+
+    Rejected: CasADi's ``collocation`` integrator (Radau, 400 elements: 1e-5 m
+    at 19R but 0.7 s there in the virtual machine, 30x Adams; a full Newton
+    step and a sparse factorisation at every iteration of every element, its
+    Newton failing at K_theta = 10); IDAS (BDF) on the DAE, undamped: 1.9 s
+    (K_theta = 1) and 4.8 s (10) at 99R, rtol 1e-6, as BDF orders 3 to 5 are
+    unstable near the imaginary axis (max order 3: 5.0 s and 19 s); IDAS at
+    max order 2 (A-stable BDF2): 0.37 s at rtol 3e-5 with 7e-5 m, 0.6 s at
+    1e-5, order 2 needing 7000 steps. Kept from the trials: the tension term
+    of the Newton matrix (99R, K_theta = 1e-4, 1.25e-3 s steps, 3 updates:
+    1.4e-3 m with it, 2.2e-3 m without), and one function for the residual
+    and the solve, which share the angles' sines and cosines (1.5x less CPU
+    time than two).
 ``"adams"`` (other undamped models)
     CVODES Adams-Moulton with functional iteration on the explicit ODE
     (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
