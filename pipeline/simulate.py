@@ -185,7 +185,7 @@ where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five
 (module docstring)."""
 
 SDIRK_MIN_LINKS = 45
-"""Smallest undamped chain integrated by the fixed-step SDIRK rather than Adams, between the 40 links
+"""Smallest undamped chain integrated by ``"adams-sdirk"`` rather than Adams alone, between the 40 links
 (39R) where it takes 1.3x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.84x: its cost
 grows as the number of links, Adams' (stepping at the zigzag mode's time scale) about as its square
 (module docstring)."""
@@ -199,8 +199,9 @@ there (Adams 1.3e-7 m); and Adams is the faster below (99R: 0.33 s against 0.28 
 against 0.28 s at 1e-2)."""
 
 SDIRK_MIN_TOLERANCE = 1e-6
-"""The SDIRK serves only tolerances at least this loose (the defaults): its error, at most 2e-5 m, is
-fixed by its step, and tighter tolerances ask for Adams' accuracy."""
+"""The SDIRK serves only tolerances at least this loose (the defaults): its error (at most 3.5e-5 m over
+1 s from a straight start, 6.8e-5 m from the sample's observed one) is fixed by its step, and tighter
+tolerances ask for Adams' accuracy."""
 
 SDIRK_STEPS_PER_PENDULUM_TIME = 768
 """Steps of the SDIRK per sqrt(L / g) (4.2e-4 s for a 1 m whip). What sets it: an observed start (the
