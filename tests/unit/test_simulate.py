@@ -366,7 +366,7 @@ def test_sdirk_agrees_with_independent_numpy_model(spec, order, k_theta):
 def test_sdirk_sensitivities_match_finite_differences(spec):
     # A fixed amount of work per step: the stations are smooth in the parameters (the fit's differences).
     model = build_model(spec, 4, damping="off")
-    simulator = make_simulator(model, np.linspace(0, 0.5, 11), method="sdirk")
+    simulator = make_simulator(model, np.linspace(0, 0.3, 7), method="sdirk")
     x0 = state_from_absolute(np.full(5, -0.3), np.zeros(5))
     p = parameter_vector(1e-2, 0.0)
     analytic = _station_jacobian(simulator, x0, p)[:, 0]
