@@ -1,9 +1,58 @@
 """Integrate a built PRBM and sample its stations.
 
-Three SUNDIALS integrators through CasADi, chosen by :func:`default_method`
-from the damping law and the size of the chain:
+Three SUNDIALS integrators through CasADi and a fixed-step implicit
+Runge-Kutta method, chosen by :func:`default_method` from the damping law,
+the size of the chain and the tolerances:
 
-``"adams"`` (undamped models)
+``"adams-sdirk"`` (undamped free chains of :data:`SDIRK_MIN_LINKS` links or more, default tolerances)
+    ``"adams"`` below K_theta = :data:`SDIRK_MIN_K_THETA`, ``"sdirk"`` from it,
+    chosen inside the integrator Function from its parameter (the fit varies
+    K_theta inside one Function): each where it is accurate and, at 99R, the
+    faster. The bundled sample's 99R undamped fit: 9.4 s against 36 s with
+    Adams alone (load 4-6 on 2 cores), K_theta 1.7e-4 decade from Adams' (0.76
+    of its 95 % half-width, inside its interval).
+``"sdirk"``
+    Hairer and Wanner's SDIRK4 (:data:`SDIRK_TABLEAU`: five stages, order 4,
+    L-stable) with a fixed step (:data:`SDIRK_STEPS_PER_PENDULUM_TIME`), in
+    relative angles. It does not resolve the highest chain modes: those whose
+    period is shorter than a few steps it damps within a few steps, whatever
+    K_theta, so its cost does not follow K_theta. Each stage's accelerations
+    take :data:`SDIRK_ITERATIONS` simplified-Newton updates
+    (:func:`pipeline.prbm.implicit_stage_update`): the residual is the joint
+    torques the motion needs (Newton-Euler, O(N)); the Newton matrix M + c K
+    + c C^T G C (mass matrix, springs, tension along the links) is solved in
+    O(N) by the articulated-body algorithm with joint armatures and extra
+    link inertias; no iteration count or step depends on the solution, so
+    the stations are smooth in the parameters (the fit's difference
+    quotients).
+
+    Measured against a converged solution (Adams at rtol = atol = 1e-10),
+    1 s from the straight start, 49R to 99R: at most 3.5e-5 m for K_theta =
+    1e-8 to 100 (the tip's crack of the softest chains: 99R at 1e-8; 1.8e-5 m
+    at 1e-4), 5e-7 m from K_theta = 1e-2. From the bundled sample's observed
+    start, whose kinks between links excite every mode, 6.8e-5 m at 99R
+    (Adams: 1.2e-7 m). After a soft chain's second crack (within 1 s for a
+    whip shorter than 1 m, or in a longer window), millimetres: hence
+    :data:`SDIRK_MIN_K_THETA`. CPU time for 1 s, K_theta = 1: 0.28 s at 99R
+    against Adams' 0.68-0.74 s, 0.14 s at 49R against 0.17 s (load 4-6 on 2
+    cores); at 10 Adams takes 13x as long (3.6 s at 99R), at 100 47x (13 s);
+    at K_theta <= 1e-2, where Adams' steps are long, it takes 2.5-4x less
+    (99R: 0.07-0.11 s). Tolerances tighter than the defaults
+    (:data:`SDIRK_MIN_TOLERANCE`) ask for Adams.
+
+    Rejected: CasADi's ``collocation`` integrator (Radau, 400 elements: 1e-5 m
+    at 19R but 0.7 s there in the virtual machine, 30x Adams; a full Newton
+    step and a sparse factorisation at every iteration of every element, its
+    Newton failing at K_theta = 10); IDAS (BDF) on the DAE, undamped: 1.9 s
+    (K_theta = 1) and 4.8 s (10) at 99R, rtol 1e-6, as BDF orders 3 to 5 are
+    unstable near the imaginary axis (max order 3: 5.0 s and 19 s); IDAS at
+    max order 2 (A-stable BDF2): 0.37 s at rtol 3e-5 with 7e-5 m, 0.6 s at
+    1e-5, order 2 needing 7000 steps. Kept from the trials: the tension term
+    of the Newton matrix (99R, K_theta = 1e-4, 1.25e-3 s steps, 3 updates:
+    1.4e-3 m with it, 2.2e-3 m without), and one function for the residual
+    and the solve, which share the angles' sines and cosines (1.5x less CPU
+    time than two).
+``"adams"`` (other undamped models)
     CVODES Adams-Moulton with functional iteration on the explicit ODE
     (:attr:`pipeline.prbm.PrbmModel.ode`) in absolute angles and rates.
     Without damping the highest chain modes persist and every method must
@@ -41,8 +90,9 @@ from the damping law and the size of the chain:
     as long to compile (67 s against 10 s), and at 59R it is 7x slower
     (CasADi's OpenBLAS threads its 120 x 120 LU on a loaded machine).
 
-All three control the error in the angles (rad) and rates (rad/s) with the
-same ``rtol`` and ``atol``. At the defaults, rtol = atol = 1e-6, station
+The three SUNDIALS methods control the error in the angles (rad) and rates
+(rad/s) with the same ``rtol`` and ``atol`` (the SDIRK's error is set by its
+step, see above). At the defaults, rtol = atol = 1e-6, station
 positions stay within about 1e-5 m of a converged solution over 1 s (N = 19
 to 99, K_theta = 1e-4 to 100: at most 1.4e-5 m with the DAE, 1.7e-6 m with
 Adams; the dense ODE at 19R and 29R at most 4e-6 m for K_theta <= 1 and
@@ -56,7 +106,8 @@ For models of :data:`COMPILE_MIN_LINKS` links or more, the right-hand
 side, its Jacobian (BDF) and its first and
 second forward derivatives (for sensitivities) are generated as C by
 CasADi, compiled with the C compiler named by ``$CC`` (default ``gcc``, else
-``cc``) and loaded as CasADi external functions: several times faster than
+``cc``) and loaded as CasADi external functions (for the SDIRK, its whole
+step and the step's forward derivative): several times faster than
 CasADi's virtual machine (the dense ODE from :data:`ODE_COMPILE_MIN_LINKS`
 to below :data:`DAE_MIN_LINKS` links, where it is the default: its C grows
 faster than the DAE's). Libraries are cached in ``$WHIP_CACHE_DIR``
@@ -116,16 +167,68 @@ from scipy.interpolate import CubicSpline
 
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
-from pipeline.prbm import PrbmModel, absolute_from_state, ode_newton_jacobian, state_from_absolute
+from pipeline.prbm import (
+    PrbmModel,
+    absolute_from_state,
+    implicit_stage_update,
+    ode_newton_jacobian,
+    state_from_absolute,
+)
 from pipeline.records import BaseDrive, InitialState, RecordError, SimResult, StationTracks, frozen_array
 
-Method = Literal["adams", "bdf-dae", "bdf-ode"]
+Method = Literal["adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"]
 """Integration method (module docstring)."""
 
 DAE_MIN_LINKS = 45
 """Smallest damped chain integrated as the banded DAE rather than the dense ODE: between the 40 links (39R)
 where the ODE is 1.9x as fast and the 50 (49R) where it gains only 1.3x for five times the compile time
 (module docstring)."""
+
+SDIRK_MIN_LINKS = 45
+"""Smallest undamped chain integrated by ``"adams-sdirk"`` rather than Adams alone, between the 40 links
+(39R) where it takes 1.3x Adams' CPU time at K_theta = 1 and the 50 (49R) where it takes 0.84x: its cost
+grows as the number of links, Adams' (stepping at the zigzag mode's time scale) about as its square
+(module docstring)."""
+
+SDIRK_MIN_K_THETA = 0.1
+"""Where ``"adams-sdirk"`` switches: Adams below this K_theta, the SDIRK from it. Softer chains crack
+again after their first swing (1.4 s sqrt(L / 1 m) after release) and the SDIRK, damping what it does not
+resolve, then errs by millimetres (L = 0.5 m, 49R, K_theta = 1e-3: 1.1e-3 m at 1 s, Adams 4e-6 m; 1 m,
+99R, K_theta = 1e-2 over 2 s: 5.6e-2 m, Adams 4.5e-3 m); from K_theta = 0.1 it stays within 8.3e-7 m
+there (Adams 1.3e-7 m); and Adams is the faster below (99R: 0.33 s against 0.28 s at 0.1, 0.11 s
+against 0.28 s at 1e-2)."""
+
+SDIRK_MIN_TOLERANCE = 1e-6
+"""The SDIRK serves only tolerances at least this loose (the defaults): its error (at most 3.5e-5 m over
+1 s from a straight start, 6.8e-5 m from the sample's observed one) is fixed by its step, and tighter
+tolerances ask for Adams' accuracy."""
+
+SDIRK_STEPS_PER_PENDULUM_TIME = 768
+"""Steps of the SDIRK per sqrt(L / g) (4.2e-4 s for a 1 m whip). What sets it: an observed start (the
+fit's default) has kinks between links that excite every mode up to the zigzag, and the SDIRK damps
+those it does not resolve (module docstring): on the bundled sample at 99R (K_theta = 0.99) the stations
+then stay within 6.8e-5 m of a converged solution (1.3e-4 m at 512 steps, 2.5e-5 m at 2048: the error
+falls about as the step) and the fitted K_theta lies 0.76 half-widths of Adams' 95 % interval from
+Adams' (1.8 at 512 steps). The tip's crack of the softest chains needs less (99R, K_theta = 1e-4:
+1.8e-5 m)."""
+
+SDIRK_ITERATIONS = 3
+"""Simplified-Newton updates of each SDIRK stage: at 768 steps per sqrt(L / g), 3 leave 1.8e-5 m at 99R,
+K_theta = 1e-4 (at 512 steps 3 left 1.5e-4 m and 4 2e-5 m)."""
+
+SDIRK_SEGMENT_STEPS = 64
+"""Most steps of a segment of the SDIRK's step loop (:func:`_sdirk_segments`)."""
+
+SDIRK_GAMMA = 0.25
+SDIRK_TABLEAU = (
+    (0.25,),
+    (0.5, 0.25),
+    (17 / 50, -1 / 25, 0.25),
+    (371 / 1360, -137 / 2720, 15 / 544, 0.25),
+    (25 / 24, -49 / 48, 125 / 16, -85 / 12, 0.25),
+)
+"""Hairer and Wanner's SDIRK4 (Solving ODEs II, Table IV.6.5): five stages, order 4, L-stable and stiffly
+accurate (the last stage is the step's result)."""
 
 COMPILE_MIN_LINKS = 10
 """Smallest chain whose equations are compiled to C; smaller ones run in milliseconds anyway."""
@@ -175,7 +278,7 @@ class Simulator:
     trajectory : casadi.Function
         ``(x0[2n], p[2]) -> xy[2S, T]``: station positions at every output
         time, differentiable with respect to ``p`` and ``x0``.
-    method : {"adams", "bdf-dae", "bdf-ode"}
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"}
         Which integrator runs (module docstring).
     compiled : bool
         Whether the model's equations run as compiled C.
@@ -205,10 +308,14 @@ def _check_times(t_s: np.ndarray) -> np.ndarray:
     return times
 
 
-def default_method(model: PrbmModel) -> Method:
-    """Adams without damping, else BDF on the DAE for long chains and on the ODE for short ones."""
+def default_method(model: PrbmModel, params: SimulationParams | None = None) -> Method:
+    """Without damping the SDIRK for long free chains at the default tolerances (or looser), else
+    Adams; with damping BDF on the DAE for long chains and on the ODE for short ones."""
     if model.is_undamped:
-        return "adams"
+        params = SimulationParams() if params is None else params
+        loose = min(params.rtol, params.atol) >= SDIRK_MIN_TOLERANCE
+        long_free = _sdirk_applies(model) and model.n_links >= SDIRK_MIN_LINKS
+        return "adams-sdirk" if long_free and loose else "adams"
     return "bdf-dae" if model.n_links >= DAE_MIN_LINKS else "bdf-ode"
 
 
@@ -439,7 +546,8 @@ def compiled_oracle(oracle: ca.Function, *, jacobian: NewtonJacobian | None) -> 
     Parameters
     ----------
     oracle : casadi.Function
-        A DAE in CasADi's integrator oracle scheme.
+        A DAE in CasADi's integrator oracle scheme, or the SDIRK's step (any Function whose
+        forward derivative is wanted beside it).
     jacobian : NewtonJacobian or None
         For an implicit (Newton) integrator, the Jacobian blocks it
         factorises: the library then also holds them and the second
@@ -581,16 +689,127 @@ def _integrator(
     """
     x0, p = ca.MX.sym("x0", 2 * model.n_links), ca.MX.sym("p", 2)
     oracle_p = p if drive_p is None else ca.vertcat(p, ca.DM(drive_p))
+    if method == "adams-sdirk":
+        # Only the branch taken runs (short-circuiting); the stations jump by the SDIRK's error at the switch.
+        adams, adams_compiled = _public_states(model, times, params, "adams", compiled, x0, oracle_p)
+        sdirk, sdirk_compiled = _public_states(model, times, params, "sdirk", compiled, x0, oracle_p)
+        xf = ca.if_else(p[0] >= math.log10(SDIRK_MIN_K_THETA), sdirk, adams, True)
+        is_compiled = adams_compiled and sdirk_compiled
+    else:
+        xf, is_compiled = _public_states(model, times, params, method, compiled, x0, oracle_p)
+    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+
+
+def _public_states(
+    model: PrbmModel,
+    times: np.ndarray,
+    params: SimulationParams,
+    method: Method,
+    compiled: bool,
+    x0: ca.MX,
+    oracle_p: ca.MX,
+) -> tuple[ca.MX, bool]:
+    """States (2n, T) in the public state from one method, and whether it runs compiled C."""
+    if method == "sdirk":
+        return _sdirk_states(model, times, x0, oracle_p, compiled)
     options = _integrator_options(params, method)
     if method == "bdf-ode":
-        xf, is_compiled = _dense_ode_states(model, times, options, x0, oracle_p, compiled)
-    else:
-        # The DAE and the Adams ODE integrate absolute angles and rates.
-        x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
-        states_of = _dae_states if method == "bdf-dae" else _adams_states
-        states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
-        xf = ca.mtimes(_differences(model.n_links), states)
-    return ca.Function("prbm_integrator", [x0, p], [xf], ["x0", "p"], ["xf"]), is_compiled
+        return _dense_ode_states(model, times, options, x0, oracle_p, compiled)
+    # The DAE and the Adams ODE integrate absolute angles and rates.
+    x0_abs = ca.mtimes(_cumulative(model.n_links), x0)
+    states_of = _dae_states if method == "bdf-dae" else _adams_states
+    states, is_compiled = states_of(model, times, options, x0_abs, oracle_p, compiled)
+    return ca.mtimes(_differences(model.n_links), states), is_compiled
+
+
+def _sdirk_applies(model: PrbmModel) -> bool:
+    """Whether the SDIRK can integrate ``model``: its stage update is that of an undamped free chain."""
+    return model.is_undamped and model.base == "free"
+
+
+def _sdirk_step(model: PrbmModel) -> ca.Function:
+    """``(x[2n], p[2], h) -> x[2n]``: one step of :data:`SDIRK_TABLEAU` in the public state.
+
+    Each stage's accelerations start from the previous stage's (the first from the chain's
+    acceleration at the step's start) and take :data:`SDIRK_ITERATIONS` simplified-Newton updates
+    (:func:`pipeline.prbm.implicit_stage_update`): a fixed amount of work, so the states are smooth
+    functions of the parameters (the fit's difference quotients need that).
+    """
+    n_links = model.n_links
+    update = implicit_stage_update(model)
+    x, p, h = ca.MX.sym("x", 2 * n_links), ca.MX.sym("p", 2), ca.MX.sym("h")
+    theta, rate = x[:n_links], x[n_links:]
+    accel = model.ode(x, p)[n_links:]
+    stage_accels: list[ca.MX] = []
+    stage_rates: list[ca.MX] = []
+    for row in SDIRK_TABLEAU:
+        earlier = row[:-1]  # the coefficients of the stages before this one (its own is SDIRK_GAMMA)
+        rate_known = rate + h * sum(_weighted(earlier, stage_accels), ca.MX.zeros(n_links))
+        theta_known = theta + h * sum(_weighted(earlier, stage_rates), ca.MX.zeros(n_links))
+        for _ in range(SDIRK_ITERATIONS):
+            accel = update(theta_known, rate_known, accel, p, SDIRK_GAMMA * h)
+        stage_accels.append(accel)
+        stage_rates.append(rate_known + SDIRK_GAMMA * h * accel)
+    # Stiffly accurate: the last stage is the step's result.
+    new_theta = theta_known + SDIRK_GAMMA * h * stage_rates[-1]
+    return ca.Function("prbm_sdirk_step", [x, p, h], [ca.vertcat(new_theta, stage_rates[-1])])
+
+
+def _weighted(coefficients: tuple[float, ...], values: list[ca.MX]) -> list[ca.MX]:
+    return [a * value for a, value in zip(coefficients, values, strict=True)]
+
+
+def _sdirk_segments(model: PrbmModel, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The SDIRK's steps from t = 0 over ``times``, in segments of equal numbers of steps.
+
+    Each output interval is cut into equal steps of at most sqrt(L / g) /
+    :data:`SDIRK_STEPS_PER_PENDULUM_TIME`, and its steps into segments of at most
+    :data:`SDIRK_SEGMENT_STEPS`, padded with steps of zero length (which return their state).
+
+    Returns
+    -------
+    lengths_s : (G, B) float64
+        Each segment's step lengths, seconds (B the most steps any segment takes).
+    ends : (T,) int
+        The segment whose end is each output time (-1 for an output at t = 0).
+    """
+    longest_s = math.sqrt(model.spec.length_m / model.spec.gravity_m_s2) / SDIRK_STEPS_PER_PENDULUM_TIME
+    intervals_s = np.diff(np.concatenate([[0.0], times]))
+    # At least one step for every interval after the first (the times increase strictly).
+    counts = np.where(intervals_s > 0, np.maximum(np.ceil(intervals_s / longest_s - 1e-9), 1), 0).astype(int)
+    width = int(min(max(counts.max(), 1), SDIRK_SEGMENT_STEPS))
+    rows: list[np.ndarray] = []
+    ends = []
+    for interval_s, count in zip(intervals_s, counts, strict=True):
+        steps = np.full(count, interval_s / max(count, 1))
+        for first in range(0, count, width):
+            row = np.zeros(width)
+            row[: steps[first : first + width].size] = steps[first : first + width]
+            rows.append(row)
+        ends.append(len(rows) - 1)
+    return np.array(rows).reshape(-1, width), np.array(ends)
+
+
+def _sdirk_states(
+    model: PrbmModel, times: np.ndarray, x0: ca.MX, p: ca.MX, compiled: bool
+) -> tuple[ca.MX, bool]:
+    """States (2n, T) in the public state from the fixed-step SDIRK, and whether it runs compiled C."""
+    step = _sdirk_step(model)
+    external = compiled_oracle(step, jacobian=None) if compiled else None
+    lengths_s, ends = _sdirk_segments(model, times)
+    if lengths_s.size == 0:  # one output, at t = 0
+        return x0, external is not None
+    # A loop over segments of a loop over steps: CasADi builds a mapaccum over a few hundred segments
+    # in milliseconds, one over thousands of steps in a tenth of a second (99R, 1 s).
+    count, width = lengths_s.shape
+    x, h, p_segment = ca.MX.sym("x", x0.numel()), ca.MX.sym("h", 1, width), ca.MX.sym("p", p.numel())
+    steps = (external or step).mapaccum("prbm_sdirk_segment_steps", width)
+    segment_end = steps(x, ca.repmat(p_segment, 1, width), h)[:, -1]
+    segment = ca.Function("prbm_sdirk_segment", [x, p_segment, h], [segment_end])
+    states = segment.mapaccum("prbm_sdirk_segments", count)(
+        x0, ca.repmat(p, 1, count), ca.DM(lengths_s.ravel()).T
+    )
+    return ca.horzcat(*(x0 if end < 0 else states[:, int(end)] for end in ends)), external is not None
 
 
 @dataclass(frozen=True)
@@ -664,7 +883,7 @@ def make_simulator(
         at t = 0.
     params : SimulationParams, optional
         Tolerances and step budget; defaults as in :class:`SimulationParams`.
-    method : {"adams", "bdf-dae", "bdf-ode"}, optional
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"}, optional
         Integrator; default :func:`default_method`.
     compiled : bool, optional
         Run the model's equations as compiled C; default for models of
@@ -681,9 +900,13 @@ def make_simulator(
     """
     params = SimulationParams() if params is None else params
     times = _check_times(t_s)
-    method = default_method(model) if method is None else method
+    method = default_method(model, params) if method is None else method
     if method not in get_args(Method):
         raise SimulationError(f"method: expected one of {get_args(Method)}, got {method!r}")
+    if method in ("sdirk", "adams-sdirk") and not _sdirk_applies(model):
+        raise SimulationError(
+            f"method {method!r}: expected an undamped model with a free base; use 'adams' or a BDF method"
+        )
     profile = _drive_profile_for(model, drive, times)
     if compiled is None:
         compiled = (
@@ -753,7 +976,13 @@ def initial_state_vector(
     return state_from_absolute(angles, rates)
 
 
-_SOLVER_NAMES = {"adams": "CVODES", "bdf-dae": "IDAS", "bdf-ode": "CVODES"}
+_SOLVER_NAMES = {
+    "adams": "CVODES",
+    "bdf-dae": "IDAS",
+    "bdf-ode": "CVODES",
+    "sdirk": "SDIRK",
+    "adams-sdirk": "CVODES or the SDIRK",
+}
 
 
 def run(
