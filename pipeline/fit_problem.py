@@ -86,7 +86,7 @@ class FitProblem:
         1 where an observation enters the residuals, else 0.
     damping : str
         The damping law.
-    method : {"adams", "bdf-dae", "bdf-ode"}
+    method : {"adams", "bdf-dae", "bdf-ode", "sdirk", "adams-sdirk"}
         The integrator that runs (:func:`pipeline.simulate.default_method`).
     grid_positions : casadi.Function or None
         As :attr:`positions`, integrated at :data:`GRID_TOLERANCE`, for the decade grid (None: the

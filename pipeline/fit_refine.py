@@ -80,8 +80,10 @@ JacobianMethod = Literal["differences", "sensitivities"]
 def default_jacobian(damping: str) -> JacobianMethod:
     """Differences for an undamped model, sensitivities for a damped one.
 
-    Undamped models run CVODES Adams (:func:`pipeline.simulate.default_method`),
-    whose stations move smoothly with the parameters: differences agree with
+    Undamped models run CVODES Adams, or for long stiff chains a fixed-step
+    SDIRK (:func:`pipeline.simulate.default_method`), whose stations move
+    smoothly with the parameters (the SDIRK's work never depends on the
+    solution): differences agree with
     the sensitivities to about 1e-3 and the fitted K_theta moves by at most
     1.6e-4 decade (tracked sample, 1R to 99R), at 2 plain integrations per
     Jacobian instead of one sensitivity integration costing 6 to 13. Damped
