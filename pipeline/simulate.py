@@ -165,6 +165,7 @@ import casadi as ca
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from pipeline import storage
 from pipeline.config import SimulationParams
 from pipeline.errors import PipelineError
 from pipeline.prbm import (
@@ -414,10 +415,7 @@ def _ode_newton_jacobian_function(model: PrbmModel) -> ca.Function:
 
 def cache_dir() -> Path:
     """Where compiled model libraries are kept (module docstring)."""
-    if os.environ.get("WHIP_CACHE_DIR"):
-        return Path(os.environ["WHIP_CACHE_DIR"]) / "casadi"
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "whip-pipeline" / "casadi"
+    return storage.user_cache_dir("casadi")
 
 
 def _compiler() -> list[str] | None:
