@@ -443,7 +443,8 @@ DRIVE_TARGET_DEG = 0.5
 
 DRIVE_COVERAGE_SIGMAS = 2.0
 """Standard uncertainties a user reads as the 95 % bound; the hub's stated uncertainty is set so that a
-clip's worst frame is within this many of it (:data:`pipeline.hub.BAND_SPREAD_COVERAGE`)."""
+clip's worst frame is within this many of it on 95 % of clips (:data:`pipeline.hub.BAND_SPREAD_COVERAGE`;
+the exceptions are clips' last frames, which the encoder refreshes more coarsely)."""
 
 
 def drive_accuracy_check(sigma_rad: float, pivot_sigma_rad: float | None = None) -> Check:
