@@ -477,7 +477,12 @@ about as much, a measure in the footage itself that grows with the compression (
 seed 1: 0.11 degrees at CRF 18-20, 0.17 at 21-24, 0.31 at 25-28). Chosen on seed 1's 24 clips (exact
 pivot, :data:`FRAME_SCATTER_SHARE` given) as the least weight whose one-sided 95 % prediction bound of a
 new clip's log(worst frame / sigma) (per CRF band, pooled spread, Student's t) is log 2 in the worst band:
-1.69, rounded up."""
+1.69, rounded up. What it leaves uncovered (2-5 % of clips at CRF 21-28) is a clip's last frame: x264's
+macroblock tree spends fewer bits on the blocks no later frame refers to, so a file's last 10-15 frames
+lag by 0.5-1.1 degrees (median by CRF band, against 0.2-0.5 mid-clip; the same frames encoded without the
+tree: 0.26-0.43 at the last frame, with 40 more frames before the cut 0.05-0.23). A term for it (the
+refreshes' catch-up) covered 94-100 % but raised clean clips' sigma by 29 %, past the half degree the
+drive_accuracy advisory holds them to; the README's filming advice (record past the fitted part) avoids it."""
 
 
 def rest_spread_rad(t_s: np.ndarray, bands_rad: np.ndarray) -> float:
