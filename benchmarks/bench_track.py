@@ -197,7 +197,8 @@ def stage_table(video: Path, camera_path: Path, count: int) -> None:
         module = importlib.import_module(f"pipeline.{module_name}")
         setattr(module, name, _timed(getattr(module, name), name, spent))
     start = time.process_time()
-    track.track_chunk(frames, context, config.track)
+    # As run_track tracks with the default config (no exposure given: the tip's end run is not measured).
+    track.track_chunk(frames, context, config.track, tip_run=config.video.exposure_s > 0)
     total_s = time.process_time() - start
     print(f"{len(frames)} frames of {video.name}, one process; CPU ms per frame, inclusive")
     print("| stage | ms / frame |\n|---|---|")

@@ -554,7 +554,12 @@ def _end_spread(spread_px: np.ndarray, step_px: float, width_px: float) -> float
 
 
 def centreline(
-    segmentation: Segmentation, pivot_px: np.ndarray, width_px: float, params: SkeletonParams
+    segmentation: Segmentation,
+    pivot_px: np.ndarray,
+    width_px: float,
+    params: SkeletonParams,
+    *,
+    tip_run: bool = True,
 ) -> Centreline | None:
     """Sub-pixel centreline of the whip's visible part, from its end nearest the pivot to the tip.
 
@@ -567,6 +572,9 @@ def centreline(
     width_px : float
         Apparent whip diameter, pixels.
     params : SkeletonParams
+    tip_run : bool
+        Measure the run across the whip's end (:func:`end_run`); False leaves
+        ``tip_span_px`` and ``tip_offset_px`` NaN (only a known exposure uses them).
 
     Returns
     -------
@@ -615,7 +623,9 @@ def centreline(
     steps = max(int(np.ceil(np.hypot(*extension) / OUTPUT_SPACING_PX)), 1)
     tail = curve[-1] + np.linspace(0.0, 1.0, steps + 1)[1:, None] * extension
     points_px = np.vstack([curve, tail]) + offset
-    span_px, offset_px = end_run(points_px - offset, contrast, width_px, params.sample_step_px)
+    span_px, offset_px = float("nan"), float("nan")
+    if tip_run:
+        span_px, offset_px = end_run(points_px - offset, contrast, width_px, params.sample_step_px)
     return Centreline(
         points_px=points_px,
         tip_at_border=at_border,

@@ -109,7 +109,8 @@ class FrameTrack:
     tip_span_px, tip_offset_px : float
         The run across the whip's end above a quarter of its peak, pixels, and
         how far the centreline's end lies across from its centre, pixels
-        (:func:`pipeline.skeleton.end_run`; NaN if not measured).
+        (:func:`pipeline.skeleton.end_run`; NaN if not measured, or not asked
+        for: ``tip_run`` of :func:`track_frame`).
     tip_short : bool
         The whole whip was seen but for its end, which stops over
         MAX_TIP_GAP_WIDTHS whip widths short of s = L (quality occluded).
@@ -198,6 +199,8 @@ def track_frame(
     context: TrackContext,
     params: TrackParams,
     previous: FrameTrack | None = None,
+    *,
+    tip_run: bool = True,
 ) -> FrameTrack:
     """The 11 stations of the whip in one frame (searching near ``previous`` first, if given).
 
@@ -225,14 +228,21 @@ def track_frame(
     again over the whole frame with its faint end followed down to the wall's
     own noise (:data:`pipeline.segment.TAIL_NOISE_FACTOR`), kept if whole
     then: asked of every frame, that level follows compression's ringing past
-    sharp tips.
+    sharp tips. That search too keeps to the window, with the whole frame's
+    levels: the whole frame's result for a window's cost, as above.
+
+    ``tip_run`` measures the run across the whip's end
+    (:func:`pipeline.skeleton.end_run`), which only a known exposure uses
+    (:func:`finish`); without it ``tip_span_px`` and ``tip_offset_px`` are NaN.
     """
     window = search_window(previous, context)
-    found = _measure(frame, context, params, window)
+    found = _measure(frame, context, params, window, tip_run=tip_run)
     if window is not None and found.quality != QUALITY_OK:
-        found = _measure(frame, context, params, window, frame_thresholds=True)
+        found = _measure(frame, context, params, window, frame_thresholds=True, tip_run=tip_run)
     if found.tip_short:  # the whip's faint end followed down to the wall's noise (kept if whole then)
-        faint = _measure(frame, context, params, None, faint_end=True)
+        faint = _measure(
+            frame, context, params, window, faint_end=True, frame_thresholds=True, tip_run=tip_run
+        )
         found = faint if faint.quality == QUALITY_OK else found
     return found
 
@@ -245,10 +255,11 @@ def _measure(
     *,
     faint_end: bool = False,
     frame_thresholds: bool = False,
+    tip_run: bool = True,
 ) -> FrameTrack:
     """The stations of one frame searched in ``roi`` (x0, y0, x1, y1) pixels, or the whole frame (None);
     ``faint_end`` as for :func:`pipeline.segment.segment_frame`; with ``frame_thresholds``, ``roi`` is
-    thresholded as the whole frame is."""
+    thresholded as the whole frame is; ``tip_run`` as for :func:`track_frame`."""
     spec = context.spec
     station_s_m = default_station_s_m(spec.length_m)
     missing = np.full((station_s_m.size, 2), np.nan)
@@ -268,7 +279,7 @@ def _measure(
     )
     if seg is None:
         return not_found
-    line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton)
+    line = centreline(seg, context.pivot_px, context.whip_width_px, params.skeleton, tip_run=tip_run)
     if line is None:
         return not_found
     visible_px = line.points_px
@@ -340,12 +351,17 @@ def _leaves_uncut_disc(points_px: np.ndarray, context: TrackContext, params: Tra
 
 
 def track_chunk(
-    frames: Iterable[np.ndarray | PlanarFrame], context: TrackContext, params: TrackParams
+    frames: Iterable[np.ndarray | PlanarFrame],
+    context: TrackContext,
+    params: TrackParams,
+    *,
+    tip_run: bool = True,
 ) -> list[FrameTrack]:
-    """Track consecutive frames (read lazily), each searched near the previous one's whip."""
+    """Track consecutive frames (read lazily), each searched near the previous one's whip; ``tip_run``
+    as for :func:`track_frame` (pass ``exposure_s > 0``: only a known exposure uses it)."""
     tracked, previous = [], None
     for frame in frames:
-        previous = track_frame(frame, context, params, previous)
+        previous = track_frame(frame, context, params, previous, tip_run=tip_run)
         tracked.append(previous)
     return tracked
 
@@ -444,15 +460,22 @@ def finish(
 ) -> Tracks:
     """Release instant, world x towards the starting side, the stations of every frame, and the blur.
 
-    ``exposure_s`` is the shutter time if known (0: unknown).
+    ``exposure_s`` is the shutter time if known (0: unknown); the frames must then have been tracked
+    with ``tip_run`` (:func:`track_frame`).
 
     Raises
     ------
     TrackError
         If no frame shows the whip, or the whip never falls.
+    ValueError
+        If ``exposure_s`` is given but no whole whip's end run was measured (tracked without ``tip_run``).
     """
     if not frames:
         raise TrackError("the video has no frames")
+    whole = [f for f in frames if f.quality == QUALITY_OK]
+    if exposure_s > 0 and whole and not any(np.isfinite(f.tip_span_px) for f in whole):
+        # A whole whip's end is always measured when asked for: none means the frames were tracked without.
+        raise ValueError("finish with an exposure needs frames tracked with tip_run=True")
     stations_m = np.stack([f.stations_m for f in frames])
     found = np.array([f.quality != QUALITY_NOT_FOUND for f in frames])
     if found.mean() < 0.2:

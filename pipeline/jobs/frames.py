@@ -146,13 +146,18 @@ def _keyframe_groups(targets: range, keyframes: list[int] | None) -> list[tuple[
     return [(int(run[0]), int(run[-1]) + 1) for run in runs]
 
 
-def _track_range(video: Path, start: int, stop: int, context: TrackContext, params: TrackParams) -> list:
+def _track_range(
+    video: Path, start: int, stop: int, context: TrackContext, params: TrackParams, tip_run: bool = True
+) -> list:
     """In a worker: decode frames start .. stop - 1 of the video and track them, one frame at a time."""
     # One thread per worker: the pool already keeps every core busy, and OpenCV's own threads on the
     # small windows tracked would only contend with the other workers for them.
     cv2.setNumThreads(1)
     return track_chunk(
-        read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS), context, params
+        read_range(video, start, stop, threads=1, pixel_format=TRACKING_PIXELS),
+        context,
+        params,
+        tip_run=tip_run,
     )
 
 
@@ -208,8 +213,11 @@ def track_video(
     total: int | None,
     executor: Executor | None = None,
     progress: Progress | None = None,
+    tip_run: bool = True,
 ) -> TrackedFrames:
     """Sample the background, prepare the context and track every frame of ``video``.
+
+    ``tip_run`` as for :func:`pipeline.track.track_frame` (only a known exposure needs it).
 
     With an ``executor`` and a declared frame count, its workers do both
     passes: each decodes its own contiguous ranges (starting at keyframes),
@@ -220,14 +228,17 @@ def track_video(
     """
     if executor is not None and total:
         try:
-            return _track_with(executor, video, camera, anchor, spec, params, execution, total, progress)
+            return _track_with(
+                executor, video, camera, anchor, spec, params, execution, total, progress, tip_run
+            )
         except VideoError:
             pass  # fall back to one process, which reads what decodes and says so
     samples = sample_frames(video, params.segment.background_frames, total)
     context = prepare(camera, spec, samples, params, anchor=anchor)
     reader = FrameReader(video, pixel_format=TRACKING_PIXELS)
     # Frames stream through one at a time: holding even a few dozen lets glibc's heap grow for good.
-    done = track_chunk(_reporting(reader, execution.chunk_frames, total, progress), context, params)
+    frames = _reporting(reader, execution.chunk_frames, total, progress)
+    done = track_chunk(frames, context, params, tip_run=tip_run)
     return TrackedFrames(context, done, reader.decoded, reader.stopped_by)
 
 
@@ -241,6 +252,7 @@ def _track_with(
     execution: ExecutionParams,
     total: int,
     progress: Progress | None,
+    tip_run: bool = True,
 ) -> TrackedFrames:
     keyframes = keyframes_or_none(video)
     count = params.segment.background_frames
@@ -255,7 +267,9 @@ def _track_with(
     context = prepare(camera, spec, samples, params, anchor=anchor)
     del samples
     pieces = ranges(total, 8 * execution.workers, execution.chunk_frames, keyframes)
-    futures = [executor.submit(_track_range, video, start, stop, context, params) for start, stop in pieces]
+    futures = [
+        executor.submit(_track_range, video, start, stop, context, params, tip_run) for start, stop in pieces
+    ]
     done: list[FrameTrack] = []
     for future, (start, stop) in zip(futures, pieces, strict=True):
         result = future.result()

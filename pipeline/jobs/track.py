@@ -142,11 +142,15 @@ def _track(
     split = splits(execution, info.frame_count)
     log.debug("tracking %s: %s", video, f"{execution.workers} workers" if split else "one process")
     arguments = (video, camera, board_anchor(camera), config.whip, config.track, execution)
+    # The run across the tip's end is used only with a known exposure (finish's _smear_unseen).
+    tip_run = config.video.exposure_s > 0
     if split:
         with (executor_for or tracking_pool)(execution.workers) as pool:
-            tracked = track_video(*arguments, total=info.frame_count, executor=pool, progress=progress)
+            tracked = track_video(
+                *arguments, total=info.frame_count, executor=pool, progress=progress, tip_run=tip_run
+            )
     else:
-        tracked = track_video(*arguments, total=info.frame_count, progress=progress)
+        tracked = track_video(*arguments, total=info.frame_count, progress=progress, tip_run=tip_run)
     warnings = [f"{video}: {c.message}" for c in footage if not c.passed]
     declared = info.frame_count
     if tracked.stopped_by is not None or (declared and tracked.decoded < declared):
