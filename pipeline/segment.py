@@ -213,6 +213,22 @@ def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
     return cv2.max(cv2.max(blue, green), red)
 
 
+def _pixels(image: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """``image[rows, columns]`` of an (H, W) or (H, W, C) image (or a window of a contiguous one) at
+    (N,) int indices inside it, (N,) or (N, C): by flat index, several times faster than numpy's
+    indexing by two arrays."""
+    row_step, extra = divmod(image.strides[0], image.strides[1])
+    pixel_bytes = image.itemsize * (image.shape[2] if image.ndim == 3 else 1)
+    if extra or image.strides[1] != pixel_bytes or (image.ndim == 3 and image.strides[2] != image.itemsize):
+        return image[rows, columns]
+    # The image's rows as one run of pixels, row_step apart (the whole image's width, for a window).
+    count = (image.shape[0] - 1) * row_step + image.shape[1] if image.shape[0] else 0
+    run = np.lib.stride_tricks.as_strided(
+        image, shape=(count, *image.shape[2:]), strides=image.strides[1:], writeable=False
+    )
+    return np.take(run, rows * row_step + columns, axis=0)
+
+
 def _not_whip(
     frame: np.ndarray,
     matched: np.ndarray,
@@ -231,9 +247,9 @@ def _not_whip(
     """
     share, towards, difference, rows, columns = _shares(frame, matched, whip_bgr, candidates, 1.0)
     off = difference - np.clip(share, 0.0, 1.0)[:, None] * towards
-    low_there = low[rows, columns] if isinstance(low, np.ndarray) else low
+    low_there = _pixels(low, rows, columns) if isinstance(low, np.ndarray) else low
     out = np.zeros(frame.shape[:2], bool)
-    out[rows, columns] = (share > 0.5) | (np.abs(off).max(axis=1) > low_there)
+    out.reshape(-1)[rows * out.shape[1] + columns] = (share > 0.5) | (np.abs(off).max(axis=1) > low_there)
     return out
 
 
@@ -255,15 +271,15 @@ def _shares(
     found = cv2.findNonZero(where.view(np.uint8))  # several times faster than np.nonzero
     points = np.zeros((0, 2), np.intp) if found is None else np.asarray(found.reshape(-1, 2), np.intp)
     columns, rows = points[:, 0], points[:, 1]
-    flat = (rows + origin[1]) * frame.shape[1] + (columns + origin[0])
-    wall = matched.reshape(-1, 3)[flat].astype(np.float32)
+    image_rows, image_columns = rows + origin[1], columns + origin[0]
+    wall = _pixels(matched, image_rows, image_columns).astype(np.float32)
     towards = np.asarray(whip_bgr, np.float32) - wall
-    # Indexed by row and column, not flattened: a window of a converted frame is a view that flattening
-    # would copy whole.
-    difference = frame[rows + origin[1], columns + origin[0]].astype(np.float32) - wall
+    difference = _pixels(frame, image_rows, image_columns).astype(np.float32) - wall
     norm2 = np.einsum("ij,ij->i", towards, towards)
     floor = (
-        np.square(least.reshape(-1)[flat].astype(np.float32)) if isinstance(least, np.ndarray) else least**2
+        np.square(_pixels(least, image_rows, image_columns).astype(np.float32))
+        if isinstance(least, np.ndarray)
+        else least**2
     )
     share = np.einsum("ij,ij->i", difference, towards) / np.maximum(norm2, floor)
     return share, towards, difference, rows, columns
@@ -432,7 +448,10 @@ def _segment(
     bridge = mask & (foreground[y0:y1, x0:x1] == 0)
     if drawn is not None:  # a bridge across a gap is kept whole, however faint its pixels
         bridge |= mask & (drawn[y0:y1, x0:x1] > 0)
-    cored = _without_halo(mask, crop, low_crop, whip_width_px, params.relative_low, keep=bridge)
+    # The uint8 contrast itself (the float crop holds the same whole values): dilating bytes is cheaper.
+    cored = _without_halo(
+        mask, contrast[y0:y1, x0:x1], low_crop, whip_width_px, params.relative_low, keep=bridge
+    )
     if cored is not None:
         refined = _pivot_component(
             cored, crop, pivot_px - np.array([x0, y0]), params.pivot_radius_px, low, crop_to_box=False
@@ -601,11 +620,10 @@ def _rejoined(
     """The cored component ``mask`` (h, w) bool of the crop ``box`` (x0, y0, x1, y1) joined across gaps
     again (:func:`_across_gaps` on the crop; its pieces need only a pixel above ``low``), (h, w) bool."""
     x0, y0, x1, y1 = box
-    rows, columns = np.nonzero(mask)
-    if rows.size == 0:
+    left, top, box_width, box_height = cv2.boundingRect(mask.view(np.uint8))  # of the nonzero pixels
+    if box_width == 0:
         return mask
-    top, left = int(rows.min()), int(columns.min())
-    chosen = (mask[top : rows.max() + 1, left : columns.max() + 1], (left, top, 0, 0))
+    chosen = (mask[top : top + box_height, left : left + box_width], (left, top, 0, 0))
     window = (slice(y0, y1), slice(x0, x1))
     cropped = _Colours(
         colours.frame[window],
@@ -651,10 +669,14 @@ def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.nda
     pole in front of a wall the whip is darker than too), whether the wall there is within the low
     threshold of the whip's colour (N,) bool: no sign of the whip there either way, and the share the
     wall's noise amounts to there (N,) (the noise level over |C - B|, see TAIL_NOISE_FACTOR)."""
-    wall = colours.matched[ys, xs].astype(np.float32)
+    wall = _pixels(colours.matched, ys, xs).astype(np.float32)
     towards = colours.whip_bgr.astype(np.float32) - wall
-    difference = colours.frame[ys, xs].astype(np.float32) - wall
-    low = colours.low[ys, xs].astype(np.float32) if isinstance(colours.low, np.ndarray) else colours.low
+    difference = _pixels(colours.frame, ys, xs).astype(np.float32) - wall
+    low = (
+        _pixels(colours.low, ys, xs).astype(np.float32)
+        if isinstance(colours.low, np.ndarray)
+        else colours.low
+    )
     norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
     share = np.einsum("ij,ij->i", difference, towards) / norm2
     off = np.abs(difference - np.clip(share, 0.0, 1.0)[:, None] * towards).max(axis=1) > low
@@ -792,7 +814,7 @@ def _nothing_ahead(
     inside = (x >= x0) & (x < x0 + mask.shape[1]) & (y >= y0) & (y < y0 + mask.shape[0])
     in_component = np.zeros(x.shape, bool)
     in_component[inside] = mask[y[inside] - y0, x[inside] - x0]
-    return not np.any(candidates[y, x].astype(bool) & ~in_component)
+    return not np.any(_pixels(candidates, y, x).astype(bool) & ~in_component)
 
 
 def _more_whip(
@@ -841,13 +863,14 @@ def _coverage_contrast(
     """
     near = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
     share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low, origin)
-    inside = np.flatnonzero(mask[rows, columns])
+    flat = rows * mask.shape[1] + columns
+    inside = np.flatnonzero(np.take(mask.reshape(-1), flat))
     # The unit only: a sparse sample of the whip's pixels gives the median to well under a grey level.
     sample = np.abs(towards[inside[::4]])
     largest = np.maximum(np.maximum(sample[:, 0], sample[:, 1]), sample[:, 2])
     scale = quantile(largest, 0.5) if inside.size else 1.0
     out = np.zeros(mask.shape, np.float32)
-    out[rows, columns] = np.clip(share, 0.0, 1.5) * scale
+    out.reshape(-1)[flat] = np.clip(share, 0.0, 1.5) * scale
     return out
 
 
@@ -900,7 +923,7 @@ def _without_halo(
 ) -> np.ndarray | None:
     """The mask without its faint edge: pixels on its boundary below ``relative_low`` of the whip's
     contrast nearby, except those in ``keep`` (bridges over gaps), (h, w) uint8; None if that drops
-    nothing.
+    nothing. ``crop`` (h, w) is the contrast under ``mask`` (h, w) bool, uint8 or float32.
 
     The whip's contrast is its core's within a whip width: halos and
     compression ringing at its edges are faint beside it. Only boundary
@@ -908,8 +931,8 @@ def _without_halo(
     textured wall of nearly its colour) it thins there but stays whole.
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
-    core = cv2.dilate(np.where(mask, crop, np.float32(0.0)), np.ones((side, side), np.uint8))
-    level = np.maximum(core * np.float32(relative_low), low)
+    core = cv2.dilate(np.where(mask, crop, crop.dtype.type(0)), np.ones((side, side), np.uint8))
+    level = np.maximum(core.astype(np.float32, copy=False) * np.float32(relative_low), low)
     inner = cv2.erode(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
     strong = mask & (inner | keep | (crop > level))
     if np.array_equal(strong, mask):
@@ -1018,7 +1041,7 @@ def _pivot_component(
     if x0 >= x1 or y0 >= y1:
         return None
     # Open grids: the disc test broadcasts a column against a row instead of building two full boxes.
-    rows, columns = np.ogrid[y0:y1, x0:x1]
+    rows, columns = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
     inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
     seed_rows, seed_columns = np.nonzero(inside)
     seeds = np.column_stack([seed_columns + x0, seed_rows + y0])
@@ -1031,7 +1054,9 @@ def _pivot_component(
         area, _, _, (left, top, w, h) = cv2.floodFill(
             candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
-        seeds = seeds[fill[seeds[:, 1] + 1, seeds[:, 0] + 1] == 0]  # the seeds no component holds yet
+        seeds = seeds[
+            _pixels(fill, seeds[:, 1] + 1, seeds[:, 0] + 1) == 0
+        ]  # the seeds no component holds yet
         box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).view(np.uint8)
         if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
             continue

@@ -175,9 +175,12 @@ def _skeleton_graph(rows: np.ndarray, columns: np.ndarray, shape: tuple[int, ...
     shortest-path search needs neither a conversion nor a symmetrised copy of the graph.
     """
     # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
-    index = np.full((shape[0] + 2, shape[1] + 2), -1, dtype=np.int32)
-    index[rows + 1, columns + 1] = np.arange(rows.size, dtype=np.int32)
-    neighbours = np.stack([index[rows + 1 + dr, columns + 1 + dc] for dr, dc in _NEIGHBOURS], axis=1)
+    padded_width = shape[1] + 2
+    index = np.full((shape[0] + 2) * padded_width, -1, dtype=np.int32)
+    # Flat positions: indexing one axis is several times faster than by row and column arrays.
+    flat = (rows + 1) * padded_width + (columns + 1)
+    index[flat] = np.arange(rows.size, dtype=np.int32)
+    neighbours = np.stack([np.take(index, flat + (dr * padded_width + dc)) for dr, dc in _NEIGHBOURS], axis=1)
     present = neighbours >= 0
     indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
     weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
@@ -191,9 +194,10 @@ def _farthest(graph, start: int) -> np.ndarray:
     distance[~np.isfinite(distance)] = -1.0
     node = int(np.argmax(distance))
     nodes: list[int] = []
+    previous = predecessors.item  # a Python int per step: cheaper than indexing the array
     while node >= 0:
         nodes.append(node)
-        node = int(predecessors[node])
+        node = previous(node)
     return np.asarray(nodes[::-1], dtype=np.int64)
 
 
@@ -235,11 +239,13 @@ def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:
 
 def _sample(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``image`` at (x, y) points (M, 2); 0 outside."""
-    map_x = points[:, 0:1].astype(np.float32)
-    map_y = points[:, 1:2].astype(np.float32)
-    return cv2.remap(
-        image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-    ).ravel()
+    return _sample_xy(image, points[:, 0:1], points[:, 1:2]).ravel()
+
+
+def _sample_xy(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at points of coordinates ``x`` and ``y`` (M, K); 0 outside, (M, K)."""
+    map_x, map_y = x.astype(np.float32), y.astype(np.float32)
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _trim(path: np.ndarray, width_px: float, params: SkeletonParams) -> np.ndarray:
@@ -405,8 +411,10 @@ def _profiles(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Offsets (K,) and contrast profiles (M, K) along the normals through each point, +-``half_px``."""
     offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
-    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]
-    return offsets, _sample(contrast, samples.reshape(-1, 2)).reshape(len(centre), offsets.size)
+    # x and y apart: each its own contiguous (M, K) map, the same sums as of (M, K, 2) points.
+    x = centre[:, 0:1] + offsets[None, :] * normal[:, 0:1]
+    y = centre[:, 1:2] + offsets[None, :] * normal[:, 1:2]
+    return offsets, _sample_xy(contrast, x, y)
 
 
 def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
