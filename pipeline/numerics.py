@@ -18,8 +18,12 @@ def arc_length(points: np.ndarray) -> np.ndarray:
     (P,) float64
         Length from the first vertex to each vertex, starting at 0, same unit.
     """
-    steps = np.diff(points, axis=0)
-    return np.concatenate(([0.0], np.cumsum(np.sqrt((steps**2).sum(axis=1)))))
+    # The same sums as np.diff and a sum over the two columns, without their overhead (called many
+    # times a frame on short polylines).
+    steps = points[1:] - points[:-1]
+    out = np.zeros(max(len(points), 1))  # [0.0] for no points, as the concatenation gave
+    np.cumsum(np.sqrt(steps[:, 0] ** 2 + steps[:, 1] ** 2), out=out[1:])
+    return out
 
 
 def quantile(values: np.ndarray, fraction: float) -> float:

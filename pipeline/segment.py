@@ -209,14 +209,20 @@ def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
     difference = cv2.absdiff(frame, matched)
     if difference.ndim == 2:
         return difference
-    blue, green, red = cv2.split(difference)
-    return cv2.max(cv2.max(blue, green), red)
+    # The largest of each pixel's three channels: a row's bytes dilated over three, taken at each pixel's
+    # middle (green) byte, whose three neighbours are its own channels; several times faster than
+    # splitting the channels (cv2.split) or numpy's maximum over channel views.
+    rows, columns = difference.shape[:2]
+    spread = cv2.dilate(difference.reshape(rows, 3 * columns), np.ones((1, 3), np.uint8))
+    return np.ascontiguousarray(spread[:, 1::3])
 
 
 def _pixels(image: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
     """``image[rows, columns]`` of an (H, W) or (H, W, C) image (or a window of a contiguous one) at
     (N,) int indices inside it, (N,) or (N, C): by flat index, several times faster than numpy's
     indexing by two arrays."""
+    if image.flags.c_contiguous:
+        return np.take(image.reshape(-1, *image.shape[2:]), rows * image.shape[1] + columns, axis=0)
     row_step, extra = divmod(image.strides[0], image.strides[1])
     pixel_bytes = image.itemsize * (image.shape[2] if image.ndim == 3 else 1)
     if extra or image.strides[1] != pixel_bytes or (image.ndim == 3 and image.strides[2] != image.itemsize):
@@ -505,7 +511,18 @@ def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
     """
     side = (int(np.ceil(whip_width_px)) + 1) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
-    return cv2.morphologyEx(strong, cv2.MORPH_CLOSE, kernel)
+    # Closed within the strong pixels' box grown by the kernel's diameter only: farther out the dilation
+    # is 0, and so is its erosion (the same image as closing the whole, for the box's cost).
+    left, top, box_width, box_height = cv2.boundingRect(strong)
+    closed = np.zeros_like(strong)
+    if box_width:
+        reach = 2 * (side // 2)
+        rows = slice(max(0, top - reach), min(strong.shape[0], top + box_height + reach))
+        columns = slice(max(0, left - reach), min(strong.shape[1], left + box_width + reach))
+        closed[rows, columns] = cv2.morphologyEx(
+            np.ascontiguousarray(strong[rows, columns]), cv2.MORPH_CLOSE, kernel
+        )
+    return closed
 
 
 # The whip crossing a band of the wall of nearly its own colour (a photograph's face, a board's grain,
@@ -931,7 +948,8 @@ def _without_halo(
     textured wall of nearly its colour) it thins there but stays whole.
     """
     side = 2 * int(np.ceil(whip_width_px)) + 1
-    core = cv2.dilate(np.where(mask, crop, crop.dtype.type(0)), np.ones((side, side), np.uint8))
+    # crop * mask: crop where the mask is, else 0 (as np.where, many times faster).
+    core = cv2.dilate(crop * mask, np.ones((side, side), np.uint8))
     level = np.maximum(core.astype(np.float32, copy=False) * np.float32(relative_low), low)
     inner = cv2.erode(mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
     strong = mask & (inner | keep | (crop > level))
