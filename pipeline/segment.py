@@ -320,7 +320,9 @@ def segment_frame(
     params : SegmentParams
     roi : (x0, y0, x1, y1), optional
         Search only this window (e.g. around the whip of the previous frame);
-        if the whip reaches the window's edge, the whole frame is searched.
+        if the whip reaches the window's edge, the window is widened to the
+        frame's edges on the sides it reaches and searched again with the whole
+        frame's levels (:func:`frame_levels`): the whole frame's result.
     noise : NoiseMap, optional
         Per-pixel noise levels; without them the thresholds follow the
         searched window's median contrast.
@@ -355,29 +357,37 @@ def segment_frame(
         params = replace(params, pivot_radius_px=max(params.pivot_radius_px, float(seed_radius_px)))
     levels = None
     if roi is not None:
-        x0, y0, x1, y1 = roi
         # A window kept to (within_roi) is its own frame.
         levels = frame_levels(frame, background) if frame_thresholds and not within_roi else None
-        found = _segment(
-            bgr_pixels(frame, roi),
-            background[y0:y1, x0:x1],
-            np.subtract(pivot_px, (x0, y0)),
-            whip_width_px,
-            params,
-            _noise_window(noise, roi),
-            whip_bgr,
-            faint_end,
-            levels,
-        )
-        if found is not None:
+        while True:
+            x0, y0, x1, y1 = roi
+            found = _segment(
+                bgr_pixels(frame, roi),
+                background[y0:y1, x0:x1],
+                np.subtract(pivot_px, (x0, y0)),
+                whip_width_px,
+                params,
+                _noise_window(noise, roi),
+                whip_bgr,
+                faint_end,
+                levels,
+            )
+            if found is None:
+                if within_roi:
+                    return None
+                break
             edges = _touched_edges(found, (x1 - x0, y1 - y0))
             inner = [x0 > 0, y0 > 0, x1 < width, y1 < height]
-            if within_roi or not any(
-                touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)
-            ):
+            reached = [touched and is_inner for touched, is_inner in zip(edges, inner, strict=True)]
+            if within_roi or not any(reached):
                 return replace(found, offset_px=np.add(found.offset_px, (x0, y0)), image_size=(width, height))
-        elif within_roi:
-            return None
+            # The whip leaves the window: searched again out to the frame's edges on the sides it reaches,
+            # with the whole frame's levels (which a whole-frame search would measure), so the result is
+            # the whole frame's wherever the whip stays inside the wider window, for its cost only.
+            if levels is None:
+                levels = frame_levels(frame, background)
+            left, top, right, bottom = reached
+            roi = (0 if left else x0, 0 if top else y0, width if right else x1, height if bottom else y1)
     return _segment(
         bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, faint_end, levels
     )
@@ -484,14 +494,17 @@ def _segment(
         crop = _coverage_contrast(frame, matched, whip_bgr, low_image, mask, (x0, y0))
     # 0/1 uint8 and bool images share their bytes: views, not copies.
     wide_crop = wide[y0:y1, x0:x1].view(bool)
-    near = cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
-    crop[wide_crop] = 0.0
+    touches_wide = False
+    if cv2.hasNonZero(wide_crop.view(np.uint8)):  # most frames have nothing wide: nothing to clear
+        near = cv2.dilate(mask.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
+        crop[wide_crop] = 0.0
+        touches_wide = bool((near & wide_crop).any())
     height, width = contrast.shape
     return Segmentation(
         mask=mask,
         contrast=crop,
         offset_px=np.array([x0, y0]),
-        touches_wide=bool((near & wide_crop).any()),
+        touches_wide=touches_wide,
         threshold=low,
         image_size=(width, height),
     )
@@ -1015,7 +1028,7 @@ def _could_be_wide(foreground: np.ndarray, centre: tuple[int, int], diameter: in
     inner = int(exempt_px - radius - 5)
     if inner > 0:
         cv2.circle(survivors, centre, inner, 0, -1)
-    return bool(survivors.any())
+    return bool(cv2.hasNonZero(survivors))  # stops at the first pixel, unlike numpy's any
 
 
 def _opened(foreground: np.ndarray, diameter: int) -> np.ndarray:
@@ -1024,7 +1037,7 @@ def _opened(foreground: np.ndarray, diameter: int) -> np.ndarray:
     # costs the same whatever the disc's size, where erode grows with it.
     distance = cv2.distanceTransform(foreground, cv2.DIST_L2, cv2.DIST_MASK_5)
     eroded = (distance > diameter / 2.0).astype(np.uint8)
-    if not eroded.any():
+    if not cv2.hasNonZero(eroded):
         return eroded
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (diameter, diameter))
     opened = cv2.dilate(eroded, kernel)

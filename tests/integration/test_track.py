@@ -44,6 +44,7 @@ from pipeline.track import (
     TrackError,
     _smear_unseen,
     _tip_unseen,
+    finish,
     prepare,
     search_window,
     track_chunk,
@@ -189,6 +190,29 @@ def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(p
         for a, b in zip(windowed, whole, strict=True)
     )
     assert sum(np.isfinite(track.stations_px).all() for track in windowed) >= 35
+
+
+def test_the_tips_end_run_is_measured_only_when_asked_and_changes_no_station(plain_clip, spec):
+    """Without ``tip_run`` (no exposure given) the run across the tip's end is not measured and the
+    stations are the same to the bit; finishing with an exposure then refuses, rather than letting
+    every tip pass the smear check unmeasured."""
+    outcome, _, _ = plain_clip
+    video = outcome.tracks_path.parents[1] / "plain.mp4"
+    params = TrackParams()
+    camera = scene_camera()
+    context = prepare(camera, spec, sample_frames(video, 15, None), params, anchor=board_anchor(camera))
+    frames = list(read_range(video, 40, 50, pixel_format=TRACKING_PIXELS))
+    measured = track_chunk(frames, context, params)
+    unmeasured = track_chunk(frames, context, params, tip_run=False)
+    whole = [track for track in measured if track.quality == QUALITY_OK]
+    assert whole, "the clip's swinging frames show the whole whip"
+    assert all(np.isfinite(track.tip_span_px) and np.isfinite(track.tip_offset_px) for track in whole)
+    assert all(np.isnan(track.tip_span_px) and np.isnan(track.tip_offset_px) for track in unmeasured)
+    for a, b in zip(measured, unmeasured, strict=True):
+        np.testing.assert_array_equal(a.stations_px, b.stations_px)
+        assert (a.quality, a.tip_ambiguous) == (b.quality, b.tip_ambiguous)
+    with pytest.raises(ValueError, match="tip_run"):
+        finish(unmeasured, context, 240.0, exposure_s=1 / 240)
 
 
 # A wall patch in the search window that is noisier in one frame than in the background's samples: a
