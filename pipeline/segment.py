@@ -254,8 +254,9 @@ def _not_whip(
     share, towards, difference, rows, columns = _shares(frame, matched, whip_bgr, candidates, 1.0)
     off = difference - np.clip(share, 0.0, 1.0)[:, None] * towards
     low_there = _pixels(low, rows, columns) if isinstance(low, np.ndarray) else low
-    out = np.zeros(frame.shape[:2], bool)
-    out.reshape(-1)[rows * out.shape[1] + columns] = (share > 0.5) | (np.abs(off).max(axis=1) > low_there)
+    height, width = frame.shape[:2]
+    out = np.zeros((height, width), bool)
+    out.reshape(-1)[rows * width + columns] = (share > 0.5) | (np.abs(off).max(axis=1) > low_there)
     return out
 
 
