@@ -209,12 +209,8 @@ def _contrast(frame: np.ndarray, matched: np.ndarray) -> np.ndarray:
     difference = cv2.absdiff(frame, matched)
     if difference.ndim == 2:
         return difference
-    # The largest of each pixel's three channels: a row's bytes dilated over three, taken at each pixel's
-    # middle (green) byte, whose three neighbours are its own channels; several times faster than
-    # splitting the channels (cv2.split) or numpy's maximum over channel views.
-    rows, columns = difference.shape[:2]
-    spread = cv2.dilate(difference.reshape(rows, 3 * columns), np.ones((1, 3), np.uint8))
-    return np.ascontiguousarray(spread[:, 1::3])
+    blue, green, red = cv2.split(difference)
+    return cv2.max(cv2.max(blue, green), red)
 
 
 def _pixels(image: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
@@ -525,18 +521,7 @@ def _bridged(strong: np.ndarray, whip_width_px: float) -> np.ndarray:
     """
     side = (int(np.ceil(whip_width_px)) + 1) | 1
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (side, side))
-    # Closed within the strong pixels' box grown by the kernel's diameter only: farther out the dilation
-    # is 0, and so is its erosion (the same image as closing the whole, for the box's cost).
-    left, top, box_width, box_height = cv2.boundingRect(strong)
-    closed = np.zeros_like(strong)
-    if box_width:
-        reach = 2 * (side // 2)
-        rows = slice(max(0, top - reach), min(strong.shape[0], top + box_height + reach))
-        columns = slice(max(0, left - reach), min(strong.shape[1], left + box_width + reach))
-        closed[rows, columns] = cv2.morphologyEx(
-            np.ascontiguousarray(strong[rows, columns]), cv2.MORPH_CLOSE, kernel
-        )
-    return closed
+    return cv2.morphologyEx(strong, cv2.MORPH_CLOSE, kernel)
 
 
 # The whip crossing a band of the wall of nearly its own colour (a photograph's face, a board's grain,
