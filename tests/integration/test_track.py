@@ -174,13 +174,19 @@ def test_one_process_tracks_as_the_worker_pool(plain_clip, tmp_path):
     assert alone.tracks.release.time_s == pytest.approx(outcome.tracks.release.time_s, abs=1e-4)
 
 
-def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(plain_clip, spec):
-    """Tracking reads 4:2:0 frames as planes and converts only the window it searches."""
+def plain_context(plain_clip, spec):
+    """The plain clip's video, default tracking settings and a tracking context from 15 of its frames."""
     outcome, _, _ = plain_clip
     video = outcome.tracks_path.parents[1] / "plain.mp4"
     params = TrackParams()
     camera = scene_camera()
     context = prepare(camera, spec, sample_frames(video, 15, None), params, anchor=board_anchor(camera))
+    return video, params, context
+
+
+def test_converting_only_the_searched_window_tracks_as_converting_whole_frames(plain_clip, spec):
+    """Tracking reads 4:2:0 frames as planes and converts only the window it searches."""
+    video, params, context = plain_context(plain_clip, spec)
     planar = list(read_range(video, 20, 60, pixel_format=TRACKING_PIXELS))
     assert all(isinstance(frame, PlanarFrame) for frame in planar)
     windowed = track_chunk(planar, context, params)
@@ -196,11 +202,7 @@ def test_the_tips_end_run_is_measured_only_when_asked_and_changes_no_station(pla
     """Without ``tip_run`` (no exposure given) the run across the tip's end is not measured and the
     stations are the same to the bit; finishing with an exposure then refuses, rather than letting
     every tip pass the smear check unmeasured."""
-    outcome, _, _ = plain_clip
-    video = outcome.tracks_path.parents[1] / "plain.mp4"
-    params = TrackParams()
-    camera = scene_camera()
-    context = prepare(camera, spec, sample_frames(video, 15, None), params, anchor=board_anchor(camera))
+    video, params, context = plain_context(plain_clip, spec)
     frames = list(read_range(video, 40, 50, pixel_format=TRACKING_PIXELS))
     measured = track_chunk(frames, context, params)
     unmeasured = track_chunk(frames, context, params, tip_run=False)

@@ -363,16 +363,22 @@ def test_sdirk_agrees_with_independent_numpy_model(spec, order, k_theta):
     assert np.linalg.norm(result.stations_m - expected, axis=-1).max() < SDIRK_AGREEMENT_M
 
 
-def test_sdirk_sensitivities_match_finite_differences(spec):
-    # A fixed amount of work per step: the stations are smooth in the parameters (the fit's differences).
-    model = build_model(spec, 4, damping="off")
-    simulator = make_simulator(model, np.linspace(0, 0.3, 7), method="sdirk")
+def _sensitivities_match_differences(simulator, *, rel: float) -> None:
+    """The stations' derivative in K_theta's parameter for a 4R chain bent at -0.3 rad: forward
+    sensitivities against central differences, within ``rel`` of the largest."""
     x0 = state_from_absolute(np.full(5, -0.3), np.zeros(5))
     p = parameter_vector(1e-2, 0.0)
     analytic = _station_jacobian(simulator, x0, p)[:, 0]
     numeric = _finite_differences(simulator, x0, p, 1e-5)[:, 0]
     assert np.abs(numeric).max() > 1e-3
-    np.testing.assert_allclose(analytic, numeric, atol=1e-7 * np.abs(numeric).max())
+    np.testing.assert_allclose(analytic, numeric, atol=rel * np.abs(numeric).max())
+
+
+def test_sdirk_sensitivities_match_finite_differences(spec):
+    # A fixed amount of work per step: the stations are smooth in the parameters (the fit's differences).
+    model = build_model(spec, 4, damping="off")
+    simulator = make_simulator(model, np.linspace(0, 0.3, 7), method="sdirk")
+    _sensitivities_match_differences(simulator, rel=1e-7)
 
 
 def test_sdirk_compiled_and_virtual_machine_agree(spec, cache):
@@ -484,12 +490,7 @@ def test_adams_sensitivities_match_finite_differences(spec, cache, compiled):
     model = build_model(spec, 4, damping="off")
     simulator = make_simulator(model, np.linspace(0, 0.5, 11), TIGHT, compiled=compiled)
     assert simulator.method == "adams" and simulator.compiled == compiled
-    x0 = state_from_absolute(np.full(5, -0.3), np.zeros(5))
-    p = parameter_vector(1e-2, 0.0)
-    analytic = _station_jacobian(simulator, x0, p)[:, 0]
-    numeric = _finite_differences(simulator, x0, p, 1e-5)[:, 0]
-    assert np.abs(numeric).max() > 1e-3
-    np.testing.assert_allclose(analytic, numeric, atol=1e-5 * np.abs(numeric).max())
+    _sensitivities_match_differences(simulator, rel=1e-5)
 
 
 def test_compiled_library_is_cached_and_reused(spec, cache, monkeypatch):
