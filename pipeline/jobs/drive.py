@@ -23,12 +23,6 @@ from pipeline import storage
 from pipeline.camera_json import anchor_from_json
 from pipeline.config import Config
 from pipeline.hub import (
-    BAND_SPREAD_COVERAGE,
-    CARRY_MIN_FRAMES,
-    REFRESH_NOISE_SIGMAS,
-    RING_BANDS,
-    RING_FROM,
-    RING_TO,
     HubError,
     band_angles_rad,
     bands_mean_rad,
@@ -168,18 +162,8 @@ def hub_key(results: ResultsDir, config: Config) -> str:
         raise storage.StorageError(f"{missing[0]}: missing; run whip track (or whip process) first")
     _, video_sha256 = _tracked_video(results)
     hashes = [storage.file_sha256(path) for path in files]
-    # The measure's own rings and smoothing in the key: a folder measured before the arm was split into
-    # bands of rings, or before a stale tail was carried and the uncertainty took the bands' spread at
-    # rest or its bands' spread (same package version), is measured again rather than reused.
-    method = {
-        "ring_from": RING_FROM,
-        "ring_to": RING_TO,
-        "ring_bands": RING_BANDS,
-        "refresh_noise_sigmas": REFRESH_NOISE_SIGMAS,
-        "carry_min_frames": CARRY_MIN_FRAMES,
-        "band_spread_coverage": BAND_SPREAD_COVERAGE,
-    }
-    return content_key("hub", *hashes, video_sha256, asdict(config.hub), method)
+    # The measure's own rings and smoothing are in the key through the code's digest (content_key).
+    return content_key("hub", *hashes, video_sha256, asdict(config.hub))
 
 
 def measure_hub(

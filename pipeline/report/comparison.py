@@ -119,19 +119,19 @@ def _truth_comparison(
         index = np.clip(np.searchsorted(truth.t_s, model.t_s - 1e-9), 0, truth.n_times - 1)
         distance_mm = 1000 * np.linalg.norm(model.stations_m - truth.stations_m[index], axis=-1)
         model_rms_mm = float(np.sqrt(np.nanmean(distance_mm**2)))
-    if draw and model_rms_mm is not None:
-        figures.append(
-            figure_against_truth(
-                "model_vs_reference.png",
-                f"The fitted {preferred}R model against the true motion",
-                model.t_s,
-                distance_mm,
-                "distance from the truth (mm)",
-                f"The fitted {preferred}R model's distance from the motion that was rendered (RMS "
-                f"{model_rms_mm:.1f} mm): what the model misses of the motion itself, free of tracking "
-                "error.",
+        if draw:
+            figures.append(
+                figure_against_truth(
+                    "model_vs_reference.png",
+                    f"The fitted {preferred}R model against the true motion",
+                    model.t_s,
+                    distance_mm,
+                    "distance from the truth (mm)",
+                    f"The fitted {preferred}R model's distance from the motion that was rendered (RMS "
+                    f"{model_rms_mm:.1f} mm): what the model misses of the motion itself, free of tracking "
+                    "error.",
+                )
             )
-        )
     sentence = (
         f"the video is synthetic: the tracked stations are {mean_px:.2f} px (mean) from the rendered truth"
         + (
