@@ -253,9 +253,10 @@ COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
 _CONSISTENCY_TRIAL_S = 1e-9  # "first_time" of IDAS (see _integrator_options)
-_CODEGEN_FORMAT = "prbm-codegen-3"  # part of the cache key: bump when the generated functions change
+_CODEGEN_FORMAT = "prbm-codegen-4"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
 _DYN_OUT = ["ode", "alg", "quad", "zero"]
+_DAE_OUT = ["ode", "alg"]  # what a SUNDIALS integrator asks its "daeF" for
 _JACOBIAN_OUT = ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"]  # what IDAS asks its oracle for
 
 
@@ -457,17 +458,38 @@ def _library_key(oracle: ca.Function, jacobian: NewtonJacobian | None) -> str:
     return digest.hexdigest()[:40]
 
 
+def _integrator_entry_points(oracle: ca.Function) -> list[ca.Function]:
+    """``daeF`` (the ODE and algebraic right-hand sides) and its forward derivative ``fwd1_daeF``, for a DAE
+    oracle; none for another function (the SDIRK's step).
+
+    A SUNDIALS integrator evaluates the oracle through a function it names
+    "daeF" and takes it from a compiled library that holds one (as it takes
+    "jacF"); otherwise it wraps the oracle in an MX function, whose evaluation
+    cost 5-6 % of a 19R undamped simulation (Adams, 4600 calls; the same
+    states to the last bit).
+    """
+    if oracle.name_in() != _DYN_IN or oracle.name_out() != _DYN_OUT:
+        return []
+    inputs = oracle.mx_in()
+    dae = ca.Function("daeF", inputs, oracle.call(inputs)[:2], _DYN_IN, _DAE_OUT)
+    return [dae, dae.forward(1)]
+
+
 def _generate_sources(oracle: ca.Function, jacobian: NewtonJacobian | None, directory: Path) -> list[Path]:
     """C sources of the functions the integrator evaluates, one translation unit each.
 
     The oracle and, for an implicit integrator, its Newton ``jacobian``
     ("jacF"); the oracle's forward derivative (sensitivities); for an
     implicit integrator its second forward derivative too (the coupling of
-    the sensitivity equations' Newton matrix). Separate units compile in
-    parallel.
+    the sensitivity equations' Newton matrix); a DAE oracle's integrator entry
+    points beside the oracle and its derivative (:func:`_integrator_entry_points`,
+    which call them). Separate units compile in parallel.
     """
     derivative = oracle.forward(1)
+    entry_points = _integrator_entry_points(oracle)
     groups = [[oracle] if jacobian is None else [oracle, jacobian.build()], [derivative]]
+    for group, entry in zip(groups, entry_points, strict=False):
+        group.append(entry)
     if jacobian is not None:
         groups.append([derivative.forward(1)])
     sources = []
@@ -477,28 +499,35 @@ def _generate_sources(oracle: ca.Function, jacobian: NewtonJacobian | None, dire
             generator.add(function)
         sources.append(Path(generator.generate(str(directory) + os.sep)))
     sparsity = directory / "jacobian_sparsity.c"
-    sparsity.write_text(_jacobian_sparsity_source(oracle))
+    sparsity.write_text(_jacobian_sparsity_source([oracle, *entry_points]))
     return [*sources, sparsity]
 
 
-def _jacobian_sparsity_source(oracle: ca.Function) -> str:
-    """C for ``jac_<oracle>_sparsity_out``: the Jacobian's block patterns, for CasADi's loader.
+def _jacobian_sparsity_source(functions: list[ca.Function]) -> str:
+    """C for ``jac_<name>_sparsity_out`` of each function: its Jacobian's block patterns, for CasADi's loader.
 
     Without it CasADi takes a compiled oracle's Jacobian to be dense and spends
     a tenth of a second (99R) analysing that when it builds an integrator.
     """
-    blocks = []
-    for out in range(oracle.n_out()):
-        for inp in range(oracle.n_in()):
-            blocks.append(", ".join(str(v) for v in oracle.jac_sparsity(out, inp).compress()))
-    arrays = "".join(f"static const casadi_int sp{k}[] = {{{b}}};\n" for k, b in enumerate(blocks))
-    cases = "".join(f"    case {k}: return sp{k};\n" for k in range(len(blocks)))
+    arrays, getters = [], []
+    for index, function in enumerate(functions):
+        blocks = [
+            ", ".join(str(v) for v in function.jac_sparsity(out, inp).compress())
+            for out in range(function.n_out())
+            for inp in range(function.n_in())
+        ]
+        arrays += [f"static const casadi_int sp{index}_{k}[] = {{{b}}};\n" for k, b in enumerate(blocks)]
+        cases = "".join(f"    case {k}: return sp{index}_{k};\n" for k in range(len(blocks)))
+        getters.append(
+            f"EXPORT const casadi_int* jac_{function.name()}_sparsity_out(casadi_int i) {{\n"
+            f"  switch (i) {{\n{cases}    default: return 0;\n  }}\n}}\n"
+        )
     return (
         "typedef long long int casadi_int;\n"
         "#if defined(_WIN32) || defined(__CYGWIN__)\n#define EXPORT __declspec(dllexport)\n"
         '#else\n#define EXPORT __attribute__((visibility("default")))\n#endif\n'
-        f"{arrays}EXPORT const casadi_int* jac_{oracle.name()}_sparsity_out(casadi_int i) {{\n"
-        f"  switch (i) {{\n{cases}    default: return 0;\n  }}\n}}\n"
+        + "".join(arrays)
+        + "".join(getters)
     )
 
 
