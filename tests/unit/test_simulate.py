@@ -493,6 +493,31 @@ def test_adams_sensitivities_match_finite_differences(spec, cache, compiled):
     _sensitivities_match_differences(simulator, rel=1e-5)
 
 
+def _sundials_solver(simulator) -> ca.Function:
+    """The CVODES or IDAS Function inside a simulator's integrator."""
+    inner = [simulator.integrator.get_function(name) for name in simulator.integrator.get_function()]
+    (solver,) = [f for f in inner if f.class_name() in ("CvodesInterface", "IdasInterface")]
+    return solver
+
+
+@pytest.mark.parametrize(("damping", "method"), [("off", "adams"), ("eq12", "bdf-ode"), ("eq12", "bdf-dae")])
+def test_sundials_calls_the_compiled_right_hand_side_directly(spec, cache, monkeypatch, damping, method):
+    # The library holds the integrators' entry point "daeF" (and its forward derivative): CVODES and IDAS
+    # call it, not an MX wrapper around the oracle, and it computes exactly what the wrapper computes,
+    # states and sensitivities (the same compiled code underneath).
+    model = build_model(spec, 9, damping=damping)
+    t_s, x0, p = np.linspace(0, 0.3, 4), np.zeros(2 * model.n_links), parameter_vector(1.0, 1.0)
+    direct = make_simulator(model, t_s, method=method, compiled=True)
+    monkeypatch.setenv("WHIP_CACHE_DIR", str(cache.parent / "without-entry-points"))
+    monkeypatch.setattr("pipeline.simulate._integrator_entry_points", lambda oracle: [])
+    wrapped = make_simulator(model, t_s, method=method, compiled=True)
+    assert direct.compiled and wrapped.compiled
+    assert _sundials_solver(direct).get_function("daeF").class_name() == "External"
+    assert _sundials_solver(wrapped).get_function("daeF").class_name() == "MXFunction"
+    np.testing.assert_array_equal(run(direct, 1.0).stations_m, run(wrapped, 1.0).stations_m)
+    np.testing.assert_array_equal(_station_jacobian(direct, x0, p), _station_jacobian(wrapped, x0, p))
+
+
 def test_compiled_library_is_cached_and_reused(spec, cache, monkeypatch):
     model = build_model(spec, 9, damping="off")
     first = make_simulator(model, np.array([0.1, 0.2]))
