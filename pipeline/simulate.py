@@ -639,8 +639,11 @@ def _integrator_options(params: SimulationParams, method: Method) -> dict:
             "first_time": _CONSISTENCY_TRIAL_S,
         }
     # The dense ODE's Newton matrix is dense: LAPACK's LU factorises it faster than CasADi's default
-    # sparse LU (csparse), which cost 18-40 % more per simulation at 19R and 29R (compiled).
-    return options | {"linear_solver": "lapacklu"}
+    # sparse LU (csparse), which cost 18-40 % more per simulation at 19R and 29R (compiled). CasADi 3.8's
+    # LAPACK LU scales the matrix only where LAPACK's dgeequ fails (a zero row or column), so its
+    # equilibration is a dgeequ per factorisation and nothing else: without it the same states to the last
+    # bit, 1.3-4 % less CPU time at 19R (K_theta 1e-2 to 100, both laws).
+    return options | {"linear_solver": "lapacklu", "linear_solver_options": {"equilibration": False}}
 
 
 def _cumulative(n_links: int) -> ca.DM:
