@@ -122,7 +122,32 @@ compiler the virtual machine evaluates the model and a
 CasADi's exact Jacobian, not :func:`pipeline.prbm.ode_newton_jacobian`
 (CasADi derives both the Jacobian and the sensitivities' forward derivatives
 from one expression): the same solution within the tolerances, not to the
-last digit.
+last digit. A library also holds the SUNDIALS integrators' entry point
+``daeF`` and its forward derivative, so CVODES and IDAS call the compiled
+code directly (:func:`_integrator_entry_points`).
+
+What a call costs in CasADi
+---------------------------
+Short chains spend most of a run outside the model's equations. CasADi 3.8
+times every call an integrator makes to its right-hand side or Jacobian
+(``OracleFunction::calc_function`` reads ``std::clock()`` twice, a system
+call of about 1 us on this 2-core machine), whatever ``record_time``,
+``print_time`` or ``common_options`` say; with CasADi's own overhead a call
+costs about 3 us beside 0.86 us of compiled right-hand side at 19R. With
+``clock()`` stubbed out (a measurement, not a setting; 19R, K_theta = 1, CPU
+time): undamped Adams 9.2 ms against 20.3 ms, the dense ODE 1.4 and 2.5 ms
+against 2.1 and 3.7 ms (Eq. 12, consistent). Adams takes two right-hand
+sides a step (2376 steps, 4608 calls), so only fewer calls would pay, and
+none of these gave fewer at equal accuracy (19R undamped, Adams 21.4 ms in
+the same runs): Adams with Newton iterations (relative angles 24.9 ms;
+absolute angles with the exact Jacobian 2640 steps and 2830 calls plus 138
+Jacobians and their LU, by count no cheaper); BDF with Newton iterations
+25.2 ms; the SDIRK 53 ms (Adams 19.9); CVODES' largest order (it picks 4; 3
+and 2 take 1.5x and 3.3x as long); a given first step (the step count moves
+by +-10 % with it, either way). The compiled code itself: -O2 and -O3 run
+the 19R right-hand side slower than -O1 (0.99 against 0.86 us),
+-fno-math-errno no faster. The dense ODE's linear solver: CasADi's ``qr``
+22 %, ``csparse`` 8 %, ``lapackqr`` 40 % slower than LAPACK's LU.
 
 A driven base
 -------------
