@@ -147,7 +147,11 @@ and 2 take 1.5x and 3.3x as long); a given first step (the step count moves
 by +-10 % with it, either way). The compiled code itself: -O2 and -O3 run
 the 19R right-hand side slower than -O1 (0.99 against 0.86 us),
 -fno-math-errno no faster. The dense ODE's linear solver: CasADi's ``qr``
-22 %, ``csparse`` 8 %, ``lapackqr`` 40 % slower than LAPACK's LU.
+22 %, ``csparse`` 8 %, ``lapackqr`` 40 % slower than LAPACK's LU. The dense
+ODE in absolute angles (as Adams integrates; the springs' and dampers'
+Newton matrix transformed to them), 19R: under the consistent law 10 %, 1.5 %
+and 29 % faster at K_theta = 1e-2, 1 and 100 (fewer steps: 496 against 585,
+403 against 423, 793 against 1062), under Eq. 12 3-7 % slower; not taken.
 
 A driven base
 -------------
