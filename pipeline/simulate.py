@@ -122,7 +122,36 @@ compiler the virtual machine evaluates the model and a
 CasADi's exact Jacobian, not :func:`pipeline.prbm.ode_newton_jacobian`
 (CasADi derives both the Jacobian and the sensitivities' forward derivatives
 from one expression): the same solution within the tolerances, not to the
-last digit.
+last digit. A library also holds the SUNDIALS integrators' entry point
+``daeF`` and its forward derivative, so CVODES and IDAS call the compiled
+code directly (:func:`_integrator_entry_points`).
+
+What a call costs in CasADi
+---------------------------
+Short chains spend most of a run outside the model's equations. CasADi 3.8
+times every call an integrator makes to its right-hand side or Jacobian
+(``OracleFunction::calc_function`` reads ``std::clock()`` twice, a system
+call of about 1 us on this 2-core machine), whatever ``record_time``,
+``print_time`` or ``common_options`` say; with CasADi's own overhead a call
+costs about 3 us beside 0.86 us of compiled right-hand side at 19R. With
+``clock()`` stubbed out (a measurement, not a setting; 19R, K_theta = 1, CPU
+time): undamped Adams 9.2 ms against 20.3 ms, the dense ODE 1.4 and 2.5 ms
+against 2.1 and 3.7 ms (Eq. 12, consistent). Adams takes two right-hand
+sides a step (2376 steps, 4608 calls), so only fewer calls would pay, and
+none of these gave fewer at equal accuracy (19R undamped, Adams 21.4 ms in
+the same runs): Adams with Newton iterations (relative angles 24.9 ms;
+absolute angles with the exact Jacobian 2640 steps and 2830 calls plus 138
+Jacobians and their LU, by count no cheaper); BDF with Newton iterations
+25.2 ms; the SDIRK 53 ms (Adams 19.9); CVODES' largest order (it picks 4; 3
+and 2 take 1.5x and 3.3x as long); a given first step (the step count moves
+by +-10 % with it, either way). The compiled code itself: -O2 and -O3 run
+the 19R right-hand side slower than -O1 (0.99 against 0.86 us),
+-fno-math-errno no faster. The dense ODE's linear solver: CasADi's ``qr``
+22 %, ``csparse`` 8 %, ``lapackqr`` 40 % slower than LAPACK's LU. The dense
+ODE in absolute angles (as Adams integrates; the springs' and dampers'
+Newton matrix transformed to them), 19R: under the consistent law 10 %, 1.5 %
+and 29 % faster at K_theta = 1e-2, 1 and 100 (fewer steps: 496 against 585,
+403 against 423, 793 against 1062), under Eq. 12 3-7 % slower; not taken.
 
 A driven base
 -------------
@@ -253,9 +282,10 @@ COMPILER_FLAGS = ("-O1", "-fPIC")
 """Flags for the generated C: -O2 compiles it two to three times slower and runs it no faster."""
 
 _CONSISTENCY_TRIAL_S = 1e-9  # "first_time" of IDAS (see _integrator_options)
-_CODEGEN_FORMAT = "prbm-codegen-3"  # part of the cache key: bump when the generated functions change
+_CODEGEN_FORMAT = "prbm-codegen-4"  # part of the cache key: bump when the generated functions change
 _DYN_IN = ["t", "x", "z", "p", "u"]  # CasADi's DAE oracle scheme
 _DYN_OUT = ["ode", "alg", "quad", "zero"]
+_DAE_OUT = ["ode", "alg"]  # what a SUNDIALS integrator asks its "daeF" for
 _JACOBIAN_OUT = ["jac_ode_x", "jac_alg_x", "jac_ode_z", "jac_alg_z"]  # what IDAS asks its oracle for
 
 
@@ -457,17 +487,38 @@ def _library_key(oracle: ca.Function, jacobian: NewtonJacobian | None) -> str:
     return digest.hexdigest()[:40]
 
 
+def _integrator_entry_points(oracle: ca.Function) -> list[ca.Function]:
+    """``daeF`` (the ODE and algebraic right-hand sides) and its forward derivative ``fwd1_daeF``, for a DAE
+    oracle; none for another function (the SDIRK's step).
+
+    A SUNDIALS integrator evaluates the oracle through a function it names
+    "daeF" and takes it from a compiled library that holds one (as it takes
+    "jacF"); otherwise it wraps the oracle in an MX function, whose evaluation
+    cost 5-6 % of a 19R undamped simulation (Adams, 4600 calls; the same
+    states to the last bit).
+    """
+    if oracle.name_in() != _DYN_IN or oracle.name_out() != _DYN_OUT:
+        return []
+    inputs = oracle.mx_in()
+    dae = ca.Function("daeF", inputs, oracle.call(inputs)[:2], _DYN_IN, _DAE_OUT)
+    return [dae, dae.forward(1)]
+
+
 def _generate_sources(oracle: ca.Function, jacobian: NewtonJacobian | None, directory: Path) -> list[Path]:
     """C sources of the functions the integrator evaluates, one translation unit each.
 
     The oracle and, for an implicit integrator, its Newton ``jacobian``
     ("jacF"); the oracle's forward derivative (sensitivities); for an
     implicit integrator its second forward derivative too (the coupling of
-    the sensitivity equations' Newton matrix). Separate units compile in
-    parallel.
+    the sensitivity equations' Newton matrix); a DAE oracle's integrator entry
+    points beside the oracle and its derivative (:func:`_integrator_entry_points`,
+    which call them). Separate units compile in parallel.
     """
     derivative = oracle.forward(1)
+    entry_points = _integrator_entry_points(oracle)
     groups = [[oracle] if jacobian is None else [oracle, jacobian.build()], [derivative]]
+    for group, entry in zip(groups, entry_points, strict=False):
+        group.append(entry)
     if jacobian is not None:
         groups.append([derivative.forward(1)])
     sources = []
@@ -477,28 +528,35 @@ def _generate_sources(oracle: ca.Function, jacobian: NewtonJacobian | None, dire
             generator.add(function)
         sources.append(Path(generator.generate(str(directory) + os.sep)))
     sparsity = directory / "jacobian_sparsity.c"
-    sparsity.write_text(_jacobian_sparsity_source(oracle))
+    sparsity.write_text(_jacobian_sparsity_source([oracle, *entry_points]))
     return [*sources, sparsity]
 
 
-def _jacobian_sparsity_source(oracle: ca.Function) -> str:
-    """C for ``jac_<oracle>_sparsity_out``: the Jacobian's block patterns, for CasADi's loader.
+def _jacobian_sparsity_source(functions: list[ca.Function]) -> str:
+    """C for ``jac_<name>_sparsity_out`` of each function: its Jacobian's block patterns, for CasADi's loader.
 
     Without it CasADi takes a compiled oracle's Jacobian to be dense and spends
     a tenth of a second (99R) analysing that when it builds an integrator.
     """
-    blocks = []
-    for out in range(oracle.n_out()):
-        for inp in range(oracle.n_in()):
-            blocks.append(", ".join(str(v) for v in oracle.jac_sparsity(out, inp).compress()))
-    arrays = "".join(f"static const casadi_int sp{k}[] = {{{b}}};\n" for k, b in enumerate(blocks))
-    cases = "".join(f"    case {k}: return sp{k};\n" for k in range(len(blocks)))
+    arrays, getters = [], []
+    for index, function in enumerate(functions):
+        blocks = [
+            ", ".join(str(v) for v in function.jac_sparsity(out, inp).compress())
+            for out in range(function.n_out())
+            for inp in range(function.n_in())
+        ]
+        arrays += [f"static const casadi_int sp{index}_{k}[] = {{{b}}};\n" for k, b in enumerate(blocks)]
+        cases = "".join(f"    case {k}: return sp{index}_{k};\n" for k in range(len(blocks)))
+        getters.append(
+            f"EXPORT const casadi_int* jac_{function.name()}_sparsity_out(casadi_int i) {{\n"
+            f"  switch (i) {{\n{cases}    default: return 0;\n  }}\n}}\n"
+        )
     return (
         "typedef long long int casadi_int;\n"
         "#if defined(_WIN32) || defined(__CYGWIN__)\n#define EXPORT __declspec(dllexport)\n"
         '#else\n#define EXPORT __attribute__((visibility("default")))\n#endif\n'
-        f"{arrays}EXPORT const casadi_int* jac_{oracle.name()}_sparsity_out(casadi_int i) {{\n"
-        f"  switch (i) {{\n{cases}    default: return 0;\n  }}\n}}\n"
+        + "".join(arrays)
+        + "".join(getters)
     )
 
 
@@ -610,8 +668,11 @@ def _integrator_options(params: SimulationParams, method: Method) -> dict:
             "first_time": _CONSISTENCY_TRIAL_S,
         }
     # The dense ODE's Newton matrix is dense: LAPACK's LU factorises it faster than CasADi's default
-    # sparse LU (csparse), which cost 18-40 % more per simulation at 19R and 29R (compiled).
-    return options | {"linear_solver": "lapacklu"}
+    # sparse LU (csparse), which cost 18-40 % more per simulation at 19R and 29R (compiled). CasADi 3.8's
+    # LAPACK LU scales the matrix only where LAPACK's dgeequ fails (a zero row or column), so its
+    # equilibration is a dgeequ per factorisation and nothing else: without it the same states to the last
+    # bit, 1.3-4 % less CPU time at 19R (K_theta 1e-2 to 100, both laws).
+    return options | {"linear_solver": "lapacklu", "linear_solver_options": {"equilibration": False}}
 
 
 def _cumulative(n_links: int) -> ca.DM:
