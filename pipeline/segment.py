@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -351,7 +352,7 @@ def segment_frame(
         raise SegmentError(f"frame is {frame.shape}, background {background.shape}; sizes must match")
     height, width = frame.shape[:2]
     if seed_radius_px is not None:
-        params = replace(params, pivot_radius_px=max(params.pivot_radius_px, float(seed_radius_px)))
+        params = _seeded(params, float(seed_radius_px))
     levels = None
     if roi is not None:
         # A window kept to (within_roi) is its own frame.
@@ -388,6 +389,16 @@ def segment_frame(
     return _segment(
         bgr_pixels(frame), background, pivot_px, whip_width_px, params, noise, whip_bgr, faint_end, levels
     )
+
+
+@lru_cache(maxsize=16)
+def _seeded(params: SegmentParams, seed_radius_px: float) -> SegmentParams:
+    """``params`` with the pivot radius at least ``seed_radius_px``, pixels.
+
+    Cached: every frame of a video asks for the same one, and building a
+    SegmentParams checks every option again (about 0.08 ms, 1-2 % of a frame).
+    """
+    return replace(params, pivot_radius_px=max(params.pivot_radius_px, seed_radius_px))
 
 
 def _noise_window(noise: NoiseMap | None, roi: tuple[int, int, int, int]) -> NoiseMap | None:

@@ -13,6 +13,7 @@ the base, and the tracker joins the two.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -410,11 +411,24 @@ def _profiles(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, half_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Offsets (K,) and contrast profiles (M, K) along the normals through each point, +-``half_px``."""
-    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    offsets = _offsets(half_px)
     # x and y apart: each its own contiguous (M, K) map, the same sums as of (M, K, 2) points.
     x = centre[:, 0:1] + offsets[None, :] * normal[:, 0:1]
     y = centre[:, 1:2] + offsets[None, :] * normal[:, 1:2]
     return offsets, _sample_xy(contrast, x, y)
+
+
+@lru_cache(maxsize=16)
+def _cached_offsets(half_px: float) -> np.ndarray:
+    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    offsets.flags.writeable = False  # shared by every call
+    return offsets
+
+
+def _offsets(half_px: float) -> np.ndarray:
+    """Offsets (K,) across the whip, pixels, from ``-half_px`` to ``half_px`` at PROFILE_SAMPLES_PER_PX a
+    pixel; cached: a video asks for the same few (its whip's width times a constant) at every frame."""
+    return _cached_offsets(float(half_px))
 
 
 def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
