@@ -674,13 +674,21 @@ def _end_and_axis(
     """The component's pixel farthest from the pivot (x, y) and the unit direction (2,) it leaves in."""
     mask, (x0, y0, _, _) = chosen
     # findNonZero: several times faster than np.nonzero, in the same (row-major) order.
-    found = cv2.findNonZero(np.ascontiguousarray(mask).view(np.uint8))
-    points = found.reshape(-1, 2).astype(np.float64) + np.array([x0, y0], np.float64)
+    pixels = cv2.findNonZero(np.ascontiguousarray(mask).view(np.uint8)).reshape(-1, 2)
+    columns, rows = pixels[:, 0], pixels[:, 1]
+    # The farthest pixel is within 2 px of the farthest from the pivot's nearest pixel (at most sqrt(1/2) px
+    # off it) by whole numbers: only those few are measured from the pivot itself, in their order, so the
+    # first farthest of them is the first farthest of all.
+    near_x, near_y = (int(v) for v in np.round(np.asarray(pivot_px, float) - (x0, y0)))
+    rough = (columns - near_x) ** 2 + (rows - near_y) ** 2
+    reach = max(float(np.sqrt(rough.max())) - 2.0, 0.0)
+    points = pixels[rough >= reach**2].astype(np.float64) + np.array([x0, y0], np.float64)
     from_pivot = points - pivot_px
-    far = int(np.argmax(np.einsum("ij,ij->i", from_pivot, from_pivot)))
-    end = points[far]
-    from_end = points - end
-    near = points[np.einsum("ij,ij->i", from_end, from_end) <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2]
+    end = points[int(np.argmax(np.einsum("ij,ij->i", from_pivot, from_pivot)))]
+    # Pixels and the end are whole numbers in the mask: their squared distances are exact as integers.
+    end_x, end_y = int(end[0]) - x0, int(end[1]) - y0
+    close = (columns - end_x) ** 2 + (rows - end_y) ** 2 <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2
+    near = pixels[close].astype(np.float64) + np.array([x0, y0], np.float64)
     centred = near - near.mean(axis=0)
     (xx, xy), (_, yy) = centred.T @ centred
     angle = 0.5 * np.arctan2(2.0 * xy, xx - yy)  # the 2 x 2 scatter's principal axis, in closed form
