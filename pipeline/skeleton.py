@@ -17,10 +17,16 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from scipy.interpolate import make_lsq_spline
+from scipy.interpolate import BSpline, make_lsq_spline
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
+
+try:  # make_lsq_spline's own kernel for method="norm-eq" (see _lsq_spline)
+    from scipy.interpolate._dierckx import _norm_eq_lsq
+except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
+    _norm_eq_lsq = None
 
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
@@ -364,9 +370,39 @@ def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, 
 
 
 def _lsq_spline(length, points, knots, degree, weights):
-    # The banded normal equations: about three times faster than the default QR and, with knots a
-    # few pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px).
-    return make_lsq_spline(length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False)
+    """The least-squares spline of degree ``degree`` with ``knots`` through ``points`` (P, 2) at
+    ``length`` (P,), strictly increasing, within the knots' span; ``weights`` (P,): a BSpline.
+
+    The banded normal equations: about three times faster than the default QR and, with knots a few
+    pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px). The
+    same spline as ``make_lsq_spline(..., method="norm-eq")`` to the bit, by the same steps (its
+    normal-equation kernel, then LAPACK's banded Cholesky factorisation and solve, as
+    ``cholesky_banded`` and ``cho_solve_banded`` call them), without its input checks and array
+    conversions, which cost three times the solve itself (0.11 against 0.04 ms a call, three calls
+    a frame): the callers' lengths are strictly increasing (repeated points dropped) and span the
+    knots by construction. Raises LinAlgError, as ``cholesky_banded`` does, when the normal matrix is
+    not positive definite (too few points between some knots).
+    """
+    if (
+        _norm_eq_lsq is None
+        or length.size < degree + 1
+        or not knots[degree] <= length[0] <= length[-1] <= knots[-degree - 1]
+    ):
+        # make_lsq_spline as before (it raises the errors the callers expect).
+        return make_lsq_spline(
+            length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False
+        )
+    count = knots.size - degree - 1
+    normal = np.zeros((degree + 1, count), order="F")
+    rhs = np.zeros((count, points.shape[1]))
+    _norm_eq_lsq(length, knots, degree, np.ascontiguousarray(points), weights, normal.T, rhs)
+    factor, info = dpbtrf(normal, lower=1, overwrite_ab=1)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite")
+    coefficients, info = dpbtrs(factor, rhs, lower=1, overwrite_b=1)
+    if info != 0:
+        raise ValueError(f"illegal value in {-info}-th argument of internal pbtrs")
+    return BSpline.construct_fast(knots, np.ascontiguousarray(coefficients), degree)
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):

@@ -7,10 +7,19 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.interpolate import make_lsq_spline
 
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
-from pipeline.skeleton import _extension_on_ridge, _max_pooled, centreline, end_run, pivot_path
+from pipeline.skeleton import (
+    _extension_on_ridge,
+    _lsq_spline,
+    _max_pooled,
+    _spread_knots,
+    centreline,
+    end_run,
+    pivot_path,
+)
 from tests.drawing import arc_nodes, distance_to_polyline, rod_image
 
 CENTRE_TOL_PX = 0.2  # sub-pixel ridge on clean drawn rods
@@ -33,6 +42,48 @@ def test_path_ignores_spurs():
     path = pivot_path(mask, np.array([10.0, 30.0]))
     assert path[0][0] <= 12 and path[-1][0] >= 105
     assert np.all(path[:, 1] >= 27)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    count=st.integers(2, 400),
+    spacing_px=st.floats(0.5, 40.0),
+    hold_end=st.booleans(),
+    spread=st.booleans(),
+    seed=st.integers(0, 10_000),
+)
+def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, spread, seed):
+    """The splines' direct path gives make_lsq_spline's coefficients exactly, or its error."""
+    rng = np.random.default_rng(seed)
+    length = np.cumsum(rng.uniform(0.05, 3.0, count))
+    length -= length[0]
+    points = np.column_stack([np.cos(length / 30.0), np.sin(length / 45.0)]) * 100.0 + rng.normal(
+        0, 0.3, (count, 2)
+    )
+    weights = np.ones(count)
+    if hold_end:
+        weights[-1] = 100.0
+    degree = 3 if count >= 8 else 1
+    total = float(length[-1])
+    if spread:
+        inner = _spread_knots(
+            length, rng.uniform(0.5 * spacing_px, 2.0 * spacing_px, count), spacing_px, total
+        )
+    else:
+        inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
+    knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
+    try:
+        expected = make_lsq_spline(
+            length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False
+        )
+    except (ValueError, np.linalg.LinAlgError) as error:
+        with pytest.raises(type(error)):
+            _lsq_spline(length, points, knots, degree, weights)
+        return
+    found = _lsq_spline(length, points, knots, degree, weights)
+    assert found.k == expected.k
+    assert np.array_equal(found.t, expected.t)
+    assert np.array_equal(found.c, expected.c)
 
 
 @settings(max_examples=30, deadline=None)
