@@ -134,7 +134,7 @@ def round_trips_inside(count: int) -> list[float]:
 
 def group(key: object) -> str:
     text = str(key)
-    for name in ("whip-video", "_fit_in_worker", "_track_range", "_sample_range", "_reference_task"):
+    for name in ("whip-video", "_fit_in_worker", "_track_range", "_read_samples", "_reference_task"):
         if text.startswith(name):
             return {"whip-video": "a video (whip process)", "_fit_in_worker": "one order's fit"}.get(
                 name, "a tracking range" if name == "_track_range" else name

@@ -113,24 +113,46 @@ def _reporting(
             progress(count, total)
 
 
-def _sample_range(
-    video: Path, start: int, stop: int, stride: int, keyframes: list[int] | None = None
-) -> tuple[int, list[np.ndarray]]:
-    """In a worker: every stride-th frame (by global index) of frames start .. stop - 1.
+def _pool_samples(
+    executor: Executor, video: Path, total: int, count: int, workers: int, keyframes: list[int] | None
+) -> list[np.ndarray]:
+    """The ``count`` background samples of a ``total``-frame video, as :func:`sample_frames` reads them
+    (every stride-th frame), read by the ``executor``'s workers and by this process while they start.
 
-    With the video's ``keyframes``, each keyframe interval is decoded from its
-    keyframe to its last sample only, and the next read seeks to the next
-    keyframe: the frames after an interval's last sample are never decoded
-    (a sixth of them for 31 samples of 3000 frames with keyframes every 250).
+    The targets are split in ``workers`` ranges and each range in its keyframe intervals, one task
+    each, decoded from its keyframe to its last sample only and seeking to the next keyframe after it:
+    the frames after an interval's last sample are never decoded (a sixth of them for 31 samples of
+    3000 frames with keyframes every 250). A tracking pool's workers are forked from a server that
+    first imports the tracker (about a second) and this process would wait meanwhile, a core idle:
+    it reads the intervals that no worker has taken yet instead, from the last, and the workers take
+    theirs from the first. The same frames, in the same order, sooner.
+
+    Raises
+    ------
+    VideoError
+        If the video has no timestamps to seek by, or frames are missing.
     """
-    first = -(-start // stride) * stride
-    frames: list[np.ndarray] = []
-    for low, high in _keyframe_groups(range(first, stop, stride), keyframes):
-        frames.extend(_read_samples(video, low, high, stride, threads=1))
-    expected = len(range(first, stop, stride))
-    if len(frames) != expected:
-        raise VideoError(f"{video}: frames {start}-{stop} gave {len(frames)} samples, expected {expected}")
-    return start, frames
+    stride = sample_stride(total, count)
+    groups = [
+        group
+        for start, stop in ranges(total, workers, stride, keyframes)
+        for group in _keyframe_groups(range(-(-start // stride) * stride, stop, stride), keyframes)
+    ]
+    futures = [executor.submit(_read_samples, video, low, high, stride, threads=1) for low, high in groups]
+    read_here: dict[int, list[np.ndarray]] = {}
+    for index in reversed(range(len(futures))):
+        if futures[index].cancel():  # not started by a worker: read here
+            low, high = groups[index]
+            read_here[index] = _read_samples(video, low, high, stride, threads=1)
+    samples = [
+        frame
+        for index, future in enumerate(futures)
+        for frame in (read_here[index] if index in read_here else future.result())
+    ]
+    expected = len(range(0, total, stride))
+    if len(samples) != expected:
+        raise VideoError(f"{video}: sampling gave {len(samples)} frames, expected {expected}")
+    return samples[:count]
 
 
 def _keyframe_groups(targets: range, keyframes: list[int] | None) -> list[tuple[int, int]]:
@@ -258,12 +280,7 @@ def _track_with(
     count = params.segment.background_frames
     samples = seek_samples(video, count, total, keyframes)
     if samples is None:
-        stride = sample_stride(total, count)
-        halves = ranges(total, execution.workers, stride, keyframes)
-        parts = [
-            executor.submit(_sample_range, video, start, stop, stride, keyframes) for start, stop in halves
-        ]
-        samples = [frame for part in parts for frame in part.result()[1]][:count]
+        samples = _pool_samples(executor, video, total, count, execution.workers, keyframes)
     context = prepare(camera, spec, samples, params, anchor=anchor)
     del samples
     pieces = ranges(total, 8 * execution.workers, execution.chunk_frames, keyframes)

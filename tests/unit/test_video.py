@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 
 import av
@@ -75,25 +77,28 @@ def test_samples_come_from_one_pass_when_keyframes_are_sparse(sparse):
     assert same_frames(samples, decoded[::10][:6])
 
 
-def test_worker_sampling_gives_the_sequential_samples(sparse):
-    path, decoded = sparse
-    stride = 10
-    parts = [scheduling._sample_range(path, start, stop, stride) for start, stop in [(0, 40), (40, FRAMES)]]
-    samples = [frame for _, frames in parts for frame in frames]
-    assert same_frames(samples, decoded[::stride])
-
-
-@pytest.mark.parametrize("stride", [7, 10])
-def test_worker_sampling_by_keyframe_interval_gives_the_sequential_samples(dense, sparse, stride):
-    """Each keyframe interval is decoded up to its last sample only; the samples are the same frames."""
+@pytest.mark.parametrize("count", [6, 9])  # strides 10 and 7
+def test_pool_sampling_gives_the_sequential_samples(dense, sparse, count):
+    """Each keyframe interval (or, without keyframes, each worker's range) is one task, decoded up to
+    its last sample only; the samples are the same frames as a sequential pass keeps."""
+    stride = scheduling.sample_stride(FRAMES, count)
     for path, decoded in (dense, sparse):
-        keyframes = keyframe_indices(path)
-        parts = [
-            scheduling._sample_range(path, start, stop, stride, keyframes)
-            for start, stop in [(0, 40), (40, FRAMES)]
-        ]
-        samples = [frame for _, frames in parts for frame in frames]
-        assert same_frames(samples, decoded[::stride])
+        for keyframes in (keyframe_indices(path), None):
+            with ThreadPoolExecutor(2) as pool:
+                samples = scheduling._pool_samples(pool, path, FRAMES, count, 2, keyframes)
+            assert same_frames(samples, decoded[::stride][:count])
+
+
+def test_pool_sampling_reads_here_what_no_worker_has_taken(dense):
+    """With the one worker busy, this process reads every interval itself: the same frames."""
+    path, decoded = dense
+    release = threading.Event()
+    with ThreadPoolExecutor(1) as pool:
+        busy = pool.submit(release.wait)
+        samples = scheduling._pool_samples(pool, path, FRAMES, 6, 2, keyframe_indices(path))
+        release.set()
+        assert busy.result()
+    assert same_frames(samples, decoded[::10][:6])
 
 
 def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
@@ -105,10 +110,10 @@ def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
     with scheduling.tracking_pool(2) as pool:
         first = [pool.submit(eval, imported) for _ in range(2)]
         parents = {pool.submit(os.getppid).result() for _ in range(4)}
-        part = pool.submit(scheduling._sample_range, path, 0, FRAMES, 10, keyframe_indices(path)).result()
+        part = pool.submit(scheduling._read_samples, path, 0, FRAMES, 10, threads=1).result()
     assert all(future.result() for future in first)
     assert os.getpid() not in parents and len(parents) == 1
-    assert same_frames(part[1], decoded[::10])
+    assert same_frames(part, decoded[::10])
 
 
 def test_sampling_stops_each_keyframe_interval_at_its_last_sample():
