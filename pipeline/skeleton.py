@@ -369,7 +369,7 @@ def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, 
     return np.asarray(knots)
 
 
-def _lsq_spline(length, points, knots, degree, weights):
+def _lsq_spline(length, points, knots, degree, weights, *, direct: bool = False):
     """The least-squares spline of degree ``degree`` with ``knots`` through ``points`` (P, 2) at
     ``length`` (P,), strictly increasing, within the knots' span; ``weights`` (P,): a BSpline.
 
@@ -381,10 +381,12 @@ def _lsq_spline(length, points, knots, degree, weights):
     conversions, which cost three times the solve itself (0.11 against 0.04 ms a call, three calls
     a frame): the callers' lengths are strictly increasing (repeated points dropped) and span the
     knots by construction. Raises LinAlgError, as ``cholesky_banded`` does, when the normal matrix is
-    not positive definite (too few points between some knots).
+    not positive definite (too few points between some knots). make_lsq_spline itself is called
+    where the kernel is not found or does not give its spline (checked once, :func:`_kernel_agrees`);
+    ``direct`` skips that check (for the check itself).
     """
     if (
-        _norm_eq_lsq is None
+        not (direct or _KERNEL_AGREES)
         or length.size < degree + 1
         or not knots[degree] <= length[0] <= length[-1] <= knots[-degree - 1]
     ):
@@ -403,6 +405,26 @@ def _lsq_spline(length, points, knots, degree, weights):
     if info != 0:
         raise ValueError(f"illegal value in {-info}-th argument of internal pbtrs")
     return BSpline.construct_fast(knots, np.ascontiguousarray(coefficients), degree)
+
+
+def _kernel_agrees() -> bool:
+    """Whether :func:`_lsq_spline`'s direct path gives make_lsq_spline's spline to the bit on a small fit
+    (checked once, at import: a private kernel may change its arguments in another scipy)."""
+    if _norm_eq_lsq is None:
+        return False
+    length = np.linspace(0.0, 20.0, 41)
+    points = np.column_stack([np.sin(length / 5.0), np.cos(length / 7.0)])
+    knots = np.concatenate((np.zeros(4), [5.0, 10.0, 15.0], np.full(4, 20.0)))
+    weights = np.ones(length.size)
+    expected = make_lsq_spline(length, points, knots, k=3, w=weights, method="norm-eq", check_finite=False)
+    try:
+        found = _lsq_spline(length, points, knots, 3, weights, direct=True)
+    except (TypeError, ValueError, np.linalg.LinAlgError):
+        return False
+    return bool(np.array_equal(found.c, expected.c))
+
+
+_KERNEL_AGREES = _kernel_agrees()
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):

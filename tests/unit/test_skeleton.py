@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.interpolate import make_lsq_spline
 
+from pipeline import skeleton
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
 from pipeline.skeleton import (
@@ -54,6 +55,7 @@ def test_path_ignores_spurs():
 )
 def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, spread, seed):
     """The splines' direct path gives make_lsq_spline's coefficients exactly, or its error."""
+    assert skeleton._KERNEL_AGREES  # the direct path is taken with this scipy (not make_lsq_spline)
     rng = np.random.default_rng(seed)
     length = np.cumsum(rng.uniform(0.05, 3.0, count))
     length -= length[0]
