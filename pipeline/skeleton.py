@@ -13,13 +13,20 @@ the base, and the tracker joins the two.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
-from scipy.interpolate import make_lsq_spline
+from scipy.interpolate import BSpline, make_lsq_spline
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
+
+try:  # make_lsq_spline's own kernel for method="norm-eq" (see _lsq_spline)
+    from scipy.interpolate._dierckx import _norm_eq_lsq
+except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
+    _norm_eq_lsq = None
 
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
@@ -362,10 +369,62 @@ def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, 
     return np.asarray(knots)
 
 
-def _lsq_spline(length, points, knots, degree, weights):
-    # The banded normal equations: about three times faster than the default QR and, with knots a
-    # few pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px).
-    return make_lsq_spline(length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False)
+def _lsq_spline(length, points, knots, degree, weights, *, direct: bool = False):
+    """The least-squares spline of degree ``degree`` with ``knots`` through ``points`` (P, 2) at
+    ``length`` (P,), strictly increasing, within the knots' span; ``weights`` (P,): a BSpline.
+
+    The banded normal equations: about three times faster than the default QR and, with knots a few
+    pixels apart on points half a pixel apart, as well conditioned (same spline to 1e-12 px). The
+    same spline as ``make_lsq_spline(..., method="norm-eq")`` to the bit, by the same steps (its
+    normal-equation kernel, then LAPACK's banded Cholesky factorisation and solve, as
+    ``cholesky_banded`` and ``cho_solve_banded`` call them), without its input checks and array
+    conversions, which cost three times the solve itself (0.11 against 0.04 ms a call, three calls
+    a frame): the callers' lengths are strictly increasing (repeated points dropped) and span the
+    knots by construction. Raises LinAlgError, as ``cholesky_banded`` does, when the normal matrix is
+    not positive definite (too few points between some knots). make_lsq_spline itself is called
+    where the kernel is not found or does not give its spline (checked once, :func:`_kernel_agrees`);
+    ``direct`` skips that check (for the check itself).
+    """
+    if (
+        not (direct or _KERNEL_AGREES)
+        or length.size < degree + 1
+        or not knots[degree] <= length[0] <= length[-1] <= knots[-degree - 1]
+    ):
+        # make_lsq_spline as before (it raises the errors the callers expect).
+        return make_lsq_spline(
+            length, points, knots, k=degree, w=weights, method="norm-eq", check_finite=False
+        )
+    count = knots.size - degree - 1
+    normal = np.zeros((degree + 1, count), order="F")
+    rhs = np.zeros((count, points.shape[1]))
+    _norm_eq_lsq(length, knots, degree, np.ascontiguousarray(points), weights, normal.T, rhs)
+    factor, info = dpbtrf(normal, lower=1, overwrite_ab=1)
+    if info > 0:
+        raise np.linalg.LinAlgError(f"{info}-th leading minor not positive definite")
+    coefficients, info = dpbtrs(factor, rhs, lower=1, overwrite_b=1)
+    if info != 0:
+        raise ValueError(f"illegal value in {-info}-th argument of internal pbtrs")
+    return BSpline.construct_fast(knots, np.ascontiguousarray(coefficients), degree)
+
+
+def _kernel_agrees() -> bool:
+    """Whether :func:`_lsq_spline`'s direct path gives make_lsq_spline's spline to the bit on a small fit
+    (checked once, at import: a private kernel may change its arguments in another scipy)."""
+    if _norm_eq_lsq is None:
+        return False
+    length = np.linspace(0.0, 20.0, 41)
+    points = np.column_stack([np.sin(length / 5.0), np.cos(length / 7.0)])
+    knots = np.concatenate((np.zeros(4), [5.0, 10.0, 15.0], np.full(4, 20.0)))
+    weights = np.ones(length.size)
+    expected = make_lsq_spline(length, points, knots, k=3, w=weights, method="norm-eq", check_finite=False)
+    try:
+        found = _lsq_spline(length, points, knots, 3, weights, direct=True)
+    except (TypeError, ValueError, np.linalg.LinAlgError):
+        return False
+    return bool(np.array_equal(found.c, expected.c))
+
+
+_KERNEL_AGREES = _kernel_agrees()
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
@@ -410,11 +469,24 @@ def _profiles(
     centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, half_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Offsets (K,) and contrast profiles (M, K) along the normals through each point, +-``half_px``."""
-    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    offsets = _offsets(half_px)
     # x and y apart: each its own contiguous (M, K) map, the same sums as of (M, K, 2) points.
     x = centre[:, 0:1] + offsets[None, :] * normal[:, 0:1]
     y = centre[:, 1:2] + offsets[None, :] * normal[:, 1:2]
     return offsets, _sample_xy(contrast, x, y)
+
+
+@lru_cache(maxsize=16)
+def _cached_offsets(half_px: float) -> np.ndarray:
+    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    offsets.flags.writeable = False  # shared by every call
+    return offsets
+
+
+def _offsets(half_px: float) -> np.ndarray:
+    """Offsets (K,) across the whip, pixels, from ``-half_px`` to ``half_px`` at PROFILE_SAMPLES_PER_PX a
+    pixel; cached: a video asks for the same few (its whip's width times a constant) at every frame."""
+    return _cached_offsets(float(half_px))
 
 
 def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
