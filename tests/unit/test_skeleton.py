@@ -54,8 +54,12 @@ def test_path_ignores_spurs():
     seed=st.integers(0, 10_000),
 )
 def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, spread, seed):
-    """The splines' direct path gives make_lsq_spline's coefficients exactly, or its error."""
-    assert skeleton._KERNEL_AGREES  # the direct path is taken with this scipy (not make_lsq_spline)
+    """The splines' direct path gives make_lsq_spline's coefficients exactly, or its error.
+
+    The direct path is asked for wherever this scipy has the kernel (a scipy that moved it makes the
+    tracker call make_lsq_spline, which the import-time check decides; here it would fail loudly).
+    """
+    direct = skeleton._norm_eq_lsq is not None
     rng = np.random.default_rng(seed)
     length = np.cumsum(rng.uniform(0.05, 3.0, count))
     length -= length[0]
@@ -80,9 +84,9 @@ def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, 
         )
     except (ValueError, np.linalg.LinAlgError) as error:
         with pytest.raises(type(error)):
-            _lsq_spline(length, points, knots, degree, weights)
+            _lsq_spline(length, points, knots, degree, weights, direct=direct)
         return
-    found = _lsq_spline(length, points, knots, degree, weights)
+    found = _lsq_spline(length, points, knots, degree, weights, direct=direct)
     assert found.k == expected.k
     assert np.array_equal(found.t, expected.t)
     assert np.array_equal(found.c, expected.c)
