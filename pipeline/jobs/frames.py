@@ -8,7 +8,7 @@ the same colour conversion.
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Executor
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,7 +125,10 @@ def _pool_samples(
     3000 frames with keyframes every 250). A tracking pool's workers are forked from a server that
     first imports the tracker (about a second) and this process would wait meanwhile, a core idle:
     it reads the intervals that no worker has taken yet instead, from the last, and the workers take
-    theirs from the first. The same frames, in the same order, sooner.
+    theirs from the first. The same frames, in the same order, sooner. Only a pool's own futures
+    (processes' or threads') say whether a worker has taken their task, their cancel failing once one
+    has; another executor's (a cluster's, whose futures follow tasks they cannot see start) are waited
+    for, not read again here.
 
     Raises
     ------
@@ -140,7 +143,8 @@ def _pool_samples(
     ]
     futures = [executor.submit(_read_samples, video, low, high, stride, threads=1) for low, high in groups]
     read_here: dict[int, list[np.ndarray]] = {}
-    for index in reversed(range(len(futures))):
+    sharing = isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor))
+    for index in reversed(range(len(futures)) if sharing else range(0)):
         if futures[index].cancel():  # not started by a worker: read here
             low, high = groups[index]
             read_here[index] = _read_samples(video, low, high, stride, threads=1)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from itertools import pairwise
 
 import av
@@ -98,6 +98,32 @@ def test_pool_sampling_reads_here_what_no_worker_has_taken(dense):
         samples = scheduling._pool_samples(pool, path, FRAMES, 6, 2, keyframe_indices(path))
         release.set()
         assert busy.result()
+    assert same_frames(samples, decoded[::10][:6])
+
+
+class _RelayExecutor(Executor):
+    """Futures that follow tasks run elsewhere and never show them running (as a cluster's do)."""
+
+    def __init__(self) -> None:
+        self.inner = ThreadPoolExecutor(1)
+        self.relays: list[Future] = []
+
+    def submit(self, fn, /, *args, **kwargs):
+        relay: Future = Future()
+        self.relays.append(relay)
+        self.inner.submit(lambda: relay.cancelled() or relay.set_result(fn(*args, **kwargs)))
+        return relay
+
+
+def test_pool_sampling_waits_for_an_executor_whose_futures_cannot_say_they_run(dense):
+    """A cluster's futures can be cancelled while their task runs: every interval is then read by
+    the executor alone, none a second time here, and the samples are the same frames."""
+    path, decoded = dense
+    executor = _RelayExecutor()
+    samples = scheduling._pool_samples(executor, path, FRAMES, 6, 2, keyframe_indices(path))
+    executor.inner.shutdown()
+    assert len(executor.relays) > 1  # one task per keyframe interval
+    assert not any(relay.cancelled() for relay in executor.relays)  # none read a second time here
     assert same_frames(samples, decoded[::10][:6])
 
 
