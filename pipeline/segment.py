@@ -1090,9 +1090,8 @@ def _pivot_component(
         area, _, _, (left, top, w, h) = cv2.floodFill(
             candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
         )
-        seeds = seeds[
-            _pixels(fill, seeds[:, 1] + 1, seeds[:, 0] + 1) == 0
-        ]  # the seeds no component holds yet
+        # The seeds no component holds yet.
+        seeds = seeds[_pixels(fill, seeds[:, 1] + 1, seeds[:, 0] + 1) == 0]
         box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).view(np.uint8)
         if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
             continue

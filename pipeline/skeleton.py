@@ -382,11 +382,11 @@ def _lsq_spline(length, points, knots, degree, weights, *, direct: bool = False)
     a frame): the callers' lengths are strictly increasing (repeated points dropped) and span the
     knots by construction. Raises LinAlgError, as ``cholesky_banded`` does, when the normal matrix is
     not positive definite (too few points between some knots). make_lsq_spline itself is called
-    where the kernel is not found or does not give its spline (checked once, :func:`_kernel_agrees`);
-    ``direct`` skips that check (for the check itself).
+    where the kernel is not found or does not give its spline (checked once per process,
+    :func:`_kernel_agrees`); ``direct`` skips that check (for the check itself).
     """
     if (
-        not (direct or _KERNEL_AGREES)
+        not (direct or _kernel_agrees())
         or length.size < degree + 1
         or not knots[degree] <= length[0] <= length[-1] <= knots[-degree - 1]
     ):
@@ -407,9 +407,11 @@ def _lsq_spline(length, points, knots, degree, weights, *, direct: bool = False)
     return BSpline.construct_fast(knots, np.ascontiguousarray(coefficients), degree)
 
 
+@lru_cache(maxsize=1)
 def _kernel_agrees() -> bool:
     """Whether :func:`_lsq_spline`'s direct path gives make_lsq_spline's spline to the bit on a small fit
-    (checked once, at import: a private kernel may change its arguments in another scipy)."""
+    (checked once per process, at the first spline: a private kernel may change its arguments in another
+    scipy)."""
     if _norm_eq_lsq is None:
         return False
     length = np.linspace(0.0, 20.0, 41)
@@ -422,9 +424,6 @@ def _kernel_agrees() -> bool:
     except (TypeError, ValueError, np.linalg.LinAlgError):
         return False
     return bool(np.array_equal(found.c, expected.c))
-
-
-_KERNEL_AGREES = _kernel_agrees()
 
 
 def _onto_ridge(spline, total_px: float, contrast: np.ndarray, width_px: float, params: SkeletonParams):
@@ -477,16 +476,12 @@ def _profiles(
 
 
 @lru_cache(maxsize=16)
-def _cached_offsets(half_px: float) -> np.ndarray:
-    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
-    offsets.flags.writeable = False  # shared by every call
-    return offsets
-
-
 def _offsets(half_px: float) -> np.ndarray:
     """Offsets (K,) across the whip, pixels, from ``-half_px`` to ``half_px`` at PROFILE_SAMPLES_PER_PX a
     pixel; cached: a video asks for the same few (its whip's width times a constant) at every frame."""
-    return _cached_offsets(float(half_px))
+    offsets = np.linspace(-half_px, half_px, 2 * int(np.ceil(PROFILE_SAMPLES_PER_PX * half_px)) + 1)
+    offsets.flags.writeable = False  # shared by every call
+    return offsets
 
 
 def _runs(profile: np.ndarray, level: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -143,11 +143,11 @@ def _pool_samples(
     ]
     futures = [executor.submit(_read_samples, video, low, high, stride, threads=1) for low, high in groups]
     read_here: dict[int, list[np.ndarray]] = {}
-    sharing = isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor))
-    for index in reversed(range(len(futures)) if sharing else range(0)):
-        if futures[index].cancel():  # not started by a worker: read here
-            low, high = groups[index]
-            read_here[index] = _read_samples(video, low, high, stride, threads=1)
+    if isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor)):
+        for index in reversed(range(len(futures))):
+            if futures[index].cancel():  # not started by a worker: read here
+                low, high = groups[index]
+                read_here[index] = _read_samples(video, low, high, stride, threads=1)
     samples = [
         frame
         for index, future in enumerate(futures)

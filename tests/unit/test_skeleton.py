@@ -57,7 +57,7 @@ def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, 
     """The splines' direct path gives make_lsq_spline's coefficients exactly, or its error.
 
     The direct path is asked for wherever this scipy has the kernel (a scipy that moved it makes the
-    tracker call make_lsq_spline, which the import-time check decides; here it would fail loudly).
+    tracker call make_lsq_spline, which its check at the first spline decides; here it would fail loudly).
     """
     direct = skeleton._norm_eq_lsq is not None
     rng = np.random.default_rng(seed)
