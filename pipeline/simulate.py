@@ -62,7 +62,14 @@ the size of the chain and the tolerances:
     less CPU time at 99R, K_theta = 1, but the solution is then rougher in
     the parameters: at rtol 1e-11 (4R) its finite differences miss the
     forward sensitivities by 1.3e-4 of their size, against 1e-5 with 0.1,
-    and the fit's difference quotients would inherit that.) (A fixed-step velocity
+    and the fit's difference quotients would inherit that. At the default
+    tolerances 0.2 keeps them as smooth as 0.1 does, but calls the right-hand
+    side less often only for short or soft chains: over K_theta = 1e-4 to 100,
+    1 s, 14 % fewer calls at 4R, 9 % at 9R, 2 % at 29R and 7 % more at 39R
+    (19R, K_theta = 1: 3794 calls against 4608; 39R, K_theta = 10: 45395
+    against 40563), the looser test failing CVODES' error test more often
+    where the stiff modes bound the step. Not taken: it would buy speed where
+    runs are short at the cost of the longer ones.) (A fixed-step velocity
     Verlet at its stability limit needs six times fewer right-hand sides at
     99R, K_theta = 1, for a station error of 3e-6 m; but with its step capped
     at 1e-4 s it errs by 1e-4 to 7e-4 m at N = 19 to 49, K_theta <= 1e-2,
