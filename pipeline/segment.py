@@ -24,6 +24,7 @@ from pipeline.config import SegmentParams
 from pipeline.errors import PipelineError
 from pipeline.numerics import quantile
 from pipeline.records import PlanarFrame, Segmentation, bgr_pixels
+from pipeline.track_kernels import coverage_shares, end_and_axis, nothing_ahead, pivot_components, shares_at
 
 
 class SegmentError(PipelineError):
@@ -673,29 +674,12 @@ def _end_and_axis(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The component's pixel farthest from the pivot (x, y) and the unit direction (2,) it leaves in."""
     mask, (x0, y0, _, _) = chosen
-    # findNonZero: several times faster than np.nonzero, in the same (row-major) order.
-    pixels = cv2.findNonZero(np.ascontiguousarray(mask).view(np.uint8)).reshape(-1, 2)
-    columns, rows = pixels[:, 0], pixels[:, 1]
-    # The farthest pixel is within 2 px of the farthest from the pivot's nearest pixel (at most sqrt(1/2) px
-    # off it) by whole numbers: only those few are measured from the pivot itself, in their order, so the
-    # first farthest of them is the first farthest of all.
-    near_x, near_y = (int(v) for v in np.round(np.asarray(pivot_px, float) - (x0, y0)))
-    rough = (columns - near_x) ** 2 + (rows - near_y) ** 2
-    reach = max(float(np.sqrt(rough.max())) - 2.0, 0.0)
-    points = pixels[rough >= reach**2].astype(np.float64) + np.array([x0, y0], np.float64)
-    from_pivot = points - pivot_px
-    end = points[int(np.argmax(np.einsum("ij,ij->i", from_pivot, from_pivot)))]
-    # Pixels and the end are whole numbers in the mask: their squared distances are exact as integers.
-    end_x, end_y = int(end[0]) - x0, int(end[1]) - y0
-    close = (columns - end_x) ** 2 + (rows - end_y) ** 2 <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2
-    near = pixels[close].astype(np.float64) + np.array([x0, y0], np.float64)
-    centred = near - near.mean(axis=0)
-    (xx, xy), (_, yy) = centred.T @ centred
-    angle = 0.5 * np.arctan2(2.0 * xy, xx - yy)  # the 2 x 2 scatter's principal axis, in closed form
-    axis = np.array([np.cos(angle), np.sin(angle)])
-    if axis @ (end - pivot_px) < 0:
-        axis = -axis
-    return end, axis
+    # One compiled pass over the crop: the first farthest pixel in row-major order, then the scatter of
+    # those near it in whole numbers.
+    end_x, end_y, axis_x, axis_y = end_and_axis(
+        mask, x0, y0, float(pivot_px[0]), float(pivot_px[1]), GAP_AXIS_WIDTHS * whip_width_px
+    )
+    return np.array([end_x, end_y]), np.array([axis_x, axis_y])
 
 
 def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -704,20 +688,30 @@ def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.nda
     pole in front of a wall the whip is darker than too), whether the wall there is within the low
     threshold of the whip's colour (N,) bool: no sign of the whip there either way, and the share the
     wall's noise amounts to there (N,) (the noise level over |C - B|, see TAIL_NOISE_FACTOR)."""
-    wall = _pixels(colours.matched, ys, xs).astype(np.float32)
-    towards = colours.whip_bgr.astype(np.float32) - wall
-    difference = _pixels(colours.frame, ys, xs).astype(np.float32) - wall
-    low = (
-        _pixels(colours.low, ys, xs).astype(np.float32)
-        if isinstance(colours.low, np.ndarray)
-        else colours.low
+    low, low_scalar, per_pixel = _low_arguments(colours.low)
+    return shares_at(
+        colours.frame,
+        colours.matched,
+        colours.whip_bgr,
+        low,
+        low_scalar,
+        per_pixel,
+        np.float32(colours.low_factor),
+        np.asarray(xs, np.int64),
+        np.asarray(ys, np.int64),
     )
-    norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
-    share = np.einsum("ij,ij->i", difference, towards) / norm2
-    off = np.abs(difference - np.clip(share, 0.0, 1.0)[:, None] * towards).max(axis=1) > low
-    blind = np.abs(towards).max(axis=1) <= low
-    noise_share = (low / colours.low_factor) / np.sqrt(norm2)
-    return np.where(off, 0.0, share), blind & ~off, noise_share
+
+
+# The stand-in image of a low threshold that is one number (the kernels read the image only per pixel).
+_NO_IMAGE = np.zeros((1, 1), np.uint8)
+
+
+def _low_arguments(low: np.ndarray | float) -> tuple[np.ndarray, np.float32, bool]:
+    """A low threshold (an (H, W) uint8 image or a number) as the kernels take it: the image, the number
+    (float32), and whether the image is to be read."""
+    if isinstance(low, np.ndarray):
+        return low, np.float32(0.0), True
+    return _NO_IMAGE, np.float32(low), False
 
 
 def _gap_path(
@@ -738,7 +732,7 @@ def _gap_path(
     height, width = candidates.shape
     across = np.arange(-np.ceil(whip_width_px), np.ceil(whip_width_px) + 1)
     centre = across.size // 2
-    if _nothing_ahead(candidates, chosen, colours, end, axis, normal, across, whip_width_px):
+    if _nothing_ahead(candidates, chosen, colours, end, axis, across, whip_width_px):
         return None
     fill: np.ndarray | None = None  # made at the first piece met (most searches meet none)
     path, lateral, missed, blind_px = [end], 0.0, 0, 0
@@ -810,7 +804,6 @@ def _nothing_ahead(
     colours: _Colours,
     end: np.ndarray,
     axis: np.ndarray,
-    normal: np.ndarray,
     across: np.ndarray,
     whip_width_px: float,
 ) -> bool:
@@ -820,36 +813,36 @@ def _nothing_ahead(
 
     At most frames the component's far end is the tip, with the wall beyond it: the step-by-step search
     then returns None after ``whip_width_px`` + 1 steps without moving sideways. Those steps are
-    evaluated here in one batch (the same pixels, the same shares), so a frame without a gap costs a few
-    array operations; anything else (a share near GAP_SHARE, a blind pixel, a candidate pixel, the frame's
+    evaluated here in one compiled pass (the same pixels, the same shares), so a frame without a gap costs
+    one call; anything else (a share near GAP_SHARE, a blind pixel, a candidate pixel, the frame's
     edge) is left to the search itself.
     """
-    steps = np.arange(1.0, np.floor(whip_width_px) + 2.0)  # the search ends once its misses exceed a width
-    points = end + steps[:, None, None] * axis + across[None, :, None] * normal  # (K, A, 2)
-    xs, ys = np.round(points).astype(int).transpose(2, 0, 1)
-    height, width = candidates.shape
-    if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
-        return False
-    share, blind, noise_share = _share_at(colours, xs.ravel(), ys.ravel())
-    share = share.reshape(xs.shape)
-    mean_share = share.copy()  # three pixels across, zero beyond the ends, as np.convolve's "same"
-    mean_share[:, 1:] += share[:, :-1]
-    mean_share[:, :-1] += share[:, 1:]
-    mean_share /= 3.0
-    centre = across.size // 2
-    if mean_share.max() >= GAP_SHARE - _SHARE_ROUNDING or blind.reshape(xs.shape)[:, centre].any():
-        return False
-    # A faint end starts at the first step: the search would follow it.
-    if colours.faint_end and np.any(
-        mean_share[0] >= _faint_level(noise_share.reshape(xs.shape)[0]) - _SHARE_ROUNDING
-    ):
-        return False
     mask, (x0, y0, _, _) = chosen
-    x, y = xs[:, centre], ys[:, centre]
-    inside = (x >= x0) & (x < x0 + mask.shape[1]) & (y >= y0) & (y < y0 + mask.shape[0])
-    in_component = np.zeros(x.shape, bool)
-    in_component[inside] = mask[y[inside] - y0, x[inside] - x0]
-    return not np.any(_pixels(candidates, y, x).astype(bool) & ~in_component)
+    low, low_scalar, per_pixel = _low_arguments(colours.low)
+    return nothing_ahead(
+        candidates,
+        mask,
+        x0,
+        y0,
+        colours.frame,
+        colours.matched,
+        colours.whip_bgr,
+        low,
+        low_scalar,
+        per_pixel,
+        np.float32(colours.low_factor),
+        colours.faint_end,
+        float(end[0]),
+        float(end[1]),
+        float(axis[0]),
+        float(axis[1]),
+        np.asarray(across, np.float64),
+        int(np.floor(whip_width_px)) + 1,  # the search ends once its misses exceed a width
+        # The mean share is float32, compared (as numpy compares it with a Python number) in float32.
+        np.float32(GAP_SHARE - _SHARE_ROUNDING),
+        TAIL_NOISE_FACTOR,
+        _SHARE_ROUNDING,
+    )
 
 
 def _more_whip(
@@ -897,16 +890,24 @@ def _coverage_contrast(
     the foreground threshold, alike on both of its sides, and it is zero.
     """
     near = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
-    share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low, origin)
-    flat = rows * mask.shape[1] + columns
-    inside = np.flatnonzero(np.take(mask.reshape(-1), flat))
-    # The unit only: a sparse sample of the whip's pixels gives the median to well under a grey level.
-    sample = np.abs(towards[inside[::4]])
-    largest = np.maximum(np.maximum(sample[:, 0], sample[:, 1]), sample[:, 2])
-    scale = quantile(largest, 0.5) if inside.size else 1.0
-    out = np.zeros(mask.shape, np.float32)
-    out.reshape(-1)[flat] = np.clip(share, 0.0, 1.5) * scale
-    return out
+    low_image, low_scalar, per_pixel = _low_arguments(low)
+    # One compiled pass over the crop: the shares of ``near``, and every fourth of the mask's pixels'
+    # largest |C - B| (the unit only: a sparse sample gives the median to well under a grey level).
+    shares, sample = coverage_shares(
+        frame,
+        matched,
+        np.asarray(whip_bgr, np.float32),
+        low_image,
+        low_scalar,
+        per_pixel,
+        near,
+        mask,
+        origin[0],
+        origin[1],
+    )
+    scale = quantile(sample, 0.5) if sample.size else 1.0
+    shares *= np.float32(scale)
+    return shares
 
 
 def _above(contrast: np.ndarray, level: np.ndarray | float) -> np.ndarray:
@@ -1076,30 +1077,12 @@ def _pivot_component(
     y0, y1 = max(0, int(y) - r), min(height, int(y) + r + 1)
     if x0 >= x1 or y0 >= y1:
         return None
-    # Open grids: the disc test broadcasts a column against a row instead of building two full boxes.
-    rows, columns = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
-    inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
-    seed_rows, seed_columns = np.nonzero(inside)
-    seeds = np.column_stack([seed_columns + x0, seed_rows + y0])
-    fill = np.zeros((height + 2, width + 2), np.uint8)
-    best = None
-    label = 1  # each component filled gets its own label, 2..255, in the mask
-    while seeds.size and label < 255:
-        label += 1
-        flags = 8 | (label << 8) | cv2.FLOODFILL_MASK_ONLY
-        area, _, _, (left, top, w, h) = cv2.floodFill(
-            candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
-        )
-        # The seeds no component holds yet.
-        seeds = seeds[_pixels(fill, seeds[:, 1] + 1, seeds[:, 0] + 1) == 0]
-        box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).view(np.uint8)
-        if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
-            continue
-        if best is None or area > best[0]:
-            best = (area, label, (left, top, w, h))
-    if best is None:
+    # One compiled pass: the same fills from the same seeds, in the same order, as cv2.floodFill's.
+    labels, value, (left, top, w, h) = pivot_components(
+        candidates, contrast, x, y, float(radius_px), (x0, y0, x1, y1), float(high)
+    )
+    if value == 0:
         return None
-    _, value, (left, top, w, h) = best
     bounds = (
         max(0, left - margin_px),
         max(0, top - margin_px),
@@ -1107,6 +1090,6 @@ def _pivot_component(
         min(height, top + h + margin_px),
     )
     if not crop_to_box:
-        return fill[1:-1, 1:-1] == value, bounds
+        return labels == value, bounds
     x0, y0, x1, y1 = bounds
-    return fill[y0 + 1 : y1 + 1, x0 + 1 : x1 + 1] == value, bounds
+    return labels[y0:y1, x0:x1] == value, bounds

@@ -26,6 +26,7 @@ LAYERS = {
     "options": 1.5,  # declared bounds and the typed TOML loader
     "config": 2,
     "numerics": 3,  # shared numerical helpers, so that no stage imports another
+    "track_kernels": 3,  # compiled per-pixel kernels of segment and skeleton (numpy and numba only)
     # boards: the pattern registry in a package, its parts below its entry
     "boards.pattern": 2.91,  # a pattern's registry entry, the detection record, BoardError
     "boards.grid": 2.92,  # corner refinement and labelling, shared by the full-grid patterns
@@ -128,6 +129,8 @@ ONLY_IMPORTED_BY = {
     "dask": {"jobs.cluster", "jobs.batch"},
     "distributed": {"jobs.cluster", "jobs.video_task", "jobs.batch"},
     "elastica": {"reference"},
+    # the compiled kernels in one module (reference tunes pyelastica's own numba)
+    "numba": {"track_kernels", "reference"},
 }
 CLI_MAY_IMPORT = ("", "config", "errors", "jobs")  # and anything inside jobs, and the CLI's own modules
 

@@ -1,0 +1,480 @@
+"""Compiled kernels of the tracker's hot steps (numba): each one loop over a whip-sized window or path.
+
+Each kernel fuses what was a run of small numpy/OpenCV calls over the same
+few hundred pixels (a temporary array and a call's overhead each) into one
+pass, and computes the same numbers in the same precision (float32 where the
+numpy code worked in float32, the same order of operations), so that the
+stations do not move. Only numpy and numba are imported: the stages that call
+them (segment, skeleton) stay peers.
+
+Every kernel is compiled for explicit signatures when this module is
+imported (``cache=True``: loaded from numba's on-disk cache after the first
+run), so a tracking pool's fork server, which imports the tracker before it
+forks, hands the compiled code to every worker, and a call with other types
+fails loudly instead of compiling again in each worker. Arrays are typed
+with any layout ("A"): the tracker passes windows of larger images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, types
+
+# Array types of the signatures: any layout (windows into larger images are strided).
+_U8_2D = types.Array(types.uint8, 2, "A")
+_U8_3D = types.Array(types.uint8, 3, "A")
+_BOOL_2D = types.Array(types.boolean, 2, "A")
+_F32_1D = types.Array(types.float32, 1, "A")
+_F32_2D = types.Array(types.float32, 2, "A")
+_F64_1D = types.Array(types.float64, 1, "A")
+_I64_1D = types.Array(types.int64, 1, "A")
+_BOX = types.UniTuple(types.intp, 4)
+
+
+@njit(cache=True, nogil=True)
+def _share_terms(
+    frame: np.ndarray, matched: np.ndarray, whip_bgr: np.ndarray, least: np.float32, y: int, x: int
+) -> tuple[np.float32, np.float32, np.float32]:
+    """The whip's share (F - B).(C - B) / max(|C - B|^2, least^2) of pixel (x, y), max(|C - B|^2,
+    least^2), and max |C - B| over the channels: float32, summed in channel order (as numpy's einsum
+    sums three products)."""
+    dot = np.float32(0.0)
+    norm2 = np.float32(0.0)
+    largest = np.float32(0.0)
+    for channel in range(3):
+        wall = np.float32(matched[y, x, channel])
+        towards = whip_bgr[channel] - wall
+        difference = np.float32(frame[y, x, channel]) - wall
+        dot += difference * towards
+        norm2 += towards * towards
+        largest = max(largest, abs(towards))
+    norm2 = max(norm2, least * least)
+    return dot / norm2, norm2, largest
+
+
+@njit(cache=True, nogil=True)
+def _share_at_pixel(
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    least: np.float32,
+    low_factor: np.float32,
+    y: int,
+    x: int,
+) -> tuple[np.float32, bool, np.float32]:
+    """:func:`shares_at` of one pixel: its share (0 off the wall-to-whip mix), whether it is blind,
+    and the share of the wall's noise there."""
+    share, norm2, largest = _share_terms(frame, matched, whip_bgr, least, y, x)
+    clipped = min(max(share, np.float32(0.0)), np.float32(1.0))
+    off_by = np.float32(0.0)
+    for channel in range(3):
+        wall = np.float32(matched[y, x, channel])
+        towards = whip_bgr[channel] - wall
+        difference = np.float32(frame[y, x, channel]) - wall
+        off_by = max(off_by, abs(difference - clipped * towards))
+    off = bool(off_by > least)
+    blind = bool(largest <= least) and not off
+    noise_share = (least / low_factor) / np.sqrt(norm2)
+    return (np.float32(0.0) if off else share), blind, noise_share
+
+
+@njit(
+    [
+        (
+            _U8_3D,
+            _U8_3D,
+            _F32_1D,
+            _U8_2D,
+            types.float32,
+            types.boolean,
+            types.float32,
+            _I64_1D,
+            _I64_1D,
+        )
+    ],
+    cache=True,
+    nogil=True,
+)
+def shares_at(
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    low: np.ndarray,
+    low_scalar: np.float32,
+    per_pixel: bool,
+    low_factor: np.float32,
+    xs: np.ndarray,
+    ys: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The whip's share of the pixels (xs, ys), whether each is blind, and the share of the wall's noise
+    there, as ``pipeline.segment._share_at`` defines them.
+
+    Parameters
+    ----------
+    frame, matched : (H, W, 3) uint8
+        The searched frame and its gain-matched background.
+    whip_bgr : (3,) float32
+    low : (H, W) uint8
+        The low threshold per pixel (used when ``per_pixel``), else ``low_scalar`` for every pixel.
+    low_factor : float32
+        The low threshold's factor over the noise level.
+    xs, ys : (N,) int64
+        Pixels inside the frame.
+
+    Returns
+    -------
+    share : (N,) float32, blind : (N,) bool, noise_share : (N,) float32
+    """
+    count = xs.size
+    share = np.empty(count, np.float32)
+    blind = np.empty(count, np.bool_)
+    noise_share = np.empty(count, np.float32)
+    for n in range(count):
+        least = np.float32(low[ys[n], xs[n]]) if per_pixel else low_scalar
+        share[n], blind[n], noise_share[n] = _share_at_pixel(
+            frame, matched, whip_bgr, least, low_factor, ys[n], xs[n]
+        )
+    return share, blind, noise_share
+
+
+@njit(
+    [(_BOOL_2D, types.intp, types.intp, types.float64, types.float64, types.float64)],
+    cache=True,
+    nogil=True,
+)
+def end_and_axis(
+    mask: np.ndarray, x0: int, y0: int, pivot_x: float, pivot_y: float, radius_px: float
+) -> tuple[float, float, float, float]:
+    """The pixel of ``mask`` farthest from the pivot, and the principal axis of the mask's pixels within
+    ``radius_px`` of it, pointing away from the pivot.
+
+    Parameters
+    ----------
+    mask : (h, w) bool
+        A crop whose top-left pixel is (``x0``, ``y0``) in the image.
+    pivot_x, pivot_y : float
+        The pivot, image pixels.
+    radius_px : float
+        Pixels within this of the end (by whole-number squared distances) give the axis.
+
+    Returns
+    -------
+    end_x, end_y : the end pixel (the first farthest in row-major order), image pixels
+    axis_x, axis_y : the unit axis
+
+    The scatter of the pixels near the end is summed in whole numbers (exact),
+    so its angle may differ from a floating-point sum's in the last bits.
+    """
+    height, width = mask.shape
+    best, end_row, end_column = -1.0, -1, -1
+    for row in range(height):
+        dy = float(row + y0) - pivot_y
+        for column in range(width):
+            if mask[row, column]:
+                dx = float(column + x0) - pivot_x
+                squared = dx * dx + dy * dy
+                if squared > best:
+                    best, end_row, end_column = squared, row, column
+    if end_row < 0:
+        return np.nan, np.nan, np.nan, np.nan
+    limit = radius_px * radius_px
+    # Only the square round the end can hold pixels within the radius.
+    reach = int(np.floor(radius_px)) + 1 if radius_px >= 0.0 else 0
+    count, sum_x, sum_y, sum_xx, sum_xy, sum_yy = 0, 0, 0, 0, 0, 0
+    for row in range(max(0, end_row - reach), min(height, end_row + reach + 1)):
+        dy = row - end_row
+        for column in range(max(0, end_column - reach), min(width, end_column + reach + 1)):
+            if mask[row, column]:
+                dx = column - end_column
+                if dx * dx + dy * dy <= limit:
+                    count += 1
+                    sum_x += dx
+                    sum_y += dy
+                    sum_xx += dx * dx
+                    sum_xy += dx * dy
+                    sum_yy += dy * dy
+    # count times the centred scatter, exactly: its principal axis is the scatter's.
+    xx = float(count * sum_xx - sum_x * sum_x)
+    xy = float(count * sum_xy - sum_x * sum_y)
+    yy = float(count * sum_yy - sum_y * sum_y)
+    angle = 0.5 * np.arctan2(2.0 * xy, xx - yy)
+    axis_x, axis_y = np.cos(angle), np.sin(angle)
+    end_x, end_y = float(end_column + x0), float(end_row + y0)
+    if axis_x * (end_x - pivot_x) + axis_y * (end_y - pivot_y) < 0:
+        axis_x, axis_y = -axis_x, -axis_y
+    return end_x, end_y, axis_x, axis_y
+
+
+@njit(
+    [
+        (
+            _U8_2D,
+            _BOOL_2D,
+            types.intp,
+            types.intp,
+            _U8_3D,
+            _U8_3D,
+            _F32_1D,
+            _U8_2D,
+            types.float32,
+            types.boolean,
+            types.float32,
+            types.boolean,
+            types.float64,
+            types.float64,
+            types.float64,
+            types.float64,
+            _F64_1D,
+            types.intp,
+            types.float32,
+            types.float64,
+            types.float64,
+        )
+    ],
+    cache=True,
+    nogil=True,
+)
+def nothing_ahead(
+    candidates: np.ndarray,
+    mask: np.ndarray,
+    x0: int,
+    y0: int,
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    low: np.ndarray,
+    low_scalar: np.float32,
+    per_pixel: bool,
+    low_factor: np.float32,
+    faint_end: bool,
+    end_x: float,
+    end_y: float,
+    axis_x: float,
+    axis_y: float,
+    across: np.ndarray,
+    steps: int,
+    gap_level: np.float32,
+    tail_factor: float,
+    rounding: float,
+) -> bool:
+    """Whether the whip is absent over ``steps`` steps straight ahead of the end: every step's mean
+    share (three pixels across) below ``gap_level``, no blind pixel on the centre line, no faint end at
+    the first step, and no candidate pixel outside the component ``mask`` (at ``x0``, ``y0``) met on
+    the centre line; False as well where any pixel is outside the frame (see
+    ``pipeline.segment._nothing_ahead``, whose numbers these are).
+
+    Parameters
+    ----------
+    candidates : (H, W) uint8
+    frame, matched, whip_bgr, low, low_scalar, per_pixel, low_factor
+        As for :func:`shares_at`.
+    across : (A,) float64
+        Offsets along the normal (-axis_y, axis_x), pixels.
+    gap_level : float32
+        The mean share a step needs to be the whip, less the rounding margin (compared in float32).
+    tail_factor : float
+        A faint end's factor over its noise share (compared in float64 less ``rounding``).
+    """
+    height, width = candidates.shape
+    size = across.size
+    normal_x, normal_y = -axis_y, axis_x
+    xs = np.empty((steps, size), np.intp)
+    ys = np.empty((steps, size), np.intp)
+    for k in range(steps):
+        step = float(k + 1)
+        for a in range(size):
+            x = int(np.rint(end_x + step * axis_x + across[a] * normal_x))
+            y = int(np.rint(end_y + step * axis_y + across[a] * normal_y))
+            if x < 0 or x >= width or y < 0 or y >= height:
+                return False
+            xs[k, a], ys[k, a] = x, y
+    centre = size // 2
+    share = np.empty(size, np.float32)
+    noise = np.empty(size, np.float32)
+    for k in range(steps):
+        for a in range(size):
+            x, y = xs[k, a], ys[k, a]
+            least = np.float32(low[y, x]) if per_pixel else low_scalar
+            share[a], blind, noise[a] = _share_at_pixel(frame, matched, whip_bgr, least, low_factor, y, x)
+            if blind and a == centre:
+                return False
+        for a in range(size):
+            mean = share[a]  # three pixels across, zero beyond the ends
+            if a > 0:
+                mean += share[a - 1]
+            if a < size - 1:
+                mean += share[a + 1]
+            mean /= np.float32(3.0)
+            if mean >= gap_level:
+                return False
+            if faint_end and k == 0:
+                noise_sum = noise[a]
+                if a > 0:
+                    noise_sum += noise[a - 1]
+                if a < size - 1:
+                    noise_sum += noise[a + 1]
+                counted = 3.0 if 0 < a < size - 1 else 2.0
+                if size == 1:
+                    counted = 2.0
+                level = float(np.float32(tail_factor) * noise_sum) / counted
+                if mean >= level - rounding:
+                    return False
+    mask_height, mask_width = mask.shape
+    for k in range(steps):
+        x, y = xs[k, centre], ys[k, centre]
+        if candidates[y, x] == 0:
+            continue
+        inside = x0 <= x < x0 + mask_width and y0 <= y < y0 + mask_height
+        if not (inside and mask[y - y0, x - x0]):
+            return False
+    return True
+
+
+@njit(
+    [
+        (
+            _U8_3D,
+            _U8_3D,
+            _F32_1D,
+            _U8_2D,
+            types.float32,
+            types.boolean,
+            _U8_2D,
+            _BOOL_2D,
+            types.intp,
+            types.intp,
+        )
+    ],
+    cache=True,
+    nogil=True,
+)
+def coverage_shares(
+    frame: np.ndarray,
+    matched: np.ndarray,
+    whip_bgr: np.ndarray,
+    low: np.ndarray,
+    low_scalar: np.float32,
+    per_pixel: bool,
+    near: np.ndarray,
+    mask: np.ndarray,
+    origin_x: int,
+    origin_y: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The whip's share, clipped to [0, 1.5], of the pixels ``near`` of a crop, and max |C - B| over
+    the channels of every fourth pixel of ``mask`` in row-major order (the unit's sample).
+
+    Parameters
+    ----------
+    frame, matched : (H, W, 3) uint8
+        The searched frame and its gain-matched background.
+    whip_bgr : (3,) float32
+    low, low_scalar, per_pixel
+        The share's floor, as for :func:`shares_at`.
+    near, mask : (h, w) uint8 and bool
+        The crop at (``origin_x``, ``origin_y``) in the frame: where shares are wanted (``mask`` and a
+        pixel round it), and the mask.
+
+    Returns
+    -------
+    shares : (h, w) float32, 0 off ``near``
+    sample : (n,) float32
+    """
+    height, width = near.shape
+    shares = np.zeros((height, width), np.float32)
+    sample = np.empty(height * width // 4 + 1, np.float32)
+    counted, taken = 0, 0
+    for row in range(height):
+        y = row + origin_y
+        for column in range(width):
+            if near[row, column] == 0:
+                continue
+            x = column + origin_x
+            least = np.float32(low[y, x]) if per_pixel else low_scalar
+            share, _, largest = _share_terms(frame, matched, whip_bgr, least, y, x)
+            shares[row, column] = min(max(share, np.float32(0.0)), np.float32(1.5))
+            if mask[row, column]:
+                if counted % 4 == 0:
+                    sample[taken] = largest
+                    taken += 1
+                counted += 1
+    return shares, sample[:taken]
+
+
+@njit(
+    [
+        (_U8_2D, contrast, types.float64, types.float64, types.float64, _BOX, types.float64)
+        for contrast in (_U8_2D, _F32_2D)
+    ],
+    cache=True,
+    nogil=True,
+)
+def pivot_components(
+    candidates: np.ndarray,
+    contrast: np.ndarray,
+    x: float,
+    y: float,
+    radius_px: float,
+    box: tuple[int, int, int, int],
+    high: float,
+) -> tuple[np.ndarray, int, tuple[int, int, int, int]]:
+    """The largest 8-connected component of ``candidates`` with a pixel within ``radius_px`` of (x, y)
+    and a ``contrast`` above ``high``, filled as ``cv2.floodFill`` (no difference allowed, mask only)
+    fills it from those pixels.
+
+    Components are filled from the nonzero pixels of the disc in row-major
+    order (within ``box`` = (x0, y0, x1, y1)), labelled 2, 3, ... up to 255
+    (as OpenCV's 8-bit fill mask holds them); of equal areas, the first filled.
+
+    Parameters
+    ----------
+    candidates : (H, W) uint8
+    contrast : (H, W) uint8 or float32
+
+    Returns
+    -------
+    labels : (H, W) uint8, 0 where no component was filled
+    label : int, the chosen component's label (0 if none)
+    bounds : (left, top, width, height) of its pixels
+    """
+    height, width = candidates.shape
+    labels = np.zeros((height, width), np.uint8)
+    stack = np.empty(height * width, np.intp)
+    x0, y0, x1, y1 = box
+    label, best, best_area = 1, 0, -1
+    bounds = (0, 0, 0, 0)
+    radius2 = radius_px * radius_px
+    for seed_row in range(y0, y1):
+        for seed_column in range(x0, x1):
+            if label >= 255:
+                return labels, best, bounds
+            if candidates[seed_row, seed_column] == 0 or labels[seed_row, seed_column] != 0:
+                continue
+            if (seed_column - x) ** 2 + (seed_row - y) ** 2 > radius2:
+                continue
+            label += 1
+            value = candidates[seed_row, seed_column]
+            labels[seed_row, seed_column] = label
+            stack[0] = seed_row * width + seed_column
+            size, area = 1, 0
+            left, top, right, bottom = width, height, -1, -1
+            while size:
+                size -= 1
+                row, column = divmod(stack[size], width)
+                area += 1
+                left, right = min(left, column), max(right, column)
+                top, bottom = min(top, row), max(bottom, row)
+                for near_row in range(max(row - 1, 0), min(row + 2, height)):
+                    for near_column in range(max(column - 1, 0), min(column + 2, width)):
+                        if labels[near_row, near_column] == 0 and candidates[near_row, near_column] == value:
+                            labels[near_row, near_column] = label
+                            stack[size] = near_row * width + near_column
+                            size += 1
+            strongest = -np.inf
+            for r in range(top, bottom + 1):
+                for c in range(left, right + 1):
+                    if labels[r, c] == label:
+                        strongest = max(strongest, float(contrast[r, c]))
+            if strongest > high and area > best_area:
+                best, best_area = label, area
+                bounds = (left, top, right - left + 1, bottom - top + 1)
+    return labels, best, bounds

@@ -1,0 +1,349 @@
+"""The compiled tracking kernels against the numpy/OpenCV code they replace, kept here as the reference.
+
+Each reference below is the code the tracker ran before (session 14's
+main), on seeded random inputs over wide ranges: sizes from one pixel up,
+windows into larger images (strided, as the tracker passes them), empty
+masks and crops. Where the replaced code is integer or boolean (flood fills,
+pixels found, decisions) the kernels must agree exactly; where it is
+floating point, to the bit where the kernel keeps numpy's order of
+operations, else to a named tolerance.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline import segment
+from pipeline.numerics import quantile
+from pipeline.segment import (
+    _SHARE_ROUNDING,
+    GAP_AXIS_WIDTHS,
+    GAP_SHARE,
+    _Colours,
+    _coverage_contrast,
+    _end_and_axis,
+    _faint_level,
+    _nothing_ahead,
+    _pivot_component,
+    _pixels,
+    _share_at,
+    _shares,
+)
+from pipeline.track_kernels import end_and_axis
+
+# The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
+# numpy in floating point (a mean, then a matrix product): the angle agrees to a few ulps of pi.
+AXIS_TOL = 1e-12
+# A low threshold that is one number: the kernels work in float32 throughout, numpy in float64 for
+# part of the share's floor (least ** 2): shares agree to a few float32 ulps.
+SCALAR_LOW_RTOL = 1e-6
+
+
+def _window(rng, shape, channels=3, dtype=np.uint8, low=0, high=256):
+    """A random image and a strided window of it (as the tracker's searched windows are)."""
+    whole = rng.integers(low, high, (shape[0] + 7, shape[1] + 9, channels)).astype(dtype)
+    window = whole[3 : 3 + shape[0], 5 : 5 + shape[1]]
+    return window[:, :, 0] if channels == 1 else window
+
+
+# ---------------------------------------------------------------- references (the replaced code)
+
+
+def _share_at_reference(colours, xs, ys):
+    wall = _pixels(colours.matched, ys, xs).astype(np.float32)
+    towards = colours.whip_bgr.astype(np.float32) - wall
+    difference = _pixels(colours.frame, ys, xs).astype(np.float32) - wall
+    low = (
+        _pixels(colours.low, ys, xs).astype(np.float32)
+        if isinstance(colours.low, np.ndarray)
+        else colours.low
+    )
+    norm2 = np.maximum(np.einsum("ij,ij->i", towards, towards), np.square(low))
+    share = np.einsum("ij,ij->i", difference, towards) / norm2
+    off = np.abs(difference - np.clip(share, 0.0, 1.0)[:, None] * towards).max(axis=1) > low
+    blind = np.abs(towards).max(axis=1) <= low
+    noise_share = (low / colours.low_factor) / np.sqrt(norm2)
+    return np.where(off, 0.0, share), blind & ~off, noise_share
+
+
+def _nothing_ahead_reference(candidates, chosen, colours, end, axis, across, whip_width_px):
+    normal = np.array([-axis[1], axis[0]])
+    steps = np.arange(1.0, np.floor(whip_width_px) + 2.0)
+    points = end + steps[:, None, None] * axis + across[None, :, None] * normal
+    xs, ys = np.round(points).astype(int).transpose(2, 0, 1)
+    height, width = candidates.shape
+    if not np.all((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)):
+        return False
+    share, blind, noise_share = _share_at_reference(colours, xs.ravel(), ys.ravel())
+    share = share.reshape(xs.shape)
+    mean_share = share.copy()
+    mean_share[:, 1:] += share[:, :-1]
+    mean_share[:, :-1] += share[:, 1:]
+    mean_share /= 3.0
+    centre = across.size // 2
+    if mean_share.max() >= GAP_SHARE - _SHARE_ROUNDING or blind.reshape(xs.shape)[:, centre].any():
+        return False
+    if colours.faint_end and np.any(
+        mean_share[0] >= _faint_level(noise_share.reshape(xs.shape)[0]) - _SHARE_ROUNDING
+    ):
+        return False
+    mask, (x0, y0, _, _) = chosen
+    x, y = xs[:, centre], ys[:, centre]
+    inside = (x >= x0) & (x < x0 + mask.shape[1]) & (y >= y0) & (y < y0 + mask.shape[0])
+    in_component = np.zeros(x.shape, bool)
+    in_component[inside] = mask[y[inside] - y0, x[inside] - x0]
+    return not np.any(_pixels(candidates, y, x).astype(bool) & ~in_component)
+
+
+def _end_and_axis_reference(chosen, pivot_px, whip_width_px):
+    mask, (x0, y0, _, _) = chosen
+    pixels = cv2.findNonZero(np.ascontiguousarray(mask).view(np.uint8)).reshape(-1, 2)
+    columns, rows = pixels[:, 0], pixels[:, 1]
+    near_x, near_y = (int(v) for v in np.round(np.asarray(pivot_px, float) - (x0, y0)))
+    rough = (columns - near_x) ** 2 + (rows - near_y) ** 2
+    reach = max(float(np.sqrt(rough.max())) - 2.0, 0.0)
+    points = pixels[rough >= reach**2].astype(np.float64) + np.array([x0, y0], np.float64)
+    from_pivot = points - pivot_px
+    end = points[int(np.argmax(np.einsum("ij,ij->i", from_pivot, from_pivot)))]
+    end_x, end_y = int(end[0]) - x0, int(end[1]) - y0
+    close = (columns - end_x) ** 2 + (rows - end_y) ** 2 <= (GAP_AXIS_WIDTHS * whip_width_px) ** 2
+    near = pixels[close].astype(np.float64) + np.array([x0, y0], np.float64)
+    centred = near - near.mean(axis=0)
+    (xx, xy), (_, yy) = centred.T @ centred
+    angle = 0.5 * np.arctan2(2.0 * xy, xx - yy)
+    axis = np.array([np.cos(angle), np.sin(angle)])
+    if axis @ (end - pivot_px) < 0:
+        axis = -axis
+    return end, axis
+
+
+def _coverage_contrast_reference(frame, matched, whip_bgr, low, mask, origin):
+    near = cv2.dilate(mask.view(np.uint8), np.ones((3, 3), np.uint8))
+    share, towards, _, rows, columns = _shares(frame, matched, whip_bgr, near, low, origin)
+    flat = rows * mask.shape[1] + columns
+    inside = np.flatnonzero(np.take(mask.reshape(-1), flat))
+    sample = np.abs(towards[inside[::4]])
+    largest = np.maximum(np.maximum(sample[:, 0], sample[:, 1]), sample[:, 2])
+    scale = quantile(largest, 0.5) if inside.size else 1.0
+    out = np.zeros(mask.shape, np.float32)
+    out.reshape(-1)[flat] = np.clip(share, 0.0, 1.5) * scale
+    return out
+
+
+def _pivot_component_reference(
+    candidates, contrast, pivot_px, radius_px, high, margin_px=8, *, crop_to_box=True
+):
+    height, width = candidates.shape
+    x, y = float(pivot_px[0]), float(pivot_px[1])
+    r = int(np.ceil(radius_px))
+    x0, x1 = max(0, int(x) - r), min(width, int(x) + r + 1)
+    y0, y1 = max(0, int(y) - r), min(height, int(y) + r + 1)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    rows, columns = np.arange(y0, y1)[:, None], np.arange(x0, x1)[None, :]
+    inside = ((columns - x) ** 2 + (rows - y) ** 2 <= radius_px**2) & (candidates[y0:y1, x0:x1] > 0)
+    seed_rows, seed_columns = np.nonzero(inside)
+    seeds = np.column_stack([seed_columns + x0, seed_rows + y0])
+    fill = np.zeros((height + 2, width + 2), np.uint8)
+    best = None
+    label = 1
+    while seeds.size and label < 255:
+        label += 1
+        flags = 8 | (label << 8) | cv2.FLOODFILL_MASK_ONLY
+        area, _, _, (left, top, w, h) = cv2.floodFill(
+            candidates, fill, (int(seeds[0, 0]), int(seeds[0, 1])), 0, 0, 0, flags
+        )
+        seeds = seeds[_pixels(fill, seeds[:, 1] + 1, seeds[:, 0] + 1) == 0]
+        box = (fill[top + 1 : top + h + 1, left + 1 : left + w + 1] == label).view(np.uint8)
+        if cv2.minMaxLoc(contrast[top : top + h, left : left + w], mask=box)[1] <= high:
+            continue
+        if best is None or area > best[0]:
+            best = (area, label, (left, top, w, h))
+    if best is None:
+        return None
+    _, value, (left, top, w, h) = best
+    bounds = (
+        max(0, left - margin_px),
+        max(0, top - margin_px),
+        min(width, left + w + margin_px),
+        min(height, top + h + margin_px),
+    )
+    if not crop_to_box:
+        return fill[1:-1, 1:-1] == value, bounds
+    x0, y0, x1, y1 = bounds
+    return fill[y0 + 1 : y1 + 1, x0 + 1 : x1 + 1] == value, bounds
+
+
+# ---------------------------------------------------------------- random scenes
+
+
+def _blobs(rng, shape, count, max_radius):
+    """(H, W) uint8 0/1 with ``count`` random discs and strokes (components of every size, touching)."""
+    image = np.zeros((shape[0] + 5, shape[1] + 6), np.uint8)
+    window = image[2 : 2 + shape[0], 3 : 3 + shape[1]]
+    for _ in range(count):
+        centre = (int(rng.integers(0, shape[1])), int(rng.integers(0, shape[0])))
+        if rng.random() < 0.5:
+            cv2.circle(window, centre, int(rng.integers(0, max_radius + 1)), 1, -1)
+        else:
+            other = (int(rng.integers(0, shape[1])), int(rng.integers(0, shape[0])))
+            cv2.line(window, centre, other, 1, int(rng.integers(1, 4)))
+    assert window.shape[0] == 1 or not window.flags.c_contiguous
+    return window
+
+
+def _colours(rng, shape, *, per_pixel=True, faint_end=False, whip_share=0.0, noise=3):
+    """A searched window: the matched wall, the frame (the wall, noise, and the whip's colour mixed in by
+    ``whip_share`` over a random band), the whip's colour and the low threshold."""
+    matched = _window(rng, shape, low=20, high=230)
+    frame = matched.astype(np.int16) + rng.integers(-noise, noise + 1, matched.shape)
+    whip = rng.uniform(0.0, 255.0, 3).astype(np.float32)
+    band = np.zeros(shape, bool)
+    band[:, int(rng.integers(0, shape[1])) :] = rng.random() < 0.5
+    frame = np.where(band[..., None], frame + whip_share * (whip - matched), frame)
+    frame = np.ascontiguousarray(np.clip(np.rint(frame), 0, 255).astype(np.uint8))
+    low = _window(rng, shape, 1, low=4, high=30) if per_pixel else float(rng.uniform(4.0, 30.0))
+    return _Colours(frame, matched, whip, low, 2.5, faint_end)
+
+
+# ---------------------------------------------------------------- the tests
+
+
+@pytest.mark.parametrize("per_pixel", [True, False])
+def test_shares_at_are_numpys(rng, per_pixel):
+    for trial in range(20):
+        shape = (int(rng.integers(1, 60)), int(rng.integers(1, 60)))
+        colours = _colours(rng, shape, per_pixel=per_pixel, whip_share=rng.uniform(0.0, 1.5), noise=40)
+        count = int(rng.integers(0, 200)) if trial else 0  # an empty batch first
+        xs = rng.integers(0, shape[1], count)
+        ys = rng.integers(0, shape[0], count)
+        found = _share_at(colours, xs, ys)
+        expected = _share_at_reference(colours, xs, ys)
+        if per_pixel:  # the same float32 operations in the same order: to the bit
+            for got, want in zip(found, expected, strict=True):
+                np.testing.assert_array_equal(got, want)
+        else:
+            np.testing.assert_allclose(found[0], expected[0], rtol=SCALAR_LOW_RTOL, atol=SCALAR_LOW_RTOL)
+            np.testing.assert_array_equal(found[1], expected[1])
+            np.testing.assert_allclose(found[2], expected[2], rtol=SCALAR_LOW_RTOL)
+
+
+def test_end_and_axis_are_numpys(rng):
+    for _ in range(200):
+        shape = (int(rng.integers(1, 80)), int(rng.integers(1, 80)))
+        mask = _blobs(rng, shape, int(rng.integers(1, 4)), 6).view(bool)
+        if not mask.any():
+            mask[int(rng.integers(0, shape[0])), int(rng.integers(0, shape[1]))] = True
+        origin = (int(rng.integers(0, 500)), int(rng.integers(0, 500)))
+        pivot = np.array(origin, float) + rng.uniform(-50.0, 130.0, 2)
+        width = float(rng.uniform(1.0, 12.0))
+        end, axis = _end_and_axis((mask, (*origin, 0, 0)), pivot, width)
+        expected_end, expected_axis = _end_and_axis_reference((mask, (*origin, 0, 0)), pivot, width)
+        np.testing.assert_array_equal(end, expected_end)
+        np.testing.assert_allclose(axis, expected_axis, rtol=0.0, atol=AXIS_TOL)
+
+
+def test_end_of_one_pixel_and_of_nothing():
+    one = np.zeros((3, 4), bool)
+    one[1, 2] = True
+    end_x, end_y, axis_x, axis_y = end_and_axis(one, 10, 20, 0.0, 0.0, 5.0)
+    assert (end_x, end_y) == (12.0, 21.0)
+    assert np.hypot(axis_x, axis_y) == pytest.approx(1.0, abs=1e-15)
+    assert all(np.isnan(end_and_axis(np.zeros((2, 2), bool), 0, 0, 0.0, 0.0, 5.0)))
+
+
+@pytest.mark.parametrize("faint_end", [False, True])
+@pytest.mark.parametrize("per_pixel", [True, False])
+def test_nothing_ahead_decides_as_numpy(rng, faint_end, per_pixel):
+    outcomes = {True: 0, False: 0}
+    for _ in range(300):
+        shape = (int(rng.integers(5, 70)), int(rng.integers(5, 70)))
+        colours = _colours(
+            rng,
+            shape,
+            per_pixel=per_pixel,
+            faint_end=faint_end,
+            whip_share=rng.choice([0.0, 0.05, 0.3, 1.0]),
+            noise=int(rng.integers(0, 8)),
+        )
+        candidates = (rng.random(shape) < rng.choice([0.0, 0.01, 0.2])).astype(np.uint8)
+        mask = _blobs(rng, (int(rng.integers(1, 20)), int(rng.integers(1, 20))), 2, 4).view(bool)
+        chosen = (mask, (int(rng.integers(-5, shape[1])), int(rng.integers(-5, shape[0])), 0, 0))
+        end = np.array([rng.integers(0, shape[1]), rng.integers(0, shape[0])], float)
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        axis = np.array([np.cos(angle), np.sin(angle)])
+        width = float(rng.uniform(0.5, 6.0))
+        across = np.arange(-np.ceil(width), np.ceil(width) + 1)
+        found = _nothing_ahead(candidates, chosen, colours, end, axis, across, width)
+        assert found == _nothing_ahead_reference(candidates, chosen, colours, end, axis, across, width)
+        outcomes[found] += 1
+    assert min(outcomes.values()) > 20, outcomes  # both answers were tried, many times
+
+
+@pytest.mark.parametrize("per_pixel", [True, False])
+def test_coverage_contrast_is_numpys(rng, per_pixel):
+    for trial in range(40):
+        shape = (int(rng.integers(3, 60)), int(rng.integers(3, 60)))
+        colours = _colours(rng, shape, per_pixel=per_pixel, whip_share=rng.uniform(0.0, 1.5), noise=30)
+        crop = (int(rng.integers(1, shape[0] + 1)), int(rng.integers(1, shape[1] + 1)))
+        origin = (int(rng.integers(0, shape[1] - crop[1] + 1)), int(rng.integers(0, shape[0] - crop[0] + 1)))
+        mask = _blobs(rng, crop, int(rng.integers(0, 4)) if trial else 0, 5).view(bool)  # empty first
+        arguments = (colours.frame, colours.matched, colours.whip_bgr, colours.low, mask, origin)
+        found = _coverage_contrast(*arguments)
+        expected = _coverage_contrast_reference(*arguments)
+        assert found.dtype == expected.dtype == np.float32
+        if per_pixel:
+            np.testing.assert_array_equal(found, expected)
+        else:
+            np.testing.assert_allclose(found, expected, rtol=SCALAR_LOW_RTOL, atol=SCALAR_LOW_RTOL)
+
+
+@pytest.mark.parametrize("crop_to_box", [True, False])
+def test_pivot_component_is_opencvs_flood_fill(rng, crop_to_box):
+    chosen_some = 0
+    for trial in range(150):
+        shape = (int(rng.integers(1, 90)), int(rng.integers(1, 90)))
+        candidates = _blobs(rng, shape, int(rng.integers(0, 12)), 8)
+        # float32 contrast (the refined search's crop) at every third, else uint8
+        contrast = _window(rng, shape, 1, np.float32 if trial % 3 == 0 else np.uint8)
+        pivot = rng.uniform(-10.0, 100.0, 2)
+        radius = float(rng.choice([0.0, 0.5, 3.0, 15.0, 60.0]))
+        high = float(rng.uniform(100.0, 260.0))
+        found = _pivot_component(candidates, contrast, pivot, radius, high, crop_to_box=crop_to_box)
+        expected = _pivot_component_reference(
+            candidates, contrast, pivot, radius, high, crop_to_box=crop_to_box
+        )
+        assert (found is None) == (expected is None)
+        if found is not None:
+            chosen_some += 1
+            assert found[1] == expected[1]
+            np.testing.assert_array_equal(found[0], expected[0])
+    assert chosen_some > 20
+
+
+def test_pivot_component_stops_after_254_fills_as_opencvs_mask_does():
+    # 19 x 20 separate pixels in the disc, then a line below them, larger than any: the line would be
+    # filled 381st, past the 254 labels an 8-bit mask holds, so the first pixel is the component.
+    candidates = np.zeros((40, 40), np.uint8)
+    candidates[:37:2, ::2] = 1
+    candidates[38, :] = 1
+    contrast = np.full((40, 40), 200, np.uint8)
+    pivot = np.array([20.0, 20.0])
+    for crop_to_box in (True, False):
+        found = _pivot_component(candidates, contrast, pivot, 40.0, 100.0, crop_to_box=crop_to_box)
+        expected = _pivot_component_reference(
+            candidates, contrast, pivot, 40.0, 100.0, crop_to_box=crop_to_box
+        )
+        assert found is not None and expected is not None
+        assert found[1] == expected[1]
+        np.testing.assert_array_equal(found[0], expected[0])
+        assert np.count_nonzero(found[0]) == 1 and found[0][0, 0]
+
+
+def test_kernels_are_compiled_for_fixed_types_only():
+    # A call with other types fails instead of compiling again (in every tracking worker).
+    with pytest.raises(TypeError):
+        end_and_axis(np.zeros((2, 2), np.uint8), 0, 0, 0.0, 0.0, 1.0)
+    assert segment.end_and_axis.signatures  # compiled when imported
