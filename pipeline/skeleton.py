@@ -31,6 +31,7 @@ except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
 from pipeline.records import Segmentation
+from pipeline.track_kernels import ridge_centroids
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -451,13 +452,14 @@ def _ridge_shift(
     run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure;
     its width is then that run's, else the whip's own.
     """
-    half = params.ridge_half_widths * width_px
-    offsets, profile = _profiles(centre, normal, contrast, half)
-    raw_peak = profile.max(axis=1)
-    smeared = (np.minimum(profile[:, 0], profile[:, -1]) > 0.5 * raw_peak) & (raw_peak > 0)
-    profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
-    weight = profile.sum(axis=1)
-    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    # One compiled pass over the profiles: sampled as cv2.remap samples them, their centroids summed in
+    # numpy's order (the float32 contrast of a Segmentation).
+    shift, smeared = ridge_centroids(
+        np.asarray(centre, np.float64),
+        np.asarray(normal, np.float64),
+        np.asarray(contrast, np.float32),
+        _offsets(params.ridge_half_widths * width_px),
+    )
     spread = np.full(len(centre), float(width_px))
     if smeared.any():
         shift[smeared], spread[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)

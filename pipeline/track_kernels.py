@@ -17,17 +17,24 @@ with any layout ("A"): the tracker passes windows of larger images.
 
 from __future__ import annotations
 
-import numpy as np
-from numba import njit, types
+from collections.abc import Callable
+from typing import cast
 
-# Array types of the signatures: any layout (windows into larger images are strided).
-_U8_2D = types.Array(types.uint8, 2, "A")
-_U8_3D = types.Array(types.uint8, 3, "A")
-_BOOL_2D = types.Array(types.boolean, 2, "A")
-_F32_1D = types.Array(types.float32, 1, "A")
-_F32_2D = types.Array(types.float32, 2, "A")
-_F64_1D = types.Array(types.float64, 1, "A")
-_I64_1D = types.Array(types.int64, 1, "A")
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+# Array types of the signatures: any layout (windows into larger images are strided), read only (no
+# kernel writes to its inputs, and a read-only array, such as a broadcast or a cached one, is accepted).
+_U8_2D = types.Array(types.uint8, 2, "A", readonly=True)
+_U8_3D = types.Array(types.uint8, 3, "A", readonly=True)
+_BOOL_2D = types.Array(types.boolean, 2, "A", readonly=True)
+_F32_1D = types.Array(types.float32, 1, "A", readonly=True)
+_F32_2D = types.Array(types.float32, 2, "A", readonly=True)
+_F64_1D = types.Array(types.float64, 1, "A", readonly=True)
+_F64_2D = types.Array(types.float64, 2, "A", readonly=True)
+_I64_1D = types.Array(types.int64, 1, "A", readonly=True)
 _BOX = types.UniTuple(types.intp, 4)
 
 
@@ -478,3 +485,156 @@ def pivot_components(
                 best, best_area = label, area
                 bounds = (left, top, right - left + 1, bottom - top + 1)
     return labels, best, bounds
+
+
+def _fma32_typed(typingctx, a, b, c):
+    """The typing and code of :data:`_fma32`: a * b + c rounded once, float32 (LLVM's fma: the
+    instruction, or its exact emulation where the processor has none)."""
+    signature = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context, builder, signature, arguments):
+        single = ir.FloatType()
+        fma = builder.module.declare_intrinsic("llvm.fma", [single], ir.FunctionType(single, [single] * 3))
+        return builder.call(fma, arguments)
+
+    return signature, codegen
+
+
+# cv2.remap's bilinear steps are fused multiply-adds (OpenCV 5's vectorised remap): the same here.
+_fma32 = cast("Callable[[np.float32, np.float32, np.float32], np.float32]", intrinsic(_fma32_typed))
+
+
+@njit(cache=True, nogil=True)
+def _bilinear(image: np.ndarray, x: np.float32, y: np.float32) -> np.float32:
+    """``image`` (h, w) float32 at (x, y), bilinear, 0 outside, as ``cv2.remap`` (OpenCV 5, float32
+    maps, INTER_LINEAR, a constant 0 border) computes it: along x, then y, each step a fused
+    multiply-add."""
+    height, width = image.shape
+    left, top = np.floor(x), np.floor(y)
+    if not (left >= -1.0 and top >= -1.0 and left < width and top < height):
+        return np.float32(0.0)  # also NaN
+    column, row = int(left), int(top)
+    along_x, along_y = x - np.float32(left), y - np.float32(top)
+    zero = np.float32(0.0)
+    p00 = image[row, column] if row >= 0 and column >= 0 else zero
+    p01 = image[row, column + 1] if row >= 0 and column + 1 < width else zero
+    p10 = image[row + 1, column] if row + 1 < height and column >= 0 else zero
+    p11 = image[row + 1, column + 1] if row + 1 < height and column + 1 < width else zero
+    upper = _fma32(along_x, p01 - p00, p00)
+    lower = _fma32(along_x, p11 - p10, p10)
+    return _fma32(along_y, lower - upper, upper)
+
+
+@njit(cache=True, nogil=True)
+def _block_sum(values: np.ndarray, start: int, count: int) -> float:
+    """The sum of ``values[start:start + count]`` (``count`` <= 128) in numpy's order: sequential below
+    eight values, else eight running sums combined pairwise, then the rest, in the values' precision."""
+    if count < 8:
+        total = values[start] - values[start] if count else values.dtype.type(0)
+        for i in range(start, start + count):
+            total += values[i]
+        return total
+    r0, r1, r2, r3 = values[start], values[start + 1], values[start + 2], values[start + 3]
+    r4, r5, r6, r7 = values[start + 4], values[start + 5], values[start + 6], values[start + 7]
+    i = 8
+    while i < count - count % 8:
+        at = start + i
+        r0 += values[at]
+        r1 += values[at + 1]
+        r2 += values[at + 2]
+        r3 += values[at + 3]
+        r4 += values[at + 4]
+        r5 += values[at + 5]
+        r6 += values[at + 6]
+        r7 += values[at + 7]
+        i += 8
+    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < count:
+        total += values[start + i]
+        i += 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _pairwise_sum(values: np.ndarray) -> float:
+    """The sum of ``values`` (n,) in numpy's order (its pairwise summation: blocks of up to 128 summed
+    by :func:`_block_sum`, larger runs split in two at a multiple of eight below their middle), in the
+    values' precision. The splits are walked with a stack (numba does not cache recursive functions)."""
+    count = values.size
+    if count <= 128:
+        return _block_sum(values, 0, count)
+    # Post-order over the tree of splits: a task is (start, count, children summed yet).
+    starts = np.empty(128, np.intp)
+    counts = np.empty(128, np.intp)
+    combine = np.empty(128, np.bool_)
+    sums = np.empty(128, values.dtype)
+    tasks, results = 1, 0
+    starts[0], counts[0], combine[0] = 0, count, False
+    while tasks:
+        tasks -= 1
+        start, size = starts[tasks], counts[tasks]
+        if combine[tasks]:
+            results -= 1
+            sums[results - 1] = sums[results - 1] + sums[results]
+        elif size <= 128:
+            sums[results] = _block_sum(values, start, size)
+            results += 1
+        else:
+            half = size // 2
+            half -= half % 8
+            # Pushed in reverse: the left half is summed first, then the right, then the two added.
+            starts[tasks], counts[tasks], combine[tasks] = start, size, True
+            starts[tasks + 1], counts[tasks + 1], combine[tasks + 1] = start + half, size - half, False
+            starts[tasks + 2], counts[tasks + 2], combine[tasks + 2] = start, half, False
+            tasks += 3
+    return sums[0]
+
+
+@njit(
+    [(_F64_2D, _F64_2D, _F32_2D, _F64_1D)],
+    cache=True,
+    nogil=True,
+)
+def ridge_centroids(
+    centre: np.ndarray, normal: np.ndarray, contrast: np.ndarray, offsets: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each cross profile's centroid above its lowest sample, as a signed offset along its normal, and
+    whether the profile is a smear (above half its peak at both ends), as
+    ``pipeline.skeleton._ridge_shift`` computes them from ``cv2.remap``'s profiles (the same samples,
+    sums in numpy's order).
+
+    Parameters
+    ----------
+    centre, normal : (M, 2) float64
+        Points (x, y) and unit normals, pixels.
+    contrast : (h, w) float32
+    offsets : (K,) float64
+        Where along the normal each profile is sampled, pixels.
+
+    Returns
+    -------
+    shift : (M,) float64, pixels (0 where the profile is flat)
+    smeared : (M,) bool
+    """
+    count, size = centre.shape[0], offsets.size
+    shift = np.zeros(count)
+    smeared = np.zeros(count, np.bool_)
+    profile = np.empty(size, np.float32)
+    moment = np.empty(size)
+    for m in range(count):
+        for k in range(size):
+            x = np.float32(centre[m, 0] + offsets[k] * normal[m, 0])
+            y = np.float32(centre[m, 1] + offsets[k] * normal[m, 1])
+            profile[k] = _bilinear(contrast, x, y)
+        if size == 0:
+            continue
+        peak, least = profile.max(), profile.min()
+        smeared[m] = min(profile[0], profile[size - 1]) > np.float32(0.5) * peak and peak > 0
+        for k in range(size):
+            profile[k] = max(profile[k] - least, np.float32(0.0))
+            moment[k] = np.float64(profile[k]) * offsets[k]
+        weight = _pairwise_sum(profile)
+        if weight > 0:
+            floor = np.float32(1e-9)  # as np.maximum(weight, 1e-9) of a float32 weight
+            shift[m] = _pairwise_sum(moment) / np.float64(weight if weight > floor else floor)
+    return shift, smeared

@@ -31,7 +31,8 @@ from pipeline.segment import (
     _share_at,
     _shares,
 )
-from pipeline.track_kernels import end_and_axis
+from pipeline.skeleton import _offsets
+from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
 # numpy in floating point (a mean, then a matrix product): the angle agrees to a few ulps of pi.
@@ -174,6 +175,26 @@ def _pivot_component_reference(
         return fill[1:-1, 1:-1] == value, bounds
     x0, y0, x1, y1 = bounds
     return fill[y0 + 1 : y1 + 1, x0 + 1 : x1 + 1] == value, bounds
+
+
+def _ridge_reference(centre, normal, contrast, offsets):
+    """The profiles' centroids and smears as skeleton._ridge_shift computed them (cv2.remap, numpy sums)."""
+    x = centre[:, 0:1] + offsets[None, :] * normal[:, 0:1]
+    y = centre[:, 1:2] + offsets[None, :] * normal[:, 1:2]
+    profile = cv2.remap(
+        contrast,
+        x.astype(np.float32),
+        y.astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    raw_peak = profile.max(axis=1)
+    smeared = (np.minimum(profile[:, 0], profile[:, -1]) > 0.5 * raw_peak) & (raw_peak > 0)
+    profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
+    weight = profile.sum(axis=1)
+    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    return shift, smeared
 
 
 # ---------------------------------------------------------------- random scenes
@@ -347,3 +368,36 @@ def test_kernels_are_compiled_for_fixed_types_only():
     with pytest.raises(TypeError):
         end_and_axis(np.zeros((2, 2), np.uint8), 0, 0, 0.0, 0.0, 1.0)
     assert segment.end_and_axis.signatures  # compiled when imported
+
+
+def test_ridge_centroids_are_remaps_and_numpys_to_the_bit(rng):
+    # Profiles of 1 to 301 samples (numpy's pairwise sums: sequential below 8, eight running sums up to
+    # 128, halves above), crossing the crop's edges and leaving it; flat, empty and smeared profiles.
+    smeared_seen = 0
+    for trial in range(120):
+        shape = (int(rng.integers(1, 50)), int(rng.integers(1, 50)))
+        contrast = _window(rng, shape, 1, np.float32, 0, 200)
+        if trial % 4 == 0:
+            contrast = np.ascontiguousarray(cv2.GaussianBlur(np.ascontiguousarray(contrast), (0, 0), 3.0))
+        if trial % 10 == 0:
+            contrast[:] = 7.0  # flat: no weight above the least sample
+        count = int(rng.integers(1, 40))
+        centre = rng.uniform(-5.0, max(shape) + 5.0, (count, 2))
+        angle = rng.uniform(0.0, 2.0 * np.pi, count)
+        normal = np.column_stack([np.cos(angle), np.sin(angle)])
+        offsets = _offsets(float(rng.choice([0.2, 1.7, 3.0, 6.3, 31.9, 75.1])))
+        shift, smeared = ridge_centroids(centre, normal, contrast, offsets)
+        expected_shift, expected_smeared = _ridge_reference(centre, normal, contrast, offsets)
+        np.testing.assert_array_equal(shift, expected_shift)
+        np.testing.assert_array_equal(smeared, expected_smeared)
+        smeared_seen += int(smeared.sum())
+    assert smeared_seen > 0
+    shift, smeared = ridge_centroids(np.zeros((0, 2)), np.zeros((0, 2)), contrast, offsets)
+    assert shift.shape == smeared.shape == (0,)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_pairwise_sum_is_numpys_sum_to_the_bit(rng, dtype):
+    for size in [*range(0, 140), 255, 256, 257, 1000, 4099]:
+        values = (rng.uniform(-1.0, 1.0, size) * 10.0 ** rng.uniform(-4.0, 4.0, size)).astype(dtype)
+        assert _pairwise_sum(values) == values.sum()
