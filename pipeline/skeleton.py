@@ -31,7 +31,7 @@ except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import ridge_centroids
+from pipeline.track_kernels import ridge_centroids, skeleton_graph
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -149,11 +149,9 @@ def pivot_path(
             _max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool, turn_px=pooled_turn
         )
         return None if path is None else path * pool + block_centre
-    skeleton = skeletonize(mask)
-    rows, columns = np.nonzero(skeleton)
+    rows, columns, graph = _skeleton_graph(skeletonize(mask))
     if rows.size < 2:
         return None
-    graph = _skeleton_graph(rows, columns, mask.shape)
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
     points = np.column_stack([columns, rows]).astype(np.float64)
     nodes = _farthest(graph, start)
@@ -176,23 +174,16 @@ def pivot_path(
     return farthest
 
 
-def _skeleton_graph(rows: np.ndarray, columns: np.ndarray, shape: tuple[int, ...]) -> csr_matrix:
-    """The skeleton pixels' (N,) 8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
+def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, csr_matrix]:
+    """The skeleton's (H, W) bool pixels (N,) rows and (N,) columns in row-major order, and their
+    8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
 
-    Built in CSR order directly (a row per pixel, its neighbours in a fixed order), so that the
-    shortest-path search needs neither a conversion nor a symmetrised copy of the graph.
+    Built in CSR order directly (a row per pixel, its neighbours in a fixed order) in one compiled pass
+    (:func:`pipeline.track_kernels.skeleton_graph`), so that the shortest-path search needs neither a
+    conversion nor a symmetrised copy of the graph.
     """
-    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
-    padded_width = shape[1] + 2
-    index = np.full((shape[0] + 2) * padded_width, -1, dtype=np.int32)
-    # Flat positions: indexing one axis is several times faster than by row and column arrays.
-    flat = (rows + 1) * padded_width + (columns + 1)
-    index[flat] = np.arange(rows.size, dtype=np.int32)
-    neighbours = np.stack([np.take(index, flat + (dr * padded_width + dc)) for dr, dc in _NEIGHBOURS], axis=1)
-    present = neighbours >= 0
-    indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
-    weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
-    return csr_matrix((weights, neighbours[present], indptr), shape=(rows.size,) * 2)
+    rows, columns, weights, neighbours, indptr = skeleton_graph(skeleton, _NEIGHBOUR_PX)
+    return rows, columns, csr_matrix((weights, neighbours, indptr), shape=(rows.size,) * 2)
 
 
 def _farthest(graph, start: int) -> np.ndarray:

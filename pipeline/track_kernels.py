@@ -638,3 +638,59 @@ def ridge_centroids(
             floor = np.float32(1e-9)  # as np.maximum(weight, 1e-9) of a float32 weight
             shift[m] = _pairwise_sum(moment) / np.float64(weight if weight > floor else floor)
     return shift, smeared
+
+
+@njit([(_BOOL_2D, _F64_1D)], cache=True, nogil=True)
+def skeleton_graph(
+    skeleton: np.ndarray, step_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pixels of ``skeleton`` and their 8-neighbour graph in CSR form, each edge listed both ways.
+
+    Parameters
+    ----------
+    skeleton : (H, W) bool
+    step_px : (8,) float64
+        The length of a step to each of the 8 neighbours, in the order (row, column) steps
+        (-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1).
+
+    Returns
+    -------
+    rows, columns : (N,) int64
+        The pixels in row-major order (as ``np.nonzero``): node n is pixel (rows[n], columns[n]).
+    data : (E,) float64, indices : (E,) int32, indptr : (N + 1,) int32
+        Each node's neighbours in the order of ``step_px``, and the steps' lengths.
+    """
+    height, width = skeleton.shape
+    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
+    index = np.full((height + 2, width + 2), -1, np.int32)
+    count = 0
+    for row in range(height):
+        for column in range(width):
+            if skeleton[row, column]:
+                index[row + 1, column + 1] = count
+                count += 1
+    rows = np.empty(count, np.int64)
+    columns = np.empty(count, np.int64)
+    indptr = np.zeros(count + 1, np.int32)
+    indices = np.empty(8 * count, np.int32)
+    data = np.empty(8 * count, np.float64)
+    node, edges = 0, 0
+    for row in range(height):
+        for column in range(width):
+            if not skeleton[row, column]:
+                continue
+            rows[node], columns[node] = row, column
+            step = 0
+            for step_row in range(-1, 2):
+                for step_column in range(-1, 2):
+                    if step_row == 0 and step_column == 0:
+                        continue
+                    other = index[row + 1 + step_row, column + 1 + step_column]
+                    if other >= 0:
+                        indices[edges] = other
+                        data[edges] = step_px[step]
+                        edges += 1
+                    step += 1
+            node += 1
+            indptr[node] = edges
+    return rows, columns, data[:edges], indices[:edges], indptr

@@ -14,6 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from skimage.morphology import skeletonize
 
 from pipeline import segment
 from pipeline.numerics import quantile
@@ -31,7 +32,7 @@ from pipeline.segment import (
     _share_at,
     _shares,
 )
-from pipeline.skeleton import _offsets
+from pipeline.skeleton import _NEIGHBOUR_PX, _NEIGHBOURS, _offsets, _skeleton_graph
 from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
@@ -195,6 +196,19 @@ def _ridge_reference(centre, normal, contrast, offsets):
     weight = profile.sum(axis=1)
     shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
     return shift, smeared
+
+
+def _skeleton_graph_reference(rows, columns, shape):
+    """skeleton._skeleton_graph as it was: numpy lookups of a padded index image, then a CSR matrix."""
+    padded_width = shape[1] + 2
+    index = np.full((shape[0] + 2) * padded_width, -1, dtype=np.int32)
+    flat = (rows + 1) * padded_width + (columns + 1)
+    index[flat] = np.arange(rows.size, dtype=np.int32)
+    neighbours = np.stack([np.take(index, flat + (dr * padded_width + dc)) for dr, dc in _NEIGHBOURS], axis=1)
+    present = neighbours >= 0
+    indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
+    weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
+    return weights, neighbours[present], indptr
 
 
 # ---------------------------------------------------------------- random scenes
@@ -401,3 +415,19 @@ def test_pairwise_sum_is_numpys_sum_to_the_bit(rng, dtype):
     for size in [*range(0, 140), 255, 256, 257, 1000, 4099]:
         values = (rng.uniform(-1.0, 1.0, size) * 10.0 ** rng.uniform(-4.0, 4.0, size)).astype(dtype)
         assert _pairwise_sum(values) == values.sum()
+
+
+def test_skeleton_graph_is_numpys(rng):
+    for trial in range(60):
+        shape = (int(rng.integers(1, 70)), int(rng.integers(1, 70)))
+        image = _blobs(rng, shape, int(rng.integers(0, 6)) if trial else 0, 6).view(bool)  # empty first
+        skeleton = skeletonize(image) if trial % 2 else image  # thin, and thick (every neighbour present)
+        rows, columns, graph = _skeleton_graph(skeleton)
+        expected_rows, expected_columns = np.nonzero(skeleton)
+        np.testing.assert_array_equal(rows, expected_rows)
+        np.testing.assert_array_equal(columns, expected_columns)
+        weights, indices, indptr = _skeleton_graph_reference(expected_rows, expected_columns, shape)
+        np.testing.assert_array_equal(graph.data, weights)
+        np.testing.assert_array_equal(graph.indices, indices)
+        np.testing.assert_array_equal(graph.indptr, indptr)
+        assert graph.shape == (rows.size, rows.size)
