@@ -31,7 +31,7 @@ except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import ridge_centroids, skeleton_graph
+from pipeline.track_kernels import ridge_centroids, sharp_turn, skeleton_graph
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -202,19 +202,10 @@ def _farthest(graph, start: int) -> np.ndarray:
 
 def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
     """Index of the first point where the path (P, 2) turns by more than SPUR_TURN_RAD between the
-    ``turn_px`` before and after it, away from its ends (their forks), or None."""
-    s = arc_length(path)
-    if s[-1] < 3 * turn_px:
-        return None
-    inner = np.flatnonzero((s > turn_px) & (s < s[-1] - turn_px))
-    before = path[np.searchsorted(s, s[inner] - turn_px)]
-    after = path[np.minimum(np.searchsorted(s, s[inner] + turn_px), len(path) - 1)]
-    incoming, outgoing = path[inner] - before, after - path[inner]
-    cosine = np.einsum("ij,ij->i", incoming, outgoing) / np.maximum(
-        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1), 1e-12
-    )
-    sharp = np.flatnonzero(cosine < np.cos(SPUR_TURN_RAD))
-    return int(inner[sharp[0]]) if sharp.size else None
+    ``turn_px`` before and after it, away from its ends (their forks), or None (one compiled pass,
+    :func:`pipeline.track_kernels.sharp_turn`)."""
+    found = sharp_turn(np.asarray(path, np.float64), float(turn_px), float(np.cos(SPUR_TURN_RAD)))
+    return None if found < 0 else found
 
 
 def _without(graph, nodes: np.ndarray):

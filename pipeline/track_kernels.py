@@ -694,3 +694,39 @@ def skeleton_graph(
             node += 1
             indptr[node] = edges
     return rows, columns, data[:edges], indices[:edges], indptr
+
+
+@njit([(_F64_2D, types.float64, types.float64)], cache=True, nogil=True)
+def sharp_turn(path: np.ndarray, turn_px: float, least_cosine: float) -> int:
+    """The first point of ``path`` (P, 2), more than ``turn_px`` of arc length from either end, where the
+    chords from the point ``turn_px`` before it and to the point ``turn_px`` after it meet at a cosine
+    below ``least_cosine``; -1 if none, or if the path is shorter than 3 ``turn_px``.
+
+    The arc lengths are summed as ``pipeline.numerics.arc_length`` sums them, the points before and
+    after found as ``np.searchsorted`` finds them (the first at or beyond), and the cosine computed as
+    ``pipeline.skeleton._sharp_turn`` computed it with numpy: the same points.
+    """
+    count = path.shape[0]
+    s = np.zeros(max(count, 1))
+    for i in range(1, count):
+        dx, dy = path[i, 0] - path[i - 1, 0], path[i, 1] - path[i - 1, 1]
+        s[i] = s[i - 1] + np.sqrt(dx**2 + dy**2)
+    total = s[count - 1] if count else 0.0
+    if total < 3 * turn_px:
+        return -1
+    before, after = 0, 0
+    for i in range(count):
+        if not (s[i] > turn_px and s[i] < total - turn_px):
+            continue
+        # s is non-decreasing and so is s[i] -/+ turn_px: both searches only move forward.
+        while before < count and s[before] < s[i] - turn_px:
+            before += 1
+        while after < count and s[after] < s[i] + turn_px:
+            after += 1
+        last = min(after, count - 1)
+        in_x, in_y = path[i, 0] - path[before, 0], path[i, 1] - path[before, 1]
+        out_x, out_y = path[last, 0] - path[i, 0], path[last, 1] - path[i, 1]
+        norms = np.sqrt(in_x * in_x + in_y * in_y) * np.sqrt(out_x * out_x + out_y * out_y)
+        if (in_x * out_x + in_y * out_y) / max(norms, 1e-12) < least_cosine:
+            return i
+    return -1

@@ -17,7 +17,7 @@ import pytest
 from skimage.morphology import skeletonize
 
 from pipeline import segment
-from pipeline.numerics import quantile
+from pipeline.numerics import arc_length, quantile
 from pipeline.segment import (
     _SHARE_ROUNDING,
     GAP_AXIS_WIDTHS,
@@ -32,7 +32,14 @@ from pipeline.segment import (
     _share_at,
     _shares,
 )
-from pipeline.skeleton import _NEIGHBOUR_PX, _NEIGHBOURS, _offsets, _skeleton_graph
+from pipeline.skeleton import (
+    _NEIGHBOUR_PX,
+    _NEIGHBOURS,
+    SPUR_TURN_RAD,
+    _offsets,
+    _sharp_turn,
+    _skeleton_graph,
+)
 from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
@@ -209,6 +216,22 @@ def _skeleton_graph_reference(rows, columns, shape):
     indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
     weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
     return weights, neighbours[present], indptr
+
+
+def _sharp_turn_reference(path, turn_px):
+    """skeleton._sharp_turn as it was, in numpy."""
+    s = arc_length(path)
+    if s[-1] < 3 * turn_px:
+        return None
+    inner = np.flatnonzero((s > turn_px) & (s < s[-1] - turn_px))
+    before = path[np.searchsorted(s, s[inner] - turn_px)]
+    after = path[np.minimum(np.searchsorted(s, s[inner] + turn_px), len(path) - 1)]
+    incoming, outgoing = path[inner] - before, after - path[inner]
+    cosine = np.einsum("ij,ij->i", incoming, outgoing) / np.maximum(
+        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1), 1e-12
+    )
+    sharp = np.flatnonzero(cosine < np.cos(SPUR_TURN_RAD))
+    return int(inner[sharp[0]]) if sharp.size else None
 
 
 # ---------------------------------------------------------------- random scenes
@@ -431,3 +454,20 @@ def test_skeleton_graph_is_numpys(rng):
         np.testing.assert_array_equal(graph.indices, indices)
         np.testing.assert_array_equal(graph.indptr, indptr)
         assert graph.shape == (rows.size, rows.size)
+
+
+def test_sharp_turn_is_numpys(rng):
+    found_some = 0
+    for trial in range(300):
+        count = int(rng.integers(1, 120))
+        # Pixel paths (steps of 1 and sqrt 2, repeated points), and smooth ones with kinks.
+        if trial % 2:
+            path = np.cumsum(rng.integers(-1, 2, (count, 2)), axis=0).astype(np.float64)
+        else:
+            angle = np.cumsum(rng.normal(0.0, 0.3, count) + (rng.random(count) < 0.03) * 1.5)
+            path = np.cumsum(np.column_stack([np.cos(angle), np.sin(angle)]), axis=0)
+        turn = float(rng.choice([0.5, 2.0, 4.0, 7.5]))
+        found = _sharp_turn(path, turn)
+        assert found == _sharp_turn_reference(path, turn)
+        found_some += found is not None
+    assert found_some > 30
