@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 
 import cv2
@@ -56,26 +57,106 @@ def keyframes_or_none(video: Path) -> list[int] | None:
 
 
 def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.ndarray]:
-    """About ``count`` frames (BGR arrays) spread evenly through the video, in this process.
+    """About ``count`` frames (BGR arrays) spread through the video, in this process.
 
-    Every stride-th frame of one sequential pass (only those are converted),
-    unless the keyframes are dense enough to seek to instead
+    The frames of :func:`sample_runs` (only those are converted): every
+    stride-th frame of one sequential pass, or, where that pass would decode
+    more than a keyframe interval's worth of frames, a few near each keyframe
+    read by seeking; unless the keyframes are dense enough to seek to instead
     (:func:`seek_samples`).
     """
-    samples = seek_samples(path, count, frame_count, keyframes_or_none(path))
+    keyframes = keyframes_or_none(path)
+    samples = seek_samples(path, count, frame_count, keyframes)
     if samples is not None:
         return samples
     if frame_count is None:
         frame_count = sum(1 for _ in FrameReader(path, pixel_format="gray"))
     stride = sample_stride(frame_count, count)
+    runs = sample_runs(frame_count, count, keyframes)
+    wanted = [index for run in runs for index in run]
     try:
-        samples = _read_samples(path, 0, frame_count, stride)[:count]
-        if len(samples) == min(count, len(range(0, frame_count, stride))):
+        if wanted == list(range(0, frame_count, stride)):
+            samples = _read_samples(path, 0, frame_count, stride)[:count]  # one pass, as it always was
+        else:
+            samples = [frame for run in runs for frame in _read_samples(path, run.start, run.stop, run.step)]
+        if len(samples) == min(count, len(wanted)):
             return samples
     except VideoError:
         pass  # no timestamps or missing frames: count frames as they decode
     reader = FrameReader(path, pixel_format=TRACKING_PIXELS)
-    return [bgr_pixels(frame) for index, frame in enumerate(reader) if index % stride == 0][:count]
+    targets = set(wanted)
+    return [bgr_pixels(frame) for index, frame in enumerate(reader) if index in targets][:count]
+
+
+def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> list[range]:
+    """The background samples' frame indices, sorted, as one range per keyframe interval they fall in.
+
+    The samples need the whip at different places, through the whole video.
+    Today's targets, every ``stride``-th frame (:func:`sample_stride`), are
+    the most spread; but a target costs decoding from its keyframe, so a
+    keyframe interval whose last target is ``o`` frames after its keyframe
+    costs ``o + 1`` frames (about 2400 of 3000 frames for 31 samples with
+    keyframes every 250). They are kept wherever they cost no more than the
+    video's longest keyframe interval: the most that one seek of a tracking
+    worker can cost anyway, and so every clip within one keyframe interval
+    (and any video sampled no dearer than that) keeps them exactly.
+
+    Past that budget, each interval keeps its own number of targets (so the
+    samples stay spread in time as evenly as today's) but moves them to its
+    start, its keyframe first and the rest ``spacing`` frames apart: an
+    interval of ``n`` samples then costs ``spacing (n - 1) + 1`` frames. The
+    spacing is the largest that keeps the whole pass within the budget, never
+    above the stride (nothing to gain there: the samples would be sparser
+    than today's) and never below the spacing of the same count sampled from
+    a clip one keyframe interval long (``sample_stride(budget, count)``):
+    closer samples would show the whip in nearly the same place, and a clip
+    of one interval is what the tracker already works from.
+
+    Parameters
+    ----------
+    frame_count : int
+        Frames in the video.
+    count : int
+        Samples asked for (``[track.segment] background_frames``).
+    keyframes : list of int or None
+        The video's keyframe indices (:func:`keyframes_or_none`); None keeps
+        today's targets as one run.
+
+    Returns
+    -------
+    list of range
+        Non-empty ranges of frame indices in [0, frame_count), each within one
+        keyframe interval, in order; ``len(range(0, frame_count, stride))``
+        indices in all (at most ``count``).
+    """
+    stride = sample_stride(frame_count, count)
+    even = range(0, frame_count, stride)
+    if not keyframes:
+        return [even] if even else []
+    starts = np.asarray(sorted({0, *(k for k in keyframes if 0 < k < frame_count)}))
+    runs = _keyframe_runs(even, starts)
+    budget_frames = int(np.diff([*starts, frame_count]).max())
+    if decode_cost(runs, starts) <= budget_frames:
+        return runs
+    used = len(runs)
+    spacing = stride
+    if len(even) > used:
+        spacing = min(
+            stride, max(sample_stride(budget_frames, count), (budget_frames - used) // (len(even) - used))
+        )
+    firsts = starts[np.searchsorted(starts, [run[0] for run in runs], side="right") - 1]
+    return [
+        range(int(first), int(first) + spacing * (len(run) - 1) + 1, spacing)
+        for first, run in zip(firsts, runs, strict=True)
+    ]
+
+
+def decode_cost(runs: list[range], keyframes: list[int] | np.ndarray) -> int:
+    """Frames decoded to read the ``runs`` (:func:`sample_runs`), each from the keyframe at or before its
+    first frame (frame 0 without one) to its last frame."""
+    starts = np.asarray(sorted({0, *keyframes}))
+    firsts = starts[np.searchsorted(starts, [run[0] for run in runs], side="right") - 1]
+    return int(sum(run[-1] - first + 1 for first, run in zip(firsts, runs, strict=True)))
 
 
 def seek_samples(
@@ -117,18 +198,18 @@ def _pool_samples(
     executor: Executor, video: Path, total: int, count: int, workers: int, keyframes: list[int] | None
 ) -> list[np.ndarray]:
     """The ``count`` background samples of a ``total``-frame video, as :func:`sample_frames` reads them
-    (every stride-th frame), read by the ``executor``'s workers and by this process while they start.
+    (the frames of :func:`sample_runs`), read by the ``executor``'s workers and by this process while
+    they start.
 
     The targets are split in ``workers`` ranges and each range in its keyframe intervals, one task
     each, decoded from its keyframe to its last sample only and seeking to the next keyframe after it:
-    the frames after an interval's last sample are never decoded (a sixth of them for 31 samples of
-    3000 frames with keyframes every 250). A tracking pool's workers are forked from a server that
-    first imports the tracker (about a second) and this process would wait meanwhile, a core idle:
-    it reads the intervals that no worker has taken yet instead, from the last, and the workers take
-    theirs from the first. The same frames, in the same order, sooner. Only a pool's own futures
-    (processes' or threads') say whether a worker has taken their task, their cancel failing once one
-    has; another executor's (a cluster's, whose futures follow tasks they cannot see start) are waited
-    for, not read again here.
+    the frames after an interval's last sample are never decoded. A tracking pool's workers are forked
+    from a server that first imports the tracker (about a second) and this process would wait
+    meanwhile, a core idle: it reads the intervals that no worker has taken yet instead, from the last,
+    and the workers take theirs from the first. The same frames, in the same order, sooner. Only a
+    pool's own futures (processes' or threads') say whether a worker has taken their task, their cancel
+    failing once one has; another executor's (a cluster's, whose futures follow tasks they cannot see
+    start) are waited for, not read again here.
 
     Raises
     ------
@@ -136,40 +217,48 @@ def _pool_samples(
         If the video has no timestamps to seek by, or frames are missing.
     """
     stride = sample_stride(total, count)
+    runs = sample_runs(total, count, keyframes)
     groups = [
-        group
+        part
         for start, stop in ranges(total, workers, stride, keyframes)
-        for group in _keyframe_groups(range(-(-start // stride) * stride, stop, stride), keyframes)
+        for run in runs
+        if (part := _within(run, start, stop))
     ]
-    futures = [executor.submit(_read_samples, video, low, high, stride, threads=1) for low, high in groups]
+    futures = [
+        executor.submit(_read_samples, video, group.start, group.stop, group.step, threads=1)
+        for group in groups
+    ]
     read_here: dict[int, list[np.ndarray]] = {}
     if isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor)):
         for index in reversed(range(len(futures))):
             if futures[index].cancel():  # not started by a worker: read here
-                low, high = groups[index]
-                read_here[index] = _read_samples(video, low, high, stride, threads=1)
+                group = groups[index]
+                read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
     samples = [
         frame
         for index, future in enumerate(futures)
         for frame in (read_here[index] if index in read_here else future.result())
     ]
-    expected = len(range(0, total, stride))
+    expected = sum(len(run) for run in runs)
     if len(samples) != expected:
         raise VideoError(f"{video}: sampling gave {len(samples)} frames, expected {expected}")
     return samples[:count]
 
 
-def _keyframe_groups(targets: range, keyframes: list[int] | None) -> list[tuple[int, int]]:
-    """The ``targets`` (a range with a step) as (first, last + 1) runs, one per keyframe interval they
-    fall in (one run without ``keyframes``)."""
+def _within(run: range, start: int, stop: int) -> range:
+    """The indices of ``run`` (a range with a positive step) in [start, stop), as a range."""
+    first = run.start + max(0, -(-(start - run.start) // run.step)) * run.step
+    return range(first, min(run.stop, stop), run.step)
+
+
+def _keyframe_runs(targets: range, keyframes: list[int] | np.ndarray) -> list[range]:
+    """The ``targets`` (a range with a step) split where a keyframe falls between two of them: one range
+    per keyframe interval they fall in, with their step."""
     if not targets:
         return []
-    if not keyframes:
-        return [(targets[0], targets[-1] + 1)]
-    keys = np.asarray(sorted(keyframes))
-    interval = np.searchsorted(keys, np.asarray(targets), side="right")
-    runs = np.split(np.asarray(targets), np.flatnonzero(np.diff(interval)) + 1)
-    return [(int(run[0]), int(run[-1]) + 1) for run in runs]
+    interval = np.searchsorted(np.asarray(sorted(keyframes)), np.asarray(targets), side="right")
+    edges = [0, *(np.flatnonzero(np.diff(interval)) + 1).tolist(), len(targets)]
+    return [targets[low:high] for low, high in pairwise(edges)]
 
 
 def _track_range(

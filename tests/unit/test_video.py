@@ -6,6 +6,7 @@ import os
 import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from itertools import pairwise
+from pathlib import Path
 
 import av
 import cv2
@@ -71,22 +72,43 @@ def test_samples_seek_to_keyframes_when_every_target_has_one_near(dense):
     assert same_frames(samples, [decoded[index] for index in (0, 10, 25, 35, 45, 55)])
 
 
-def test_samples_come_from_one_pass_when_keyframes_are_sparse(sparse):
+def test_samples_come_from_one_pass_when_it_costs_no_more_than_a_keyframe_interval(sparse):
+    """4 samples, stride 15: 0, 15, 30 after keyframe 0 and 45 after 40, 31 + 6 = 37 frames decoded,
+    within the longest interval (40): every stride-th frame, as always."""
     path, decoded = sparse
+    assert scheduling.sample_runs(FRAMES, 4, [0, 40]) == [range(0, 31, 15), range(45, 46, 15)]
+    samples = scheduling.sample_frames(path, 4, FRAMES)
+    assert same_frames(samples, decoded[::15])
+
+
+def test_samples_move_to_their_keyframes_when_one_pass_costs_more(sparse):
+    """6 samples, stride 10: 0-30 and 40-50 would decode 31 + 11 = 42 frames, over the budget of the
+    longest interval (40 frames). Each interval keeps its 4 and 2 samples from its keyframe on, 9
+    apart ((40 - 2 intervals) // (6 - 2)): 28 + 10 = 38 frames."""
+    path, decoded = sparse
+    runs = scheduling.sample_runs(FRAMES, 6, keyframe_indices(path))
+    assert [list(run) for run in runs] == [[0, 9, 18, 27], [40, 49]]
     samples = scheduling.sample_frames(path, 6, FRAMES)
-    assert same_frames(samples, decoded[::10][:6])
+    assert same_frames(samples, [decoded[index] for index in (0, 9, 18, 27, 40, 49)])
 
 
 @pytest.mark.parametrize("count", [6, 9])  # strides 10 and 7
 def test_pool_sampling_gives_the_sequential_samples(dense, sparse, count):
     """Each keyframe interval (or, without keyframes, each worker's range) is one task, decoded up to
-    its last sample only; the samples are the same frames as a sequential pass keeps."""
-    stride = scheduling.sample_stride(FRAMES, count)
+    its last sample only; the samples are the frames of :func:`sample_runs`, as one process reads them."""
     for path, decoded in (dense, sparse):
         for keyframes in (keyframe_indices(path), None):
+            targets = [index for run in scheduling.sample_runs(FRAMES, count, keyframes) for index in run]
             with ThreadPoolExecutor(2) as pool:
                 samples = scheduling._pool_samples(pool, path, FRAMES, count, 2, keyframes)
-            assert same_frames(samples, decoded[::stride][:count])
+            assert same_frames(samples, [decoded[index] for index in targets])
+            if keyframes is None:
+                assert targets == list(range(0, FRAMES, scheduling.sample_stride(FRAMES, count)))
+    # The one-process read of the sparse clip (no keyframe near enough to every target to seek to).
+    targets = [
+        index for run in scheduling.sample_runs(FRAMES, count, keyframe_indices(sparse[0])) for index in run
+    ]
+    assert same_frames(scheduling.sample_frames(sparse[0], count, FRAMES), [sparse[1][i] for i in targets])
 
 
 def test_pool_sampling_reads_here_what_no_worker_has_taken(dense):
@@ -143,9 +165,94 @@ def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
 
 
 def test_sampling_stops_each_keyframe_interval_at_its_last_sample():
-    assert scheduling._keyframe_groups(range(0, 60, 7), [0, 40]) == [(0, 36), (42, 57)]
-    assert scheduling._keyframe_groups(range(3, 60, 7), None) == [(3, 60)]
-    assert scheduling._keyframe_groups(range(40, 40, 7), [0]) == []
+    assert scheduling._keyframe_runs(range(0, 60, 7), [0, 40]) == [range(0, 36, 7), range(42, 57, 7)]
+    assert scheduling._keyframe_runs(range(40, 40, 7), [0]) == []
+    # Decoded from each run's keyframe to its last frame: 0-35 and 40-56.
+    assert scheduling.decode_cost([range(0, 36, 7), range(42, 57, 7)], [0, 40]) == 36 + 17
+    assert scheduling._within(range(3, 60, 7), 20, 40) == range(24, 39, 7)
+    assert scheduling._within(range(3, 60, 7), 0, 3) == range(3, 3, 7)
+
+
+KEYFRAME_INTERVAL = 250  # libx264's default, as write_video encodes
+
+
+def brute_cost(targets: list[int], keyframes: list[int]) -> int:
+    """Frames decoded for ``targets``, independently of the module: per keyframe interval, from its
+    keyframe through its last target."""
+    last: dict[int, int] = {}
+    for target in targets:
+        key = max(k for k in keyframes if k <= target)
+        last[key] = max(last.get(key, target), target)
+    return sum(end - key + 1 for key, end in last.items())
+
+
+def test_sampling_a_long_video_decodes_a_tenth_of_the_frames_spread_through_it():
+    """3000 frames, keyframes every 250, 31 samples: every 97th frame decodes 2427 frames; from each
+    keyframe on instead, each interval keeping its 2 or 3 samples 12 frames apart: 240."""
+    keyframes = list(range(0, 3000, KEYFRAME_INTERVAL))
+    even = list(range(0, 3000, 97))
+    assert brute_cost(even, keyframes) == 2427
+    runs = scheduling.sample_runs(3000, 31, keyframes)
+    targets = [index for run in runs for index in run]
+    assert len(targets) == 31 and targets == sorted(set(targets))
+    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 240
+    assert brute_cost(targets, keyframes) <= KEYFRAME_INTERVAL
+    # Spread: as many samples in each keyframe interval as every 97th frame puts there, so every interval
+    # holds some (the first and last included), none closer than the 9 frames (ceil(250 / 31)) that 31
+    # samples of a 250-frame clip are apart.
+    per_interval = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1, minlength=12)
+    assert per_interval.tolist() == np.bincount(np.searchsorted(keyframes, even, side="right") - 1).tolist()
+    assert per_interval.min() >= 1
+    assert np.diff(targets).min() == 12
+
+
+def test_the_bundled_sample_keeps_every_stride_th_frame():
+    """252 frames, keyframes at 0 and 250: every 9th frame (0-243) decodes 244 frames, within one
+    keyframe interval: today's samples exactly, so its tracks do not move."""
+    sample = Path(__file__).resolve().parents[2] / "videos" / "sample.mp4"
+    keyframes = keyframe_indices(sample)
+    assert keyframes == [0, 250]
+    assert scheduling.sample_runs(252, 31, keyframes) == [range(0, 252, 9)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    frame_count=st.integers(1, 6000),
+    count=st.integers(3, 255),
+    interval=st.integers(1, 600),
+    extra=st.lists(st.integers(1, 5999), max_size=8),
+)
+def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, count, interval, extra):
+    """Whatever the keyframes: the samples are as many as every stride-th frame, in the video, sorted,
+    each run inside one keyframe interval with that interval's count of them; they decode no more
+    frames than every stride-th frame does, and no more than the longest keyframe interval unless
+    their spacing is at its floor or each is alone at its keyframe; and where every stride-th frame
+    costs no more than that interval, or there are no keyframes, they are exactly those frames."""
+    keyframes = sorted({*range(0, frame_count, interval), *(k for k in extra if k < frame_count)})
+    stride = scheduling.sample_stride(frame_count, count)
+    even = list(range(0, frame_count, stride))
+    runs = scheduling.sample_runs(frame_count, count, keyframes)
+    targets = [index for run in runs for index in run]
+    assert len(targets) == len(even) <= count
+    assert targets == sorted(set(targets)) and targets[0] >= 0 and targets[-1] < frame_count
+    bounds = [*keyframes, frame_count]
+    interval_of = np.searchsorted(keyframes, targets, side="right") - 1
+    for run in runs:
+        assert len({int(np.searchsorted(keyframes, index, side="right")) for index in run}) == 1
+    assert (
+        np.bincount(interval_of, minlength=len(keyframes)).tolist()
+        == np.bincount(np.searchsorted(keyframes, even, side="right") - 1, minlength=len(keyframes)).tolist()
+    )
+    cost, today = brute_cost(targets, keyframes), brute_cost(even, keyframes)
+    assert cost <= today
+    budget = max(np.diff(bounds))
+    if today <= budget:
+        assert targets == even
+    else:
+        spacings = {run.step for run in runs if len(run) > 1}
+        at_floor = spacings <= {scheduling.sample_stride(int(budget), count)}
+        assert cost <= budget or at_floor or all(len(run) == 1 for run in runs)
+    assert scheduling.sample_runs(frame_count, count, None) == [range(0, frame_count, stride)]
 
 
 @pytest.mark.parametrize(
