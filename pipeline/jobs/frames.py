@@ -91,26 +91,33 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
 def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> list[range]:
     """The background samples' frame indices, sorted, as one range per keyframe interval they fall in.
 
-    The samples need the whip at different places, through the whole video.
-    Today's targets, every ``stride``-th frame (:func:`sample_stride`), are
-    the most spread; but a target costs decoding from its keyframe, so a
-    keyframe interval whose last target is ``o`` frames after its keyframe
-    costs ``o + 1`` frames (about 2400 of 3000 frames for 31 samples with
-    keyframes every 250). They are kept wherever they cost no more than the
-    video's longest keyframe interval: the most that one seek of a tracking
-    worker can cost anyway, and so every clip within one keyframe interval
-    (and any video sampled no dearer than that) keeps them exactly.
+    The samples need the whip at different places (for the median, every
+    pixel free of it in most of them; for the pivot, its base turning),
+    through the whole video. Every ``stride``-th frame (:func:`sample_stride`)
+    is the most even spread, but a sample costs decoding from its keyframe:
+    a keyframe interval whose last sample is ``o`` frames after its keyframe
+    costs ``o + 1`` frames (2427 of 3000 frames for 31 samples with keyframes
+    every 250). Those samples are kept wherever they cost no more than the
+    video's longest keyframe interval, the most one seek of a tracking worker
+    costs anyway: every clip within one interval (the bundled sample, the
+    rendered test scenes) keeps them exactly.
 
-    Past that budget, each interval keeps its own number of targets (so the
-    samples stay spread in time as evenly as today's) but moves them to its
-    start, its keyframe first and the rest ``spacing`` frames apart: an
-    interval of ``n`` samples then costs ``spacing (n - 1) + 1`` frames. The
-    spacing is the largest that keeps the whole pass within the budget, never
-    above the stride (nothing to gain there: the samples would be sparser
-    than today's) and never below the spacing of the same count sampled from
-    a clip one keyframe interval long (``sample_stride(budget, count)``):
-    closer samples would show the whip in nearly the same place, and a clip
-    of one interval is what the tracker already works from.
+    Past that, the samples are every keyframe interval's keyframe (one
+    frame each, so the samples still span the whole video), and the rest
+    spread evenly through a few whole intervals, the windows: each window
+    is then sampled as a clip one keyframe interval long is (the motion at
+    every phase of it, whatever the video's period: a whip swinging back and
+    forth in about two intervals, sampled only near its keyframes, shows
+    two poses and a base that hardly turns). There are as few windows as
+    keep each under half the samples, so that a whip at rest through one
+    window (a long wait before release) cannot pass for the background,
+    and they are spread through the video from its first interval (the
+    fall, when filmed as the README says). The samples stay as many as
+    before, and each interval that held some still holds some. The pass
+    then costs the windows' intervals and a frame per other keyframe (3000
+    frames: 2 windows, 495 frames); where that is no cheaper, or too few
+    samples are asked for a window under half of them, the stride-th
+    frames are kept.
 
     Parameters
     ----------
@@ -120,7 +127,7 @@ def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> li
         Samples asked for (``[track.segment] background_frames``).
     keyframes : list of int or None
         The video's keyframe indices (:func:`keyframes_or_none`); None keeps
-        today's targets as one run.
+        every stride-th frame, as one run.
 
     Returns
     -------
@@ -134,21 +141,37 @@ def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> li
     if not keyframes:
         return [even] if even else []
     starts = np.asarray(sorted({0, *(k for k in keyframes if 0 < k < frame_count)}))
+    lengths = np.diff([*starts, frame_count])
     runs = _keyframe_runs(even, starts)
-    budget_frames = int(np.diff([*starts, frame_count]).max())
-    if decode_cost(runs, starts) <= budget_frames:
+    today = decode_cost(runs, starts)
+    if today <= lengths.max():
         return runs
-    used = len(runs)
-    spacing = stride
-    if len(even) > used:
-        spacing = min(
-            stride, max(sample_stride(budget_frames, count), (budget_frames - used) // (len(even) - used))
-        )
-    firsts = starts[np.searchsorted(starts, [run[0] for run in runs], side="right") - 1]
-    return [
-        range(int(first), int(first) + spacing * (len(run) - 1) + 1, spacing)
-        for first, run in zip(firsts, runs, strict=True)
-    ]
+    # The interval of each run (its index in starts), and the samples beyond one per run.
+    interval = np.searchsorted(starts, [run[0] for run in runs], side="right") - 1
+    extra = len(even) - len(runs)
+    # A window holds its keyframe and at most this many more: fewer than half the samples in all.
+    per_window = (len(even) - 1) // 2 - 1
+    if extra <= 0 or per_window < 1:
+        # Each run a single sample: its keyframe is the cheapest frame of its interval.
+        moved = [range(int(starts[i]), int(starts[i]) + 1) for i in interval] if extra == 0 else runs
+        return moved if decode_cost(moved, starts) < today else runs
+    windows = -(-extra // per_window)
+    if windows > len(runs):
+        return runs
+    chosen = [len(runs) * j // windows for j in range(windows)]  # spread through the video, from the first
+    sizes = [extra // windows + (j < extra % windows) for j in range(windows)]
+    moved = []
+    for position, index in enumerate(interval):
+        first = int(starts[index])
+        if position in chosen:
+            size = sizes[chosen.index(position)]
+            step = (int(lengths[index]) - 1) // size
+            if step < 1:
+                return runs  # a window too short for its samples
+            moved.append(range(first, first + step * size + 1, step))
+        else:
+            moved.append(range(first, first + 1))
+    return moved if decode_cost(moved, starts) < today else runs
 
 
 def decode_cost(runs: list[range], keyframes: list[int] | np.ndarray) -> int:
@@ -205,8 +228,8 @@ def _pool_samples(
     each, decoded from its keyframe to its last sample only and seeking to the next keyframe after it:
     the frames after an interval's last sample are never decoded. A tracking pool's workers are forked
     from a server that first imports the tracker (about a second) and this process would wait
-    meanwhile, a core idle: it reads the intervals that no worker has taken yet instead, from the last,
-    and the workers take theirs from the first. The same frames, in the same order, sooner. Only a
+    meanwhile, a core idle: it reads the intervals that no worker has taken yet instead, the dearest
+    first, and the workers take theirs from the cheapest. The same frames, in the same order, sooner. Only a
     pool's own futures (processes' or threads') say whether a worker has taken their task, their cancel
     failing once one has; another executor's (a cluster's, whose futures follow tasks they cannot see
     start) are waited for, not read again here.
@@ -224,20 +247,27 @@ def _pool_samples(
         for run in runs
         if (part := _within(run, start, stop))
     ]
-    futures = [
-        executor.submit(_read_samples, video, group.start, group.stop, group.step, threads=1)
-        for group in groups
-    ]
+    # Submitted cheapest first, so that the workers (first in, first out) take the cheap intervals
+    # and this process, reading from the last submitted while they start, the dearest (a window of
+    # sample_runs): that one is begun at once instead of after a worker's start. Kept in frame order.
+    keys = [0, *(keyframes or [])]
+    order = sorted(range(len(groups)), key=lambda index: decode_cost([groups[index]], keys))
+    futures = {
+        index: executor.submit(
+            _read_samples, video, groups[index].start, groups[index].stop, groups[index].step, threads=1
+        )
+        for index in order
+    }
     read_here: dict[int, list[np.ndarray]] = {}
     if isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor)):
-        for index in reversed(range(len(futures))):
+        for index in reversed(order):
             if futures[index].cancel():  # not started by a worker: read here
                 group = groups[index]
                 read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
     samples = [
         frame
-        for index, future in enumerate(futures)
-        for frame in (read_here[index] if index in read_here else future.result())
+        for index in range(len(groups))
+        for frame in (read_here[index] if index in read_here else futures[index].result())
     ]
     expected = sum(len(run) for run in runs)
     if len(samples) != expected:

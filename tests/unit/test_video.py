@@ -81,22 +81,45 @@ def test_samples_come_from_one_pass_when_it_costs_no_more_than_a_keyframe_interv
     assert same_frames(samples, decoded[::15])
 
 
-def test_samples_move_to_their_keyframes_when_one_pass_costs_more(sparse):
-    """6 samples, stride 10: 0-30 and 40-50 would decode 31 + 11 = 42 frames, over the budget of the
-    longest interval (40 frames). Each interval keeps its 4 and 2 samples from its keyframe on, 9
-    apart ((40 - 2 intervals) // (6 - 2)): 28 + 10 = 38 frames."""
+def test_samples_stay_every_stride_th_frame_when_windows_would_hold_half_of_them(sparse):
+    """6 samples, stride 10: 0-30 and 40-50 decode 31 + 11 = 42 frames, over the longest interval
+    (40), but windows under half the samples (2 of 6: their keyframe and one more) would need 4 of the 2
+    intervals: every stride-th frame stays."""
     path, decoded = sparse
-    runs = scheduling.sample_runs(FRAMES, 6, keyframe_indices(path))
-    assert [list(run) for run in runs] == [[0, 9, 18, 27], [40, 49]]
-    samples = scheduling.sample_frames(path, 6, FRAMES)
-    assert same_frames(samples, [decoded[index] for index in (0, 9, 18, 27, 40, 49)])
+    assert scheduling.sample_runs(FRAMES, 6, keyframe_indices(path)) == [range(0, 31, 10), range(40, 51, 10)]
+    assert same_frames(scheduling.sample_frames(path, 6, FRAMES), decoded[::10])
+
+
+@pytest.fixture(scope="module")
+def gops(tmp_path_factory):
+    path = tmp_path_factory.mktemp("gops") / "gops.mp4"
+    return path, clip(path, 12)
+
+
+def test_samples_are_every_keyframe_and_windows_when_one_pass_costs_more(gops):
+    """15 samples, stride 4, keyframes every 12: 3 samples 8 frames into each of 5 intervals, 45
+    frames decoded. Instead: 10 samples beyond the 5 keyframes, in windows holding at most 6 of them
+    (under half of 15 with their keyframe), so 2 windows, the first interval and the third, 5 more
+    each 2 frames apart ((12 - 1) // 5); the other intervals their keyframe: 11 + 11 + 3 = 25 frames."""
+    path, decoded = gops
+    keyframes = keyframe_indices(path)
+    assert keyframes == [0, 12, 24, 36, 48]
+    runs = scheduling.sample_runs(FRAMES, 15, keyframes)
+    targets = [0, 2, 4, 6, 8, 10, 12, 24, 26, 28, 30, 32, 34, 36, 48]
+    assert [index for run in runs for index in run] == targets
+    assert scheduling.decode_cost(runs, keyframes) == brute_cost(targets, keyframes) == 25
+    assert brute_cost(list(range(0, FRAMES, 4)), keyframes) == 45
+    assert same_frames(scheduling.sample_frames(path, 15, FRAMES), [decoded[index] for index in targets])
+    with ThreadPoolExecutor(2) as pool:
+        samples = scheduling._pool_samples(pool, path, FRAMES, 15, 2, keyframes)
+    assert same_frames(samples, [decoded[index] for index in targets])
 
 
 @pytest.mark.parametrize("count", [6, 9])  # strides 10 and 7
-def test_pool_sampling_gives_the_sequential_samples(dense, sparse, count):
+def test_pool_sampling_gives_the_sequential_samples(dense, sparse, gops, count):
     """Each keyframe interval (or, without keyframes, each worker's range) is one task, decoded up to
     its last sample only; the samples are the frames of :func:`sample_runs`, as one process reads them."""
-    for path, decoded in (dense, sparse):
+    for path, decoded in (dense, sparse, gops):
         for keyframes in (keyframe_indices(path), None):
             targets = [index for run in scheduling.sample_runs(FRAMES, count, keyframes) for index in run]
             with ThreadPoolExecutor(2) as pool:
@@ -186,24 +209,23 @@ def brute_cost(targets: list[int], keyframes: list[int]) -> int:
     return sum(end - key + 1 for key, end in last.items())
 
 
-def test_sampling_a_long_video_decodes_a_tenth_of_the_frames_spread_through_it():
-    """3000 frames, keyframes every 250, 31 samples: every 97th frame decodes 2427 frames; from each
-    keyframe on instead, each interval keeping its 2 or 3 samples 12 frames apart: 240."""
+def test_sampling_a_long_video_decodes_a_fifth_of_the_frames_spread_through_it():
+    """3000 frames, keyframes every 250, 31 samples: every 97th frame decodes 2427 frames. Instead:
+    the 12 keyframes, and 19 more in 2 windows (each under half of 31 with its keyframe), the first
+    interval (10 more, 24 apart) and the seventh (9 more, 27 apart): 241 + 244 + 10 = 495 frames."""
     keyframes = list(range(0, 3000, KEYFRAME_INTERVAL))
     even = list(range(0, 3000, 97))
     assert brute_cost(even, keyframes) == 2427
     runs = scheduling.sample_runs(3000, 31, keyframes)
     targets = [index for run in runs for index in run]
     assert len(targets) == 31 and targets == sorted(set(targets))
-    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 240
-    assert brute_cost(targets, keyframes) <= KEYFRAME_INTERVAL
-    # Spread: as many samples in each keyframe interval as every 97th frame puts there, so every interval
-    # holds some (the first and last included), none closer than the 9 frames (ceil(250 / 31)) that 31
-    # samples of a 250-frame clip are apart.
-    per_interval = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1, minlength=12)
-    assert per_interval.tolist() == np.bincount(np.searchsorted(keyframes, even, side="right") - 1).tolist()
-    assert per_interval.min() >= 1
-    assert np.diff(targets).min() == 12
+    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 495
+    assert brute_cost(targets, keyframes) <= 2427 / 4
+    assert set(keyframes) <= set(targets)  # through the whole video
+    assert [index for index in targets if index < 250] == list(range(0, 241, 24))
+    assert [index for index in targets if 1500 <= index < 1750] == list(range(1500, 1744, 27))
+    per_interval = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1)
+    assert per_interval.max() < 31 / 2
 
 
 def test_the_bundled_sample_keeps_every_stride_th_frame():
@@ -224,10 +246,10 @@ def test_the_bundled_sample_keeps_every_stride_th_frame():
 )
 def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, count, interval, extra):
     """Whatever the keyframes: the samples are as many as every stride-th frame, in the video, sorted,
-    each run inside one keyframe interval with that interval's count of them; they decode no more
-    frames than every stride-th frame does, and no more than the longest keyframe interval unless
-    their spacing is at its floor or each is alone at its keyframe; and where every stride-th frame
-    costs no more than that interval, or there are no keyframes, they are exactly those frames."""
+    each run inside one keyframe interval; every interval that held some of the stride-th frames still
+    holds some; they decode no more frames than the stride-th frames do; where they differ, no interval
+    holds half of them; and where the stride-th frames cost no more than the longest keyframe
+    interval, or there are no keyframes, they are exactly those frames."""
     keyframes = sorted({*range(0, frame_count, interval), *(k for k in extra if k < frame_count)})
     stride = scheduling.sample_stride(frame_count, count)
     even = list(range(0, frame_count, stride))
@@ -235,23 +257,17 @@ def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, cou
     targets = [index for run in runs for index in run]
     assert len(targets) == len(even) <= count
     assert targets == sorted(set(targets)) and targets[0] >= 0 and targets[-1] < frame_count
-    bounds = [*keyframes, frame_count]
-    interval_of = np.searchsorted(keyframes, targets, side="right") - 1
     for run in runs:
         assert len({int(np.searchsorted(keyframes, index, side="right")) for index in run}) == 1
-    assert (
-        np.bincount(interval_of, minlength=len(keyframes)).tolist()
-        == np.bincount(np.searchsorted(keyframes, even, side="right") - 1, minlength=len(keyframes)).tolist()
-    )
+    held = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1, minlength=len(keyframes))
+    held_before = np.bincount(np.searchsorted(keyframes, even, side="right") - 1, minlength=len(keyframes))
+    assert np.array_equal(held > 0, held_before > 0)
     cost, today = brute_cost(targets, keyframes), brute_cost(even, keyframes)
     assert cost <= today
-    budget = max(np.diff(bounds))
-    if today <= budget:
+    if targets != even and len(even) > len(runs):
+        assert held.max() < len(targets) / 2
+    if today <= max(np.diff([*keyframes, frame_count])):
         assert targets == even
-    else:
-        spacings = {run.step for run in runs if len(run) > 1}
-        at_floor = spacings <= {scheduling.sample_stride(int(budget), count)}
-        assert cost <= budget or at_floor or all(len(run) == 1 for run in runs)
     assert scheduling.sample_runs(frame_count, count, None) == [range(0, frame_count, stride)]
 
 
