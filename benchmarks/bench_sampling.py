@@ -13,7 +13,8 @@ its own pipeline:
   taken): its wall and CPU time (the shortest and least of ``--repeat`` runs,
   interleaved between the checkouts) and the frames it decoded, counted as
   the decoder yields them (not from either checkout's cost model);
-- the whole ``run_track`` (its default worker pool), once: station error
+- the whole ``run_track`` (its default worker pool), once (``--no-pivot-mm``: as if
+  board.toml gave no pivot_mm, the pivot from the motion): station error
   against the truth over every valid station of the frames flagged ok (mean,
   95th percentile, tip 95th percentile, px), frames ok, the pivot the motion
   gives (px from the true pivot), and the largest station difference between
@@ -140,12 +141,21 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=3000, help="length of the looped video")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the sampling pass, interleaved")
     parser.add_argument("--video", type=Path, help="a looped video already made (saves encoding it)")
+    parser.add_argument(
+        "--no-pivot-mm",
+        action="store_true",
+        help="track as if board.toml gave no pivot_mm (pivot from motion)",
+    )
     arguments = parser.parse_args()
     checkouts = [REPO, arguments.against.resolve()]
     print("load average (1, 5, 15 min) before: {:.2f} {:.2f} {:.2f}".format(*os.getloadavg()))
     with tempfile.TemporaryDirectory() as folder:
         camera = Path(folder) / "camera.json"
         run_calibrate(CalibrateJob(CALIBRATION, out=camera), Config())
+        if arguments.no_pivot_mm:
+            document = json.loads(camera.read_text())
+            document["board"]["pivot_board_m"] = None
+            camera.write_text(json.dumps(document))
         video = arguments.video or Path(folder) / f"loop{arguments.frames}.mp4"
         if arguments.video is None:
             looped_video(video, arguments.frames)
@@ -186,6 +196,10 @@ def main() -> None:
     one_only = int((both.valid != both.valid_other).sum())
     quality_differs = both.drop_duplicates("frame")
     quality_differs = int((quality_differs.quality != quality_differs.quality_other).sum())
+    for checkout in checkouts:
+        frames = tracks[checkout].drop_duplicates("frame")
+        counts = ", ".join(f"{flag} {n}" for flag, n in frames.quality.value_counts().items())
+        print(f"{label(checkout)}: frames by quality: {counts}")
     print(
         f"max station difference between the checkouts: {difference_px.max():.4f} px "
         f"(mean {difference_px.mean():.4f}; stations valid in one only: {one_only}; "

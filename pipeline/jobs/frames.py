@@ -92,32 +92,32 @@ def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> li
     """The background samples' frame indices, sorted, as one range per keyframe interval they fall in.
 
     The samples need the whip at different places (for the median, every
-    pixel free of it in most of them; for the pivot, its base turning),
-    through the whole video. Every ``stride``-th frame (:func:`sample_stride`)
-    is the most even spread, but a sample costs decoding from its keyframe:
-    a keyframe interval whose last sample is ``o`` frames after its keyframe
-    costs ``o + 1`` frames (2427 of 3000 frames for 31 samples with keyframes
-    every 250). Those samples are kept wherever they cost no more than the
-    video's longest keyframe interval, the most one seek of a tracking worker
-    costs anyway: every clip within one interval (the bundled sample, the
-    rendered test scenes) keeps them exactly.
+    pixel free of it in most of them; for the pivot, its base at many
+    angles), through the whole video. Every ``stride``-th frame
+    (:func:`sample_stride`) is the most even spread, but a sample costs
+    decoding from its keyframe: an interval whose last sample is ``o`` frames
+    after its keyframe costs ``o + 1`` frames (2427 of 3000 frames for 31
+    samples with keyframes every 250).
 
-    Past that, the samples are every keyframe interval's keyframe (one
-    frame each, so the samples still span the whole video), and the rest
-    spread evenly through a few whole intervals, the windows: each window
-    is then sampled as a clip one keyframe interval long is (the motion at
-    every phase of it, whatever the video's period: a whip swinging back and
-    forth in about two intervals, sampled only near its keyframes, shows
-    two poses and a base that hardly turns). There are as few windows as
-    keep each under half the samples, so that a whip at rest through one
-    window (a long wait before release) cannot pass for the background,
-    and they are spread through the video from its first interval (the
-    fall, when filmed as the README says). The samples stay as many as
-    before, and each interval that held some still holds some. The pass
-    then costs the windows' intervals and a frame per other keyframe (3000
-    frames: 2 windows, 495 frames); where that is no cheaper, or too few
-    samples are asked for a window under half of them, the stride-th
-    frames are kept.
+    The cheaper samples: two windows, whole keyframe intervals each sampled
+    evenly as a clip one interval long is (the whip at every phase of its
+    motion there, whatever the video's period), the first interval (the
+    fall, when filmed as the README says) and the one holding the video's
+    middle frame; each holds just under half the samples, so that a whip at
+    rest through one window (a long wait before release) does not pass for
+    the background on its own. The one or two samples left are the
+    keyframes of later intervals, the last included, so that the samples
+    span the whole video. The pass then costs about two intervals (3000
+    frames: 479 frames). Samples only near each keyframe would be cheaper
+    still but show the whip only at those instants: a whip swinging back and
+    forth in about two intervals showed two poses, and its base turning by 9
+    degrees could not fix the pivot (benchmarks/bench_sampling.py).
+
+    Every stride-th frame is kept where the windows would save less than the
+    longest keyframe interval (what one seek of a tracking worker can cost:
+    not worth the even spread), so every clip within one or two intervals
+    (the bundled sample, the rendered test scenes) keeps its samples
+    exactly, and where the video has no two long enough intervals for them.
 
     Parameters
     ----------
@@ -143,35 +143,25 @@ def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> li
     starts = np.asarray(sorted({0, *(k for k in keyframes if 0 < k < frame_count)}))
     lengths = np.diff([*starts, frame_count])
     runs = _keyframe_runs(even, starts)
-    today = decode_cost(runs, starts)
-    if today <= lengths.max():
+    # Each window just under half the samples; the one or two left over at keyframes.
+    per_window = (len(even) - 1) // 2
+    left = len(even) - 2 * per_window
+    middle = int(np.searchsorted(starts, frame_count // 2, side="right")) - 1
+    others = [index for index in range(len(starts)) if index not in (0, middle)]
+    if per_window < 2 or middle == 0 or len(others) < left:
         return runs
-    # The interval of each run (its index in starts), and the samples beyond one per run.
-    interval = np.searchsorted(starts, [run[0] for run in runs], side="right") - 1
-    extra = len(even) - len(runs)
-    # A window holds its keyframe and at most this many more: fewer than half the samples in all.
-    per_window = (len(even) - 1) // 2 - 1
-    if extra <= 0 or per_window < 1:
-        # Each run a single sample: its keyframe is the cheapest frame of its interval.
-        moved = [range(int(starts[i]), int(starts[i]) + 1) for i in interval] if extra == 0 else runs
-        return moved if decode_cost(moved, starts) < today else runs
-    windows = -(-extra // per_window)
-    if windows > len(runs):
-        return runs
-    chosen = [len(runs) * j // windows for j in range(windows)]  # spread through the video, from the first
-    sizes = [extra // windows + (j < extra % windows) for j in range(windows)]
+    chosen = {0: per_window, middle: per_window}
+    for position in np.linspace(len(others) - 1, 0, left + 1)[:-1]:  # the last first, then back
+        chosen[others[round(position)]] = 1
     moved = []
-    for position, index in enumerate(interval):
-        first = int(starts[index])
-        if position in chosen:
-            size = sizes[chosen.index(position)]
-            step = (int(lengths[index]) - 1) // size
-            if step < 1:
-                return runs  # a window too short for its samples
-            moved.append(range(first, first + step * size + 1, step))
-        else:
-            moved.append(range(first, first + 1))
-    return moved if decode_cost(moved, starts) < today else runs
+    for index, size in sorted(chosen.items()):
+        first, step = int(starts[index]), (int(lengths[index]) - 1) // (size - 1) if size > 1 else 1
+        if step < 1:
+            return runs  # an interval too short for its window
+        moved.append(range(first, first + step * (size - 1) + 1, step))
+    if decode_cost(runs, starts) - decode_cost(moved, starts) <= lengths.max():
+        return runs
+    return moved
 
 
 def decode_cost(runs: list[range], keyframes: list[int] | np.ndarray) -> int:

@@ -81,10 +81,10 @@ def test_samples_come_from_one_pass_when_it_costs_no_more_than_a_keyframe_interv
     assert same_frames(samples, decoded[::15])
 
 
-def test_samples_stay_every_stride_th_frame_when_windows_would_hold_half_of_them(sparse):
+def test_samples_stay_every_stride_th_frame_without_a_second_interval_for_a_window(sparse):
     """6 samples, stride 10: 0-30 and 40-50 decode 31 + 11 = 42 frames, over the longest interval
-    (40), but windows under half the samples (2 of 6: their keyframe and one more) would need 4 of the 2
-    intervals: every stride-th frame stays."""
+    (40), but the middle frame (30) is in the first interval, so no second window: every stride-th
+    frame stays."""
     path, decoded = sparse
     assert scheduling.sample_runs(FRAMES, 6, keyframe_indices(path)) == [range(0, 31, 10), range(40, 51, 10)]
     assert same_frames(scheduling.sample_frames(path, 6, FRAMES), decoded[::10])
@@ -96,18 +96,18 @@ def gops(tmp_path_factory):
     return path, clip(path, 12)
 
 
-def test_samples_are_every_keyframe_and_windows_when_one_pass_costs_more(gops):
-    """15 samples, stride 4, keyframes every 12: 3 samples 8 frames into each of 5 intervals, 45
-    frames decoded. Instead: 10 samples beyond the 5 keyframes, in windows holding at most 6 of them
-    (under half of 15 with their keyframe), so 2 windows, the first interval and the third, 5 more
-    each 2 frames apart ((12 - 1) // 5); the other intervals their keyframe: 11 + 11 + 3 = 25 frames."""
+def test_samples_are_two_windows_and_a_keyframe_when_one_pass_costs_more(gops):
+    """15 samples, stride 4, keyframes every 12: 3 samples up to 8 frames into each of 5 intervals, 45
+    frames decoded. Instead: 7 (under half of 15) through the first interval and 7 through the one
+    holding the middle frame (30: 24-35), (12 - 1) // 6 = 1 apart, and the last keyframe:
+    7 + 7 + 1 = 15 frames, a saving over the longest interval (12)."""
     path, decoded = gops
     keyframes = keyframe_indices(path)
     assert keyframes == [0, 12, 24, 36, 48]
     runs = scheduling.sample_runs(FRAMES, 15, keyframes)
-    targets = [0, 2, 4, 6, 8, 10, 12, 24, 26, 28, 30, 32, 34, 36, 48]
+    targets = [*range(7), *range(24, 31), 48]
     assert [index for run in runs for index in run] == targets
-    assert scheduling.decode_cost(runs, keyframes) == brute_cost(targets, keyframes) == 25
+    assert scheduling.decode_cost(runs, keyframes) == brute_cost(targets, keyframes) == 15
     assert brute_cost(list(range(0, FRAMES, 4)), keyframes) == 45
     assert same_frames(scheduling.sample_frames(path, 15, FRAMES), [decoded[index] for index in targets])
     with ThreadPoolExecutor(2) as pool:
@@ -211,19 +211,16 @@ def brute_cost(targets: list[int], keyframes: list[int]) -> int:
 
 def test_sampling_a_long_video_decodes_a_fifth_of_the_frames_spread_through_it():
     """3000 frames, keyframes every 250, 31 samples: every 97th frame decodes 2427 frames. Instead:
-    the 12 keyframes, and 19 more in 2 windows (each under half of 31 with its keyframe), the first
-    interval (10 more, 24 apart) and the seventh (9 more, 27 apart): 241 + 244 + 10 = 495 frames."""
+    15 through the first interval and 15 through the one holding frame 1500, (250 - 1) // 14 = 17
+    apart, and the last keyframe: 239 + 239 + 1 = 479 frames, under a quarter."""
     keyframes = list(range(0, 3000, KEYFRAME_INTERVAL))
     even = list(range(0, 3000, 97))
     assert brute_cost(even, keyframes) == 2427
     runs = scheduling.sample_runs(3000, 31, keyframes)
     targets = [index for run in runs for index in run]
-    assert len(targets) == 31 and targets == sorted(set(targets))
-    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 495
+    assert targets == [*range(0, 239, 17), *range(1500, 1739, 17), 2750]
+    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 479
     assert brute_cost(targets, keyframes) <= 2427 / 4
-    assert set(keyframes) <= set(targets)  # through the whole video
-    assert [index for index in targets if index < 250] == list(range(0, 241, 24))
-    assert [index for index in targets if 1500 <= index < 1750] == list(range(1500, 1744, 27))
     per_interval = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1)
     assert per_interval.max() < 31 / 2
 
@@ -246,10 +243,10 @@ def test_the_bundled_sample_keeps_every_stride_th_frame():
 )
 def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, count, interval, extra):
     """Whatever the keyframes: the samples are as many as every stride-th frame, in the video, sorted,
-    each run inside one keyframe interval; every interval that held some of the stride-th frames still
-    holds some; they decode no more frames than the stride-th frames do; where they differ, no interval
-    holds half of them; and where the stride-th frames cost no more than the longest keyframe
-    interval, or there are no keyframes, they are exactly those frames."""
+    each run inside one keyframe interval; they decode no more frames than the stride-th frames do,
+    and where they differ, over a keyframe interval fewer, with no interval holding half of them,
+    from frame 0 to past the middle; where the stride-th frames cost no more than the longest
+    keyframe interval, or there are no keyframes, they are exactly those frames."""
     keyframes = sorted({*range(0, frame_count, interval), *(k for k in extra if k < frame_count)})
     stride = scheduling.sample_stride(frame_count, count)
     even = list(range(0, frame_count, stride))
@@ -259,14 +256,15 @@ def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, cou
     assert targets == sorted(set(targets)) and targets[0] >= 0 and targets[-1] < frame_count
     for run in runs:
         assert len({int(np.searchsorted(keyframes, index, side="right")) for index in run}) == 1
-    held = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1, minlength=len(keyframes))
-    held_before = np.bincount(np.searchsorted(keyframes, even, side="right") - 1, minlength=len(keyframes))
-    assert np.array_equal(held > 0, held_before > 0)
     cost, today = brute_cost(targets, keyframes), brute_cost(even, keyframes)
+    longest = max(np.diff([*keyframes, frame_count]))
     assert cost <= today
-    if targets != even and len(even) > len(runs):
+    if targets != even:
+        assert cost + longest < today
+        held = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1)
         assert held.max() < len(targets) / 2
-    if today <= max(np.diff([*keyframes, frame_count])):
+        assert targets[0] == 0 and targets[-1] >= frame_count // 2
+    if today <= longest:
         assert targets == even
     assert scheduling.sample_runs(frame_count, count, None) == [range(0, frame_count, stride)]
 
