@@ -111,7 +111,14 @@ def sample_runs(frame_count: int, count: int, keyframes: list[int] | None) -> li
     frames: 479 frames). Samples only near each keyframe would be cheaper
     still but show the whip only at those instants: a whip swinging back and
     forth in about two intervals showed two poses, and its base turning by 9
-    degrees could not fix the pivot (benchmarks/bench_sampling.py).
+    degrees could not fix the pivot (benchmarks/bench_sampling.py). Every
+    keyframe and smaller windows (495 frames) put 12 of the 31 samples at
+    those two poses and the pivot from the motion 0.26 px off (every 97th
+    frame: 0.02-0.12 px over 9 phases; these samples: 0.11 px). Two windows
+    make that pivot's fit less steady all the same: tracked from it, the loop's
+    stations are 0.264 px off on average (every 97th frame from 4 phases:
+    0.223-0.231 px; two windows placed elsewhere: 0.219-0.275 px); with
+    ``pivot_mm`` given they are as before (0.258 against 0.261 px).
 
     Every stride-th frame is kept where the windows would save less than the
     longest keyframe interval (what one seek of a tracking worker can cost:
