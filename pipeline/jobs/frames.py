@@ -60,10 +60,10 @@ def sample_frames(path: Path, count: int, frame_count: int | None) -> list[np.nd
     """About ``count`` frames (BGR arrays) spread through the video, in this process.
 
     The frames of :func:`sample_runs` (only those are converted): every
-    stride-th frame of one sequential pass, or, where that pass would decode
-    more than a keyframe interval's worth of frames, a few near each keyframe
-    read by seeking; unless the keyframes are dense enough to seek to instead
-    (:func:`seek_samples`).
+    stride-th frame of one sequential pass, or, in a video long enough for
+    that to decode a keyframe interval more, two whole intervals and a
+    keyframe, each interval read after a seek; unless the keyframes are dense
+    enough to seek to instead (:func:`seek_samples`).
     """
     keyframes = keyframes_or_none(path)
     samples = seek_samples(path, count, frame_count, keyframes)
