@@ -6,6 +6,7 @@ import os
 import threading
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from itertools import pairwise
+from pathlib import Path
 
 import av
 import cv2
@@ -71,22 +72,66 @@ def test_samples_seek_to_keyframes_when_every_target_has_one_near(dense):
     assert same_frames(samples, [decoded[index] for index in (0, 10, 25, 35, 45, 55)])
 
 
-def test_samples_come_from_one_pass_when_keyframes_are_sparse(sparse):
+def test_samples_come_from_one_pass_when_it_costs_no_more_than_a_keyframe_interval(sparse):
+    """4 samples, stride 15: 0, 15, 30 after keyframe 0 and 45 after 40, 31 + 6 = 37 frames decoded,
+    within the longest interval (40): every stride-th frame, as always."""
     path, decoded = sparse
-    samples = scheduling.sample_frames(path, 6, FRAMES)
-    assert same_frames(samples, decoded[::10][:6])
+    assert scheduling.sample_runs(FRAMES, 4, [0, 40]) == [range(0, 31, 15), range(45, 46, 15)]
+    samples = scheduling.sample_frames(path, 4, FRAMES)
+    assert same_frames(samples, decoded[::15])
+
+
+def test_samples_stay_every_stride_th_frame_without_a_second_interval_for_a_window(sparse):
+    """6 samples, stride 10: 0-30 and 40-50 decode 31 + 11 = 42 frames, over the longest interval
+    (40), but the middle frame (30) is in the first interval, so no second window: every stride-th
+    frame stays."""
+    path, decoded = sparse
+    assert scheduling.sample_runs(FRAMES, 6, keyframe_indices(path)) == [range(0, 31, 10), range(40, 51, 10)]
+    assert same_frames(scheduling.sample_frames(path, 6, FRAMES), decoded[::10])
+
+
+@pytest.fixture(scope="module")
+def gops(tmp_path_factory):
+    path = tmp_path_factory.mktemp("gops") / "gops.mp4"
+    return path, clip(path, 12)
+
+
+def test_samples_are_two_windows_and_a_keyframe_when_one_pass_costs_more(gops):
+    """15 samples, stride 4, keyframes every 12: 3 samples up to 8 frames into each of 5 intervals, 45
+    frames decoded. Instead: 7 (under half of 15) through the first interval and 7 through the one
+    holding the middle frame (30: 24-35), (12 - 1) // 6 = 1 apart, and the last keyframe:
+    7 + 7 + 1 = 15 frames, a saving over the longest interval (12)."""
+    path, decoded = gops
+    keyframes = keyframe_indices(path)
+    assert keyframes == [0, 12, 24, 36, 48]
+    runs = scheduling.sample_runs(FRAMES, 15, keyframes)
+    targets = [*range(7), *range(24, 31), 48]
+    assert [index for run in runs for index in run] == targets
+    assert scheduling.decode_cost(runs, keyframes) == brute_cost(targets, keyframes) == 15
+    assert brute_cost(list(range(0, FRAMES, 4)), keyframes) == 45
+    assert same_frames(scheduling.sample_frames(path, 15, FRAMES), [decoded[index] for index in targets])
+    with ThreadPoolExecutor(2) as pool:
+        samples = scheduling._pool_samples(pool, path, FRAMES, 15, 2, keyframes)
+    assert same_frames(samples, [decoded[index] for index in targets])
 
 
 @pytest.mark.parametrize("count", [6, 9])  # strides 10 and 7
-def test_pool_sampling_gives_the_sequential_samples(dense, sparse, count):
+def test_pool_sampling_gives_the_sequential_samples(dense, sparse, gops, count):
     """Each keyframe interval (or, without keyframes, each worker's range) is one task, decoded up to
-    its last sample only; the samples are the same frames as a sequential pass keeps."""
-    stride = scheduling.sample_stride(FRAMES, count)
-    for path, decoded in (dense, sparse):
+    its last sample only; the samples are the frames of :func:`sample_runs`, as one process reads them."""
+    for path, decoded in (dense, sparse, gops):
         for keyframes in (keyframe_indices(path), None):
+            targets = [index for run in scheduling.sample_runs(FRAMES, count, keyframes) for index in run]
             with ThreadPoolExecutor(2) as pool:
                 samples = scheduling._pool_samples(pool, path, FRAMES, count, 2, keyframes)
-            assert same_frames(samples, decoded[::stride][:count])
+            assert same_frames(samples, [decoded[index] for index in targets])
+            if keyframes is None:
+                assert targets == list(range(0, FRAMES, scheduling.sample_stride(FRAMES, count)))
+    # The one-process read of the sparse clip (no keyframe near enough to every target to seek to).
+    targets = [
+        index for run in scheduling.sample_runs(FRAMES, count, keyframe_indices(sparse[0])) for index in run
+    ]
+    assert same_frames(scheduling.sample_frames(sparse[0], count, FRAMES), [sparse[1][i] for i in targets])
 
 
 def test_pool_sampling_reads_here_what_no_worker_has_taken(dense):
@@ -143,9 +188,85 @@ def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
 
 
 def test_sampling_stops_each_keyframe_interval_at_its_last_sample():
-    assert scheduling._keyframe_groups(range(0, 60, 7), [0, 40]) == [(0, 36), (42, 57)]
-    assert scheduling._keyframe_groups(range(3, 60, 7), None) == [(3, 60)]
-    assert scheduling._keyframe_groups(range(40, 40, 7), [0]) == []
+    assert scheduling._keyframe_runs(range(0, 60, 7), [0, 40]) == [range(0, 36, 7), range(42, 57, 7)]
+    assert scheduling._keyframe_runs(range(40, 40, 7), [0]) == []
+    # Decoded from each run's keyframe to its last frame: 0-35 and 40-56.
+    assert scheduling.decode_cost([range(0, 36, 7), range(42, 57, 7)], [0, 40]) == 36 + 17
+    assert scheduling._within(range(3, 60, 7), 20, 40) == range(24, 39, 7)
+    assert scheduling._within(range(3, 60, 7), 0, 3) == range(3, 3, 7)
+
+
+KEYFRAME_INTERVAL = 250  # libx264's default, as write_video encodes
+
+
+def brute_cost(targets: list[int], keyframes: list[int]) -> int:
+    """Frames decoded for ``targets``, independently of the module: per keyframe interval, from its
+    keyframe through its last target."""
+    last: dict[int, int] = {}
+    for target in targets:
+        key = max(k for k in keyframes if k <= target)
+        last[key] = max(last.get(key, target), target)
+    return sum(end - key + 1 for key, end in last.items())
+
+
+def test_sampling_a_long_video_decodes_a_fifth_of_the_frames_spread_through_it():
+    """3000 frames, keyframes every 250, 31 samples: every 97th frame decodes 2427 frames. Instead:
+    15 through the first interval and 15 through the one holding frame 1500, (250 - 1) // 14 = 17
+    apart, and the last keyframe: 239 + 239 + 1 = 479 frames, under a quarter."""
+    keyframes = list(range(0, 3000, KEYFRAME_INTERVAL))
+    even = list(range(0, 3000, 97))
+    assert brute_cost(even, keyframes) == 2427
+    runs = scheduling.sample_runs(3000, 31, keyframes)
+    targets = [index for run in runs for index in run]
+    assert targets == [*range(0, 239, 17), *range(1500, 1739, 17), 2750]
+    assert brute_cost(targets, keyframes) == scheduling.decode_cost(runs, keyframes) == 479
+    assert brute_cost(targets, keyframes) <= 2427 / 4
+    per_interval = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1)
+    assert per_interval.max() < 31 / 2
+
+
+def test_the_bundled_sample_keeps_every_stride_th_frame():
+    """252 frames, keyframes at 0 and 250: every 9th frame (0-243) decodes 244 frames, within one
+    keyframe interval: today's samples exactly, so its tracks do not move."""
+    sample = Path(__file__).resolve().parents[2] / "videos" / "sample.mp4"
+    keyframes = keyframe_indices(sample)
+    assert keyframes == [0, 250]
+    assert scheduling.sample_runs(252, 31, keyframes) == [range(0, 252, 9)]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    frame_count=st.integers(1, 6000),
+    count=st.integers(3, 255),
+    interval=st.integers(1, 600),
+    extra=st.lists(st.integers(1, 5999), max_size=8),
+)
+def test_sample_runs_never_cost_more_than_every_stride_th_frame(frame_count, count, interval, extra):
+    """Whatever the keyframes: the samples are as many as every stride-th frame, in the video, sorted,
+    each run inside one keyframe interval; they decode no more frames than the stride-th frames do,
+    and where they differ, over a keyframe interval fewer, with no interval holding half of them,
+    from frame 0 to past the middle; where the stride-th frames cost no more than the longest
+    keyframe interval, or there are no keyframes, they are exactly those frames."""
+    keyframes = sorted({*range(0, frame_count, interval), *(k for k in extra if k < frame_count)})
+    stride = scheduling.sample_stride(frame_count, count)
+    even = list(range(0, frame_count, stride))
+    runs = scheduling.sample_runs(frame_count, count, keyframes)
+    targets = [index for run in runs for index in run]
+    assert len(targets) == len(even) <= count
+    assert targets == sorted(set(targets)) and targets[0] >= 0 and targets[-1] < frame_count
+    for run in runs:
+        assert len({int(np.searchsorted(keyframes, index, side="right")) for index in run}) == 1
+    cost, today = brute_cost(targets, keyframes), brute_cost(even, keyframes)
+    longest = max(np.diff([*keyframes, frame_count]))
+    assert cost <= today
+    if targets != even:
+        assert cost + longest < today
+        held = np.bincount(np.searchsorted(keyframes, targets, side="right") - 1)
+        assert held.max() < len(targets) / 2
+        assert targets[0] == 0 and targets[-1] >= frame_count // 2
+    if today <= longest:
+        assert targets == even
+    assert scheduling.sample_runs(frame_count, count, None) == [range(0, frame_count, stride)]
 
 
 @pytest.mark.parametrize(
