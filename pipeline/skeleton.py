@@ -31,6 +31,7 @@ except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
 from pipeline.records import Segmentation
+from pipeline.track_kernels import ridge_centroids, sharp_turn, skeleton_graph
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -148,11 +149,9 @@ def pivot_path(
             _max_pooled(mask, pool), (np.asarray(pivot_px, float) - block_centre) / pool, turn_px=pooled_turn
         )
         return None if path is None else path * pool + block_centre
-    skeleton = skeletonize(mask)
-    rows, columns = np.nonzero(skeleton)
+    rows, columns, graph = _skeleton_graph(skeletonize(mask))
     if rows.size < 2:
         return None
-    graph = _skeleton_graph(rows, columns, mask.shape)
     start = int(np.argmin((columns - pivot_px[0]) ** 2 + (rows - pivot_px[1]) ** 2))
     points = np.column_stack([columns, rows]).astype(np.float64)
     nodes = _farthest(graph, start)
@@ -175,23 +174,16 @@ def pivot_path(
     return farthest
 
 
-def _skeleton_graph(rows: np.ndarray, columns: np.ndarray, shape: tuple[int, ...]) -> csr_matrix:
-    """The skeleton pixels' (N,) 8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
+def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, csr_matrix]:
+    """The skeleton's (H, W) bool pixels (N,) rows and (N,) columns in row-major order, and their
+    8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
 
-    Built in CSR order directly (a row per pixel, its neighbours in a fixed order), so that the
-    shortest-path search needs neither a conversion nor a symmetrised copy of the graph.
+    Built in CSR order directly (a row per pixel, its neighbours in a fixed order) in one compiled pass
+    (:func:`pipeline.track_kernels.skeleton_graph`), so that the shortest-path search needs neither a
+    conversion nor a symmetrised copy of the graph.
     """
-    # Pixel -> node number, padded by one so neighbour lookups need no bounds checks.
-    padded_width = shape[1] + 2
-    index = np.full((shape[0] + 2) * padded_width, -1, dtype=np.int32)
-    # Flat positions: indexing one axis is several times faster than by row and column arrays.
-    flat = (rows + 1) * padded_width + (columns + 1)
-    index[flat] = np.arange(rows.size, dtype=np.int32)
-    neighbours = np.stack([np.take(index, flat + (dr * padded_width + dc)) for dr, dc in _NEIGHBOURS], axis=1)
-    present = neighbours >= 0
-    indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
-    weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
-    return csr_matrix((weights, neighbours[present], indptr), shape=(rows.size,) * 2)
+    rows, columns, weights, neighbours, indptr = skeleton_graph(skeleton, _NEIGHBOUR_PX)
+    return rows, columns, csr_matrix((weights, neighbours, indptr), shape=(rows.size,) * 2)
 
 
 def _farthest(graph, start: int) -> np.ndarray:
@@ -210,19 +202,10 @@ def _farthest(graph, start: int) -> np.ndarray:
 
 def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
     """Index of the first point where the path (P, 2) turns by more than SPUR_TURN_RAD between the
-    ``turn_px`` before and after it, away from its ends (their forks), or None."""
-    s = arc_length(path)
-    if s[-1] < 3 * turn_px:
-        return None
-    inner = np.flatnonzero((s > turn_px) & (s < s[-1] - turn_px))
-    before = path[np.searchsorted(s, s[inner] - turn_px)]
-    after = path[np.minimum(np.searchsorted(s, s[inner] + turn_px), len(path) - 1)]
-    incoming, outgoing = path[inner] - before, after - path[inner]
-    cosine = np.einsum("ij,ij->i", incoming, outgoing) / np.maximum(
-        np.linalg.norm(incoming, axis=1) * np.linalg.norm(outgoing, axis=1), 1e-12
-    )
-    sharp = np.flatnonzero(cosine < np.cos(SPUR_TURN_RAD))
-    return int(inner[sharp[0]]) if sharp.size else None
+    ``turn_px`` before and after it, away from its ends (their forks), or None (one compiled pass,
+    :func:`pipeline.track_kernels.sharp_turn`)."""
+    found = sharp_turn(np.asarray(path, np.float64), float(turn_px), float(np.cos(SPUR_TURN_RAD)))
+    return None if found < 0 else found
 
 
 def _without(graph, nodes: np.ndarray):
@@ -451,13 +434,14 @@ def _ridge_shift(
     run above SMEAR_LEVEL of its peak: the whip's position at mid-exposure;
     its width is then that run's, else the whip's own.
     """
-    half = params.ridge_half_widths * width_px
-    offsets, profile = _profiles(centre, normal, contrast, half)
-    raw_peak = profile.max(axis=1)
-    smeared = (np.minimum(profile[:, 0], profile[:, -1]) > 0.5 * raw_peak) & (raw_peak > 0)
-    profile = np.maximum(profile - profile.min(axis=1, keepdims=True), 0.0)
-    weight = profile.sum(axis=1)
-    shift = np.where(weight > 0, (profile * offsets).sum(axis=1) / np.maximum(weight, 1e-9), 0.0)
+    # One compiled pass over the profiles: sampled as cv2.remap samples them, their centroids summed in
+    # numpy's order (the float32 contrast of a Segmentation).
+    shift, smeared = ridge_centroids(
+        np.asarray(centre, np.float64),
+        np.asarray(normal, np.float64),
+        np.asarray(contrast, np.float32),
+        _offsets(params.ridge_half_widths * width_px),
+    )
     spread = np.full(len(centre), float(width_px))
     if smeared.any():
         shift[smeared], spread[smeared] = _smear_centres(centre[smeared], normal[smeared], contrast, width_px)
