@@ -7,8 +7,9 @@ the same colour conversion.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
@@ -218,18 +219,19 @@ def _pool_samples(
     executor: Executor, video: Path, total: int, count: int, workers: int, keyframes: list[int] | None
 ) -> list[np.ndarray]:
     """The ``count`` background samples of a ``total``-frame video, as :func:`sample_frames` reads them
-    (the frames of :func:`sample_runs`), read by the ``executor``'s workers and by this process while
-    they start.
+    (the frames of :func:`sample_runs`), read by the ``executor``'s workers and by this process.
 
-    The targets are split in ``workers`` ranges and each range in its keyframe intervals, one task
+    The targets are split in ``workers`` ranges and each range in its keyframe intervals, one read
     each, decoded from its keyframe to its last sample only and seeking to the next keyframe after it:
     the frames after an interval's last sample are never decoded. A tracking pool's workers are forked
-    from a server that first imports the tracker (about a second) and this process would wait
-    meanwhile, a core idle: it reads the intervals that no worker has taken yet instead, the dearest
-    first, and the workers take theirs from the cheapest. The same frames, in the same order, sooner. Only a
-    pool's own futures (processes' or threads') say whether a worker has taken their task, their cancel
-    failing once one has; another executor's (a cluster's, whose futures follow tasks they cannot see
-    start) are waited for, not read again here.
+    from a server that first imports the tracker (about a second and a half with the compiled kernels),
+    and a long video's samples may take less than that to read (two keyframe intervals), so the reads
+    are handed out as readers become free: a worker is known to be free once a future it ran is done
+    (first a no-op each, submitted from a thread since a pool's first submit waits for its fork
+    server, which also starts the pool), and takes the cheapest read left; this process,
+    whenever no worker is free, reads the dearest left itself. The same frames, in the same order, and
+    no read given twice: nothing is cancelled, so this holds for any executor's futures (a cluster's
+    cannot say whether their task has started).
 
     Raises
     ------
@@ -244,23 +246,24 @@ def _pool_samples(
         for run in runs
         if (part := _within(run, start, stop))
     ]
-    # Submitted cheapest first, so that the workers (first in, first out) take the cheap intervals
-    # and this process, reading from the last submitted while they start, the dearest (a window of
-    # sample_runs): that one is begun at once instead of after a worker's start. Kept in frame order.
     keys = [0, *(keyframes or [])]
-    order = sorted(range(len(groups)), key=lambda index: decode_cost([groups[index]], keys))
-    futures = {
-        index: executor.submit(
-            _read_samples, video, groups[index].start, groups[index].stop, groups[index].step, threads=1
-        )
-        for index in order
-    }
+    left = sorted(range(len(groups)), key=lambda index: decode_cost([groups[index]], keys))  # cheapest first
+    free: list[Future] = []
+    # Submitted from a thread: a process pool's first submit waits while its fork server imports the
+    # tracker (it forks the first worker), and this process reads meanwhile.
+    threading.Thread(target=_start_workers, args=(executor, workers, free), daemon=True).start()
+    futures: dict[int, Future] = {}
     read_here: dict[int, list[np.ndarray]] = {}
-    if isinstance(executor, (ProcessPoolExecutor, ThreadPoolExecutor)):
-        for index in reversed(order):
-            if futures[index].cancel():  # not started by a worker: read here
-                group = groups[index]
-                read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
+    while left:
+        done = next((future for future in free if future.done()), None)
+        index = left.pop(0 if done is not None else -1)
+        group = groups[index]
+        if done is None:
+            read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
+            continue
+        free.remove(done)
+        futures[index] = executor.submit(_read_samples, video, group.start, group.stop, group.step, threads=1)
+        free.append(futures[index])
     samples = [
         frame
         for index in range(len(groups))
@@ -270,6 +273,20 @@ def _pool_samples(
     if len(samples) != expected:
         raise VideoError(f"{video}: sampling gave {len(samples)} frames, expected {expected}")
     return samples[:count]
+
+
+def _worker_ready() -> bool:
+    """A no-op task: done once a worker has run it (and, for a pool not started yet, started it)."""
+    return True
+
+
+def _start_workers(executor: Executor, workers: int, free: list[Future]) -> None:
+    """Append to ``free`` one no-op future per worker, as each is submitted (each submit may start one)."""
+    for _ in range(workers):
+        try:
+            free.append(executor.submit(_worker_ready))
+        except RuntimeError:
+            return  # the executor was shut down meanwhile (its caller failed): nothing to start
 
 
 def _within(run: range, start: int, stop: int) -> range:

@@ -160,16 +160,50 @@ class _RelayExecutor(Executor):
         return relay
 
 
-def test_pool_sampling_waits_for_an_executor_whose_futures_cannot_say_they_run(dense):
-    """A cluster's futures can be cancelled while their task runs: every interval is then read by
-    the executor alone, none a second time here, and the samples are the same frames."""
+def test_pool_sampling_reads_each_interval_once_whatever_the_executors_futures_say(dense, monkeypatch):
+    """A cluster's futures can be cancelled while their task runs, so sampling cancels none: every
+    interval is read exactly once, by the executor or here, and the samples are the same frames."""
     path, decoded = dense
+    reads: list[tuple[int, int]] = []
+    read = scheduling._read_samples
+
+    def counted(video, start, stop, stride, *, threads=0):
+        reads.append((start, stop))
+        return read(video, start, stop, stride, threads=threads)
+
+    monkeypatch.setattr(scheduling, "_read_samples", counted)
     executor = _RelayExecutor()
     samples = scheduling._pool_samples(executor, path, FRAMES, 6, 2, keyframe_indices(path))
     executor.inner.shutdown()
-    assert len(executor.relays) > 1  # one task per keyframe interval
-    assert not any(relay.cancelled() for relay in executor.relays)  # none read a second time here
+    assert len(reads) > 1  # one read per keyframe interval
+    assert len(set(reads)) == len(reads)  # none read twice
+    assert not any(relay.cancelled() for relay in executor.relays)
     assert same_frames(samples, decoded[::10][:6])
+
+
+def test_pool_sampling_gives_free_workers_the_cheapest_reads(gops, monkeypatch):
+    """Workers that are up take reads as they come free, cheapest first, while this process reads the
+    dearest: with the executor's worker free from the start, it reads the cheapest interval."""
+    path, decoded = gops
+    keyframes = keyframe_indices(path)
+    here = threading.get_ident()
+    where: dict[tuple[int, int], bool] = {}
+    read = scheduling._read_samples
+
+    def recorded(video, start, stop, stride, *, threads=0):
+        where[start, stop] = threading.get_ident() == here
+        return read(video, start, stop, stride, threads=threads)
+
+    monkeypatch.setattr(scheduling, "_read_samples", recorded)
+    with ThreadPoolExecutor(1) as pool:
+        pool.submit(int).result()  # the worker thread is up
+        samples = scheduling._pool_samples(pool, path, FRAMES, 15, 1, keyframes)
+    runs = scheduling.sample_runs(FRAMES, 15, keyframes)
+    assert same_frames(samples, [decoded[index] for run in runs for index in run])
+    costs = {key: scheduling.decode_cost([range(key[0], key[1])], keyframes) for key in where}
+    cheapest = min(costs, key=costs.__getitem__)
+    assert not where[cheapest]  # a worker's
+    assert len(where) == len(runs)
 
 
 def test_tracking_workers_are_forked_with_the_tracker_already_imported(sparse):
