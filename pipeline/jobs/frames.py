@@ -7,6 +7,7 @@ the same colour conversion.
 
 from __future__ import annotations
 
+import signal
 import threading
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Executor, Future
@@ -251,19 +252,28 @@ def _pool_samples(
     free: list[Future] = []
     # Submitted from a thread: a process pool's first submit waits while its fork server imports the
     # tracker (it forks the first worker), and this process reads meanwhile.
-    threading.Thread(target=_start_workers, args=(executor, workers, free), daemon=True).start()
+    starter = threading.Thread(target=_start_workers, args=(executor, workers, free), daemon=True)
+    starter.start()
     futures: dict[int, Future] = {}
     read_here: dict[int, list[np.ndarray]] = {}
-    while left:
-        done = next((future for future in free if future.done()), None)
-        index = left.pop(0 if done is not None else -1)
-        group = groups[index]
-        if done is None:
-            read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
-            continue
-        free.remove(done)
-        futures[index] = executor.submit(_read_samples, video, group.start, group.stop, group.step, threads=1)
-        free.append(futures[index])
+    try:
+        while left:
+            done = next((future for future in free if future.done()), None)
+            index = left.pop(0 if done is not None else -1)
+            group = groups[index]
+            if done is None:
+                read_here[index] = _read_samples(video, group.start, group.stop, group.step, threads=1)
+                continue
+            free.remove(done)
+            futures[index] = executor.submit(
+                _read_samples, video, group.start, group.stop, group.step, threads=1
+            )
+            free.append(futures[index])
+    except BaseException:
+        # A Ctrl-C (or a failed read) while the pool starts waits for the workers being started, so that
+        # the pool's exit stops them whole (a server forking a worker for a parent gone prints a traceback).
+        starter.join()
+        raise
     samples = [
         frame
         for index in range(len(groups))
@@ -281,12 +291,22 @@ def _worker_ready() -> bool:
 
 
 def _start_workers(executor: Executor, workers: int, free: list[Future]) -> None:
-    """Append to ``free`` one no-op future per worker, as each is submitted (each submit may start one)."""
+    """Append to ``free`` one no-op future per worker, as each is submitted (each submit may start one).
+
+    Ctrl-C is held in this thread, and so in the processes it starts (a pool's fork server, its workers,
+    which drop it once they ignore it), as the main thread's submit holds it
+    (:class:`pipeline.jobs.common.WorkerPool`); the main thread takes it.
+    """
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     for _ in range(workers):
         try:
             free.append(executor.submit(_worker_ready))
-        except RuntimeError:
-            return  # the executor was shut down meanwhile (its caller failed): nothing to start
+        except Exception:
+            # The pool could not start a worker (shut down by a failing caller, or its fork server gone
+            # with a Ctrl-C): this process then reads every sample itself, and the tracking that follows
+            # meets the same failure in this process, which reports it.
+            return
 
 
 def _within(run: range, start: int, stop: int) -> range:
