@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import threading
+import time
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from itertools import pairwise
 from pathlib import Path
@@ -192,6 +193,8 @@ def test_pool_sampling_gives_free_workers_the_cheapest_reads(gops, monkeypatch):
 
     def recorded(video, start, stop, stride, *, threads=0):
         where[start, stop] = threading.get_ident() == here
+        if where[start, stop]:
+            time.sleep(0.2)  # a read here outlasts the starter thread's submit however loaded the machine
         return read(video, start, stop, stride, threads=threads)
 
     monkeypatch.setattr(scheduling, "_read_samples", recorded)
