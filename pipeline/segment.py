@@ -688,14 +688,8 @@ def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.nda
     pole in front of a wall the whip is darker than too), whether the wall there is within the low
     threshold of the whip's colour (N,) bool: no sign of the whip there either way, and the share the
     wall's noise amounts to there (N,) (the noise level over |C - B|, see TAIL_NOISE_FACTOR)."""
-    low, low_scalar, per_pixel = _low_arguments(colours.low)
     return shares_at(
-        colours.frame,
-        colours.matched,
-        colours.whip_bgr,
-        low,
-        low_scalar,
-        per_pixel,
+        *_colour_arguments(colours),
         np.float32(colours.low_factor),
         np.asarray(xs, np.int64),
         np.asarray(ys, np.int64),
@@ -704,6 +698,15 @@ def _share_at(colours: _Colours, xs: np.ndarray, ys: np.ndarray) -> tuple[np.nda
 
 # The stand-in image of a low threshold that is one number (the kernels read the image only per pixel).
 _NO_IMAGE = np.zeros((1, 1), np.uint8)
+
+
+_KernelColours = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.float32, bool]
+
+
+def _colour_arguments(colours: _Colours) -> _KernelColours:
+    """The colours as the share kernels take them (``track_kernels._COLOURS``): frame, matched wall,
+    whip BGR, and the low threshold as :func:`_low_arguments` gives it."""
+    return (colours.frame, colours.matched, colours.whip_bgr, *_low_arguments(colours.low))
 
 
 def _low_arguments(low: np.ndarray | float) -> tuple[np.ndarray, np.float32, bool]:
@@ -818,18 +821,12 @@ def _nothing_ahead(
     edge) is left to the search itself.
     """
     mask, (x0, y0, _, _) = chosen
-    low, low_scalar, per_pixel = _low_arguments(colours.low)
     return nothing_ahead(
         candidates,
         mask,
         x0,
         y0,
-        colours.frame,
-        colours.matched,
-        colours.whip_bgr,
-        low,
-        low_scalar,
-        per_pixel,
+        *_colour_arguments(colours),
         np.float32(colours.low_factor),
         colours.faint_end,
         float(end[0]),

@@ -36,6 +36,10 @@ _F64_1D = types.Array(types.float64, 1, "A", readonly=True)
 _F64_2D = types.Array(types.float64, 2, "A", readonly=True)
 _I64_1D = types.Array(types.int64, 1, "A", readonly=True)
 _BOX = types.UniTuple(types.intp, 4)
+# The colours a share is computed from, as the segmentation passes them (segment._colour_arguments): the
+# frame and the gain-matched wall (H, W, 3), the whip's BGR, the low threshold's image, its one number, and
+# whether the image is read.
+_COLOURS = (_U8_3D, _U8_3D, _F32_1D, _U8_2D, types.float32, types.boolean)
 
 
 @njit(cache=True, nogil=True)
@@ -88,12 +92,7 @@ def _share_at_pixel(
 @njit(
     [
         (
-            _U8_3D,
-            _U8_3D,
-            _F32_1D,
-            _U8_2D,
-            types.float32,
-            types.boolean,
+            *_COLOURS,
             types.float32,
             _I64_1D,
             _I64_1D,
@@ -219,12 +218,7 @@ def end_and_axis(
             _BOOL_2D,
             types.intp,
             types.intp,
-            _U8_3D,
-            _U8_3D,
-            _F32_1D,
-            _U8_2D,
-            types.float32,
-            types.boolean,
+            *_COLOURS,
             types.float32,
             types.boolean,
             types.float64,
@@ -340,12 +334,7 @@ def nothing_ahead(
 @njit(
     [
         (
-            _U8_3D,
-            _U8_3D,
-            _F32_1D,
-            _U8_2D,
-            types.float32,
-            types.boolean,
+            *_COLOURS,
             _U8_2D,
             _BOOL_2D,
             types.intp,
