@@ -27,9 +27,14 @@ largest (slowest - fastest) / fastest among the row's run times, a measure of
 the machine's noise. The agreement column is the largest distance between
 the stations of "after" and "independent". ``--sensitivities`` also times one
 forward-sensitivity integration (d stations / d log10 K_theta, as the fit
-uses) before and after. Run from the repository root:
+uses) before and after. ``--timer-cost`` adds what CasADi's per-call timer
+costs both CVODES implementations (``benchmarks/casadi_timer.py``): the timed
+calls of one run, the cost of a ``clock()`` here, and the same rows measured
+again in a child process whose ``clock()`` is stubbed out by ``LD_PRELOAD``.
+Run from the repository root:
 
     python benchmarks/bench_simulate.py [--orders 19,49,99] [--repeats 5] [--sensitivities] [--cpu]
+        [--timer-cost]
 
 (``--cpu`` times the builds and sensitivities by CPU time too; runs are always timed by both.)
 """
@@ -37,8 +42,10 @@ uses) before and after. Run from the repository root:
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -51,6 +58,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.casadi_timer import (
+    CLOCK_READS_PER_CALL,
+    clock_call_s,
+    clock_stub,
+    timed_calls_of,
+    timed_oracle_calls,
+)
 from benchmarks.legacy_simulator import legacy_integrator, legacy_model
 from pipeline.config import SimulationParams, WhipSpec
 from pipeline.prbm import build_model, state_from_absolute
@@ -291,6 +305,98 @@ def print_targets(rows: list[Row]) -> None:
             )
 
 
+TIMER_COUNTED_METHODS = ("adams", "bdf-ode")
+"""Methods whose whole run is one CVODES integration (the SDIRK makes no timed calls; IDAS needs
+consistent algebraic inputs to be run on its own)."""
+
+
+def row_key(row: Row) -> str:
+    return f"{row.order} {row.damping} {row.k_theta:g}"
+
+
+def cpu_ratios(rows: list[Row]) -> dict[str, float]:
+    """Independent / after CPU time per row, by :func:`row_key`."""
+    return {row_key(row): row.run_cpu_s["independent"] / row.run_cpu_s["after"] for row in rows}
+
+
+def timer_costs(rows: list[Row]) -> dict[str, tuple[int, int]]:
+    """Timed oracle calls of one run, (after, independent), for the rows where both can be counted."""
+    counts = {}
+    for row in rows:
+        case = row.case
+        if case.simulator.method not in TIMER_COUNTED_METHODS:
+            continue
+        scale = 0.0 if row.damping == "off" else 1.0
+        p = parameter_vector(row.k_theta, scale)
+        x0 = np.zeros(2 * (row.order + 1))  # the straight start at rest, in relative and absolute angles
+        after = timed_oracle_calls(case.simulator.integrator, x0, p)
+        case.independent(x0=x0, p=p)
+        if after is not None:
+            counts[row_key(row)] = (after, timed_calls_of(case.independent))
+    return counts
+
+
+def stubbed_ratios(arguments: list[str]) -> dict | None:
+    """The same rows' CPU ratios (``"ratios"``, by :func:`row_key`) and the cost of a ``clock()``
+    (``"clock_s"``) from a child process whose ``clock()`` returns 0 (None without a C compiler or off
+    Linux)."""
+    with tempfile.TemporaryDirectory(prefix="whip-clock-stub-") as scratch:
+        stub = clock_stub(Path(scratch))
+        if stub is None:
+            return None
+        output = Path(scratch) / "rows.json"
+        environment = os.environ | {"LD_PRELOAD": str(stub)}
+        command = [sys.executable, __file__, *arguments, "--ratios-json", str(output)]
+        subprocess.run(command, check=True, env=environment, stdout=subprocess.DEVNULL)
+        return json.loads(output.read_text())
+
+
+def print_timer_costs(rows: list[Row], arguments: list[str]) -> None:
+    """CasADi's per-call timer: its calls, their cost here, and the ratios with it subtracted or stubbed."""
+    clock_s = clock_call_s()
+    counts = timer_costs(rows)
+    stubbed = stubbed_ratios(arguments)
+    print(
+        f"\nCasADi's per-call timer: {CLOCK_READS_PER_CALL} clock() reads per timed call, "
+        f"{clock_s * 1e6:.2f} us a read in this process (a system call); CPU times"
+    )
+    print(
+        f"{'N':>3} {'damping':>7} {'K_th':>5} | {'calls after':>11} {'indep':>6} | {'timer after':>11} "
+        f"{'indep':>7} | {'vs indep':>8} {'timer out':>9} {'stubbed':>8}"
+    )
+    ratios = cpu_ratios(rows)
+    for row in rows:
+        key = row_key(row)
+        if key not in counts:
+            continue
+        calls_after, calls_independent = counts[key]
+        timer_after_s = calls_after * CLOCK_READS_PER_CALL * clock_s
+        timer_independent_s = calls_independent * CLOCK_READS_PER_CALL * clock_s
+        without_timer_s = {
+            "after": row.run_cpu_s["after"] - timer_after_s,
+            "independent": row.run_cpu_s["independent"] - timer_independent_s,
+        }
+        subtracted = without_timer_s["independent"] / without_timer_s["after"]
+        stub_ratios = stubbed["ratios"] if stubbed else {}
+        stub_ratio = f"{stub_ratios[key]:>7.2f}x" if key in stub_ratios else f"{'-':>8}"
+        print(
+            f"{row.order:>3} {row.damping:>7} {row.k_theta:>5g} | {calls_after:>11} {calls_independent:>6} | "
+            f"{timer_after_s * 1e3:>8.2f} ms {timer_independent_s * 1e3:>4.2f} ms | {ratios[key]:>7.2f}x "
+            f"{subtracted:>8.2f}x {stub_ratio}"
+        )
+    print(
+        "timer: calls x reads x cost of a read; timer out: the ratio with each implementation's timer "
+        "subtracted; stubbed: the ratio measured again"
+    )
+    if stubbed is None:
+        print("in a child process whose clock() returns 0: not measured (needs Linux and a C compiler)")
+        return
+    print(
+        "in a child process whose clock() returns 0 (LD_PRELOAD; a measurement, not a setting), "
+        f"where a clock() read cost {stubbed['clock_s'] * 1e6:.2f} us"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--orders", default="1,4,9,19,49,99")
@@ -307,6 +413,12 @@ def main() -> None:
         help="time the builds and sensitivities by this process's CPU time rather than wall time (runs are "
         "always timed by both; a build's compiler runs in child processes and is not counted)",
     )
+    parser.add_argument(
+        "--timer-cost",
+        action="store_true",
+        help="also measure what CasADi's per-call timer costs both CVODES implementations",
+    )
+    parser.add_argument("--ratios-json", type=Path, help=argparse.SUPPRESS)  # --timer-cost's child run
     args = parser.parse_args()
     if args.cpu:
         CLOCK[0] = time.process_time
@@ -338,8 +450,14 @@ def main() -> None:
     spreads = [row.spread for row in rows]
     print(f"\nspread of repeats: median {statistics.median(spreads):.0%}, worst {max(spreads):.0%}")
     print("1st build: the first build of the model in this process (compiles when not cached)")
+    if args.ratios_json:
+        args.ratios_json.write_text(json.dumps({"ratios": cpu_ratios(rows), "clock_s": clock_call_s()}))
+        return
     print_adams_baseline(rows)
     print_targets(rows)
+    if args.timer_cost:
+        child_arguments = ["--orders", args.orders, "--dampings", args.dampings, "--k-thetas", args.k_thetas]
+        print_timer_costs(rows, [*child_arguments, "--repeats", str(args.repeats)])
     if sensitivity_rows:
         print("\nforward sensitivities, d stations / d log10 K_theta (one integration)")
         print(f"{'N':>3} {'damping':>7} {'K_th':>5} | {'before s':>9} {'after s':>8} {'x':>6}")
