@@ -143,7 +143,9 @@ call of about 1 us on this 2-core machine), whatever ``record_time``,
 costs about 3 us beside 0.86 us of compiled right-hand side at 19R. With
 ``clock()`` stubbed out (a measurement, not a setting; 19R, K_theta = 1, CPU
 time): undamped Adams 9.2 ms against 20.3 ms, the dense ODE 1.4 and 2.5 ms
-against 2.1 and 3.7 ms (Eq. 12, consistent). Adams takes two right-hand
+against 2.1 and 3.7 ms (Eq. 12, consistent); ``benchmarks/bench_simulate.py
+--timer-cost`` counts the timed calls, measures a read's cost and reruns the
+benchmark's rows with ``clock()`` stubbed out. Adams takes two right-hand
 sides a step (2376 steps, 4608 calls), so only fewer calls would pay, and
 none of these gave fewer at equal accuracy (19R undamped, Adams 21.4 ms in
 the same runs): Adams with Newton iterations (relative angles 24.9 ms;
