@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from pipeline.cli.common import EXIT_BUG, EXIT_ERROR, EXIT_OK, config_for, integer, order_list, warn
-from pipeline.cli.display import BatchDisplay
+from pipeline.cli.display import BatchDisplay, load_tracker_kernels
 from pipeline.cli.printing import print_study
 
 
@@ -63,6 +63,7 @@ def add(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    load_tracker_kernels()
     from pipeline.jobs.batch import BatchJob, run_batch, run_batch_synth
     from pipeline.jobs.layout import SYNTH_STUDY
     from pipeline.jobs.study import load_study_config

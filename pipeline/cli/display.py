@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "hub": "frame", "fit": "order", "report": "step"}
@@ -27,6 +30,43 @@ def progress_bar(label: str) -> Callable[[int, int | None], None] | None:
             bar["bar"].close()
 
     return show
+
+
+KERNELS_NOTICE_AFTER_S = 3.0
+"""How long loading the tracker's compiled kernels may take before a line says why the run is quiet. Loading
+them from numba's on-disk cache takes 0.7-1.1 s on the project's 2-core machine; compiling them, on a
+machine's first run, 10-15 s."""
+
+KERNELS_NOTICE = (
+    "whip: preparing the tracker's compiled kernels (a machine's first run compiles them: about 10-15 s)"
+)
+
+
+@contextmanager
+def notice_if_slow(message: str, after_s: float) -> Iterator[None]:
+    """Print ``message`` on stderr once if the block is still running after ``after_s`` seconds."""
+    timer = threading.Timer(after_s, lambda: print(message, file=sys.stderr, flush=True))
+    timer.daemon = True  # never keeps the process alive
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def load_tracker_kernels(
+    *,
+    after_s: float = KERNELS_NOTICE_AFTER_S,
+    load: Callable[[], object] = lambda: importlib.import_module("pipeline.track_kernels"),
+) -> None:
+    """Import the tracker's numba kernels before a command that tracks, saying so if that takes long.
+
+    Importing them compiles them on a machine's first run (then numba caches them on disk), and that
+    would otherwise be 10-15 s of silence before the first progress line. ``load`` is the import
+    (replaceable for tests).
+    """
+    with notice_if_slow(KERNELS_NOTICE, after_s):
+        load()
 
 
 def stage_line(stage: str, cached: bool, seconds: float) -> None:

@@ -7,7 +7,7 @@ import shlex
 from pathlib import Path
 
 from pipeline.cli.common import EXIT_ERROR, EXIT_OK, NO_FIGURES_HELP, config_for, order_list, warn
-from pipeline.cli.display import progress_bar, stage_line
+from pipeline.cli.display import load_tracker_kernels, progress_bar, stage_line
 from pipeline.cli.printing import print_fits, print_not_converged, print_verdict
 from pipeline.config import STUDIES
 
@@ -46,6 +46,7 @@ def add(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    load_tracker_kernels()
     from pipeline.jobs.process import ProcessJob, run_process
 
     outcome = run_process(

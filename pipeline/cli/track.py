@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from pipeline.cli.common import EXIT_ERROR, EXIT_OK, config_for, warn
-from pipeline.cli.display import progress_bar
+from pipeline.cli.display import load_tracker_kernels, progress_bar
 from pipeline.cli.printing import print_failed
 
 
@@ -34,6 +34,7 @@ def add(subparsers, common: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    load_tracker_kernels()
     from pipeline.jobs.track import TrackJob, run_track
 
     outcome = run_track(
