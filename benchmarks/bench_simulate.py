@@ -358,7 +358,7 @@ def print_timer_costs(rows: list[Row], arguments: list[str]) -> None:
     stubbed = stubbed_ratios(arguments)
     print(
         f"\nCasADi's per-call timer: {CLOCK_READS_PER_CALL} clock() reads per timed call, "
-        f"{clock_s * 1e6:.2f} us a read in this process (a system call); CPU times"
+        f"{clock_s * 1e6:.2f} us a read in this process (a system call on Linux); CPU times"
     )
     print(
         f"{'N':>3} {'damping':>7} {'K_th':>5} | {'calls after':>11} {'indep':>6} | {'timer after':>11} "

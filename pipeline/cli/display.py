@@ -12,9 +12,14 @@ from typing import Any
 PROGRESS_UNITS = {"calibrate": "view", "track": "frame", "hub": "frame", "fit": "order", "report": "step"}
 
 
+def on_terminal() -> bool:
+    """Whether stderr is a terminal: bars and notices are for a person watching, not for a log."""
+    return sys.stderr.isatty()
+
+
 def progress_bar(label: str) -> Callable[[int, int | None], None] | None:
     """A progress bar on stderr for a long stage (tqdm), on a terminal only."""
-    if not sys.stderr.isatty():
+    if not on_terminal():
         return None
     from tqdm import tqdm
 
@@ -59,12 +64,17 @@ def load_tracker_kernels(
     after_s: float = KERNELS_NOTICE_AFTER_S,
     load: Callable[[], object] = lambda: importlib.import_module("pipeline.track_kernels"),
 ) -> None:
-    """Import the tracker's numba kernels before a command that tracks, saying so if that takes long.
+    """Import the tracker's numba kernels before a command that tracks, saying so on a terminal if that
+    takes long.
 
     Importing them compiles them on a machine's first run (then numba caches them on disk), and that
-    would otherwise be 10-15 s of silence before the first progress line. ``load`` is the import
-    (replaceable for tests).
+    would otherwise be 10-15 s of silence before the first progress bar. Like the bars, the line is for
+    a terminal only: a log or a calling program gets exactly the lines it got before. ``load`` is the
+    import (replaceable for tests).
     """
+    if not on_terminal():
+        load()
+        return
     with notice_if_slow(KERNELS_NOTICE, after_s):
         load()
 
@@ -89,7 +99,7 @@ class BatchDisplay:
         print(
             f"whip: study {study.name}: {len(study.videos)} videos on {cluster.description}", file=sys.stderr
         )
-        if sys.stderr.isatty():
+        if on_terminal():
             from tqdm import tqdm
 
             self.bar = tqdm(total=len(study.videos), desc="videos", unit="video", leave=False)
