@@ -14,13 +14,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 from scipy.interpolate import BSpline, make_lsq_spline
 from scipy.linalg.lapack import dpbtrf, dpbtrs
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
 try:  # make_lsq_spline's own kernel for method="norm-eq" (see _lsq_spline)
@@ -31,7 +30,7 @@ except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import ridge_centroids, sharp_turn, skeleton_graph
+from pipeline.track_kernels import farthest_path, ridge_centroids, sharp_turn, skeleton_graph
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -174,30 +173,41 @@ def pivot_path(
     return farthest
 
 
-def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, csr_matrix]:
+class _Graph(NamedTuple):
+    """A skeleton's 8-neighbour graph: CSR arrays, each edge listed both ways, and the nodes taken out.
+
+    Attributes
+    ----------
+    data : (E,) float64
+        Edge lengths, px.
+    indices : (E,) int32
+    indptr : (N + 1,) int32
+    gone : (N,) bool
+        Nodes whose edges are all taken out (a spur cut off, :func:`_without`).
+    """
+
+    data: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+    gone: np.ndarray
+
+
+def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, _Graph]:
     """The skeleton's (H, W) bool pixels (N,) rows and (N,) columns in row-major order, and their
-    8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
+    8-neighbour graph, each edge listed both ways, weights in px.
 
     Built in CSR order directly (a row per pixel, its neighbours in a fixed order) in one compiled pass
-    (:func:`pipeline.track_kernels.skeleton_graph`), so that the shortest-path search needs neither a
-    conversion nor a symmetrised copy of the graph.
+    (:func:`pipeline.track_kernels.skeleton_graph`), and searched as it is, without a sparse matrix
+    (whose construction and checks, and the search's own, cost three times the search).
     """
     rows, columns, weights, neighbours, indptr = skeleton_graph(skeleton, _NEIGHBOUR_PX)
-    return rows, columns, csr_matrix((weights, neighbours, indptr), shape=(rows.size,) * 2)
+    return rows, columns, _Graph(weights, neighbours, indptr, np.zeros(rows.size, bool))
 
 
-def _farthest(graph, start: int) -> np.ndarray:
+def _farthest(graph: _Graph, start: int) -> np.ndarray:
     """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph
-    (listing every edge both ways)."""
-    distance, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
-    distance[~np.isfinite(distance)] = -1.0
-    node = int(np.argmax(distance))
-    nodes: list[int] = []
-    previous = predecessors.item  # a Python int per step: cheaper than indexing the array
-    while node >= 0:
-        nodes.append(node)
-        node = previous(node)
-    return np.asarray(nodes[::-1], dtype=np.int64)
+    (:func:`pipeline.track_kernels.farthest_path`: scipy's Dijkstra search, ties resolved as there)."""
+    return farthest_path(graph.data, graph.indices, graph.indptr, graph.gone, start)
 
 
 def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
@@ -208,14 +218,11 @@ def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
     return None if found < 0 else found
 
 
-def _without(graph, nodes: np.ndarray):
+def _without(graph: _Graph, nodes: np.ndarray) -> _Graph:
     """The graph with every edge of ``nodes`` removed (both ways)."""
-    gone = np.zeros(graph.shape[0], bool)
+    gone = graph.gone.copy()
     gone[nodes] = True
-    sources = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
-    kept = ~(gone[sources] | gone[graph.indices])
-    indptr = np.concatenate(([0], np.cumsum(np.bincount(sources[kept], minlength=graph.shape[0]))))
-    return csr_matrix((graph.data[kept], graph.indices[kept], indptr.astype(np.int32)), shape=graph.shape)
+    return graph._replace(gone=gone)
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:

@@ -719,3 +719,100 @@ def sharp_turn(path: np.ndarray, turn_px: float, least_cosine: float) -> int:
         if (in_x * out_x + in_y * out_y) / max(norms, 1e-12) < least_cosine:
             return i
     return -1
+
+
+_I32_1D = types.Array(types.int32, 1, "A", readonly=True)
+_BOOL_1D = types.Array(types.boolean, 1, "A", readonly=True)
+
+
+@njit(cache=True, nogil=True)
+def _first_out(distance: np.ndarray, node: np.ndarray, a: int, b: int) -> bool:
+    """Whether heap entry ``a`` comes out before entry ``b``: the nearer, and of two as near the higher
+    node number (scipy's queue of (-distance, node) pairs, the largest pair first)."""
+    return distance[a] < distance[b] or (distance[a] == distance[b] and node[a] > node[b])
+
+
+@njit([(_F64_1D, _I32_1D, _I32_1D, _BOOL_1D, types.int64)], cache=True, nogil=True)
+def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gone: np.ndarray, start: int):
+    """The shortest path from node ``start`` to the node farthest from it along a graph: node numbers
+    (P,) int64 from ``start``.
+
+    Parameters
+    ----------
+    data : (E,) float64, indices : (E,) int32, indptr : (N + 1,) int32
+        The graph in CSR form, each edge listed both ways (:func:`skeleton_graph`), lengths in px.
+    gone : (N,) bool
+        Nodes whose edges are all taken out (both ways), as if the graph were built without them.
+    start : int
+
+    Dijkstra's search as ``scipy.sparse.csgraph.dijkstra(directed=True, indices=start,
+    return_predecessors=True)`` makes it (scipy 1.16 on: a binary heap of (-distance, node) pairs,
+    largest first; a node's distance and predecessor set only when strictly shorter), so paths of
+    equal length resolve as there; then the farthest node (the first of the farthest, as
+    ``np.argmax``) and its predecessors back to ``start``. The pairs are all distinct (a node is pushed
+    again only nearer), so the order in which they come out of any heap is theirs alone.
+    """
+    count = indptr.size - 1
+    distance = np.full(count, np.inf)
+    predecessor = np.full(count, -1, np.int64)
+    # The heap: (distance, node) entries, at most one per edge and the start.
+    heap_distance = np.empty(indices.size + 1)
+    heap_node = np.empty(indices.size + 1, np.int64)
+    size = 0
+    distance[start] = 0.0
+    heap_distance[0], heap_node[0], size = 0.0, start, 1
+    while size:
+        near, node = heap_distance[0], heap_node[0]
+        size -= 1
+        if size:  # the last entry sifted down from the root
+            heap_distance[0], heap_node[0] = heap_distance[size], heap_node[size]
+            at = 0
+            while True:
+                child = 2 * at + 1
+                if child >= size:
+                    break
+                if child + 1 < size and _first_out(heap_distance, heap_node, child + 1, child):
+                    child += 1
+                if not _first_out(heap_distance, heap_node, child, at):
+                    break
+                heap_distance[at], heap_distance[child] = heap_distance[child], heap_distance[at]
+                heap_node[at], heap_node[child] = heap_node[child], heap_node[at]
+                at = child
+        if distance[node] < near:
+            continue  # pushed before a shorter way to it was found, which was scanned already
+        if gone[node]:
+            continue
+        for edge in range(indptr[node], indptr[node + 1]):
+            other = indices[edge]
+            if gone[other]:
+                continue
+            through = near + data[edge]
+            if distance[other] > through:
+                distance[other] = through
+                predecessor[other] = node
+                at = size
+                heap_distance[at], heap_node[at] = through, other
+                size += 1
+                while at:  # sifted up
+                    parent = (at - 1) // 2
+                    if not _first_out(heap_distance, heap_node, at, parent):
+                        break
+                    heap_distance[at], heap_distance[parent] = heap_distance[parent], heap_distance[at]
+                    heap_node[at], heap_node[parent] = heap_node[parent], heap_node[at]
+                    at = parent
+    farthest, longest = start, -1.0
+    for node in range(count):
+        reached = distance[node] if np.isfinite(distance[node]) else -1.0
+        if reached > longest:
+            farthest, longest = node, reached
+    steps = 1
+    node = farthest
+    while predecessor[node] >= 0:
+        node = predecessor[node]
+        steps += 1
+    path = np.empty(steps, np.int64)
+    node = farthest
+    for step in range(steps - 1, -1, -1):
+        path[step] = node
+        node = predecessor[node]
+    return path

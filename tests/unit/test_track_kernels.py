@@ -14,6 +14,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
 from pipeline import segment
@@ -36,9 +38,11 @@ from pipeline.skeleton import (
     _NEIGHBOUR_PX,
     _NEIGHBOURS,
     SPUR_TURN_RAD,
+    _farthest,
     _offsets,
     _sharp_turn,
     _skeleton_graph,
+    _without,
 )
 from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
 
@@ -216,6 +220,28 @@ def _skeleton_graph_reference(rows, columns, shape):
     indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
     weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
     return weights, neighbours[present], indptr
+
+
+def _farthest_reference(graph, start):
+    """skeleton._farthest as it was: scipy's Dijkstra search on a CSR matrix, then the predecessors."""
+    distance, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
+    distance[~np.isfinite(distance)] = -1.0
+    node = int(np.argmax(distance))
+    nodes = []
+    while node >= 0:
+        nodes.append(node)
+        node = int(predecessors[node])
+    return np.asarray(nodes[::-1], dtype=np.int64)
+
+
+def _without_reference(graph, nodes):
+    """skeleton._without as it was: a CSR matrix without the edges of ``nodes``."""
+    gone = np.zeros(graph.shape[0], bool)
+    gone[nodes] = True
+    sources = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
+    kept = ~(gone[sources] | gone[graph.indices])
+    indptr = np.concatenate(([0], np.cumsum(np.bincount(sources[kept], minlength=graph.shape[0]))))
+    return csr_matrix((graph.data[kept], graph.indices[kept], indptr.astype(np.int32)), shape=graph.shape)
 
 
 def _sharp_turn_reference(path, turn_px):
@@ -453,7 +479,7 @@ def test_skeleton_graph_is_numpys(rng):
         np.testing.assert_array_equal(graph.data, weights)
         np.testing.assert_array_equal(graph.indices, indices)
         np.testing.assert_array_equal(graph.indptr, indptr)
-        assert graph.shape == (rows.size, rows.size)
+        assert graph.gone.shape == (rows.size,) and not graph.gone.any()
 
 
 def test_sharp_turn_is_numpys(rng):
@@ -471,3 +497,52 @@ def test_sharp_turn_is_numpys(rng):
         assert found == _sharp_turn_reference(path, turn)
         found_some += found is not None
     assert found_some > 30
+
+
+def test_farthest_path_is_scipys_dijkstra_ties_and_all(rng):
+    # Thin skeletons (spurs, loops where strokes cross) and thick blobs (every neighbour present: many
+    # paths of exactly equal length, 1 and sqrt 2 steps summed in different orders), searched from
+    # random starts, then again with pieces of the graph taken out as pivot_path cuts spurs off.
+    ties_seen, cuts_seen = 0, 0
+    for trial in range(400):
+        shape = (int(rng.integers(1, 60)), int(rng.integers(1, 60)))
+        image = _blobs(rng, shape, int(rng.integers(1, 8)), 8).view(bool)
+        skeleton = skeletonize(image) if trial % 3 else image
+        rows, _, graph = _skeleton_graph(skeleton)
+        if rows.size == 0:
+            continue
+        reference = csr_matrix((graph.data, graph.indices, graph.indptr), shape=(rows.size,) * 2)
+        start = int(rng.integers(0, rows.size))
+        for _ in range(4):
+            nodes = _farthest(graph, start)
+            expected = _farthest_reference(reference, start)
+            np.testing.assert_array_equal(nodes, expected)
+            assert nodes.dtype == np.int64
+            ties_seen += _tied_steps(reference, start, nodes)
+            if nodes.size < 2:
+                break
+            # As pivot_path does: everything from some point of the path on is taken out.
+            cut = nodes[int(rng.integers(0, nodes.size)) :]
+            graph, reference = _without(graph, cut), _without_reference(reference, cut)
+            cuts_seen += 1
+    assert ties_seen > 500 and cuts_seen > 300
+
+
+def _tied_steps(graph, start, nodes):
+    """How many nodes of the path ``nodes`` are reached as near from more than one neighbour (where the
+    search had to choose between paths of equal length)."""
+    distance = dijkstra(graph, directed=True, indices=start)
+    tied = 0
+    for node in nodes[1:]:
+        row = slice(graph.indptr[node], graph.indptr[node + 1])  # every edge is listed both ways
+        tied += int(np.sum(distance[graph.indices[row]] + graph.data[row] == distance[node])) > 1
+    return tied
+
+
+def test_farthest_path_of_one_node_and_of_a_start_taken_out():
+    _, _, graph = _skeleton_graph(np.ones((1, 1), bool))
+    np.testing.assert_array_equal(_farthest(graph, 0), [0])
+    _, _, graph = _skeleton_graph(np.ones((1, 5), bool))
+    np.testing.assert_array_equal(_farthest(graph, 2), [2, 1, 0])  # of two ends as far, the first
+    np.testing.assert_array_equal(_farthest(_without(graph, np.array([2])), 2), [2])
+    np.testing.assert_array_equal(_farthest(_without(graph, np.array([1])), 2), [2, 3, 4])
