@@ -165,7 +165,7 @@ STAGES = [
     ("skeleton", "_extend_to_tip"),
     ("skeleton", "_extension_on_ridge"),
     ("skeleton", "_second_pass"),
-    ("track", "pixel_to_world"),
+    ("track", "_to_world"),  # pixel_to_world of the centreline
     ("track", "place_stations"),
 ]
 

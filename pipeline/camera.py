@@ -62,6 +62,7 @@ __all__ = [
     "pixel_to_board",
     "pixel_to_world",
     "rays_to_board",
+    "undistorted",
     "world_axes_from_pose",
     "world_to_board",
     "world_to_pixel",
@@ -267,14 +268,20 @@ def pixel_rays(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
     rays = np.full((len(pixels), 3), np.nan)
     valid = np.all(np.isfinite(pixels), axis=1)
     if valid.any():
-        normalised = cv2.undistortPoints(
-            pixels[valid].reshape(-1, 1, 2),
-            camera.camera_matrix,
-            camera.distortion,
-            criteria=_UNDISTORT_CRITERIA,
-        ).reshape(-1, 2)
+        normalised = undistorted(camera, pixels[valid])
         rays[valid] = np.c_[normalised, np.ones(len(normalised))]
     return rays
+
+
+def undistorted(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
+    """Undistorted normalised image coordinates (M, 2) of finite image pixels (M, 2) float64: the
+    viewing rays' x and y (:func:`pixel_rays`, whose z is 1)."""
+    return cv2.undistortPoints(
+        np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2),
+        camera.camera_matrix,
+        camera.distortion,
+        criteria=_UNDISTORT_CRITERIA,
+    ).reshape(-1, 2)
 
 
 def rays_to_board(plane: PlanePose, rays: np.ndarray) -> np.ndarray:

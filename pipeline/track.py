@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.camera import Anchor, CameraModel, pixel_to_world
+from pipeline.camera import Anchor, CameraModel, board_to_world, undistorted
 from pipeline.config import TrackParams, WhipSpec
 from pipeline.numerics import arc_length
 from pipeline.pivot import PivotReport, TrackError, locate_pivot
@@ -30,6 +30,7 @@ from pipeline.stations import (
     frame_quality,
     place_stations,
 )
+from pipeline.track_kernels import plane_points
 
 __all__ = ["PivotReport", "TrackError"]  # re-exported: the errors and report of tracking as a whole
 
@@ -288,7 +289,7 @@ def _measure(
         # occluder may be the occluder's own piece: only the pivot counts as seen.
         visible_px = visible_px[:0]
     points_px = np.vstack([context.pivot_px, visible_px])
-    points_m = pixel_to_world(context.camera, context.anchor, points_px)
+    points_m = _to_world(context.camera, context.anchor, points_px)
     points_m[0] = 0.0  # the pivot is the world origin
     finite = np.all(np.isfinite(points_m), axis=1)
     points_m, points_px = points_m[finite], points_px[finite]
@@ -322,6 +323,17 @@ def _measure(
         line.tip_offset_px,
         tip_short,
     )
+
+
+def _to_world(camera: CameraModel, anchor: Anchor, points_px: np.ndarray) -> np.ndarray:
+    """World metres (M, 2) of finite image points (M, 2): :func:`pipeline.camera.pixel_to_world`'s
+    numbers, the rays met with the plane in one compiled pass
+    (:func:`pipeline.track_kernels.plane_points`) instead of two dozen numpy calls on a few hundred
+    points (0.19 against 0.08 ms a frame, most of what is left the undistortion's own)."""
+    plane = camera.require_plane()
+    reach = float(plane.rotation[:, 2] @ plane.translation_m)  # as rays_to_board sums it
+    board_m = plane_points(undistorted(camera, points_px), plane.rotation, plane.translation_m, reach)
+    return board_to_world(anchor, board_m)
 
 
 def _tip_unseen(length_m: float, spec: WhipSpec) -> bool:

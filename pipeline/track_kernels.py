@@ -816,3 +816,31 @@ def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gon
         path[step] = node
         node = predecessor[node]
     return path
+
+
+
+@njit([(_F64_2D, _F64_2D, _F64_1D, types.float64)], cache=True, nogil=True)
+def plane_points(normalised: np.ndarray, rotation: np.ndarray, translation_m: np.ndarray, reach: float):
+    """Where the camera rays (x, y, 1) through undistorted normalised points (M, 2) meet the board's
+    plane: board (x, y) metres (M, 2), NaN for a ray parallel to it or meeting it behind the camera
+    (or a NaN point).
+
+    ``rotation`` (3, 3) and ``translation_m`` (3,) are the plane's pose (X_cam = R X_board + t), and
+    ``reach`` = R[:, 2] . t (computed by the caller with numpy, as ``pipeline.camera.rays_to_board``
+    does: a dot product whose order of summation is BLAS's). The same operations in the same order as
+    ``rays_to_board`` on the rays ``np.c_[normalised, ones]``: the same numbers, in one pass.
+    """
+    count = normalised.shape[0]
+    board = np.empty((count, 2))
+    for m in range(count):
+        x, y, z = normalised[m, 0], normalised[m, 1], 1.0
+        along = x * rotation[0, 2] + y * rotation[1, 2] + z * rotation[2, 2]
+        scale = reach / along if abs(along) > 1e-12 else np.nan
+        if not scale > 0:
+            scale = np.nan
+        cx = x * scale - translation_m[0]
+        cy = y * scale - translation_m[1]
+        cz = z * scale - translation_m[2]
+        board[m, 0] = cx * rotation[0, 0] + cy * rotation[1, 0] + cz * rotation[2, 0]
+        board[m, 1] = cx * rotation[0, 1] + cy * rotation[1, 1] + cz * rotation[2, 1]
+    return board

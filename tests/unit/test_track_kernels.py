@@ -18,7 +18,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
-from pipeline import segment
+from pipeline import segment, track
+from pipeline.board_scenes import rotation_from_euler
+from pipeline.boards import BoardSpec
+from pipeline.camera import CameraModel, PlanePose, board_anchor, pixel_to_world, rays_to_board
 from pipeline.numerics import arc_length, quantile
 from pipeline.segment import (
     _SHARE_ROUNDING,
@@ -44,7 +47,7 @@ from pipeline.skeleton import (
     _skeleton_graph,
     _without,
 )
-from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
+from pipeline.track_kernels import _pairwise_sum, end_and_axis, plane_points, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
 # numpy in floating point (a mean, then a matrix product): the angle agrees to a few ulps of pi.
@@ -546,3 +549,68 @@ def test_farthest_path_of_one_node_and_of_a_start_taken_out():
     np.testing.assert_array_equal(_farthest(graph, 2), [2, 1, 0])  # of two ends as far, the first
     np.testing.assert_array_equal(_farthest(_without(graph, np.array([2])), 2), [2])
     np.testing.assert_array_equal(_farthest(_without(graph, np.array([1])), 2), [2, 3, 4])
+
+
+def _random_camera(rng):
+    """A 1280x720 camera of random focal length, centre and distortion (barrel to pincushion), looking at
+    a plane of random tilt 1-4 m away, its board's pivot somewhere on it."""
+    focal = rng.uniform(500.0, 2500.0)
+    matrix = np.array(
+        [
+            [focal, 0, rng.uniform(560, 720)],
+            [0, focal * rng.uniform(0.98, 1.02), rng.uniform(300, 420)],
+            [0, 0, 1],
+        ]
+    )
+    distortion = np.r_[
+        rng.uniform(-0.4, 0.2), rng.uniform(-0.1, 0.2), rng.uniform(-2e-3, 2e-3, 2), rng.uniform(-0.05, 0.05)
+    ]
+    plane = PlanePose(
+        rotation=rotation_from_euler(*rng.uniform(-0.5, 0.5, 3)),
+        translation_m=np.r_[rng.uniform(-0.5, 0.5, 2), rng.uniform(1.0, 4.0)],
+        plane_rms_px=0.05,
+    )
+    board = BoardSpec("chessboard", 9, 6, 0.05, tuple(rng.uniform(-0.3, 0.3, 2)))
+    return CameraModel((1280, 720), matrix, distortion[: int(rng.choice([4, 5]))], 0.1, board, plane=plane)
+
+
+def test_plane_points_are_rays_to_board_to_the_bit(rng):
+    unmet = 0
+    for trial in range(200):
+        count = int(rng.integers(0, 400))
+        normalised = rng.uniform(-1.5, 1.5, (count, 2)) * 10.0 ** rng.uniform(-3.0, 1.0, (count, 1))
+        rotation = rotation_from_euler(*rng.uniform(-np.pi, np.pi, 3))
+        translation = rng.uniform(-3.0, 3.0, 3)
+        if count and trial % 4 == 0:
+            # NaN points, and rays along the plane (parallel to it to rounding: no point); random poses
+            # give rays meeting the plane behind the camera besides.
+            normalised[rng.random(count) < 0.1] = np.nan
+            parallel = rng.random(count) < 0.1
+            normalised[parallel, 1] = (
+                -(normalised[parallel, 0] * rotation[0, 2] + rotation[2, 2]) / rotation[1, 2]
+            )
+        window = np.zeros((count, 4))
+        window[:, 1:3] = normalised  # a strided window, as any layout is accepted
+        reach = float(rotation[:, 2] @ translation)
+        found = plane_points(window[:, 1:3], rotation, translation, reach)
+        pose = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.0)
+        expected = rays_to_board(pose, np.c_[normalised, np.ones(count)] if count else np.zeros((0, 3)))
+        np.testing.assert_array_equal(found, expected)  # NaN where NaN, every other value to the bit
+        assert found.shape == (count, 2)
+        unmet += int(np.sum(np.isnan(expected[:, 0]) & np.isfinite(normalised[:, 0])))
+    assert unmet > 1000
+
+
+def test_tracked_points_to_world_are_pixel_to_world_to_the_bit(rng):
+    missed = 0
+    for _ in range(60):
+        camera = _random_camera(rng)
+        anchor = board_anchor(camera)
+        count = int(rng.integers(1, 500))
+        # Over the image and a little beyond it (a centreline's tip extended past the border).
+        pixels = rng.uniform((-20.0, -20.0), (1300.0, 740.0), (count, 2))
+        found = track._to_world(camera, anchor, pixels)
+        expected = pixel_to_world(camera, anchor, pixels)
+        np.testing.assert_array_equal(found, expected)
+        missed += int(np.isnan(expected).any())
+    assert missed < 60  # most cameras see the plane everywhere
