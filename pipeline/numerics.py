@@ -49,3 +49,28 @@ def quantile(values: np.ndarray, fraction: float) -> float:
     low = float(part[below])
     high = float(part[below + 1 :].min()) if above != below else low
     return low + (position - below) * (high - low)
+
+
+def median(values: np.ndarray) -> float:
+    """The median of ``values`` (any shape), the same number as ``np.median``: the middle order
+    statistic, or the two middle ones' mean (their sum halved, as ``np.mean`` takes it); NaN if any
+    value is NaN.
+
+    By one partial sort: about four times faster than ``np.median`` on the few dozen values of a
+    whip's last widths, where its set-up dominates.
+
+    Raises
+    ------
+    ValueError
+        For an empty array.
+    """
+    flat = np.ravel(values)
+    if flat.size == 0:
+        raise ValueError("median of no values")
+    half = flat.size // 2
+    part = np.partition(flat, half)  # NaN sorts last: a NaN anywhere is then at the end
+    if np.isnan(part[-1]):
+        return float("nan")
+    if flat.size % 2:
+        return float(part[half])
+    return float((part[:half].max() + part[half]) / 2.0)

@@ -26,9 +26,13 @@ try:  # make_lsq_spline's own kernel for method="norm-eq" (see _lsq_spline)
     from scipy.interpolate._dierckx import _norm_eq_lsq
 except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
     _norm_eq_lsq = None
+try:  # BSpline.__call__'s own kernel (see _Curve)
+    from scipy.interpolate._dierckx import evaluate_spline as _evaluate_spline
+except ImportError:  # a scipy that moved it: BSpline itself is called
+    _evaluate_spline = None
 
 from pipeline.config import SkeletonParams
-from pipeline.numerics import arc_length, quantile
+from pipeline.numerics import arc_length, median, quantile
 from pipeline.records import Segmentation
 from pipeline.track_kernels import farthest_path, ridge_centroids, sharp_turn, skeleton_graph
 
@@ -343,7 +347,62 @@ def _spline(
     except (ValueError, np.linalg.LinAlgError):
         knots = np.concatenate((np.zeros(degree + 1), np.full(degree + 1, total)))
         spline = _lsq_spline(length, points, knots, degree, weights)
-    return (lambda u, nu=0: spline(u, nu).T), total
+    return _Curve(spline), total
+
+
+class _Curve:
+    """A spline of the plane (a BSpline of (n, 2) coefficients) as the centreline uses it:
+    ``curve(u, nu=0)`` -> (2,) or (2, M) points (or derivatives) at arc lengths ``u`` (a number or (M,)).
+
+    Evaluated by BSpline.__call__'s own kernel directly, without its checks and conversions, which cost
+    as much as the evaluation of the few dozen points asked for (a frame evaluates some ten curves):
+    the same kernel on the same arrays, so the same points; BSpline itself where the kernel is not found
+    or does not give its points (checked once per process, :func:`_evaluation_agrees`).
+    """
+
+    __slots__ = ("_coefficients", "_degree", "_direct", "_knots", "_spline")
+
+    def __init__(self, spline: BSpline, *, direct: bool | None = None) -> None:
+        self._spline = spline
+        self._knots = np.ascontiguousarray(spline.t, np.float64)
+        self._coefficients = np.ascontiguousarray(spline.c.reshape(spline.c.shape[0], -1), np.float64)
+        self._degree = int(spline.k)
+        # Extrapolated as every spline here is (BSpline's default); any other is evaluated by BSpline.
+        self._direct = spline.extrapolate is True and (_evaluation_agrees() if direct is None else direct)
+
+    def __call__(self, u, nu: int = 0) -> np.ndarray:
+        if not self._direct:
+            return self._spline(u, nu).T
+        at = np.asarray(u)
+        out = _evaluate_spline(  # as BSpline.__call__ calls it (extrapolating, the BSpline's default)
+            self._knots,
+            self._coefficients,
+            self._degree,
+            np.ascontiguousarray(at.ravel(), np.float64),
+            nu,
+            True,
+        )
+        return out.reshape((*at.shape, 2)).T
+
+
+@lru_cache(maxsize=1)
+def _evaluation_agrees() -> bool:
+    """Whether :class:`_Curve`'s direct evaluation gives BSpline's points and derivatives to the bit on
+    a small spline (checked once per process: a private kernel may change its arguments in another
+    scipy)."""
+    if _evaluate_spline is None:
+        return False
+    knots = np.concatenate((np.zeros(4), [5.0, 10.0, 15.0], np.full(4, 20.0)))
+    spline = BSpline(knots, np.column_stack([np.sin(np.arange(7.0)), np.cos(np.arange(7.0))]), 3)
+    curve = _Curve(spline, direct=True)
+    try:
+        return all(
+            np.array_equal(curve(u, nu), spline(u, nu).T)
+            for u in (7.5, np.linspace(-1.0, 21.0, 23))
+            for nu in (0, 1)
+        )
+    except (TypeError, ValueError):
+        return False
 
 
 def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, total: float) -> np.ndarray:
@@ -590,7 +649,7 @@ def end_run(
     last = run.shape[1] - 1 - np.argmax(run[:, ::-1], axis=1)
     span = (last - first + 1) * spacing
     middle = 0.5 * (offsets[first] + offsets[last])
-    return float(np.median(span)), float(np.median(-middle))
+    return median(span), median(-middle)
 
 
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
@@ -616,7 +675,7 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
 def _end_spread(spread_px: np.ndarray, step_px: float, width_px: float) -> float:
     """The whip's width across over its last two widths of ridge points (median), pixels."""
     last = max(1, int(np.ceil(2.0 * width_px / step_px)))
-    return float(np.median(spread_px[-last:]))
+    return median(spread_px[-last:])
 
 
 def centreline(

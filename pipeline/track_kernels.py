@@ -818,7 +818,6 @@ def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gon
     return path
 
 
-
 @njit([(_F64_2D, _F64_2D, _F64_1D, types.float64)], cache=True, nogil=True)
 def plane_points(normalised: np.ndarray, rotation: np.ndarray, translation_m: np.ndarray, reach: float):
     """Where the camera rays (x, y, 1) through undistorted normalised points (M, 2) meet the board's

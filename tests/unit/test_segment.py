@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipeline.config import ConfigError, SegmentParams
-from pipeline.numerics import quantile
+from pipeline.numerics import median, quantile
 from pipeline.records import PlanarFrame
 from pipeline.segment import (
     SegmentError,
@@ -88,6 +88,25 @@ def test_no_whip_at_the_pivot_gives_none(rng):
 def test_bad_parameters_are_named():
     with pytest.raises(ConfigError, match="low_factor"):
         SegmentParams(low_factor=0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(size=st.integers(1, 200), seed=st.integers(0, 10_000))
+def test_median_is_numpys_to_the_bit(size, seed):
+    rng = np.random.default_rng(seed)
+    values = rng.normal(size=size) * 10.0 ** rng.uniform(-3.0, 3.0)
+    window = np.repeat(values, 2)[::2]  # strided, as a slice of a larger array may be
+    assert median(window) == float(np.median(window))
+    tied = rng.integers(0, 6, size=size) * 0.5  # many ties (whole and half widths)
+    assert median(tied) == float(np.median(tied))
+    assert median(tied.reshape(1, -1)) == float(np.median(tied))  # any shape, flattened
+    values[rng.integers(0, size)] = np.nan
+    assert np.isnan(median(values)) and np.isnan(np.median(values))
+
+
+def test_median_of_nothing_is_an_error():
+    with pytest.raises(ValueError, match="no values"):
+        median(np.zeros(0))
 
 
 @settings(max_examples=40, deadline=None)

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.interpolate import make_lsq_spline
+from scipy.interpolate import BSpline, make_lsq_spline
 
 from pipeline import skeleton
 from pipeline.config import SegmentParams, SkeletonParams
 from pipeline.segment import segment_frame
 from pipeline.skeleton import (
+    _Curve,
     _extension_on_ridge,
     _lsq_spline,
     _max_pooled,
@@ -90,6 +91,37 @@ def test_lsq_spline_is_make_lsq_splines_to_the_bit(count, spacing_px, hold_end, 
     assert found.k == expected.k
     assert np.array_equal(found.t, expected.t)
     assert np.array_equal(found.c, expected.c)
+
+
+def test_curves_are_bsplines_points_to_the_bit():
+    """The curves' direct evaluation gives BSpline's points and first derivatives exactly, at numbers
+    and arrays of arc lengths, inside the knots and beyond both ends (extrapolated), for cubic and
+    linear splines (as _spline makes them); BSpline.__call__ is the reference."""
+    assert skeleton._evaluation_agrees() == (skeleton._evaluate_spline is not None)
+    rng = np.random.default_rng(2026)
+    for trial in range(200):
+        degree = 3 if trial % 4 else 1
+        total = float(rng.uniform(1.0, 500.0))
+        inner = np.sort(rng.uniform(0.0, total, int(rng.integers(0, 30))))
+        knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
+        coefficients = rng.normal(0.0, 300.0, (knots.size - degree - 1, 2))
+        spline = BSpline.construct_fast(knots, coefficients, degree)
+        curve = _Curve(spline)
+        for u in (
+            float(rng.uniform(-10.0, total + 10.0)),
+            rng.uniform(-10.0, total + 10.0, int(rng.integers(0, 300))),
+        ):
+            for nu in (0, 1):
+                found, expected = curve(u, nu), spline(u, nu).T
+                assert found.shape == expected.shape
+                assert np.array_equal(found, expected)
+    # A spline that is not extrapolated (none here is) is left to BSpline.
+    bounded = BSpline.construct_fast(knots, coefficients, degree, extrapolate=False)
+    assert np.array_equal(
+        _Curve(bounded)(np.array([-1.0, total + 1.0])),
+        bounded(np.array([-1.0, total + 1.0])).T,
+        equal_nan=True,
+    )
 
 
 @settings(max_examples=30, deadline=None)
