@@ -434,7 +434,9 @@ def pivot_components(
     """
     height, width = candidates.shape
     labels = np.zeros((height, width), np.uint8)
-    stack = np.empty(height * width, np.intp)
+    # Rows and columns apart: no division per pixel to split a flat index.
+    stack_rows = np.empty(height * width, np.int32)
+    stack_columns = np.empty(height * width, np.int32)
     x0, y0, x1, y1 = box
     label, best, best_area = 1, 0, -1
     bounds = (0, 0, 0, 0)
@@ -450,26 +452,26 @@ def pivot_components(
             label += 1
             value = candidates[seed_row, seed_column]
             labels[seed_row, seed_column] = label
-            stack[0] = seed_row * width + seed_column
+            stack_rows[0], stack_columns[0] = seed_row, seed_column
             size, area = 1, 0
             left, top, right, bottom = width, height, -1, -1
+            # The component's strongest contrast taken as it is filled (the pixels of this label are the
+            # ones this fill reaches), not over its bounding box afterwards: a whip lying diagonally
+            # fills a box many times its area.
+            strongest = -np.inf
             while size:
                 size -= 1
-                row, column = divmod(stack[size], width)
+                row, column = stack_rows[size], stack_columns[size]
                 area += 1
                 left, right = min(left, column), max(right, column)
                 top, bottom = min(top, row), max(bottom, row)
+                strongest = max(strongest, float(contrast[row, column]))
                 for near_row in range(max(row - 1, 0), min(row + 2, height)):
                     for near_column in range(max(column - 1, 0), min(column + 2, width)):
                         if labels[near_row, near_column] == 0 and candidates[near_row, near_column] == value:
                             labels[near_row, near_column] = label
-                            stack[size] = near_row * width + near_column
+                            stack_rows[size], stack_columns[size] = near_row, near_column
                             size += 1
-            strongest = -np.inf
-            for r in range(top, bottom + 1):
-                for c in range(left, right + 1):
-                    if labels[r, c] == label:
-                        strongest = max(strongest, float(contrast[r, c]))
             if strongest > high and area > best_area:
                 best, best_area = label, area
                 bounds = (left, top, right - left + 1, bottom - top + 1)
