@@ -34,7 +34,7 @@ except ImportError:  # a scipy that moved it: BSpline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, median, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import farthest_path, ridge_centroids, sharp_turn, skeleton_graph
+from pipeline.track_kernels import distinct_arc, farthest_path, ridge_centroids, sharp_turn, skeleton_graph
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -329,9 +329,11 @@ def _spline(
     total : float
         Arc length of the data polyline, pixels.
     """
-    length = arc_length(points)
-    unique = np.concatenate(([True], np.diff(length) > 1e-6))
-    points, length = points[unique], length[unique]
+    # Repeated points dropped (arc lengths and steps in one compiled pass); none to drop in most calls.
+    length, unique = distinct_arc(np.asarray(points, np.float64), 1e-6)
+    repeated = not unique.all()
+    if repeated:
+        points, length = points[unique], length[unique]
     total = float(length[-1])
     weights = np.ones(len(points))
     if hold_end:
@@ -340,7 +342,8 @@ def _spline(
     if spread_px is None:
         inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
     else:
-        inner = _spread_knots(length, np.asarray(spread_px, float)[unique], spacing_px, total)
+        spread_px = np.asarray(spread_px, float)
+        inner = _spread_knots(length, spread_px[unique] if repeated else spread_px, spacing_px, total)
     knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
     try:
         spline = _lsq_spline(length, points, knots, degree, weights)

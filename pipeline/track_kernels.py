@@ -845,3 +845,26 @@ def plane_points(normalised: np.ndarray, rotation: np.ndarray, translation_m: np
         board[m, 0] = cx * rotation[0, 0] + cy * rotation[1, 0] + cz * rotation[2, 0]
         board[m, 1] = cx * rotation[0, 1] + cy * rotation[1, 1] + cz * rotation[2, 1]
     return board
+
+
+@njit([(_F64_2D, types.float64)], cache=True, nogil=True)
+def distinct_arc(points: np.ndarray, least_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc lengths along a polyline (P, 2), and which of its points lie more than ``least_px`` of arc
+    beyond the point before (the first always).
+
+    The lengths summed as ``pipeline.numerics.arc_length`` sums them, and each step compared as
+    ``np.diff`` of them: the same numbers in one pass.
+
+    Returns
+    -------
+    length : (max(P, 1),) float64, starting at 0
+    distinct : (max(P, 1),) bool
+    """
+    count = points.shape[0]
+    length = np.zeros(max(count, 1))
+    distinct = np.ones(max(count, 1), np.bool_)
+    for i in range(1, count):
+        dx, dy = points[i, 0] - points[i - 1, 0], points[i, 1] - points[i - 1, 1]
+        length[i] = length[i - 1] + np.sqrt(dx**2 + dy**2)
+        distinct[i] = length[i] - length[i - 1] > least_px
+    return length, distinct

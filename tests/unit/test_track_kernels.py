@@ -47,7 +47,7 @@ from pipeline.skeleton import (
     _skeleton_graph,
     _without,
 )
-from pipeline.track_kernels import _pairwise_sum, end_and_axis, plane_points, ridge_centroids
+from pipeline.track_kernels import _pairwise_sum, distinct_arc, end_and_axis, plane_points, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
 # numpy in floating point (a mean, then a matrix product): the angle agrees to a few ulps of pi.
@@ -614,3 +614,27 @@ def test_tracked_points_to_world_are_pixel_to_world_to_the_bit(rng):
         np.testing.assert_array_equal(found, expected)
         missed += int(np.isnan(expected).any())
     assert missed < 60  # most cameras see the plane everywhere
+
+
+def test_distinct_arc_is_arc_length_and_its_steps_to_the_bit(rng):
+    # skeleton._spline's repeated points as numpy found them: arc_length, then its steps over 1e-6 px.
+    repeats = 0
+    for trial in range(300):
+        count = int(rng.integers(1, 300))
+        if trial % 2:  # pixel paths: steps of 0, 1 and sqrt 2
+            points = np.cumsum(rng.integers(-1, 2, (count, 2)), axis=0).astype(np.float64)
+        else:  # sub-pixel ridges, some points repeated or moved by less than the least step
+            points = np.cumsum(rng.normal(0.0, 1.0, (count, 2)), axis=0) * 10.0 ** rng.uniform(-7.0, 2.0)
+            points[rng.random(count) < 0.1] = points[0]
+        window = np.zeros((count, 3))
+        window[:, :2] = points  # a strided window
+        least = float(rng.choice([0.0, 1e-6, 0.5]))
+        length, distinct = distinct_arc(window[:, :2], least)
+        expected = arc_length(points)
+        np.testing.assert_array_equal(length, expected)
+        np.testing.assert_array_equal(distinct, np.concatenate(([True], np.diff(expected) > least)))
+        repeats += int((~distinct).sum())
+    assert repeats > 1000
+    length, distinct = distinct_arc(np.zeros((0, 2)), 1e-6)  # no points: [0.0], as arc_length gives
+    np.testing.assert_array_equal(length, [0.0])
+    np.testing.assert_array_equal(distinct, [True])
