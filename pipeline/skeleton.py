@@ -34,7 +34,14 @@ except ImportError:  # a scipy that moved it: BSpline itself is called
 from pipeline.config import SkeletonParams
 from pipeline.numerics import arc_length, median, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import distinct_arc, farthest_path, ridge_centroids, sharp_turn, skeleton_graph
+from pipeline.track_kernels import (
+    distinct_arc,
+    farthest_path,
+    first_below,
+    ridge_centroids,
+    sharp_turn,
+    skeleton_graph,
+)
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -284,27 +291,24 @@ def _extend_to_tip(
     # background behind the tip may differ from that behind the rest).
     level = 0.5 * quantile(_sample(contrast, spline(tail_u).T), 0.5)
     steps = np.arange(0.0, params.max_extension_widths * width_px + beyond_px, 0.25)
-    ray = start + steps[:, None] * direction
     width, height = segmentation.image_size
-    image_ray = ray + offset
-    inside = (
-        (image_ray[:, 0] >= 0)
-        & (image_ray[:, 0] <= width - 1)
-        & (image_ray[:, 1] >= 0)
-        & (image_ray[:, 1] <= height - 1)
+    # The march in one compiled pass, sampling only up to where the contrast first falls below the level.
+    first, before, at, inside = first_below(
+        np.asarray(contrast, np.float32), start, direction, steps, float(level), offset, width, height
     )
-    values = np.where(inside, _sample(contrast, ray), 0.0)
-    below = np.flatnonzero(values < level)
-    if below.size == 0:
-        return ray[-1], False
-    first = int(below[0])
+    if first < 0:
+        return start + steps[-1] * direction, False
     if first == 0:
         return start, False
-    # Interpolate the half-level crossing between the last sample above and the first below.
-    fraction = (values[first - 1] - level) / max(values[first - 1] - values[first], 1e-9)
-    end = ray[first - 1] + fraction * (ray[first] - ray[first - 1])
+    # Interpolate the half-level crossing between the last sample above and the first below (in float32,
+    # the samples' type, as numpy computed it from the remapped values).
+    before, at = np.float32(before), np.float32(at)
+    gap = before - at
+    fraction = (before - level) / (1e-9 if gap < 1e-9 else gap)  # max(gap, 1e-9), NaN kept as max keeps it
+    ray_before, ray_at = start + steps[first - 1] * direction, start + steps[first] * direction
+    end = ray_before + fraction * (ray_at - ray_before)
     end_image = end + offset
-    at_border = not inside[first] or bool(
+    at_border = not inside or bool(
         end_image[0] < 1.5 or end_image[1] < 1.5 or end_image[0] > width - 2.5 or end_image[1] > height - 2.5
     )
     return end, at_border

@@ -868,3 +868,47 @@ def distinct_arc(points: np.ndarray, least_px: float) -> tuple[np.ndarray, np.nd
         length[i] = length[i - 1] + np.sqrt(dx**2 + dy**2)
         distinct[i] = length[i] - length[i - 1] > least_px
     return length, distinct
+
+
+@njit(
+    [(_F32_2D, _F64_1D, _F64_1D, _F64_1D, types.float64, _F64_1D, types.int64, types.int64)],
+    cache=True,
+    nogil=True,
+)
+def first_below(
+    contrast: np.ndarray,
+    start: np.ndarray,
+    direction: np.ndarray,
+    steps_px: np.ndarray,
+    level: float,
+    offset_px: np.ndarray,
+    width: int,
+    height: int,
+) -> tuple[int, np.float32, np.float32, bool]:
+    """Along the ray ``start + steps_px[i] * direction`` (crop pixels), the first point where the
+    contrast falls below ``level``: 0 off the image (``width`` x ``height``, the crop at ``offset_px``
+    in it), else ``contrast`` (h, w) float32 there, bilinear as ``cv2.remap`` samples it.
+
+    Only as far as that point is sampled (the march's samples beyond it decide nothing).
+
+    Returns
+    -------
+    first : int
+        Its index (-1 if the contrast never falls below ``level``).
+    before, at : float
+        The values (float32: the samples' own type, which numpy's arithmetic on them keeps) at
+        ``first - 1`` (NaN when ``first`` is 0 or -1) and at ``first`` (NaN when -1).
+    inside : bool
+        Whether the point ``first`` is on the image (False when -1).
+    """
+    before = np.float32(np.nan)
+    for i in range(steps_px.size):
+        x = start[0] + steps_px[i] * direction[0]
+        y = start[1] + steps_px[i] * direction[1]
+        image_x, image_y = x + offset_px[0], y + offset_px[1]
+        inside = image_x >= 0 and image_x <= width - 1 and image_y >= 0 and image_y <= height - 1
+        value = _bilinear(contrast, np.float32(x), np.float32(y)) if inside else np.float32(0.0)
+        if value < level:
+            return i, before, value, inside
+        before = value
+    return -1, np.float32(np.nan), np.float32(np.nan), False

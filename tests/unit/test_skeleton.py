@@ -11,12 +11,15 @@ from scipy.interpolate import BSpline, make_lsq_spline
 
 from pipeline import skeleton
 from pipeline.config import SegmentParams, SkeletonParams
+from pipeline.records import Segmentation
 from pipeline.segment import segment_frame
 from pipeline.skeleton import (
     _Curve,
+    _extend_to_tip,
     _extension_on_ridge,
     _lsq_spline,
     _max_pooled,
+    _sample,
     _spread_knots,
     centreline,
     end_run,
@@ -277,3 +280,101 @@ def test_the_run_across_the_end_spans_the_smear_and_tells_a_tip_off_its_centre(s
     span_px, offset_px = end_run(points, contrast, 5.0, PARAMS.sample_step_px)
     assert span_px == pytest.approx(smear_px + 2.5, abs=END_SPAN_TOL_PX)
     assert offset_px == pytest.approx(off_px, abs=END_OFFSET_TOL_PX)
+
+
+def _extend_to_tip_reference(spline, total_px, segmentation, width_px, params, *, beyond_px=0.0):
+    """skeleton._extend_to_tip as it was: the whole ray sampled by cv2.remap, then the first below."""
+    contrast, offset = segmentation.contrast, segmentation.offset_px.astype(np.float64)
+    start = spline(total_px)
+    direction = start - spline(max(0.0, total_px - 2.0 * width_px))
+    direction = direction / np.linalg.norm(direction)
+    tail_u = np.linspace(max(0.0, total_px - params.tangent_widths * width_px), total_px, 9)
+    level = 0.5 * skeleton.quantile(_sample(contrast, spline(tail_u).T), 0.5)
+    steps = np.arange(0.0, params.max_extension_widths * width_px + beyond_px, 0.25)
+    ray = start + steps[:, None] * direction
+    width, height = segmentation.image_size
+    image_ray = ray + offset
+    inside = (
+        (image_ray[:, 0] >= 0)
+        & (image_ray[:, 0] <= width - 1)
+        & (image_ray[:, 1] >= 0)
+        & (image_ray[:, 1] <= height - 1)
+    )
+    values = np.where(inside, _sample(contrast, ray), 0.0)
+    below = np.flatnonzero(values < level)
+    if below.size == 0:
+        return ray[-1], False
+    first = int(below[0])
+    if first == 0:
+        return start, False
+    fraction = (values[first - 1] - level) / max(values[first - 1] - values[first], 1e-9)
+    end = ray[first - 1] + fraction * (ray[first] - ray[first - 1])
+    end_image = end + offset
+    at_border = not inside[first] or bool(
+        end_image[0] < 1.5 or end_image[1] < 1.5 or end_image[0] > width - 2.5 or end_image[1] > height - 2.5
+    )
+    return end, at_border
+
+
+def test_extend_to_tip_is_the_whole_rays_march_to_the_bit():
+    """The march sampled up to the first point below the level gives the tip the whole ray's samples
+    gave: random rods of contrast (float32, as a Segmentation holds it) fading out, crops anywhere in
+    the image (tips run off it), ends curved any way, smeared extensions (beyond_px)."""
+    rng = np.random.default_rng(7)
+    kinds = {"none below": 0, "first below": 0, "crossing": 0, "border": 0}
+    for trial in range(400):
+        crop_h, crop_w = int(rng.integers(5, 120)), int(rng.integers(5, 120))
+        contrast = np.zeros((crop_h, crop_w), np.float32)
+        # A rod towards a random end, its contrast fading over a random length, with noise.
+        a = rng.uniform((0, 0), (crop_w, crop_h))
+        b = rng.uniform((-20, -20), (crop_w + 20, crop_h + 20))
+        width_px = float(rng.uniform(2.0, 12.0))
+        cv2.line(
+            contrast,
+            tuple(int(v) for v in a),
+            tuple(int(v) for v in b),
+            float(rng.uniform(20, 200)),
+            max(1, int(width_px)),
+        )
+        contrast += rng.uniform(0.0, 15.0, contrast.shape).astype(np.float32) * (trial % 3 == 0)
+        if trial % 5 == 0:
+            contrast[:] = rng.uniform(0.0, 255.0)  # flat: nothing below, or everything
+        length = np.linspace(0.0, float(np.hypot(*(b - a))) + 1.0, 40)
+        bend = rng.normal(0.0, 0.002)
+        direction = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+        normal = np.array([-direction[1], direction[0]])
+        points = a + length[:, None] * direction + (bend * length**2)[:, None] * normal
+        total = float(length[-1] * rng.uniform(0.3, 1.0))
+        spline = _Curve(make_lsq_spline(length, points, np.r_[[0.0] * 4, [length[-1]] * 4], k=3))
+        image_size = (crop_w + int(rng.integers(0, 40)), crop_h + int(rng.integers(0, 40)))
+        offset = np.array(
+            [
+                int(rng.integers(0, image_size[0] - crop_w + 1)),
+                int(rng.integers(0, image_size[1] - crop_h + 1)),
+            ]
+        )
+        segmentation = Segmentation(
+            mask=contrast > 0,
+            contrast=contrast,
+            offset_px=offset,
+            touches_wide=False,
+            threshold=10.0,
+            image_size=image_size,
+        )
+        beyond = float(rng.choice([0.0, rng.uniform(0.0, 30.0)]))
+        found = _extend_to_tip(spline, total, segmentation, width_px, PARAMS, beyond_px=beyond)
+        expected = _extend_to_tip_reference(spline, total, segmentation, width_px, PARAMS, beyond_px=beyond)
+        np.testing.assert_array_equal(found[0], expected[0])
+        assert found[1] == expected[1]
+        start = spline(total)
+        if np.array_equal(found[0], start):
+            kinds["first below"] += 1
+        elif found[1]:
+            kinds["border"] += 1
+        else:
+            kinds[
+                "crossing"
+                if np.hypot(*(found[0] - start)) < PARAMS.max_extension_widths * width_px + beyond - 0.25
+                else "none below"
+            ] += 1
+    assert min(kinds.values()) >= 10, kinds
