@@ -14,24 +14,34 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 from scipy.interpolate import BSpline, make_lsq_spline
 from scipy.linalg.lapack import dpbtrf, dpbtrs
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
 try:  # make_lsq_spline's own kernel for method="norm-eq" (see _lsq_spline)
     from scipy.interpolate._dierckx import _norm_eq_lsq
 except ImportError:  # a scipy that moved it: make_lsq_spline itself is called
     _norm_eq_lsq = None
+try:  # BSpline.__call__'s own kernel (see _Curve)
+    from scipy.interpolate._dierckx import evaluate_spline as _evaluate_spline
+except ImportError:  # a scipy that moved it: BSpline itself is called
+    _evaluate_spline = None
 
 from pipeline.config import SkeletonParams
-from pipeline.numerics import arc_length, quantile
+from pipeline.numerics import arc_length, median, quantile
 from pipeline.records import Segmentation
-from pipeline.track_kernels import ridge_centroids, sharp_turn, skeleton_graph
+from pipeline.track_kernels import (
+    distinct_arc,
+    farthest_path,
+    first_below,
+    ridge_centroids,
+    sharp_turn,
+    skeleton_graph,
+)
 
 # A straight tip extension whose cross profiles all centre within this of the line needs no second pass.
 STRAIGHT_TIP_PX = 0.25
@@ -174,30 +184,41 @@ def pivot_path(
     return farthest
 
 
-def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, csr_matrix]:
+class _Graph(NamedTuple):
+    """A skeleton's 8-neighbour graph: CSR arrays, each edge listed both ways, and the nodes taken out.
+
+    Attributes
+    ----------
+    data : (E,) float64
+        Edge lengths, px.
+    indices : (E,) int32
+    indptr : (N + 1,) int32
+    gone : (N,) bool
+        Nodes whose edges are all taken out (a spur cut off, :func:`_without`).
+    """
+
+    data: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+    gone: np.ndarray
+
+
+def _skeleton_graph(skeleton: np.ndarray) -> tuple[np.ndarray, np.ndarray, _Graph]:
     """The skeleton's (H, W) bool pixels (N,) rows and (N,) columns in row-major order, and their
-    8-neighbour graph, each edge listed both ways (N, N) CSR, weights in px.
+    8-neighbour graph, each edge listed both ways, weights in px.
 
     Built in CSR order directly (a row per pixel, its neighbours in a fixed order) in one compiled pass
-    (:func:`pipeline.track_kernels.skeleton_graph`), so that the shortest-path search needs neither a
-    conversion nor a symmetrised copy of the graph.
+    (:func:`pipeline.track_kernels.skeleton_graph`), and searched as it is, without a sparse matrix
+    (whose construction and checks, and the search's own, cost three times the search).
     """
     rows, columns, weights, neighbours, indptr = skeleton_graph(skeleton, _NEIGHBOUR_PX)
-    return rows, columns, csr_matrix((weights, neighbours, indptr), shape=(rows.size,) * 2)
+    return rows, columns, _Graph(weights, neighbours, indptr, np.zeros(rows.size, bool))
 
 
-def _farthest(graph, start: int) -> np.ndarray:
+def _farthest(graph: _Graph, start: int) -> np.ndarray:
     """Node numbers of the shortest path from ``start`` to the node farthest from it along the graph
-    (listing every edge both ways)."""
-    distance, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
-    distance[~np.isfinite(distance)] = -1.0
-    node = int(np.argmax(distance))
-    nodes: list[int] = []
-    previous = predecessors.item  # a Python int per step: cheaper than indexing the array
-    while node >= 0:
-        nodes.append(node)
-        node = previous(node)
-    return np.asarray(nodes[::-1], dtype=np.int64)
+    (:func:`pipeline.track_kernels.farthest_path`: scipy's Dijkstra search, ties resolved as there)."""
+    return farthest_path(graph.data, graph.indices, graph.indptr, graph.gone, start)
 
 
 def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
@@ -208,14 +229,11 @@ def _sharp_turn(path: np.ndarray, turn_px: float) -> int | None:
     return None if found < 0 else found
 
 
-def _without(graph, nodes: np.ndarray):
+def _without(graph: _Graph, nodes: np.ndarray) -> _Graph:
     """The graph with every edge of ``nodes`` removed (both ways)."""
-    gone = np.zeros(graph.shape[0], bool)
+    gone = graph.gone.copy()
     gone[nodes] = True
-    sources = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
-    kept = ~(gone[sources] | gone[graph.indices])
-    indptr = np.concatenate(([0], np.cumsum(np.bincount(sources[kept], minlength=graph.shape[0]))))
-    return csr_matrix((graph.data[kept], graph.indices[kept], indptr.astype(np.int32)), shape=graph.shape)
+    return graph._replace(gone=gone)
 
 
 def _max_pooled(mask: np.ndarray, pool: int) -> np.ndarray:
@@ -273,27 +291,24 @@ def _extend_to_tip(
     # background behind the tip may differ from that behind the rest).
     level = 0.5 * quantile(_sample(contrast, spline(tail_u).T), 0.5)
     steps = np.arange(0.0, params.max_extension_widths * width_px + beyond_px, 0.25)
-    ray = start + steps[:, None] * direction
     width, height = segmentation.image_size
-    image_ray = ray + offset
-    inside = (
-        (image_ray[:, 0] >= 0)
-        & (image_ray[:, 0] <= width - 1)
-        & (image_ray[:, 1] >= 0)
-        & (image_ray[:, 1] <= height - 1)
+    # The march in one compiled pass, sampling only up to where the contrast first falls below the level.
+    first, before, at, inside = first_below(
+        np.asarray(contrast, np.float32), start, direction, steps, float(level), offset, width, height
     )
-    values = np.where(inside, _sample(contrast, ray), 0.0)
-    below = np.flatnonzero(values < level)
-    if below.size == 0:
-        return ray[-1], False
-    first = int(below[0])
+    if first < 0:
+        return start + steps[-1] * direction, False
     if first == 0:
         return start, False
-    # Interpolate the half-level crossing between the last sample above and the first below.
-    fraction = (values[first - 1] - level) / max(values[first - 1] - values[first], 1e-9)
-    end = ray[first - 1] + fraction * (ray[first] - ray[first - 1])
+    # Interpolate the half-level crossing between the last sample above and the first below (in float32,
+    # the samples' type, as numpy computed it from the remapped values).
+    before, at = np.float32(before), np.float32(at)
+    gap = before - at
+    fraction = (before - level) / (1e-9 if gap < 1e-9 else gap)  # max(gap, 1e-9), NaN kept as max keeps it
+    ray_before, ray_at = start + steps[first - 1] * direction, start + steps[first] * direction
+    end = ray_before + fraction * (ray_at - ray_before)
     end_image = end + offset
-    at_border = not inside[first] or bool(
+    at_border = not inside or bool(
         end_image[0] < 1.5 or end_image[1] < 1.5 or end_image[0] > width - 2.5 or end_image[1] > height - 2.5
     )
     return end, at_border
@@ -318,9 +333,11 @@ def _spline(
     total : float
         Arc length of the data polyline, pixels.
     """
-    length = arc_length(points)
-    unique = np.concatenate(([True], np.diff(length) > 1e-6))
-    points, length = points[unique], length[unique]
+    # Repeated points dropped (arc lengths and steps in one compiled pass); none to drop in most calls.
+    length, unique = distinct_arc(np.asarray(points, np.float64), 1e-6)
+    repeated = not unique.all()
+    if repeated:
+        points, length = points[unique], length[unique]
     total = float(length[-1])
     weights = np.ones(len(points))
     if hold_end:
@@ -329,14 +346,70 @@ def _spline(
     if spread_px is None:
         inner = np.linspace(0.0, total, max(int(total // spacing_px), 1) + 1)[1:-1]
     else:
-        inner = _spread_knots(length, np.asarray(spread_px, float)[unique], spacing_px, total)
+        spread_px = np.asarray(spread_px, float)
+        inner = _spread_knots(length, spread_px[unique] if repeated else spread_px, spacing_px, total)
     knots = np.concatenate((np.zeros(degree + 1), inner, np.full(degree + 1, total)))
     try:
         spline = _lsq_spline(length, points, knots, degree, weights)
     except (ValueError, np.linalg.LinAlgError):
         knots = np.concatenate((np.zeros(degree + 1), np.full(degree + 1, total)))
         spline = _lsq_spline(length, points, knots, degree, weights)
-    return (lambda u, nu=0: spline(u, nu).T), total
+    return _Curve(spline), total
+
+
+class _Curve:
+    """A spline of the plane (a BSpline of (n, 2) coefficients) as the centreline uses it:
+    ``curve(u, nu=0)`` -> (2,) or (2, M) points (or derivatives) at arc lengths ``u`` (a number or (M,)).
+
+    Evaluated by BSpline.__call__'s own kernel directly, without its checks and conversions, which cost
+    as much as the evaluation of the few dozen points asked for (a frame evaluates some ten curves):
+    the same kernel on the same arrays, so the same points; BSpline itself where the kernel is not found
+    or does not give its points (checked once per process, :func:`_evaluation_agrees`).
+    """
+
+    __slots__ = ("_coefficients", "_degree", "_direct", "_knots", "_spline")
+
+    def __init__(self, spline: BSpline, *, direct: bool | None = None) -> None:
+        self._spline = spline
+        self._knots = np.ascontiguousarray(spline.t, np.float64)
+        self._coefficients = np.ascontiguousarray(spline.c.reshape(spline.c.shape[0], -1), np.float64)
+        self._degree = int(spline.k)
+        # Extrapolated as every spline here is (BSpline's default); any other is evaluated by BSpline.
+        self._direct = spline.extrapolate is True and (_evaluation_agrees() if direct is None else direct)
+
+    def __call__(self, u, nu: int = 0) -> np.ndarray:
+        if not self._direct:
+            return self._spline(u, nu).T
+        at = np.asarray(u)
+        out = _evaluate_spline(  # as BSpline.__call__ calls it (extrapolating, the BSpline's default)
+            self._knots,
+            self._coefficients,
+            self._degree,
+            np.ascontiguousarray(at.ravel(), np.float64),
+            nu,
+            True,
+        )
+        return out.reshape((*at.shape, 2)).T
+
+
+@lru_cache(maxsize=1)
+def _evaluation_agrees() -> bool:
+    """Whether :class:`_Curve`'s direct evaluation gives BSpline's points and derivatives to the bit on
+    a small spline (checked once per process: a private kernel may change its arguments in another
+    scipy)."""
+    if _evaluate_spline is None:
+        return False
+    knots = np.concatenate((np.zeros(4), [5.0, 10.0, 15.0], np.full(4, 20.0)))
+    spline = BSpline(knots, np.column_stack([np.sin(np.arange(7.0)), np.cos(np.arange(7.0))]), 3)
+    curve = _Curve(spline, direct=True)
+    try:
+        return all(
+            np.array_equal(curve(u, nu), spline(u, nu).T)
+            for u in (7.5, np.linspace(-1.0, 21.0, 23))
+            for nu in (0, 1)
+        )
+    except (TypeError, ValueError):
+        return False
 
 
 def _spread_knots(length: np.ndarray, spread_px: np.ndarray, spacing_px: float, total: float) -> np.ndarray:
@@ -583,7 +656,7 @@ def end_run(
     last = run.shape[1] - 1 - np.argmax(run[:, ::-1], axis=1)
     span = (last - first + 1) * spacing
     middle = 0.5 * (offsets[first] + offsets[last])
-    return float(np.median(span)), float(np.median(-middle))
+    return median(span), median(-middle)
 
 
 def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float, params: SkeletonParams):
@@ -609,7 +682,7 @@ def _second_pass(points: np.ndarray, segmentation: Segmentation, width_px: float
 def _end_spread(spread_px: np.ndarray, step_px: float, width_px: float) -> float:
     """The whip's width across over its last two widths of ridge points (median), pixels."""
     last = max(1, int(np.ceil(2.0 * width_px / step_px)))
-    return float(np.median(spread_px[-last:]))
+    return median(spread_px[-last:])
 
 
 def centreline(

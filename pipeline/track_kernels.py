@@ -434,7 +434,9 @@ def pivot_components(
     """
     height, width = candidates.shape
     labels = np.zeros((height, width), np.uint8)
-    stack = np.empty(height * width, np.intp)
+    # Rows and columns apart: no division per pixel to split a flat index.
+    stack_rows = np.empty(height * width, np.int32)
+    stack_columns = np.empty(height * width, np.int32)
     x0, y0, x1, y1 = box
     label, best, best_area = 1, 0, -1
     bounds = (0, 0, 0, 0)
@@ -450,26 +452,26 @@ def pivot_components(
             label += 1
             value = candidates[seed_row, seed_column]
             labels[seed_row, seed_column] = label
-            stack[0] = seed_row * width + seed_column
+            stack_rows[0], stack_columns[0] = seed_row, seed_column
             size, area = 1, 0
             left, top, right, bottom = width, height, -1, -1
+            # The component's strongest contrast taken as it is filled (the pixels of this label are the
+            # ones this fill reaches), not over its bounding box afterwards: a whip lying diagonally
+            # fills a box many times its area.
+            strongest = -np.inf
             while size:
                 size -= 1
-                row, column = divmod(stack[size], width)
+                row, column = stack_rows[size], stack_columns[size]
                 area += 1
                 left, right = min(left, column), max(right, column)
                 top, bottom = min(top, row), max(bottom, row)
+                strongest = max(strongest, float(contrast[row, column]))
                 for near_row in range(max(row - 1, 0), min(row + 2, height)):
                     for near_column in range(max(column - 1, 0), min(column + 2, width)):
                         if labels[near_row, near_column] == 0 and candidates[near_row, near_column] == value:
                             labels[near_row, near_column] = label
-                            stack[size] = near_row * width + near_column
+                            stack_rows[size], stack_columns[size] = near_row, near_column
                             size += 1
-            strongest = -np.inf
-            for r in range(top, bottom + 1):
-                for c in range(left, right + 1):
-                    if labels[r, c] == label:
-                        strongest = max(strongest, float(contrast[r, c]))
             if strongest > high and area > best_area:
                 best, best_area = label, area
                 bounds = (left, top, right - left + 1, bottom - top + 1)
@@ -719,3 +721,194 @@ def sharp_turn(path: np.ndarray, turn_px: float, least_cosine: float) -> int:
         if (in_x * out_x + in_y * out_y) / max(norms, 1e-12) < least_cosine:
             return i
     return -1
+
+
+_I32_1D = types.Array(types.int32, 1, "A", readonly=True)
+_BOOL_1D = types.Array(types.boolean, 1, "A", readonly=True)
+
+
+@njit(cache=True, nogil=True)
+def _first_out(distance: np.ndarray, node: np.ndarray, a: int, b: int) -> bool:
+    """Whether heap entry ``a`` comes out before entry ``b``: the nearer, and of two as near the higher
+    node number (scipy's queue of (-distance, node) pairs, the largest pair first)."""
+    return distance[a] < distance[b] or (distance[a] == distance[b] and node[a] > node[b])
+
+
+@njit([(_F64_1D, _I32_1D, _I32_1D, _BOOL_1D, types.int64)], cache=True, nogil=True)
+def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gone: np.ndarray, start: int):
+    """The shortest path from node ``start`` to the node farthest from it along a graph: node numbers
+    (P,) int64 from ``start``.
+
+    Parameters
+    ----------
+    data : (E,) float64, indices : (E,) int32, indptr : (N + 1,) int32
+        The graph in CSR form, each edge listed both ways (:func:`skeleton_graph`), lengths in px.
+    gone : (N,) bool
+        Nodes whose edges are all taken out (both ways), as if the graph were built without them.
+    start : int
+
+    Dijkstra's search as ``scipy.sparse.csgraph.dijkstra(directed=True, indices=start,
+    return_predecessors=True)`` makes it (scipy 1.16 on: a binary heap of (-distance, node) pairs,
+    largest first; a node's distance and predecessor set only when strictly shorter), so paths of
+    equal length resolve as there; then the farthest node (the first of the farthest, as
+    ``np.argmax``) and its predecessors back to ``start``. The pairs are all distinct (a node is pushed
+    again only nearer), so the order in which they come out of any heap is theirs alone.
+    """
+    count = indptr.size - 1
+    distance = np.full(count, np.inf)
+    predecessor = np.full(count, -1, np.int64)
+    # The heap: (distance, node) entries, at most one per edge and the start.
+    heap_distance = np.empty(indices.size + 1)
+    heap_node = np.empty(indices.size + 1, np.int64)
+    size = 0
+    distance[start] = 0.0
+    heap_distance[0], heap_node[0], size = 0.0, start, 1
+    while size:
+        near, node = heap_distance[0], heap_node[0]
+        size -= 1
+        if size:  # the last entry sifted down from the root
+            heap_distance[0], heap_node[0] = heap_distance[size], heap_node[size]
+            at = 0
+            while True:
+                child = 2 * at + 1
+                if child >= size:
+                    break
+                if child + 1 < size and _first_out(heap_distance, heap_node, child + 1, child):
+                    child += 1
+                if not _first_out(heap_distance, heap_node, child, at):
+                    break
+                heap_distance[at], heap_distance[child] = heap_distance[child], heap_distance[at]
+                heap_node[at], heap_node[child] = heap_node[child], heap_node[at]
+                at = child
+        if distance[node] < near:
+            continue  # pushed before a shorter way to it was found, which was scanned already
+        if gone[node]:
+            continue
+        for edge in range(indptr[node], indptr[node + 1]):
+            other = indices[edge]
+            if gone[other]:
+                continue
+            through = near + data[edge]
+            if distance[other] > through:
+                distance[other] = through
+                predecessor[other] = node
+                at = size
+                heap_distance[at], heap_node[at] = through, other
+                size += 1
+                while at:  # sifted up
+                    parent = (at - 1) // 2
+                    if not _first_out(heap_distance, heap_node, at, parent):
+                        break
+                    heap_distance[at], heap_distance[parent] = heap_distance[parent], heap_distance[at]
+                    heap_node[at], heap_node[parent] = heap_node[parent], heap_node[at]
+                    at = parent
+    farthest, longest = start, -1.0
+    for node in range(count):
+        reached = distance[node] if np.isfinite(distance[node]) else -1.0
+        if reached > longest:
+            farthest, longest = node, reached
+    steps = 1
+    node = farthest
+    while predecessor[node] >= 0:
+        node = predecessor[node]
+        steps += 1
+    path = np.empty(steps, np.int64)
+    node = farthest
+    for step in range(steps - 1, -1, -1):
+        path[step] = node
+        node = predecessor[node]
+    return path
+
+
+@njit([(_F64_2D, _F64_2D, _F64_1D, types.float64)], cache=True, nogil=True)
+def plane_points(normalised: np.ndarray, rotation: np.ndarray, translation_m: np.ndarray, reach: float):
+    """Where the camera rays (x, y, 1) through undistorted normalised points (M, 2) meet the board's
+    plane: board (x, y) metres (M, 2), NaN for a ray parallel to it or meeting it behind the camera
+    (or a NaN point).
+
+    ``rotation`` (3, 3) and ``translation_m`` (3,) are the plane's pose (X_cam = R X_board + t), and
+    ``reach`` = R[:, 2] . t (computed by the caller with numpy, as ``pipeline.camera.rays_to_board``
+    does: a dot product whose order of summation is BLAS's). The same operations in the same order as
+    ``rays_to_board`` on the rays ``np.c_[normalised, ones]``: the same numbers, in one pass.
+    """
+    count = normalised.shape[0]
+    board = np.empty((count, 2))
+    for m in range(count):
+        x, y, z = normalised[m, 0], normalised[m, 1], 1.0
+        along = x * rotation[0, 2] + y * rotation[1, 2] + z * rotation[2, 2]
+        scale = reach / along if abs(along) > 1e-12 else np.nan
+        if not scale > 0:
+            scale = np.nan
+        cx = x * scale - translation_m[0]
+        cy = y * scale - translation_m[1]
+        cz = z * scale - translation_m[2]
+        board[m, 0] = cx * rotation[0, 0] + cy * rotation[1, 0] + cz * rotation[2, 0]
+        board[m, 1] = cx * rotation[0, 1] + cy * rotation[1, 1] + cz * rotation[2, 1]
+    return board
+
+
+@njit([(_F64_2D, types.float64)], cache=True, nogil=True)
+def distinct_arc(points: np.ndarray, least_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arc lengths along a polyline (P, 2), and which of its points lie more than ``least_px`` of arc
+    beyond the point before (the first always).
+
+    The lengths summed as ``pipeline.numerics.arc_length`` sums them, and each step compared as
+    ``np.diff`` of them: the same numbers in one pass.
+
+    Returns
+    -------
+    length : (max(P, 1),) float64, starting at 0
+    distinct : (max(P, 1),) bool
+    """
+    count = points.shape[0]
+    length = np.zeros(max(count, 1))
+    distinct = np.ones(max(count, 1), np.bool_)
+    for i in range(1, count):
+        dx, dy = points[i, 0] - points[i - 1, 0], points[i, 1] - points[i - 1, 1]
+        length[i] = length[i - 1] + np.sqrt(dx**2 + dy**2)
+        distinct[i] = length[i] - length[i - 1] > least_px
+    return length, distinct
+
+
+@njit(
+    [(_F32_2D, _F64_1D, _F64_1D, _F64_1D, types.float64, _F64_1D, types.int64, types.int64)],
+    cache=True,
+    nogil=True,
+)
+def first_below(
+    contrast: np.ndarray,
+    start: np.ndarray,
+    direction: np.ndarray,
+    steps_px: np.ndarray,
+    level: float,
+    offset_px: np.ndarray,
+    width: int,
+    height: int,
+) -> tuple[int, np.float32, np.float32, bool]:
+    """Along the ray ``start + steps_px[i] * direction`` (crop pixels), the first point where the
+    contrast falls below ``level``: 0 off the image (``width`` x ``height``, the crop at ``offset_px``
+    in it), else ``contrast`` (h, w) float32 there, bilinear as ``cv2.remap`` samples it.
+
+    Only as far as that point is sampled (the march's samples beyond it decide nothing).
+
+    Returns
+    -------
+    first : int
+        Its index (-1 if the contrast never falls below ``level``).
+    before, at : float
+        The values (float32: the samples' own type, which numpy's arithmetic on them keeps) at
+        ``first - 1`` (NaN when ``first`` is 0 or -1) and at ``first`` (NaN when -1).
+    inside : bool
+        Whether the point ``first`` is on the image (False when -1).
+    """
+    before = np.float32(np.nan)
+    for i in range(steps_px.size):
+        x = start[0] + steps_px[i] * direction[0]
+        y = start[1] + steps_px[i] * direction[1]
+        image_x, image_y = x + offset_px[0], y + offset_px[1]
+        inside = image_x >= 0 and image_x <= width - 1 and image_y >= 0 and image_y <= height - 1
+        value = _bilinear(contrast, np.float32(x), np.float32(y)) if inside else np.float32(0.0)
+        if value < level:
+            return i, before, value, inside
+        before = value
+    return -1, np.float32(np.nan), np.float32(np.nan), False

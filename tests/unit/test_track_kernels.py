@@ -14,9 +14,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 from skimage.morphology import skeletonize
 
-from pipeline import segment
+from pipeline import segment, track
+from pipeline.board_scenes import rotation_from_euler
+from pipeline.boards import BoardSpec
+from pipeline.camera import CameraModel, PlanePose, board_anchor, pixel_to_world, rays_to_board
 from pipeline.numerics import arc_length, quantile
 from pipeline.segment import (
     _SHARE_ROUNDING,
@@ -36,11 +41,13 @@ from pipeline.skeleton import (
     _NEIGHBOUR_PX,
     _NEIGHBOURS,
     SPUR_TURN_RAD,
+    _farthest,
     _offsets,
     _sharp_turn,
     _skeleton_graph,
+    _without,
 )
-from pipeline.track_kernels import _pairwise_sum, end_and_axis, ridge_centroids
+from pipeline.track_kernels import _pairwise_sum, distinct_arc, end_and_axis, plane_points, ridge_centroids
 
 # The end's axis: the kernel sums the scatter of the pixels near the end exactly (in whole numbers),
 # numpy in floating point (a mean, then a matrix product): the angle agrees to a few ulps of pi.
@@ -216,6 +223,28 @@ def _skeleton_graph_reference(rows, columns, shape):
     indptr = np.concatenate(([0], np.cumsum(present.sum(axis=1)))).astype(np.int32)
     weights = np.broadcast_to(_NEIGHBOUR_PX, neighbours.shape)[present]
     return weights, neighbours[present], indptr
+
+
+def _farthest_reference(graph, start):
+    """skeleton._farthest as it was: scipy's Dijkstra search on a CSR matrix, then the predecessors."""
+    distance, predecessors = dijkstra(graph, directed=True, indices=start, return_predecessors=True)
+    distance[~np.isfinite(distance)] = -1.0
+    node = int(np.argmax(distance))
+    nodes = []
+    while node >= 0:
+        nodes.append(node)
+        node = int(predecessors[node])
+    return np.asarray(nodes[::-1], dtype=np.int64)
+
+
+def _without_reference(graph, nodes):
+    """skeleton._without as it was: a CSR matrix without the edges of ``nodes``."""
+    gone = np.zeros(graph.shape[0], bool)
+    gone[nodes] = True
+    sources = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
+    kept = ~(gone[sources] | gone[graph.indices])
+    indptr = np.concatenate(([0], np.cumsum(np.bincount(sources[kept], minlength=graph.shape[0]))))
+    return csr_matrix((graph.data[kept], graph.indices[kept], indptr.astype(np.int32)), shape=graph.shape)
 
 
 def _sharp_turn_reference(path, turn_px):
@@ -453,7 +482,7 @@ def test_skeleton_graph_is_numpys(rng):
         np.testing.assert_array_equal(graph.data, weights)
         np.testing.assert_array_equal(graph.indices, indices)
         np.testing.assert_array_equal(graph.indptr, indptr)
-        assert graph.shape == (rows.size, rows.size)
+        assert graph.gone.shape == (rows.size,) and not graph.gone.any()
 
 
 def test_sharp_turn_is_numpys(rng):
@@ -471,3 +500,141 @@ def test_sharp_turn_is_numpys(rng):
         assert found == _sharp_turn_reference(path, turn)
         found_some += found is not None
     assert found_some > 30
+
+
+def test_farthest_path_is_scipys_dijkstra_ties_and_all(rng):
+    # Thin skeletons (spurs, loops where strokes cross) and thick blobs (every neighbour present: many
+    # paths of exactly equal length, 1 and sqrt 2 steps summed in different orders), searched from
+    # random starts, then again with pieces of the graph taken out as pivot_path cuts spurs off.
+    ties_seen, cuts_seen = 0, 0
+    for trial in range(400):
+        shape = (int(rng.integers(1, 60)), int(rng.integers(1, 60)))
+        image = _blobs(rng, shape, int(rng.integers(1, 8)), 8).view(bool)
+        skeleton = skeletonize(image) if trial % 3 else image
+        rows, _, graph = _skeleton_graph(skeleton)
+        if rows.size == 0:
+            continue
+        reference = csr_matrix((graph.data, graph.indices, graph.indptr), shape=(rows.size,) * 2)
+        start = int(rng.integers(0, rows.size))
+        for _ in range(4):
+            nodes = _farthest(graph, start)
+            expected = _farthest_reference(reference, start)
+            np.testing.assert_array_equal(nodes, expected)
+            assert nodes.dtype == np.int64
+            ties_seen += _tied_steps(reference, start, nodes)
+            if nodes.size < 2:
+                break
+            # As pivot_path does: everything from some point of the path on is taken out.
+            cut = nodes[int(rng.integers(0, nodes.size)) :]
+            graph, reference = _without(graph, cut), _without_reference(reference, cut)
+            cuts_seen += 1
+    assert ties_seen > 500 and cuts_seen > 300
+
+
+def _tied_steps(graph, start, nodes):
+    """How many nodes of the path ``nodes`` are reached as near from more than one neighbour (where the
+    search had to choose between paths of equal length)."""
+    distance = dijkstra(graph, directed=True, indices=start)
+    tied = 0
+    for node in nodes[1:]:
+        row = slice(graph.indptr[node], graph.indptr[node + 1])  # every edge is listed both ways
+        tied += int(np.sum(distance[graph.indices[row]] + graph.data[row] == distance[node])) > 1
+    return tied
+
+
+def test_farthest_path_of_one_node_and_of_a_start_taken_out():
+    _, _, graph = _skeleton_graph(np.ones((1, 1), bool))
+    np.testing.assert_array_equal(_farthest(graph, 0), [0])
+    _, _, graph = _skeleton_graph(np.ones((1, 5), bool))
+    np.testing.assert_array_equal(_farthest(graph, 2), [2, 1, 0])  # of two ends as far, the first
+    np.testing.assert_array_equal(_farthest(_without(graph, np.array([2])), 2), [2])
+    np.testing.assert_array_equal(_farthest(_without(graph, np.array([1])), 2), [2, 3, 4])
+
+
+def _random_camera(rng):
+    """A 1280x720 camera of random focal length, centre and distortion (barrel to pincushion), looking at
+    a plane of random tilt 1-4 m away, its board's pivot somewhere on it."""
+    focal = rng.uniform(500.0, 2500.0)
+    matrix = np.array(
+        [
+            [focal, 0, rng.uniform(560, 720)],
+            [0, focal * rng.uniform(0.98, 1.02), rng.uniform(300, 420)],
+            [0, 0, 1],
+        ]
+    )
+    distortion = np.r_[
+        rng.uniform(-0.4, 0.2), rng.uniform(-0.1, 0.2), rng.uniform(-2e-3, 2e-3, 2), rng.uniform(-0.05, 0.05)
+    ]
+    plane = PlanePose(
+        rotation=rotation_from_euler(*rng.uniform(-0.5, 0.5, 3)),
+        translation_m=np.r_[rng.uniform(-0.5, 0.5, 2), rng.uniform(1.0, 4.0)],
+        plane_rms_px=0.05,
+    )
+    board = BoardSpec("chessboard", 9, 6, 0.05, tuple(rng.uniform(-0.3, 0.3, 2)))
+    return CameraModel((1280, 720), matrix, distortion[: int(rng.choice([4, 5]))], 0.1, board, plane=plane)
+
+
+def test_plane_points_are_rays_to_board_to_the_bit(rng):
+    unmet = 0
+    for trial in range(200):
+        count = int(rng.integers(0, 400))
+        normalised = rng.uniform(-1.5, 1.5, (count, 2)) * 10.0 ** rng.uniform(-3.0, 1.0, (count, 1))
+        rotation = rotation_from_euler(*rng.uniform(-np.pi, np.pi, 3))
+        translation = rng.uniform(-3.0, 3.0, 3)
+        if count and trial % 4 == 0:
+            # NaN points, and rays along the plane (parallel to it to rounding: no point); random poses
+            # give rays meeting the plane behind the camera besides.
+            normalised[rng.random(count) < 0.1] = np.nan
+            parallel = rng.random(count) < 0.1
+            normalised[parallel, 1] = (
+                -(normalised[parallel, 0] * rotation[0, 2] + rotation[2, 2]) / rotation[1, 2]
+            )
+        window = np.zeros((count, 4))
+        window[:, 1:3] = normalised  # a strided window, as any layout is accepted
+        reach = float(rotation[:, 2] @ translation)
+        found = plane_points(window[:, 1:3], rotation, translation, reach)
+        pose = PlanePose(rotation=rotation, translation_m=translation, plane_rms_px=0.0)
+        expected = rays_to_board(pose, np.c_[normalised, np.ones(count)] if count else np.zeros((0, 3)))
+        np.testing.assert_array_equal(found, expected)  # NaN where NaN, every other value to the bit
+        assert found.shape == (count, 2)
+        unmet += int(np.sum(np.isnan(expected[:, 0]) & np.isfinite(normalised[:, 0])))
+    assert unmet > 1000
+
+
+def test_tracked_points_to_world_are_pixel_to_world_to_the_bit(rng):
+    missed = 0
+    for _ in range(60):
+        camera = _random_camera(rng)
+        anchor = board_anchor(camera)
+        count = int(rng.integers(1, 500))
+        # Over the image and a little beyond it (a centreline's tip extended past the border).
+        pixels = rng.uniform((-20.0, -20.0), (1300.0, 740.0), (count, 2))
+        found = track._to_world(camera, anchor, pixels)
+        expected = pixel_to_world(camera, anchor, pixels)
+        np.testing.assert_array_equal(found, expected)
+        missed += int(np.isnan(expected).any())
+    assert missed < 60  # most cameras see the plane everywhere
+
+
+def test_distinct_arc_is_arc_length_and_its_steps_to_the_bit(rng):
+    # skeleton._spline's repeated points as numpy found them: arc_length, then its steps over 1e-6 px.
+    repeats = 0
+    for trial in range(300):
+        count = int(rng.integers(1, 300))
+        if trial % 2:  # pixel paths: steps of 0, 1 and sqrt 2
+            points = np.cumsum(rng.integers(-1, 2, (count, 2)), axis=0).astype(np.float64)
+        else:  # sub-pixel ridges, some points repeated or moved by less than the least step
+            points = np.cumsum(rng.normal(0.0, 1.0, (count, 2)), axis=0) * 10.0 ** rng.uniform(-7.0, 2.0)
+            points[rng.random(count) < 0.1] = points[0]
+        window = np.zeros((count, 3))
+        window[:, :2] = points  # a strided window
+        least = float(rng.choice([0.0, 1e-6, 0.5]))
+        length, distinct = distinct_arc(window[:, :2], least)
+        expected = arc_length(points)
+        np.testing.assert_array_equal(length, expected)
+        np.testing.assert_array_equal(distinct, np.concatenate(([True], np.diff(expected) > least)))
+        repeats += int((~distinct).sum())
+    assert repeats > 1000
+    length, distinct = distinct_arc(np.zeros((0, 2)), 1e-6)  # no points: [0.0], as arc_length gives
+    np.testing.assert_array_equal(length, [0.0])
+    np.testing.assert_array_equal(distinct, [True])
