@@ -68,7 +68,9 @@ def median(values: np.ndarray) -> float:
     if flat.size == 0:
         raise ValueError("median of no values")
     half = flat.size // 2
-    part = np.partition(flat, half)  # NaN sorts last: a NaN anywhere is then at the end
+    # The last place too, as np.median asks for it: the largest value, NaN in numpy's order, is then
+    # at the end by partition's definition (not by how one numpy happens to place the rest).
+    part = np.partition(flat, (half, flat.size - 1))
     if np.isnan(part[-1]):
         return float("nan")
     if flat.size % 2:
