@@ -734,6 +734,13 @@ def _first_out(distance: np.ndarray, node: np.ndarray, a: int, b: int) -> bool:
     return distance[a] < distance[b] or (distance[a] == distance[b] and node[a] > node[b])
 
 
+@njit(cache=True, nogil=True)
+def _swap(distance: np.ndarray, node: np.ndarray, a: int, b: int) -> None:
+    """Exchange heap entries ``a`` and ``b``."""
+    distance[a], distance[b] = distance[b], distance[a]
+    node[a], node[b] = node[b], node[a]
+
+
 @njit([(_F64_1D, _I32_1D, _I32_1D, _BOOL_1D, types.int64)], cache=True, nogil=True)
 def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gone: np.ndarray, start: int):
     """The shortest path from node ``start`` to the node farthest from it along a graph: node numbers
@@ -777,8 +784,7 @@ def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gon
                     child += 1
                 if not _first_out(heap_distance, heap_node, child, at):
                     break
-                heap_distance[at], heap_distance[child] = heap_distance[child], heap_distance[at]
-                heap_node[at], heap_node[child] = heap_node[child], heap_node[at]
+                _swap(heap_distance, heap_node, at, child)
                 at = child
         if distance[node] < near:
             continue  # pushed before a shorter way to it was found, which was scanned already
@@ -799,8 +805,7 @@ def farthest_path(data: np.ndarray, indices: np.ndarray, indptr: np.ndarray, gon
                     parent = (at - 1) // 2
                     if not _first_out(heap_distance, heap_node, at, parent):
                         break
-                    heap_distance[at], heap_distance[parent] = heap_distance[parent], heap_distance[at]
-                    heap_node[at], heap_node[parent] = heap_node[parent], heap_node[at]
+                    _swap(heap_distance, heap_node, at, parent)
                     at = parent
     farthest, longest = start, -1.0
     for node in range(count):
